@@ -1,0 +1,267 @@
+//! CSV tables (CONVENTIONS.md): positions/tracks `frame,x,y,z,diameter,species[,particle]
+//! [,residual,uncertainty]` and profiles `frame,z,phi,nu_small,nu_large`.
+//!
+//! Readers name the file, the line and the column of anything wrong; writers are atomic.
+
+use crate::io::atomic::write_atomic;
+use crate::table::{Particle, Positions, ProfileRow, Profiles, Species};
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+
+/// Errors reading or writing a CSV table.
+#[derive(Debug, thiserror::Error)]
+pub enum TableError {
+    #[error("{}: cannot read: {source}", path.display())]
+    Read { path: PathBuf, source: csv::Error },
+    #[error("{}: missing column `{column}`", path.display())]
+    MissingColumn { path: PathBuf, column: &'static str },
+    #[error("{}: line {line}: column `{column}`: {problem} ({value:?})", path.display())]
+    BadValue { path: PathBuf, line: u64, column: &'static str, value: String, problem: &'static str },
+    #[error("{}: line {line}: frame {frame} comes after frame {previous}: frames must be in order", path.display())]
+    FramesOutOfOrder { path: PathBuf, line: u64, frame: u32, previous: u32 },
+    #[error("{}: cannot write: {source}", path.display())]
+    Write { path: PathBuf, source: io::Error },
+}
+
+struct Header {
+    names: Vec<String>,
+}
+
+impl Header {
+    fn find(&self, column: &str) -> Option<usize> {
+        self.names.iter().position(|n| n.trim() == column)
+    }
+    fn need(&self, path: &Path, column: &'static str) -> Result<usize, TableError> {
+        self.find(column).ok_or_else(|| TableError::MissingColumn { path: path.to_path_buf(), column })
+    }
+}
+
+struct Cell<'a> {
+    path: &'a Path,
+    line: u64,
+}
+
+impl Cell<'_> {
+    fn bad(&self, column: &'static str, value: &str, problem: &'static str) -> TableError {
+        TableError::BadValue {
+            path: self.path.to_path_buf(),
+            line: self.line,
+            column,
+            value: value.to_string(),
+            problem,
+        }
+    }
+    fn float(&self, rec: &csv::StringRecord, idx: usize, column: &'static str) -> Result<f64, TableError> {
+        let text = rec.get(idx).unwrap_or("").trim();
+        let v: f64 = text.parse().map_err(|_| self.bad(column, text, "not a number"))?;
+        if v.is_finite() { Ok(v) } else { Err(self.bad(column, text, "not a finite number")) }
+    }
+    fn opt_float(
+        &self,
+        rec: &csv::StringRecord,
+        idx: Option<usize>,
+        column: &'static str,
+    ) -> Result<Option<f64>, TableError> {
+        match idx.map(|i| rec.get(i).unwrap_or("").trim()) {
+            None | Some("") => Ok(None),
+            Some(_) => self.float(rec, idx.unwrap(), column).map(Some),
+        }
+    }
+    fn uint(&self, rec: &csv::StringRecord, idx: usize, column: &'static str) -> Result<u64, TableError> {
+        let text = rec.get(idx).unwrap_or("").trim();
+        // Accept "3" and "3.0" (pandas writes floats), nothing fractional or negative.
+        if let Ok(v) = text.parse::<u64>() {
+            return Ok(v);
+        }
+        match text.parse::<f64>() {
+            Ok(v) if v >= 0.0 && v.fract() == 0.0 && v < 9.0e15 => Ok(v as u64),
+            _ => Err(self.bad(column, text, "not a whole number ≥ 0")),
+        }
+    }
+}
+
+fn reader(path: &Path) -> Result<(csv::Reader<std::fs::File>, Header), TableError> {
+    let read = |source| TableError::Read { path: path.to_path_buf(), source };
+    let mut rdr = csv::ReaderBuilder::new().trim(csv::Trim::All).from_path(path).map_err(read)?;
+    let names = rdr.headers().map_err(read)?.iter().map(str::to_string).collect();
+    Ok((rdr, Header { names }))
+}
+
+/// Read a positions or tracks table. Frames must be non-decreasing (CONVENTIONS.md: `frame` sorted).
+pub fn read_positions(path: &Path) -> Result<Positions, TableError> {
+    let (mut rdr, h) = reader(path)?;
+    let c_frame = h.need(path, "frame")?;
+    let c_x = h.need(path, "x")?;
+    let c_y = h.need(path, "y")?;
+    let c_z = h.need(path, "z")?;
+    let c_d = h.need(path, "diameter")?;
+    let c_s = h.need(path, "species")?;
+    let c_p = h.find("particle");
+    let c_res = h.find("residual");
+    let c_unc = h.find("uncertainty");
+    let mut rows = Vec::new();
+    let mut previous: Option<u32> = None;
+    for rec in rdr.records() {
+        let rec = rec.map_err(|source| TableError::Read { path: path.to_path_buf(), source })?;
+        let line = rec.position().map_or(0, |p| p.line());
+        let cell = Cell { path, line };
+        let frame = cell.uint(&rec, c_frame, "frame")?;
+        let frame = u32::try_from(frame).map_err(|_| cell.bad("frame", &frame.to_string(), "too large"))?;
+        if let Some(prev) = previous.filter(|&p| frame < p) {
+            return Err(TableError::FramesOutOfOrder {
+                path: path.to_path_buf(),
+                line,
+                frame,
+                previous: prev,
+            });
+        }
+        previous = Some(frame);
+        let species_text = rec.get(c_s).unwrap_or("");
+        let species: Species = species_text
+            .parse()
+            .map_err(|_| cell.bad("species", species_text, "must be `small` or `large`"))?;
+        let diameter = cell.float(&rec, c_d, "diameter")?;
+        if diameter <= 0.0 {
+            return Err(cell.bad("diameter", rec.get(c_d).unwrap_or(""), "must be > 0"));
+        }
+        let mut p = Particle::new(
+            frame,
+            [cell.float(&rec, c_x, "x")?, cell.float(&rec, c_y, "y")?, cell.float(&rec, c_z, "z")?],
+            diameter,
+            species,
+        );
+        p.particle = match c_p.map(|i| rec.get(i).unwrap_or("").trim()) {
+            None | Some("") => None,
+            Some(_) => Some(cell.uint(&rec, c_p.unwrap(), "particle")?),
+        };
+        p.residual = cell.opt_float(&rec, c_res, "residual")?;
+        p.uncertainty = cell.opt_float(&rec, c_unc, "uncertainty")?;
+        rows.push(p);
+    }
+    Ok(Positions { rows })
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map(|v| format!("{v:.6}")).unwrap_or_default()
+}
+
+/// Write a positions or tracks table atomically. The `particle` column is written when any row has
+/// a track id; quality columns when any row has them.
+pub fn write_positions(path: &Path, table: &Positions) -> Result<(), TableError> {
+    let with_particle = table.rows.iter().any(|p| p.particle.is_some());
+    let with_quality = table.rows.iter().any(|p| p.residual.is_some() || p.uncertainty.is_some());
+    write_atomic(path, |w| {
+        let mut header = String::from("frame,");
+        if with_particle {
+            header.push_str("particle,");
+        }
+        header.push_str("x,y,z,diameter,species");
+        if with_quality {
+            header.push_str(",residual,uncertainty");
+        }
+        writeln!(w, "{header}")?;
+        for p in &table.rows {
+            write!(w, "{},", p.frame)?;
+            if with_particle {
+                match p.particle {
+                    Some(id) => write!(w, "{id},")?,
+                    None => write!(w, ",")?,
+                }
+            }
+            write!(w, "{:.6},{:.6},{:.6},{:.6},{}", p.x, p.y, p.z, p.diameter, p.species)?;
+            if with_quality {
+                write!(w, ",{},{}", fmt_opt(p.residual), fmt_opt(p.uncertainty))?;
+            }
+            writeln!(w)?;
+        }
+        Ok(())
+    })
+    .map_err(|source| TableError::Write { path: path.to_path_buf(), source })
+}
+
+/// Read a profiles table `frame,z,phi,nu_small,nu_large` (`nu_*` and `phi` may be empty).
+pub fn read_profiles(path: &Path) -> Result<Profiles, TableError> {
+    let (mut rdr, h) = reader(path)?;
+    let c_frame = h.need(path, "frame")?;
+    let c_z = h.need(path, "z")?;
+    let c_phi = h.need(path, "phi")?;
+    let c_ns = h.find("nu_small");
+    let c_nl = h.find("nu_large");
+    let mut rows = Vec::new();
+    for rec in rdr.records() {
+        let rec = rec.map_err(|source| TableError::Read { path: path.to_path_buf(), source })?;
+        let cell = Cell { path, line: rec.position().map_or(0, |p| p.line()) };
+        let frame = cell.uint(&rec, c_frame, "frame")?;
+        let frame = u32::try_from(frame).map_err(|_| cell.bad("frame", &frame.to_string(), "too large"))?;
+        rows.push(ProfileRow {
+            frame,
+            z: cell.float(&rec, c_z, "z")?,
+            phi: cell.opt_float(&rec, Some(c_phi), "phi")?,
+            nu_small: cell.opt_float(&rec, c_ns, "nu_small")?,
+            nu_large: cell.opt_float(&rec, c_nl, "nu_large")?,
+        });
+    }
+    Ok(Profiles::new(rows))
+}
+
+/// Write a profiles table atomically.
+pub fn write_profiles(path: &Path, table: &Profiles) -> Result<(), TableError> {
+    write_atomic(path, |w| {
+        writeln!(w, "frame,z,phi,nu_small,nu_large")?;
+        for r in &table.rows {
+            writeln!(
+                w,
+                "{},{:.6},{},{},{}",
+                r.frame,
+                r.z,
+                fmt_opt(r.phi),
+                fmt_opt(r.nu_small),
+                fmt_opt(r.nu_large)
+            )?;
+        }
+        Ok(())
+    })
+    .map_err(|source| TableError::Write { path: path.to_path_buf(), source })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::fs;
+
+    fn tmp(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("rims-tables-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        dir.join(name)
+    }
+
+    #[test]
+    fn positions_round_trip() {
+        let mut a = Particle::new(0, [1.0, 2.0, 3.0], 4.0, Species::Small);
+        a.residual = Some(0.01);
+        let mut b = Particle::new(1, [5.5, 6.25, 7.125], 8.0, Species::Large);
+        b.particle = Some(7);
+        a.particle = Some(3);
+        let t = Positions::new(vec![a, b]);
+        let path = tmp("pos.csv");
+        write_positions(&path, &t).unwrap();
+        let back = read_positions(&path).unwrap();
+        assert_eq!(back, t);
+    }
+
+    #[test]
+    fn errors_name_line_and_column() {
+        let path = tmp("bad.csv");
+        fs::write(&path, "frame,x,y,z,diameter,species\n0,1,2,3,4,small\n0,1,NaN,3,4,small\n").unwrap();
+        let e = read_positions(&path).unwrap_err().to_string();
+        assert!(e.contains("line 3") && e.contains("`y`"), "{e}");
+        fs::write(&path, "x,y,z,diameter,species\n1,2,3,4,small\n").unwrap();
+        let e = read_positions(&path).unwrap_err().to_string();
+        assert!(e.contains("missing column `frame`"), "{e}");
+        fs::write(&path, "frame,x,y,z,diameter,species\n1,1,2,3,4,small\n0,1,2,3,4,small\n").unwrap();
+        let e = read_positions(&path).unwrap_err().to_string();
+        assert!(e.contains("line 3") && e.contains("in order"), "{e}");
+        fs::write(&path, "frame,x,y,z,diameter,species\n0,1,2,3,4,medium\n").unwrap();
+        assert!(read_positions(&path).unwrap_err().to_string().contains("species"));
+    }
+}

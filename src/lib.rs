@@ -1,0 +1,15 @@
+//! rims: sphere centres, tracks and segregation physics from refractive-index-matched laser-sheet
+//! scans of granular packings.
+//!
+//! Data flows one way through plain types: stack files → [`io`] → [`volume::Volume`] →
+//! `preprocess` → `locate` → [`table::Positions`] → `link` → tracks → `fields` → `stats`, with
+//! `theory` (segregation equation) and `synth` (synthetic scenes with ground truth) beside them.
+
+pub mod geometry;
+pub mod io;
+pub mod table;
+pub mod volume;
+
+pub use geometry::{BoxMm, Grid, VoxelSize};
+pub use table::{Particle, Positions, ProfileRow, Profiles, Species};
+pub use volume::Volume;
