@@ -3,6 +3,7 @@
 //! file under a final name.
 
 pub mod atomic;
+pub mod experiment;
 pub mod stack;
 pub mod tables;
 

@@ -1,14 +1,21 @@
 //! Stacks on disk: multi-page TIFF (one page per slice, 8- or 16-bit greyscale) and folders of
-//! single-slice images.
+//! single-slice images (TIFF or PNG) in natural file-name order.
 //!
-//! rims records the voxel size in each page's ImageDescription as `rims voxel_mm=DX,DY,DZ`, so a
-//! stack written by `rims render` carries its own geometry.
+//! rims records the voxel size in each page's ImageDescription (TIFF) or `Description` tEXt chunk
+//! (PNG) as `rims voxel_mm=DX,DY,DZ`, so a stack written by `rims render` carries its own geometry.
+//! Grey levels are read as they are stored (0–255 or 0–65535), as `f32`.
 
 use crate::geometry::VoxelSize;
 use crate::io::atomic::write_atomic;
 use crate::volume::Volume;
-use std::io;
+use ndarray::Array3;
+use rayon::prelude::*;
+use std::cmp::Ordering;
+use std::fs::File;
+use std::io::{self, BufReader, Read};
 use std::path::{Path, PathBuf};
+use tiff::ColorType;
+use tiff::decoder::{Decoder, DecodingResult, Limits};
 use tiff::encoder::{TiffEncoder, colortype};
 use tiff::tags::Tag;
 
@@ -37,11 +44,94 @@ impl BitDepth {
     }
 }
 
-/// Errors reading or writing stacks: each names the file at fault.
+/// File format of the slices written by [`write_slices`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SliceFormat {
+    Png,
+    Tiff,
+}
+
+impl SliceFormat {
+    pub fn extension(&self) -> &'static str {
+        match self {
+            SliceFormat::Png => "png",
+            SliceFormat::Tiff => "tif",
+        }
+    }
+}
+
+/// Errors reading or writing stacks: each names the file (or folder) at fault and the problem.
+/// Pages are counted from 1 in messages.
 #[derive(Debug, thiserror::Error)]
 pub enum StackError {
     #[error("{}: cannot write stack: {source}", path.display())]
     Write { path: PathBuf, source: io::Error },
+    #[error("{}: no such file or folder", path.display())]
+    Missing { path: PathBuf },
+    #[error("{}: cannot read: {source}", path.display())]
+    Read { path: PathBuf, source: io::Error },
+    #[error("{}: folder holds no slice images (.tif, .tiff or .png)", path.display())]
+    EmptyFolder { path: PathBuf },
+    #[error("{}: not an image: {reason}", path.display())]
+    NotImage { path: PathBuf, reason: String },
+    #[error("{}{}: truncated {format} file: {detail}", path.display(), page_note(*page))]
+    Truncated { path: PathBuf, format: &'static str, page: Option<usize>, detail: String },
+    #[error("{}{}: corrupt {format} file: {detail}", path.display(), page_note(*page))]
+    Corrupt { path: PathBuf, format: &'static str, page: Option<usize>, detail: String },
+    #[error(
+        "{}{}: slice is {}×{} pixels but the first slice ({}) is {}×{}: all slices of a stack must have the same size",
+        path.display(), page_note(*page), found.0, found.1, reference.display(), expected.0, expected.1
+    )]
+    MixedSize {
+        path: PathBuf,
+        page: Option<usize>,
+        found: (u32, u32),
+        reference: PathBuf,
+        expected: (u32, u32),
+    },
+    #[error(
+        "{}{}: slice is {found}-bit but the first slice ({}) is {expected}-bit: all slices of a stack must have the same bit depth",
+        path.display(), page_note(*page), reference.display()
+    )]
+    MixedDepth { path: PathBuf, page: Option<usize>, found: u8, reference: PathBuf, expected: u8 },
+    #[error("{}{}: colour image ({kind}): only greyscale stacks are supported", path.display(), page_note(*page))]
+    Colour { path: PathBuf, page: Option<usize>, kind: String },
+    #[error(
+        "{}{}: unsupported bit depth ({detail}): only 8- or 16-bit unsigned greyscale is supported",
+        path.display(), page_note(*page)
+    )]
+    UnsupportedDepth { path: PathBuf, page: Option<usize>, detail: String },
+    #[error("{}: a slice file must hold one page, found more", path.display())]
+    MultiPageSlice { path: PathBuf },
+    #[error(
+        "{}: no voxel size in the file metadata (no `rims voxel_mm=` description): pass --voxel DX,DY,DZ",
+        path.display()
+    )]
+    NoVoxelSize { path: PathBuf },
+    #[error(
+        "{}: cycle {missing} is missing (cycles {first} to {last} present around it; next is {})",
+        dir.display(), next.display()
+    )]
+    MissingCycle { dir: PathBuf, missing: u64, first: u64, last: u64, next: PathBuf },
+    #[error("{}: no cycle number in the name (an experiment's stacks need one, e.g. cycle_003.tif)", path.display())]
+    NoCycleNumber { path: PathBuf },
+    #[error("{} and {}: both are cycle {cycle}", first.display(), second.display())]
+    DuplicateCycle { first: PathBuf, second: PathBuf, cycle: u64 },
+    #[error("{}: experiment folder holds no stacks (TIFF files or folders of slices)", path.display())]
+    EmptyExperiment { path: PathBuf },
+}
+
+fn page_note(page: Option<usize>) -> String {
+    page.map(|p| format!(" (page {})", p + 1)).unwrap_or_default()
+}
+
+/// A stack as read: raw grey levels indexed `(slice j, row k, column i)`, the stored bit depth and
+/// the voxel size if the file recorded one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stack {
+    pub data: Array3<f32>,
+    pub depth: BitDepth,
+    pub voxel: Option<VoxelSize>,
 }
 
 /// The ImageDescription text that records a voxel size.
@@ -56,32 +146,560 @@ pub fn parse_voxel_description(text: &str) -> Option<VoxelSize> {
     token.parse().ok()
 }
 
+/// Compare file names in natural order: runs of digits compare as numbers (`s2` < `s10`), the rest
+/// character by character; ties (e.g. `s01` vs `s1`) fall back to plain string order.
+pub fn natural_cmp(a: &str, b: &str) -> Ordering {
+    let (mut x, mut y) = (a.as_bytes(), b.as_bytes());
+    loop {
+        match (x.first(), y.first()) {
+            (None, None) => return a.cmp(b),
+            (None, Some(_)) => return Ordering::Less,
+            (Some(_), None) => return Ordering::Greater,
+            (Some(c), Some(d)) if c.is_ascii_digit() && d.is_ascii_digit() => {
+                let run = |s: &[u8]| s.iter().take_while(|c| c.is_ascii_digit()).count();
+                let (nx, ny) = (run(x), run(y));
+                let strip = |s: &'_ [u8]| -> usize { s.iter().take_while(|&&c| c == b'0').count() };
+                let (dx, dy) = (&x[..nx], &y[..ny]);
+                let (tx, ty) = (&dx[strip(dx).min(nx)..], &dy[strip(dy).min(ny)..]);
+                let ord = tx.len().cmp(&ty.len()).then_with(|| tx.cmp(ty));
+                if ord != Ordering::Equal {
+                    return ord;
+                }
+                x = &x[nx..];
+                y = &y[ny..];
+            }
+            (Some(c), Some(d)) => {
+                if c != d {
+                    return c.cmp(d);
+                }
+                x = &x[1..];
+                y = &y[1..];
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Format {
+    Tiff,
+    Png,
+}
+
+impl Format {
+    fn name(&self) -> &'static str {
+        match self {
+            Format::Tiff => "TIFF",
+            Format::Png => "PNG",
+        }
+    }
+}
+
+fn has_image_extension(path: &Path) -> bool {
+    let ext = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase());
+    matches!(ext.as_deref(), Some("tif" | "tiff" | "png"))
+}
+
+/// Tell TIFF from PNG by the magic bytes; a file with an image extension but neither header is
+/// corrupt, anything else is not an image.
+fn sniff(path: &Path) -> Result<Format, StackError> {
+    let mut head = [0u8; 8];
+    let mut file = File::open(path).map_err(|e| open_error(path, e))?;
+    let mut n = 0;
+    while n < head.len() {
+        match file.read(&mut head[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(source) => return Err(StackError::Read { path: path.to_path_buf(), source }),
+        }
+    }
+    let head = &head[..n];
+    if head.starts_with(b"II*\0") || head.starts_with(b"MM\0*") || head.starts_with(b"II+\0") {
+        return Ok(Format::Tiff);
+    }
+    if head.starts_with(b"\x89PNG\r\n\x1a\n") {
+        return Ok(Format::Png);
+    }
+    if has_image_extension(path) {
+        let ext = path.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+        let format = if ext == "png" { "PNG" } else { "TIFF" };
+        if n == 0 {
+            return Err(StackError::Truncated {
+                path: path.to_path_buf(),
+                format,
+                page: None,
+                detail: "file is empty".into(),
+            });
+        }
+        return Err(StackError::Corrupt {
+            path: path.to_path_buf(),
+            format,
+            page: None,
+            detail: format!("no {format} header (the first bytes are not a {format} signature)"),
+        });
+    }
+    Err(StackError::NotImage {
+        path: path.to_path_buf(),
+        reason: "neither a TIFF nor a PNG file (expected a multi-page TIFF or a folder of slices)".into(),
+    })
+}
+
+fn open_error(path: &Path, source: io::Error) -> StackError {
+    if source.kind() == io::ErrorKind::NotFound {
+        StackError::Missing { path: path.to_path_buf() }
+    } else {
+        StackError::Read { path: path.to_path_buf(), source }
+    }
+}
+
+fn tiff_error(path: &Path, page: Option<usize>, e: tiff::TiffError) -> StackError {
+    let path = path.to_path_buf();
+    match e {
+        tiff::TiffError::IoError(source) if source.kind() == io::ErrorKind::UnexpectedEof => {
+            StackError::Truncated {
+                path,
+                format: "TIFF",
+                page,
+                detail: "the file ends before its data does".into(),
+            }
+        }
+        tiff::TiffError::IoError(source) => StackError::Read { path, source },
+        tiff::TiffError::UnsupportedError(u) => {
+            StackError::UnsupportedDepth { path, page, detail: u.to_string() }
+        }
+        other => StackError::Corrupt { path, format: "TIFF", page, detail: other.to_string() },
+    }
+}
+
+/// Size and depth of one slice, checked to be 8/16-bit greyscale.
+#[derive(Debug, Clone, Copy)]
+struct SliceInfo {
+    width: u32,
+    height: u32,
+    depth: BitDepth,
+}
+
+fn depth_of_bits(path: &Path, page: Option<usize>, bits: u8, what: &str) -> Result<BitDepth, StackError> {
+    match bits {
+        8 => Ok(BitDepth::Eight),
+        16 => Ok(BitDepth::Sixteen),
+        b => Err(StackError::UnsupportedDepth {
+            path: path.to_path_buf(),
+            page,
+            detail: format!("{b}-bit {what}"),
+        }),
+    }
+}
+
+fn tiff_page_info(
+    dec: &mut Decoder<BufReader<File>>,
+    path: &Path,
+    page: Option<usize>,
+) -> Result<SliceInfo, StackError> {
+    let (width, height) = dec.dimensions().map_err(|e| tiff_error(path, page, e))?;
+    let colour = dec.colortype().map_err(|e| tiff_error(path, page, e))?;
+    let colour_err = |kind: &str| StackError::Colour { path: path.to_path_buf(), page, kind: kind.into() };
+    let depth = match colour {
+        ColorType::Gray(bits) => {
+            // A float or signed sample format is not a grey level we can trust to mean intensity.
+            let format = dec.find_tag_unsigned::<u16>(Tag::SampleFormat).ok().flatten().unwrap_or(1);
+            let what = match format {
+                1 => "unsigned",
+                2 => "signed integer",
+                3 => "floating point",
+                _ => "unknown sample format",
+            };
+            if format != 1 {
+                return Err(StackError::UnsupportedDepth {
+                    path: path.to_path_buf(),
+                    page,
+                    detail: format!("{bits}-bit {what}"),
+                });
+            }
+            depth_of_bits(path, page, bits, "greyscale")?
+        }
+        ColorType::RGB(_) => return Err(colour_err("RGB")),
+        ColorType::RGBA(_) => return Err(colour_err("RGBA")),
+        ColorType::Palette(_) => return Err(colour_err("palette")),
+        ColorType::GrayA(_) => return Err(colour_err("grey with alpha")),
+        other => return Err(colour_err(&format!("{other:?}"))),
+    };
+    Ok(SliceInfo { width, height, depth })
+}
+
+fn tiff_description(dec: &mut Decoder<BufReader<File>>) -> Option<VoxelSize> {
+    let text = dec.get_tag_ascii_string(Tag::ImageDescription).ok()?;
+    parse_voxel_description(&text)
+}
+
+fn open_tiff(path: &Path) -> Result<Decoder<BufReader<File>>, StackError> {
+    let file = File::open(path).map_err(|e| open_error(path, e))?;
+    // Big stacks exceed the default 256 MiB decoding limit; memory use is bounded by our own
+    // allocation of the volume instead.
+    Decoder::new(BufReader::with_capacity(1 << 20, file))
+        .map(|d| d.with_limits(Limits::unlimited()))
+        .map_err(|e| tiff_error(path, None, e))
+}
+
+/// Decode the current page into `buf` and append its grey levels to `out` (or write into it).
+fn decode_tiff_page(
+    dec: &mut Decoder<BufReader<File>>,
+    path: &Path,
+    page: Option<usize>,
+    buf: &mut DecodingResult,
+    out: &mut [f32],
+) -> Result<(), StackError> {
+    dec.read_image_to_buffer(buf).map_err(|e| tiff_error(path, page, e))?;
+    let n = out.len();
+    let short = || StackError::Truncated {
+        path: path.to_path_buf(),
+        format: "TIFF",
+        page,
+        detail: "page holds fewer pixels than its size says".into(),
+    };
+    match buf {
+        DecodingResult::U8(v) => {
+            let v = v.get(..n).ok_or_else(short)?;
+            out.iter_mut().zip(v).for_each(|(o, &x)| *o = f32::from(x));
+        }
+        DecodingResult::U16(v) => {
+            let v = v.get(..n).ok_or_else(short)?;
+            out.iter_mut().zip(v).for_each(|(o, &x)| *o = f32::from(x));
+        }
+        _ => {
+            return Err(StackError::UnsupportedDepth {
+                path: path.to_path_buf(),
+                page,
+                detail: "non-integer samples".into(),
+            });
+        }
+    }
+    Ok(())
+}
+
+fn check_same(
+    path: &Path,
+    page: Option<usize>,
+    info: SliceInfo,
+    reference: &Path,
+    first: SliceInfo,
+) -> Result<(), StackError> {
+    if (info.width, info.height) != (first.width, first.height) {
+        return Err(StackError::MixedSize {
+            path: path.to_path_buf(),
+            page,
+            found: (info.width, info.height),
+            reference: reference.to_path_buf(),
+            expected: (first.width, first.height),
+        });
+    }
+    if info.depth != first.depth {
+        return Err(StackError::MixedDepth {
+            path: path.to_path_buf(),
+            page,
+            found: info.depth.bits(),
+            reference: reference.to_path_buf(),
+            expected: first.depth.bits(),
+        });
+    }
+    Ok(())
+}
+
+/// Read a multi-page TIFF: one page per slice, in file order.
+fn read_multipage_tiff(path: &Path) -> Result<Stack, StackError> {
+    let mut dec = open_tiff(path)?;
+    let first = tiff_page_info(&mut dec, path, Some(0))?;
+    let voxel = tiff_description(&mut dec);
+    let page_len = first.width as usize * first.height as usize;
+    // The page count is only known at the end; the file size bounds it, which spares the copies
+    // of a growing buffer.
+    let file_len = std::fs::metadata(path).map(|m| m.len() as usize).unwrap_or(0);
+    let bytes_per_page = (page_len * usize::from(first.depth.bits() / 8)).max(1);
+    let mut data: Vec<f32> = Vec::with_capacity((file_len / bytes_per_page).max(1) * page_len);
+    let mut buf = DecodingResult::U8(Vec::new());
+    let mut page = 0usize;
+    loop {
+        if page > 0 {
+            let info = tiff_page_info(&mut dec, path, Some(page))?;
+            check_same(path, Some(page), info, path, first)?;
+        }
+        let start = data.len();
+        data.resize(start + page_len, 0.0);
+        decode_tiff_page(&mut dec, path, Some(page), &mut buf, &mut data[start..])?;
+        if !dec.more_images() {
+            break;
+        }
+        page += 1;
+        dec.next_image().map_err(|e| tiff_error(path, Some(page), e))?;
+    }
+    let shape = (page + 1, first.height as usize, first.width as usize);
+    let data = Array3::from_shape_vec(shape, data).map_err(|e| StackError::Corrupt {
+        path: path.to_path_buf(),
+        format: "TIFF",
+        page: None,
+        detail: e.to_string(),
+    })?;
+    Ok(Stack { data, depth: first.depth, voxel })
+}
+
+fn png_error(path: &Path, e: image::ImageError) -> StackError {
+    let path = path.to_path_buf();
+    let text = e.to_string();
+    match e {
+        image::ImageError::IoError(source) if source.kind() == io::ErrorKind::UnexpectedEof => {
+            StackError::Truncated { path, format: "PNG", page: None, detail: "the file ends early".into() }
+        }
+        image::ImageError::IoError(source) => StackError::Read { path, source },
+        _ if text.contains("EOF") || text.contains("end of") || text.contains("truncated") => {
+            StackError::Truncated { path, format: "PNG", page: None, detail: text }
+        }
+        _ => StackError::Corrupt { path, format: "PNG", page: None, detail: text },
+    }
+}
+
+fn png_info(path: &Path) -> Result<(SliceInfo, Option<VoxelSize>), StackError> {
+    let file = File::open(path).map_err(|e| open_error(path, e))?;
+    let reader = png::Decoder::new(BufReader::new(file)).read_info().map_err(|e| {
+        let text = e.to_string();
+        match e {
+            png::DecodingError::IoError(source) if source.kind() == io::ErrorKind::UnexpectedEof => {
+                StackError::Truncated { path: path.to_path_buf(), format: "PNG", page: None, detail: text }
+            }
+            png::DecodingError::IoError(source) => StackError::Read { path: path.to_path_buf(), source },
+            _ => StackError::Corrupt { path: path.to_path_buf(), format: "PNG", page: None, detail: text },
+        }
+    })?;
+    let info = reader.info();
+    let colour_err =
+        |kind: &str| StackError::Colour { path: path.to_path_buf(), page: None, kind: kind.into() };
+    match info.color_type {
+        png::ColorType::Grayscale => {}
+        png::ColorType::Rgb => return Err(colour_err("RGB")),
+        png::ColorType::Rgba => return Err(colour_err("RGBA")),
+        png::ColorType::Indexed => return Err(colour_err("palette")),
+        png::ColorType::GrayscaleAlpha => return Err(colour_err("grey with alpha")),
+    }
+    let depth = depth_of_bits(path, None, info.bit_depth as u8, "greyscale")?;
+    let voxel = info
+        .uncompressed_latin1_text
+        .iter()
+        .filter(|t| t.keyword == "Description")
+        .find_map(|t| parse_voxel_description(&t.text));
+    Ok((SliceInfo { width: info.width, height: info.height, depth }, voxel))
+}
+
+/// Decode one PNG slice (pixels through the `image` crate) into `out`.
+fn decode_png(path: &Path, out: &mut [f32]) -> Result<(), StackError> {
+    let mut reader = image::ImageReader::open(path).map_err(|e| open_error(path, e))?;
+    reader.set_format(image::ImageFormat::Png);
+    reader.no_limits();
+    let img = reader.decode().map_err(|e| png_error(path, e))?;
+    let short = || StackError::Truncated {
+        path: path.to_path_buf(),
+        format: "PNG",
+        page: None,
+        detail: "image holds fewer pixels than its size says".into(),
+    };
+    match img {
+        image::DynamicImage::ImageLuma8(g) => {
+            let v = g.as_raw().get(..out.len()).ok_or_else(short)?;
+            out.iter_mut().zip(v).for_each(|(o, &x)| *o = f32::from(x));
+        }
+        image::DynamicImage::ImageLuma16(g) => {
+            let v = g.as_raw().get(..out.len()).ok_or_else(short)?;
+            out.iter_mut().zip(v).for_each(|(o, &x)| *o = f32::from(x));
+        }
+        other => {
+            return Err(StackError::Colour {
+                path: path.to_path_buf(),
+                page: None,
+                kind: format!("{:?}", other.color()),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Size, depth and voxel size of one slice file, checked to be a single greyscale page.
+fn slice_info(path: &Path) -> Result<(Format, SliceInfo, Option<VoxelSize>), StackError> {
+    match sniff(path)? {
+        Format::Png => png_info(path).map(|(i, v)| (Format::Png, i, v)),
+        Format::Tiff => {
+            let mut dec = open_tiff(path)?;
+            let info = tiff_page_info(&mut dec, path, None)?;
+            if dec.more_images() {
+                return Err(StackError::MultiPageSlice { path: path.to_path_buf() });
+            }
+            Ok((Format::Tiff, info, tiff_description(&mut dec)))
+        }
+    }
+}
+
+/// Read one slice file into `out`, checking it against the first slice.
+fn read_slice_into(
+    path: &Path,
+    reference: &Path,
+    first: SliceInfo,
+    buf: &mut DecodingResult,
+    out: &mut [f32],
+) -> Result<(), StackError> {
+    match sniff(path)? {
+        Format::Png => {
+            let (info, _) = png_info(path)?;
+            check_same(path, None, info, reference, first)?;
+            decode_png(path, out)
+        }
+        Format::Tiff => {
+            let mut dec = open_tiff(path)?;
+            let info = tiff_page_info(&mut dec, path, None)?;
+            check_same(path, None, info, reference, first)?;
+            if dec.more_images() {
+                return Err(StackError::MultiPageSlice { path: path.to_path_buf() });
+            }
+            decode_tiff_page(&mut dec, path, None, buf, out)
+        }
+    }
+}
+
+/// The slice files of a folder in natural name order. Hidden files and sub-folders are skipped;
+/// any other file that is not a `.tif`/`.tiff`/`.png` is an error, so a stray file is never
+/// silently taken for (or dropped from) the stack.
+pub fn slice_files(dir: &Path) -> Result<Vec<PathBuf>, StackError> {
+    let read_err = |source| StackError::Read { path: dir.to_path_buf(), source };
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(|e| open_error(dir, e))? {
+        let entry = entry.map_err(read_err)?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') {
+            continue;
+        }
+        let path = entry.path();
+        if path.is_dir() {
+            continue;
+        }
+        if !has_image_extension(&path) {
+            return Err(StackError::NotImage {
+                path,
+                reason: "a slice folder may hold only .tif, .tiff or .png slices".into(),
+            });
+        }
+        files.push((name, path));
+    }
+    if files.is_empty() {
+        return Err(StackError::EmptyFolder { path: dir.to_path_buf() });
+    }
+    files.sort_by(|a, b| natural_cmp(&a.0, &b.0));
+    Ok(files.into_iter().map(|(_, p)| p).collect())
+}
+
+/// Read a folder of single-slice images, in parallel (one slice per task, one decode buffer per
+/// worker thread).
+fn read_slice_folder(dir: &Path) -> Result<Stack, StackError> {
+    let files = slice_files(dir)?;
+    let (_, first, voxel) = slice_info(&files[0])?;
+    let page_len = first.width as usize * first.height as usize;
+    let mut data = vec![0.0f32; page_len * files.len()];
+    let results: Vec<Result<(), StackError>> = data
+        .par_chunks_mut(page_len.max(1))
+        .zip(files.par_iter())
+        .map_init(
+            || DecodingResult::U8(Vec::new()),
+            |buf, (out, path)| read_slice_into(path, &files[0], first, buf, out),
+        )
+        .collect();
+    // Report the first bad slice in file order, whichever thread found it.
+    results.into_iter().collect::<Result<Vec<()>, _>>()?;
+    let shape = (files.len(), first.height as usize, first.width as usize);
+    let data = Array3::from_shape_vec(shape, data).map_err(|e| StackError::Corrupt {
+        path: dir.to_path_buf(),
+        format: first_format_name(&files[0]),
+        page: None,
+        detail: e.to_string(),
+    })?;
+    Ok(Stack { data, depth: first.depth, voxel })
+}
+
+fn first_format_name(path: &Path) -> &'static str {
+    sniff(path).map(|f| f.name()).unwrap_or("image")
+}
+
+/// Read a stack: a multi-page TIFF (pages are slices along y) or a folder of single-slice TIFF/PNG
+/// images in natural file-name order. A single PNG or single-page TIFF is a one-slice stack.
+pub fn read_stack(path: &Path) -> Result<Stack, StackError> {
+    let meta = std::fs::metadata(path).map_err(|e| open_error(path, e))?;
+    if meta.is_dir() {
+        return read_slice_folder(path);
+    }
+    match sniff(path)? {
+        Format::Tiff => read_multipage_tiff(path),
+        Format::Png => {
+            let (info, voxel) = png_info(path)?;
+            let mut data = vec![0.0f32; info.width as usize * info.height as usize];
+            decode_png(path, &mut data)?;
+            let data = Array3::from_shape_vec((1, info.height as usize, info.width as usize), data).map_err(
+                |e| StackError::Corrupt {
+                    path: path.to_path_buf(),
+                    format: "PNG",
+                    page: None,
+                    detail: e.to_string(),
+                },
+            )?;
+            Ok(Stack { data, depth: info.depth, voxel })
+        }
+    }
+}
+
+/// Read a stack as a [`Volume`]. The voxel size is `voxel` if given, else the one recorded in the
+/// file; with neither it is an error asking for `--voxel`.
+pub fn read_volume(path: &Path, voxel: Option<VoxelSize>) -> Result<Volume, StackError> {
+    let stack = read_stack(path)?;
+    let voxel = voxel.or(stack.voxel).ok_or_else(|| StackError::NoVoxelSize { path: path.to_path_buf() })?;
+    Ok(Volume::new(stack.data, voxel))
+}
+
+fn to_u8(slice: ndarray::ArrayView2<f32>, out: &mut [u8]) {
+    for (dst, &v) in out.iter_mut().zip(slice.iter()) {
+        *dst = v.round().clamp(0.0, 255.0) as u8;
+    }
+}
+
+fn to_u16(slice: ndarray::ArrayView2<f32>, out: &mut [u16]) {
+    for (dst, &v) in out.iter_mut().zip(slice.iter()) {
+        *dst = v.round().clamp(0.0, 65535.0) as u16;
+    }
+}
+
 /// Write `volume` as a multi-page TIFF, one page per slice (y), rows along z (row 0 at the top),
 /// columns along x. Values are rounded and clamped to the range of `depth`. Atomic.
 pub fn write_tiff(path: &Path, volume: &Volume, depth: BitDepth) -> Result<(), StackError> {
-    let (ny, nz, nx) = volume.data.dim();
+    let ny = volume.data.dim().0;
+    write_tiff_slices(path, volume, depth, 0..ny)
+}
+
+fn write_tiff_slices(
+    path: &Path,
+    volume: &Volume,
+    depth: BitDepth,
+    slices: std::ops::Range<usize>,
+) -> Result<(), StackError> {
+    let (_, nz, nx) = volume.data.dim();
     let description = voxel_description(volume.voxel);
-    let max = depth.max_value();
     let to_io = |e: tiff::TiffError| io::Error::other(e.to_string());
     write_atomic(path, |w| {
         let mut enc = TiffEncoder::new(w).map_err(to_io)?;
         let mut page8 = vec![0u8; nx * nz];
         let mut page16 = vec![0u16; nx * nz];
-        for j in 0..ny {
+        for j in slices {
             let slice = volume.data.index_axis(ndarray::Axis(0), j);
             match depth {
                 BitDepth::Eight => {
-                    for (dst, &v) in page8.iter_mut().zip(slice.iter()) {
-                        *dst = v.round().clamp(0.0, max) as u8;
-                    }
+                    to_u8(slice, &mut page8);
                     let mut img = enc.new_image::<colortype::Gray8>(nx as u32, nz as u32).map_err(to_io)?;
                     img.encoder().write_tag(Tag::ImageDescription, description.as_str()).map_err(to_io)?;
                     img.write_data(&page8).map_err(to_io)?;
                 }
                 BitDepth::Sixteen => {
-                    for (dst, &v) in page16.iter_mut().zip(slice.iter()) {
-                        *dst = v.round().clamp(0.0, max) as u16;
-                    }
+                    to_u16(slice, &mut page16);
                     let mut img = enc.new_image::<colortype::Gray16>(nx as u32, nz as u32).map_err(to_io)?;
                     img.encoder().write_tag(Tag::ImageDescription, description.as_str()).map_err(to_io)?;
                     img.write_data(&page16).map_err(to_io)?;
@@ -93,6 +711,64 @@ pub fn write_tiff(path: &Path, volume: &Volume, depth: BitDepth) -> Result<(), S
     .map_err(|source| StackError::Write { path: path.to_path_buf(), source })
 }
 
+fn write_png_slice(path: &Path, volume: &Volume, depth: BitDepth, j: usize) -> Result<(), StackError> {
+    let (_, nz, nx) = volume.data.dim();
+    let slice = volume.data.index_axis(ndarray::Axis(0), j);
+    let bytes: Vec<u8> = match depth {
+        BitDepth::Eight => {
+            let mut v = vec![0u8; nx * nz];
+            to_u8(slice, &mut v);
+            v
+        }
+        BitDepth::Sixteen => {
+            let mut v = vec![0u16; nx * nz];
+            to_u16(slice, &mut v);
+            // PNG stores 16-bit samples big-endian.
+            v.iter().flat_map(|x| x.to_be_bytes()).collect()
+        }
+    };
+    let to_io = |e: png::EncodingError| io::Error::other(e.to_string());
+    write_atomic(path, |w| {
+        let mut enc = png::Encoder::new(w, nx as u32, nz as u32);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(match depth {
+            BitDepth::Eight => png::BitDepth::Eight,
+            BitDepth::Sixteen => png::BitDepth::Sixteen,
+        });
+        enc.add_text_chunk("Description".into(), voxel_description(volume.voxel)).map_err(to_io)?;
+        let mut writer = enc.write_header().map_err(to_io)?;
+        writer.write_image_data(&bytes).map_err(to_io)?;
+        writer.finish().map_err(to_io)
+    })
+    .map_err(|source| StackError::Write { path: path.to_path_buf(), source })
+}
+
+/// Write `volume` as a folder of single-slice images `slice_0000.png` (or `.tif`), one per slice
+/// along y, each carrying the voxel size. Each file is written atomically; existing files of other
+/// names in `dir` are left alone. Returns the paths written, in slice order.
+pub fn write_slices(
+    dir: &Path,
+    volume: &Volume,
+    depth: BitDepth,
+    format: SliceFormat,
+) -> Result<Vec<PathBuf>, StackError> {
+    std::fs::create_dir_all(dir).map_err(|source| StackError::Write { path: dir.to_path_buf(), source })?;
+    let ny = volume.data.dim().0;
+    let width = ny.saturating_sub(1).to_string().len().max(4);
+    let paths: Vec<PathBuf> =
+        (0..ny).map(|j| dir.join(format!("slice_{j:0width$}.{}", format.extension()))).collect();
+    let results: Vec<Result<(), StackError>> = paths
+        .par_iter()
+        .enumerate()
+        .map(|(j, path)| match format {
+            SliceFormat::Tiff => write_tiff_slices(path, volume, depth, j..j + 1),
+            SliceFormat::Png => write_png_slice(path, volume, depth, j),
+        })
+        .collect();
+    results.into_iter().collect::<Result<Vec<()>, _>>()?;
+    Ok(paths)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -102,5 +778,14 @@ mod tests {
         let v = VoxelSize::new(0.2, 0.4, 0.25).unwrap();
         assert_eq!(parse_voxel_description(&voxel_description(v)), Some(v));
         assert_eq!(parse_voxel_description("ImageJ=1.52"), None);
+    }
+
+    #[test]
+    fn natural_order() {
+        let mut names = vec!["s10.tif", "s2.tif", "s1.tif", "s01.tif", "a.tif", "s2b.tif", "s002.tif"];
+        names.sort_by(|a, b| natural_cmp(a, b));
+        assert_eq!(names, vec!["a.tif", "s01.tif", "s1.tif", "s002.tif", "s2.tif", "s2b.tif", "s10.tif"]);
+        assert_eq!(natural_cmp("cycle_9", "cycle_10"), Ordering::Less);
+        assert_eq!(natural_cmp("x", "x"), Ordering::Equal);
     }
 }
