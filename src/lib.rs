@@ -7,6 +7,8 @@
 
 pub mod geometry;
 pub mod io;
+pub mod locate;
+pub mod preprocess;
 pub mod table;
 pub mod volume;
 

@@ -1,0 +1,591 @@
+//! Sphere location: sub-voxel centres of spheres of two sizes by χ² template matching
+//! (SCIENCE.md §2).
+//!
+//! 1. `preprocess` normalises the scan to particle ≈ 1, liquid ≈ 0.
+//! 2. A block-averaged copy is matched against one template per size by FFT (`chi2`); spheres span
+//!    many voxels, so the coarse grid loses nothing that refinement does not restore.
+//! 3. Local minima of each χ̃² map are candidates; taken best first, a candidate is kept only if no kept
+//!    sphere is closer than a fraction of the two radii, so a large sphere never hosts small ghosts and
+//!    a cluster of small ones never spawns a large ghost.
+//! 4. `refine` fits every centre jointly at full resolution; the residual is then searched for missed
+//!    spheres and the new ones refined with the rest.
+//!
+//! A `Locator` holds everything that depends only on the geometry (plans, template spectra), so one
+//! built for an experiment serves every cycle.
+
+pub mod chi2;
+pub mod fft;
+pub mod refine;
+
+use crate::geometry::Grid;
+use crate::preprocess::{PreprocessError, PreprocessReport, PreprocessSettings, preprocess};
+use crate::table::{Particle, Species};
+use crate::volume::Volume;
+use chi2::{Chi2Bank, CoarseGrid, TemplateSpec};
+use indicatif::ProgressBar;
+use ndarray::Array3;
+use refine::{Model, RefineReport, RefineSettings, Sphere};
+use serde::{Deserialize, Serialize};
+
+/// How coarse the χ² maps are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Coarsen {
+    /// Blocks chosen so a small sphere's radius spans about five coarse voxels.
+    Auto,
+    /// The same block size (fine voxels) along every axis; 1 = full resolution.
+    Factor(usize),
+}
+
+/// Settings of `locate`, validated by [`Locator::new`] before any work.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LocateSettings {
+    /// Small and large diameters in mm (equal for a monodisperse packing).
+    pub diameters: [f64; 2],
+    /// Edge width w of the tanh profile in mm; `None`: about one voxel, then fitted.
+    pub edge: Option<f64>,
+    pub coarsen: Coarsen,
+    /// Largest normalised χ̃² of a candidate.
+    pub max_chi2: f64,
+    /// Two kept spheres are at least this fraction of the sum of their radii apart.
+    pub min_separation: f64,
+    /// Width of the liquid ring of the weight ball, as a fraction of the radius.
+    pub margin: f64,
+    /// Gauss–Newton iterations of the refinement.
+    pub iterations: usize,
+    /// Fit radii, edge width and intensity scale along with the positions.
+    pub fit_model: bool,
+    /// Rounds of searching the residual for missed spheres.
+    pub residual_rounds: usize,
+    pub preprocess: PreprocessSettings,
+}
+
+impl Default for LocateSettings {
+    fn default() -> Self {
+        Self {
+            diameters: [4.0, 8.0],
+            edge: None,
+            coarsen: Coarsen::Auto,
+            max_chi2: 0.45,
+            min_separation: 0.7,
+            margin: 0.35,
+            iterations: 12,
+            fit_model: true,
+            residual_rounds: 1,
+            preprocess: PreprocessSettings::default(),
+        }
+    }
+}
+
+/// Errors of the locate stage; each names the parameter or the problem.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LocateError {
+    #[error("{name} = {value}: {problem}")]
+    BadParameter { name: &'static str, value: f64, problem: &'static str },
+    #[error(
+        "diameter {diameter} mm does not fit the volume ({extent_x:.2} × {extent_y:.2} × {extent_z:.2} mm)"
+    )]
+    DiameterTooLarge { diameter: f64, extent_x: f64, extent_y: f64, extent_z: f64 },
+    #[error("diameter {diameter} mm spans only {voxels:.1} voxels along some axis; at least 3 are needed")]
+    DiameterTooSmall { diameter: f64, voxels: f64 },
+    #[error(
+        "the stack is {got_x} × {got_y} × {got_z} voxels at {got_voxel} but the locator was set up for {want_x} × {want_y} × {want_z} at {want_voxel}"
+    )]
+    GridMismatch {
+        got_x: usize,
+        got_y: usize,
+        got_z: usize,
+        got_voxel: String,
+        want_x: usize,
+        want_y: usize,
+        want_z: usize,
+        want_voxel: String,
+    },
+    #[error(transparent)]
+    Preprocess(#[from] PreprocessError),
+}
+
+/// What one `locate` call measured and did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LocateReport {
+    pub preprocess: PreprocessReport,
+    pub coarse_block: [usize; 3],
+    pub candidates: usize,
+    pub from_residual: usize,
+    pub count: [usize; 2],
+    /// Fitted diameters (mm) and edge width (mm).
+    pub fitted_diameters: [f64; 2],
+    pub fitted_edge: f64,
+    pub refine: RefineReport,
+    /// Share of particles whose residual is more than 3× the median (low confidence).
+    pub low_confidence: f64,
+    pub warnings: Vec<String>,
+}
+
+/// The located spheres of one stack (frame 0; the caller sets frames) and the report.
+#[derive(Debug, Clone)]
+pub struct LocateResult {
+    pub particles: Vec<Particle>,
+    pub report: LocateReport,
+}
+
+/// A locator for one geometry: validated settings, FFT plans and template spectra.
+pub struct Locator {
+    grid: Grid,
+    settings: LocateSettings,
+    coarse: CoarseGrid,
+    bank: Chi2Bank,
+    radius: [f64; 2],
+    edge: f64,
+    n_sizes: usize,
+}
+
+fn check(name: &'static str, value: f64, ok: bool, problem: &'static str) -> Result<(), LocateError> {
+    if ok && value.is_finite() { Ok(()) } else { Err(LocateError::BadParameter { name, value, problem }) }
+}
+
+impl Locator {
+    /// Validate `settings` against `grid` and plan the χ² maps.
+    pub fn new(grid: Grid, settings: LocateSettings) -> Result<Self, LocateError> {
+        let [ds, dl] = settings.diameters;
+        check("small diameter", ds, ds > 0.0, "must be > 0 mm")?;
+        check("large diameter", dl, dl > 0.0, "must be > 0 mm")?;
+        check("large diameter", dl, dl >= ds, "must be ≥ the small diameter")?;
+        check("max chi2", settings.max_chi2, settings.max_chi2 > 0.0, "must be > 0")?;
+        check(
+            "min separation",
+            settings.min_separation,
+            settings.min_separation > 0.0 && settings.min_separation < 1.0,
+            "must be in (0, 1)",
+        )?;
+        check("margin", settings.margin, settings.margin > 0.0 && settings.margin <= 1.0, "must be in (0, 1]")?;
+        check("iterations", settings.iterations as f64, settings.iterations >= 1, "must be ≥ 1")?;
+        let [ex, ey, ez] = grid.extent();
+        if dl > ex.min(ey).min(ez) {
+            return Err(LocateError::DiameterTooLarge { diameter: dl, extent_x: ex, extent_y: ey, extent_z: ez });
+        }
+        let [dx, dy, dz] = grid.voxel.xyz();
+        let span = ds / dx.max(dy).max(dz);
+        if span < 3.0 {
+            return Err(LocateError::DiameterTooSmall { diameter: ds, voxels: span });
+        }
+        let edge = match settings.edge {
+            Some(w) => {
+                check("edge width", w, w > 0.0 && w < 0.5 * ds, "must be > 0 and < half the small diameter")?;
+                w
+            }
+            None => dx.max(dy).max(dz),
+        };
+        let rs = 0.5 * ds;
+        let fine_mm = [dy, dz, dx];
+        let block = match settings.coarsen {
+            Coarsen::Factor(f) => {
+                check("coarsen factor", f as f64, f >= 1 && (f as f64) < span / 2.0, "must be ≥ 1 and leave ≥ 2 coarse voxels per diameter")?;
+                [f; 3]
+            }
+            Coarsen::Auto => fine_mm.map(|d| ((rs / 5.0) / d).floor().max(1.0) as usize),
+        };
+        let coarse = CoarseGrid::new([grid.ny, grid.nz, grid.nx], block, fine_mm);
+        let n_sizes = if (dl - ds).abs() < 1e-9 { 1 } else { 2 };
+        let radius = [rs, 0.5 * dl];
+        let cmm = coarse.coarse_mm();
+        let coarse_edge = (edge * edge + cmm.iter().fold(0.0f64, |a, &b| a.max(b)).powi(2) / 12.0).sqrt();
+        let specs: Vec<TemplateSpec> = radius[..n_sizes]
+            .iter()
+            .map(|&r| TemplateSpec { radius: r, edge: coarse_edge.min(edge.max(0.0)), support: r * (1.0 + settings.margin) })
+            .collect();
+        let bank = Chi2Bank::new(coarse, &specs);
+        Ok(Self { grid, settings, coarse, bank, radius, edge, n_sizes })
+    }
+
+    pub fn grid(&self) -> Grid {
+        self.grid
+    }
+
+    pub fn settings(&self) -> &LocateSettings {
+        &self.settings
+    }
+
+    /// Locate the spheres of one stack. `progress` advances through the stages (length 5).
+    pub fn locate(&self, mut volume: Volume, progress: &ProgressBar) -> Result<LocateResult, LocateError> {
+        let g = volume.grid();
+        if (g.nx, g.ny, g.nz) != (self.grid.nx, self.grid.ny, self.grid.nz) || g.voxel != self.grid.voxel {
+            return Err(LocateError::GridMismatch {
+                got_x: g.nx,
+                got_y: g.ny,
+                got_z: g.nz,
+                got_voxel: g.voxel.to_string(),
+                want_x: self.grid.nx,
+                want_y: self.grid.ny,
+                want_z: self.grid.nz,
+                want_voxel: self.grid.voxel.to_string(),
+            });
+        }
+        let smooth = (self.radius[0] / self.grid.voxel.dx().max(self.grid.voxel.dz())).round() as usize;
+        let pre = preprocess(&mut volume, &self.settings.preprocess, smooth)?;
+        progress.inc(1);
+        let img = volume.data;
+        let coarse_img = chi2::downsample(&img, &self.coarse);
+        let maps = self.bank.maps(&coarse_img);
+        progress.inc(1);
+        let cands = self.candidates(&maps);
+        let n_candidates = cands.len();
+        let mut spheres = self.select(cands, &[]);
+        let mut model = Model { radius: self.radius, edge: self.edge, amp: 1.0, offset: 0.0 };
+        let refine_settings = RefineSettings {
+            iterations: self.settings.iterations,
+            fit_model: self.settings.fit_model,
+            tolerance: 1e-4 * self.grid.voxel.dx(),
+            max_step: self.grid.voxel.dx().max(self.grid.voxel.dy()).max(self.grid.voxel.dz()),
+            min_edge: 0.2 * self.grid.voxel.dx().min(self.grid.voxel.dy()).min(self.grid.voxel.dz()),
+        };
+        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+        progress.inc(1);
+        let mut from_residual = 0;
+        for _ in 0..self.settings.residual_rounds {
+            let residual = self.coarse_residual(&coarse_img, &spheres, &model);
+            let maps = self.bank.maps(&residual);
+            let extra = self.select(self.candidates(&maps), &spheres);
+            if extra.is_empty() {
+                break;
+            }
+            from_residual += extra.len();
+            spheres.extend(extra);
+            rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+        }
+        progress.inc(1);
+        let warnings = self.prune(&mut spheres, &model);
+        let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
+        report.warnings.extend(warnings);
+        let particles = spheres
+            .iter()
+            .map(|s| {
+                let species = if s.species == 0 { Species::Small } else { Species::Large };
+                let mut p = Particle::new(0, s.c, self.settings.diameters[s.species], species);
+                p.residual = Some(s.residual);
+                p.uncertainty = Some(s.sigma);
+                p
+            })
+            .collect();
+        progress.inc(1);
+        Ok(LocateResult { particles, report })
+    }
+
+    /// Local minima of each χ̃² map below the cut-off, with parabolic sub-voxel positions.
+    fn candidates(&self, maps: &[Array3<f32>]) -> Vec<Candidate> {
+        use rayon::prelude::*;
+        let max = self.settings.max_chi2 as f32;
+        let mut out = Vec::new();
+        for (species, map) in maps.iter().enumerate().take(self.n_sizes) {
+            let (n0, n1, n2) = map.dim();
+            let found: Vec<Candidate> = (0..n0)
+                .into_par_iter()
+                .flat_map_iter(|j| {
+                    let mut local = Vec::new();
+                    for k in 0..n1 {
+                        for i in 0..n2 {
+                            let v = map[[j, k, i]];
+                            if !(v < max) {
+                                continue;
+                            }
+                            let mut is_min = true;
+                            'n: for a in j.saturating_sub(1)..=(j + 1).min(n0 - 1) {
+                                for b in k.saturating_sub(1)..=(k + 1).min(n1 - 1) {
+                                    for c in i.saturating_sub(1)..=(i + 1).min(n2 - 1) {
+                                        let u = map[[a, b, c]];
+                                        // Ties broken by index so a flat minimum yields one candidate.
+                                        if u < v || (u == v && (a, b, c) < (j, k, i)) {
+                                            is_min = false;
+                                            break 'n;
+                                        }
+                                    }
+                                }
+                            }
+                            if !is_min {
+                                continue;
+                            }
+                            let at = [j, k, i];
+                            let dims = [n0, n1, n2];
+                            let mut pos = [j as f64, k as f64, i as f64];
+                            for ax in 0..3 {
+                                if at[ax] == 0 || at[ax] + 1 >= dims[ax] {
+                                    continue;
+                                }
+                                let mut lo = at;
+                                lo[ax] -= 1;
+                                let mut hi = at;
+                                hi[ax] += 1;
+                                let (fm, fp) = (map[lo] as f64, map[hi] as f64);
+                                let curv = fm - 2.0 * v as f64 + fp;
+                                if curv > 0.0 && fm.is_finite() && fp.is_finite() {
+                                    pos[ax] += (0.5 * (fm - fp) / curv).clamp(-0.5, 0.5);
+                                }
+                            }
+                            let fine = self.coarse.to_fine(pos);
+                            local.push(Candidate { c: self.grid.to_mm(fine), species, chi2: v });
+                        }
+                    }
+                    local
+                })
+                .collect();
+            out.extend(found);
+        }
+        out
+    }
+
+    /// Best-first selection: keep a candidate only if no kept sphere (including `existing`) is closer
+    /// than `min_separation` × the sum of the radii.
+    fn select(&self, mut cands: Vec<Candidate>, existing: &[Sphere]) -> Vec<Sphere> {
+        cands.sort_by(|a, b| a.chi2.total_cmp(&b.chi2));
+        let cell = 2.0 * self.radius[1];
+        let mut hash = SpatialHash::new(cell);
+        for s in existing {
+            hash.insert(s.c, self.radius[s.species]);
+        }
+        let f = self.settings.min_separation;
+        let mut kept = Vec::new();
+        for c in cands {
+            let r = self.radius[c.species];
+            if hash.any_within(c.c, |q, rq| dist(q, c.c) < f * (r + rq)) {
+                continue;
+            }
+            hash.insert(c.c, r);
+            kept.push(Sphere { c: c.c, species: c.species, residual: 0.0, sigma: 0.0, voxels: 0 });
+        }
+        kept
+    }
+
+    /// The coarse image minus the coarse model of the spheres found so far.
+    fn coarse_residual(&self, coarse_img: &Array3<f32>, spheres: &[Sphere], model: &Model) -> Array3<f32> {
+        let mut res = coarse_img.clone();
+        let cmm = self.coarse.coarse_mm();
+        let w = (model.edge * model.edge + cmm.iter().fold(0.0f64, |a, &b| a.max(b)).powi(2) / 12.0).sqrt();
+        let (n0, n1, n2) = res.dim();
+        for s in spheres {
+            let r = model.radius[s.species];
+            let reach = r + 3.0 * w;
+            let idx = self.grid.to_index(s.c);
+            let lo = |ax: usize, n: usize| {
+                let b = self.coarse.block[ax] as f64;
+                let a = ((idx[ax] - reach / self.coarse.fine_mm[ax]) / b).floor().max(0.0) as usize;
+                let z = (((idx[ax] + reach / self.coarse.fine_mm[ax]) / b).ceil() as usize).min(n.saturating_sub(1));
+                (a, z)
+            };
+            let (j0, j1) = lo(0, n0);
+            let (k0, k1) = lo(1, n1);
+            let (i0, i1) = lo(2, n2);
+            for j in j0..=j1 {
+                for k in k0..=k1 {
+                    for i in i0..=i1 {
+                        let p = self.grid.to_mm(self.coarse.to_fine([j as f64, k as f64, i as f64]));
+                        let d = dist(p, s.c);
+                        if d < reach {
+                            res[[j, k, i]] -= (model.amp * chi2::ideal(d, r, w)) as f32;
+                        }
+                    }
+                }
+            }
+        }
+        res.mapv_inplace(|v| v - model.offset as f32);
+        res
+    }
+
+    /// Drop spheres that refinement pushed onto another (keep the better fit) or out of the volume.
+    fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model) -> Vec<String> {
+        let [ex, ey, ez] = self.grid.extent();
+        let before = spheres.len();
+        spheres.retain(|s| {
+            s.c.iter().all(|v| v.is_finite())
+                && (0.0..=ex).contains(&s.c[0])
+                && (0.0..=ey).contains(&s.c[1])
+                && (0.0..=ez).contains(&s.c[2])
+                && s.residual.is_finite()
+        });
+        let mut order: Vec<usize> = (0..spheres.len()).collect();
+        order.sort_by(|&a, &b| spheres[a].residual.total_cmp(&spheres[b].residual));
+        let mut hash = SpatialHash::new(2.0 * model.radius[1]);
+        let mut keep = vec![false; spheres.len()];
+        for n in order {
+            let s = &spheres[n];
+            let r = model.radius[s.species];
+            if hash.any_within(s.c, |q, rq| dist(q, s.c) < 0.5 * (r + rq)) {
+                continue;
+            }
+            hash.insert(s.c, r);
+            keep[n] = true;
+        }
+        let mut it = keep.iter();
+        spheres.retain(|_| *it.next().unwrap_or(&false));
+        let dropped = before - spheres.len();
+        if dropped > 0 { vec![format!("{dropped} duplicate or out-of-volume detections dropped after refinement")] } else { vec![] }
+    }
+
+    fn report(
+        &self,
+        pre: PreprocessReport,
+        candidates: usize,
+        from_residual: usize,
+        spheres: &[Sphere],
+        model: &Model,
+        refine: RefineReport,
+    ) -> LocateReport {
+        let mut count = [0usize; 2];
+        for s in spheres {
+            count[s.species] += 1;
+        }
+        let mut res: Vec<f64> = spheres.iter().map(|s| s.residual).collect();
+        res.sort_by(f64::total_cmp);
+        let median = res.get(res.len() / 2).copied().unwrap_or(0.0);
+        let low = spheres.iter().filter(|s| s.residual > 3.0 * median).count();
+        let low_confidence = if spheres.is_empty() { 0.0 } else { low as f64 / spheres.len() as f64 };
+        let mut warnings = Vec::new();
+        if spheres.is_empty() {
+            warnings.push("no spheres found: the table is empty".to_string());
+        }
+        if refine.rms_residual > 0.25 {
+            warnings.push(format!(
+                "poor fit: RMS residual {:.3} of the particle–liquid contrast (good fits are below 0.1); positions may be unreliable",
+                refine.rms_residual
+            ));
+        }
+        if low_confidence > 0.02 {
+            warnings.push(format!("{:.1} % of particles fit poorly (residual > 3× median)", 100.0 * low_confidence));
+        }
+        if pre.cnr < 3.0 {
+            warnings.push(format!("low contrast-to-noise ratio {:.1}", pre.cnr));
+        }
+        LocateReport {
+            preprocess: pre,
+            coarse_block: self.coarse.block,
+            candidates,
+            from_residual,
+            count,
+            fitted_diameters: [2.0 * model.radius[0], 2.0 * model.radius[1]],
+            fitted_edge: model.edge,
+            refine,
+            low_confidence,
+            warnings,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    c: [f64; 3],
+    species: usize,
+    chi2: f32,
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// A uniform grid of points with radii, for "is anything kept nearby" while points are being added
+/// (a kd-tree would have to be rebuilt after every insertion).
+struct SpatialHash {
+    cell: f64,
+    map: std::collections::HashMap<[i64; 3], Vec<([f64; 3], f64)>>,
+}
+
+impl SpatialHash {
+    fn new(cell: f64) -> Self {
+        Self { cell, map: Default::default() }
+    }
+    fn key(&self, p: [f64; 3]) -> [i64; 3] {
+        p.map(|v| (v / self.cell).floor() as i64)
+    }
+    fn insert(&mut self, p: [f64; 3], r: f64) {
+        let k = self.key(p);
+        self.map.entry(k).or_default().push((p, r));
+    }
+    /// True if any stored point within one cell ring satisfies `pred`.
+    fn any_within(&self, p: [f64; 3], pred: impl Fn([f64; 3], f64) -> bool) -> bool {
+        let k = self.key(p);
+        for a in -1..=1 {
+            for b in -1..=1 {
+                for c in -1..=1 {
+                    if let Some(v) = self.map.get(&[k[0] + a, k[1] + b, k[2] + c])
+                        && v.iter().any(|&(q, r)| pred(q, r))
+                    {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::VoxelSize;
+    use rand::{RngExt, SeedableRng};
+
+    /// Dark spheres (grey 20) in bright liquid (grey 200) with linear partial-volume edges and
+    /// Gaussian noise; a stand-in for the full renderer in unit tests.
+    fn render_simple(grid: Grid, spheres: &[([f64; 3], f64)], noise: f64, seed: u64) -> Volume {
+        let mut v = Volume::zeros(grid);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let h = grid.voxel.dx();
+        for ((j, k, i), val) in v.data.indexed_iter_mut() {
+            let p = grid.to_mm([j as f64, k as f64, i as f64]);
+            let mut cover: f64 = 0.0;
+            for (c, d) in spheres {
+                let r = dist(p, *c);
+                cover += (0.5 - (r - 0.5 * d) / h).clamp(0.0, 1.0);
+            }
+            let gauss: f64 = (0..12).map(|_| rng.random::<f64>()).sum::<f64>() - 6.0;
+            *val = (200.0 - 180.0 * cover.min(1.0) + noise * gauss) as f32;
+        }
+        v
+    }
+
+    fn locate_scene(grid: Grid, truth: &[([f64; 3], f64)], noise: f64) -> LocateResult {
+        let settings = LocateSettings { diameters: [2.0, 4.0], ..Default::default() };
+        let loc = Locator::new(grid, settings).unwrap();
+        loc.locate(render_simple(grid, truth, noise, 1), &ProgressBar::hidden()).unwrap()
+    }
+
+    #[test]
+    fn finds_touching_spheres_of_both_sizes_sub_voxel() {
+        let grid = Grid::new(VoxelSize::isotropic(0.2).unwrap(), 60, 50, 56);
+        // A large sphere touched by two small ones, a pair of touching small ones, and one alone.
+        let truth = vec![
+            ([4.03, 4.51, 4.77], 4.0),
+            ([4.03 + 3.0, 4.51, 4.77], 2.0),
+            ([4.03, 4.51 + 0.6, 4.77 + 2.9], 2.0),
+            ([9.21, 6.0, 8.1], 2.0),
+            ([9.21, 6.0, 10.1], 2.0),
+            ([9.6, 7.3, 3.2], 2.0),
+        ];
+        let res = locate_scene(grid, &truth, 4.0);
+        assert_eq!(res.particles.len(), truth.len(), "{:?}", res.report);
+        let mut worst: f64 = 0.0;
+        for (c, d) in &truth {
+            let best = res
+                .particles
+                .iter()
+                .min_by(|a, b| dist(a.xyz(), *c).total_cmp(&dist(b.xyz(), *c)))
+                .unwrap();
+            assert_eq!(best.diameter, *d);
+            worst = worst.max(dist(best.xyz(), *c));
+        }
+        // Well under a tenth of a voxel (0.2 mm).
+        assert!(worst < 0.02, "worst centre error {worst} mm; {:?}", res.report);
+    }
+
+    #[test]
+    fn empty_liquid_has_no_contrast_and_rejects_bad_diameters() {
+        let grid = Grid::new(VoxelSize::isotropic(0.2).unwrap(), 30, 30, 30);
+        let vol = render_simple(grid, &[], 2.0, 3);
+        let loc = Locator::new(grid, LocateSettings { diameters: [2.0, 4.0], ..Default::default() }).unwrap();
+        assert!(matches!(loc.locate(vol, &ProgressBar::hidden()), Err(LocateError::Preprocess(_))));
+        let too_big = Locator::new(grid, LocateSettings { diameters: [2.0, 8.0], ..Default::default() });
+        assert!(matches!(too_big, Err(LocateError::DiameterTooLarge { .. })));
+        let neg = Locator::new(grid, LocateSettings { diameters: [-2.0, 4.0], ..Default::default() });
+        assert!(neg.err().unwrap().to_string().contains("small diameter"));
+        let tiny = Locator::new(grid, LocateSettings { diameters: [0.4, 4.0], ..Default::default() });
+        assert!(matches!(tiny, Err(LocateError::DiameterTooSmall { .. })));
+    }
+}

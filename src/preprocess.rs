@@ -1,0 +1,370 @@
+//! Preprocessing of raw scans before location: illumination flattening (laser attenuation and fan-out
+//! across the image), de-streaking (stripes along the beam, per-slice drift) and normalisation to
+//! particle ≈ 1, liquid ≈ 0. Each step is off, on, or on only when detected (`Auto`).
+
+use crate::volume::Volume;
+use ndarray::{Axis, Zip};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Whether particles are darker (RIMS with dyed liquid, the default) or brighter than the liquid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Polarity {
+    #[default]
+    Dark,
+    Bright,
+}
+
+/// An optional step: never, always, or when the data show the defect.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Toggle {
+    Off,
+    On,
+    #[default]
+    Auto,
+}
+
+impl std::str::FromStr for Toggle {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "off" => Ok(Toggle::Off),
+            "on" => Ok(Toggle::On),
+            "auto" => Ok(Toggle::Auto),
+            _ => Err(format!("expected off, on or auto, got {s:?}")),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PreprocessSettings {
+    pub polarity: Polarity,
+    /// Divide out the in-plane illumination map (attenuation along the beam, fan-out).
+    pub flatten: Toggle,
+    /// Divide out per-line stripes along the beam (x) in each slice; also removes per-slice drift.
+    pub destreak: Toggle,
+    /// Relative illumination variation above which `Auto` steps switch on.
+    pub auto_threshold: f32,
+}
+
+impl Default for PreprocessSettings {
+    fn default() -> Self {
+        Self { polarity: Polarity::Dark, flatten: Toggle::Auto, destreak: Toggle::Auto, auto_threshold: 0.02 }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PreprocessError {
+    #[error(
+        "the stack has no usable contrast: particle and liquid levels {lo:.1} and {hi:.1} grey levels differ by less than 3× the noise ({noise:.2} grey levels)"
+    )]
+    NoContrast { lo: f32, hi: f32, noise: f32 },
+    #[error("the stack is empty")]
+    Empty,
+}
+
+/// What preprocessing measured and did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PreprocessReport {
+    /// Raw grey level of particles and of the liquid.
+    pub particle_level: f32,
+    pub liquid_level: f32,
+    /// Noise standard deviation in raw grey levels (from neighbouring-voxel differences).
+    pub noise: f32,
+    /// Contrast-to-noise ratio |liquid − particle| / noise.
+    pub cnr: f32,
+    /// Relative spread (p95/p5 − 1) of the in-plane illumination map, and whether it was divided out.
+    pub illumination_spread: f32,
+    pub flattened: bool,
+    /// Relative standard deviation of the per-line stripe factors, and whether they were divided out.
+    pub streak_spread: f32,
+    pub destreaked: bool,
+}
+
+/// Otsu threshold of a sample, with the two class means.
+fn otsu(sample: &[f32]) -> Option<(f32, f32, f32)> {
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for &v in sample {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if !(hi > lo) {
+        return None;
+    }
+    const BINS: usize = 512;
+    let scale = (BINS as f32 - 1.0) / (hi - lo);
+    let mut hist = [0u64; BINS];
+    for &v in sample {
+        hist[((v - lo) * scale) as usize] += 1;
+    }
+    let centre = |b: usize| lo + (b as f32 + 0.5) / scale;
+    let total: u64 = hist.iter().sum();
+    let sum_all: f64 = hist.iter().enumerate().map(|(b, &c)| c as f64 * centre(b) as f64).sum();
+    let (mut w0, mut s0, mut best, mut best_b) = (0u64, 0.0f64, -1.0f64, 0usize);
+    for (b, &c) in hist.iter().enumerate().take(BINS - 1) {
+        w0 += c;
+        s0 += c as f64 * centre(b) as f64;
+        let w1 = total - w0;
+        if w0 == 0 || w1 == 0 {
+            continue;
+        }
+        let m0 = s0 / w0 as f64;
+        let m1 = (sum_all - s0) / w1 as f64;
+        let between = w0 as f64 * w1 as f64 * (m0 - m1).powi(2);
+        if between > best {
+            best = between;
+            best_b = b;
+        }
+    }
+    let t = lo + (best_b as f32 + 1.0) / scale;
+    let (mut a, mut na, mut c, mut nc) = (0.0f64, 0u64, 0.0f64, 0u64);
+    for &v in sample {
+        if v < t {
+            a += v as f64;
+            na += 1;
+        } else {
+            c += v as f64;
+            nc += 1;
+        }
+    }
+    if na == 0 || nc == 0 {
+        return None;
+    }
+    Some((t, (a / na as f64) as f32, (c / nc as f64) as f32))
+}
+
+/// Robust noise estimate: median absolute difference of neighbouring voxels along x. Edges are a small
+/// share of all neighbour pairs, so the median ignores them.
+fn noise_sigma(vol: &Volume) -> f32 {
+    let (ny, nz, _) = vol.data.dim();
+    let step = ((ny * nz) / 4000).max(1);
+    let mut diffs: Vec<f32> = Vec::new();
+    for line in vol.data.lanes(Axis(2)).into_iter().step_by(step) {
+        let mut prev: Option<f32> = None;
+        for &v in line.iter() {
+            if let Some(p) = prev {
+                diffs.push((v - p).abs());
+            }
+            prev = Some(v);
+        }
+    }
+    if diffs.is_empty() {
+        return 0.0;
+    }
+    let mid = diffs.len() / 2;
+    let (_, m, _) = diffs.select_nth_unstable_by(mid, f32::total_cmp);
+    // For Gaussian noise, median |a − b| = 0.6745·√2·σ.
+    *m / (0.6745 * std::f32::consts::SQRT_2)
+}
+
+fn spread(values: &mut [f32]) -> f32 {
+    let vals: Vec<f32> = values.iter().copied().filter(|v| v.is_finite() && *v > 0.0).collect();
+    if vals.len() < 2 {
+        return 0.0;
+    }
+    let mut v = vals;
+    v.sort_by(f32::total_cmp);
+    let p = |q: f32| v[((v.len() - 1) as f32 * q).round() as usize];
+    p(0.95) / p(0.05) - 1.0
+}
+
+/// Box-smooth a 2D map (rows × cols) of values with weights, ignoring empty cells.
+fn smooth_map(sum: &[f64], count: &[f64], rows: usize, cols: usize, half: usize) -> Vec<f32> {
+    // Separable running sums over weighted values and weights.
+    let pass = |src: &[f64], rows: usize, cols: usize, along_cols: bool| -> Vec<f64> {
+        let mut out = vec![0.0; src.len()];
+        let (outer, inner) = if along_cols { (rows, cols) } else { (cols, rows) };
+        for o in 0..outer {
+            let idx = |i: usize| if along_cols { o * cols + i } else { i * cols + o };
+            let mut prefix = vec![0.0; inner + 1];
+            for i in 0..inner {
+                prefix[i + 1] = prefix[i] + src[idx(i)];
+            }
+            for i in 0..inner {
+                let a = i.saturating_sub(half);
+                let b = (i + half + 1).min(inner);
+                out[idx(i)] = prefix[b] - prefix[a];
+            }
+        }
+        out
+    };
+    let s = pass(&pass(sum, rows, cols, true), rows, cols, false);
+    let c = pass(&pass(count, rows, cols, true), rows, cols, false);
+    s.iter().zip(&c).map(|(s, c)| if *c > 0.0 { (*s / *c) as f32 } else { f32::NAN }).collect()
+}
+
+/// Normalise `vol` in place to particle ≈ 1, liquid ≈ 0, flattening illumination and stripes first
+/// where asked or detected. `smooth_voxels` is the half-width (voxels) of the illumination-map smoothing,
+/// about a small-sphere radius.
+pub fn preprocess(
+    vol: &mut Volume,
+    settings: &PreprocessSettings,
+    smooth_voxels: usize,
+) -> Result<PreprocessReport, PreprocessError> {
+    if vol.is_empty() {
+        return Err(PreprocessError::Empty);
+    }
+    let (ny, nz, nx) = vol.data.dim();
+    // Work as "liquid bright": a bright-particle stack is mirrored so one code path serves both.
+    let sample: Vec<f32> = vol.data.iter().step_by(7).copied().collect();
+    let Some((t, m0, m1)) = otsu(&sample) else {
+        return Err(PreprocessError::NoContrast { lo: sample[0], hi: sample[0], noise: 0.0 });
+    };
+    let (particle, liquid) = match settings.polarity {
+        Polarity::Dark => (m0, m1),
+        Polarity::Bright => (m1, m0),
+    };
+    let noise = noise_sigma(vol);
+    if (m1 - m0) < 3.0 * noise || (m1 - m0) <= f32::EPSILON * m1.abs().max(1.0) {
+        return Err(PreprocessError::NoContrast { lo: m0.min(m1), hi: m0.max(m1), noise });
+    }
+    let _ = t;
+    // Liquid voxels: within the upper (liquid) quarter of the particle→liquid span.
+    let is_liquid = move |v: f32| (v - particle) / (liquid - particle) > 0.7;
+
+    // Illumination map over (row, column), averaged over slices and smoothed.
+    let mut sums = vec![0.0f64; nz * nx];
+    let mut counts = vec![0.0f64; nz * nx];
+    let partial: Vec<(Vec<f64>, Vec<f64>)> = vol
+        .data
+        .axis_iter(Axis(0))
+        .into_par_iter()
+        .fold(
+            || (vec![0.0f64; nz * nx], vec![0.0f64; nz * nx]),
+            |(mut s, mut c), slice| {
+                for ((k, i), &v) in slice.indexed_iter() {
+                    if is_liquid(v) {
+                        s[k * nx + i] += (v - particle) as f64;
+                        c[k * nx + i] += 1.0;
+                    }
+                }
+                (s, c)
+            },
+        )
+        .collect();
+    for (s, c) in partial {
+        for n in 0..nz * nx {
+            sums[n] += s[n];
+            counts[n] += c[n];
+        }
+    }
+    let mut map = smooth_map(&sums, &counts, nz, nx, smooth_voxels.max(1));
+    let total: f64 = sums.iter().sum::<f64>() / counts.iter().sum::<f64>().max(1.0);
+    let mean = total as f32;
+    for v in map.iter_mut() {
+        *v = if v.is_finite() && *v != 0.0 { *v / mean } else { 1.0 };
+    }
+    let illumination_spread = spread(&mut map.clone());
+    let flattened = match settings.flatten {
+        Toggle::On => true,
+        Toggle::Off => false,
+        Toggle::Auto => illumination_spread > settings.auto_threshold,
+    };
+    if flattened {
+        vol.data.axis_iter_mut(Axis(0)).into_par_iter().for_each(|mut slice| {
+            for ((k, i), v) in slice.indexed_iter_mut() {
+                *v = particle + (*v - particle) / map[k * nx + i];
+            }
+        });
+    }
+
+    // Stripes along the beam: one factor per (slice, row) line.
+    let line_factors: Vec<f32> = vol
+        .data
+        .lanes(Axis(2))
+        .into_iter()
+        .map(|line| {
+            let (mut s, mut c) = (0.0f64, 0usize);
+            for &v in line.iter() {
+                if is_liquid(v) {
+                    s += (v - particle) as f64;
+                    c += 1;
+                }
+            }
+            if c >= 8 { (s / c as f64) as f32 / (liquid - particle) } else { f32::NAN }
+        })
+        .collect();
+    let finite: Vec<f32> = line_factors.iter().copied().filter(|v| v.is_finite()).collect();
+    let streak_spread = if finite.len() > 1 {
+        let m = finite.iter().sum::<f32>() / finite.len() as f32;
+        let var = finite.iter().map(|v| (v - m).powi(2)).sum::<f32>() / (finite.len() - 1) as f32;
+        var.sqrt() / m
+    } else {
+        0.0
+    };
+    // Noise alone spreads line means by about noise/(contrast·√(liquid voxels per line)).
+    let expected = noise / (liquid - particle).abs() / ((nx as f32) * 0.3).sqrt();
+    let destreaked = match settings.destreak {
+        Toggle::On => true,
+        Toggle::Off => false,
+        Toggle::Auto => streak_spread > settings.auto_threshold.max(2.0 * expected),
+    };
+    if destreaked {
+        Zip::from(vol.data.lanes_mut(Axis(2))).and(&ndarray::ArrayView2::from_shape((ny, nz), &line_factors).expect("line count")).par_for_each(
+            |mut line, &f| {
+                let f = if f.is_finite() && f > 0.05 { f } else { 1.0 };
+                line.mapv_inplace(|v| particle + (v - particle) / f);
+            },
+        );
+    }
+
+    // Normalise: particle → 1, liquid → 0 (for either polarity).
+    let span = liquid - particle;
+    vol.data.par_mapv_inplace(|v| (liquid - v) / span);
+    Ok(PreprocessReport {
+        particle_level: particle,
+        liquid_level: liquid,
+        noise,
+        cnr: (span.abs() / noise.max(f32::MIN_POSITIVE)).min(1.0e6),
+        illumination_spread,
+        flattened,
+        streak_spread,
+        destreaked,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::VoxelSize;
+    use ndarray::Array3;
+
+    fn scene(gradient: f32, streak: f32) -> Volume {
+        let (ny, nz, nx) = (8, 40, 60);
+        let mut data = Array3::<f32>::zeros((ny, nz, nx));
+        for ((j, k, i), v) in data.indexed_iter_mut() {
+            let inside = ((i / 10) + (k / 10) + j) % 2 == 0;
+            let light = 200.0 * (-(i as f32) * gradient).exp() * (1.0 + streak * (((j * 31 + k * 17) % 7) as f32 - 3.0) / 3.0);
+            *v = if inside { 10.0 } else { 10.0 + light } + (((i * 13 + k * 7 + j * 3) % 5) as f32 - 2.0);
+        }
+        Volume::new(data, VoxelSize::isotropic(0.2).unwrap())
+    }
+
+    #[test]
+    fn normalises_clean_scene_without_flattening() {
+        let mut v = scene(0.0, 0.0);
+        let r = preprocess(&mut v, &PreprocessSettings::default(), 5).unwrap();
+        assert!(!r.flattened && !r.destreaked, "{r:?}");
+        assert!((v.data[[0, 0, 0]] - 1.0).abs() < 0.05);
+        assert!(v.data[[0, 0, 15]].abs() < 0.05);
+    }
+
+    #[test]
+    fn detects_and_removes_gradient_and_streaks() {
+        let mut v = scene(0.01, 0.1);
+        let r = preprocess(&mut v, &PreprocessSettings::default(), 5).unwrap();
+        assert!(r.flattened && r.destreaked, "{r:?}");
+        // Liquid voxels at both ends of the beam are now at the same level.
+        let near = v.data[[0, 0, 15]];
+        let far = v.data[[0, 0, 55]];
+        assert!(near.abs() < 0.08 && far.abs() < 0.08, "{near} {far}");
+    }
+
+    #[test]
+    fn flat_stack_has_no_contrast() {
+        let mut v = Volume::new(Array3::from_elem((4, 5, 6), 100.0), VoxelSize::isotropic(0.2).unwrap());
+        assert!(matches!(preprocess(&mut v, &PreprocessSettings::default(), 2), Err(PreprocessError::NoContrast { .. })));
+    }
+}
