@@ -9,6 +9,7 @@ pub mod geometry;
 pub mod io;
 pub mod locate;
 pub mod preprocess;
+pub mod score;
 pub mod table;
 pub mod volume;
 

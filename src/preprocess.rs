@@ -302,12 +302,12 @@ pub fn preprocess(
         Toggle::Auto => streak_spread > settings.auto_threshold.max(2.0 * expected),
     };
     if destreaked {
-        Zip::from(vol.data.lanes_mut(Axis(2))).and(&ndarray::ArrayView2::from_shape((ny, nz), &line_factors).expect("line count")).par_for_each(
-            |mut line, &f| {
+        Zip::from(vol.data.lanes_mut(Axis(2)))
+            .and(&ndarray::ArrayView2::from_shape((ny, nz), &line_factors).expect("line count"))
+            .par_for_each(|mut line, &f| {
                 let f = if f.is_finite() && f > 0.05 { f } else { 1.0 };
                 line.mapv_inplace(|v| particle + (v - particle) / f);
-            },
-        );
+            });
     }
 
     // Normalise: particle → 1, liquid → 0 (for either polarity).
@@ -336,7 +336,9 @@ mod tests {
         let mut data = Array3::<f32>::zeros((ny, nz, nx));
         for ((j, k, i), v) in data.indexed_iter_mut() {
             let inside = ((i / 10) + (k / 10) + j) % 2 == 0;
-            let light = 200.0 * (-(i as f32) * gradient).exp() * (1.0 + streak * (((j * 31 + k * 17) % 7) as f32 - 3.0) / 3.0);
+            let light = 200.0
+                * (-(i as f32) * gradient).exp()
+                * (1.0 + streak * (((j * 31 + k * 17) % 7) as f32 - 3.0) / 3.0);
             *v = if inside { 10.0 } else { 10.0 + light } + (((i * 13 + k * 7 + j * 3) % 5) as f32 - 2.0);
         }
         Volume::new(data, VoxelSize::isotropic(0.2).unwrap())
@@ -365,6 +367,9 @@ mod tests {
     #[test]
     fn flat_stack_has_no_contrast() {
         let mut v = Volume::new(Array3::from_elem((4, 5, 6), 100.0), VoxelSize::isotropic(0.2).unwrap());
-        assert!(matches!(preprocess(&mut v, &PreprocessSettings::default(), 2), Err(PreprocessError::NoContrast { .. })));
+        assert!(matches!(
+            preprocess(&mut v, &PreprocessSettings::default(), 2),
+            Err(PreprocessError::NoContrast { .. })
+        ));
     }
 }

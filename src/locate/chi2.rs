@@ -153,7 +153,8 @@ impl Chi2Bank {
                 let b = correlate(&self.fft, &f_i, &s.f_ipw, self.padded, dims);
                 let mut out = a;
                 ndarray::Zip::from(&mut out).and(&b).and(&s.norm).par_for_each(|o, &b, &c| {
-                    *o = if c > 0.6 * s.norm_full { ((*o - 2.0 * b + c) / c).max(0.0) } else { f32::INFINITY };
+                    *o =
+                        if c > 0.6 * s.norm_full { ((*o - 2.0 * b + c) / c).max(0.0) } else { f32::INFINITY };
                 });
                 out
             })
@@ -173,7 +174,13 @@ fn fill_region(buf: &mut [f32], padded: [usize; 3], dims: [usize; 3], value: imp
 }
 
 /// Inverse transform of a product of spectra, cropped to the coarse region and normalised.
-fn correlate(fft: &Fft3, fa: &[Complex32], fb: &[Complex32], padded: [usize; 3], dims: [usize; 3]) -> Array3<f32> {
+fn correlate(
+    fft: &Fft3,
+    fa: &[Complex32],
+    fb: &[Complex32],
+    padded: [usize; 3],
+    dims: [usize; 3],
+) -> Array3<f32> {
     let mut prod: Vec<Complex32> = fa.par_iter().zip(fb).map(|(a, b)| a * b).collect();
     let mut real = vec![0.0f32; fft.real_len()];
     fft.inverse(&mut prod, &mut real);
@@ -196,7 +203,11 @@ fn templates(g: &CoarseGrid, padded: [usize; 3], spec: &TemplateSpec) -> (Vec<f3
     let reach = [0, 1, 2].map(|a| (spec.support / cmm[a]).ceil() as i64 + 1);
     let sub = |a: usize, c: i64| -> Vec<f64> {
         let b = g.block[a];
-        (0..b).map(|s| (c * b as i64) as f64 * g.fine_mm[a] + (s as f64 - (b as f64 - 1.0) / 2.0) * g.fine_mm[a]).collect()
+        (0..b)
+            .map(|s| {
+                (c * b as i64) as f64 * g.fine_mm[a] + (s as f64 - (b as f64 - 1.0) / 2.0) * g.fine_mm[a]
+            })
+            .collect()
     };
     for a in -reach[0]..=reach[0] {
         let ya = sub(0, a);
@@ -222,7 +233,8 @@ fn templates(g: &CoarseGrid, padded: [usize; 3], spec: &TemplateSpec) -> (Vec<f3
                     continue;
                 }
                 let idx = |v: i64, p: usize| (v.rem_euclid(p as i64)) as usize;
-                let flat = (idx(a, padded[0]) * padded[1] + idx(b, padded[1])) * padded[2] + idx(c, padded[2]);
+                let flat =
+                    (idx(a, padded[0]) * padded[1] + idx(b, padded[1])) * padded[2] + idx(c, padded[2]);
                 w[flat] = (sw / cnt) as f32;
                 ipw[flat] = (sp / cnt) as f32;
                 ip2w[flat] = (sp2 / cnt) as f32;

@@ -194,7 +194,11 @@ mod tests {
         for s in 0..dims[0] {
             for r in 0..dims[1] {
                 for c in 0..dims[2] {
-                    let src = ((s + dims[0] - 1) % dims[0], (r + dims[1] - 2) % dims[1], (c + dims[2] - 3) % dims[2]);
+                    let src = (
+                        (s + dims[0] - 1) % dims[0],
+                        (r + dims[1] - 2) % dims[1],
+                        (c + dims[2] - 3) % dims[2],
+                    );
                     let want = a[(src.0 * dims[1] + src.1) * dims[2] + src.2];
                     let got = out[(s * dims[1] + r) * dims[2] + c] / n as f32;
                     assert!((got - want).abs() < 1e-4, "{got} vs {want}");

@@ -158,11 +158,21 @@ impl Locator {
             settings.min_separation > 0.0 && settings.min_separation < 1.0,
             "must be in (0, 1)",
         )?;
-        check("margin", settings.margin, settings.margin > 0.0 && settings.margin <= 1.0, "must be in (0, 1]")?;
+        check(
+            "margin",
+            settings.margin,
+            settings.margin > 0.0 && settings.margin <= 1.0,
+            "must be in (0, 1]",
+        )?;
         check("iterations", settings.iterations as f64, settings.iterations >= 1, "must be ≥ 1")?;
         let [ex, ey, ez] = grid.extent();
         if dl > ex.min(ey).min(ez) {
-            return Err(LocateError::DiameterTooLarge { diameter: dl, extent_x: ex, extent_y: ey, extent_z: ez });
+            return Err(LocateError::DiameterTooLarge {
+                diameter: dl,
+                extent_x: ex,
+                extent_y: ey,
+                extent_z: ez,
+            });
         }
         let [dx, dy, dz] = grid.voxel.xyz();
         let span = ds / dx.max(dy).max(dz);
@@ -180,7 +190,12 @@ impl Locator {
         let fine_mm = [dy, dz, dx];
         let block = match settings.coarsen {
             Coarsen::Factor(f) => {
-                check("coarsen factor", f as f64, f >= 1 && (f as f64) < span / 2.0, "must be ≥ 1 and leave ≥ 2 coarse voxels per diameter")?;
+                check(
+                    "coarsen factor",
+                    f as f64,
+                    f >= 1 && (f as f64) < span / 2.0,
+                    "must be ≥ 1 and leave ≥ 2 coarse voxels per diameter",
+                )?;
                 [f; 3]
             }
             Coarsen::Auto => fine_mm.map(|d| ((rs / 5.0) / d).floor().max(1.0) as usize),
@@ -192,7 +207,11 @@ impl Locator {
         let coarse_edge = (edge * edge + cmm.iter().fold(0.0f64, |a, &b| a.max(b)).powi(2) / 12.0).sqrt();
         let specs: Vec<TemplateSpec> = radius[..n_sizes]
             .iter()
-            .map(|&r| TemplateSpec { radius: r, edge: coarse_edge.min(edge.max(0.0)), support: r * (1.0 + settings.margin) })
+            .map(|&r| TemplateSpec {
+                radius: r,
+                edge: coarse_edge.min(edge.max(0.0)),
+                support: r * (1.0 + settings.margin),
+            })
             .collect();
         let bank = Chi2Bank::new(coarse, &specs);
         Ok(Self { grid, settings, coarse, bank, radius, edge, n_sizes })
@@ -368,7 +387,8 @@ impl Locator {
             let lo = |ax: usize, n: usize| {
                 let b = self.coarse.block[ax] as f64;
                 let a = ((idx[ax] - reach / self.coarse.fine_mm[ax]) / b).floor().max(0.0) as usize;
-                let z = (((idx[ax] + reach / self.coarse.fine_mm[ax]) / b).ceil() as usize).min(n.saturating_sub(1));
+                let z = (((idx[ax] + reach / self.coarse.fine_mm[ax]) / b).ceil() as usize)
+                    .min(n.saturating_sub(1));
                 (a, z)
             };
             let (j0, j1) = lo(0, n0);
@@ -417,7 +437,11 @@ impl Locator {
         let mut it = keep.iter();
         spheres.retain(|_| *it.next().unwrap_or(&false));
         let dropped = before - spheres.len();
-        if dropped > 0 { vec![format!("{dropped} duplicate or out-of-volume detections dropped after refinement")] } else { vec![] }
+        if dropped > 0 {
+            vec![format!("{dropped} duplicate or out-of-volume detections dropped after refinement")]
+        } else {
+            vec![]
+        }
     }
 
     fn report(
@@ -449,7 +473,10 @@ impl Locator {
             ));
         }
         if low_confidence > 0.02 {
-            warnings.push(format!("{:.1} % of particles fit poorly (residual > 3× median)", 100.0 * low_confidence));
+            warnings.push(format!(
+                "{:.1} % of particles fit poorly (residual > 3× median)",
+                100.0 * low_confidence
+            ));
         }
         if pre.cnr < 3.0 {
             warnings.push(format!("low contrast-to-noise ratio {:.1}", pre.cnr));
@@ -563,11 +590,8 @@ mod tests {
         assert_eq!(res.particles.len(), truth.len(), "{:?}", res.report);
         let mut worst: f64 = 0.0;
         for (c, d) in &truth {
-            let best = res
-                .particles
-                .iter()
-                .min_by(|a, b| dist(a.xyz(), *c).total_cmp(&dist(b.xyz(), *c)))
-                .unwrap();
+            let best =
+                res.particles.iter().min_by(|a, b| dist(a.xyz(), *c).total_cmp(&dist(b.xyz(), *c))).unwrap();
             assert_eq!(best.diameter, *d);
             worst = worst.max(dist(best.xyz(), *c));
         }
