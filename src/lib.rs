@@ -7,6 +7,9 @@
 
 pub mod geometry;
 pub mod io;
+pub mod locate;
+pub mod preprocess;
+pub mod score;
 pub mod table;
 pub mod volume;
 
