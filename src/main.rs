@@ -21,16 +21,23 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Locate sphere centres in stacks (one frame per stack).
+    Locate(cmd::locate::LocateArgs),
+    /// Score located positions against ground truth.
+    Score(cmd::score::ScoreArgs),
+}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let global = cmd::Global { quiet: cli.quiet };
-    let result: anyhow::Result<()> = match cli.command {};
+    let result: anyhow::Result<()> = match cli.command {
+        Command::Locate(a) => cmd::locate::run(a, global),
+        Command::Score(a) => cmd::score::run(a, global),
+    };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            let _ = global;
             eprintln!("rims: error: {e:#}");
             ExitCode::FAILURE
         }

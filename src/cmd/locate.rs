@@ -1,0 +1,155 @@
+//! `rims locate`: stacks in, one positions table out (one frame per stack, in the order given).
+
+use super::Global;
+use anyhow::{Context, Result, bail};
+use rims::geometry::{VoxelSize, parse_pair};
+use rims::io::stack::read_volume;
+use rims::io::tables::write_positions;
+use rims::locate::{Coarsen, LocateSettings, Locator};
+use rims::preprocess::{Polarity, PreprocessSettings, Toggle};
+use rims::table::Positions;
+use std::path::PathBuf;
+use std::time::Instant;
+
+pub fn parse_diameters(s: &str) -> Result<[f64; 2], String> {
+    parse_pair("diameters", s).map_err(|e| e.to_string())
+}
+
+fn parse_coarsen(s: &str) -> Result<Coarsen, String> {
+    match s {
+        "auto" => Ok(Coarsen::Auto),
+        n => n
+            .parse::<usize>()
+            .map(Coarsen::Factor)
+            .map_err(|_| format!("expected `auto` or a whole number, got {n:?}")),
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct LocateArgs {
+    /// Stacks (multi-page TIFF files or folders of slices), one frame each, in the order given.
+    #[arg(required = true)]
+    stacks: Vec<PathBuf>,
+    /// Voxel size DX,DY,DZ in mm (default: the size recorded in the TIFF by `rims render`).
+    #[arg(long)]
+    voxel: Option<VoxelSize>,
+    /// Small and large sphere diameters DS,DL in mm (equal for one size).
+    #[arg(long, value_parser = parse_diameters)]
+    diameters: [f64; 2],
+    /// Output positions table (CSV).
+    #[arg(long)]
+    out: PathBuf,
+    /// Particles are brighter than the liquid.
+    #[arg(long)]
+    bright: bool,
+    /// Block size of the coarse χ² maps: `auto` or a whole number of voxels (1 = full resolution).
+    #[arg(long, default_value = "auto", value_parser = parse_coarsen)]
+    coarsen: Coarsen,
+    /// Gauss–Newton iterations of the sub-voxel refinement.
+    #[arg(long, default_value_t = LocateSettings::default().iterations)]
+    iterations: usize,
+    /// Keep diameters, edge width and intensity scale fixed during refinement.
+    #[arg(long)]
+    no_model_fit: bool,
+    /// Edge width of the template profile in mm (default: one voxel, then fitted).
+    #[arg(long)]
+    edge: Option<f64>,
+    /// Largest normalised χ² of a candidate.
+    #[arg(long, default_value_t = LocateSettings::default().max_chi2)]
+    max_chi2: f64,
+    /// Rounds of searching the residual image for missed spheres.
+    #[arg(long, default_value_t = LocateSettings::default().residual_rounds)]
+    residual_rounds: usize,
+    /// Flatten the illumination across the image: auto (when detected), on, off.
+    #[arg(long, default_value = "auto")]
+    flatten: Toggle,
+    /// Remove stripes along the beam and per-slice drift: auto, on, off.
+    #[arg(long, default_value = "auto")]
+    destreak: Toggle,
+}
+
+impl LocateArgs {
+    fn settings(&self) -> LocateSettings {
+        LocateSettings {
+            diameters: self.diameters,
+            edge: self.edge,
+            coarsen: self.coarsen,
+            max_chi2: self.max_chi2,
+            iterations: self.iterations,
+            fit_model: !self.no_model_fit,
+            residual_rounds: self.residual_rounds,
+            preprocess: PreprocessSettings {
+                polarity: if self.bright { Polarity::Bright } else { Polarity::Dark },
+                flatten: self.flatten,
+                destreak: self.destreak,
+                ..Default::default()
+            },
+            ..Default::default()
+        }
+    }
+}
+
+pub fn run(args: LocateArgs, g: Global) -> Result<()> {
+    let settings = args.settings();
+    let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
+    let mut locator: Option<Locator> = None;
+    let mut rows = Vec::new();
+    let start = Instant::now();
+    for (frame, path) in args.stacks.iter().enumerate() {
+        let volume = read_volume(path, args.voxel)?;
+        let loc = match &locator {
+            Some(l) => l,
+            None => locator.insert(Locator::new(volume.grid(), settings)?),
+        };
+        let grid = volume.grid();
+        if grid != loc.grid() {
+            bail!(
+                "{}: {} × {} × {} voxels at {} differs from the first stack ({} × {} × {} at {})",
+                path.display(),
+                grid.nx,
+                grid.ny,
+                grid.nz,
+                grid.voxel,
+                loc.grid().nx,
+                loc.grid().ny,
+                loc.grid().nz,
+                loc.grid().voxel
+            );
+        }
+        let result = loc.locate(volume, &bar).with_context(|| path.display().to_string())?;
+        let r = &result.report;
+        bar.suspend(|| {
+            g.say(format!(
+                "frame {frame}: {} small + {} large spheres ({} from the residual); fitted d = {:.3}, {:.3} mm, edge {:.3} mm; RMS residual {:.3} of contrast; CNR {:.1}{}{}",
+                r.count[0],
+                r.count[1],
+                r.from_residual,
+                r.fitted_diameters[0],
+                r.fitted_diameters[1],
+                r.fitted_edge,
+                r.refine.rms_residual,
+                r.preprocess.cnr,
+                if r.preprocess.flattened { "; illumination flattened" } else { "" },
+                if r.preprocess.destreaked { "; stripes removed" } else { "" },
+            ));
+            for w in &r.warnings {
+                eprintln!("rims: warning: {}: {w}", path.display());
+            }
+        });
+        rows.extend(result.particles.into_iter().map(|mut p| {
+            p.frame = frame as u32;
+            p
+        }));
+    }
+    bar.finish_and_clear();
+    let table = Positions::new(rows);
+    write_positions(&args.out, &table)?;
+    g.say(format!(
+        "wrote {} positions in {} frames to {} ({:.2} s)",
+        table.len(),
+        args.stacks.len(),
+        args.out.display(),
+        start.elapsed().as_secs_f64()
+    ));
+    Ok(())
+}

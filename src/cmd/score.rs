@@ -1,0 +1,81 @@
+//! `rims score`: located positions against ground truth.
+
+use super::Global;
+use anyhow::Result;
+use rims::geometry::VoxelSize;
+use rims::io::tables::read_positions;
+use rims::score::detect::score_detections;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+pub struct ScoreArgs {
+    /// True positions (e.g. `truth.csv` of `rims render`).
+    truth: PathBuf,
+    /// Located positions.
+    positions: PathBuf,
+    /// Voxel size DX,DY,DZ in mm, for errors in voxels and the pixel-locking histogram.
+    #[arg(long)]
+    voxel: Option<VoxelSize>,
+    /// Matching tolerance in mm (default: half the small diameter).
+    #[arg(long)]
+    tolerance: Option<f64>,
+    /// Print the scores as one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: ScoreArgs, _g: Global) -> Result<()> {
+    let truth = read_positions(&args.truth)?;
+    let found = read_positions(&args.positions)?;
+    let s = score_detections(&truth, &found, args.tolerance, args.voxel)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&s)?);
+        return Ok(());
+    }
+    println!("matching tolerance {:.3} mm", s.tolerance_mm);
+    println!(
+        "{:<7} {:>6} {:>6} {:>6} {:>9} {:>9} {:>9} {:>8}  {:>26}  {:>26}",
+        "species",
+        "truth",
+        "found",
+        "match",
+        "precision",
+        "recall",
+        "F1",
+        "ghosts",
+        "RMSE x,y,z (mm)",
+        "bias x,y,z (mm)"
+    );
+    for sp in &s.species {
+        println!(
+            "{:<7} {:>6} {:>6} {:>6} {:>9.5} {:>9.5} {:>9.5} {:>8}  {:>8.5},{:>8.5},{:>8.5}  {:>8.5},{:>8.5},{:>8.5}",
+            sp.species.as_str(),
+            sp.truth,
+            sp.found,
+            sp.matched,
+            sp.precision,
+            sp.recall,
+            sp.f1,
+            sp.interior_ghosts,
+            sp.rmse_mm[0],
+            sp.rmse_mm[1],
+            sp.rmse_mm[2],
+            sp.bias_mm[0],
+            sp.bias_mm[1],
+            sp.bias_mm[2]
+        );
+        if let (Some(r), Some(b)) = (sp.rmse_voxels, sp.bias_voxels) {
+            println!(
+                "{:<7} RMSE {:.4}, {:.4}, {:.4} voxel; bias {:+.4}, {:+.4}, {:+.4} voxel; {} found as the other size",
+                "", r[0], r[1], r[2], b[0], b[1], b[2], sp.wrong_size
+            );
+        }
+    }
+    if let Some(l) = &s.locking {
+        println!(
+            "pixel locking: χ² of fractional voxel positions vs flat (9 dof, ≈ 9 when flat) x {:.1}, y {:.1}, z {:.1}",
+            l.chi2[0], l.chi2[1], l.chi2[2]
+        );
+    }
+    Ok(())
+}
