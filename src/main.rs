@@ -24,6 +24,8 @@ struct Cli {
 enum Command {
     /// Locate sphere centres in stacks (one frame per stack).
     Locate(cmd::locate::LocateArgs),
+    /// Read stacks and describe them (size, bit depth, voxel size, grey levels).
+    Inspect(cmd::inspect::InspectArgs),
     /// Score located positions against ground truth.
     Score(cmd::score::ScoreArgs),
 }
@@ -34,6 +36,7 @@ fn main() -> ExitCode {
     let result: anyhow::Result<()> = match cli.command {
         Command::Locate(a) => cmd::locate::run(a, global),
         Command::Score(a) => cmd::score::run(a, global),
+        Command::Inspect(a) => cmd::inspect::run(a, global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

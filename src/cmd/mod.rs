@@ -1,6 +1,7 @@
 //! Command-line front ends: each subcommand turns raw flags into validated settings, then makes one
 //! library call. Only this layer prints and owns progress bars.
 
+pub mod inspect;
 pub mod locate;
 pub mod score;
 
