@@ -5,8 +5,10 @@
 //! `preprocess` → `locate` → [`table::Positions`] → `link` → tracks → `fields` → `stats`, with
 //! `theory` (segregation equation) and `synth` (synthetic scenes with ground truth) beside them.
 
+pub mod fields;
 pub mod geometry;
 pub mod io;
+pub mod stats;
 pub mod table;
 pub mod volume;
 

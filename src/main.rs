@@ -21,12 +21,20 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Volume-fraction profiles per frame in height bins.
+    Profile(cmd::profile::ProfileArgs),
+    /// Statistics of a tracks table, one CSV per statistic.
+    Stats(cmd::stats::StatsArgs),
+}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let global = cmd::Global { quiet: cli.quiet };
-    let result: anyhow::Result<()> = match cli.command {};
+    let result: anyhow::Result<()> = match cli.command {
+        Command::Profile(args) => cmd::profile::run(args, &global),
+        Command::Stats(args) => cmd::stats::run(args, &global),
+    };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

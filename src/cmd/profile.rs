@@ -1,0 +1,79 @@
+//! `rims profile`: volume-fraction profiles φ(z) per frame from a positions (or tracks) table.
+
+use crate::cmd::Global;
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use rims::BoxMm;
+use rims::fields::{Kernel, ProfileSettings, profiles};
+use rims::io::tables::{read_positions, write_profiles};
+use std::path::PathBuf;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum KernelArg {
+    /// Exact sphere–slab volumes.
+    Slab,
+    /// Gaussian of standard deviation --width, cut off at 3·width.
+    Gaussian,
+    /// Lucy kernel with support 3·width.
+    Lucy,
+}
+
+/// Coarse-graining flags shared by `profile` and `stats`.
+#[derive(Debug, Clone, Args)]
+pub struct FieldArgs {
+    /// Box LX,LY,LZ (mm): the volume 0 ≤ x ≤ LX, 0 ≤ y ≤ LY, 0 ≤ z ≤ LZ.
+    #[arg(long = "box", value_name = "LX,LY,LZ")]
+    pub box_mm: BoxMm,
+    /// How sphere volume is spread over height.
+    #[arg(long, value_enum, default_value = "slab")]
+    pub kernel: KernelArg,
+    /// Kernel width w (mm) for gaussian/lucy.
+    #[arg(long, value_name = "W")]
+    pub width: Option<f64>,
+}
+
+impl FieldArgs {
+    pub fn settings(&self, bin: f64) -> anyhow::Result<ProfileSettings> {
+        let kernel = match (self.kernel, self.width) {
+            (KernelArg::Slab, None) => Kernel::Slab,
+            (KernelArg::Slab, Some(_)) => anyhow::bail!("--width needs --kernel gaussian or --kernel lucy"),
+            (_, None) => anyhow::bail!("--kernel {:?} needs --width W (mm)", self.kernel),
+            (KernelArg::Gaussian, Some(width)) => Kernel::Gaussian { width },
+            (KernelArg::Lucy, Some(width)) => Kernel::Lucy { width },
+        };
+        Ok(ProfileSettings::new(self.box_mm, bin, kernel)?)
+    }
+}
+
+/// Volume-fraction profiles of each frame in height bins.
+#[derive(Debug, Clone, Args)]
+pub struct ProfileArgs {
+    /// Positions or tracks CSV.
+    pub positions: PathBuf,
+    #[command(flatten)]
+    pub field: FieldArgs,
+    /// Bin height DZ (mm).
+    #[arg(long, value_name = "DZ")]
+    pub bin: f64,
+    /// Output profiles CSV (frame,z,phi,nu_small,nu_large).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run(args: ProfileArgs, g: &Global) -> anyhow::Result<()> {
+    let settings = args.field.settings(args.bin)?;
+    let table = read_positions(&args.positions)?;
+    let bar = g.bar(table.n_frames() as u64, "profile");
+    let result = profiles(&table, &settings, &bar)?;
+    bar.finish_and_clear();
+    write_profiles(&args.out, &result).with_context(|| "writing profiles")?;
+    let bins = settings.edges().len() - 1;
+    g.say(format!(
+        "{} frames × {bins} bins of {} mm ({} particles) → {}",
+        table.n_frames(),
+        settings.bin(),
+        table.len(),
+        args.out.display()
+    ));
+    Ok(())
+}
