@@ -5,7 +5,7 @@
 //! V = π[R²u − u³/3] between the clipped limits u = z − z_c ∈ [−R, R] (SCIENCE.md §5).
 //! Laterally only what lies inside `0 ≤ x ≤ LX, 0 ≤ y ≤ LY` counts: a sphere whose horizontal
 //! extent crosses a side wall has its cross-sections clipped to the box (exact disc–rectangle
-//! areas, integrated over height by Gauss–Legendre quadrature, ~1e-9 relative); spheres wholly
+//! areas, integrated over height by composite Gauss–Legendre quadrature, better than 1e-7 relative); spheres wholly
 //! inside laterally use the closed form. In z the box is `0 ≤ z ≤ LZ` and the slab formula is exact.
 //!
 //! Kernel method: each sphere's in-box volume is spread over height with a Gaussian (σ = w, cut off
@@ -326,7 +326,14 @@ pub fn frame_profile(frame: u32, particles: &[Particle], settings: &ProfileSetti
             kernel => {
                 let v = volume_in_box(p, box_mm);
                 let norm = kernel_cdf(kernel, box_mm.lz() - p.z) - kernel_cdf(kernel, -p.z);
-                if v <= 0.0 || norm <= 0.0 {
+                if v <= 0.0 {
+                    continue;
+                }
+                if norm <= 1e-12 {
+                    // Centre more than the cut-off outside the box but its cap inside: keep its mass
+                    // in the nearest bin rather than lose it.
+                    let k = edges.partition_point(|&e| e <= p.z.clamp(0.0, box_mm.lz())).clamp(1, n) - 1;
+                    nu[s][k] += v;
                     continue;
                 }
                 for k in 0..n {

@@ -430,7 +430,7 @@ pub fn conditional_dz(
         let mut pts: Vec<(f64, f64)> =
             disp.iter().filter(|d| d.species == s).filter_map(|d| d.phi.map(|phi| (phi, d.dz))).collect();
         if pts.len() < 2 {
-            if disp.iter().any(|d| d.species == s) || pts.len() == 1 {
+            if disp.iter().any(|d| d.species == s) {
                 warnings
                     .push(format!("P(dz|phi) for {s} spheres: fewer than 2 displacements with a local phi"));
             }

@@ -172,6 +172,11 @@ fn kernels_are_renormalised_at_floor_and_top() {
         assert_eq!(p.nu[0][29], 0.0);
         assert!(p.nu[0].iter().all(|v| *v >= 0.0 && v.is_finite()));
     }
+    // Centre beyond the top by more than the cut-off, cap inside: its mass stays in the top bin.
+    let over = [sphere(0, [10.0, 10.0, 31.0], 4.0, Species::Small)];
+    let p = frame_profile(0, &over, &ProfileSettings::new(b, 1.0, Kernel::Gaussian { width: 0.2 }).unwrap());
+    assert!(close(p.solid_volume(Species::Small, b), above_plane(2.0, -1.0), 1e-12));
+    assert!(p.nu[0][29] > 0.0 && p.nu[0][28] == 0.0);
     // A narrow Gaussian reproduces the slab profile away from the sphere's edges in total.
     let mid = [sphere(0, [10.0, 10.0, 15.0], 4.0, Species::Large)];
     let g = frame_profile(0, &mid, &ProfileSettings::new(b, 30.0, Kernel::Gaussian { width: 0.5 }).unwrap());

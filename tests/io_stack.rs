@@ -245,6 +245,17 @@ fn slices_of_mixed_bit_depth() {
         .unwrap();
     let msg = expect_err(&dir);
     assert!(msg.contains("s2.png") && msg.contains("16-bit") && msg.contains("same bit depth"), "{msg}");
+
+    let path = dir.join("pages.tif");
+    let mut enc = TiffEncoder::new(fs::File::create(&path).unwrap()).unwrap();
+    enc.write_image::<colortype::Gray16>(4, 3, &[0u16; 12]).unwrap();
+    enc.write_image::<colortype::Gray8>(4, 3, &[0u8; 12]).unwrap();
+    drop(enc);
+    let msg = expect_err(&path);
+    assert!(
+        msg.contains("pages.tif (page 2)") && msg.contains("8-bit") && msg.contains("same bit depth"),
+        "{msg}"
+    );
     fs::remove_dir_all(&dir).unwrap();
 }
 
