@@ -291,8 +291,9 @@ fn lsq2(f: &[f64], g: &[f64], y: &[f64]) -> Option<(f64, f64)> {
     Some(((fy * gg - gy * fg) / det, (ff * gy - fg * fy) / det))
 }
 
-/// Fit z = z_inf + A·exp(−t/τ): linear in (z_inf, A) for each τ, τ by a log-grid search refined
-/// by golden sections.
+/// Fit z = z_inf + A·exp(−t/τ): linear in (z_inf, A) for each τ, τ by a log-grid search over
+/// 0.01–100 × the time span refined by golden sections. Returns `(τ, z_inf, A, rms)`; None with
+/// fewer than 3 points or when the best τ sits at an end of the search range.
 pub fn fit_exponential(t: &[f64], z: &[f64]) -> Option<(f64, f64, f64, f64)> {
     if t.len() < 3 {
         return None;
@@ -313,6 +314,10 @@ pub fn fit_exponential(t: &[f64], z: &[f64]) -> Option<(f64, f64, f64, f64)> {
     let grid: Vec<f64> = (0..=n).map(|i| lo + (hi - lo) * i as f64 / n as f64).collect();
     let cost = |lt: f64| sse(lt.exp()).map_or(f64::INFINITY, |v| v.0);
     let best = (0..=n).min_by(|&a, &b| cost(grid[a]).total_cmp(&cost(grid[b])))?;
+    if best == 0 || best == n {
+        // τ runs off the search range: the data show no levelling off (or a jump), no fit.
+        return None;
+    }
     let (mut a, mut b) = (grid[best.saturating_sub(1)], grid[(best + 1).min(n)]);
     let phi = 0.5 * (5f64.sqrt() - 1.0);
     for _ in 0..80 {
@@ -351,7 +356,8 @@ fn segregation_time(com: &[ComRow], opts: &StatsOptions, warnings: &mut Vec<Stri
                 fits.push(ExpFit { species: s, tau, z_inf, amplitude, rms })
             }
             None => warnings.push(format!(
-                "exponential fit of the {s} centre of mass: needs at least 3 frames with a change, got {}",
+                "exponential fit of the {s} centre of mass: no exponential approach found in {} frames \
+                 (needs at least 3 frames and a change that levels off)",
                 ser.len()
             )),
         }

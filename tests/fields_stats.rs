@@ -10,7 +10,7 @@ use rims::fields::{
     volume_in_box,
 };
 use rims::io::tables::{read_profiles, write_positions};
-use rims::stats::{StatsOptions, StatsSettings, compute, neighbour_rmsd};
+use rims::stats::{StatsOptions, StatsSettings, compute, fit_exponential, neighbour_rmsd};
 use rims::{BoxMm, Particle, Positions, Species};
 use std::f64::consts::PI;
 use std::path::PathBuf;
@@ -336,7 +336,7 @@ fn rmsd_fit_recovers_diffusion_and_drift() {
     assert!(close(at(1).sigma, expect(1.0), 0.03), "{:?}", at(1));
     assert!(close(at(10).sigma, expect(10.0), 0.03), "{:?}", at(10));
     assert!(at(10).sigma_lo < at(10).sigma && at(10).sigma < at(10).sigma_hi);
-    assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+    assert!(!r.warnings.iter().any(|w| w.contains("sigma")), "{:?}", r.warnings);
 }
 
 #[test]
@@ -366,6 +366,10 @@ fn segregation_time_and_exponential_fit() {
         assert!((f.z_inf - z_inf).abs() < 1e-6, "{f:?}");
         assert!(f.rms < 1e-6);
     }
+    // A steady linear climb never levels off: no τ inside the search range, so no fit.
+    let t: Vec<f64> = (0..10).map(f64::from).collect();
+    let z: Vec<f64> = t.iter().map(|t| 3.0 + 2.0 * t).collect();
+    assert_eq!(fit_exponential(&t, &z), None);
 }
 
 #[test]

@@ -37,7 +37,8 @@ impl FieldArgs {
         let kernel = match (self.kernel, self.width) {
             (KernelArg::Slab, None) => Kernel::Slab,
             (KernelArg::Slab, Some(_)) => anyhow::bail!("--width needs --kernel gaussian or --kernel lucy"),
-            (_, None) => anyhow::bail!("--kernel {:?} needs --width W (mm)", self.kernel),
+            (KernelArg::Gaussian, None) => anyhow::bail!("--kernel gaussian needs --width W (mm)"),
+            (KernelArg::Lucy, None) => anyhow::bail!("--kernel lucy needs --width W (mm)"),
             (KernelArg::Gaussian, Some(width)) => Kernel::Gaussian { width },
             (KernelArg::Lucy, Some(width)) => Kernel::Lucy { width },
         };
