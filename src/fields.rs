@@ -23,11 +23,16 @@ use std::f64::consts::PI;
 pub enum FieldError {
     #[error("bin height {bin} mm must be > 0 and at most the box height {height} mm")]
     BadBin { bin: f64, height: f64 },
+    #[error("bin height {bin} mm cuts the box height {height} mm into more than 1000000 bins")]
+    TooManyBins { bin: f64, height: f64 },
     #[error("kernel width {width} mm must be > 0 and below the box height {height} mm")]
     BadWidth { width: f64, height: f64 },
     #[error("frame {frame}, particle row {row}: diameter {diameter} mm must be a finite number > 0")]
     BadDiameter { frame: u32, row: usize, diameter: f64 },
 }
+
+/// Upper bound on the number of height bins (guards against a mistyped bin height).
+const MAX_BINS: f64 = 1.0e6;
 
 /// How a sphere's volume is spread over height.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -54,6 +59,9 @@ impl ProfileSettings {
         let height = box_mm.lz();
         if !(bin.is_finite() && bin > 0.0 && bin <= height) {
             return Err(FieldError::BadBin { bin, height });
+        }
+        if height / bin > MAX_BINS {
+            return Err(FieldError::TooManyBins { bin, height });
         }
         if let Kernel::Gaussian { width } | Kernel::Lucy { width } = kernel
             && !(width.is_finite() && width > 0.0 && width < height)

@@ -393,7 +393,7 @@ pub fn displacements(positions: &Positions, profiles: &[FrameProfile]) -> Vec<Di
     for (&id, rows) in &tracks {
         for w in rows.windows(2) {
             let (a, b) = (w[0], w[1]);
-            if b.frame != a.frame + 1 {
+            if a.frame.checked_add(1) != Some(b.frame) {
                 continue;
             }
             out.push(Displacement {
@@ -529,7 +529,7 @@ fn rmsd(
             let by_frame: HashMap<u32, &Particle> = rows_of.iter().map(|p| (p.frame, *p)).collect();
             for a in rows_of {
                 for tau in 1..=tau_max {
-                    if let Some(b) = by_frame.get(&(a.frame + tau)) {
+                    if let Some(b) = a.frame.checked_add(tau).and_then(|f| by_frame.get(&f)) {
                         let d2 = (b.x - a.x).powi(2) + (b.y - a.y).powi(2) + (b.z - a.z).powi(2);
                         sum[tau as usize - 1] += d2;
                         cnt[tau as usize - 1] += 1;

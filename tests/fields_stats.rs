@@ -194,6 +194,8 @@ fn settings_are_checked_once_with_clear_errors() {
     assert!(msg.contains("kernel width 20") && msg.contains("below the box height"), "{msg}");
     assert!(ProfileSettings::new(b, 1.0, Kernel::Lucy { width: -1.0 }).is_err());
     assert!(ProfileSettings::new(b, f64::NAN, Kernel::Slab).is_err());
+    let msg = ProfileSettings::new(b, 1e-9, Kernel::Slab).unwrap_err().to_string();
+    assert!(msg.contains("more than 1000000 bins"), "{msg}");
     // Bad diameters in the data are named, not a NaN in the output.
     let t = Positions::new(vec![sphere(3, [1.0, 1.0, 1.0], -2.0, Species::Small)]);
     let s = ProfileSettings::new(b, 1.0, Kernel::Slab).unwrap();
