@@ -5,11 +5,13 @@
 //! `preprocess` → `locate` → [`table::Positions`] → `link` → tracks → `fields` → `stats`, with
 //! `theory` (segregation equation) and `synth` (synthetic scenes with ground truth) beside them.
 
+pub mod fields;
 pub mod geometry;
 pub mod io;
 pub mod locate;
 pub mod preprocess;
 pub mod score;
+pub mod stats;
 pub mod table;
 pub mod volume;
 

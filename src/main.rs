@@ -28,15 +28,21 @@ enum Command {
     Inspect(cmd::inspect::InspectArgs),
     /// Score located positions against ground truth.
     Score(cmd::score::ScoreArgs),
+    /// Volume-fraction profiles per frame in height bins.
+    Profile(cmd::profile::ProfileArgs),
+    /// Statistics of a tracks table, one CSV per statistic.
+    Stats(cmd::stats::StatsArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let global = cmd::Global { quiet: cli.quiet };
     let result: anyhow::Result<()> = match cli.command {
-        Command::Locate(a) => cmd::locate::run(a, global),
-        Command::Score(a) => cmd::score::run(a, global),
-        Command::Inspect(a) => cmd::inspect::run(a, global),
+        Command::Locate(a) => cmd::locate::run(a, &global),
+        Command::Score(a) => cmd::score::run(a, &global),
+        Command::Inspect(a) => cmd::inspect::run(a, &global),
+        Command::Profile(args) => cmd::profile::run(args, &global),
+        Command::Stats(args) => cmd::stats::run(args, &global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

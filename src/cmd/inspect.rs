@@ -14,7 +14,7 @@ pub struct InspectArgs {
     stacks: Vec<PathBuf>,
 }
 
-pub fn run(args: InspectArgs, g: Global) -> Result<()> {
+pub fn run(args: InspectArgs, g: &Global) -> Result<()> {
     for path in &args.stacks {
         let start = Instant::now();
         let s = read_stack(path)?;

@@ -89,7 +89,7 @@ impl LocateArgs {
     }
 }
 
-pub fn run(args: LocateArgs, g: Global) -> Result<()> {
+pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     let settings = args.settings();
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;

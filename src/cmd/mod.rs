@@ -3,7 +3,9 @@
 
 pub mod inspect;
 pub mod locate;
+pub mod profile;
 pub mod score;
+pub mod stats;
 
 use indicatif::{ProgressBar, ProgressStyle};
 

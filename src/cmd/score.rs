@@ -24,7 +24,7 @@ pub struct ScoreArgs {
     json: bool,
 }
 
-pub fn run(args: ScoreArgs, _g: Global) -> Result<()> {
+pub fn run(args: ScoreArgs, _g: &Global) -> Result<()> {
     let truth = read_positions(&args.truth)?;
     let found = read_positions(&args.positions)?;
     let s = score_detections(&truth, &found, args.tolerance, args.voxel)?;
