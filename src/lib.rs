@@ -9,6 +9,7 @@ pub mod fields;
 pub mod geometry;
 pub mod io;
 pub mod locate;
+pub mod pipeline;
 pub mod preprocess;
 pub mod score;
 pub mod stats;

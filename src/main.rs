@@ -32,6 +32,8 @@ enum Command {
     Profile(cmd::profile::ProfileArgs),
     /// Statistics of a tracks table, one CSV per statistic.
     Stats(cmd::stats::StatsArgs),
+    /// Run a whole pipeline (pipelines/*.toml) into one output folder, resumably.
+    Run(cmd::run::RunArgs),
 }
 
 fn main() -> ExitCode {
@@ -43,6 +45,7 @@ fn main() -> ExitCode {
         Command::Inspect(a) => cmd::inspect::run(a, &global),
         Command::Profile(args) => cmd::profile::run(args, &global),
         Command::Stats(args) => cmd::stats::run(args, &global),
+        Command::Run(args) => cmd::run::run(args, &global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -4,6 +4,7 @@
 pub mod inspect;
 pub mod locate;
 pub mod profile;
+pub mod run;
 pub mod score;
 pub mod stats;
 

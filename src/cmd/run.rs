@@ -1,0 +1,89 @@
+//! `rims run PIPELINE.toml`: validate the pipeline file, then one library call
+//! ([`rims::pipeline::run`]) that runs every stage into the output folder; print a summary with units.
+
+use super::Global;
+use anyhow::Result;
+use rims::pipeline::config::Pipeline;
+use rims::pipeline::shard::Shard;
+use rims::pipeline::{RunOptions, StageRun, run as run_pipeline};
+use std::path::PathBuf;
+
+/// Run a pipeline: render (demo) → locate → link → profiles → statistics → fit → figures → report.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// Pipeline file (see pipelines/demo.toml and pipelines/shearbox.toml).
+    pub pipeline: PathBuf,
+    /// Output folder [default: the `out` the pipeline file names, relative to it].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Use the output folder even if it belongs to another pipeline (or is a non-empty folder
+    /// without a manifest).
+    #[arg(long)]
+    pub force: bool,
+    /// Locate only shard I of N (0 ≤ I < N): the cycles whose number is I modulo N. For job arrays;
+    /// combine afterwards with --merge.
+    #[arg(long, value_name = "I/N", conflicts_with = "merge")]
+    pub shard: Option<Shard>,
+    /// Merge the locate caches of these shard output folders into --out, then run every stage
+    /// (with no folder: the shards wrote into --out itself).
+    #[arg(long, value_name = "SHARD_OUT", num_args = 0..)]
+    pub merge: Option<Vec<PathBuf>>,
+}
+
+pub fn run(args: RunArgs, g: &Global) -> Result<()> {
+    let pipeline = Pipeline::load(&args.pipeline)?;
+    let opts = RunOptions {
+        out: args.out.clone().unwrap_or_else(|| pipeline.out.clone()),
+        force: args.force,
+        shard: args.shard,
+        merge: args.merge.unwrap_or_default(),
+    };
+    let bar = |stage: &str, len: u64| g.bar(len, stage);
+    let s = run_pipeline(&pipeline, &opts, &bar)?;
+    // A skipped cycle is lost data: shown even with --quiet.
+    for b in &s.bad {
+        eprintln!("rims: error: {}: cycle {} skipped: {}", b.path.display(), b.cycle, b.reason);
+    }
+    let secs = |name: &str| s.seconds.iter().find(|(n, _)| n == name).map_or(0.0, |(_, t)| *t);
+    let shard = s.shard.as_ref().map(|x| format!(" (shard {x})")).unwrap_or_default();
+    g.say(format!(
+        "{} cycles{shard}: {} located, {} from the cache, {} merged from shards, {} bad",
+        s.cycles,
+        s.located.len(),
+        s.reused.len(),
+        s.merged.len(),
+        s.bad.len()
+    ));
+    if !s.located.is_empty() {
+        g.say(format!(
+            "locate: {:.2} s for {} cycles ({:.2} s/cycle), {} at a time (≈ {:.0} MiB each)",
+            secs("locate"),
+            s.located.len(),
+            secs("locate") / s.located.len() as f64,
+            s.in_flight,
+            s.bytes_per_cycle / 1048576.0
+        ));
+    }
+    for (name, state) in &s.stages {
+        let text = match state {
+            StageRun::Computed => "computed".to_string(),
+            StageRun::Cached => "unchanged (kept)".to_string(),
+            StageRun::NotRun(why) => format!("not run: {why}"),
+        };
+        g.say(format!("  {name:>9}: {text}"));
+    }
+    for w in s.warnings.iter().filter(|w| !w.contains("skipped:")) {
+        g.say(format!("rims: warning: {w}"));
+    }
+    if s.shard.is_none() {
+        g.say(format!(
+            "{} spheres; report {} ({:.2} s in all)",
+            s.particles,
+            s.out.join("report.md").display(),
+            secs("total")
+        ));
+    } else {
+        g.say(format!("shard done in {:.2} s; caches in {}", secs("total"), s.out.join("cache").display()));
+    }
+    Ok(())
+}

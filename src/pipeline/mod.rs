@@ -1,0 +1,715 @@
+//! The pipeline: one call runs an experiment described by a `pipelines/*.toml` file through every
+//! stage into one output folder, resumably.
+//!
+//! Stages, each a function below: render (demo only) → locate (per cycle, cached, parallel with
+//! bounded memory) → positions (all cycles) → link → profiles → statistics → fit → figures → report.
+//! A stage whose module is not in this build is reported as not run, never imitated.
+//!
+//! Output folder layout (fixed):
+//! ```text
+//! OUT/manifest.json          pipeline identity (name + input); another pipeline's folder is refused
+//! OUT/pipeline.toml          the pipeline file of the last run
+//! OUT/report.md              what was run, per-cycle counts, warnings, fit, figures
+//! OUT/cycles.csv             per-cycle summary (counts, contrast, residual, status)
+//! OUT/positions.csv          every located sphere (frame = cycle − first cycle)
+//! OUT/tracks.csv             linked positions (link stage)
+//! OUT/profiles.csv           φ(z, t) profiles
+//! OUT/stats/*.csv            statistics (one CSV each)
+//! OUT/fit.json               fitted segregation model (fit stage)
+//! OUT/figures/*.png          figures (figures stage)
+//! OUT/run.json               what the last run computed and reused, with timings (not a result)
+//! OUT/demo/scans/…           rendered stacks (demo only)
+//! OUT/cache/locate/…         per-cycle positions and records (see `cache`)
+//! OUT/cache/stages/…         keys of the whole-experiment stages
+//! ```
+//! Keys chain: the positions key hashes the cycle keys, each later stage's key hashes its inputs'
+//! keys and its own settings, so changing a parameter recomputes exactly the stages downstream of it.
+
+pub mod cache;
+pub mod config;
+pub mod report;
+pub mod shard;
+
+use crate::fields::{FieldError, profiles as compute_profiles};
+use crate::io::atomic::write_atomic_bytes;
+use crate::io::experiment::{CyclePath, scan_cycles};
+use crate::io::stack::{StackError, read_volume};
+use crate::io::tables::{TableError, write_positions, write_profiles};
+use crate::locate::{LocateError, Locator};
+use crate::stats::{StatsError, compute as compute_stats, write_report as write_stats};
+use crate::table::{Particle, Positions};
+use crate::volume::Volume;
+use cache::{CacheError, CycleRecord, json, key_of};
+use config::{Axis, ConfigError, OnBadCycle, Pipeline, Source};
+use indicatif::ProgressBar;
+use serde::{Deserialize, Serialize};
+use shard::{Shard, locate_cache};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Mutex, PoisonError};
+use std::time::Instant;
+
+/// The crate version, part of every key (a new version may locate differently).
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// Bytes of working memory per voxel while one cycle is located: the f32 volume, its preprocessed
+/// copy and the refinement's model and residual images (measured peak about 20 B/voxel on a 1.1 M
+/// voxel cycle, rounded up).
+pub const BYTES_PER_VOXEL: f64 = 24.0;
+
+/// Errors of a pipeline run; each names the file, folder or key at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(
+        "{}: output folder of another pipeline ({found}), not of {expected}; use another --out or --force",
+        dir.display()
+    )]
+    Foreign { dir: PathBuf, found: String, expected: String },
+    #[error(
+        "{}: folder is not empty and holds no rims manifest.json; use an empty or new folder, or --force",
+        dir.display()
+    )]
+    NotOutputFolder { dir: PathBuf },
+    #[error("{}: cannot write: {source}", path.display())]
+    Write { path: PathBuf, source: std::io::Error },
+    #[error("{}: cannot read: {source}", path.display())]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("experiment: {0}")]
+    Experiment(#[from] StackError),
+    #[error("{}: no cycle in the experiment{}", dir.display(), if *range { " within input.first..input.last" } else { "" })]
+    NoCycles { dir: PathBuf, range: bool },
+    #[error("{}: bad cycle {cycle} (on_bad_cycle = \"fail\"): {reason}", path.display())]
+    BadCycle { path: PathBuf, cycle: u64, reason: String },
+    #[error("no cycle could be located: {count} bad cycles, the first {}: {reason}", path.display())]
+    AllBad { count: usize, path: PathBuf, reason: String },
+    #[error("{}: locate settings do not suit the stacks: {source}", path.display())]
+    Locate { path: PathBuf, source: LocateError },
+    #[error("{stage}: {detail}")]
+    Stage { stage: &'static str, detail: String },
+    #[error(transparent)]
+    Cache(#[from] CacheError),
+    #[error(transparent)]
+    Table(#[from] TableError),
+    #[error("profiles: {0}")]
+    Fields(#[from] FieldError),
+    #[error("stats: {0}")]
+    Stats(#[from] StatsError),
+}
+
+fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError + '_ {
+    move |source| PipelineError::Write { path: path.to_path_buf(), source }
+}
+
+/// How to run: output folder, and what to do.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub out: PathBuf,
+    /// Take over an output folder of another pipeline (or a non-empty folder without manifest).
+    pub force: bool,
+    /// Locate only this share of the cycles.
+    pub shard: Option<Shard>,
+    /// Output folders of shard runs whose locate caches are merged in first.
+    pub merge: Vec<PathBuf>,
+}
+
+/// What a stage did in this run.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StageRun {
+    Computed,
+    /// Its inputs and settings are unchanged: the outputs on disk were kept.
+    Cached,
+    /// Not run, and why (e.g. the stage is not in this build, or a shard run locates only).
+    NotRun(String),
+}
+
+/// A cycle that could not be used, with its file and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BadCycle {
+    pub cycle: u64,
+    pub path: PathBuf,
+    pub reason: String,
+}
+
+/// The outcome of a run, for the command line to summarise.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub out: PathBuf,
+    pub shard: Option<String>,
+    /// Cycles of the experiment (this shard's share for a shard run).
+    pub cycles: usize,
+    /// Cycles located in this run and reused from the cache.
+    pub located: Vec<u64>,
+    pub reused: Vec<u64>,
+    pub merged: Vec<u64>,
+    pub bad: Vec<BadCycle>,
+    /// Cycles located at the same time, and the memory estimate per cycle (bytes).
+    pub in_flight: usize,
+    pub bytes_per_cycle: f64,
+    pub particles: usize,
+    pub stages: Vec<(String, StageRun)>,
+    pub warnings: Vec<String>,
+    pub seconds: Vec<(String, f64)>,
+}
+
+/// The manifest: who owns an output folder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub name: String,
+    pub input: String,
+    pub identity: String,
+    pub rims_version: String,
+}
+
+const MANIFEST_FORMAT: &str = "rims pipeline output 1";
+
+/// The manifest of `p`: name and input define the identity (settings may change between runs;
+/// that recomputes stages but is still the same experiment).
+pub fn manifest(p: &Pipeline) -> Manifest {
+    let input = match &p.source {
+        Source::Folder { folder, .. } => {
+            let abs = std::fs::canonicalize(folder).unwrap_or_else(|_| folder.clone());
+            format!("folder {}", abs.display())
+        }
+        Source::Demo(_) => "demo (rendered on the fly)".to_string(),
+    };
+    Manifest {
+        format: MANIFEST_FORMAT.into(),
+        name: p.raw.name.clone(),
+        identity: key_of(&[&p.raw.name, &input]),
+        input,
+        rims_version: VERSION.into(),
+    }
+}
+
+/// Check that `dir` is new, empty, or ours; then (re)write the manifest.
+fn claim_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), PipelineError> {
+    let path = dir.join("manifest.json");
+    match std::fs::read(&path) {
+        Ok(bytes) => {
+            let found: Option<Manifest> = serde_json::from_slice(&bytes).ok();
+            let same = found.as_ref().is_some_and(|f| f.identity == m.identity);
+            if !same && !force {
+                let found = found
+                    .map_or("unreadable manifest".to_string(), |f| format!("{:?} on {}", f.name, f.input));
+                return Err(PipelineError::Foreign {
+                    dir: dir.to_path_buf(),
+                    found,
+                    expected: format!("{:?} on {}", m.name, m.input),
+                });
+            }
+        }
+        Err(_) => {
+            let non_empty = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
+            if non_empty && !force {
+                return Err(PipelineError::NotOutputFolder { dir: dir.to_path_buf() });
+            }
+        }
+    }
+    std::fs::create_dir_all(dir).map_err(write_err(dir))?;
+    let text = serde_json::to_vec_pretty(m).unwrap_or_default();
+    write_atomic_bytes(&path, &text).map_err(write_err(&path))
+}
+
+/// Mirror the axes the pipeline file names and crop to the box interior.
+pub fn orient_and_crop(volume: Volume, p: &Pipeline) -> Result<Volume, String> {
+    let voxel = volume.voxel;
+    let mut data = volume.data;
+    for axis in &p.flip {
+        let ax = match axis {
+            Axis::Y => 0,
+            Axis::Z => 1,
+            Axis::X => 2,
+        };
+        data.invert_axis(ndarray::Axis(ax));
+    }
+    let (ny, nz, nx) = data.dim();
+    let [x0, y0, z0] = p.origin;
+    let [lx, ly, lz] = p.box_mm.xyz();
+    let span = |o: f64, l: f64, d: f64, n: usize, axis: &str| -> Result<(usize, usize), String> {
+        let a = (o / d).round() as usize;
+        let b = ((o + l) / d).round() as usize;
+        if b > n || b <= a {
+            return Err(format!(
+                "geometry.origin + geometry.box along {axis} ({o} + {l} mm) exceeds the stack ({:.3} mm = {n} voxels of {d} mm)",
+                n as f64 * d
+            ));
+        }
+        Ok((a, b))
+    };
+    let (i0, i1) = span(x0, lx, voxel.dx(), nx, "x")?;
+    let (j0, j1) = span(y0, ly, voxel.dy(), ny, "y")?;
+    let (h0, h1) = span(z0, lz, voxel.dz(), nz, "z")?;
+    // Heights count from the bottom row; rows from the top.
+    let (k0, k1) = (nz - h1, nz - h0);
+    let whole = (i0, i1, j0, j1, k0, k1) == (0, nx, 0, ny, 0, nz);
+    let data = if whole && p.flip.is_empty() {
+        data
+    } else {
+        data.slice(ndarray::s![j0..j1, k0..k1, i0..i1]).as_standard_layout().into_owned()
+    };
+    Ok(Volume::new(data, voxel))
+}
+
+/// One cycle to locate.
+#[derive(Debug, Clone)]
+struct Job {
+    cycle: CyclePath,
+    key: String,
+}
+
+/// The key of one cycle: its input's identity and every setting that affects locate.
+fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, PipelineError> {
+    let id =
+        cache::identity(cycle).map_err(|source| PipelineError::Read { path: cycle.path.clone(), source })?;
+    let g = &p.raw.geometry;
+    let settings = json(&(&p.voxel.map(|v| v.xyz()), &g.flip, &g.origin, &g.box_mm, &g.diameters));
+    Ok(key_of(&["locate", VERSION, &json(&id), &settings, &json(&p.raw.preprocess), &json(&p.raw.locate)]))
+}
+
+enum Failure {
+    Bad(String),
+    Fatal(PipelineError),
+}
+
+fn read_cycle(job: &Job, p: &Pipeline) -> Result<Volume, Failure> {
+    let volume = read_volume(&job.cycle.path, p.voxel).map_err(|e| Failure::Bad(e.to_string()))?;
+    orient_and_crop(volume, p).map_err(Failure::Bad)
+}
+
+fn locate_one(job: &Job, volume: Volume, locator: &Locator, dir: &Path) -> Result<CycleRecord, Failure> {
+    let result = match locator.locate(volume, &ProgressBar::hidden()) {
+        Ok(r) => r,
+        Err(e @ (LocateError::GridMismatch { .. } | LocateError::Preprocess(_))) => {
+            return Err(Failure::Bad(e.to_string()));
+        }
+        Err(source) => {
+            return Err(Failure::Fatal(PipelineError::Locate { path: job.cycle.path.clone(), source }));
+        }
+    };
+    let r = &result.report;
+    let record = CycleRecord {
+        cycle: job.cycle.cycle,
+        key: job.key.clone(),
+        file: job.cycle.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        csv_hash: String::new(),
+        count: r.count,
+        cnr: r.preprocess.cnr,
+        rms_residual: r.refine.rms_residual,
+        fitted_diameters: r.fitted_diameters,
+        fitted_edge: r.fitted_edge,
+        low_confidence: r.low_confidence,
+        flattened: r.preprocess.flattened,
+        destreaked: r.preprocess.destreaked,
+        warnings: r.warnings.clone(),
+    };
+    cache::store_cycle(dir, record, &result.particles).map_err(|e| Failure::Fatal(e.into()))
+}
+
+/// Cycles located at once: as many as the memory budget holds (at least one, at most the threads).
+pub fn cycles_in_flight(p: &Pipeline, voxels: usize, threads: usize) -> (usize, f64) {
+    let bytes = voxels as f64 * BYTES_PER_VOXEL;
+    let k = (p.memory_bytes / bytes).floor().clamp(1.0, threads.max(1) as f64) as usize;
+    (k, bytes)
+}
+
+/// What the locate stage did.
+struct Located {
+    records: Vec<CycleRecord>,
+    located: Vec<u64>,
+    reused: Vec<u64>,
+    bad: Vec<BadCycle>,
+    in_flight: usize,
+    bytes_per_cycle: f64,
+}
+
+fn bad_cycle(p: &Pipeline, job: &Job, reason: String) -> Result<BadCycle, PipelineError> {
+    match p.raw.on_bad_cycle {
+        OnBadCycle::Skip => Ok(BadCycle { cycle: job.cycle.cycle, path: job.cycle.path.clone(), reason }),
+        OnBadCycle::Fail => {
+            Err(PipelineError::BadCycle { path: job.cycle.path.clone(), cycle: job.cycle.cycle, reason })
+        }
+    }
+}
+
+/// Locate stage: every job whose cache is missing or stale, `k` cycles at a time, one shared Locator.
+fn locate_stage(p: &Pipeline, jobs: &[Job], dir: &Path, bar: &ProgressBar) -> Result<Located, PipelineError> {
+    let mut records = Vec::new();
+    let mut reused = Vec::new();
+    let mut todo = Vec::new();
+    for job in jobs {
+        match cache::load_record(dir, job.cycle.cycle, &job.key) {
+            Some(r) => {
+                reused.push(r.cycle);
+                records.push(r);
+            }
+            None => todo.push(job),
+        }
+    }
+    bar.set_length(todo.len() as u64);
+    let mut bad = Vec::new();
+    // The first readable cycle (in cycle order, so the choice is deterministic) fixes the grid.
+    let mut first: Option<(usize, Volume)> = None;
+    for (n, job) in todo.iter().enumerate() {
+        match read_cycle(job, p) {
+            Ok(v) => {
+                first = Some((n, v));
+                break;
+            }
+            Err(Failure::Bad(reason)) => {
+                bad.push(bad_cycle(p, job, reason)?);
+                bar.inc(1);
+            }
+            Err(Failure::Fatal(e)) => return Err(e),
+        }
+    }
+    let Some((start, volume)) = first else {
+        return Ok(Located { records, located: Vec::new(), reused, bad, in_flight: 0, bytes_per_cycle: 0.0 });
+    };
+    let locator = Locator::new(volume.grid(), p.locate)
+        .map_err(|source| PipelineError::Locate { path: todo[start].cycle.path.clone(), source })?;
+    let (k, bytes) = cycles_in_flight(p, volume.len(), rayon::current_num_threads());
+    let rest = &todo[start..];
+    let pending = Mutex::new(Some(volume));
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    let results: Mutex<Vec<(usize, Result<CycleRecord, Failure>)>> = Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for _ in 0..k {
+            s.spawn(|| {
+                loop {
+                    if stop.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let n = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(job) = rest.get(n) else { break };
+                    let pre = if n == 0 {
+                        pending.lock().unwrap_or_else(PoisonError::into_inner).take()
+                    } else {
+                        None
+                    };
+                    let out = match pre.map_or_else(|| read_cycle(job, p), Ok) {
+                        Ok(v) => locate_one(job, v, &locator, dir),
+                        Err(f) => Err(f),
+                    };
+                    let fatal = match &out {
+                        Err(Failure::Fatal(_)) => true,
+                        Err(Failure::Bad(_)) => p.raw.on_bad_cycle == OnBadCycle::Fail,
+                        Ok(_) => false,
+                    };
+                    if fatal {
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                    results.lock().unwrap_or_else(PoisonError::into_inner).push((n, out));
+                    bar.inc(1);
+                }
+            });
+        }
+    });
+    let mut results = results.into_inner().unwrap_or_else(PoisonError::into_inner);
+    results.sort_by_key(|(n, _)| *n);
+    let mut located = Vec::new();
+    for (n, out) in results {
+        match out {
+            Ok(r) => {
+                located.push(r.cycle);
+                records.push(r);
+            }
+            Err(Failure::Bad(reason)) => bad.push(bad_cycle(p, rest[n], reason)?),
+            Err(Failure::Fatal(e)) => return Err(e),
+        }
+    }
+    records.sort_by_key(|r| r.cycle);
+    bad.sort_by_key(|b| b.cycle);
+    Ok(Located { records, located, reused, bad, in_flight: k, bytes_per_cycle: bytes })
+}
+
+/// The experiment's cycles in order, with the gaps in the numbering as bad cycles.
+fn list_input(p: &Pipeline, folder: &Path) -> Result<(Vec<CyclePath>, Vec<BadCycle>), PipelineError> {
+    let (first, last) = match &p.source {
+        Source::Folder { first, last, .. } => (*first, *last),
+        Source::Demo(_) => (None, None),
+    };
+    let scan = scan_cycles(folder)?;
+    let keep = |c: u64| first.is_none_or(|f| c >= f) && last.is_none_or(|l| c <= l);
+    let cycles: Vec<CyclePath> = scan.cycles.into_iter().filter(|c| keep(c.cycle)).collect();
+    if cycles.is_empty() {
+        return Err(PipelineError::NoCycles {
+            dir: folder.to_path_buf(),
+            range: first.is_some() || last.is_some(),
+        });
+    }
+    let gaps = scan
+        .missing
+        .into_iter()
+        .filter(|&c| keep(c))
+        .map(|cycle| BadCycle {
+            cycle,
+            path: folder.to_path_buf(),
+            reason: format!("no stack for cycle {cycle} (a gap in the numbering)"),
+        })
+        .collect();
+    Ok((cycles, gaps))
+}
+
+/// Render the synthetic experiment of a `[demo]` table into `OUT/demo/scans` (skipping stacks
+/// already rendered under the same settings) and return that folder.
+fn render_demo(_p: &Pipeline, _out: &Path, _bar: &ProgressBar) -> Result<PathBuf, PipelineError> {
+    Err(PipelineError::Stage {
+        stage: "demo",
+        detail: "rendering a synthetic experiment needs the synth stage, which is not in this build".into(),
+    })
+}
+
+/// A whole-experiment stage: skip if done under `key`, else forget the old state, compute, mark.
+fn stage<T: Serialize + for<'de> Deserialize<'de>>(
+    dir: &Path,
+    name: &str,
+    key: &str,
+    compute: impl FnOnce() -> Result<(Vec<PathBuf>, T), PipelineError>,
+) -> Result<(StageRun, T), PipelineError> {
+    if cache::stage_done(dir, name, key)
+        && let Some(summary) = read_summary(dir, name)
+    {
+        return Ok((StageRun::Cached, summary));
+    }
+    cache::clear_stage(dir, name);
+    let (outputs, summary) = compute()?;
+    let path = dir.join(format!("{name}.summary.json"));
+    write_atomic_bytes(&path, &serde_json::to_vec_pretty(&summary).unwrap_or_default())
+        .map_err(write_err(&path))?;
+    cache::mark_stage(dir, name, key, outputs)?;
+    Ok((StageRun::Computed, summary))
+}
+
+fn read_summary<T: for<'de> Deserialize<'de>>(dir: &Path, name: &str) -> Option<T> {
+    serde_json::from_slice(&std::fs::read(dir.join(format!("{name}.summary.json"))).ok()?).ok()
+}
+
+/// What the statistics stage found, kept for the report.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct StatsSummary {
+    pub t_s: Option<u32>,
+    pub tolerance: f64,
+    pub final_com: [Option<f64>; 2],
+    /// (species, τ cycles, z∞ mm) of the exponential fits of the centres of mass.
+    pub com_fits: Vec<(String, f64, f64)>,
+    /// (species, D₀ mm²/cycle, w² mm²/cycle²) of the σ(τ) fits.
+    pub rmsd_fits: Vec<(String, f64, f64)>,
+    pub displacements: usize,
+    pub files: Vec<String>,
+    pub warnings: Vec<String>,
+}
+
+/// Run the pipeline `p`. `bar(stage, len)` makes each stage's progress bar.
+pub fn run(
+    p: &Pipeline,
+    opts: &RunOptions,
+    bar: &dyn Fn(&str, u64) -> ProgressBar,
+) -> Result<RunSummary, PipelineError> {
+    let t0 = Instant::now();
+    let out = opts.out.as_path();
+    let m = manifest(p);
+    claim_output(out, &m, opts.force)?;
+    let stages_dir = out.join("cache").join("stages");
+    let loc_dir = locate_cache(out);
+    std::fs::create_dir_all(&loc_dir).map_err(write_err(&loc_dir))?;
+    let mut seconds = Vec::new();
+
+    // Render (demo only).
+    let folder = match &p.source {
+        Source::Folder { folder, .. } => folder.clone(),
+        Source::Demo(_) => {
+            let b = bar("render", 0);
+            let f = render_demo(p, out, &b)?;
+            b.finish_and_clear();
+            f
+        }
+    };
+    let (cycles, gaps) = list_input(p, &folder)?;
+    let first_cycle = cycles[0].cycle.min(gaps.first().map_or(u64::MAX, |g| g.cycle));
+    let mut jobs = Vec::new();
+    for c in cycles.into_iter().filter(|c| opts.shard.is_none_or(|s| s.owns(c.cycle))) {
+        jobs.push(Job { key: cycle_key(p, &c)?, cycle: c });
+    }
+    let mut gaps: Vec<BadCycle> =
+        gaps.into_iter().filter(|g| opts.shard.is_none_or(|s| s.owns(g.cycle))).collect();
+    if p.raw.on_bad_cycle == OnBadCycle::Fail
+        && let Some(g) = gaps.first()
+    {
+        return Err(PipelineError::BadCycle {
+            path: g.path.clone(),
+            cycle: g.cycle,
+            reason: g.reason.clone(),
+        });
+    }
+
+    // Merge shard caches.
+    let mut merged = Vec::new();
+    let wanted: Vec<(u64, String)> = jobs.iter().map(|j| (j.cycle.cycle, j.key.clone())).collect();
+    for dir in &opts.merge {
+        let theirs: Option<Manifest> =
+            std::fs::read(dir.join("manifest.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+        match theirs {
+            Some(t) if t.identity == m.identity => {}
+            t => {
+                return Err(PipelineError::Foreign {
+                    dir: dir.clone(),
+                    found: t.map_or("no manifest".into(), |t| format!("{:?} on {}", t.name, t.input)),
+                    expected: format!("{:?} on {}", m.name, m.input),
+                });
+            }
+        }
+        let copied = shard::merge_cycles(&locate_cache(dir), &loc_dir, &wanted)
+            .map_err(|source| PipelineError::Write { path: loc_dir.clone(), source })?;
+        merged.extend(copied);
+    }
+    merged.sort_unstable();
+
+    // Locate.
+    let t = Instant::now();
+    let b = bar("locate", jobs.len() as u64);
+    let located = locate_stage(p, &jobs, &loc_dir, &b)?;
+    b.finish_and_clear();
+    seconds.push(("locate".to_string(), t.elapsed().as_secs_f64()));
+    let mut bad = located.bad.clone();
+    bad.append(&mut gaps);
+    bad.sort_by_key(|b| b.cycle);
+    let mut summary = RunSummary {
+        out: out.to_path_buf(),
+        shard: opts.shard.map(|s| s.to_string()),
+        cycles: jobs.len() + bad.iter().filter(|b| !jobs.iter().any(|j| j.cycle.cycle == b.cycle)).count(),
+        located: located.located.clone(),
+        reused: located.reused.clone(),
+        merged,
+        bad: bad.clone(),
+        in_flight: located.in_flight,
+        bytes_per_cycle: located.bytes_per_cycle,
+        particles: 0,
+        stages: vec![(
+            "locate".into(),
+            if located.located.is_empty() { StageRun::Cached } else { StageRun::Computed },
+        )],
+        warnings: Vec::new(),
+        seconds,
+    };
+    if let Some(s) = opts.shard {
+        let why = format!("shard {s} locates only; merge with `rims run --merge`");
+        for name in ["positions", "link", "profiles", "stats", "fit", "figures", "report"] {
+            summary.stages.push((name.into(), StageRun::NotRun(why.clone())));
+        }
+        summary.seconds.push(("total".into(), t0.elapsed().as_secs_f64()));
+        let path = out.join(format!("run-shard-{}-of-{}.json", s.index, s.count));
+        write_atomic_bytes(&path, &serde_json::to_vec_pretty(&summary).unwrap_or_default())
+            .map_err(write_err(&path))?;
+        return Ok(summary);
+    }
+    if located.records.is_empty() {
+        let b = &bad[0];
+        return Err(PipelineError::AllBad {
+            count: bad.len(),
+            path: b.path.clone(),
+            reason: b.reason.clone(),
+        });
+    }
+
+    // Positions of every good cycle, read back from the cache (a fresh run and a resumed one
+    // therefore see the same bytes).
+    let frame_of = |cycle: u64| (cycle - first_cycle).min(u32::MAX as u64) as u32;
+    let mut rows: Vec<Particle> = Vec::new();
+    for r in &located.records {
+        let table = cache::load_particles(&loc_dir, r.cycle)?;
+        rows.extend(table.rows.into_iter().map(|q| Particle { frame: frame_of(r.cycle), ..q }));
+    }
+    let positions = Positions::new(rows);
+    summary.particles = positions.len();
+    let cycle_keys: Vec<String> = located.records.iter().map(|r| format!("{}:{}", r.cycle, r.key)).collect();
+    let pos_key = key_of(&["positions", &first_cycle.to_string(), &cycle_keys.join(",")]);
+    let pos_path = out.join("positions.csv");
+    let (run, ()) = stage(&stages_dir, "positions", &pos_key, || {
+        write_positions(&pos_path, &positions)?;
+        Ok((vec![pos_path.clone()], ()))
+    })?;
+    summary.stages.push(("positions".into(), run));
+
+    // Link (not in this build yet): downstream stages use the untracked positions.
+    summary.stages.push(("link".into(), StageRun::NotRun("the link stage is not in this build".into())));
+    let (tracks, tracks_key) = (&positions, pos_key.clone());
+
+    // Profiles.
+    let prof_key = key_of(&["profiles", &pos_key, &json(&p.raw.profiles), &json(&p.raw.geometry.box_mm)]);
+    let prof_path = out.join("profiles.csv");
+    let t = Instant::now();
+    let (run, ()) = stage(&stages_dir, "profiles", &prof_key, || {
+        let b = bar("profiles", positions.n_frames() as u64);
+        let table = compute_profiles(&positions, &p.profiles, &b)?;
+        b.finish_and_clear();
+        write_profiles(&prof_path, &table)?;
+        Ok((vec![prof_path.clone()], ()))
+    })?;
+    summary.stages.push(("profiles".into(), run));
+    summary.seconds.push(("profiles".into(), t.elapsed().as_secs_f64()));
+
+    // Statistics.
+    let stats_key = key_of(&[
+        "stats",
+        &tracks_key,
+        &json(&p.raw.stats),
+        &json(&p.raw.profiles),
+        &json(&p.raw.geometry.box_mm),
+    ]);
+    let stats_dir = out.join("stats");
+    let t = Instant::now();
+    let (run, stats) = stage(&stages_dir, "stats", &stats_key, || {
+        let b = bar("stats", tracks.n_frames() as u64);
+        let r = compute_stats(tracks, &p.stats, &b)?;
+        b.finish_and_clear();
+        let files = write_stats(&stats_dir, &r)?;
+        let summary = StatsSummary {
+            t_s: r.segregation.t_s,
+            tolerance: r.segregation.tolerance,
+            final_com: r.segregation.final_com,
+            com_fits: r.segregation.fits.iter().map(|f| (f.species.to_string(), f.tau, f.z_inf)).collect(),
+            rmsd_fits: r.rmsd_fit.iter().map(|f| (f.species.to_string(), f.d0, f.w2)).collect(),
+            displacements: r.displacements.len(),
+            files: files
+                .iter()
+                .filter_map(|f| f.file_name())
+                .map(|n| n.to_string_lossy().into_owned())
+                .collect(),
+            warnings: r.warnings.clone(),
+        };
+        Ok((files, summary))
+    })?;
+    summary.stages.push(("stats".into(), run));
+    summary.seconds.push(("stats".into(), t.elapsed().as_secs_f64()));
+
+    // Fit and figures (not in this build yet).
+    summary.stages.push(("fit".into(), StageRun::NotRun("the theory stage is not in this build".into())));
+    summary
+        .stages
+        .push(("figures".into(), StageRun::NotRun("the figures layer is not in this build".into())));
+
+    // Report (always rewritten; it depends only on cached, deterministic data).
+    let rep = report::ReportInput {
+        pipeline: p,
+        manifest: &m,
+        records: &located.records,
+        bad: &bad,
+        first_cycle,
+        stages: &summary.stages,
+        stats: &stats,
+        figures: &[],
+    };
+    summary.warnings = report::warnings(&rep);
+    report::write(out, &rep)?;
+    summary.stages.push(("report".into(), StageRun::Computed));
+    summary.seconds.push(("total".into(), t0.elapsed().as_secs_f64()));
+    let path = out.join("run.json");
+    write_atomic_bytes(&path, &serde_json::to_vec_pretty(&summary).unwrap_or_default())
+        .map_err(write_err(&path))?;
+    Ok(summary)
+}

@@ -1,0 +1,237 @@
+//! `report.md` and `cycles.csv` of an output folder: what was run (pipeline, version, settings),
+//! per-cycle detection counts and fit quality, warnings, the statistics and fitted model, and the
+//! figures. Built only from cached, deterministic data (no clock, no cache hits), so a resumed run
+//! writes the same bytes as a fresh one.
+
+use super::cache::CycleRecord;
+use super::config::Pipeline;
+use super::{BadCycle, Manifest, PipelineError, StageRun, StatsSummary, VERSION, write_err};
+use crate::io::atomic::write_atomic_bytes;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Everything the report shows.
+pub struct ReportInput<'a> {
+    pub pipeline: &'a Pipeline,
+    pub manifest: &'a Manifest,
+    pub records: &'a [CycleRecord],
+    pub bad: &'a [BadCycle],
+    pub first_cycle: u64,
+    pub stages: &'a [(String, StageRun)],
+    pub stats: &'a StatsSummary,
+    /// Figures written, relative to the output folder, with captions.
+    pub figures: &'a [(PathBuf, String)],
+}
+
+/// Warnings of a run: bad cycles, cycles with too few spheres or low contrast, locate's and the
+/// statistics' own warnings.
+pub fn warnings(r: &ReportInput) -> Vec<String> {
+    let p = r.pipeline;
+    let mut out = Vec::new();
+    for b in r.bad {
+        out.push(format!("cycle {} ({}): skipped: {}", b.cycle, b.path.display(), b.reason));
+    }
+    for c in r.records {
+        let n = c.count[0] + c.count[1];
+        if n < p.min_particles {
+            out.push(format!(
+                "cycle {} ({}): only {n} spheres located (checks.min_particles = {})",
+                c.cycle, c.file, p.min_particles
+            ));
+        }
+        if (c.cnr as f64) < p.raw.checks.min_cnr {
+            out.push(format!(
+                "cycle {} ({}): low contrast, CNR {:.1} < checks.min_cnr = {}",
+                c.cycle, c.file, c.cnr, p.raw.checks.min_cnr
+            ));
+        }
+        for w in &c.warnings {
+            out.push(format!("cycle {} ({}): {w}", c.cycle, c.file));
+        }
+    }
+    for w in &r.stats.warnings {
+        out.push(format!("stats: {w}"));
+    }
+    out
+}
+
+fn num(v: Option<f64>, digits: usize) -> String {
+    v.map_or("–".into(), |x| format!("{x:.digits$}"))
+}
+
+/// The text of `report.md`.
+pub fn markdown(r: &ReportInput) -> String {
+    let p = r.pipeline;
+    let mut s = String::new();
+    let _ = writeln!(s, "# rims pipeline report: {}\n", p.raw.name);
+    let _ = writeln!(s, "- pipeline file: `{}`", p.file.display());
+    let _ = writeln!(s, "- input: {}", r.manifest.input);
+    let _ = writeln!(s, "- rims version: {VERSION}");
+    let _ = writeln!(
+        s,
+        "- box interior: {} × {} × {} mm at origin ({}, {}, {}) mm; diameters {} and {} mm",
+        p.box_mm.lx(),
+        p.box_mm.ly(),
+        p.box_mm.lz(),
+        p.origin[0],
+        p.origin[1],
+        p.origin[2],
+        p.locate.diameters[0],
+        p.locate.diameters[1]
+    );
+    let good = r.records.len();
+    let _ = writeln!(
+        s,
+        "- cycles: {good} located, {} bad (on_bad_cycle = \"{}\"); frame = cycle − {}\n",
+        r.bad.len(),
+        match p.raw.on_bad_cycle {
+            super::config::OnBadCycle::Skip => "skip",
+            super::config::OnBadCycle::Fail => "fail",
+        },
+        r.first_cycle
+    );
+
+    let _ = writeln!(s, "## Stages\n");
+    let _ = writeln!(s, "| stage | state |\n|---|---|");
+    for (name, run) in r.stages {
+        let state = match run {
+            StageRun::Computed | StageRun::Cached => "done".to_string(),
+            StageRun::NotRun(why) => format!("not run: {why}"),
+        };
+        let _ = writeln!(s, "| {name} | {state} |");
+    }
+
+    let _ = writeln!(s, "\n## Warnings\n");
+    let w = warnings(r);
+    if w.is_empty() {
+        let _ = writeln!(s, "None.");
+    }
+    for line in &w {
+        let _ = writeln!(s, "- {line}");
+    }
+
+    let _ = writeln!(s, "\n## Cycles\n");
+    let _ = writeln!(
+        s,
+        "Counts of located spheres; CNR = contrast-to-noise ratio of the scan; RMS residual of the \
+         refined model image (fraction of the contrast); low-confidence share = spheres whose residual \
+         exceeds 3× the median.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| cycle | frame | file | small | large | CNR | RMS residual | fitted d_s, d_l (mm) | edge (mm) | low-confidence |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
+    for c in r.records {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {:.1} | {:.4} | {:.3}, {:.3} | {:.3} | {:.1} % |",
+            c.cycle,
+            c.cycle - r.first_cycle,
+            c.file,
+            c.count[0],
+            c.count[1],
+            c.cnr,
+            c.rms_residual,
+            c.fitted_diameters[0],
+            c.fitted_diameters[1],
+            c.fitted_edge,
+            100.0 * c.low_confidence
+        );
+    }
+    for b in r.bad {
+        let _ = writeln!(s, "| {} | – | {} | bad: {} | | | | | | |", b.cycle, b.path.display(), b.reason);
+    }
+
+    let _ = writeln!(s, "\n## Statistics\n");
+    let st = r.stats;
+    match st.t_s {
+        Some(t) => {
+            let _ = writeln!(s, "- segregation time t_s = {t} cycles (tolerance {})", st.tolerance);
+        }
+        None => {
+            let _ = writeln!(s, "- segregation time: not reached (tolerance {})", st.tolerance);
+        }
+    }
+    let _ = writeln!(
+        s,
+        "- final centres of mass: small {} mm, large {} mm",
+        num(st.final_com[0], 3),
+        num(st.final_com[1], 3)
+    );
+    for (sp, tau, z) in &st.com_fits {
+        let _ = writeln!(s, "- {sp} centre of mass: exponential τ = {tau:.3} cycles, z∞ = {z:.3} mm");
+    }
+    for (sp, d0, w2) in &st.rmsd_fits {
+        let _ = writeln!(s, "- {sp} σ² = D₀τ + w²τ²: D₀ = {d0:.4} mm²/cycle, w² = {w2:.4} mm²/cycle²");
+    }
+    let _ = writeln!(s, "- {} per-cycle displacements", st.displacements);
+    let _ = writeln!(
+        s,
+        "- tables: {}",
+        st.files.iter().map(|f| format!("[{f}](stats/{f})")).collect::<Vec<_>>().join(", ")
+    );
+
+    let _ = writeln!(s, "\n## Fitted model\n");
+    if let Some((_, StageRun::NotRun(why))) = r.stages.iter().find(|(n, _)| n == "fit") {
+        let _ = writeln!(s, "Not fitted: {why}.");
+    }
+
+    let _ = writeln!(s, "\n## Figures\n");
+    if r.figures.is_empty() {
+        let _ = writeln!(s, "None in this run.");
+    }
+    for (path, caption) in r.figures {
+        let _ = writeln!(s, "![{caption}]({})\n", path.display());
+    }
+
+    let _ = writeln!(s, "\n## Settings\n");
+    let toml = toml::to_string(&p.raw).unwrap_or_default();
+    let _ = writeln!(s, "```toml\n{}```", toml);
+    s
+}
+
+/// `cycles.csv`: one row per cycle, good or bad.
+pub fn cycles_csv(r: &ReportInput) -> String {
+    let mut s =
+        String::from("cycle,frame,file,status,n_small,n_large,cnr,rms_residual,low_confidence,warnings\n");
+    let mut rows: Vec<(u64, String)> = Vec::new();
+    for c in r.records {
+        rows.push((
+            c.cycle,
+            format!(
+                "{},{},{},ok,{},{},{},{},{},{}",
+                c.cycle,
+                c.cycle - r.first_cycle,
+                c.file,
+                c.count[0],
+                c.count[1],
+                c.cnr,
+                c.rms_residual,
+                c.low_confidence,
+                c.warnings.len()
+            ),
+        ));
+    }
+    for b in r.bad {
+        let name = b.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        rows.push((b.cycle, format!("{},{},{},bad,,,,,,", b.cycle, b.cycle - r.first_cycle, name)));
+    }
+    rows.sort_by_key(|(c, _)| *c);
+    for (_, row) in rows {
+        s.push_str(&row);
+        s.push('\n');
+    }
+    s
+}
+
+/// Write `report.md`, `cycles.csv` and a copy of the pipeline file into `out`.
+pub fn write(out: &Path, r: &ReportInput) -> Result<(), PipelineError> {
+    let path = out.join("cycles.csv");
+    write_atomic_bytes(&path, cycles_csv(r).as_bytes()).map_err(write_err(&path))?;
+    let path = out.join("pipeline.toml");
+    let text = toml::to_string(&r.pipeline.raw).unwrap_or_default();
+    write_atomic_bytes(&path, text.as_bytes()).map_err(write_err(&path))?;
+    let path = out.join("report.md");
+    write_atomic_bytes(&path, markdown(r).as_bytes()).map_err(write_err(&path))
+}

@@ -1,0 +1,317 @@
+//! `rims run`: configuration errors, resume, stage keys, shards, output-folder safety, bad cycles.
+//!
+//! The experiment is hand-made: a few dark tanh-edged spheres of two sizes on a bright background
+//! (64 × 48 × 64 voxels of 0.25 mm), the small ones sinking 0.2 mm per cycle, written with
+//! `write_tiff`, so each cycle locates in a fraction of a second.
+
+use rand::{RngExt, SeedableRng};
+use rims::geometry::{Grid, VoxelSize};
+use rims::io::stack::{BitDepth, write_tiff};
+use rims::volume::Volume;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+const CYCLES: u64 = 4;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("rims-pipeline-{name}-{}", std::process::id()));
+    let _ = fs::remove_dir_all(&d);
+    fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Sphere centres (mm) and diameters of cycle `c`.
+fn spheres(c: u64) -> Vec<([f64; 3], f64)> {
+    let mut s = Vec::new();
+    for x in [4.0, 12.0] {
+        for y in [3.5, 8.5] {
+            s.push(([x, y, 3.0], 4.0));
+        }
+    }
+    for (n, x) in [3.0, 6.5, 10.0, 13.5].into_iter().enumerate() {
+        for y in [3.0, 6.5, 9.5] {
+            for z in [9.0, 12.5] {
+                let wobble = 0.05 * ((n as f64) - 1.5);
+                s.push(([x + wobble, y, z - 0.2 * c as f64], 2.5));
+            }
+        }
+    }
+    s
+}
+
+fn write_cycle(path: &Path, c: u64) {
+    let voxel = VoxelSize::new(0.25, 0.25, 0.25).unwrap();
+    let grid = Grid::new(voxel, 64, 48, 64);
+    let mut v = Volume::zeros(grid);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(c);
+    let sp = spheres(c);
+    for ((j, k, i), val) in v.data.indexed_iter_mut() {
+        let p = grid.to_mm([j as f64, k as f64, i as f64]);
+        let mut dark: f64 = 0.0;
+        for (q, d) in &sp {
+            let r = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
+            dark = dark.max(0.5 * (1.0 - ((r - 0.5 * d) / 0.25).tanh()));
+        }
+        *val = (200.0 - 150.0 * dark + 6.0 * (rng.random::<f64>() - 0.5)) as f32;
+    }
+    write_tiff(path, &v, BitDepth::Eight).unwrap();
+}
+
+/// An experiment folder of CYCLES stacks and a pipeline file next to it; returns the file.
+fn experiment(dir: &Path, name: &str, extra: &str) -> PathBuf {
+    let scans = dir.join("scans");
+    fs::create_dir_all(&scans).unwrap();
+    for c in 0..CYCLES {
+        let p = scans.join(format!("cycle_{c:03}.tif"));
+        if !p.exists() {
+            write_cycle(&p, c);
+        }
+    }
+    pipeline_file(dir, name, extra)
+}
+
+fn pipeline_file(dir: &Path, name: &str, extra: &str) -> PathBuf {
+    let text = format!(
+        r#"name = "{name}"
+out = "out"
+{extra}
+[input]
+folder = "scans"
+
+[geometry]
+box = [16.0, 12.0, 16.0]
+diameters = [2.5, 4.0]
+
+[stats]
+bootstrap = 20
+"#
+    );
+    let file = dir.join(format!("{name}.toml"));
+    fs::write(&file, text).unwrap();
+    file
+}
+
+fn rims(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rims")).args(args).output().unwrap()
+}
+
+fn run_ok(args: &[&str]) -> Output {
+    let out = rims(args);
+    assert!(out.status.success(), "rims {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn run_json(out: &Path) -> serde_json::Value {
+    serde_json::from_slice(&fs::read(out.join("run.json")).unwrap()).unwrap()
+}
+
+fn located(out: &Path) -> Vec<u64> {
+    run_json(out)["located"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect()
+}
+
+fn stage_state(out: &Path, stage: &str) -> String {
+    let v = run_json(out);
+    let st = v["stages"].as_array().unwrap().iter().find(|s| s[0] == stage).unwrap()[1].clone();
+    match st {
+        serde_json::Value::String(s) => s,
+        other => other.to_string(),
+    }
+}
+
+/// Every result file of an output folder (not run.json or caches), with its bytes.
+fn results(out: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files = Vec::new();
+    let mut stack = vec![out.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            let rel = p.strip_prefix(out).unwrap().to_string_lossy().into_owned();
+            if rel.starts_with("cache") || rel.starts_with("run") {
+                continue;
+            }
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                files.push((rel, fs::read(&p).unwrap()));
+            }
+        }
+    }
+    files.sort();
+    files
+}
+
+#[test]
+fn config_errors_name_the_key() {
+    let dir = tmp("config");
+    let file = pipeline_file(&dir, "bad", "");
+    let text = fs::read_to_string(&file).unwrap() + "[locate]\nmax_chi2 = 0.0\n";
+    fs::write(&file, text).unwrap();
+    let out = rims(&["run", s(&file)]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.toml: locate.max_chi2: must be > 0"), "{err}");
+
+    let text = fs::read_to_string(&file).unwrap().replace("max_chi2 = 0.0", "max_chi = 0.4");
+    fs::write(&file, text).unwrap();
+    let err = String::from_utf8_lossy(&rims(&["run", s(&file)]).stderr).into_owned();
+    assert!(err.contains("line 14, column 1: [locate]: unknown field `max_chi`"), "{err}");
+
+    let text = fs::read_to_string(&file)
+        .unwrap()
+        .replace("max_chi = 0.4", "")
+        .replace("bootstrap = 20", "tolerance = 1.5");
+    fs::write(&file, text).unwrap();
+    let err = String::from_utf8_lossy(&rims(&["run", s(&file)]).stderr).into_owned();
+    assert!(err.contains("stats.tolerance: must be in (0, 1)"), "{err}");
+    // Nothing was made before the check failed.
+    assert!(!dir.join("out").exists());
+}
+
+#[test]
+fn resume_recomputes_only_the_missing_cycle_and_gives_identical_outputs() {
+    let dir = tmp("resume");
+    let file = experiment(&dir, "resume", "");
+    let out = dir.join("out");
+    run_ok(&["run", s(&file), "--quiet"]);
+    assert_eq!(located(&out), (0..CYCLES).collect::<Vec<_>>());
+    let first = results(&out);
+    let positions =
+        String::from_utf8(first.iter().find(|f| f.0 == "positions.csv").unwrap().1.clone()).unwrap();
+    // 4 large + 24 small spheres in every cycle.
+    for c in 0..CYCLES {
+        let n = positions.lines().filter(|l| l.starts_with(&format!("{c},"))).count();
+        assert_eq!(n, 28, "cycle {c}: {n} spheres");
+    }
+    // A killed run: one cycle's cache record gone (and a stale temp file left behind).
+    fs::remove_file(out.join("cache/locate/cycle_000002.json")).unwrap();
+    fs::write(out.join("cache/locate/.cycle_000002.json.tmp-1"), b"half").unwrap();
+    run_ok(&["run", s(&file), "--quiet"]);
+    assert_eq!(located(&out), vec![2]);
+    assert_eq!(results(&out), first);
+    // Nothing missing: nothing located.
+    run_ok(&["run", s(&file), "--quiet"]);
+    assert!(located(&out).is_empty());
+    assert_eq!(stage_state(&out, "profiles"), "cached");
+    assert_eq!(results(&out), first);
+}
+
+#[test]
+fn changing_a_later_stage_parameter_does_not_relocate() {
+    let dir = tmp("keys");
+    let file = experiment(&dir, "keys", "");
+    let out = dir.join("out");
+    run_ok(&["run", s(&file), "--quiet"]);
+    let text = fs::read_to_string(&file).unwrap();
+    fs::write(&file, text.clone() + "\n[link]\nmemory = 1\n").unwrap();
+    run_ok(&["run", s(&file), "--quiet"]);
+    assert!(located(&out).is_empty());
+    assert_eq!(stage_state(&out, "positions"), "cached");
+    assert_eq!(stage_state(&out, "profiles"), "cached");
+    fs::write(&file, text.clone() + "\n[profiles]\nbin = 1.0\n").unwrap();
+    run_ok(&["run", s(&file), "--quiet"]);
+    assert!(located(&out).is_empty());
+    assert_eq!(stage_state(&out, "profiles"), "computed");
+    assert_eq!(stage_state(&out, "stats"), "computed");
+    let profiles = fs::read_to_string(out.join("profiles.csv")).unwrap();
+    assert_eq!(profiles.lines().count(), 1 + CYCLES as usize * 16);
+    // A locate parameter re-locates every cycle.
+    fs::write(&file, text + "\n[locate]\niterations = 8\n").unwrap();
+    run_ok(&["run", s(&file), "--quiet"]);
+    assert_eq!(located(&out), (0..CYCLES).collect::<Vec<_>>());
+}
+
+#[test]
+fn shards_merged_equal_a_single_run() {
+    let dir = tmp("shards");
+    let file = experiment(&dir, "shards", "");
+    let single = dir.join("single");
+    run_ok(&["run", s(&file), "--out", s(&single), "--quiet"]);
+    let shard_dirs: Vec<PathBuf> = (0..3).map(|i| dir.join(format!("shard{i}"))).collect();
+    let children: Vec<_> = shard_dirs
+        .iter()
+        .enumerate()
+        .map(|(i, d)| {
+            Command::new(env!("CARGO_BIN_EXE_rims"))
+                .args(["run", s(&file), "--out", s(d), "--shard", &format!("{i}/3"), "--quiet"])
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for mut c in children {
+        assert!(c.wait().unwrap().success());
+    }
+    // Shard i located exactly the cycles c with c mod 3 = i, and nothing else.
+    for (i, d) in shard_dirs.iter().enumerate() {
+        let v: serde_json::Value =
+            serde_json::from_slice(&fs::read(d.join(format!("run-shard-{i}-of-3.json"))).unwrap()).unwrap();
+        let got: Vec<u64> = v["located"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+        assert_eq!(got, (0..CYCLES).filter(|c| c % 3 == i as u64).collect::<Vec<_>>());
+        assert!(!d.join("positions.csv").exists());
+    }
+    let merged = dir.join("merged");
+    let mut args = vec!["run", s(&file), "--out", s(&merged), "--quiet", "--merge"];
+    args.extend(shard_dirs.iter().map(|d| s(d)));
+    run_ok(&args);
+    assert!(located(&merged).is_empty(), "the merge located {:?}", located(&merged));
+    assert_eq!(results(&merged), results(&single));
+}
+
+#[test]
+fn foreign_or_unknown_output_folders_are_refused_unless_forced() {
+    let dir = tmp("foreign");
+    let a = experiment(&dir, "alpha", "");
+    let b = pipeline_file(&dir, "beta", "");
+    let out = dir.join("out");
+    run_ok(&["run", s(&a), "--quiet"]);
+    let res = rims(&["run", s(&b), "--quiet"]);
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("output folder of another pipeline") && err.contains("\"alpha\""), "{err}");
+    run_ok(&["run", s(&b), "--quiet", "--force"]);
+    let m = fs::read_to_string(out.join("manifest.json")).unwrap();
+    assert!(m.contains("\"beta\""));
+
+    let other = dir.join("notes");
+    fs::create_dir_all(&other).unwrap();
+    fs::write(other.join("thesis.tex"), "precious").unwrap();
+    let err = String::from_utf8_lossy(&rims(&["run", s(&a), "--out", s(&other)]).stderr).into_owned();
+    assert!(err.contains("holds no rims manifest.json"), "{err}");
+    assert_eq!(fs::read_dir(&other).unwrap().count(), 1);
+
+    // An output folder that cannot be made: the error names it; nothing left behind.
+    let blocker = dir.join("file");
+    fs::write(&blocker, "x").unwrap();
+    let target = blocker.join("out");
+    let err = String::from_utf8_lossy(&rims(&["run", s(&a), "--out", s(&target)]).stderr).into_owned();
+    assert!(err.starts_with("rims: error: ") && err.contains(s(&target)), "{err}");
+    assert_eq!(fs::read(&blocker).unwrap(), b"x");
+}
+
+#[test]
+fn a_corrupt_cycle_is_skipped_or_fatal_as_the_pipeline_says() {
+    let dir = tmp("corrupt");
+    let file = experiment(&dir, "corrupt", "");
+    fs::write(dir.join("scans/cycle_001.tif"), b"II*\0 this is not a stack").unwrap();
+    let res = run_ok(&["run", s(&file), "--quiet"]);
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("cycle_001.tif") && err.contains("skipped"), "{err}");
+    let out = dir.join("out");
+    assert_eq!(located(&out), vec![0, 2, 3]);
+    let report = fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("cycle 1 (") && report.contains("cycle_001.tif): skipped"), "{report}");
+    let cycles = fs::read_to_string(out.join("cycles.csv")).unwrap();
+    assert!(cycles.contains("1,1,cycle_001.tif,bad"), "{cycles}");
+    let positions = fs::read_to_string(out.join("positions.csv")).unwrap();
+    assert!(!positions.lines().any(|l| l.starts_with("1,")));
+
+    let fail = pipeline_file(&dir, "corrupt", "on_bad_cycle = \"fail\"");
+    let res = rims(&["run", s(&fail), "--quiet"]);
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("cycle_001.tif") && err.contains("on_bad_cycle = \"fail\""), "{err}");
+}
