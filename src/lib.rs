@@ -7,6 +7,7 @@
 
 pub mod geometry;
 pub mod io;
+pub mod link;
 pub mod table;
 pub mod volume;
 

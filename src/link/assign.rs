@@ -1,0 +1,221 @@
+//! Sparse rectangular linear assignment: every row gets one column, every column at most one row,
+//! minimising the summed cost over the edges given (absent edges are forbidden).
+//!
+//! Shortest augmenting paths with row/column potentials (Jonker–Volgenant / Crouse 2016, as in
+//! SciPy's `linear_sum_assignment`), with a binary heap over only the edges that exist. Forbidden
+//! pairs are never stored, so there are no "large" or infinite costs to overflow. On linking
+//! problems most rows find their cheapest column free and cost one heap pop; memory is O(edges).
+
+use std::cmp::{Ordering, Reverse};
+use std::collections::BinaryHeap;
+
+const NONE: u32 = u32::MAX;
+
+/// An assignment problem in compressed sparse rows. Costs must be finite (the builders here only
+/// produce finite, non-negative costs).
+#[derive(Debug, Clone, Default)]
+pub struct Problem {
+    n_cols: usize,
+    offsets: Vec<usize>,
+    cols: Vec<u32>,
+    costs: Vec<f64>,
+}
+
+impl Problem {
+    pub fn new(n_cols: usize) -> Self {
+        Self { n_cols, offsets: vec![0], cols: Vec::new(), costs: Vec::new() }
+    }
+    /// Append the next row with its allowed `(column, cost)` edges.
+    pub fn push_row(&mut self, edges: impl IntoIterator<Item = (usize, f64)>) {
+        for (c, w) in edges {
+            debug_assert!(c < self.n_cols && w.is_finite());
+            self.cols.push(c as u32);
+            self.costs.push(w);
+        }
+        self.offsets.push(self.cols.len());
+    }
+    pub fn n_rows(&self) -> usize {
+        self.offsets.len() - 1
+    }
+    pub fn n_cols(&self) -> usize {
+        self.n_cols
+    }
+    fn row(&self, i: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        let (a, b) = (self.offsets[i], self.offsets[i + 1]);
+        self.cols[a..b].iter().zip(&self.costs[a..b]).map(|(&c, &w)| (c as usize, w))
+    }
+    /// Cost of edge `(row, col)`, if allowed.
+    pub fn cost(&self, row: usize, col: usize) -> Option<f64> {
+        self.row(row).find(|&(c, _)| c == col).map(|(_, w)| w)
+    }
+}
+
+/// An optimal assignment: `row_to_col[i]` is row i's column; `cost` the summed cost.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solution {
+    pub row_to_col: Vec<usize>,
+    pub cost: f64,
+}
+
+#[derive(Clone, Copy, PartialEq)]
+struct Key(f64, u32);
+impl Eq for Key {}
+impl PartialOrd for Key {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for Key {
+    fn cmp(&self, other: &Self) -> Ordering {
+        self.0.total_cmp(&other.0).then(self.1.cmp(&other.1))
+    }
+}
+
+/// Solve `problem`. Returns `None` when no assignment covers every row (the callers in rims always
+/// add a no-link column per row, so this only happens for malformed problems).
+pub fn solve(problem: &Problem) -> Option<Solution> {
+    let (nr, nc) = (problem.n_rows(), problem.n_cols);
+    if nr > nc {
+        return None;
+    }
+    let mut u = vec![0.0f64; nr];
+    let mut v = vec![0.0f64; nc];
+    let mut col4row = vec![NONE; nr];
+    let mut row4col = vec![NONE; nc];
+    let mut shortest = vec![f64::INFINITY; nc];
+    let mut path = vec![NONE; nc];
+    let mut in_sc = vec![false; nc];
+    let mut touched: Vec<u32> = Vec::new();
+    let mut sr: Vec<u32> = Vec::new();
+    let mut sc: Vec<u32> = Vec::new();
+    let mut heap: BinaryHeap<Reverse<Key>> = BinaryHeap::new();
+    for cur in 0..nr {
+        for &j in &touched {
+            shortest[j as usize] = f64::INFINITY;
+            path[j as usize] = NONE;
+            in_sc[j as usize] = false;
+        }
+        touched.clear();
+        sr.clear();
+        sc.clear();
+        heap.clear();
+        let mut min_val = 0.0;
+        let mut i = cur;
+        let sink = loop {
+            sr.push(i as u32);
+            for (j, c) in problem.row(i) {
+                if in_sc[j] {
+                    continue;
+                }
+                let r = min_val + c - u[i] - v[j];
+                if r < shortest[j] {
+                    if shortest[j] == f64::INFINITY {
+                        touched.push(j as u32);
+                    }
+                    shortest[j] = r;
+                    path[j] = i as u32;
+                    heap.push(Reverse(Key(r, j as u32)));
+                }
+            }
+            let j = loop {
+                let Reverse(Key(d, j)) = heap.pop()?;
+                let j = j as usize;
+                if !in_sc[j] && d <= shortest[j] {
+                    break j;
+                }
+            };
+            min_val = shortest[j];
+            in_sc[j] = true;
+            sc.push(j as u32);
+            if row4col[j] == NONE {
+                break j;
+            }
+            i = row4col[j] as usize;
+        };
+        u[cur] += min_val;
+        for &r in &sr[1..] {
+            let r = r as usize;
+            u[r] += min_val - shortest[col4row[r] as usize];
+        }
+        for &c in &sc {
+            let c = c as usize;
+            v[c] -= min_val - shortest[c];
+        }
+        let mut j = sink;
+        loop {
+            let r = path[j] as usize;
+            row4col[j] = r as u32;
+            let prev = col4row[r];
+            col4row[r] = j as u32;
+            if r == cur {
+                break;
+            }
+            j = prev as usize;
+        }
+    }
+    let row_to_col: Vec<usize> = col4row.iter().map(|&c| c as usize).collect();
+    let cost = row_to_col.iter().enumerate().map(|(r, &c)| problem.cost(r, c).unwrap_or(0.0)).sum();
+    Some(Solution { row_to_col, cost })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+
+    fn brute(p: &Problem) -> Option<f64> {
+        fn rec(p: &Problem, row: usize, used: &mut Vec<bool>, acc: f64, best: &mut Option<f64>) {
+            if row == p.n_rows() {
+                if best.is_none_or(|b| acc < b) {
+                    *best = Some(acc);
+                }
+                return;
+            }
+            for (c, w) in p.row(row).collect::<Vec<_>>() {
+                if !used[c] {
+                    used[c] = true;
+                    rec(p, row + 1, used, acc + w, best);
+                    used[c] = false;
+                }
+            }
+        }
+        let mut best = None;
+        rec(p, 0, &mut vec![false; p.n_cols()], 0.0, &mut best);
+        best
+    }
+
+    #[test]
+    fn matches_brute_force_on_random_sparse_problems() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut feasible = 0;
+        for _ in 0..400 {
+            let nr = rng.random_range(1..7usize);
+            let nc = rng.random_range(nr..8usize);
+            let mut p = Problem::new(nc);
+            for _ in 0..nr {
+                let mut edges = Vec::new();
+                for c in 0..nc {
+                    if rng.random::<f64>() < 0.5 {
+                        // Few distinct costs, so ties (several optima) are common.
+                        edges.push((c, rng.random_range(0..5u32) as f64 * 0.5));
+                    }
+                }
+                p.push_row(edges);
+            }
+            match (brute(&p), solve(&p)) {
+                (None, None) => {}
+                (Some(b), Some(s)) => {
+                    feasible += 1;
+                    assert!((b - s.cost).abs() < 1e-9, "brute {b} vs {}", s.cost);
+                    let mut seen = vec![false; nc];
+                    for (r, &c) in s.row_to_col.iter().enumerate() {
+                        assert!(p.cost(r, c).is_some() && !seen[c]);
+                        seen[c] = true;
+                    }
+                }
+                (b, s) => panic!("feasibility differs: brute {b:?}, solver {s:?}"),
+            }
+        }
+        assert!(feasible > 100, "{feasible}");
+    }
+}

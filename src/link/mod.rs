@@ -1,0 +1,640 @@
+//! Linking per-cycle positions into tracks.
+//!
+//! For each pair of consecutive cycles and each species separately (species never change along a
+//! track): candidate pairs within a search radius from a kd-tree of the new cycle's detections;
+//! connected components of the candidate graph; each component solved as a linear assignment problem
+//! with an explicit no-link cost (TrackMate / Jaqaman et al. 2008 augmented matrix, stored sparsely,
+//! see [`assign`]); components solved in parallel. Optional: a predictor from each track's previous
+//! displacement, gap closing over `memory` cycles, and removal of a global drift and height-linear
+//! shear offset (fitted to the links, iterated).
+//!
+//! Costs. A track last seen `Δt` cycles ago with predicted position p and a detection y cost
+//! |y − p|²/Δt (the diffusive log-likelihood); they are candidates when that cost is ≤ R². Ending a
+//! track or starting one costs 0.6 R² each, so any lone candidate pair is linked, and breaking a pair
+//! at the rim of the search radius costs 0.2 R² more than keeping it.
+//!
+//! Ambiguity. A component is ambiguous when a different set of links costs at most
+//! `ambiguity · R²` more than the optimum (checked by forbidding each chosen link in turn and
+//! re-solving, for components up to [`AMBIGUITY_CHECK_NODES`] nodes; larger ones count as ambiguous).
+//!
+//! Frame numbers with no rows (a gap in `frame`) are not an error: they are cycles without
+//! detections, bridged only when `memory` is large enough, and reported in a warning.
+
+pub mod assign;
+pub mod synthetic;
+
+use crate::table::{Particle, Positions, Species};
+use indicatif::ProgressBar;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+/// Components up to this many nodes (tracks + detections) get the ambiguity check.
+pub const AMBIGUITY_CHECK_NODES: usize = 64;
+/// Cost of ending or starting a track, in units of R².
+const NO_LINK: f64 = 0.6;
+/// Drift re-estimation rounds per pair of cycles, and the change (mm) that counts as converged.
+const DRIFT_ROUNDS: usize = 8;
+const DRIFT_TOL_MM: f64 = 1e-3;
+/// Fewest links to fit a drift model to.
+const DRIFT_MIN_LINKS: usize = 8;
+
+/// Errors from settings or input positions. Rows are counted from 1 (data rows, after the header).
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("search radius must be a finite number > 0 mm, got {0}")]
+    BadRadius(f64),
+    #[error("ambiguity margin must be a finite number in [0, 1) (units of R²), got {0}")]
+    BadAmbiguity(f64),
+    #[error("largest component solved optimally must be at least 2 nodes, got {0}")]
+    BadComponentCap(usize),
+    #[error("the positions table is empty: nothing to link")]
+    Empty,
+    #[error("row {row}: `{column}` is not a finite number ({value})")]
+    NotFinite { row: usize, column: &'static str, value: f64 },
+    #[error("row {row}: diameter must be > 0 mm, got {value}")]
+    BadDiameter { row: usize, value: f64 },
+    #[error("row {row}: frame {frame} comes after frame {previous}: rows must be sorted by frame")]
+    FramesOutOfOrder { row: usize, frame: u32, previous: u32 },
+}
+
+/// How each component is solved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Method {
+    /// Optimal linear assignment (the default).
+    #[default]
+    Assignment,
+    /// Greedy nearest neighbour: cheapest pair first, one-to-one (the naive baseline, and the
+    /// fallback for oversized components).
+    Greedy,
+}
+
+/// Raw linking parameters; turn them into [`LinkSettings`] with [`LinkParams::validate`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinkParams {
+    /// Search radius R in mm, both species. `None`: 0.6 × each species' median diameter.
+    pub search_radius: Option<f64>,
+    /// Cycles a track may go undetected and still be continued.
+    pub memory: u32,
+    /// Predict each track's position from its previous displacement.
+    pub predict: bool,
+    /// Fit and remove a global drift plus shear offset (affine in height) per pair of cycles.
+    pub drift: bool,
+    pub method: Method,
+    /// Components with more nodes than this are linked greedily (and reported).
+    pub max_component: usize,
+    /// Near-equal margin for the ambiguity warning, in units of R².
+    pub ambiguity: f64,
+}
+
+impl Default for LinkParams {
+    fn default() -> Self {
+        Self {
+            search_radius: None,
+            memory: 2,
+            predict: false,
+            drift: false,
+            method: Method::Assignment,
+            max_component: 4000,
+            ambiguity: 0.1,
+        }
+    }
+}
+
+impl LinkParams {
+    pub fn validate(self) -> Result<LinkSettings, LinkError> {
+        if let Some(r) = self.search_radius
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(LinkError::BadRadius(r));
+        }
+        if !(self.ambiguity.is_finite() && (0.0..1.0).contains(&self.ambiguity)) {
+            return Err(LinkError::BadAmbiguity(self.ambiguity));
+        }
+        if self.max_component < 2 {
+            return Err(LinkError::BadComponentCap(self.max_component));
+        }
+        Ok(LinkSettings(self))
+    }
+}
+
+/// Validated linking settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinkSettings(LinkParams);
+
+impl LinkSettings {
+    pub fn params(&self) -> &LinkParams {
+        &self.0
+    }
+}
+
+/// The drift model of one pair of cycles: per-cycle displacement `offset + shear · z` (mm).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Drift {
+    /// Displacement per cycle at z = 0, mm.
+    pub offset: [f64; 3],
+    /// Change of the displacement per cycle with height, mm per mm.
+    pub shear: [f64; 3],
+}
+
+impl Drift {
+    pub fn at(&self, z: f64) -> [f64; 3] {
+        std::array::from_fn(|c| self.offset[c] + self.shear[c] * z)
+    }
+}
+
+/// Counters of one linking run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LinkStats {
+    pub frames: usize,
+    pub tracks: usize,
+    pub links: usize,
+    /// Links that bridge at least one cycle without a detection.
+    pub gap_links: usize,
+    /// Components with at least one candidate pair.
+    pub components: usize,
+    pub ambiguous: usize,
+    /// Components over `max_component`, linked greedily.
+    pub oversized: usize,
+    pub largest_component: usize,
+    /// Search radius used for [small, large], mm.
+    pub radius: [f64; 2],
+    /// Drift model per linked frame (the later frame of each pair), when drift removal is on.
+    pub drift: Vec<(u32, Drift)>,
+}
+
+/// Tracks (the input rows with `particle` set, same order), warnings for the user, and counters.
+#[derive(Debug, Clone)]
+pub struct Linked {
+    pub tracks: Positions,
+    pub warnings: Vec<String>,
+    pub stats: LinkStats,
+}
+
+#[derive(Debug, Clone)]
+struct Track {
+    id: u64,
+    /// Last position, advanced by the drift model through cycles it was not seen.
+    pos: [f64; 3],
+    /// Own displacement per cycle (drift removed), for the predictor.
+    vel: [f64; 3],
+    last_frame: u32,
+}
+
+fn d2(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (0..3).map(|c| (a[c] - b[c]).powi(2)).sum()
+}
+
+fn check_input(positions: &Positions) -> Result<(), LinkError> {
+    if positions.is_empty() {
+        return Err(LinkError::Empty);
+    }
+    let mut previous = 0;
+    for (k, p) in positions.rows.iter().enumerate() {
+        let row = k + 1;
+        for (column, value) in [("x", p.x), ("y", p.y), ("z", p.z), ("diameter", p.diameter)] {
+            if !value.is_finite() {
+                return Err(LinkError::NotFinite { row, column, value });
+            }
+        }
+        if p.diameter <= 0.0 {
+            return Err(LinkError::BadDiameter { row, value: p.diameter });
+        }
+        if p.frame < previous {
+            return Err(LinkError::FramesOutOfOrder { row, frame: p.frame, previous });
+        }
+        previous = p.frame;
+    }
+    Ok(())
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) })
+}
+
+/// One species' problem for one pair of cycles: tracks with predictions, detections, candidates.
+struct Step<'a> {
+    pred: Vec<[f64; 3]>,
+    /// Cycles since each track was last seen.
+    dt: Vec<u32>,
+    dets: &'a [[f64; 3]],
+    r2: f64,
+}
+
+/// Result of one species' step: `(track, detection, cost)` links and component counters.
+#[derive(Default)]
+struct StepOut {
+    links: Vec<(usize, usize, f64)>,
+    components: usize,
+    ambiguous: usize,
+    oversized: usize,
+    largest: usize,
+}
+
+struct Component {
+    tracks: Vec<usize>,
+    dets: Vec<usize>,
+    /// (local track, local det, cost)
+    edges: Vec<(usize, usize, f64)>,
+}
+
+fn find(parent: &mut [usize], mut x: usize) -> usize {
+    while parent[x] != x {
+        parent[x] = parent[parent[x]];
+        x = parent[x];
+    }
+    x
+}
+
+impl Step<'_> {
+    fn candidates(&self) -> Vec<Vec<(usize, f64)>> {
+        if self.dets.is_empty() {
+            return vec![Vec::new(); self.pred.len()];
+        }
+        // ImmutableKdTree: built once per cycle; unlike `add` it accepts repeated coordinates.
+        let tree: ImmutableKdTree<f64, 3> = match ImmutableKdTree::new_from_slice(self.dets) {
+            Ok(t) => t,
+            Err(_) => return self.candidates_brute(),
+        };
+        self.pred
+            .par_iter()
+            .zip(&self.dt)
+            .with_min_len(256)
+            .map(|(p, &dt)| {
+                let dt = dt as f64;
+                let found = tree.query(p).within::<SquaredEuclidean<f64>>(self.r2 * dt).unsorted().execute();
+                found.into_iter().map(|hit| (hit.item as usize, hit.distance / dt)).collect()
+            })
+            .collect()
+    }
+
+    /// Only when the tree cannot be built (more than 2³² detections in a cycle).
+    fn candidates_brute(&self) -> Vec<Vec<(usize, f64)>> {
+        self.pred
+            .iter()
+            .zip(&self.dt)
+            .map(|(p, &dt)| {
+                let dt = dt as f64;
+                (0..self.dets.len())
+                    .map(|j| (j, d2(*p, self.dets[j]) / dt))
+                    .filter(|&(_, c)| c <= self.r2)
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn components(&self, cand: &[Vec<(usize, f64)>]) -> Vec<Component> {
+        let (n, m) = (self.pred.len(), self.dets.len());
+        let mut parent: Vec<usize> = (0..n + m).collect();
+        for (i, list) in cand.iter().enumerate() {
+            for &(j, _) in list {
+                let (a, b) = (find(&mut parent, i), find(&mut parent, n + j));
+                if a != b {
+                    parent[a.max(b)] = a.min(b);
+                }
+            }
+        }
+        let mut index = vec![usize::MAX; n + m];
+        let mut local = vec![0usize; n + m];
+        let mut comps: Vec<Component> = Vec::new();
+        for (i, list) in cand.iter().enumerate() {
+            if list.is_empty() {
+                continue;
+            }
+            let root = find(&mut parent, i);
+            if index[root] == usize::MAX {
+                index[root] = comps.len();
+                comps.push(Component { tracks: Vec::new(), dets: Vec::new(), edges: Vec::new() });
+            }
+            let c = &mut comps[index[root]];
+            local[i] = c.tracks.len();
+            c.tracks.push(i);
+        }
+        for j in 0..m {
+            let root = find(&mut parent, n + j);
+            if index[root] != usize::MAX {
+                let c = &mut comps[index[root]];
+                local[n + j] = c.dets.len();
+                c.dets.push(j);
+            }
+        }
+        for (i, list) in cand.iter().enumerate() {
+            for &(j, cost) in list {
+                let root = find(&mut parent, i);
+                comps[index[root]].edges.push((local[i], local[n + j], cost));
+            }
+        }
+        comps
+    }
+
+    fn run(&self, settings: &LinkParams) -> StepOut {
+        let cand = self.candidates();
+        let comps = self.components(&cand);
+        let margin = settings.ambiguity * self.r2;
+        let solved: Vec<(Vec<(usize, usize, f64)>, bool, bool, usize)> = comps
+            .par_iter()
+            .with_min_len(16)
+            .map(|c| {
+                let size = c.tracks.len() + c.dets.len();
+                let oversized = size > settings.max_component;
+                let local = if settings.method == Method::Greedy || oversized {
+                    greedy(c.tracks.len(), c.dets.len(), &c.edges)
+                } else {
+                    optimal(c, self.r2, None).0
+                };
+                let ambiguous = settings.method == Method::Assignment
+                    && !oversized
+                    && (size > AMBIGUITY_CHECK_NODES || (size > 2 && is_ambiguous(c, self.r2, margin, &local)));
+                let links = local.into_iter().map(|(i, j, w)| (c.tracks[i], c.dets[j], w)).collect();
+                (links, ambiguous, oversized, size)
+            })
+            .collect();
+        let mut out = StepOut { components: solved.len(), ..Default::default() };
+        for (links, amb, over, size) in solved {
+            out.links.extend(links);
+            out.ambiguous += amb as usize;
+            out.oversized += over as usize;
+            out.largest = out.largest.max(size);
+        }
+        out
+    }
+}
+
+/// Optimal links of a component via the augmented (n+m)×(n+m) problem: rows are tracks then
+/// "start" dummies, columns detections then "end" dummies; the start×end block is the transpose of
+/// the candidate structure at cost 0. `forbid` removes one track→detection edge.
+fn optimal(c: &Component, r2: f64, forbid: Option<(usize, usize)>) -> (Vec<(usize, usize, f64)>, f64) {
+    let (n, m) = (c.tracks.len(), c.dets.len());
+    let no_link = NO_LINK * r2;
+    let mut by_track: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
+    let mut by_det: Vec<Vec<usize>> = vec![Vec::new(); m];
+    for &(i, j, w) in &c.edges {
+        by_det[j].push(i);
+        if forbid != Some((i, j)) {
+            by_track[i].push((j, w));
+        }
+    }
+    let mut p = assign::Problem::new(n + m);
+    for (i, list) in by_track.iter().enumerate() {
+        p.push_row(list.iter().copied().chain(std::iter::once((m + i, no_link))));
+    }
+    for (j, list) in by_det.iter().enumerate() {
+        p.push_row(std::iter::once((j, no_link)).chain(list.iter().map(|&i| (m + i, 0.0))));
+    }
+    // Always feasible: the diagonal no-link blocks alone are a full assignment.
+    let Some(sol) = assign::solve(&p) else { return (greedy(n, m, &c.edges), f64::INFINITY) };
+    let links = (0..n)
+        .filter(|&i| sol.row_to_col[i] < m)
+        .map(|i| {
+            let j = sol.row_to_col[i];
+            (i, j, by_track[i].iter().find(|e| e.0 == j).map_or(0.0, |e| e.1))
+        })
+        .collect();
+    (links, sol.cost)
+}
+
+fn is_ambiguous(c: &Component, r2: f64, margin: f64, links: &[(usize, usize, f64)]) -> bool {
+    let best = optimal(c, r2, None).1;
+    links.iter().any(|&(i, j, _)| optimal(c, r2, Some((i, j))).1 - best <= margin)
+}
+
+fn greedy(n: usize, m: usize, edges: &[(usize, usize, f64)]) -> Vec<(usize, usize, f64)> {
+    let mut order: Vec<&(usize, usize, f64)> = edges.iter().collect();
+    order.sort_by(|a, b| a.2.total_cmp(&b.2));
+    let (mut used_t, mut used_d) = (vec![false; n], vec![false; m]);
+    let mut out = Vec::new();
+    for &&(i, j, w) in &order {
+        if !used_t[i] && !used_d[j] {
+            used_t[i] = true;
+            used_d[j] = true;
+            out.push((i, j, w));
+        }
+    }
+    out
+}
+
+/// Least-squares fit of per-cycle displacement = offset + shear·z, trimmed of outliers (wrong
+/// links) by a median/MAD cut over three rounds.
+fn fit_drift(samples: &[(f64, [f64; 3])]) -> Option<Drift> {
+    if samples.len() < DRIFT_MIN_LINKS {
+        return None;
+    }
+    let mut keep: Vec<bool> = vec![true; samples.len()];
+    let mut drift = Drift::default();
+    for _ in 0..4 {
+        let sel: Vec<&(f64, [f64; 3])> = samples.iter().zip(&keep).filter(|(_, k)| **k).map(|(s, _)| s).collect();
+        if sel.len() < DRIFT_MIN_LINKS {
+            break;
+        }
+        let nf = sel.len() as f64;
+        let zm = sel.iter().map(|s| s.0).sum::<f64>() / nf;
+        let szz: f64 = sel.iter().map(|s| (s.0 - zm).powi(2)).sum();
+        for c in 0..3 {
+            let dm = sel.iter().map(|s| s.1[c]).sum::<f64>() / nf;
+            let szd: f64 = sel.iter().map(|s| (s.0 - zm) * (s.1[c] - dm)).sum();
+            // Too little height spread to see a shear: fit a translation only.
+            let b = if szz > 1e-6 * nf { szd / szz } else { 0.0 };
+            drift.shear[c] = b;
+            drift.offset[c] = dm - b * zm;
+        }
+        let res: Vec<f64> = samples.iter().map(|s| d2(s.1, drift.at(s.0)).sqrt()).collect();
+        let med = median(res.clone())?;
+        let mad = median(res.iter().map(|r| (r - med).abs()).collect())?;
+        let cut = med + 3.0 * 1.4826 * mad + 1e-9;
+        keep = res.iter().map(|&r| r <= cut).collect();
+    }
+    Some(drift)
+}
+
+/// Link `positions` into tracks. Rows keep their order; `particle` is overwritten.
+pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -> Result<Linked, LinkError> {
+    check_input(positions)?;
+    let s = settings.params();
+    let mut warnings = Vec::new();
+    let radius: [f64; 2] = Species::BOTH.map(|sp| {
+        s.search_radius.unwrap_or_else(|| {
+            let d = positions.rows.iter().filter(|p| p.species == sp).map(|p| p.diameter).collect();
+            0.6 * median(d).unwrap_or(1.0)
+        })
+    });
+    let frames: Vec<(u32, &[Particle])> = positions.frames().collect();
+    let missing: u64 = frames.windows(2).map(|w| (w[1].0 - w[0].0 - 1) as u64).sum();
+    if missing > 0 {
+        let gaps: Vec<String> = frames
+            .windows(2)
+            .filter(|w| w[1].0 > w[0].0 + 1)
+            .take(5)
+            .map(|w| if w[1].0 == w[0].0 + 2 { format!("{}", w[0].0 + 1) } else { format!("{}–{}", w[0].0 + 1, w[1].0 - 1) })
+            .collect();
+        warnings.push(format!(
+            "{missing} frame number(s) have no rows (e.g. {}): treated as cycles without detections; tracks \
+             continue across them only within --memory {} cycle(s)",
+            gaps.join(", "),
+            s.memory
+        ));
+    }
+    bar.set_length(frames.len() as u64);
+    let mut rows = positions.rows.clone();
+    let mut stats = LinkStats { frames: frames.len(), radius, ..Default::default() };
+    let mut active: [Vec<Track>; 2] = [Vec::new(), Vec::new()];
+    let mut next_id: u64 = 0;
+    let mut drift = Drift::default();
+    let mut not_converged = 0usize;
+    let mut no_fit = 0usize;
+    let mut row0 = 0usize;
+    for (f_idx, &(frame, chunk)) in frames.iter().enumerate() {
+        // Per species: detection coordinates and their row numbers.
+        let mut dets: [Vec<[f64; 3]>; 2] = [Vec::new(), Vec::new()];
+        let mut det_rows: [Vec<usize>; 2] = [Vec::new(), Vec::new()];
+        for (k, p) in chunk.iter().enumerate() {
+            dets[p.species.index()].push(p.xyz());
+            det_rows[p.species.index()].push(row0 + k);
+        }
+        row0 += chunk.len();
+        let cycles = if f_idx == 0 { 1.0 } else { (frame - frames[f_idx - 1].0) as f64 };
+        let base: [Vec<[f64; 3]>; 2] = std::array::from_fn(|sp| {
+            active[sp]
+                .iter()
+                .map(|t| {
+                    let age = (frame - t.last_frame) as f64;
+                    std::array::from_fn(|c| t.pos[c] + if s.predict { t.vel[c] * age } else { 0.0 })
+                })
+                .collect()
+        });
+        let mut outs: [StepOut; 2] = [StepOut::default(), StepOut::default()];
+        let rounds = if s.drift && f_idx > 0 { DRIFT_ROUNDS } else { 1 };
+        for round in 0..rounds {
+            for sp in 0..2 {
+                let step = Step {
+                    pred: base[sp]
+                        .iter()
+                        .map(|b| {
+                            let d = drift.at(b[2]);
+                            std::array::from_fn(|c| b[c] + if s.drift { d[c] * cycles } else { 0.0 })
+                        })
+                        .collect(),
+                    dt: active[sp].iter().map(|t| frame - t.last_frame).collect(),
+                    dets: &dets[sp],
+                    r2: radius[sp] * radius[sp],
+                };
+                outs[sp] = step.run(s);
+            }
+            if !s.drift || f_idx == 0 {
+                break;
+            }
+            // Fit to links of tracks seen in the previous cycle: their displacement is one step.
+            let prev_frame = frames[f_idx - 1].0;
+            let samples: Vec<(f64, [f64; 3])> = (0..2)
+                .flat_map(|sp| {
+                    let (base, act, d) = (&base[sp], &active[sp], &dets[sp]);
+                    outs[sp].links.iter().filter(move |l| act[l.0].last_frame == prev_frame).map(
+                        move |&(i, j, _)| (base[i][2], std::array::from_fn(|c| (d[j][c] - base[i][c]) / cycles)),
+                    )
+                })
+                .collect();
+            let Some(fit) = fit_drift(&samples) else {
+                no_fit += 1;
+                break;
+            };
+            let (zlo, zhi) = samples.iter().fold((f64::MAX, f64::MIN), |(a, b), s| (a.min(s.0), b.max(s.0)));
+            let change = d2(fit.at(zlo), drift.at(zlo)).sqrt().max(d2(fit.at(zhi), drift.at(zhi)).sqrt());
+            drift = fit;
+            if change < DRIFT_TOL_MM {
+                break;
+            }
+            if round + 1 == rounds {
+                not_converged += 1;
+            }
+        }
+        if s.drift && f_idx > 0 {
+            stats.drift.push((frame, drift));
+        }
+        for sp in 0..2 {
+            let out = &outs[sp];
+            stats.components += out.components;
+            stats.ambiguous += out.ambiguous;
+            stats.oversized += out.oversized;
+            stats.largest_component = stats.largest_component.max(out.largest);
+            let mut det_track = vec![usize::MAX; dets[sp].len()];
+            for &(i, j, _) in &out.links {
+                det_track[j] = i;
+            }
+            let mut linked = vec![false; active[sp].len()];
+            let mut new_tracks = Vec::new();
+            for (j, &row) in det_rows[sp].iter().enumerate() {
+                let y = dets[sp][j];
+                let id = if det_track[j] != usize::MAX {
+                    let i = det_track[j];
+                    linked[i] = true;
+                    let t = &mut active[sp][i];
+                    let age = (frame - t.last_frame) as f64;
+                    stats.links += 1;
+                    stats.gap_links += (age > 1.0) as usize;
+                    let d = drift.at(t.pos[2]);
+                    let drifted: [f64; 3] =
+                        std::array::from_fn(|c| t.pos[c] + if s.drift { d[c] * cycles } else { 0.0 });
+                    t.vel = std::array::from_fn(|c| (y[c] - drifted[c]) / age);
+                    t.pos = y;
+                    t.last_frame = frame;
+                    t.id
+                } else {
+                    let id = next_id;
+                    next_id += 1;
+                    new_tracks.push(Track { id, pos: y, vel: [0.0; 3], last_frame: frame });
+                    id
+                };
+                rows[row].particle = Some(id);
+            }
+            let mut kept = Vec::with_capacity(active[sp].len() + new_tracks.len());
+            for (i, mut t) in active[sp].drain(..).enumerate() {
+                if linked[i] {
+                    kept.push(t);
+                } else if frame - t.last_frame <= s.memory {
+                    if s.drift {
+                        let d = drift.at(t.pos[2]);
+                        t.pos = std::array::from_fn(|c| t.pos[c] + d[c] * cycles);
+                    }
+                    kept.push(t);
+                }
+            }
+            kept.extend(new_tracks);
+            active[sp] = kept;
+        }
+        bar.inc(1);
+    }
+    stats.tracks = next_id as usize;
+    if stats.components > 0 && stats.ambiguous as f64 > 1e-3 * stats.components as f64 {
+        warnings.push(format!(
+            "{:.2} % of assignment components ({} of {}) had several near-equal-cost assignments \
+             (within {} R²): links there are uncertain (steps per cycle are large for the spacing; \
+             --predict or --drift may help if the motion is steady)",
+            100.0 * stats.ambiguous as f64 / stats.components as f64,
+            stats.ambiguous,
+            stats.components,
+            s.ambiguity
+        ));
+    }
+    if stats.oversized > 0 {
+        warnings.push(format!(
+            "{} component(s) had more than {} tracks + detections (largest {}) and were linked greedily \
+             (nearest first) instead of optimally: reduce --search-radius",
+            stats.oversized, s.max_component, stats.largest_component
+        ));
+    }
+    if not_converged > 0 {
+        warnings.push(format!(
+            "drift estimate did not settle within {DRIFT_ROUNDS} rounds for {not_converged} pair(s) of cycles"
+        ));
+    }
+    if no_fit > 0 {
+        warnings.push(format!(
+            "too few links (< {DRIFT_MIN_LINKS}) to fit the drift for {no_fit} pair(s) of cycles: previous estimate kept"
+        ));
+    }
+    bar.finish_and_clear();
+    Ok(Linked { tracks: Positions { rows }, warnings, stats })
+}
