@@ -8,6 +8,7 @@
 pub mod geometry;
 pub mod io;
 pub mod link;
+pub mod score;
 pub mod table;
 pub mod volume;
 

@@ -21,12 +21,17 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Link per-cycle positions into tracks.
+    Link(cmd::link::LinkArgs),
+}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let global = cmd::Global { quiet: cli.quiet };
-    let result: anyhow::Result<()> = match cli.command {};
+    let result: anyhow::Result<()> = match cli.command {
+        Command::Link(args) => cmd::link::run(&args, &global),
+    };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -158,6 +158,46 @@ pub fn solve(problem: &Problem) -> Option<Solution> {
     Some(Solution { row_to_col, cost })
 }
 
+/// Optimal links between `n` tracks and `m` detections given candidate `(track, det, cost)` edges,
+/// with ending a track and starting one each costing `no_link` (Jaqaman et al. 2008 / TrackMate
+/// augmented matrix). Rows: tracks, then one "start" dummy per detection; columns: detections, then
+/// one "end" dummy per track; the start × end block is the transpose of the candidate structure at
+/// cost 0, so every set of k links completes to a full assignment. `forbid` drops one edge (used to
+/// price the second-best alternative). Returns the links with their costs, and the total cost.
+pub fn link_pairs(
+    n: usize,
+    m: usize,
+    edges: &[(usize, usize, f64)],
+    no_link: f64,
+    forbid: Option<(usize, usize)>,
+) -> (Vec<(usize, usize, f64)>, f64) {
+    let mut by_track: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
+    let mut by_det: Vec<Vec<usize>> = vec![Vec::new(); m];
+    for &(i, j, w) in edges {
+        by_det[j].push(i);
+        if forbid != Some((i, j)) {
+            by_track[i].push((j, w));
+        }
+    }
+    let mut p = Problem::new(n + m);
+    for (i, list) in by_track.iter().enumerate() {
+        p.push_row(list.iter().copied().chain(std::iter::once((m + i, no_link))));
+    }
+    for (j, list) in by_det.iter().enumerate() {
+        p.push_row(std::iter::once((j, no_link)).chain(list.iter().map(|&i| (m + i, 0.0))));
+    }
+    // The diagonal no-link blocks alone are a full assignment, so this cannot fail.
+    let Some(sol) = solve(&p) else { return (Vec::new(), f64::INFINITY) };
+    let links = (0..n)
+        .filter(|&i| sol.row_to_col[i] < m)
+        .map(|i| {
+            let j = sol.row_to_col[i];
+            (i, j, by_track[i].iter().find(|e| e.0 == j).map_or(0.0, |e| e.1))
+        })
+        .collect();
+    (links, sol.cost)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

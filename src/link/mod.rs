@@ -75,7 +75,8 @@ pub struct LinkParams {
     pub search_radius: Option<f64>,
     /// Cycles a track may go undetected and still be continued.
     pub memory: u32,
-    /// Predict each track's position from its previous displacement.
+    /// Predict each track's position from its previous displacements (drift removed; exponential
+    /// average with weight ½ on the latest).
     pub predict: bool,
     /// Fit and remove a global drift plus shear offset (affine in height) per pair of cycles.
     pub drift: bool,
@@ -153,6 +154,10 @@ pub struct LinkStats {
     /// Components with at least one candidate pair.
     pub components: usize,
     pub ambiguous: usize,
+    /// Detections in ambiguous components.
+    pub ambiguous_detections: usize,
+    /// Detections with at least one candidate track.
+    pub candidate_detections: usize,
     /// Components over `max_component`, linked greedily.
     pub oversized: usize,
     pub largest_component: usize,
@@ -175,8 +180,9 @@ struct Track {
     id: u64,
     /// Last position, advanced by the drift model through cycles it was not seen.
     pos: [f64; 3],
-    /// Own displacement per cycle (drift removed), for the predictor.
+    /// Own displacement per cycle (drift removed), averaged, for the predictor.
     vel: [f64; 3],
+    has_vel: bool,
     last_frame: u32,
 }
 
@@ -231,9 +237,14 @@ struct StepOut {
     links: Vec<(usize, usize, f64)>,
     components: usize,
     ambiguous: usize,
+    ambiguous_dets: usize,
+    dets: usize,
     oversized: usize,
     largest: usize,
 }
+
+/// One solved component: links, ambiguous?, oversized?, nodes, detections.
+type Solved = (Vec<(usize, usize, f64)>, bool, bool, usize, usize);
 
 struct Component {
     tracks: Vec<usize>,
@@ -335,7 +346,7 @@ impl Step<'_> {
         let cand = self.candidates();
         let comps = self.components(&cand);
         let margin = settings.ambiguity * self.r2;
-        let solved: Vec<(Vec<(usize, usize, f64)>, bool, bool, usize)> = comps
+        let solved: Vec<Solved> = comps
             .par_iter()
             .with_min_len(16)
             .map(|c| {
@@ -348,15 +359,18 @@ impl Step<'_> {
                 };
                 let ambiguous = settings.method == Method::Assignment
                     && !oversized
-                    && (size > AMBIGUITY_CHECK_NODES || (size > 2 && is_ambiguous(c, self.r2, margin, &local)));
+                    && (size > AMBIGUITY_CHECK_NODES
+                        || (size > 2 && is_ambiguous(c, self.r2, margin, &local)));
                 let links = local.into_iter().map(|(i, j, w)| (c.tracks[i], c.dets[j], w)).collect();
-                (links, ambiguous, oversized, size)
+                (links, ambiguous, oversized, size, c.dets.len())
             })
             .collect();
         let mut out = StepOut { components: solved.len(), ..Default::default() };
-        for (links, amb, over, size) in solved {
+        for (links, amb, over, size, dets) in solved {
             out.links.extend(links);
             out.ambiguous += amb as usize;
+            out.ambiguous_dets += if amb { dets } else { 0 };
+            out.dets += dets;
             out.oversized += over as usize;
             out.largest = out.largest.max(size);
         }
@@ -364,37 +378,9 @@ impl Step<'_> {
     }
 }
 
-/// Optimal links of a component via the augmented (n+m)×(n+m) problem: rows are tracks then
-/// "start" dummies, columns detections then "end" dummies; the start×end block is the transpose of
-/// the candidate structure at cost 0. `forbid` removes one track→detection edge.
+/// Optimal links of a component (see [`assign::link_pairs`]).
 fn optimal(c: &Component, r2: f64, forbid: Option<(usize, usize)>) -> (Vec<(usize, usize, f64)>, f64) {
-    let (n, m) = (c.tracks.len(), c.dets.len());
-    let no_link = NO_LINK * r2;
-    let mut by_track: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
-    let mut by_det: Vec<Vec<usize>> = vec![Vec::new(); m];
-    for &(i, j, w) in &c.edges {
-        by_det[j].push(i);
-        if forbid != Some((i, j)) {
-            by_track[i].push((j, w));
-        }
-    }
-    let mut p = assign::Problem::new(n + m);
-    for (i, list) in by_track.iter().enumerate() {
-        p.push_row(list.iter().copied().chain(std::iter::once((m + i, no_link))));
-    }
-    for (j, list) in by_det.iter().enumerate() {
-        p.push_row(std::iter::once((j, no_link)).chain(list.iter().map(|&i| (m + i, 0.0))));
-    }
-    // Always feasible: the diagonal no-link blocks alone are a full assignment.
-    let Some(sol) = assign::solve(&p) else { return (greedy(n, m, &c.edges), f64::INFINITY) };
-    let links = (0..n)
-        .filter(|&i| sol.row_to_col[i] < m)
-        .map(|i| {
-            let j = sol.row_to_col[i];
-            (i, j, by_track[i].iter().find(|e| e.0 == j).map_or(0.0, |e| e.1))
-        })
-        .collect();
-    (links, sol.cost)
+    assign::link_pairs(c.tracks.len(), c.dets.len(), &c.edges, NO_LINK * r2, forbid)
 }
 
 fn is_ambiguous(c: &Component, r2: f64, margin: f64, links: &[(usize, usize, f64)]) -> bool {
@@ -426,7 +412,8 @@ fn fit_drift(samples: &[(f64, [f64; 3])]) -> Option<Drift> {
     let mut keep: Vec<bool> = vec![true; samples.len()];
     let mut drift = Drift::default();
     for _ in 0..4 {
-        let sel: Vec<&(f64, [f64; 3])> = samples.iter().zip(&keep).filter(|(_, k)| **k).map(|(s, _)| s).collect();
+        let sel: Vec<&(f64, [f64; 3])> =
+            samples.iter().zip(&keep).filter(|(_, k)| **k).map(|(s, _)| s).collect();
         if sel.len() < DRIFT_MIN_LINKS {
             break;
         }
@@ -468,7 +455,13 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             .windows(2)
             .filter(|w| w[1].0 > w[0].0 + 1)
             .take(5)
-            .map(|w| if w[1].0 == w[0].0 + 2 { format!("{}", w[0].0 + 1) } else { format!("{}–{}", w[0].0 + 1, w[1].0 - 1) })
+            .map(|w| {
+                if w[1].0 == w[0].0 + 2 {
+                    format!("{}", w[0].0 + 1)
+                } else {
+                    format!("{}–{}", w[0].0 + 1, w[1].0 - 1)
+                }
+            })
             .collect();
         warnings.push(format!(
             "{missing} frame number(s) have no rows (e.g. {}): treated as cycles without detections; tracks \
@@ -495,6 +488,10 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             det_rows[p.species.index()].push(row0 + k);
         }
         row0 += chunk.len();
+        // Tracks unseen for more than `memory` cycles (e.g. across missing frame numbers) end here.
+        for tracks in active.iter_mut() {
+            tracks.retain(|t| frame - t.last_frame <= s.memory + 1);
+        }
         let cycles = if f_idx == 0 { 1.0 } else { (frame - frames[f_idx - 1].0) as f64 };
         let base: [Vec<[f64; 3]>; 2] = std::array::from_fn(|sp| {
             active[sp]
@@ -532,7 +529,9 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
                 .flat_map(|sp| {
                     let (base, act, d) = (&base[sp], &active[sp], &dets[sp]);
                     outs[sp].links.iter().filter(move |l| act[l.0].last_frame == prev_frame).map(
-                        move |&(i, j, _)| (base[i][2], std::array::from_fn(|c| (d[j][c] - base[i][c]) / cycles)),
+                        move |&(i, j, _)| {
+                            (base[i][2], std::array::from_fn(|c| (d[j][c] - base[i][c]) / cycles))
+                        },
                     )
                 })
                 .collect();
@@ -557,6 +556,8 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             let out = &outs[sp];
             stats.components += out.components;
             stats.ambiguous += out.ambiguous;
+            stats.ambiguous_detections += out.ambiguous_dets;
+            stats.candidate_detections += out.dets;
             stats.oversized += out.oversized;
             stats.largest_component = stats.largest_component.max(out.largest);
             let mut det_track = vec![usize::MAX; dets[sp].len()];
@@ -577,14 +578,18 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
                     let d = drift.at(t.pos[2]);
                     let drifted: [f64; 3] =
                         std::array::from_fn(|c| t.pos[c] + if s.drift { d[c] * cycles } else { 0.0 });
-                    t.vel = std::array::from_fn(|c| (y[c] - drifted[c]) / age);
+                    // Average with the previous estimate: a single noisy step would double the
+                    // prediction error of a random walk.
+                    let w = if t.has_vel { 0.5 } else { 1.0 };
+                    t.vel = std::array::from_fn(|c| w * (y[c] - drifted[c]) / age + (1.0 - w) * t.vel[c]);
+                    t.has_vel = true;
                     t.pos = y;
                     t.last_frame = frame;
                     t.id
                 } else {
                     let id = next_id;
                     next_id += 1;
-                    new_tracks.push(Track { id, pos: y, vel: [0.0; 3], last_frame: frame });
+                    new_tracks.push(Track { id, pos: y, vel: [0.0; 3], has_vel: false, last_frame: frame });
                     id
                 };
                 rows[row].particle = Some(id);
@@ -609,12 +614,14 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
     stats.tracks = next_id as usize;
     if stats.components > 0 && stats.ambiguous as f64 > 1e-3 * stats.components as f64 {
         warnings.push(format!(
-            "{:.2} % of assignment components ({} of {}) had several near-equal-cost assignments \
-             (within {} R²): links there are uncertain (steps per cycle are large for the spacing; \
-             --predict or --drift may help if the motion is steady)",
+            "{:.2} % of assignment components ({} of {}, holding {:.2} % of the linkable detections) had \
+             several near-equal-cost assignments (within {} R², or too large to check: over \
+             {AMBIGUITY_CHECK_NODES} nodes): links there are uncertain; steps per cycle are large for the \
+             spacing (--predict or --drift may help if the motion is steady)",
             100.0 * stats.ambiguous as f64 / stats.components as f64,
             stats.ambiguous,
             stats.components,
+            100.0 * stats.ambiguous_detections as f64 / stats.candidate_detections.max(1) as f64,
             s.ambiguity
         ));
     }

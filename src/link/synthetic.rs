@@ -42,6 +42,8 @@ pub struct SeriesSpec {
     pub cage: f64,
     /// Bulk drift per cycle.
     pub drift: [f64; 3],
+    /// RMS length of a steady velocity per cycle, drawn once per sphere (tests the predictor).
+    pub steady_rms: f64,
     /// Shear offset per cycle: Δx = shear · z.
     pub shear: f64,
     /// Share of detections missed at random.
@@ -68,6 +70,7 @@ impl Default for SeriesSpec {
             tail_scale: 3.0,
             cage: 0.0,
             drift: [0.0; 3],
+            steady_rms: 0.0,
             shear: 0.0,
             miss_rate: 0.0,
             noise: 0.0,
@@ -105,12 +108,19 @@ impl SeriesSpec {
         if !(self.solid_fraction > 0.0 && self.solid_fraction <= 0.74) {
             return bad("solid_fraction", self.solid_fraction, "must be in (0, 0.74]");
         }
-        for (name, v) in [("rms_step", self.rms_step), ("noise", self.noise), ("tail_scale", self.tail_scale)] {
+        for (name, v) in [
+            ("rms_step", self.rms_step),
+            ("steady_rms", self.steady_rms),
+            ("noise", self.noise),
+            ("tail_scale", self.tail_scale),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(name, v, "must be ≥ 0");
             }
         }
-        for (name, v) in [("tail_fraction", self.tail_fraction), ("cage", self.cage), ("miss_rate", self.miss_rate)] {
+        for (name, v) in
+            [("tail_fraction", self.tail_fraction), ("cage", self.cage), ("miss_rate", self.miss_rate)]
+        {
             if !(0.0..=1.0).contains(&v) {
                 return bad(name, v, "must be in [0, 1]");
             }
@@ -131,7 +141,8 @@ impl SeriesSpec {
 fn fcc_sites(nn: f64, box_mm: [f64; 3], r: f64, z0: f64, count: usize) -> Vec<[f64; 3]> {
     let a = nn * std::f64::consts::SQRT_2;
     let basis = [[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [0.5, 0.0, 0.5], [0.0, 0.5, 0.5]];
-    let (nx, ny) = (((box_mm[0] - 2.0 * r) / a).floor() as i64 + 1, ((box_mm[1] - 2.0 * r) / a).floor() as i64 + 1);
+    let (nx, ny) =
+        (((box_mm[0] - 2.0 * r) / a).floor() as i64 + 1, ((box_mm[1] - 2.0 * r) / a).floor() as i64 + 1);
     let mut out = Vec::with_capacity(count);
     let mut kz = 0i64;
     while out.len() < count {
@@ -139,7 +150,11 @@ fn fcc_sites(nn: f64, box_mm: [f64; 3], r: f64, z0: f64, count: usize) -> Vec<[f
         for b in basis {
             for ix in 0..=nx {
                 for iy in 0..=ny {
-                    let p = [r + (ix as f64 + b[0]) * a, r + (iy as f64 + b[1]) * a, z0 + r + (kz as f64 + b[2]) * a];
+                    let p = [
+                        r + (ix as f64 + b[0]) * a,
+                        r + (iy as f64 + b[1]) * a,
+                        z0 + r + (kz as f64 + b[2]) * a,
+                    ];
                     if p[0] <= box_mm[0] - r + 1e-9 && p[1] <= box_mm[1] - r + 1e-9 {
                         layer.push(p);
                     }
@@ -190,6 +205,14 @@ pub fn generate(spec: &SeriesSpec) -> Result<Series, SeriesError> {
         })
         .collect();
     let sigma = spec.rms_step / 3f64.sqrt();
+    let steady: Vec<[f64; 3]> = (0..sites.len())
+        .map(|_| {
+            std::array::from_fn(|_| {
+                let e: f64 = StandardNormal.sample(&mut rng);
+                e * spec.steady_rms / 3f64.sqrt()
+            })
+        })
+        .collect();
     let mut offset = vec![[0.0f64; 3]; sites.len()];
     let mut truth = Vec::new();
     let mut dets = Vec::new();
@@ -201,14 +224,14 @@ pub fn generate(spec: &SeriesSpec) -> Result<Series, SeriesError> {
         if frame > 0 {
             for (k, &(site, _, _)) in sites.iter().enumerate() {
                 let scale = if rng.random::<f64>() < spec.tail_fraction { spec.tail_scale } else { 1.0 };
-                for c in 0..3 {
+                for uc in u[k].iter_mut() {
                     let xi: f64 = StandardNormal.sample(&mut rng);
-                    u[k][c] += -spec.cage * u[k][c] + sigma * scale * xi;
+                    *uc += -spec.cage * *uc + sigma * scale * xi;
                 }
                 let z = site[2] + u[k][2] + offset[k][2];
                 offset[k][0] += spec.shear * z;
                 for c in 0..3 {
-                    offset[k][c] += spec.drift[c];
+                    offset[k][c] += spec.drift[c] + steady[k][c];
                 }
             }
         }
@@ -259,7 +282,11 @@ mod tests {
         let spec = SeriesSpec { n_particles: 900, frames: 3, rms_step: 0.4, ..Default::default() };
         let s = generate(&spec).unwrap();
         let (a, b) = (s.truth.frame(1), s.truth.frame(2));
-        let ms: f64 = a.iter().zip(b).map(|(p, q)| (0..3).map(|c| (p.xyz()[c] - q.xyz()[c]).powi(2)).sum::<f64>()).sum::<f64>()
+        let ms: f64 = a
+            .iter()
+            .zip(b)
+            .map(|(p, q)| (0..3).map(|c| (p.xyz()[c] - q.xyz()[c]).powi(2)).sum::<f64>())
+            .sum::<f64>()
             / a.len() as f64;
         assert!((ms.sqrt() - 0.4).abs() < 0.02, "rms {}", ms.sqrt());
     }

@@ -1,0 +1,3 @@
+//! Scoring pipeline output against ground truth (used by tests, benchmarks and sweeps).
+
+pub mod links;

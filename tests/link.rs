@@ -1,0 +1,244 @@
+//! Linking and link scoring on position-level synthetic series with known identities, plus the
+//! `rims link` command line on bad input. The sweep and the benchmark are `#[ignore]`d; run them
+//! with `scripts/bench_link.sh`.
+
+use indicatif::ProgressBar;
+use rims::io::tables::{read_positions, write_positions};
+use rims::link::synthetic::{Series, SeriesSpec, generate};
+use rims::link::{LinkError, LinkParams, Linked, Method, link};
+use rims::score::links::{LinkScore, ScoreParams, best_possible, score_links};
+use rims::{Particle, Positions, Species};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::process::Command;
+
+fn run(det: &Positions, params: LinkParams) -> Linked {
+    link(det, &params.validate().unwrap(), &ProgressBar::hidden()).unwrap()
+}
+
+fn score(tracks: &Positions, truth: &Positions) -> LinkScore {
+    score_links(tracks, truth, &ScoreParams { tolerance: 0.5, gate: None }.validate().unwrap()).unwrap()
+}
+
+fn series(spec: SeriesSpec) -> Series {
+    generate(&spec).unwrap()
+}
+
+/// Paper-like series, smaller in depth for speed: ~750 spheres in 51 × 37 × ~44 mm.
+fn paper(frames: u32, rms: f64) -> SeriesSpec {
+    SeriesSpec { n_particles: 750, frames, rms_step: rms, cage: 0.2, seed: 11, ..Default::default() }
+}
+
+#[test]
+fn small_steps_link_almost_perfectly() {
+    // RMS 0.05 d_s per cycle, full paper-like size: 1,500 spheres.
+    let s = series(SeriesSpec { frames: 12, rms_step: 0.2, seed: 3, ..Default::default() });
+    let l = run(&s.detections, LinkParams::default());
+    let sc = score(&l.tracks, &s.truth);
+    assert!(sc.reference_links > 15_000, "{sc:?}");
+    assert!(sc.correct_fraction >= 0.999, "{sc:?}");
+    assert!(sc.covered_first_to_last >= 0.99, "{sc:?}");
+    assert!(sc.alpha > 0.99 && sc.jaccard_tracks > 0.99, "{sc:?}");
+    assert!(l.warnings.is_empty(), "{:?}", l.warnings);
+    assert_eq!(l.stats.tracks, 1500);
+}
+
+#[test]
+fn large_steps_stay_within_half_a_point_of_the_best_possible() {
+    // RMS 0.2 d_s with 5 % of steps three times wider (tails well beyond 0.5 d_s).
+    let s = series(SeriesSpec { tail_fraction: 0.05, ..paper(8, 0.8) });
+    let best = best_possible(&s.truth).unwrap();
+    let l = run(&s.detections, LinkParams { search_radius: Some(5.0), ..Default::default() });
+    let g = run(
+        &s.detections,
+        LinkParams { search_radius: Some(5.0), method: Method::Greedy, ..Default::default() },
+    );
+    let (sc, gs) = (score(&l.tracks, &s.truth), score(&g.tracks, &s.truth));
+    assert!(best.fraction < 1.0, "the ceiling should show ambiguity: {best:?}");
+    assert!(sc.correct_fraction >= best.fraction - 0.005, "rims {sc:?} vs best {best:?}");
+    assert!(sc.correct_fraction >= gs.correct_fraction, "rims {sc:?} vs greedy {gs:?}");
+}
+
+#[test]
+fn ambiguity_is_reported_beyond_the_spacing() {
+    let s = series(paper(4, 2.4));
+    let l = run(&s.detections, LinkParams { search_radius: Some(6.0), ..Default::default() });
+    assert!(l.stats.ambiguous > 0, "{:?}", l.stats);
+    assert!(l.warnings.iter().any(|w| w.contains("near-equal-cost")), "{:?}", l.warnings);
+}
+
+#[test]
+fn oversized_components_fall_back_to_greedy_and_say_so() {
+    let s = series(paper(3, 0.8));
+    let l =
+        run(&s.detections, LinkParams { search_radius: Some(8.0), max_component: 20, ..Default::default() });
+    assert!(l.stats.oversized > 0 && l.stats.largest_component > 20, "{:?}", l.stats);
+    assert!(l.warnings.iter().any(|w| w.contains("greedily")), "{:?}", l.warnings);
+    assert!(score(&l.tracks, &s.truth).correct_fraction > 0.95);
+}
+
+#[test]
+fn shear_offset_is_removed() {
+    // Offset of 0.04 mm per mm of height per cycle: ~1.5 d_s at the top of the packing.
+    let s = series(SeriesSpec { shear: 0.04, drift: [0.3, -0.2, 0.0], ..paper(6, 0.2) });
+    let plain = score(&run(&s.detections, LinkParams::default()).tracks, &s.truth);
+    assert!(plain.correct_fraction < 0.9, "without drift removal this must fail: {plain:?}");
+    let l = run(&s.detections, LinkParams { drift: true, ..Default::default() });
+    let sc = score(&l.tracks, &s.truth);
+    assert!(sc.correct_fraction >= 0.999, "{sc:?} {:?}", l.warnings);
+    for (_, d) in &l.stats.drift {
+        assert!((d.shear[0] - 0.04).abs() < 2e-3 && (d.offset[0] - 0.3).abs() < 0.05, "{d:?}");
+        assert!((d.offset[1] + 0.2).abs() < 0.05 && d.shear[2].abs() < 2e-3, "{d:?}");
+    }
+}
+
+#[test]
+fn gaps_are_closed_with_memory() {
+    let s = series(SeriesSpec { miss_rate: 0.05, ..paper(10, 0.2) });
+    let none = score(&run(&s.detections, LinkParams { memory: 0, ..Default::default() }).tracks, &s.truth);
+    let l = run(&s.detections, LinkParams { memory: 3, ..Default::default() });
+    let sc = score(&l.tracks, &s.truth);
+    assert!(l.stats.gap_links > 100, "{:?}", l.stats);
+    assert!(sc.correct_fraction >= 0.999 && sc.false_fraction < 1e-3, "{sc:?}");
+    // Completeness cannot exceed the detected share of true points (misses are not carried).
+    let detected = sc.matched_points as f64 / s.truth.len() as f64;
+    assert!(sc.completeness > detected - 0.002, "{sc:?}");
+    assert!(none.completeness < sc.completeness - 0.05 && none.correct_fraction < 0.96, "{none:?}");
+}
+
+#[test]
+fn particles_leave_and_enter_the_field_of_view() {
+    let s = series(SeriesSpec { fov_margin: Some(6.0), drift: [0.5, 0.0, 0.0], ..paper(10, 0.2) });
+    let l = run(&s.detections, LinkParams::default());
+    let sc = score(&l.tracks, &s.truth);
+    assert!(sc.correct_fraction >= 0.999 && sc.false_fraction < 1e-3, "{sc:?}");
+    // Tracks end where spheres leave and new ones start where they enter.
+    assert!(l.stats.tracks > s.truth.frame(0).len() + 10, "{:?}", l.stats);
+}
+
+#[test]
+fn predictor_follows_steady_motion() {
+    // Each sphere keeps its own velocity (RMS 1.6 mm per cycle, 0.4 d_s) plus 0.2 mm RMS noise:
+    // without prediction neighbours' steps cross; with it mostly the noise remains.
+    let s = series(SeriesSpec { steady_rms: 1.6, ..paper(8, 0.2) });
+    let r = Some(4.0);
+    let plain =
+        score(&run(&s.detections, LinkParams { search_radius: r, ..Default::default() }).tracks, &s.truth);
+    let l = run(&s.detections, LinkParams { predict: true, search_radius: r, ..Default::default() });
+    let sc = score(&l.tracks, &s.truth);
+    eprintln!("plain {:.5} predict {:.5}", plain.correct_fraction, sc.correct_fraction);
+    assert!(sc.correct_fraction > plain.correct_fraction + 0.01, "{sc:?} vs {plain:?}");
+    assert!(sc.correct_fraction >= 0.99, "{sc:?}");
+}
+
+#[test]
+fn species_never_mix() {
+    // A small sphere sits right where a large one was, and the large one moved far: linking across
+    // species would be the nearest choice.
+    let mk =
+        |f, x, sp: Species| Particle::new(f, [x, 0.0, 0.0], if sp == Species::Small { 4.0 } else { 8.0 }, sp);
+    let t = Positions::new(vec![
+        mk(0, 0.0, Species::Large),
+        mk(0, 20.0, Species::Small),
+        mk(1, 0.1, Species::Small),
+        mk(1, 4.0, Species::Large),
+    ]);
+    let l = run(&t, LinkParams { search_radius: Some(5.0), ..Default::default() });
+    let r = &l.tracks.rows;
+    assert_eq!(r[0].particle, r[3].particle, "large continues");
+    assert_ne!(r[1].particle, r[2].particle, "small cannot be linked 19.9 mm away");
+    assert_ne!(r[0].particle, r[2].particle);
+    // And on a full series, every track keeps one species.
+    let s = series(paper(5, 0.8));
+    let l = run(&s.detections, LinkParams { search_radius: Some(6.0), ..Default::default() });
+    let mut sp: HashMap<u64, Species> = HashMap::new();
+    for p in &l.tracks.rows {
+        assert_eq!(*sp.entry(p.particle.unwrap()).or_insert(p.species), p.species);
+    }
+}
+
+#[test]
+fn bad_input_is_named() {
+    let ok =
+        |s: &str| LinkParams { search_radius: Some(1.0), ..Default::default() }.validate().map(|_| s.len());
+    assert!(ok("x").is_ok());
+    let e = LinkParams { search_radius: Some(-1.0), ..Default::default() }.validate().unwrap_err();
+    assert!(e.to_string().contains("search radius"), "{e}");
+    let e = LinkParams { ambiguity: f64::NAN, ..Default::default() }.validate().unwrap_err();
+    assert!(e.to_string().contains("ambiguity"), "{e}");
+    let settings = LinkParams::default().validate().unwrap();
+    let bar = ProgressBar::hidden();
+    assert!(matches!(link(&Positions::default(), &settings, &bar), Err(LinkError::Empty)));
+    let p = |f, x| Particle::new(f, [x, 0.0, 0.0], 4.0, Species::Small);
+    let e = link(&Positions { rows: vec![p(0, 0.0), p(1, f64::NAN)] }, &settings, &bar).unwrap_err();
+    assert!(e.to_string().contains("row 2") && e.to_string().contains("`x`"), "{e}");
+    let e = link(&Positions { rows: vec![p(1, 0.0), p(0, 1.0)] }, &settings, &bar).unwrap_err();
+    assert!(e.to_string().contains("row 2") && e.to_string().contains("sorted by frame"), "{e}");
+    // A gap in frame numbers is a warning, and memory bridges it.
+    let l = link(&Positions { rows: vec![p(0, 0.0), p(3, 0.1)] }, &settings, &bar).unwrap();
+    assert!(
+        l.warnings.iter().any(|w| w.contains("frame number(s) have no rows") && w.contains("1–2")),
+        "{:?}",
+        l.warnings
+    );
+    assert_eq!(l.tracks.rows[0].particle, l.tracks.rows[1].particle);
+    let l0 = link(
+        &Positions { rows: vec![p(0, 0.0), p(3, 0.1)] },
+        &LinkParams { memory: 1, ..Default::default() }.validate().unwrap(),
+        &bar,
+    )
+    .unwrap();
+    assert_ne!(l0.tracks.rows[0].particle, l0.tracks.rows[1].particle);
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rims-link-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn rims(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_rims")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn cli_links_and_rejects_bad_tables_without_writing() {
+    let s = series(SeriesSpec { miss_rate: 0.02, ..paper(4, 0.2) });
+    let pos = tmp("positions.csv");
+    let out = tmp("tracks.csv");
+    write_positions(&pos, &s.detections).unwrap();
+    let (ok, err) = rims(&["link", pos.to_str().unwrap(), "--out", out.to_str().unwrap(), "--memory", "2"]);
+    assert!(ok, "{err}");
+    assert!(err.contains("tracks") && err.contains("mm"), "{err}");
+    let tracks = read_positions(&out).unwrap();
+    assert!(tracks.has_tracks() && tracks.len() == s.detections.len());
+    assert!(score(&tracks, &s.truth).correct_fraction >= 0.999);
+    let before = std::fs::read(&out).unwrap();
+    let cases = [
+        ("noframe.csv", "x,y,z,diameter,species\n1,2,3,4,small\n", "missing column `frame`"),
+        ("order.csv", "frame,x,y,z,diameter,species\n1,1,2,3,4,small\n0,1,2,3,4,small\n", "line 3"),
+        ("nan.csv", "frame,x,y,z,diameter,species\n0,1,2,3,4,small\n1,NaN,2,3,4,small\n", "line 3"),
+        ("empty.csv", "frame,x,y,z,diameter,species\n", "empty"),
+    ];
+    for (name, text, expect) in cases {
+        let bad = tmp(name);
+        std::fs::write(&bad, text).unwrap();
+        let (ok, err) = rims(&["link", bad.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        assert!(!ok, "{name} must fail");
+        assert!(err.contains(expect) && err.contains(name), "{name}: {err}");
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert_eq!(std::fs::read(&out).unwrap(), before, "{name}: tracks must stay intact");
+    }
+    let (ok, err) =
+        rims(&["link", pos.to_str().unwrap(), "--out", out.to_str().unwrap(), "--search-radius", "0"]);
+    assert!(!ok && err.contains("search radius"), "{err}");
+    // Frame gap: a warning, tracks still written.
+    let gap = tmp("gap.csv");
+    std::fs::write(&gap, "frame,x,y,z,diameter,species\n0,1,2,3,4,small\n2,1.1,2,3,4,small\n").unwrap();
+    let (ok, err) = rims(&["link", gap.to_str().unwrap(), "--out", tmp("gap_tracks.csv").to_str().unwrap()]);
+    assert!(ok && err.contains("warning") && err.contains("no rows"), "{err}");
+    let (ok, err) =
+        rims(&["--quiet", "link", gap.to_str().unwrap(), "--out", tmp("gap_tracks.csv").to_str().unwrap()]);
+    assert!(ok && err.is_empty(), "{err}");
+}
