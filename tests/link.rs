@@ -74,6 +74,11 @@ fn oversized_components_fall_back_to_greedy_and_say_so() {
         run(&s.detections, LinkParams { search_radius: Some(8.0), max_component: 20, ..Default::default() });
     assert!(l.stats.oversized > 0 && l.stats.largest_component > 20, "{:?}", l.stats);
     assert!(l.warnings.iter().any(|w| w.contains("greedily")), "{:?}", l.warnings);
+    // A radius far beyond the spacing: candidate lists are capped, and it still finishes.
+    let l = run(&s.detections, LinkParams { search_radius: Some(60.0), ..Default::default() });
+    assert!(l.stats.capped_candidates > 0, "{:?}", l.stats);
+    assert!(l.warnings.iter().any(|w| w.contains("nearest 24")), "{:?}", l.warnings);
+    assert!(score(&l.tracks, &s.truth).correct_fraction > 0.95);
     assert!(score(&l.tracks, &s.truth).correct_fraction > 0.95);
 }
 
@@ -241,4 +246,83 @@ fn cli_links_and_rejects_bad_tables_without_writing() {
     let (ok, err) =
         rims(&["--quiet", "link", gap.to_str().unwrap(), "--out", tmp("gap_tracks.csv").to_str().unwrap()]);
     assert!(ok && err.is_empty(), "{err}");
+}
+
+/// Stability sweep: fraction of correct links vs RMS step, for two spacings. Writes a CSV table
+/// (`RIMS_LINK_SWEEP`, default `target/link_sweep.csv`). Run via `scripts/bench_link.sh`.
+#[test]
+#[ignore]
+fn sweep() {
+    use std::io::Write;
+    let mut rows = Vec::new();
+    for solid in [0.45, 0.55] {
+        for step_ds in [0.02, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5] {
+            let rms = step_ds * 4.0;
+            let spec = SeriesSpec { n_particles: 1500, solid_fraction: solid, seed: 5, ..paper(6, rms) };
+            let s = series(spec);
+            let r = (2.5 * rms).max(2.4);
+            let t0 = std::time::Instant::now();
+            let l = run(&s.detections, LinkParams { search_radius: Some(r), ..Default::default() });
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            let g = run(
+                &s.detections,
+                LinkParams { search_radius: Some(r), method: Method::Greedy, ..Default::default() },
+            );
+            let (sc, gs) = (score(&l.tracks, &s.truth), score(&g.tracks, &s.truth));
+            let best = best_possible(&s.truth).unwrap();
+            let amb = l.stats.ambiguous_detections as f64 / l.stats.candidate_detections.max(1) as f64;
+            let line = format!(
+                "{solid},{:.3},{step_ds},{:.4},{r:.2},{:.5},{:.5},{:.5},{:.5},{:.4},{:.1}",
+                s.spacing[0],
+                rms / s.spacing[0],
+                sc.correct_fraction,
+                gs.correct_fraction,
+                best.fraction,
+                sc.covered_first_to_last,
+                amb,
+                ms
+            );
+            eprintln!("{line}");
+            rows.push(line);
+        }
+    }
+    let path = std::env::var("RIMS_LINK_SWEEP").unwrap_or_else(|_| "target/link_sweep.csv".into());
+    rims::io::write_atomic(std::path::Path::new(&path), |w| {
+        writeln!(
+            w,
+            "solid_fraction,spacing_small_mm,rms_step_ds,rms_step_over_spacing,search_radius_mm,rims_correct,\
+             greedy_correct,best_possible,rims_covered_first_to_last,rims_ambiguous_detections,rims_ms"
+        )?;
+        rows.iter().try_for_each(|r| writeln!(w, "{r}"))
+    })
+    .unwrap();
+    eprintln!("wrote {path}");
+}
+
+/// Benchmark: 1,000 cycles × 1,500 particles (RMS step 0.05 d_s). Prints times; asserts quality only.
+#[test]
+#[ignore]
+fn bench_1000_cycles() {
+    let t0 = std::time::Instant::now();
+    let s = series(SeriesSpec { frames: 1000, rms_step: 0.2, cage: 0.2, seed: 9, ..Default::default() });
+    eprintln!("generated {} detections in {:.2} s", s.detections.len(), t0.elapsed().as_secs_f64());
+    for (name, params) in [
+        ("default", LinkParams::default()),
+        ("drift+predict", LinkParams { drift: true, predict: true, ..Default::default() }),
+    ] {
+        let t0 = std::time::Instant::now();
+        let l = run(&s.detections, params);
+        let secs = t0.elapsed().as_secs_f64();
+        let t1 = std::time::Instant::now();
+        let sc = score(&l.tracks, &s.truth);
+        eprintln!(
+            "link {name}: {secs:.2} s for 1,000 cycles × 1,500 particles ({:.2} ms per cycle); correct {:.5}, \
+             covered {:.4}; scoring {:.2} s",
+            secs * 1e3 / 1000.0,
+            sc.correct_fraction,
+            sc.covered_first_to_last,
+            t1.elapsed().as_secs_f64()
+        );
+        assert!(sc.correct_fraction >= 0.999);
+    }
 }

@@ -258,4 +258,20 @@ mod tests {
         }
         assert!(feasible > 100, "{feasible}");
     }
+
+    #[test]
+    fn link_pairs_prefers_the_cheaper_total_and_breaks_only_when_cheaper() {
+        // Tracks 0, 1 and detections 0, 1: crossing (0→1, 1→0) costs 1 + 1, straight 0→0, 1→1
+        // costs 0.5 + 3: the crossing wins.
+        let edges = [(0, 0, 0.5), (0, 1, 1.0), (1, 0, 1.0), (1, 1, 3.0)];
+        let (mut links, cost) = link_pairs(2, 2, &edges, 10.0, None);
+        links.sort_by_key(|l| l.0);
+        assert_eq!(links, vec![(0, 1, 1.0), (1, 0, 1.0)]);
+        assert_eq!(cost, 2.0);
+        // With no-link at 1.2 per end/start, linking 1→1 (3.0) loses to ending + starting (2.4).
+        let (mut links, cost) = link_pairs(2, 2, &edges, 1.2, Some((0, 1)));
+        links.sort_by_key(|l| l.0);
+        assert_eq!(links, vec![(0, 0, 0.5)]);
+        assert!((cost - (0.5 + 2.4)).abs() < 1e-12);
+    }
 }

@@ -27,9 +27,13 @@ use crate::table::{Particle, Positions, Species};
 use indicatif::ProgressBar;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
+use std::num::NonZeroUsize;
 
 /// Components up to this many nodes (tracks + detections) get the ambiguity check.
 pub const AMBIGUITY_CHECK_NODES: usize = 64;
+/// Candidates kept per track (the nearest), so a search radius far beyond the spacing cannot make
+/// the candidate lists, and memory, grow with the square of the particle count.
+pub const MAX_CANDIDATES: NonZeroUsize = NonZeroUsize::new(24).unwrap();
 /// Cost of ending or starting a track, in units of R².
 const NO_LINK: f64 = 0.6;
 /// Drift re-estimation rounds per pair of cycles, and the change (mm) that counts as converged.
@@ -158,6 +162,8 @@ pub struct LinkStats {
     pub ambiguous_detections: usize,
     /// Detections with at least one candidate track.
     pub candidate_detections: usize,
+    /// Track predictions whose candidate list was cut to the [`MAX_CANDIDATES`] nearest.
+    pub capped_candidates: usize,
     /// Components over `max_component`, linked greedily.
     pub oversized: usize,
     pub largest_component: usize,
@@ -239,6 +245,7 @@ struct StepOut {
     ambiguous: usize,
     ambiguous_dets: usize,
     dets: usize,
+    capped: usize,
     oversized: usize,
     largest: usize,
 }
@@ -277,7 +284,12 @@ impl Step<'_> {
             .with_min_len(256)
             .map(|(p, &dt)| {
                 let dt = dt as f64;
-                let found = tree.query(p).within::<SquaredEuclidean<f64>>(self.r2 * dt).unsorted().execute();
+                let found = tree
+                    .query(p)
+                    .nearest_n::<SquaredEuclidean<f64>>(MAX_CANDIDATES)
+                    .within(self.r2 * dt)
+                    .unsorted()
+                    .execute();
                 found.into_iter().map(|hit| (hit.item as usize, hit.distance / dt)).collect()
             })
             .collect()
@@ -293,6 +305,7 @@ impl Step<'_> {
                 (0..self.dets.len())
                     .map(|j| (j, d2(*p, self.dets[j]) / dt))
                     .filter(|&(_, c)| c <= self.r2)
+                    .take(MAX_CANDIDATES.get())
                     .collect()
             })
             .collect()
@@ -344,6 +357,7 @@ impl Step<'_> {
 
     fn run(&self, settings: &LinkParams) -> StepOut {
         let cand = self.candidates();
+        let capped = cand.iter().filter(|c| c.len() >= MAX_CANDIDATES.get()).count();
         let comps = self.components(&cand);
         let margin = settings.ambiguity * self.r2;
         let solved: Vec<Solved> = comps
@@ -365,7 +379,7 @@ impl Step<'_> {
                 (links, ambiguous, oversized, size, c.dets.len())
             })
             .collect();
-        let mut out = StepOut { components: solved.len(), ..Default::default() };
+        let mut out = StepOut { components: solved.len(), capped, ..Default::default() };
         for (links, amb, over, size, dets) in solved {
             out.links.extend(links);
             out.ambiguous += amb as usize;
@@ -559,6 +573,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             stats.ambiguous_detections += out.ambiguous_dets;
             stats.candidate_detections += out.dets;
             stats.oversized += out.oversized;
+            stats.capped_candidates += out.capped;
             stats.largest_component = stats.largest_component.max(out.largest);
             let mut det_track = vec![usize::MAX; dets[sp].len()];
             for &(i, j, _) in &out.links {
@@ -630,6 +645,13 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             "{} component(s) had more than {} tracks + detections (largest {}) and were linked greedily \
              (nearest first) instead of optimally: reduce --search-radius",
             stats.oversized, s.max_component, stats.largest_component
+        ));
+    }
+    if stats.capped_candidates > 0 {
+        warnings.push(format!(
+            "{} track prediction(s) had more than {MAX_CANDIDATES} detections within the search radius; only \
+             the nearest {MAX_CANDIDATES} were considered: the radius is far beyond the spacing",
+            stats.capped_candidates
         ));
     }
     if not_converged > 0 {

@@ -407,3 +407,81 @@ pub fn best_possible(truth: &Positions) -> Result<BestPossible, ScoreError> {
     out.fraction = ratio(out.correct, out.true_links);
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::table::Particle;
+
+    fn pt(frame: u32, x: f64, id: u64) -> Particle {
+        let mut p = Particle::new(frame, [x, 0.0, 0.0], 4.0, Species::Small);
+        p.particle = Some(id);
+        p
+    }
+
+    fn settings() -> ScoreSettings {
+        ScoreParams { tolerance: 0.5, gate: None }.validate().unwrap()
+    }
+
+    #[test]
+    fn perfect_tracks_score_one() {
+        let truth = Positions::new((0..5).flat_map(|f| [pt(f, 0.0, 1), pt(f, 10.0, 2)]).collect());
+        let mut tracks = truth.clone();
+        tracks.rows.iter_mut().for_each(|p| p.particle = Some(p.particle.unwrap() + 100));
+        let s = score_links(&tracks, &truth, &settings()).unwrap();
+        assert_eq!((s.reference_links, s.correct_links, s.false_links), (8, 8, 0));
+        assert_eq!([s.correct_fraction, s.completeness, s.covered_first_to_last], [1.0; 3]);
+        assert_eq!([s.alpha, s.beta, s.jaccard_detections, s.jaccard_tracks], [1.0; 4]);
+    }
+
+    #[test]
+    fn a_swap_scores_as_derived_by_hand() {
+        // Two particles at x = 0 and x = 10 over 4 frames; the tracks swap identities at frame 2.
+        let truth = Positions::new((0..4).flat_map(|f| [pt(f, 0.0, 1), pt(f, 10.0, 2)]).collect());
+        let tracks = Positions::new(
+            (0..4)
+                .flat_map(|f| [pt(f, 0.0, if f < 2 { 7 } else { 8 }), pt(f, 10.0, if f < 2 { 8 } else { 7 })])
+                .collect(),
+        );
+        let s = score_links(&tracks, &truth, &settings()).unwrap();
+        assert_eq!((s.reference_links, s.track_links, s.correct_links, s.false_links), (6, 6, 4, 2));
+        assert!((s.completeness - 0.5).abs() < 1e-12 && s.covered_first_to_last == 0.0);
+        // Each true track pairs with a track sharing 2 of 4 frames: d = 2ε each, d(X, ∅) = 8ε.
+        assert!((s.alpha - 0.5).abs() < 1e-12 && (s.beta - 0.5).abs() < 1e-12, "{s:?}");
+        assert!((s.jaccard_detections - 1.0 / 3.0).abs() < 1e-12 && s.jaccard_tracks == 1.0, "{s:?}");
+    }
+
+    #[test]
+    fn a_spurious_track_lowers_beta_not_alpha() {
+        let truth = Positions::new(vec![pt(0, 0.0, 1), pt(1, 0.1, 1)]);
+        let tracks = Positions::new(vec![pt(0, 0.0, 5), pt(0, 30.0, 6), pt(1, 0.1, 5), pt(1, 30.0, 6)]);
+        let s = score_links(&tracks, &truth, &settings()).unwrap();
+        assert!((s.alpha - 1.0).abs() < 1e-12, "{s:?}");
+        assert!((s.beta - 0.5).abs() < 1e-12 && (s.jaccard_detections - 0.5).abs() < 1e-12, "{s:?}");
+        assert!((s.jaccard_tracks - 0.5).abs() < 1e-12 && s.false_links == 1, "{s:?}");
+    }
+
+    #[test]
+    fn best_possible_takes_the_cheaper_crossing() {
+        // Identity costs 2·2.1² = 8.82 mm², the swap 2·1.9² = 7.22 mm²: the optimum is wrong twice.
+        let truth = Positions::new(vec![pt(0, 0.0, 1), pt(0, 4.0, 2), pt(1, 2.1, 1), pt(1, 1.9, 2)]);
+        let b = best_possible(&truth).unwrap();
+        assert_eq!((b.true_links, b.correct), (2, 0));
+        let truth = Positions::new(vec![pt(0, 0.0, 1), pt(0, 4.0, 2), pt(1, 1.9, 1), pt(1, 2.1, 2)]);
+        assert_eq!(best_possible(&truth).unwrap().fraction, 1.0);
+    }
+
+    #[test]
+    fn bad_tables_are_named() {
+        let truth = Positions::new(vec![pt(0, 0.0, 1)]);
+        let mut no_id = truth.clone();
+        no_id.rows[0].particle = None;
+        let e = score_links(&no_id, &truth, &settings()).unwrap_err().to_string();
+        assert!(e.contains("tracks") && e.contains("row 1") && e.contains("particle"), "{e}");
+        let twice = Positions::new(vec![pt(0, 0.0, 1), pt(0, 5.0, 1)]);
+        let e = score_links(&truth, &twice, &settings()).unwrap_err().to_string();
+        assert!(e.contains("truth") && e.contains("row 2") && e.contains("twice"), "{e}");
+        let e = ScoreParams { tolerance: 0.0, gate: None }.validate().unwrap_err().to_string();
+        assert!(e.contains("tolerance"), "{e}");
+    }
+}
