@@ -325,4 +325,14 @@ fn bench_1000_cycles() {
         );
         assert!(sc.correct_fraction >= 0.999);
     }
+    // Solver cost on big components: R = 8 mm joins each species into one component per cycle.
+    let s = series(SeriesSpec { frames: 20, rms_step: 0.8, cage: 0.2, seed: 9, ..Default::default() });
+    let t0 = std::time::Instant::now();
+    let l = run(&s.detections, LinkParams { search_radius: Some(8.0), ..Default::default() });
+    eprintln!(
+        "R = 8 mm: {:.1} ms per cycle, largest component {} nodes, {} components over 20 cycles",
+        t0.elapsed().as_secs_f64() * 1e3 / 20.0,
+        l.stats.largest_component,
+        l.stats.components
+    );
 }

@@ -366,15 +366,15 @@ impl Step<'_> {
             .map(|c| {
                 let size = c.tracks.len() + c.dets.len();
                 let oversized = size > settings.max_component;
-                let local = if settings.method == Method::Greedy || oversized {
-                    greedy(c.tracks.len(), c.dets.len(), &c.edges)
+                let (local, best) = if settings.method == Method::Greedy || oversized {
+                    (greedy(c.tracks.len(), c.dets.len(), &c.edges), 0.0)
                 } else {
-                    optimal(c, self.r2, None).0
+                    optimal(c, self.r2, None)
                 };
                 let ambiguous = settings.method == Method::Assignment
                     && !oversized
                     && (size > AMBIGUITY_CHECK_NODES
-                        || (size > 2 && is_ambiguous(c, self.r2, margin, &local)));
+                        || (size > 2 && is_ambiguous(c, self.r2, best + margin, &local)));
                 let links = local.into_iter().map(|(i, j, w)| (c.tracks[i], c.dets[j], w)).collect();
                 (links, ambiguous, oversized, size, c.dets.len())
             })
@@ -397,9 +397,9 @@ fn optimal(c: &Component, r2: f64, forbid: Option<(usize, usize)>) -> (Vec<(usiz
     assign::link_pairs(c.tracks.len(), c.dets.len(), &c.edges, NO_LINK * r2, forbid)
 }
 
-fn is_ambiguous(c: &Component, r2: f64, margin: f64, links: &[(usize, usize, f64)]) -> bool {
-    let best = optimal(c, r2, None).1;
-    links.iter().any(|&(i, j, _)| optimal(c, r2, Some((i, j))).1 - best <= margin)
+/// Whether forbidding any one chosen link leaves an assignment costing at most `limit`.
+fn is_ambiguous(c: &Component, r2: f64, limit: f64, links: &[(usize, usize, f64)]) -> bool {
+    links.iter().any(|&(i, j, _)| optimal(c, r2, Some((i, j))).1 <= limit)
 }
 
 fn greedy(n: usize, m: usize, edges: &[(usize, usize, f64)]) -> Vec<(usize, usize, f64)> {

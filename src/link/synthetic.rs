@@ -4,12 +4,14 @@
 //! Spheres of two sizes start on jittered FCC lattices (large at the bottom, small above, as in the
 //! experiment's layered start), spaced so the solid fraction is `solid_fraction`. Each cycle every
 //! sphere takes a random step (Gaussian, optionally a mixture with a wider tail), optionally caged
-//! (pulled back toward its lattice site, so the packing keeps its spacing over many cycles), plus a
-//! bulk drift and a shear offset growing with height. Detections are the true positions with
+//! (pulled back toward its starting position, so the packing keeps its spacing over many cycles),
+//! plus a bulk drift and a shear offset growing with height. [`evolve`] does the same from given
+//! starting positions (a real packing). Detections are the true positions with
 //! optional noise, minus random misses, restricted to a field of view (spheres leave and enter).
 //! Spheres may overlap as they wander: this tests linking, not packing physics.
 
 use crate::table::{Particle, Positions, Species};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
@@ -85,7 +87,7 @@ impl Default for SeriesSpec {
 pub struct Series {
     pub truth: Positions,
     pub detections: Positions,
-    /// Nearest-neighbour spacing of the starting lattices [small, large], mm.
+    /// Median nearest-neighbour distance at the start, per species [small, large], mm.
     pub spacing: [f64; 2],
 }
 
@@ -197,18 +199,69 @@ pub fn generate(spec: &SeriesSpec) -> Result<Series, SeriesError> {
     let small = fcc_sites(spacing[0], spec.box_mm, 0.5 * ds, top + 0.5 * (spacing[0] - ds), n_small);
     sites.extend(small.into_iter().map(|p| (p, Species::Small, ds)));
     // Jitter within the free gap so starting spheres do not overlap.
-    let mut u: Vec<[f64; 3]> = sites
+    let start: Vec<Particle> = sites
         .iter()
-        .map(|&(_, sp, d)| {
+        .map(|&(site, sp, d)| {
             let gap = spacing[sp.index()] - d;
-            std::array::from_fn(|_| (rng.random::<f64>() - 0.5) * gap / 3f64.sqrt())
+            let p = std::array::from_fn(|c| site[c] + (rng.random::<f64>() - 0.5) * gap / 3f64.sqrt());
+            Particle::new(0, p, d, sp)
         })
         .collect();
+    evolve_with(&start, spec, &mut rng)
+}
+
+/// A series starting from given positions (e.g. a relaxed packing): frame 0 is `start`, each sphere
+/// caged toward its starting position. `n_particles`, `phi`, `solid_fraction` and `diameters` of the
+/// spec are not used.
+pub fn evolve(start: &[Particle], spec: &SeriesSpec) -> Result<Series, SeriesError> {
+    spec.check()?;
+    for (k, p) in start.iter().enumerate() {
+        if !(p.xyz().iter().all(|v| v.is_finite()) && p.diameter > 0.0) {
+            return Err(SeriesError::Bad {
+                name: "start position",
+                value: k as f64,
+                problem: "row is not finite",
+            });
+        }
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.seed);
+    evolve_with(start, spec, &mut rng)
+}
+
+/// Median nearest-neighbour distance among the spheres of one species (0 if fewer than two).
+fn spacing_of(start: &[Particle], sp: Species) -> f64 {
+    let pts: Vec<[f64; 3]> = start.iter().filter(|p| p.species == sp).map(|p| p.xyz()).collect();
+    if pts.len() < 2 {
+        return 0.0;
+    }
+    let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(&pts) else { return 0.0 };
+    let two = std::num::NonZeroUsize::new(2).expect("2 > 0");
+    let mut nn: Vec<f64> = pts
+        .iter()
+        .filter_map(|p| {
+            let hits = tree.query(p).nearest_n::<SquaredEuclidean<f64>>(two).execute();
+            hits.iter().map(|h| h.distance).fold(None, |a: Option<f64>, d| Some(a.map_or(d, |a| a.max(d))))
+        })
+        .map(f64::sqrt)
+        .collect();
+    nn.sort_by(f64::total_cmp);
+    nn[nn.len() / 2]
+}
+
+fn evolve_with(
+    start: &[Particle],
+    spec: &SeriesSpec,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<Series, SeriesError> {
+    let spacing = Species::BOTH.map(|sp| spacing_of(start, sp));
+    let sites: Vec<([f64; 3], Species, f64)> =
+        start.iter().map(|p| (p.xyz(), p.species, p.diameter)).collect();
+    let mut u = vec![[0.0f64; 3]; sites.len()];
     let sigma = spec.rms_step / 3f64.sqrt();
     let steady: Vec<[f64; 3]> = (0..sites.len())
         .map(|_| {
             std::array::from_fn(|_| {
-                let e: f64 = StandardNormal.sample(&mut rng);
+                let e: f64 = StandardNormal.sample(rng);
                 e * spec.steady_rms / 3f64.sqrt()
             })
         })
@@ -225,7 +278,7 @@ pub fn generate(spec: &SeriesSpec) -> Result<Series, SeriesError> {
             for (k, &(site, _, _)) in sites.iter().enumerate() {
                 let scale = if rng.random::<f64>() < spec.tail_fraction { spec.tail_scale } else { 1.0 };
                 for uc in u[k].iter_mut() {
-                    let xi: f64 = StandardNormal.sample(&mut rng);
+                    let xi: f64 = StandardNormal.sample(rng);
                     *uc += -spec.cage * *uc + sigma * scale * xi;
                 }
                 let z = site[2] + u[k][2] + offset[k][2];
@@ -247,7 +300,7 @@ pub fn generate(spec: &SeriesSpec) -> Result<Series, SeriesError> {
                 continue;
             }
             let q: [f64; 3] = std::array::from_fn(|c| {
-                let e: f64 = StandardNormal.sample(&mut rng);
+                let e: f64 = StandardNormal.sample(rng);
                 p[c] + spec.noise * e
             });
             dets.push(Particle::new(frame, q, d, species));
@@ -289,5 +342,22 @@ mod tests {
             .sum::<f64>()
             / a.len() as f64;
         assert!((ms.sqrt() - 0.4).abs() < 0.02, "rms {}", ms.sqrt());
+    }
+
+    #[test]
+    fn evolve_starts_from_the_given_packing() {
+        let start: Vec<Particle> =
+            (0..20).map(|k| Particle::new(0, [5.0 * k as f64, 1.0, 2.0], 4.0, Species::Small)).collect();
+        let spec = SeriesSpec { frames: 3, rms_step: 0.1, drift: [1.0, 0.0, 0.0], ..Default::default() };
+        let s = evolve(&start, &spec).unwrap();
+        assert_eq!(
+            s.truth.frame(0).iter().map(|p| p.xyz()).collect::<Vec<_>>(),
+            start.iter().map(|p| p.xyz()).collect::<Vec<_>>()
+        );
+        assert!((s.spacing[0] - 5.0).abs() < 1e-12 && s.spacing[1] == 0.0);
+        let mean_dx: f64 = s.truth.frame(2).iter().zip(&start).map(|(p, q)| p.x - q.x).sum::<f64>() / 20.0;
+        assert!((mean_dx - 2.0).abs() < 0.1, "{mean_dx}");
+        let bad = SeriesSpec { miss_rate: 1.5, ..Default::default() };
+        assert!(evolve(&start, &bad).unwrap_err().to_string().contains("miss_rate"));
     }
 }
