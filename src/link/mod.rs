@@ -15,7 +15,8 @@
 //!
 //! Ambiguity. A component is ambiguous when a different set of links costs at most
 //! `ambiguity · R²` more than the optimum (checked by forbidding each chosen link in turn and
-//! re-solving, for components up to [`AMBIGUITY_CHECK_NODES`] nodes; larger ones count as ambiguous).
+//! re-solving, for components up to [`AMBIGUITY_CHECK_NODES`] nodes; in larger ones only the
+//! alternatives that change one or two links are priced, which can miss longer exchange cycles).
 //!
 //! Frame numbers with no rows (a gap in `frame`) are not an error: they are cycles without
 //! detections, bridged only when `memory` is large enough, and reported in a warning.
@@ -373,8 +374,12 @@ impl Step<'_> {
                 };
                 let ambiguous = settings.method == Method::Assignment
                     && !oversized
-                    && (size > AMBIGUITY_CHECK_NODES
-                        || (size > 2 && is_ambiguous(c, self.r2, best + margin, &local)));
+                    && size > 2
+                    && if size > AMBIGUITY_CHECK_NODES {
+                        locally_ambiguous(c, self.r2, margin, &local)
+                    } else {
+                        is_ambiguous(c, self.r2, best + margin, &local)
+                    };
                 let links = local.into_iter().map(|(i, j, w)| (c.tracks[i], c.dets[j], w)).collect();
                 (links, ambiguous, oversized, size, c.dets.len())
             })
@@ -400,6 +405,46 @@ fn optimal(c: &Component, r2: f64, forbid: Option<(usize, usize)>) -> (Vec<(usiz
 /// Whether forbidding any one chosen link leaves an assignment costing at most `limit`.
 fn is_ambiguous(c: &Component, r2: f64, limit: f64, links: &[(usize, usize, f64)]) -> bool {
     links.iter().any(|&(i, j, _)| optimal(c, r2, Some((i, j))).1 <= limit)
+}
+
+/// Alternatives to the chosen links that change one or two of them: a track or a detection taking
+/// another free or linked partner, or a link broken; ambiguous when one costs at most `margin` more.
+fn locally_ambiguous(c: &Component, r2: f64, margin: f64, links: &[(usize, usize, f64)]) -> bool {
+    let (n, m) = (c.tracks.len(), c.dets.len());
+    let mut det_of = vec![usize::MAX; n];
+    let mut track_of = vec![usize::MAX; m];
+    let mut cost_of = vec![0.0; n];
+    for &(i, j, w) in links {
+        det_of[i] = j;
+        track_of[j] = i;
+        cost_of[i] = w;
+    }
+    let edge: std::collections::HashMap<(usize, usize), f64> =
+        c.edges.iter().map(|&(i, j, w)| ((i, j), w)).collect();
+    let break_cost = 2.0 * NO_LINK * r2;
+    links.iter().any(|&(_, _, w)| break_cost - w <= margin)
+        || c.edges.iter().any(|&(i, j2, w2)| {
+            let (j, i2) = (det_of[i], track_of[j2]);
+            if j == j2 {
+                return false;
+            }
+            // Track i takes detection j2 instead of its own (or instead of starting nothing).
+            let base = if j == usize::MAX { 0.0 } else { cost_of[i] };
+            let delta = match i2 {
+                // j2 was free: i moves and its old detection starts a track, or i had none.
+                usize::MAX => w2 - base - if j == usize::MAX { break_cost } else { 0.0 },
+                // j2 belonged to i2: swap partners if i2 can take j, else i2 ends.
+                _ => {
+                    let lost = cost_of[i2];
+                    match (j != usize::MAX).then(|| edge.get(&(i2, j))).flatten() {
+                        Some(&w) => w2 + w - base - lost,
+                        None if j == usize::MAX => w2 - lost,
+                        None => w2 - base - lost + break_cost,
+                    }
+                }
+            };
+            delta <= margin
+        })
 }
 
 fn greedy(n: usize, m: usize, edges: &[(usize, usize, f64)]) -> Vec<(usize, usize, f64)> {
@@ -630,9 +675,8 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
     if stats.components > 0 && stats.ambiguous as f64 > 1e-3 * stats.components as f64 {
         warnings.push(format!(
             "{:.2} % of assignment components ({} of {}, holding {:.2} % of the linkable detections) had \
-             several near-equal-cost assignments (within {} R², or too large to check: over \
-             {AMBIGUITY_CHECK_NODES} nodes): links there are uncertain; steps per cycle are large for the \
-             spacing (--predict or --drift may help if the motion is steady)",
+             several near-equal-cost assignments (within {} R²): links there are uncertain; steps per \
+             cycle are large for the spacing (--predict or --drift may help if the motion is steady)",
             100.0 * stats.ambiguous as f64 / stats.components as f64,
             stats.ambiguous,
             stats.components,
