@@ -44,6 +44,17 @@ fn small_steps_link_almost_perfectly() {
 }
 
 #[test]
+fn localisation_noise_and_misses_at_small_steps() {
+    // As `locate` would deliver: 0.05 mm noise per axis and 1 % missed detections.
+    let s = series(SeriesSpec { noise: 0.05, miss_rate: 0.01, ..paper(12, 0.2) });
+    let l = run(&s.detections, LinkParams::default());
+    let sc = score(&l.tracks, &s.truth);
+    assert_eq!(sc.unmatched_points, 0, "{sc:?}");
+    assert!(sc.correct_fraction >= 0.999 && sc.false_fraction < 1e-3, "{sc:?}");
+    assert!(sc.completeness > 0.985, "{sc:?}");
+}
+
+#[test]
 fn large_steps_stay_within_half_a_point_of_the_best_possible() {
     // RMS 0.2 d_s with 5 % of steps three times wider (tails well beyond 0.5 d_s).
     let s = series(SeriesSpec { tail_fraction: 0.05, ..paper(8, 0.8) });

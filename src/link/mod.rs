@@ -170,7 +170,7 @@ pub struct LinkStats {
     pub largest_component: usize,
     /// Search radius used for [small, large], mm.
     pub radius: [f64; 2],
-    /// Drift model per linked frame (the later frame of each pair), when drift removal is on.
+    /// Drift model fitted per pair of cycles (keyed by the later frame), when drift removal is on.
     pub drift: Vec<(u32, Drift)>,
 }
 
@@ -563,6 +563,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         });
         let mut outs: [StepOut; 2] = [StepOut::default(), StepOut::default()];
         let rounds = if s.drift && f_idx > 0 { DRIFT_ROUNDS } else { 1 };
+        let mut fitted = false;
         for round in 0..rounds {
             for sp in 0..2 {
                 let step = Step {
@@ -598,6 +599,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
                 no_fit += 1;
                 break;
             };
+            fitted = true;
             let (zlo, zhi) = samples.iter().fold((f64::MAX, f64::MIN), |(a, b), s| (a.min(s.0), b.max(s.0)));
             let change = d2(fit.at(zlo), drift.at(zlo)).sqrt().max(d2(fit.at(zhi), drift.at(zhi)).sqrt());
             drift = fit;
@@ -608,7 +610,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
                 not_converged += 1;
             }
         }
-        if s.drift && f_idx > 0 {
+        if fitted {
             stats.drift.push((frame, drift));
         }
         for sp in 0..2 {
