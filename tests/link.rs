@@ -190,6 +190,10 @@ fn bad_input_is_named() {
     assert!(e.to_string().contains("row 2") && e.to_string().contains("`x`"), "{e}");
     let e = link(&Positions { rows: vec![p(1, 0.0), p(0, 1.0)] }, &settings, &bar).unwrap_err();
     assert!(e.to_string().contains("row 2") && e.to_string().contains("sorted by frame"), "{e}");
+    // Repeated coordinates (e.g. a duplicated detection) are fine for the per-cycle tree.
+    let dup: Vec<Particle> = (0..2).flat_map(|f| (0..20).map(move |_| p(f, 1.0))).collect();
+    let l = link(&Positions::new(dup), &settings, &bar).unwrap();
+    assert_eq!(l.stats.links, 20);
     // A gap in frame numbers is a warning, and memory bridges it.
     let l = link(&Positions { rows: vec![p(0, 0.0), p(3, 0.1)] }, &settings, &bar).unwrap();
     assert!(
