@@ -12,6 +12,7 @@ pub mod locate;
 pub mod preprocess;
 pub mod score;
 pub mod stats;
+pub mod link;
 pub mod table;
 pub mod volume;
 

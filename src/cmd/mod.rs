@@ -6,6 +6,7 @@ pub mod locate;
 pub mod profile;
 pub mod score;
 pub mod stats;
+pub mod link;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
