@@ -8,6 +8,7 @@
 pub mod geometry;
 pub mod io;
 pub mod table;
+pub mod theory;
 pub mod volume;
 
 pub use geometry::{BoxMm, Grid, VoxelSize};

@@ -1,0 +1,705 @@
+//! Least-squares fits of the segregation equation to data, with model choice.
+//!
+//! * [`fit_profiles`]: S_r, D_r (and κ for the cubic) from a measured φ(z, t) table. The first
+//!   frame is the initial condition; the solver is run from it and its bin averages are compared
+//!   with every later measured value. Levenberg–Marquardt on ln S_r, ln D_r, κ with a forward-
+//!   difference Jacobian; 1σ uncertainties from σ̂²(JᵀJ)⁻¹ at the optimum (σ̂² = RSS/(n − k)).
+//! * [`fit_segregation_times`]: S_r (and κ) from segregation times t̂_s(Φ) at a fixed S_r/D_r, as
+//!   the paper fitted its Fig. 2b.
+//! * Model choice: both fluxes side by side with AIC and BIC; the cubic is reported only when its
+//!   BIC beats the quadratic's by more than 2 (positive evidence), otherwise the simpler
+//!   quadratic.
+//!
+//! Heights: the table's z (any unit, mm for measured profiles) maps to ẑ = z/A with the grain
+//! displacement amplitude A = h·tan θ_max in the same unit ([`Scale`]).
+
+use crate::table::Profiles;
+use crate::theory::flux::{Flux, FluxKind, Normalisation};
+use crate::theory::solve::{Initial, Limiter, Order, SolveError, SolveParams, SolveSettings, solve_observed};
+use indicatif::ProgressBar;
+
+/// How the table's heights map to ẑ = z/A.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Scale {
+    /// A given directly, in the unit of z.
+    Amplitude(f64),
+    /// A = h·tan θ_max, θ_max in degrees, h the fill height (given or the table's top).
+    ThetaMaxDeg(f64),
+}
+
+impl Default for Scale {
+    /// The paper's θ_max = 30°.
+    fn default() -> Self {
+        Scale::ThetaMaxDeg(30.0)
+    }
+}
+
+/// Which models to fit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelChoice {
+    Fixed(FluxKind),
+    /// Fit both, report the simplest the data support.
+    Auto,
+}
+
+/// Raw settings of a profile fit; [`FitParams::validate`] checks them once.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitParams {
+    pub choice: ModelChoice,
+    pub norm: Normalisation,
+    pub scale: Scale,
+    /// Fill height h in the unit of z, for [`Scale::ThetaMaxDeg`]; default: top of the top bin.
+    pub height: Option<f64>,
+    /// Solver cells per data bin (≥ 1).
+    pub refine: usize,
+    pub max_iter: usize,
+}
+
+impl FitParams {
+    pub fn new(choice: ModelChoice) -> Self {
+        Self {
+            choice,
+            norm: Normalisation::Amplitude,
+            scale: Scale::default(),
+            height: None,
+            refine: 4,
+            max_iter: 60,
+        }
+    }
+
+    pub fn validate(self) -> Result<FitSettings, FitError> {
+        match self.scale {
+            Scale::Amplitude(a) if !(a.is_finite() && a > 0.0) => return Err(FitError::Amplitude(a)),
+            Scale::ThetaMaxDeg(t) if !(t.is_finite() && t > 0.0 && t < 90.0) => {
+                return Err(FitError::ThetaMax(t));
+            }
+            _ => {}
+        }
+        if let Some(h) = self.height
+            && !(h.is_finite() && h > 0.0)
+        {
+            return Err(FitError::Height(h));
+        }
+        if self.refine == 0 {
+            return Err(FitError::Refine);
+        }
+        Ok(FitSettings { p: self })
+    }
+}
+
+/// Validated [`FitParams`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitSettings {
+    p: FitParams,
+}
+
+impl FitSettings {
+    pub fn params(&self) -> &FitParams {
+        &self.p
+    }
+}
+
+/// Errors of the fits, naming the frame, height or parameter at fault.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    #[error("amplitude A must be finite and > 0, got {0}")]
+    Amplitude(f64),
+    #[error("theta_max must be in (0, 90) degrees, got {0}")]
+    ThetaMax(f64),
+    #[error("height must be finite and > 0, got {0}")]
+    Height(f64),
+    #[error("refine (solver cells per bin) must be ≥ 1")]
+    Refine,
+    #[error("profiles: need at least 2 frames (the first is the initial condition), found {0}")]
+    TooFewFrames(usize),
+    #[error("profiles: frame {frame} has no height bins")]
+    EmptyFrame { frame: u32 },
+    #[error("profiles: frame {frame}: heights are not evenly spaced (bin at z = {z}): a gap or an odd bin")]
+    UnevenHeights { frame: u32, z: f64 },
+    #[error("profiles: frame {frame} has other height bins than frame {first}")]
+    HeightsDiffer { frame: u32, first: u32 },
+    #[error("profiles: frame {frame} (the initial condition) has a gap: no phi at z = {z}")]
+    Gap { frame: u32, z: f64 },
+    #[error("profiles: frame {frame}, z = {z}: phi = {value} is outside [0, 1]")]
+    PhiRange { frame: u32, z: f64, value: f64 },
+    #[error("{what}: {n} data points cannot fix {k} parameters")]
+    TooFewPoints { what: &'static str, n: usize, k: usize },
+    #[error("segregation times: Φ = {0} must be inside (0, 1)")]
+    TimesPhi(f64),
+    #[error("segregation times: t_s = {0} cycles must be finite and > 0")]
+    TimesValue(f64),
+    #[error("segregation times: {name} must be finite and > 0, got {value}")]
+    TimesSetting { name: &'static str, value: f64 },
+    #[error("segregation time: no steady state within {0} cycles")]
+    NotSteady(u32),
+    #[error("solver: {0}")]
+    Solve(#[from] SolveError),
+}
+
+/// A fitted value and its 1σ uncertainty.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    pub value: f64,
+    pub sigma: f64,
+}
+
+/// One model fitted to the data.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelFit {
+    pub kind: FluxKind,
+    pub flux: Flux,
+    pub sr: Estimate,
+    pub dr: Estimate,
+    /// κ for the cubic.
+    pub kappa: Option<Estimate>,
+    /// Sum of squared residuals and number of residuals.
+    pub rss: f64,
+    pub n: usize,
+    /// Number of fitted parameters.
+    pub k: usize,
+    pub aic: f64,
+    pub bic: f64,
+    pub iterations: usize,
+}
+
+/// All fitted models and the chosen one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitReport {
+    pub fits: Vec<ModelFit>,
+    pub chosen: usize,
+}
+
+impl FitReport {
+    pub fn best(&self) -> &ModelFit {
+        &self.fits[self.chosen]
+    }
+}
+
+/// Average a solution's snapshots over `bins` equal bins (cells must be a multiple of bins).
+pub fn bin_solution(sol: &crate::theory::Solution, bins: usize) -> Vec<Vec<f64>> {
+    let per = (sol.zhat.len() / bins).max(1);
+    sol.phi.iter().map(|s| s.chunks(per).map(|c| c.iter().sum::<f64>() / c.len() as f64).collect()).collect()
+}
+
+/// The measured table reshaped for fitting.
+struct Data {
+    bins: usize,
+    /// Domain height in ẑ.
+    height_hat: f64,
+    initial: Vec<f64>,
+    /// (cycles after the first frame, bin, φ).
+    obs: Vec<(usize, usize, f64)>,
+    last: usize,
+}
+
+fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
+    let frames: Vec<(u32, &[crate::table::ProfileRow])> = table.frames().collect();
+    if frames.len() < 2 {
+        return Err(FitError::TooFewFrames(frames.len()));
+    }
+    let (first, rows0) = frames[0];
+    let zs: Vec<f64> = rows0.iter().map(|r| r.z).collect();
+    if zs.is_empty() {
+        return Err(FitError::EmptyFrame { frame: first });
+    }
+    let dz = if zs.len() > 1 { zs[1] - zs[0] } else { 2.0 * zs[0] };
+    if !(dz > 0.0) {
+        return Err(FitError::UnevenHeights { frame: first, z: zs[0] });
+    }
+    for (i, &z) in zs.iter().enumerate() {
+        if (z - (zs[0] + i as f64 * dz)).abs() > 1e-3 * dz {
+            return Err(FitError::UnevenHeights { frame: first, z });
+        }
+    }
+    let bottom = zs[0] - 0.5 * dz;
+    let top = zs[zs.len() - 1] + 0.5 * dz;
+    let a = match s.p.scale {
+        Scale::Amplitude(a) => a,
+        Scale::ThetaMaxDeg(t) => s.p.height.unwrap_or(top) * t.to_radians().tan(),
+    };
+    let mut initial = Vec::with_capacity(zs.len());
+    let mut obs = Vec::new();
+    let mut last = 0;
+    for &(frame, rows) in &frames {
+        if rows.len() != zs.len() || rows.iter().zip(&zs).any(|(r, z)| (r.z - z).abs() > 1e-3 * dz) {
+            return Err(FitError::HeightsDiffer { frame, first });
+        }
+        for (bin, r) in rows.iter().enumerate() {
+            match r.phi {
+                Some(v) if !(0.0..=1.0).contains(&v) => {
+                    return Err(FitError::PhiRange { frame, z: r.z, value: v });
+                }
+                Some(v) if frame == first => initial.push(v),
+                Some(v) => {
+                    let t = (frame - first) as usize;
+                    obs.push((t, bin, v));
+                    last = last.max(t);
+                }
+                None if frame == first => return Err(FitError::Gap { frame, z: r.z }),
+                None => {}
+            }
+        }
+    }
+    Ok(Data { bins: zs.len(), height_hat: (top - bottom) / a, initial, obs, last })
+}
+
+/// Model parameters x = [ln S_r, ln D_r, κ] (κ only for the cubic) → flux and coefficients.
+fn unpack(kind: FluxKind, norm: Normalisation, x: &[f64]) -> (Flux, f64, f64) {
+    let flux = match kind {
+        FluxKind::Quadratic => Flux::Quadratic,
+        FluxKind::Cubic => {
+            let k = x[2].clamp(0.0, KAPPA_MAX);
+            Flux::Cubic { kappa: k, a: crate::theory::flux::a_kappa(k, norm), norm }
+        }
+    };
+    (flux, x[0].exp(), x[1].exp())
+}
+
+const KAPPA_MAX: f64 = 0.995;
+
+/// Largest step in ln S_r per iteration; the time step is fixed from it so the Jacobian sees a
+/// smooth model (a CFL-chosen step would jump as S_r crosses step-count boundaries).
+const MAX_LN_STEP: f64 = 0.5;
+
+fn fixed_dt(flux_bound: f64, sr: f64, dz: f64) -> f64 {
+    let dt = 0.45 * dz / (sr * MAX_LN_STEP.exp() * 1.01 * flux_bound);
+    1.0 / (1.0 / dt.min(1.0)).ceil()
+}
+
+fn profile_residuals(
+    d: &Data,
+    s: &FitSettings,
+    kind: FluxKind,
+    x: &[f64],
+    dt: f64,
+) -> Result<Vec<f64>, FitError> {
+    let (flux, sr, dr) = unpack(kind, s.p.norm, x);
+    let mut p = SolveParams::new(flux, sr, dr, d.height_hat, 0.0, d.last as u32);
+    p.cells = d.bins * s.p.refine;
+    p.initial = Initial::Profile(d.initial.clone());
+    p.order = Order::Second(Limiter::VanLeer);
+    p.max_dt = Some(dt);
+    let settings = p.validate()?;
+    let sol = crate::theory::solve::solve(&settings, &ProgressBar::hidden());
+    let binned = bin_solution(&sol, d.bins);
+    Ok(d.obs.iter().map(|&(t, b, v)| binned[t][b] - v).collect())
+}
+
+/// Solve the k×k system A x = b (Gaussian elimination with partial pivoting); None if singular.
+fn solve_small(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {
+    let n = b.len();
+    for c in 0..n {
+        let piv = (c..n).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs()))?;
+        if a[piv][c].abs() < 1e-300 {
+            return None;
+        }
+        a.swap(c, piv);
+        b.swap(c, piv);
+        for r in c + 1..n {
+            let f = a[r][c] / a[c][c];
+            for k in c..n {
+                a[r][k] -= f * a[c][k];
+            }
+            b[r] -= f * b[c];
+        }
+    }
+    let mut x = vec![0.0; n];
+    for r in (0..n).rev() {
+        let s: f64 = (r + 1..n).map(|k| a[r][k] * x[k]).sum();
+        x[r] = (b[r] - s) / a[r][r];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+fn inverse(a: &[Vec<f64>]) -> Option<Vec<Vec<f64>>> {
+    let n = a.len();
+    let mut cols = Vec::with_capacity(n);
+    for c in 0..n {
+        let e: Vec<f64> = (0..n).map(|i| if i == c { 1.0 } else { 0.0 }).collect();
+        cols.push(solve_small(a.to_vec(), e)?);
+    }
+    Some((0..n).map(|i| (0..n).map(|j| cols[j][i]).collect()).collect())
+}
+
+struct LmResult {
+    x: Vec<f64>,
+    rss: f64,
+    n: usize,
+    cov: Vec<Vec<f64>>,
+    iterations: usize,
+}
+
+/// Levenberg–Marquardt with a forward-difference Jacobian. `resid(x, dt)`; `dt_of(x)` fixes the
+/// time step for one iteration; `bounds` clamps each parameter.
+fn levenberg_marquardt(
+    mut x: Vec<f64>,
+    bounds: &[(f64, f64)],
+    max_iter: usize,
+    dt_of: impl Fn(&[f64]) -> f64,
+    resid: impl Fn(&[f64], f64) -> Result<Vec<f64>, FitError>,
+    bar: &ProgressBar,
+) -> Result<LmResult, FitError> {
+    let k = x.len();
+    let sq = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
+    let mut lambda = 1e-3;
+    let mut iterations = 0;
+    let jac_at = |x: &[f64], dt: f64, r0: &[f64]| -> Result<Vec<Vec<f64>>, FitError> {
+        let mut cols = Vec::with_capacity(k);
+        for j in 0..k {
+            let mut xp = x.to_vec();
+            let mut h = 1e-5 * x[j].abs().max(1.0);
+            if xp[j] + h > bounds[j].1 {
+                h = -h;
+            }
+            xp[j] += h;
+            let rp = resid(&xp, dt)?;
+            cols.push(rp.iter().zip(r0).map(|(a, b)| (a - b) / h).collect::<Vec<f64>>());
+        }
+        Ok(cols)
+    };
+    let normal = |cols: &[Vec<f64>], r: &[f64]| {
+        let jtj: Vec<Vec<f64>> = (0..k)
+            .map(|a| (0..k).map(|b| cols[a].iter().zip(&cols[b]).map(|(p, q)| p * q).sum()).collect())
+            .collect();
+        let jtr: Vec<f64> = (0..k).map(|a| cols[a].iter().zip(r).map(|(p, q)| p * q).sum()).collect();
+        (jtj, jtr)
+    };
+    loop {
+        iterations += 1;
+        bar.inc(1);
+        let dt = dt_of(&x);
+        let r = resid(&x, dt)?;
+        let rss = sq(&r);
+        let cols = jac_at(&x, dt, &r)?;
+        let (jtj, jtr) = normal(&cols, &r);
+        let mut improved = false;
+        let mut step_small = false;
+        for _ in 0..12 {
+            let mut a = jtj.clone();
+            for (i, row) in a.iter_mut().enumerate() {
+                row[i] += lambda * jtj[i][i].max(1e-12);
+            }
+            let Some(mut delta) = solve_small(a, jtr.iter().map(|v| -v).collect()) else {
+                lambda *= 10.0;
+                continue;
+            };
+            if delta[0].abs() > MAX_LN_STEP {
+                let f = MAX_LN_STEP / delta[0].abs();
+                delta.iter_mut().for_each(|d| *d *= f);
+            }
+            let xn: Vec<f64> =
+                x.iter().zip(&delta).zip(bounds).map(|((v, d), (lo, hi))| (v + d).clamp(*lo, *hi)).collect();
+            let rn = resid(&xn, dt)?;
+            let rss_n = sq(&rn);
+            if rss_n < rss {
+                step_small =
+                    x.iter().zip(&xn).all(|(a, b)| (a - b).abs() < 1e-7) || (rss - rss_n) < 1e-10 * rss;
+                x = xn;
+                lambda = (lambda * 0.3).max(1e-9);
+                improved = true;
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved || step_small || iterations >= max_iter {
+            break;
+        }
+    }
+    // Covariance at the optimum.
+    let dt = dt_of(&x);
+    let r = resid(&x, dt)?;
+    let n = r.len();
+    let rss = sq(&r);
+    let cols = jac_at(&x, dt, &r)?;
+    let (jtj, _) = normal(&cols, &r);
+    let s2 = rss / (n - k) as f64;
+    let cov = inverse(&jtj)
+        .map(|inv| inv.iter().map(|row| row.iter().map(|v| v * s2).collect()).collect())
+        .unwrap_or_else(|| vec![vec![f64::INFINITY; k]; k]);
+    Ok(LmResult { x, rss, n, cov, iterations })
+}
+
+fn criteria(rss: f64, n: usize, k: usize) -> (f64, f64) {
+    // Gaussian errors of unknown variance; a floor keeps ln finite for an exact fit.
+    let base = n as f64 * (rss / n as f64).max(1e-300).ln();
+    (base + 2.0 * k as f64, base + k as f64 * (n as f64).ln())
+}
+
+fn sigma(cov: &[Vec<f64>], i: usize) -> f64 {
+    let v = cov[i][i];
+    if v.is_finite() && v >= 0.0 { v.sqrt() } else { f64::INFINITY }
+}
+
+fn fit_one(d: &Data, s: &FitSettings, kind: FluxKind, bar: &ProgressBar) -> Result<ModelFit, FitError> {
+    let k = match kind {
+        FluxKind::Quadratic => 2,
+        FluxKind::Cubic => 3,
+    };
+    if d.obs.len() <= k {
+        return Err(FitError::TooFewPoints { what: "profiles", n: d.obs.len(), k });
+    }
+    let dz = d.height_hat / (d.bins * s.p.refine) as f64;
+    let speed_bound = if kind == FluxKind::Cubic { 27.0 / 16.0 } else { 1.0 };
+    let dt_of = |x: &[f64]| fixed_dt(speed_bound, x[0].exp(), dz);
+    let resid = |x: &[f64], dt: f64| profile_residuals(d, s, kind, x, dt);
+    // Coarse start: a grid in S_r and S_r/D_r (κ = ½), the best one seeds Levenberg–Marquardt.
+    let mut start = vec![(0.01f64).ln(), (0.01f64 / 25.0).ln(), 0.5];
+    let mut best = f64::INFINITY;
+    for sr in [0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2] {
+        for ratio in [5.0, 20.0, 80.0] {
+            let x = vec![f64::ln(sr), f64::ln(sr / ratio), 0.5];
+            let r = resid(&x[..k], dt_of(&x))?;
+            let rss: f64 = r.iter().map(|v| v * v).sum();
+            if rss < best {
+                best = rss;
+                start = x;
+            }
+        }
+    }
+    start.truncate(k);
+    let bounds = [(-20.0, 3.0), (-30.0, 3.0), (0.0, KAPPA_MAX)];
+    let lm = levenberg_marquardt(start, &bounds[..k], s.p.max_iter, dt_of, resid, bar)?;
+    let (flux, sr, dr) = unpack(kind, s.p.norm, &lm.x);
+    let (aic, bic) = criteria(lm.rss, lm.n, k);
+    Ok(ModelFit {
+        kind,
+        flux,
+        sr: Estimate { value: sr, sigma: sr * sigma(&lm.cov, 0) },
+        dr: Estimate { value: dr, sigma: dr * sigma(&lm.cov, 1) },
+        kappa: (kind == FluxKind::Cubic).then(|| Estimate { value: flux.kappa(), sigma: sigma(&lm.cov, 2) }),
+        rss: lm.rss,
+        n: lm.n,
+        k,
+        aic,
+        bic,
+        iterations: lm.iterations,
+    })
+}
+
+/// The rule of [`FitReport::chosen`]: the cubic only with BIC lower by more than this.
+pub const BIC_MARGIN: f64 = 2.0;
+
+/// Fit the chosen model(s) to a profiles table (the first frame is the initial condition).
+pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Result<FitReport, FitError> {
+    let d = prepare(table, s)?;
+    let kinds: &[FluxKind] = match s.p.choice {
+        ModelChoice::Fixed(FluxKind::Quadratic) => &[FluxKind::Quadratic],
+        ModelChoice::Fixed(FluxKind::Cubic) => &[FluxKind::Cubic],
+        ModelChoice::Auto => &[FluxKind::Quadratic, FluxKind::Cubic],
+    };
+    let fits = kinds.iter().map(|&k| fit_one(&d, s, k, bar)).collect::<Result<Vec<_>, _>>()?;
+    Ok(FitReport { chosen: choose(&fits), fits })
+}
+
+fn choose(fits: &[ModelFit]) -> usize {
+    let q = fits.iter().position(|f| f.kind == FluxKind::Quadratic);
+    let c = fits.iter().position(|f| f.kind == FluxKind::Cubic);
+    match (q, c) {
+        (Some(q), Some(c)) if fits[c].bic < fits[q].bic - BIC_MARGIN => c,
+        (Some(q), _) => q,
+        _ => 0,
+    }
+}
+
+// ------------------------------------------------------------ segregation times
+
+/// Raw settings for segregation-time predictions and fits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TimesFitParams {
+    pub kind: FluxKind,
+    pub norm: Normalisation,
+    /// S_r/D_r, held fixed (the times alone hardly separate S_r from D_r).
+    pub ratio: f64,
+    /// Domain height Ĥ = h/A = 1/tan θ_max.
+    pub height_hat: f64,
+    pub cells: usize,
+    /// t_s: the last time either species' centre of mass is farther than `tol` × its total travel
+    /// from its final value.
+    pub tol: f64,
+    pub max_iter: usize,
+}
+
+impl TimesFitParams {
+    pub fn new(kind: FluxKind, ratio: f64, height_hat: f64) -> Self {
+        Self { kind, norm: Normalisation::Amplitude, ratio, height_hat, cells: 100, tol: 0.05, max_iter: 40 }
+    }
+    pub fn validate(self) -> Result<TimesFitSettings, FitError> {
+        for (name, value) in [("ratio", self.ratio), ("height_hat", self.height_hat), ("tol", self.tol)] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(FitError::TimesSetting { name, value });
+            }
+        }
+        if self.tol >= 1.0 {
+            return Err(FitError::TimesSetting { name: "tol", value: self.tol });
+        }
+        if self.cells < 2 {
+            return Err(FitError::TimesSetting { name: "cells", value: self.cells as f64 });
+        }
+        Ok(TimesFitSettings { p: self })
+    }
+}
+
+/// Validated [`TimesFitParams`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct TimesFitSettings {
+    p: TimesFitParams,
+}
+
+impl TimesFitSettings {
+    pub fn params(&self) -> &TimesFitParams {
+        &self.p
+    }
+}
+
+/// Segregation time (cycles) from the layered start at global fraction `phi`.
+fn segregation_time(
+    phi: f64,
+    flux: &Flux,
+    sr: f64,
+    s: &TimesFitParams,
+    dt: Option<f64>,
+) -> Result<f64, FitError> {
+    if !(phi > 0.0 && phi < 1.0) {
+        return Err(FitError::TimesPhi(phi));
+    }
+    let dr = sr / s.ratio;
+    // Long enough for the inviscid complete-segregation time several times over.
+    let tc = (1.0 + 2.0 * (phi * (1.0 - phi)).sqrt()) * s.height_hat
+        / (sr * flux.amplitude_constant() * (1.0 - flux.kappa()).max(0.05));
+    let cycles = (6.0 * tc).ceil().min(1e7) as u32;
+    let mut p = SolveParams::new(*flux, sr, dr, s.height_hat, phi, cycles);
+    p.cells = s.cells;
+    p.order = Order::Second(Limiter::VanLeer);
+    p.max_dt = dt;
+    let settings: SolveSettings = p.validate()?;
+    let dz = settings.dz();
+    let mut track: Vec<(f64, f64, f64)> = Vec::new();
+    let sol = solve_observed(&settings, &ProgressBar::hidden(), |t, phi| {
+        let (mut ms, mut ml, mut zs, mut zl) = (0.0, 0.0, 0.0, 0.0);
+        for (i, &v) in phi.iter().enumerate() {
+            let z = (i as f64 + 0.5) * dz;
+            ms += v;
+            ml += 1.0 - v;
+            zs += z * v;
+            zl += z * (1.0 - v);
+        }
+        track.push((t, zs / ms, zl / ml));
+    });
+    let n = sol.phi.len();
+    let change: f64 =
+        sol.phi[n - 1].iter().zip(&sol.phi[n - 2]).map(|(a, b)| (a - b).abs()).sum::<f64>() * dz;
+    if change > 1e-6 {
+        return Err(FitError::NotSteady(cycles));
+    }
+    let (_, zs_end, zl_end) = track[track.len() - 1];
+    let (_, zs0, zl0) = track[0];
+    let (tol_s, tol_l) = (s.tol * (zs0 - zs_end).abs(), s.tol * (zl0 - zl_end).abs());
+    let outside = |&(_, zs, zl): &(f64, f64, f64)| (zs - zs_end).abs() > tol_s || (zl - zl_end).abs() > tol_l;
+    // Last sample still outside the band; interpolate the crossing with the next one.
+    let Some(i) = track.iter().rposition(outside) else { return Ok(0.0) };
+    let (t0, zs_a, zl_a) = track[i];
+    let (t1, zs_b, zl_b) = track[(i + 1).min(track.len() - 1)];
+    let frac = |a: f64, b: f64, end: f64, tol: f64| {
+        let (da, db) = ((a - end).abs() - tol, (b - end).abs() - tol);
+        if da > 0.0 && db <= 0.0 && da - db > 0.0 { da / (da - db) } else { 0.0 }
+    };
+    let f = frac(zs_a, zs_b, zs_end, tol_s).max(frac(zl_a, zl_b, zl_end, tol_l));
+    Ok(t0 + f * (t1 - t0))
+}
+
+/// Predicted segregation times (cycles) for each Φ at S_r, with D_r = S_r/ratio.
+pub fn segregation_times(
+    phis: &[f64],
+    flux: &Flux,
+    sr: f64,
+    s: &TimesFitSettings,
+) -> Result<Vec<f64>, FitError> {
+    if !(sr.is_finite() && sr > 0.0) {
+        return Err(FitError::TimesSetting { name: "sr", value: sr });
+    }
+    phis.iter().map(|&phi| segregation_time(phi, flux, sr, &s.p, None)).collect()
+}
+
+/// Fit S_r (and κ for the cubic) to measured (Φ, t̂_s) pairs at the fixed S_r/D_r.
+pub fn fit_segregation_times(
+    data: &[(f64, f64)],
+    s: &TimesFitSettings,
+    bar: &ProgressBar,
+) -> Result<ModelFit, FitError> {
+    for &(phi, t) in data {
+        if !(phi > 0.0 && phi < 1.0) {
+            return Err(FitError::TimesPhi(phi));
+        }
+        if !(t.is_finite() && t > 0.0) {
+            return Err(FitError::TimesValue(t));
+        }
+    }
+    let p = &s.p;
+    let k = if p.kind == FluxKind::Cubic { 2 } else { 1 };
+    if data.len() <= k {
+        return Err(FitError::TooFewPoints { what: "segregation times", n: data.len(), k });
+    }
+    let flux_of = |x: &[f64]| match p.kind {
+        FluxKind::Quadratic => Flux::Quadratic,
+        FluxKind::Cubic => {
+            let kk = x[1].clamp(0.0, KAPPA_MAX);
+            Flux::Cubic { kappa: kk, a: crate::theory::flux::a_kappa(kk, p.norm), norm: p.norm }
+        }
+    };
+    let dz = p.height_hat / p.cells as f64;
+    let dt_of = |x: &[f64]| fixed_dt(27.0 / 16.0, x[0].exp(), dz);
+    let resid = |x: &[f64], dt: f64| -> Result<Vec<f64>, FitError> {
+        let flux = flux_of(x);
+        data.iter().map(|&(phi, t)| Ok(segregation_time(phi, &flux, x[0].exp(), p, Some(dt))? - t)).collect()
+    };
+    // Start: S_r from the inviscid quadratic t̃_c at the middle point, κ = ½.
+    let (phi_m, t_m) = data[data.len() / 2];
+    let sr0 = (1.0 + 2.0 * (phi_m * (1.0 - phi_m)).sqrt()) * p.height_hat / t_m;
+    let mut x0 = vec![sr0.ln()];
+    if k == 2 {
+        x0.push(0.5);
+    }
+    let bounds = [(-20.0, 3.0), (0.0, KAPPA_MAX)];
+    let lm = levenberg_marquardt(x0, &bounds[..k], p.max_iter, dt_of, resid, bar)?;
+    let flux = flux_of(&lm.x);
+    let sr = lm.x[0].exp();
+    let (aic, bic) = criteria(lm.rss, lm.n, k);
+    let dr = sr / p.ratio;
+    let sig_sr = sr * sigma(&lm.cov, 0);
+    Ok(ModelFit {
+        kind: p.kind,
+        flux,
+        sr: Estimate { value: sr, sigma: sig_sr },
+        dr: Estimate { value: dr, sigma: sig_sr / p.ratio },
+        kappa: (k == 2).then(|| Estimate { value: flux.kappa(), sigma: sigma(&lm.cov, 1) }),
+        rss: lm.rss,
+        n: lm.n,
+        k,
+        aic,
+        bic,
+        iterations: lm.iterations,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_solver_and_inverse() {
+        let a = vec![vec![4.0, 1.0, 0.0], vec![1.0, 3.0, 1.0], vec![0.0, 1.0, 2.0]];
+        let x = solve_small(a.clone(), vec![1.0, 2.0, 3.0]).unwrap();
+        for (r, b) in a.iter().zip([1.0, 2.0, 3.0]) {
+            assert!((r.iter().zip(&x).map(|(p, q)| p * q).sum::<f64>() - b).abs() < 1e-12);
+        }
+        let inv = inverse(&a).unwrap();
+        assert!((inv[0][0] * 4.0 + inv[0][1] - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bic_prefers_fewer_parameters_at_equal_fit() {
+        let (_, b2) = criteria(1.0, 100, 2);
+        let (_, b3) = criteria(1.0, 100, 3);
+        assert!(b2 < b3);
+    }
+}

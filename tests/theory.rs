@@ -1,0 +1,409 @@
+//! The solver against the analytic oracles of SCIENCE.md §4 (each derivation re-checked here
+//! numerically), its order under grid refinement, a demonstration that naive centred advection
+//! fails where it holds, and fits that recover known parameters from noisy solver output.
+
+use indicatif::ProgressBar;
+use rims::theory::fit::{self, FitParams, FitSettings, ModelChoice, Scale, TimesFitParams};
+use rims::theory::{Flux, FluxKind, Initial, Limiter, Normalisation, Order, SolveParams, solve};
+
+fn cubic(k: f64) -> Flux {
+    Flux::cubic(k, Normalisation::Amplitude).unwrap()
+}
+
+/// Run to `cycles` and return the solution after checking mass and bounds at every snapshot.
+fn run(p: SolveParams) -> rims::theory::Solution {
+    let s = p.validate().unwrap();
+    let sol = solve(&s, &ProgressBar::hidden());
+    let m0 = sol.mass(0);
+    for (t, snap) in sol.phi.iter().enumerate() {
+        let drift = (sol.mass(t) - m0).abs();
+        // Round-off only: a few ulps per step.
+        let steps = t as f64 / sol.dt + 1.0;
+        assert!(drift < 4.0 * f64::EPSILON * steps * m0.max(1.0), "mass drifts by {drift:e} at cycle {t}");
+        for &v in snap {
+            assert!((-1e-12..=1.0 + 1e-12).contains(&v), "φ = {v} leaves [0, 1] at cycle {t}");
+        }
+    }
+    sol
+}
+
+/// Gauss–Legendre (4 points) cell averages of g over cells of width dz.
+fn cell_averages(n: usize, dz: f64, g: impl Fn(f64) -> f64) -> Vec<f64> {
+    let x = [-0.861_136_311_594_053, -0.339_981_043_584_856, 0.339_981_043_584_856, 0.861_136_311_594_053];
+    let w = [0.347_854_845_137_454, 0.652_145_154_862_546, 0.652_145_154_862_546, 0.347_854_845_137_454];
+    (0..n)
+        .map(|i| {
+            let c = (i as f64 + 0.5) * dz;
+            (0..4).map(|q| w[q] * g(c + 0.5 * dz * x[q])).sum::<f64>() / 2.0
+        })
+        .collect()
+}
+
+fn l1(a: &[f64], b: &[f64], dz: f64) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum::<f64>() * dz
+}
+
+fn bisect(mut lo: f64, mut hi: f64, f: impl Fn(f64) -> f64) -> f64 {
+    let flo = f(lo);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if (f(mid) > 0.0) == (flo > 0.0) { lo = mid } else { hi = mid }
+    }
+    0.5 * (lo + hi)
+}
+
+/// SCIENCE.md closed form, z̃ = z/H.
+fn steady_quadratic(zt: f64, pe: f64, mean: f64) -> f64 {
+    let a = 1.0 - (-pe * mean).exp();
+    let b = (-pe * mean).exp() - (-pe).exp();
+    a / (a + b * (pe * zt).exp())
+}
+
+/// SCIENCE.md implicit cubic steady state: G(φ) + A_κ Pe z̃ = C, C fixed by the mean.
+fn steady_cubic(n: usize, pe: f64, mean: f64, k: f64) -> Vec<f64> {
+    let a = cubic(k).amplitude_constant();
+    let g = |p: f64| p.ln() - (1.0 - p).ln() / (1.0 - k) + k / (1.0 - k) * (1.0 - k * p).ln();
+    let phi_at = |c: f64, zt: f64| bisect(1e-300, 1.0 - 1e-16, |p| g(p) + a * pe * zt - c);
+    let dz = 1.0 / n as f64;
+    let avg = |c: f64| cell_averages(n, dz, |z| phi_at(c, z)).iter().sum::<f64>() * dz;
+    let c = bisect(-200.0, 200.0, |c| avg(c) - mean);
+    cell_averages(n, dz, |z| phi_at(c, z))
+}
+
+#[test]
+fn quadratic_steady_state_matches_closed_form() {
+    // S = 1, H = 1, Pe = 10: the discrete steady state carries no time-step error.
+    let (n, pe, mean) = (200, 10.0, 0.4);
+    let mut p = SolveParams::new(Flux::quadratic(), 1.0, 1.0 / pe, 1.0, mean, 25);
+    p.cells = n;
+    p.initial = Initial::Mixed { phi: mean };
+    p.order = Order::Second(Limiter::VanLeer);
+    let sol = run(p);
+    let last = sol.phi.last().unwrap();
+    let prev = &sol.phi[sol.phi.len() - 2];
+    assert!(l1(last, prev, sol.dz) < 1e-9, "not yet steady");
+    let exact = cell_averages(n, sol.dz, |z| steady_quadratic(z, pe, mean));
+    let err = last.iter().zip(&exact).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    eprintln!("quadratic steady state: max error {err:e}");
+    assert!(err < 2e-4, "max error {err}");
+}
+
+#[test]
+fn cubic_steady_state_matches_implicit_form() {
+    let (n, pe, mean, k) = (200, 8.0, 0.5, 0.89);
+    let mut p = SolveParams::new(cubic(k), 1.0, 1.0 / pe, 1.0, mean, 25);
+    p.cells = n;
+    p.order = Order::Second(Limiter::VanLeer);
+    let sol = run(p);
+    let last = sol.phi.last().unwrap();
+    assert!(l1(last, &sol.phi[sol.phi.len() - 2], sol.dz) < 1e-9, "not yet steady");
+    let exact = steady_cubic(n, pe, mean, k);
+    let err = last.iter().zip(&exact).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    eprintln!("cubic steady state: max error {err:e}");
+    assert!(err < 2e-4, "max error {err}");
+}
+
+/// Exact inviscid quadratic solution from the layered start, t̃ = S t/H, z̃ = z/H, all regimes.
+fn inviscid_quadratic(z: f64, t: f64, mean: f64) -> f64 {
+    let zi = 1.0 - mean;
+    if t == 0.0 {
+        return if z > zi { 1.0 } else { 0.0 };
+    }
+    let tc = 1.0 + 2.0 * (mean * (1.0 - mean)).sqrt();
+    if t >= tc {
+        return if z < mean { 1.0 } else { 0.0 };
+    }
+    // Upper edge of the fan region: the fan's φ = 1 edge zi + t until it meets the top, then the
+    // top shock; lower edge likewise.
+    let top = if t <= mean { zi + t } else { 1.0 - (t.sqrt() - mean.sqrt()).powi(2) };
+    let bottom = if t <= 1.0 - mean { zi - t } else { (t.sqrt() - (1.0 - mean).sqrt()).powi(2) };
+    if z > top {
+        if t <= mean { 1.0 } else { 0.0 }
+    } else if z < bottom {
+        if t <= 1.0 - mean { 0.0 } else { 1.0 }
+    } else {
+        0.5 * (1.0 + (z - zi) / t)
+    }
+}
+
+#[test]
+fn inviscid_fan_shocks_and_segregation_time() {
+    // S = 0.01 per cycle, H = 1: one cycle is t̃ = 0.01.
+    let (n, sr, mean) = (400, 0.01, 0.4);
+    let tc = 1.0 + 2.0 * (mean * (1.0f64 - mean)).sqrt();
+    let mut p = SolveParams::new(Flux::quadratic(), sr, 0.0, 1.0, mean, (1.2 * tc / sr) as u32);
+    p.cells = n;
+    let sol = run(p);
+    for cycle in [30, 60, 100, 150, 190] {
+        let t = cycle as f64 * sr;
+        let exact = cell_averages(n, sol.dz, |z| inviscid_quadratic(z, t, mean));
+        let e = l1(&sol.phi[cycle], &exact, sol.dz);
+        eprintln!("inviscid t̃ = {t}: L1 error {e:e}");
+        assert!(e < 6e-3, "t̃ = {t}: L1 error {e}");
+    }
+    // Complete segregation: the first cycle with at most one partly filled cell.
+    let mixed = |s: &Vec<f64>| s.iter().filter(|&&v| v > 0.05 && v < 0.95).count();
+    let done = sol.phi.iter().skip(10).position(|s| mixed(s) <= 1).unwrap() + 10;
+    let t_num = done as f64 * sr;
+    eprintln!("complete segregation t̃_c: numerical {t_num}, exact {tc}");
+    assert!((t_num - tc).abs() / tc < 0.03, "t̃_c numerical {t_num}, exact {tc}");
+    // And the final interface sits at z̃ = φ̄.
+    let last = sol.phi.last().unwrap();
+    let below = last.iter().take_while(|&&v| v > 0.5).count() as f64 * sol.dz;
+    assert!((below - mean).abs() <= 1.5 * sol.dz);
+}
+
+#[test]
+fn cubic_semi_shock_for_large_kappa() {
+    // κ = 0.89 > ½: a fan from φ = 0 up to 1/(2κ), then a semi-shock up to 1 moving at S A_κ/(4κ).
+    let (n, sr, mean, k) = (400, 0.01, 0.5, 0.89);
+    let f = cubic(k);
+    let a = f.amplitude_constant();
+    let mut p = SolveParams::new(f, sr, 0.0, 1.0, mean, 25);
+    p.cells = n;
+    p.order = Order::Second(Limiter::Minmod);
+    let sol = run(p);
+    let t = 25.0 * sr;
+    let zi = 1.0 - mean;
+    let phi_t = 0.5 / k;
+    let shock = zi + a * t / (4.0 * k);
+    let exact = |z: f64| {
+        if z < zi - a * t {
+            0.0
+        } else if z > shock {
+            1.0
+        } else {
+            // −F'(φ) = (z − zi)/t on [0, 1/(2κ)], where F' is decreasing.
+            bisect(0.0, phi_t, |p| -f.df(p) - (z - zi) / t)
+        }
+    };
+    let ex = cell_averages(n, sol.dz, exact);
+    let num = &sol.phi[25];
+    eprintln!(
+        "semi-shock: L1 {:e}, state below {}, 1/(2κ) {phi_t}",
+        l1(num, &ex, sol.dz),
+        num[(shock / sol.dz) as usize - 4]
+    );
+    assert!(l1(num, &ex, sol.dz) < 3e-3, "L1 {}", l1(num, &ex, sol.dz));
+    // The state just below the semi-shock is 1/(2κ), and the jump sits where predicted.
+    let i_shock = (shock / sol.dz) as usize;
+    let below = num[i_shock - 4];
+    assert!((below - phi_t).abs() < 0.02, "state below the semi-shock {below}, expected {phi_t}");
+    let first_full = num.iter().position(|&v| v > 0.5 * (phi_t + 1.0)).unwrap() as f64 * sol.dz;
+    assert!((first_full - shock).abs() < 3.0 * sol.dz, "semi-shock at {first_full}, expected {shock}");
+}
+
+fn steady_error(n: usize, order: Order) -> f64 {
+    let (pe, mean) = (6.0, 0.5);
+    let mut p = SolveParams::new(Flux::quadratic(), 1.0, 1.0 / pe, 1.0, mean, 20);
+    p.cells = n;
+    p.initial = Initial::Mixed { phi: mean };
+    p.order = order;
+    let sol = run(p);
+    let exact = cell_averages(n, sol.dz, |z| steady_quadratic(z, pe, mean));
+    l1(sol.phi.last().unwrap(), &exact, sol.dz)
+}
+
+#[test]
+fn convergence_order_under_refinement() {
+    for (order, lo, hi) in [
+        (Order::First, 0.8, 1.3),
+        (Order::Second(Limiter::VanLeer), 1.7, 2.5),
+        (Order::Second(Limiter::Minmod), 1.5, 2.5),
+    ] {
+        let e: Vec<f64> = [40, 80, 160].iter().map(|&n| steady_error(n, order)).collect();
+        let p1 = (e[0] / e[1]).log2();
+        let p2 = (e[1] / e[2]).log2();
+        eprintln!("{order:?}: L1 errors {e:?}, observed orders {p1:.2} {p2:.2}");
+        assert!(p1 > lo && p1 < hi && p2 > lo && p2 < hi, "{order:?}: errors {e:?}, orders {p1:.2} {p2:.2}");
+    }
+}
+
+/// Centred face flux f((φ_i + φ_{i+1})/2), explicit, with the same backward-Euler diffusion.
+fn naive_centred(phi0: &[f64], sr: f64, dr: f64, dz: f64, dt: f64, steps: usize) -> Vec<f64> {
+    let n = phi0.len();
+    let mut phi = phi0.to_vec();
+    let r = dr * dt / (dz * dz);
+    for _ in 0..steps {
+        let mut face = vec![0.0; n + 1];
+        for i in 0..n - 1 {
+            let m = 0.5 * (phi[i] + phi[i + 1]);
+            face[i + 1] = -sr * m * (1.0 - m);
+        }
+        for i in 0..n {
+            phi[i] -= dt / dz * (face[i + 1] - face[i]);
+        }
+        // Thomas algorithm for (I − r L) x = phi, zero-flux ends.
+        let (mut c, mut d) = (vec![0.0; n], phi.clone());
+        for i in 0..n {
+            let diag = if i == 0 || i == n - 1 { 1.0 + r } else { 1.0 + 2.0 * r };
+            let denom = diag + if i > 0 { r * c[i - 1] } else { 0.0 };
+            c[i] = -r / denom;
+            d[i] = (d[i] + if i > 0 { r * d[i - 1] } else { 0.0 }) / denom;
+        }
+        for i in (0..n - 1).rev() {
+            d[i] -= c[i] * d[i + 1];
+        }
+        phi = d;
+    }
+    phi
+}
+
+#[test]
+fn naive_centred_advection_fails_where_the_solver_holds() {
+    // Cell Péclet S Δz/D = 20 ≫ 2, the layered start of the experiment.
+    let (n, sr, mean) = (100, 1.0, 0.5);
+    let dz = 1.0 / n as f64;
+    let dr = sr * dz / 20.0;
+    let mut p = SolveParams::new(Flux::quadratic(), sr, dr, 1.0, mean, 2);
+    p.cells = n;
+    let s = p.clone().validate().unwrap();
+    let dt = s.dt();
+    let naive = naive_centred(s.initial_cells(), sr, dr, dz, dt, (2.0 / dt) as usize);
+    let bad = naive.iter().any(|v| !v.is_finite() || *v < -0.01 || *v > 1.01);
+    assert!(bad, "naive centred scheme stayed in [0, 1]: {naive:?}");
+    run(p); // asserts bounds and mass at every cycle
+}
+
+#[test]
+fn bad_settings_are_named() {
+    let base = SolveParams::new(Flux::quadratic(), 0.01, 0.001, 1.7, 0.5, 10);
+    let msg = |p: SolveParams| p.validate().unwrap_err().to_string();
+    assert!(msg(SolveParams { sr: -1.0, ..base.clone() }).contains("sr"));
+    assert!(msg(SolveParams { dr: f64::NAN, ..base.clone() }).contains("dr"));
+    assert!(msg(SolveParams { height: 0.0, ..base.clone() }).contains("height"));
+    assert!(
+        msg(SolveParams {
+            flux: Flux::Cubic { kappa: 1.0, a: 1.0, norm: Normalisation::Amplitude },
+            ..base.clone()
+        })
+        .contains("kappa")
+    );
+    assert!(msg(SolveParams { initial: Initial::Layered { phi: 1.5 }, ..base.clone() }).contains("phi"));
+    let e = msg(SolveParams { initial: Initial::Profile(vec![0.0, f64::NAN, 1.0]), ..base.clone() });
+    assert!(e.contains("gap") && e.contains("cell 1"), "{e}");
+    let e = msg(SolveParams { initial: Initial::Profile(vec![0.0, 1.2]), ..base.clone() });
+    assert!(e.contains("outside [0, 1]") && e.contains("cell 1"), "{e}");
+    assert!(
+        msg(SolveParams { cfl: Some(0.8), order: Order::Second(Limiter::Minmod), ..base.clone() })
+            .contains("cfl")
+    );
+    assert!(Flux::cubic(-0.2, Normalisation::Amplitude).unwrap_err().to_string().contains("kappa"));
+}
+
+#[test]
+fn any_initial_profile_is_accepted_and_remapped() {
+    let prof = vec![0.2, 0.9, 0.1, 0.6, 0.4];
+    let mut p = SolveParams::new(cubic(0.5), 0.05, 0.005, 1.0, 0.0, 30);
+    p.cells = 50;
+    p.initial = Initial::Profile(prof.clone());
+    let sol = run(p);
+    let mean = prof.iter().sum::<f64>() / 5.0;
+    assert!((sol.mass(30) - mean).abs() < 1e-13);
+    // Segregating: the bottom ends richer in small particles than the top.
+    let last = &sol.phi[30];
+    assert!(last[0] > last[49] + 0.3);
+}
+
+// ---------------------------------------------------------------- fits
+
+use rand::{RngExt, SeedableRng};
+
+fn noisy_profiles(flux: Flux, sr: f64, dr: f64, sigma: f64, seed: u64) -> rims::Profiles {
+    // The paper's geometry: h = 87 mm, θ_max = 30°, Φ = 0.5; 29 bins of 3 mm; a profile per cycle.
+    let (h, a) = (87.0, 87.0 * 30f64.to_radians().tan());
+    let mut p = SolveParams::new(flux, sr, dr, h / a, 0.5, 250);
+    p.cells = 29 * 4;
+    let sol = solve(&p.validate().unwrap(), &ProgressBar::hidden());
+    let bins = fit::bin_solution(&sol, 29);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut rows = Vec::new();
+    for (t, prof) in bins.iter().enumerate().step_by(5) {
+        for (i, v) in prof.iter().enumerate() {
+            let noise = sigma * (rng.random::<f64>() + rng.random::<f64>() + rng.random::<f64>() - 1.5) * 2.0;
+            rows.push(rims::ProfileRow {
+                frame: t as u32,
+                z: (i as f64 + 0.5) * 3.0,
+                phi: Some(if t == 0 { *v } else { (v + noise).clamp(0.0, 1.0) }),
+                nu_small: None,
+                nu_large: None,
+            });
+        }
+    }
+    rims::Profiles::new(rows)
+}
+
+fn settings(choice: ModelChoice) -> FitSettings {
+    let mut s = FitParams::new(choice);
+    s.scale = Scale::Amplitude(87.0 * 30f64.to_radians().tan());
+    s.validate().unwrap()
+}
+
+#[test]
+fn fit_recovers_cubic_parameters_and_chooses_cubic() {
+    let (sr, dr, k) = (0.030, 0.030 / 29.6, 0.89);
+    let data = noisy_profiles(cubic(k), sr, dr, 0.03, 1);
+    let report = fit::fit_profiles(&data, &settings(ModelChoice::Auto), &ProgressBar::hidden()).unwrap();
+    let best = report.best();
+    eprintln!("{report:#?}");
+    assert_eq!(best.kind, FluxKind::Cubic, "{report:?}");
+    assert!((best.sr.value / sr - 1.0).abs() < 0.1, "S_r {:?}", best.sr);
+    assert!((best.dr.value / dr - 1.0).abs() < 0.1, "D_r {:?}", best.dr);
+    let kappa = best.kappa.unwrap();
+    assert!((kappa.value - k).abs() < 0.1 * k, "κ {kappa:?}");
+    assert!(best.sr.sigma > 0.0 && best.sr.sigma < 0.1 * sr);
+}
+
+#[test]
+fn fit_chooses_quadratic_for_symmetric_data() {
+    let (sr, dr) = (0.016, 0.016 / 20.9);
+    let data = noisy_profiles(Flux::quadratic(), sr, dr, 0.03, 2);
+    let report = fit::fit_profiles(&data, &settings(ModelChoice::Auto), &ProgressBar::hidden()).unwrap();
+    let best = report.best();
+    eprintln!("{report:#?}");
+    assert_eq!(best.kind, FluxKind::Quadratic, "{report:?}");
+    assert!((best.sr.value / sr - 1.0).abs() < 0.1, "S_r {:?}", best.sr);
+    assert!((best.dr.value / dr - 1.0).abs() < 0.1, "D_r {:?}", best.dr);
+}
+
+#[test]
+fn fit_segregation_times_recovers_sr_and_kappa() {
+    let (sr, k, ratio) = (0.030, 0.89, 29.6);
+    let mut ts = TimesFitParams::new(FluxKind::Cubic, ratio, 1.0 / 30f64.to_radians().tan());
+    ts.cells = 60;
+    let ts = ts.validate().unwrap();
+    let phis = [0.25, 0.5, 0.75];
+    let truth = fit::segregation_times(&phis, &cubic(k), sr, &ts).unwrap();
+    // The times rise with Φ for the asymmetric model (the paper's Fig. 2b).
+    assert!(truth[0] < truth[1] && truth[1] < truth[2], "{truth:?}");
+    let measured: Vec<(f64, f64)> = phis.iter().zip(&truth).map(|(p, t)| (*p, t * 1.02)).collect();
+    let r = fit::fit_segregation_times(&measured, &ts, &ProgressBar::hidden()).unwrap();
+    eprintln!("times {truth:?} -> {r:#?}");
+    assert!((r.sr.value / (sr / 1.02) - 1.0).abs() < 0.1, "{r:?}");
+    assert!((r.kappa.unwrap().value - k).abs() < 0.1, "{r:?}");
+}
+
+#[test]
+fn fit_rejects_bad_tables() {
+    let s = settings(ModelChoice::Fixed(FluxKind::Quadratic));
+    let row = |frame, z, phi| rims::ProfileRow { frame, z, phi, nu_small: None, nu_large: None };
+    let one_frame = rims::Profiles::new(vec![row(0, 1.5, Some(0.0)), row(0, 4.5, Some(1.0))]);
+    let e = fit::fit_profiles(&one_frame, &s, &ProgressBar::hidden()).unwrap_err().to_string();
+    assert!(e.contains("frame"), "{e}");
+    let gap = rims::Profiles::new(vec![
+        row(0, 1.5, None),
+        row(0, 4.5, Some(1.0)),
+        row(1, 1.5, Some(0.1)),
+        row(1, 4.5, Some(0.9)),
+    ]);
+    let e = fit::fit_profiles(&gap, &s, &ProgressBar::hidden()).unwrap_err().to_string();
+    assert!(e.contains("gap") && e.contains("frame 0"), "{e}");
+    let out = rims::Profiles::new(vec![
+        row(0, 1.5, Some(-0.2)),
+        row(0, 4.5, Some(1.0)),
+        row(1, 1.5, Some(0.1)),
+        row(1, 4.5, Some(0.9)),
+    ]);
+    let e = fit::fit_profiles(&out, &s, &ProgressBar::hidden()).unwrap_err().to_string();
+    assert!(e.contains("[0, 1]"), "{e}");
+}
