@@ -21,12 +21,20 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Solve the segregation equation from the layered start into a profiles table.
+    Solve(cmd::solve::SolveArgs),
+    /// Fit S_r, D_r (and κ) to a profiles table, with model choice.
+    Fit(cmd::fit::FitArgs),
+}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let global = cmd::Global { quiet: cli.quiet };
-    let result: anyhow::Result<()> = match cli.command {};
+    let result: anyhow::Result<()> = match cli.command {
+        Command::Solve(args) => cmd::solve::run(&args, &global),
+        Command::Fit(args) => cmd::fit::run(&args, &global),
+    };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -1,6 +1,9 @@
 //! Command-line front ends: each subcommand turns raw flags into validated settings, then makes one
 //! library call. Only this layer prints and owns progress bars.
 
+pub mod fit;
+pub mod solve;
+
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Options shared by every subcommand.

@@ -1,0 +1,192 @@
+//! `rims fit`: S_r, D_r (and κ) fitted to a profiles table, or S_r (and κ) to segregation times
+//! t̂_s(Φ) with `--times`, each with its 1σ uncertainty; `--flux auto` fits both models and reports
+//! the one the data support, showing AIC and BIC of each.
+//!
+//! Heights map to ẑ = z/A as for `rims solve`: A = h·tan θ_max with h the top of the table's top bin
+//! (or `--height`), unless `--amplitude` gives A.
+
+use crate::cmd::Global;
+use crate::cmd::solve::{NormArg, ScaleArgs};
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use rims::theory::FluxKind;
+use rims::theory::fit::{
+    self, BIC_MARGIN, Estimate, FitParams, ModelChoice, ModelFit, Scale, TimesFitParams,
+};
+use std::path::PathBuf;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum FitFlux {
+    Quadratic,
+    Cubic,
+    Auto,
+}
+
+/// Fit the segregation equation to a profiles table (or to segregation times with --times).
+#[derive(Debug, Clone, Args)]
+pub struct FitArgs {
+    /// Profiles table `frame,z,phi,...` (the first frame is the initial condition), or with --times a
+    /// table `phi,t_s` (global small fraction, segregation time in cycles).
+    pub table: PathBuf,
+    /// Model: quadratic, cubic, or auto (both, reporting the simplest the data support).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub flux: FitFlux,
+    /// Print one JSON object {model, sr, dr, kappa, ...} on stdout.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub scale: ScaleArgs,
+    /// Fill height h for A = h·tan θ_max (default: top of the top bin).
+    #[arg(long)]
+    pub height: Option<f64>,
+    /// Normalisation of the cubic's A_κ.
+    #[arg(long, value_enum, default_value = "amplitude")]
+    pub normalisation: NormArg,
+    /// Solver cells per data bin.
+    #[arg(long, default_value_t = 4)]
+    pub refine: usize,
+    /// Fit segregation times t̂_s(Φ) instead of profiles (S_r/D_r held at --ratio).
+    #[arg(long)]
+    pub times: bool,
+    /// S_r/D_r held fixed for --times.
+    #[arg(long, default_value_t = 25.0)]
+    pub ratio: f64,
+}
+
+fn pm(e: &Estimate) -> String {
+    format!("{:.5} ± {:.5}", e.value, e.sigma)
+}
+
+fn describe(f: &ModelFit) -> String {
+    let kappa = f.kappa.map_or("-".to_string(), |k| pm(&k));
+    format!(
+        "{:<9}  S_r = {} /cycle  D_r = {} /cycle  S_r/D_r = {:.2}  κ = {}  RSS = {:.4} (n = {})  AIC = {:.1}  BIC = {:.1}",
+        f.kind.as_str(),
+        pm(&f.sr),
+        format!("{:.3e} ± {:.1e}", f.dr.value, f.dr.sigma),
+        f.sr.value / f.dr.value,
+        kappa,
+        f.rss,
+        f.n,
+        f.aic,
+        f.bic
+    )
+}
+
+fn json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
+    let one = |f: &ModelFit| {
+        serde_json::json!({
+            "model": f.kind.as_str(),
+            "sr": f.sr.value, "sr_sigma": f.sr.sigma,
+            "dr": f.dr.value, "dr_sigma": f.dr.sigma,
+            "kappa": f.kappa.map_or(0.0, |k| k.value),
+            "kappa_sigma": f.kappa.map_or(0.0, |k| k.sigma),
+            "rss": f.rss, "n": f.n, "aic": f.aic, "bic": f.bic,
+        })
+    };
+    let mut top = one(best);
+    // A non-finite σ (singular Jacobian) prints as null rather than breaking the JSON.
+    top["candidates"] = serde_json::Value::Array(fits.iter().map(one).collect());
+    top
+}
+
+fn read_times(path: &PathBuf) -> Result<Vec<(f64, f64)>> {
+    let mut rdr = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let head = rdr.headers().with_context(|| format!("{}: cannot read header", path.display()))?.clone();
+    let col = |name: &str| {
+        head.iter()
+            .position(|h| h == name)
+            .with_context(|| format!("{}: missing column `{name}`", path.display()))
+    };
+    let (cp, ct) = (col("phi")?, col("t_s")?);
+    let mut out = Vec::new();
+    for rec in rdr.records() {
+        let rec = rec.with_context(|| format!("{}: cannot read", path.display()))?;
+        let line = rec.position().map_or(0, |p| p.line());
+        let num = |i: usize, name: &str| -> Result<f64> {
+            let t = rec.get(i).unwrap_or("").trim();
+            t.parse::<f64>().with_context(|| {
+                format!("{}: line {line}: column `{name}`: not a number ({t:?})", path.display())
+            })
+        };
+        out.push((num(cp, "phi")?, num(ct, "t_s")?));
+    }
+    Ok(out)
+}
+
+pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
+    let norm = args.normalisation.into();
+    let scale = match args.scale.amplitude {
+        Some(a) => Scale::Amplitude(a),
+        None => Scale::ThetaMaxDeg(args.scale.theta_max),
+    };
+    let (best, fits) = if args.times {
+        let data = read_times(&args.table)?;
+        let theta = args.scale.theta_max;
+        if args.scale.amplitude.is_some() {
+            bail!("--times works in ẑ = z/A with A = h·tan θ_max: give --theta-max, not --amplitude");
+        }
+        if !(theta > 0.0 && theta < 90.0) {
+            bail!("--theta-max must be in (0, 90) degrees, got {theta}");
+        }
+        let kinds: &[FluxKind] = match args.flux {
+            FitFlux::Quadratic => &[FluxKind::Quadratic],
+            FitFlux::Cubic => &[FluxKind::Cubic],
+            FitFlux::Auto => &[FluxKind::Quadratic, FluxKind::Cubic],
+        };
+        let bar = g.bar(0, "fit");
+        let mut fits = Vec::new();
+        for &k in kinds {
+            let mut p = TimesFitParams::new(k, args.ratio, 1.0 / theta.to_radians().tan());
+            p.norm = norm;
+            let s = p.validate()?;
+            fits.push(
+                fit::fit_segregation_times(&data, &s, &bar)
+                    .with_context(|| args.table.display().to_string())?,
+            );
+        }
+        bar.finish_and_clear();
+        let chosen = match fits.as_slice() {
+            [q, c] if c.bic < q.bic - BIC_MARGIN => 1,
+            _ => 0,
+        };
+        (fits[chosen].clone(), fits)
+    } else {
+        let table = rims::io::tables::read_profiles(&args.table)?;
+        let mut p = FitParams::new(match args.flux {
+            FitFlux::Quadratic => ModelChoice::Fixed(FluxKind::Quadratic),
+            FitFlux::Cubic => ModelChoice::Fixed(FluxKind::Cubic),
+            FitFlux::Auto => ModelChoice::Auto,
+        });
+        p.norm = norm;
+        p.scale = scale;
+        p.height = args.height;
+        p.refine = args.refine;
+        let s = p.validate()?;
+        let bar = g.bar(0, "fit");
+        let report = fit::fit_profiles(&table, &s, &bar).with_context(|| args.table.display().to_string())?;
+        bar.finish_and_clear();
+        (report.best().clone(), report.fits)
+    };
+    if args.json {
+        println!("{}", json(&best, &fits));
+        return Ok(());
+    }
+    if !g.quiet {
+        for f in &fits {
+            let mark = if f.kind == best.kind { "*" } else { " " };
+            println!("{mark} {}", describe(f));
+        }
+        if fits.len() > 1 {
+            println!(
+                "chosen: {} (the cubic only when its BIC is lower by more than {BIC_MARGIN}; ΔBIC = {:.1})",
+                best.kind.as_str(),
+                fits[1].bic - fits[0].bic
+            );
+        }
+    }
+    Ok(())
+}
