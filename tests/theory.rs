@@ -407,3 +407,69 @@ fn fit_rejects_bad_tables() {
     let e = fit::fit_profiles(&out, &s, &ProgressBar::hidden()).unwrap_err().to_string();
     assert!(e.contains("[0, 1]"), "{e}");
 }
+
+// ---------------------------------------------------------------- command line
+
+/// Run the binary with a whitespace-separated argument line.
+fn rims(line: &str) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_rims")).args(line.split_whitespace()).output().unwrap()
+}
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("rims-theory-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn cli_solve_then_fit_round_trip() {
+    let out = tmp("solve.csv");
+    let o = rims(&format!(
+        "solve --flux cubic --sr 0.03 --dr 0.001 --kappa 0.89 --phi 0.5 --height 87 --cycles 150 --cells 29 \
+         --out {} -q",
+        out.display()
+    ));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = rims::io::tables::read_profiles(&out).unwrap();
+    let frames: Vec<u32> = table.frames().map(|(f, _)| f).collect();
+    assert_eq!(frames, (0..=150).collect::<Vec<_>>());
+    // Heights in mm: 29 cells of 3 mm; layered start with the interface at 43.5 mm.
+    let f0: Vec<_> = table.frames().next().unwrap().1.to_vec();
+    assert!((f0[0].z - 1.5).abs() < 1e-6 && (f0[28].z - 85.5).abs() < 1e-6);
+    assert_eq!(f0[10].phi, Some(0.0));
+    assert_eq!(f0[20].phi, Some(1.0));
+    let o = rims(&format!("fit {} --flux auto --json --refine 2", out.display()));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["model"], "cubic", "{v}");
+    let sr = v["sr"].as_f64().unwrap();
+    let dr = v["dr"].as_f64().unwrap();
+    let kappa = v["kappa"].as_f64().unwrap();
+    assert!(
+        (sr / 0.03 - 1.0).abs() < 0.05 && (dr / 0.001 - 1.0).abs() < 0.1 && (kappa - 0.89).abs() < 0.05,
+        "{v}"
+    );
+}
+
+#[test]
+fn cli_bad_input_is_one_clear_line() {
+    let out = tmp("bad.csv");
+    let o = rims(&format!(
+        "solve --flux cubic --sr 0.03 --dr 0.001 --kappa 1.2 --phi 0.5 --height 87 --cycles 10 --out {}",
+        out.display()
+    ));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("kappa") && err.lines().count() == 1, "{err}");
+    let o = rims(&format!(
+        "solve --flux quadratic --sr=-1 --dr 0.001 --phi 0.5 --height 87 --cycles 10 --out {}",
+        out.display()
+    ));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("sr must be"));
+    assert!(!out.exists(), "a failed run wrote its output");
+    let bad = tmp("gap.csv");
+    std::fs::write(&bad, "frame,z,phi\n0,1.5,\n0,4.5,1\n1,1.5,0.2\n1,4.5,0.8\n").unwrap();
+    let o = rims(&format!("fit {} --flux quadratic", bad.display()));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("gap.csv") && err.contains("gap"), "{err}");
+}

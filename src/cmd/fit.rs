@@ -54,16 +54,18 @@ pub struct FitArgs {
 }
 
 fn pm(e: &Estimate) -> String {
-    format!("{:.5} ± {:.5}", e.value, e.sigma)
+    format!("{:.5} ± {:.2e}", e.value, e.sigma)
 }
 
 fn describe(f: &ModelFit) -> String {
     let kappa = f.kappa.map_or("-".to_string(), |k| pm(&k));
     format!(
-        "{:<9}  S_r = {} /cycle  D_r = {} /cycle  S_r/D_r = {:.2}  κ = {}  RSS = {:.4} (n = {})  AIC = {:.1}  BIC = {:.1}",
+        "{:<9}  S_r = {} /cycle  D_r = {:.3e} ± {:.1e} /cycle  S_r/D_r = {:.2}  κ = {}  RSS = {:.4} (n = {})  \
+         AIC = {:.1}  BIC = {:.1}",
         f.kind.as_str(),
         pm(&f.sr),
-        format!("{:.3e} ± {:.1e}", f.dr.value, f.dr.sigma),
+        f.dr.value,
+        f.dr.sigma,
         f.sr.value / f.dr.value,
         kappa,
         f.rss,

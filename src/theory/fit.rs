@@ -203,7 +203,7 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
         return Err(FitError::EmptyFrame { frame: first });
     }
     let dz = if zs.len() > 1 { zs[1] - zs[0] } else { 2.0 * zs[0] };
-    if !(dz > 0.0) {
+    if dz.is_nan() || dz <= 0.0 {
         return Err(FitError::UnevenHeights { frame: first, z: zs[0] });
     }
     for (i, &z) in zs.iter().enumerate() {
@@ -295,12 +295,14 @@ fn solve_small(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {
         }
         a.swap(c, piv);
         b.swap(c, piv);
-        for r in c + 1..n {
-            let f = a[r][c] / a[c][c];
-            for k in c..n {
-                a[r][k] -= f * a[c][k];
+        let (top, rest) = a.split_at_mut(c + 1);
+        let pivot_row = &top[c];
+        for (off, row) in rest.iter_mut().enumerate() {
+            let f = row[c] / pivot_row[c];
+            for (x, p) in row[c..].iter_mut().zip(&pivot_row[c..]) {
+                *x -= f * p;
             }
-            b[r] -= f * b[c];
+            b[c + 1 + off] -= f * b[c];
         }
     }
     let mut x = vec![0.0; n];
