@@ -1,7 +1,9 @@
 //! The plotting layer writes valid PNGs of the requested size, draws text with the embedded font
 //! (no system font needed), and names the figure or file when something is wrong.
 
-use rims::figures::theory::{DisplacementModel, HeightAxis, displacement_charts, solution_heatmap};
+use rims::figures::theory::{
+    DisplacementModel, HeightAxis, MeasuredDisplacement, displacement_charts, solution_heatmap,
+};
 use rims::figures::{Heatmap, LineChart, Mark, Series, SlopeLine};
 use rims::theory::{Flux, Normalisation, SolveParams, solve};
 use std::path::PathBuf;
@@ -74,7 +76,14 @@ fn displacement_panels_side_by_side() {
         },
         DisplacementModel { flux: Flux::quadratic(), sr: 0.008, dashed: true },
     ];
-    let charts = displacement_charts(&models, [None, None]);
+    let measured = MeasuredDisplacement {
+        phi: vec![0.2, 0.5, 0.8],
+        dz_over_a: vec![0.004, 0.006, 0.005],
+        sem: vec![0.001; 3],
+    };
+    let charts = displacement_charts(&models, [Some(&measured), None]);
+    assert_eq!(charts[0].series.len(), 3);
+    assert_eq!(charts[1].series.len(), 2);
     let path = tmp("panels.png");
     LineChart::write_panels(&path, &charts, (1000, 400)).unwrap();
     assert_eq!(decode(&path).to_rgb8().dimensions(), (1000, 400));
@@ -107,4 +116,22 @@ fn bad_figures_are_named() {
     std::fs::create_dir_all(&dir).unwrap();
     let e = small_heatmap().write(&dir).unwrap_err().to_string();
     assert!(e.contains("a-folder.png"), "{e}");
+}
+
+#[test]
+fn heatmap_from_a_profiles_table() {
+    let row = |frame, z, phi| rims::ProfileRow { frame, z, phi, nu_small: None, nu_large: None };
+    let t = rims::Profiles::new(vec![
+        row(0, 1.5, Some(0.0)),
+        row(0, 4.5, Some(1.0)),
+        row(1, 1.5, None),
+        row(1, 4.5, Some(0.5)),
+    ]);
+    let h = Heatmap::from_profiles(&t, 1.0 / 6.0, "measured", "relative height z/h");
+    assert_eq!(h.x, vec![0.0, 1.0]);
+    assert_eq!(h.y, vec![0.25, 0.75]);
+    assert_eq!(h.values[1], vec![None, Some(0.5)]);
+    let path = tmp("measured.png");
+    h.write(&path).unwrap();
+    assert_eq!(decode(&path).to_rgb8().dimensions(), h.size);
 }

@@ -139,7 +139,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
             FitFlux::Cubic => &[FluxKind::Cubic],
             FitFlux::Auto => &[FluxKind::Quadratic, FluxKind::Cubic],
         };
-        let bar = g.bar(0, "fit");
+        let bar = g.bar((40 * kinds.len()) as u64, "fit (iterations)");
         let mut fits = Vec::new();
         for &k in kinds {
             let mut p = TimesFitParams::new(k, args.ratio, 1.0 / theta.to_radians().tan());
@@ -167,8 +167,9 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         p.scale = scale;
         p.height = args.height;
         p.refine = args.refine;
+        let iterations = (p.max_iter * if matches!(args.flux, FitFlux::Auto) { 2 } else { 1 }) as u64;
         let s = p.validate()?;
-        let bar = g.bar(0, "fit");
+        let bar = g.bar(iterations, "fit (iterations)");
         let report = fit::fit_profiles(&table, &s, &bar).with_context(|| args.table.display().to_string())?;
         bar.finish_and_clear();
         (report.best().clone(), report.fits)
