@@ -139,7 +139,7 @@ fn inviscid_fan_shocks_and_segregation_time() {
         let exact = cell_averages(n, sol.dz, |z| inviscid_quadratic(z, t, mean));
         let e = l1(&sol.phi[cycle], &exact, sol.dz);
         eprintln!("inviscid t̃ = {t}: L1 error {e:e}");
-        assert!(e < 6e-3, "t̃ = {t}: L1 error {e}");
+        assert!(e < 1.5e-3, "t̃ = {t}: L1 error {e}");
     }
     // Complete segregation: the first cycle with at most one partly filled cell.
     let mixed = |s: &Vec<f64>| s.iter().filter(|&&v| v > 0.05 && v < 0.95).count();
@@ -472,4 +472,27 @@ fn cli_bad_input_is_one_clear_line() {
     let o = rims(&format!("fit {} --flux quadratic", bad.display()));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("gap.csv") && err.contains("gap"), "{err}");
+}
+
+#[test]
+fn transient_fan_converges_under_refinement() {
+    // The fan has kinks, so L1 converges at first order for both schemes; MUSCL with Heun steps is
+    // several times more accurate (forward Euler + MUSCL stalled here, steepening the fan's foot).
+    let err = |n: usize, order: Order| {
+        let mut p = SolveParams::new(Flux::quadratic(), 0.01, 0.0, 1.0, 0.4, 30);
+        p.cells = n;
+        p.order = order;
+        let sol = run(p);
+        let exact = cell_averages(n, sol.dz, |z| inviscid_quadratic(z, 0.3, 0.4));
+        l1(&sol.phi[30], &exact, sol.dz)
+    };
+    for order in [Order::First, Order::Second(Limiter::VanLeer)] {
+        let e: Vec<f64> = [100, 200, 400].iter().map(|&n| err(n, order)).collect();
+        eprintln!("fan {order:?}: L1 {e:?}");
+        for w in e.windows(2) {
+            let p = (w[0] / w[1]).log2();
+            assert!(p > 0.85 && p < 1.3, "{order:?}: {e:?}");
+        }
+    }
+    assert!(err(200, Order::Second(Limiter::VanLeer)) < 0.25 * err(200, Order::First));
 }

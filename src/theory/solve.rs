@@ -1,13 +1,14 @@
 //! The segregation equation ∂φ/∂t − ∂(S_r F(φ))/∂ẑ = ∂(D_r ∂φ/∂ẑ)/∂ẑ on 0 ≤ ẑ ≤ Ĥ with no flux
 //! through floor and top (SCIENCE.md §4), t in cycles.
 //!
-//! Conservative finite volumes. Each step is split: an explicit advective update with the Godunov
-//! face flux of f = −S_r F (exact for the non-convex cubic, whose f has a single minimum at φ*),
-//! optionally on MUSCL-reconstructed face states (second order in space), then backward-Euler
+//! Conservative finite volumes. The basic step is split: an explicit advective update with the
+//! Godunov face flux of f = −S_r F (exact for the non-convex cubic, whose f has a single minimum at
+//! φ*), optionally on MUSCL-reconstructed face states (second order in space), then backward-Euler
 //! diffusion (a tridiagonal M-matrix). Both boundary faces carry zero flux in both parts, so mass is
 //! conserved to round-off; a monotone advective step under the CFL limit and an M-matrix solve keep
 //! φ in [0, 1]. Forward-then-backward Euler means the discrete steady state is exactly that of the
-//! semi-discrete scheme, free of time-step error; transients are first order in Δt.
+//! semi-discrete scheme, free of time-step error. The second-order scheme averages two such steps
+//! (Heun/SSP-RK2): second order in time for advection, first order for the diffusive part.
 
 use crate::theory::flux::{Flux, FluxError};
 use indicatif::ProgressBar;
@@ -85,7 +86,9 @@ pub struct SolveParams {
 }
 
 impl SolveParams {
-    /// Parameters with the defaults: 200 cells, first order, layered start.
+    /// Parameters with the defaults: 200 cells, second order (MUSCL, van Leer), layered start.
+    /// (First order adds a numerical diffusion ≈ ½ S_r A_κ Δẑ, which at the paper's coefficients and
+    /// 200 cells is about a fifth of D_r.)
     pub fn new(flux: Flux, sr: f64, dr: f64, height: f64, phi: f64, cycles: u32) -> Self {
         Self {
             flux,
@@ -95,7 +98,7 @@ impl SolveParams {
             cells: 200,
             initial: Initial::Layered { phi },
             cycles,
-            order: Order::First,
+            order: Order::Second(Limiter::VanLeer),
             cfl: None,
             max_dt: None,
         }
@@ -310,6 +313,7 @@ pub struct Stepper<'a> {
     dt: f64,
     diffusion: Option<Tridiag>,
     phi: Vec<f64>,
+    stage: Vec<f64>,
     face: Vec<f64>,
     slope: Vec<f64>,
 }
@@ -324,6 +328,7 @@ impl<'a> Stepper<'a> {
             dt,
             diffusion: (r > 0.0).then(|| Tridiag::new(n, r)),
             phi: s.phi0.clone(),
+            stage: vec![0.0; n],
             face: vec![0.0; n + 1],
             slope: vec![0.0; n],
         }
@@ -343,12 +348,14 @@ impl<'a> Stepper<'a> {
         if a <= b { -sr * flux.f(phi_star.clamp(a, b)) } else { -sr * flux.f(a).min(flux.f(b)) }
     }
 
-    /// One time step.
-    pub fn step(&mut self) {
+    /// One IMEX-Euler step in place: explicit conservative advection, then backward-Euler diffusion.
+    /// Monotone under the CFL limit, conservative, and its fixed points are exactly the steady
+    /// states of the semi-discrete scheme.
+    fn euler(&mut self, in_stage: bool) {
         let p = &self.s.p;
         let n = p.cells;
+        let phi = if in_stage { &mut self.stage } else { &mut self.phi };
         if p.sr > 0.0 {
-            let phi = &self.phi;
             if let Order::Second(lim) = p.order {
                 self.slope[0] = 0.0;
                 self.slope[n - 1] = 0.0;
@@ -364,12 +371,30 @@ impl<'a> Stepper<'a> {
                 self.face[i + 1] = Self::godunov(&p.flux, p.sr, phi_star, a, b);
             }
             let c = self.dt / self.s.dz();
-            for i in 0..n {
-                self.phi[i] -= c * (self.face[i + 1] - self.face[i]);
+            for (v, f) in phi.iter_mut().zip(self.face.windows(2)) {
+                *v -= c * (f[1] - f[0]);
             }
         }
         if let Some(t) = &self.diffusion {
-            t.solve(&mut self.phi);
+            t.solve(phi);
+        }
+    }
+
+    /// One time step. First order: one IMEX-Euler step E. Second order: Heun's SSP form
+    /// φ ← ½(φ + E(E(φ))), a convex combination of monotone steps (so still bounded and
+    /// conservative, TVD for CFL ≤ ½) that keeps E's exact steady states; plain forward Euler with
+    /// MUSCL is not stable enough and steepens the foot of a rarefaction fan.
+    pub fn step(&mut self) {
+        match self.s.p.order {
+            Order::First => self.euler(false),
+            Order::Second(_) => {
+                self.stage.copy_from_slice(&self.phi);
+                self.euler(true);
+                self.euler(true);
+                for (p, s) in self.phi.iter_mut().zip(&self.stage) {
+                    *p = 0.5 * (*p + s);
+                }
+            }
         }
     }
 }
