@@ -6,14 +6,16 @@
 //! `theory` (segregation equation) and `synth` (synthetic scenes with ground truth) beside them.
 
 pub mod fields;
+pub mod figures;
 pub mod geometry;
 pub mod io;
+pub mod link;
 pub mod locate;
 pub mod preprocess;
 pub mod score;
 pub mod stats;
-pub mod link;
 pub mod table;
+pub mod theory;
 pub mod volume;
 
 pub use geometry::{BoxMm, Grid, VoxelSize};

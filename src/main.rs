@@ -34,6 +34,10 @@ enum Command {
     Stats(cmd::stats::StatsArgs),
     /// Link per-cycle positions into tracks.
     Link(cmd::link::LinkArgs),
+    /// Solve the segregation equation from the layered start into a profiles table.
+    Solve(cmd::solve::SolveArgs),
+    /// Fit S_r, D_r (and κ) to a profiles table, with model choice.
+    Fit(cmd::fit::FitArgs),
 }
 
 fn main() -> ExitCode {
@@ -46,6 +50,8 @@ fn main() -> ExitCode {
         Command::Profile(args) => cmd::profile::run(args, &global),
         Command::Stats(args) => cmd::stats::run(args, &global),
         Command::Link(args) => cmd::link::run(&args, &global),
+        Command::Solve(args) => cmd::solve::run(&args, &global),
+        Command::Fit(args) => cmd::fit::run(&args, &global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,12 +1,14 @@
 //! Command-line front ends: each subcommand turns raw flags into validated settings, then makes one
 //! library call. Only this layer prints and owns progress bars.
 
+pub mod fit;
 pub mod inspect;
+pub mod link;
 pub mod locate;
 pub mod profile;
 pub mod score;
+pub mod solve;
 pub mod stats;
-pub mod link;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
