@@ -7,6 +7,7 @@
 
 pub mod geometry;
 pub mod io;
+pub mod synth;
 pub mod table;
 pub mod volume;
 

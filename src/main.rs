@@ -21,12 +21,17 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Make a synthetic scene: packing, laser-sheet stack and ground truth.
+    Render(cmd::render::Args),
+}
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let global = cmd::Global { quiet: cli.quiet };
-    let result: anyhow::Result<()> = match cli.command {};
+    let result: anyhow::Result<()> = match cli.command {
+        Command::Render(args) => cmd::render::run(args, global),
+    };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

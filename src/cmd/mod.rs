@@ -1,6 +1,8 @@
 //! Command-line front ends: each subcommand turns raw flags into validated settings, then makes one
 //! library call. Only this layer prints and owns progress bars.
 
+pub mod render;
+
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Options shared by every subcommand.
