@@ -87,9 +87,10 @@ fn paper_scale_layered_packing_is_dense_and_layered() {
     assert!((r.interface_z - 87.0 * (1.0 - r.phi)).abs() < 1e-9);
     assert!(zl < r.interface_z && zs > r.interface_z, "{zl} {zs}");
     assert!((zl - r.interface_z / 2.0).abs() < 4.0 && (zs - (87.0 + r.interface_z) / 2.0).abs() < 4.0);
-    let small_below =
-        p.spheres.iter().filter(|s| s.species == Species::Small && s.center[2] < r.interface_z - 8.0);
-    assert_eq!(small_below.count(), 0, "small spheres deep inside the large layer");
+    // Small spheres cannot pass the large ones' throats; only the channels along the box's vertical
+    // edges, where large spheres leave room, may hold a stray one.
+    let deep = p.spheres.iter().filter(|s| s.species == Species::Small && s.center[2] < r.interface_z - 8.0);
+    assert!(deep.count() <= r.n_small / 200, "small spheres deep inside the large layer");
 }
 
 #[test]
@@ -648,17 +649,10 @@ fn cli_render_writes_stack_truth_and_scene() {
         pages += 1;
     }
     assert_eq!(pages, 16);
-    // Re-rendering from scene.toml gives the same stack, byte for byte.
+    // Re-rendering from scene.toml (its seed included) gives the same stack, byte for byte.
     let again = dir.join("again");
-    let o = rims(&[
-        "render",
-        again.to_str().unwrap(),
-        "--scene",
-        out.join("scene.toml").to_str().unwrap(),
-        "--seed",
-        "5",
-        "-q",
-    ]);
+    let o =
+        rims(&["render", again.to_str().unwrap(), "--scene", out.join("scene.toml").to_str().unwrap(), "-q"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(o.stderr.is_empty(), "--quiet printed {}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(

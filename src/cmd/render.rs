@@ -43,13 +43,13 @@ pub struct Args {
     /// Exact number of large spheres instead of --phi.
     #[arg(long, value_name = "N", conflicts_with = "scene")]
     pub n_large: Option<usize>,
-    /// Seed of the packing and the noise.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// Seed of the packing and the noise (default 0, or the scene file's).
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Mix the species instead of layering them (large at the bottom, small on top).
     #[arg(long, conflicts_with = "scene")]
     pub mixed: bool,
-    /// Target solid fraction; lowered in steps of 0.01 if the geometry cannot reach it.
+    /// Target solid fraction; lowered in steps of 0.005 if the geometry cannot reach it.
     #[arg(long, allow_negative_numbers = true, default_value_t = synth::packing::DEFAULT_FRACTION, conflicts_with = "scene")]
     pub fraction: f64,
     /// Re-render the scene of a scene.toml written before (effect flags still apply on top).
@@ -150,7 +150,9 @@ impl Args {
             if let Some(v) = self.voxel {
                 s.voxel = v;
             }
-            s.seed = self.seed;
+            if let Some(seed) = self.seed {
+                s.seed = seed;
+            }
             let base = if self.clean { Effects::clean() } else { s.effects };
             s.effects = self.effects(base)?;
             return Ok(s);
@@ -170,7 +172,7 @@ impl Args {
             ..PackSettings::new(box_mm, d_small, d_large, 0.0)
         };
         let base = if self.clean { Effects::clean() } else { Effects::realistic() };
-        Ok(SceneSettings { seed: self.seed, voxel, packing, effects: self.effects(base)? })
+        Ok(SceneSettings { seed: self.seed.unwrap_or(0), voxel, packing, effects: self.effects(base)? })
     }
 }
 

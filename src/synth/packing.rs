@@ -241,13 +241,16 @@ pub struct RelaxStats {
 /// Lowest solid fraction [`pack`] steps down to before it gives up.
 pub const MIN_FRACTION: f64 = 0.40;
 /// Step by which [`pack`] lowers the fraction when a geometry cannot be packed that densely.
-pub const FRACTION_STEP: f64 = 0.01;
+pub const FRACTION_STEP: f64 = 0.005;
+/// Random starts tried at each fraction before stepping down (jamming is a matter of luck near the limit).
+pub const TRIES_PER_FRACTION: u64 = 2;
 
 /// Pack spheres as `settings` asks, reproducibly from `seed`.
 ///
 /// When the target fraction cannot be reached without overlaps (narrow boxes of large spheres: the
-/// wall layers are loose), the fraction is lowered by [`FRACTION_STEP`] and the packing made again,
-/// down to [`MIN_FRACTION`]; the report says what was reached. With both counts given there is
+/// wall layers are loose) in [`TRIES_PER_FRACTION`] random starts, the fraction is lowered by
+/// [`FRACTION_STEP`] and the packing made again, down to [`MIN_FRACTION`]; the report says what was
+/// reached. With both counts given there is
 /// nothing to lower, so that case fails at once with [`SynthError::Overlap`].
 pub fn pack(settings: &PackSettings, seed: u64) -> Result<Packing, SynthError> {
     settings.validate()?;
@@ -255,21 +258,28 @@ pub fn pack(settings: &PackSettings, seed: u64) -> Result<Packing, SynthError> {
     let mut trial = settings.clone();
     let mut attempts = 0;
     loop {
-        attempts += 1;
-        match attempt(&trial, seed) {
-            Ok(mut p) => {
-                p.report.target_fraction = settings.fraction;
-                p.report.attempts = attempts;
-                return Ok(p);
+        let mut last = None;
+        for stream in 0..TRIES_PER_FRACTION {
+            attempts += 1;
+            match attempt(&trial, seed, stream) {
+                Ok(mut p) => {
+                    p.report.target_fraction = settings.fraction;
+                    p.report.attempts = attempts;
+                    return Ok(p);
+                }
+                Err(e) => last = Some(e),
             }
-            Err(e) if fixed || trial.fraction - FRACTION_STEP < MIN_FRACTION - 1e-9 => return Err(e),
-            Err(_) => trial.fraction -= FRACTION_STEP,
         }
+        let err = last.expect("at least one try per fraction");
+        if fixed || trial.fraction - FRACTION_STEP < MIN_FRACTION - 1e-9 {
+            return Err(err);
+        }
+        trial.fraction -= FRACTION_STEP;
     }
 }
 
 /// One packing at `settings.fraction`: random insertion, then relaxation with growing radii.
-fn attempt(settings: &PackSettings, seed: u64) -> Result<Packing, SynthError> {
+fn attempt(settings: &PackSettings, seed: u64, stream: u64) -> Result<Packing, SynthError> {
     let (ns, nl) = settings.counts();
     let bx = settings.box_mm;
     let (rs, rl) = (0.5 * settings.d_small, 0.5 * settings.d_large);
@@ -277,6 +287,7 @@ fn attempt(settings: &PackSettings, seed: u64) -> Result<Packing, SynthError> {
     let phi = if vs + vl > 0.0 { vs / (vs + vl) } else { 0.0 };
     let interface_z = bx.lz() * (1.0 - phi);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(stream);
 
     let mut spheres = Vec::with_capacity(ns + nl);
     // Layered: each species starts in its own band, both at the same density, so the interface
@@ -305,7 +316,8 @@ fn attempt(settings: &PackSettings, seed: u64) -> Result<Packing, SynthError> {
     place(ns, rs, Species::Small, zs, &mut rng);
 
     // Grow the radii from 80 % to full size while relaxing: gentler than relaxing full-size random
-    // insertions in one go, and it lets the packing rearrange into denser states.
+    // insertions in one go. (Slower growth from 60 % in 30 steps, or shrink-and-regrow shaking at
+    // the end, reached no higher fractions: the loose wall layers set the limit, not the protocol.)
     let tol_mm = settings.overlap_tol * settings.d_small;
     let full: Vec<f64> = spheres.iter().map(|s| s.radius).collect();
     let steps = 12;
@@ -440,10 +452,17 @@ fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
     (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
 }
 
-/// Push overlapping spheres apart until the worst overlap is below `opts.tol` (mm) or the sweep
-/// budget runs out. Works from any positions (e.g. a previous packing moved by a shear cycle);
-/// walls are hard. Each sweep resolves every overlapping pair in turn (Gauss–Seidel), the smaller
-/// sphere moving more, slightly over-resolved so the packing settles instead of creeping.
+/// Over-relaxation of each pair's separation: 1.3× the overlap converged fastest at the paper scale
+/// (1.0: > 20,000 sweeps; 1.3: ~2,000; 1.5 and 1.7 no better).
+const OVER_RELAX: f64 = 1.3;
+/// Sweeps over which the worst overlap must fall by 5 %, or the relaxation counts as jammed.
+const STALL_WINDOW: usize = 1000;
+
+/// Push overlapping spheres apart until the worst overlap is below `opts.tol` (mm), the sweep
+/// budget runs out, or it stalls (jammed: [`STALL_WINDOW`] sweeps gain < 5 %). Works from any
+/// positions (e.g. a previous packing moved by a shear cycle); walls are hard. Each sweep resolves
+/// every overlapping pair in turn (Gauss–Seidel), the smaller sphere moving more, over-resolved
+/// ([`OVER_RELAX`]) so the packing settles instead of creeping.
 pub fn relax(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -> RelaxStats {
     for s in spheres.iter_mut() {
         clamp_inside(&mut s.center, s.radius, bx);
@@ -457,6 +476,7 @@ pub fn relax(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -> RelaxSta
     let mut anchor: Vec<[f64; 3]> = spheres.iter().map(|s| s.center).collect();
     let mut sweeps = 0;
     let mut worst = f64::INFINITY;
+    let (mut window_best, mut previous_best) = (f64::INFINITY, f64::INFINITY);
     while sweeps < opts.max_sweeps {
         sweeps += 1;
         worst = 0.0;
@@ -471,7 +491,7 @@ pub fn relax(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -> RelaxSta
             }
             worst = f64::max(worst, overlap);
             let n = if dist > 1e-12 { d.map(|v| v / dist) } else { [0.0, 0.0, 1.0] };
-            let push = 1.1 * overlap;
+            let push = OVER_RELAX * overlap;
             let wa = b.radius / (a.radius + b.radius);
             let ca = &mut spheres[i].center;
             for k in 0..3 {
@@ -486,6 +506,14 @@ pub fn relax(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -> RelaxSta
         }
         if worst <= opts.tol {
             break;
+        }
+        window_best = window_best.min(worst);
+        if sweeps % STALL_WINDOW == 0 {
+            if window_best > 0.95 * previous_best {
+                break;
+            }
+            previous_best = window_best;
+            window_best = f64::INFINITY;
         }
         let moved = spheres.iter().zip(&anchor).map(|(s, a)| dist2(s.center, *a)).fold(0.0, f64::max);
         if moved.sqrt() > 0.5 * skin {
