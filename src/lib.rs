@@ -14,6 +14,7 @@ pub mod locate;
 pub mod preprocess;
 pub mod score;
 pub mod stats;
+pub mod synth;
 pub mod table;
 pub mod theory;
 pub mod volume;

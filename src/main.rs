@@ -38,6 +38,8 @@ enum Command {
     Solve(cmd::solve::SolveArgs),
     /// Fit S_r, D_r (and κ) to a profiles table, with model choice.
     Fit(cmd::fit::FitArgs),
+    /// Make a synthetic scene: packing, laser-sheet stack and ground truth.
+    Render(cmd::render::Args),
 }
 
 fn main() -> ExitCode {
@@ -52,6 +54,7 @@ fn main() -> ExitCode {
         Command::Link(args) => cmd::link::run(&args, &global),
         Command::Solve(args) => cmd::solve::run(&args, &global),
         Command::Fit(args) => cmd::fit::run(&args, &global),
+        Command::Render(args) => cmd::render::run(args, global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,6 +6,7 @@ pub mod inspect;
 pub mod link;
 pub mod locate;
 pub mod profile;
+pub mod render;
 pub mod score;
 pub mod solve;
 pub mod stats;
