@@ -32,6 +32,14 @@ enum Command {
     Profile(cmd::profile::ProfileArgs),
     /// Statistics of a tracks table, one CSV per statistic.
     Stats(cmd::stats::StatsArgs),
+    /// Link per-cycle positions into tracks.
+    Link(cmd::link::LinkArgs),
+    /// Solve the segregation equation from the layered start into a profiles table.
+    Solve(cmd::solve::SolveArgs),
+    /// Fit S_r, D_r (and κ) to a profiles table, with model choice.
+    Fit(cmd::fit::FitArgs),
+    /// Make a synthetic scene: packing, laser-sheet stack and ground truth.
+    Render(cmd::render::Args),
     /// Run a whole pipeline (pipelines/*.toml) into one output folder, resumably.
     Run(cmd::run::RunArgs),
 }
@@ -45,6 +53,10 @@ fn main() -> ExitCode {
         Command::Inspect(a) => cmd::inspect::run(a, &global),
         Command::Profile(args) => cmd::profile::run(args, &global),
         Command::Stats(args) => cmd::stats::run(args, &global),
+        Command::Link(args) => cmd::link::run(&args, &global),
+        Command::Solve(args) => cmd::solve::run(&args, &global),
+        Command::Fit(args) => cmd::fit::run(&args, &global),
+        Command::Render(args) => cmd::render::run(args, global),
         Command::Run(args) => cmd::run::run(args, &global),
     };
     match result {

@@ -2,3 +2,4 @@
 //! benchmarks and sweeps, and by `rims score`.
 
 pub mod detect;
+pub mod links;
