@@ -207,16 +207,21 @@ fn changing_a_later_stage_parameter_does_not_relocate() {
     let out = dir.join("out");
     run_ok(&["run", s(&file), "--quiet"]);
     let text = fs::read_to_string(&file).unwrap();
-    fs::write(&file, text.clone() + "\n[link]\nmemory = 1\n").unwrap();
+    let text = text + "\n[link]\nmemory = 1\n";
+    fs::write(&file, &text).unwrap();
     run_ok(&["run", s(&file), "--quiet"]);
     assert!(located(&out).is_empty());
     assert_eq!(stage_state(&out, "positions"), "cached");
+    assert_eq!(stage_state(&out, "link"), "computed");
     assert_eq!(stage_state(&out, "profiles"), "cached");
+    assert_eq!(stage_state(&out, "stats"), "computed");
     fs::write(&file, text.clone() + "\n[profiles]\nbin = 1.0\n").unwrap();
     run_ok(&["run", s(&file), "--quiet"]);
     assert!(located(&out).is_empty());
+    assert_eq!(stage_state(&out, "link"), "cached");
     assert_eq!(stage_state(&out, "profiles"), "computed");
     assert_eq!(stage_state(&out, "stats"), "computed");
+    assert_eq!(stage_state(&out, "fit"), "computed");
     let profiles = fs::read_to_string(out.join("profiles.csv")).unwrap();
     assert_eq!(profiles.lines().count(), 1 + CYCLES as usize * 16);
     // A locate parameter re-locates every cycle.

@@ -70,7 +70,8 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
             StageRun::Cached => "unchanged (kept)".to_string(),
             StageRun::NotRun(why) => format!("not run: {why}"),
         };
-        g.say(format!("  {name:>9}: {text}"));
+        let time = s.seconds.iter().find(|(n, _)| n == name).map(|(_, t)| format!(" ({t:.2} s)"));
+        g.say(format!("  {name:>9}: {text}{}", time.unwrap_or_default()));
     }
     for w in s.warnings.iter().filter(|w| !w.contains("skipped:")) {
         g.say(format!("rims: warning: {w}"));

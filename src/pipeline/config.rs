@@ -4,9 +4,12 @@
 
 use crate::fields::{Kernel, ProfileSettings};
 use crate::geometry::{BoxMm, VoxelSize};
+use crate::link::{LinkParams, LinkSettings, Method};
 use crate::locate::{Coarsen, LocateSettings};
 use crate::preprocess::{Polarity, PreprocessSettings, Toggle};
 use crate::stats::{StatsOptions, StatsSettings};
+use crate::theory::FluxKind;
+use crate::theory::fit::{FitParams, FitSettings, ModelChoice, Scale};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -66,10 +69,25 @@ pub struct DemoTable {
     /// Contrast-to-noise ratio of the rendered scans.
     #[serde(default = "default_demo_cnr")]
     pub cnr: f64,
+    /// RMS random step of a sphere per cycle (mm).
+    #[serde(default = "default_demo_step")]
+    pub rms_step: f64,
+    /// Pull back toward the starting position per cycle, 0 (free) to 1.
+    #[serde(default = "default_demo_cage")]
+    pub cage: f64,
+    /// Mixed start instead of layered (large at the bottom).
+    #[serde(default)]
+    pub mixed: bool,
 }
 
 fn default_demo_cnr() -> f64 {
     10.0
+}
+fn default_demo_step() -> f64 {
+    0.15
+}
+fn default_demo_cage() -> f64 {
+    0.3
 }
 
 /// An axis of the stack files that runs against CONVENTIONS.md and must be mirrored.
@@ -359,6 +377,8 @@ pub struct Pipeline {
     pub profiles: ProfileSettings,
     pub stats: StatsSettings,
     pub fit_model: FitModel,
+    pub link: LinkSettings,
+    pub fit: FitSettings,
     pub memory_bytes: f64,
     pub min_particles: usize,
 }
@@ -441,6 +461,16 @@ impl Pipeline {
                 }
                 c.fraction("demo.phi", d.phi, true, false)?;
                 c.positive("demo.cnr", d.cnr)?;
+                c.positive("demo.rms_step", d.rms_step)?;
+                c.fraction("demo.cage", d.cage, false, true)?;
+                if raw.geometry.voxel.is_none() {
+                    return Err(c.bad("geometry.voxel", "needed for [demo] (the voxel size to render at)"));
+                }
+                if raw.geometry.origin != [0.0; 3] {
+                    return Err(
+                        c.bad("geometry.origin", "must be [0, 0, 0] for [demo] (the stack is the box)")
+                    );
+                }
                 Source::Demo(d.clone())
             }
         };
@@ -543,7 +573,17 @@ impl Pipeline {
             );
         }
         c.fraction("link.ambiguity", k.ambiguity, false, false)?;
-        c.count("link.max_component", k.max_component, 2)?;
+        let link = LinkParams {
+            search_radius: k.search_radius,
+            memory: k.memory as u32,
+            predict: k.predict,
+            drift: k.drift,
+            method: if k.method == "greedy" { Method::Greedy } else { Method::Assignment },
+            max_component: c.count("link.max_component", k.max_component, 2)?,
+            ambiguity: k.ambiguity,
+        }
+        .validate()
+        .map_err(|e| c.bad("link", e.to_string()))?;
 
         let pr = &raw.profiles;
         let bin = pr.bin.unwrap_or(ds);
@@ -610,6 +650,14 @@ impl Pipeline {
         if let Some(h) = f.fill_height {
             c.positive("fit.fill_height", h)?;
         }
+        let mut fp = FitParams::new(match fit_model {
+            FitModel::Quadratic => ModelChoice::Fixed(FluxKind::Quadratic),
+            FitModel::Cubic => ModelChoice::Fixed(FluxKind::Cubic),
+            FitModel::Auto => ModelChoice::Auto,
+        });
+        fp.scale = Scale::ThetaMaxDeg(f.theta_max);
+        fp.height = f.fill_height;
+        let fit = fp.validate().map_err(|e| c.bad("fit", e.to_string()))?;
         let min_particles = c.count("checks.min_particles", raw.checks.min_particles, 0)?;
         c.positive("checks.min_cnr", raw.checks.min_cnr)?;
 
@@ -625,6 +673,8 @@ impl Pipeline {
             profiles,
             stats,
             fit_model,
+            link,
+            fit,
             memory_bytes: raw.memory_gb * 1024.0 * 1024.0 * 1024.0,
             min_particles,
             raw,
@@ -686,6 +736,8 @@ diameters = [2.0, 4.0]
         assert!(err("[profiles]\nkernel = \"box\"\n").starts_with("p.toml: profiles.kernel: expected"));
         assert!(err("[stats]\ntolerance = 2.0\n").starts_with("p.toml: stats.tolerance: must be in (0, 1)"));
         assert!(err("[locate]\nwhatever = 1\n").contains("unknown field `whatever`"));
-        assert!(err("[locate]\nwhatever = 1\n").starts_with("p.toml: line 10, column 1: [locate]: unknown field"));
+        assert!(
+            err("[locate]\nwhatever = 1\n").starts_with("p.toml: line 10, column 1: [locate]: unknown field")
+        );
     }
 }

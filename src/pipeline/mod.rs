@@ -30,11 +30,13 @@ pub mod config;
 pub mod report;
 pub mod shard;
 
+pub mod stages;
+
 use crate::fields::{FieldError, profiles as compute_profiles};
 use crate::io::atomic::write_atomic_bytes;
 use crate::io::experiment::{CyclePath, scan_cycles};
 use crate::io::stack::{StackError, read_volume};
-use crate::io::tables::{TableError, write_positions, write_profiles};
+use crate::io::tables::{TableError, read_positions, read_profiles, write_positions, write_profiles};
 use crate::locate::{LocateError, Locator};
 use crate::stats::{StatsError, compute as compute_stats, write_report as write_stats};
 use crate::table::{Particle, Positions};
@@ -52,10 +54,11 @@ use std::time::Instant;
 /// The crate version, part of every key (a new version may locate differently).
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
-/// Bytes of working memory per voxel while one cycle is located: the f32 volume, its preprocessed
-/// copy and the refinement's model and residual images (measured peak about 20 B/voxel on a 1.1 M
-/// voxel cycle, rounded up).
-pub const BYTES_PER_VOXEL: f64 = 24.0;
+/// Bytes of working memory per voxel while one cycle is located (the f32 volume, its preprocessed
+/// copy, the χ² maps and the refinement's images). Measured as the peak resident size of
+/// `rims locate` on rendered 3/6 mm scenes at 0.3 mm voxels: 76.6 MB at 0.58 M voxels, 207.8 MB at
+/// 1.94 M voxels, i.e. 96 B/voxel on top of ~21 MB fixed; rounded up.
+pub const BYTES_PER_VOXEL: f64 = 110.0;
 
 /// Errors of a pipeline run; each names the file, folder or key at fault.
 #[derive(Debug, thiserror::Error)]
@@ -96,9 +99,17 @@ pub enum PipelineError {
     Fields(#[from] FieldError),
     #[error("stats: {0}")]
     Stats(#[from] StatsError),
+    #[error("link: {0}")]
+    Link(#[from] crate::link::LinkError),
+    #[error("demo: {0}")]
+    Synth(#[from] crate::synth::SynthError),
+    #[error("demo: {0}")]
+    Series(#[from] crate::link::synthetic::SeriesError),
+    #[error(transparent)]
+    Figure(#[from] crate::figures::FigureError),
 }
 
-fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError + '_ {
+pub(crate) fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError + '_ {
     move |source| PipelineError::Write { path: path.to_path_buf(), source }
 }
 
@@ -455,17 +466,8 @@ fn list_input(p: &Pipeline, folder: &Path) -> Result<(Vec<CyclePath>, Vec<BadCyc
     Ok((cycles, gaps))
 }
 
-/// Render the synthetic experiment of a `[demo]` table into `OUT/demo/scans` (skipping stacks
-/// already rendered under the same settings) and return that folder.
-fn render_demo(_p: &Pipeline, _out: &Path, _bar: &ProgressBar) -> Result<PathBuf, PipelineError> {
-    Err(PipelineError::Stage {
-        stage: "demo",
-        detail: "rendering a synthetic experiment needs the synth stage, which is not in this build".into(),
-    })
-}
-
 /// A whole-experiment stage: skip if done under `key`, else forget the old state, compute, mark.
-fn stage<T: Serialize + for<'de> Deserialize<'de>>(
+pub(crate) fn stage<T: Serialize + for<'de> Deserialize<'de>>(
     dir: &Path,
     name: &str,
     key: &str,
@@ -502,6 +504,10 @@ pub struct StatsSummary {
     pub displacements: usize,
     pub files: Vec<String>,
     pub warnings: Vec<String>,
+    /// (species, frame, z_com mm) for the figures.
+    pub com: Vec<(String, u32, f64)>,
+    /// (species, φ bin mean, ⟨Δz⟩ mm, its standard error) for the figures.
+    pub mean_dz: Vec<(String, f64, f64, Option<f64>)>,
 }
 
 /// Run the pipeline `p`. `bar(stage, len)` makes each stage's progress bar.
@@ -520,12 +526,16 @@ pub fn run(
     let mut seconds = Vec::new();
 
     // Render (demo only).
+    let mut stage_runs = Vec::new();
     let folder = match &p.source {
         Source::Folder { folder, .. } => folder.clone(),
         Source::Demo(_) => {
+            let t = Instant::now();
             let b = bar("render", 0);
-            let f = render_demo(p, out, &b)?;
+            let (run, f) = stages::render_demo(p, out, &stages_dir, &b)?;
             b.finish_and_clear();
+            stage_runs.push(("render".to_string(), run));
+            seconds.push(("render".to_string(), t.elapsed().as_secs_f64()));
             f
         }
     };
@@ -575,6 +585,10 @@ pub fn run(
     let located = locate_stage(p, &jobs, &loc_dir, &b)?;
     b.finish_and_clear();
     seconds.push(("locate".to_string(), t.elapsed().as_secs_f64()));
+    stage_runs.push((
+        "locate".into(),
+        if located.located.is_empty() { StageRun::Cached } else { StageRun::Computed },
+    ));
     let mut bad = located.bad.clone();
     bad.append(&mut gaps);
     bad.sort_by_key(|b| b.cycle);
@@ -589,10 +603,7 @@ pub fn run(
         in_flight: located.in_flight,
         bytes_per_cycle: located.bytes_per_cycle,
         particles: 0,
-        stages: vec![(
-            "locate".into(),
-            if located.located.is_empty() { StageRun::Cached } else { StageRun::Computed },
-        )],
+        stages: stage_runs,
         warnings: Vec::new(),
         seconds,
     };
@@ -635,9 +646,16 @@ pub fn run(
     })?;
     summary.stages.push(("positions".into(), run));
 
-    // Link (not in this build yet): downstream stages use the untracked positions.
-    summary.stages.push(("link".into(), StageRun::NotRun("the link stage is not in this build".into())));
-    let (tracks, tracks_key) = (&positions, pos_key.clone());
+    // Link. Later stages read the tracks back from disk, so a resumed run sees the same bytes.
+    let link_key = key_of(&["link", &pos_key, &json(&p.raw.link)]);
+    let tracks_path = out.join("tracks.csv");
+    let t = Instant::now();
+    let (run, link) =
+        stage(&stages_dir, "link", &link_key, || stages::link(p, &positions, &tracks_path, bar))?;
+    summary.stages.push(("link".into(), run));
+    summary.seconds.push(("link".into(), t.elapsed().as_secs_f64()));
+    let tracks = read_positions(&tracks_path)?;
+    let (tracks, tracks_key) = (&tracks, link_key.clone());
 
     // Profiles.
     let prof_key = key_of(&["profiles", &pos_key, &json(&p.raw.profiles), &json(&p.raw.geometry.box_mm)]);
@@ -681,17 +699,43 @@ pub fn run(
                 .map(|n| n.to_string_lossy().into_owned())
                 .collect(),
             warnings: r.warnings.clone(),
+            com: r.com.iter().map(|c| (c.species.to_string(), c.frame, c.z_com)).collect(),
+            mean_dz: r
+                .mean_dz
+                .iter()
+                .map(|b| (b.species.to_string(), b.phi_mean, b.dz_mean, b.dz_sem))
+                .collect(),
         };
         Ok((files, summary))
     })?;
     summary.stages.push(("stats".into(), run));
     summary.seconds.push(("stats".into(), t.elapsed().as_secs_f64()));
 
-    // Fit and figures (not in this build yet).
-    summary.stages.push(("fit".into(), StageRun::NotRun("the theory stage is not in this build".into())));
-    summary
-        .stages
-        .push(("figures".into(), StageRun::NotRun("the figures layer is not in this build".into())));
+    // Fit.
+    let fit_key = key_of(&["fit", &prof_key, &json(&p.raw.fit)]);
+    let t = Instant::now();
+    let (run, fit) = stage(&stages_dir, "fit", &fit_key, || {
+        let table = read_profiles(&prof_path)?;
+        stages::fit(p, &table, &out.join("fit.json"), bar)
+    })?;
+    summary.stages.push(("fit".into(), run));
+    summary.seconds.push(("fit".into(), t.elapsed().as_secs_f64()));
+
+    // Figures.
+    let fig_key = key_of(&["figures", &prof_key, &stats_key, &fit_key, &json(&p.raw.figures)]);
+    let t = Instant::now();
+    let figures = if p.raw.figures.enabled {
+        let (run, figs) = stage(&stages_dir, "figures", &fig_key, || {
+            let table = read_profiles(&prof_path)?;
+            stages::figures(p, &table, &stats, &fit, out)
+        })?;
+        summary.stages.push(("figures".into(), run));
+        figs
+    } else {
+        summary.stages.push(("figures".into(), StageRun::NotRun("figures.enabled = false".into())));
+        stages::Figures::default()
+    };
+    summary.seconds.push(("figures".into(), t.elapsed().as_secs_f64()));
 
     // Report (always rewritten; it depends only on cached, deterministic data).
     let rep = report::ReportInput {
@@ -702,9 +746,18 @@ pub fn run(
         first_cycle,
         stages: &summary.stages,
         stats: &stats,
-        figures: &[],
+        link: &link,
+        fit: &fit,
+        figures: &figures,
     };
     summary.warnings = report::warnings(&rep);
+    if located.bytes_per_cycle > p.memory_bytes {
+        summary.warnings.push(format!(
+            "one cycle needs about {:.2} GiB, more than memory_gb = {}: cycles were located one at a time",
+            located.bytes_per_cycle / 1073741824.0,
+            p.raw.memory_gb
+        ));
+    }
     report::write(out, &rep)?;
     summary.stages.push(("report".into(), StageRun::Computed));
     summary.seconds.push(("total".into(), t0.elapsed().as_secs_f64()));

@@ -5,10 +5,11 @@
 
 use super::cache::CycleRecord;
 use super::config::Pipeline;
+use super::stages::{Figures, FitSummary, LinkSummary};
 use super::{BadCycle, Manifest, PipelineError, StageRun, StatsSummary, VERSION, write_err};
 use crate::io::atomic::write_atomic_bytes;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Everything the report shows.
 pub struct ReportInput<'a> {
@@ -19,8 +20,9 @@ pub struct ReportInput<'a> {
     pub first_cycle: u64,
     pub stages: &'a [(String, StageRun)],
     pub stats: &'a StatsSummary,
-    /// Figures written, relative to the output folder, with captions.
-    pub figures: &'a [(PathBuf, String)],
+    pub link: &'a LinkSummary,
+    pub fit: &'a FitSummary,
+    pub figures: &'a Figures,
 }
 
 /// Warnings of a run: bad cycles, cycles with too few spheres or low contrast, locate's and the
@@ -49,8 +51,24 @@ pub fn warnings(r: &ReportInput) -> Vec<String> {
             out.push(format!("cycle {} ({}): {w}", c.cycle, c.file));
         }
     }
+    if r.link.ambiguous > 0 {
+        out.push(format!(
+            "link: {} of {} assignment components ambiguous ({} detections): another set of links costs \
+             at most link.ambiguity = {} R² more",
+            r.link.ambiguous, r.link.components, r.link.ambiguous_detections, p.raw.link.ambiguity
+        ));
+    }
+    for w in &r.link.warnings {
+        out.push(format!("link: {w}"));
+    }
     for w in &r.stats.warnings {
         out.push(format!("stats: {w}"));
+    }
+    if let Some(e) = &r.fit.error {
+        out.push(format!("fit: {e}"));
+    }
+    for w in &r.figures.skipped {
+        out.push(format!("figures: {w}"));
     }
     out
 }
@@ -143,6 +161,15 @@ pub fn markdown(r: &ReportInput) -> String {
         let _ = writeln!(s, "| {} | – | {} | bad: {} | | | | | | |", b.cycle, b.path.display(), b.reason);
     }
 
+    let _ = writeln!(s, "\n## Tracks\n");
+    let l = r.link;
+    let _ = writeln!(
+        s,
+        "{} tracks from {} links ({} across gaps); search radius {:.3} mm (small), {:.3} mm (large); \
+         {} assignment components, {} ambiguous, {} linked greedily (oversized). Table: [tracks.csv](tracks.csv).",
+        l.tracks, l.links, l.gap_links, l.radius[0], l.radius[1], l.components, l.ambiguous, l.oversized
+    );
+
     let _ = writeln!(s, "\n## Statistics\n");
     let st = r.stats;
     match st.t_s {
@@ -166,23 +193,63 @@ pub fn markdown(r: &ReportInput) -> String {
         let _ = writeln!(s, "- {sp} σ² = D₀τ + w²τ²: D₀ = {d0:.4} mm²/cycle, w² = {w2:.4} mm²/cycle²");
     }
     let _ = writeln!(s, "- {} per-cycle displacements", st.displacements);
-    let _ = writeln!(
-        s,
-        "- tables: {}",
-        st.files.iter().map(|f| format!("[{f}](stats/{f})")).collect::<Vec<_>>().join(", ")
-    );
+    let tables: Vec<String> = st.files.iter().map(|f| format!("[{f}](stats/{f})")).collect();
+    let _ = writeln!(s, "- tables: {}; profiles: [profiles.csv](profiles.csv)", tables.join(", "));
 
     let _ = writeln!(s, "\n## Fitted model\n");
-    if let Some((_, StageRun::NotRun(why))) = r.stages.iter().find(|(n, _)| n == "fit") {
-        let _ = writeln!(s, "Not fitted: {why}.");
+    let f = r.fit;
+    match (&f.error, f.chosen) {
+        (Some(e), _) => {
+            let _ = writeln!(s, "Not fitted: {e}.");
+        }
+        (None, Some(c)) => {
+            let best = &f.fits[c];
+            let _ = writeln!(
+                s,
+                "Chosen: **{}** flux (fit.model = \"{}\"; the cubic only when its BIC is lower by more than 2). \
+                 Heights in ẑ = z/A with A = h tan θ_max = {:.3} mm.\n",
+                best.model, p.raw.fit.model, f.amplitude_mm
+            );
+            let _ =
+                writeln!(s, "| model | S_r (1/cycle) | D_r (1/cycle) | S_r/D_r | κ | RSS | n | AIC | BIC |");
+            let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+            for m in &f.fits {
+                let kappa = match (m.kappa, m.kappa_sigma) {
+                    (Some(k), Some(e)) => format!("{k:.3} ± {e:.3}"),
+                    _ => "–".into(),
+                };
+                let _ = writeln!(
+                    s,
+                    "| {} | {:.5} ± {:.1e} | {:.3e} ± {:.1e} | {:.2} | {} | {:.4} | {} | {:.1} | {:.1} |",
+                    m.model,
+                    m.sr,
+                    m.sr_sigma,
+                    m.dr,
+                    m.dr_sigma,
+                    m.sr / m.dr,
+                    kappa,
+                    m.rss,
+                    m.n,
+                    m.aic,
+                    m.bic
+                );
+            }
+        }
+        (None, None) => {
+            let why = match r.stages.iter().find(|(n, _)| n == "fit") {
+                Some((_, StageRun::NotRun(w))) => w.clone(),
+                _ => "no model".into(),
+            };
+            let _ = writeln!(s, "Not fitted: {why}.");
+        }
     }
 
     let _ = writeln!(s, "\n## Figures\n");
-    if r.figures.is_empty() {
+    if r.figures.written.is_empty() {
         let _ = writeln!(s, "None in this run.");
     }
-    for (path, caption) in r.figures {
-        let _ = writeln!(s, "![{caption}]({})\n", path.display());
+    for (path, caption) in &r.figures.written {
+        let _ = writeln!(s, "{caption}:\n\n![{caption}]({})\n", path.display());
     }
 
     let _ = writeln!(s, "\n## Settings\n");

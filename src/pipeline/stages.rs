@@ -1,0 +1,282 @@
+//! The whole-experiment stages the pipeline calls after locate — render (demo), link, fit and
+//! figures — each a thin adapter from the pipeline's validated settings to one library call, with a
+//! small serialisable summary kept for the report (so a cached stage still reports).
+
+use super::cache::{json, key_of};
+use super::config::{Pipeline, Source};
+use super::{PipelineError, StageRun, StatsSummary, stage, write_err};
+use crate::figures::theory::{DisplacementModel, MeasuredDisplacement, displacement_charts};
+use crate::figures::{Heatmap, LineChart, Series};
+use crate::io::atomic::write_atomic_bytes;
+use crate::io::stack::write_tiff;
+use crate::io::tables::write_positions;
+use crate::link::synthetic::{SeriesSpec, evolve};
+use crate::synth::{Effects, PackSettings, Sphere, pack, render, scene_grid};
+use crate::table::{Positions, Profiles};
+use crate::theory::fit::fit_profiles;
+use indicatif::ProgressBar;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Render the `[demo]` experiment into `OUT/demo/scans/cycle_NNN.tif` (ground truth in
+/// `OUT/demo/truth.csv`) unless it is already there under the same settings; returns the folder.
+///
+/// The series: a layered (or mixed) packing from `synth::pack`, moved each cycle by caged random
+/// steps (`link::synthetic::evolve`), each cycle rendered by `synth::render` with the realistic
+/// imaging effects at the given contrast-to-noise ratio. It is diffusive: no segregation is driven.
+pub fn render_demo(
+    p: &Pipeline,
+    out: &Path,
+    stages_dir: &Path,
+    bar: &ProgressBar,
+) -> Result<(StageRun, PathBuf), PipelineError> {
+    let Source::Demo(d) = &p.source else {
+        return Err(PipelineError::Stage {
+            stage: "render",
+            detail: "the pipeline has no [demo] table".into(),
+        });
+    };
+    let dir = out.join("demo");
+    let scans = dir.join("scans");
+    let key = key_of(&["render", super::VERSION, &json(d), &json(&p.raw.geometry)]);
+    let (run, ()) = stage(stages_dir, "render", &key, || {
+        let voxel = p.voxel.ok_or_else(|| PipelineError::Stage {
+            stage: "render",
+            detail: "geometry.voxel is needed for [demo]".into(),
+        })?;
+        let [ds, dl] = p.locate.diameters;
+        let mut settings = PackSettings::new(p.box_mm, ds, dl, d.phi);
+        settings.mixed = d.mixed;
+        let packing = pack(&settings, d.seed)?;
+        let start: Vec<_> = packing.spheres.iter().map(|s| s.particle(0)).collect();
+        let spec = SeriesSpec {
+            box_mm: p.box_mm.xyz(),
+            diameters: [ds, dl],
+            frames: d.cycles,
+            rms_step: d.rms_step,
+            cage: d.cage,
+            seed: d.seed,
+            ..SeriesSpec::default()
+        };
+        let series = evolve(&start, &spec)?;
+        let grid = scene_grid(p.box_mm, voxel);
+        let effects = Effects::realistic().with_cnr(d.cnr);
+        bar.set_length(d.cycles as u64);
+        let mut outputs = Vec::new();
+        for (frame, rows) in series.truth.frames() {
+            let spheres: Vec<Sphere> = rows
+                .iter()
+                .map(|r| Sphere { center: r.xyz(), radius: 0.5 * r.diameter, species: r.species })
+                .collect();
+            let volume =
+                render(&spheres, &grid, &effects, d.seed.wrapping_add(frame as u64), &ProgressBar::hidden())?;
+            let path = scans.join(format!("cycle_{frame:03}.tif"));
+            std::fs::create_dir_all(&scans).map_err(write_err(&scans))?;
+            write_tiff(&path, &volume, effects.bits)
+                .map_err(|e| PipelineError::Stage { stage: "render", detail: e.to_string() })?;
+            outputs.push(path);
+            bar.inc(1);
+        }
+        let truth = dir.join("truth.csv");
+        write_positions(&truth, &series.truth)?;
+        outputs.push(truth);
+        Ok((outputs, ()))
+    })?;
+    Ok((run, scans))
+}
+
+/// What linking found.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct LinkSummary {
+    pub tracks: usize,
+    pub links: usize,
+    pub gap_links: usize,
+    pub components: usize,
+    pub ambiguous: usize,
+    pub ambiguous_detections: usize,
+    pub oversized: usize,
+    /// Search radius per species (mm).
+    pub radius: [f64; 2],
+    pub warnings: Vec<String>,
+}
+
+/// Link the positions into `OUT/tracks.csv`.
+pub fn link(
+    p: &Pipeline,
+    positions: &Positions,
+    path: &Path,
+    bar: &dyn Fn(&str, u64) -> ProgressBar,
+) -> Result<(Vec<PathBuf>, LinkSummary), PipelineError> {
+    let b = bar("link", positions.n_frames().saturating_sub(1) as u64);
+    let linked = crate::link::link(positions, &p.link, &b)?;
+    b.finish_and_clear();
+    write_positions(path, &linked.tracks)?;
+    let s = &linked.stats;
+    let summary = LinkSummary {
+        tracks: s.tracks,
+        links: s.links,
+        gap_links: s.gap_links,
+        components: s.components,
+        ambiguous: s.ambiguous,
+        ambiguous_detections: s.ambiguous_detections,
+        oversized: s.oversized,
+        radius: s.radius,
+        warnings: linked.warnings.clone(),
+    };
+    Ok((vec![path.to_path_buf()], summary))
+}
+
+/// One fitted model.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelSummary {
+    pub model: String,
+    pub sr: f64,
+    pub sr_sigma: f64,
+    pub dr: f64,
+    pub dr_sigma: f64,
+    pub kappa: Option<f64>,
+    pub kappa_sigma: Option<f64>,
+    pub rss: f64,
+    pub n: usize,
+    pub aic: f64,
+    pub bic: f64,
+    pub iterations: usize,
+}
+
+/// The fit of the profiles: every model tried and the chosen one, or why there is none.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct FitSummary {
+    pub fits: Vec<ModelSummary>,
+    pub chosen: Option<usize>,
+    /// Shear amplitude A = h tan θ_max (mm) used for ẑ = z/A.
+    pub amplitude_mm: f64,
+    pub error: Option<String>,
+}
+
+/// Fit the segregation equation to the profiles into `OUT/fit.json`. A fit that cannot be made
+/// (too few cycles, gaps in the first profile…) is recorded with its reason, not fatal.
+pub fn fit(
+    p: &Pipeline,
+    table: &Profiles,
+    path: &Path,
+    bar: &dyn Fn(&str, u64) -> ProgressBar,
+) -> Result<(Vec<PathBuf>, FitSummary), PipelineError> {
+    let params = p.fit.params();
+    let models = if matches!(params.choice, crate::theory::fit::ModelChoice::Auto) { 2 } else { 1 };
+    let b = bar("fit", (params.max_iter * models) as u64);
+    let h = p.raw.fit.fill_height.unwrap_or(p.box_mm.lz());
+    let mut summary =
+        FitSummary { amplitude_mm: h * p.raw.fit.theta_max.to_radians().tan(), ..FitSummary::default() };
+    match fit_profiles(table, &p.fit, &b) {
+        Ok(r) => {
+            summary.chosen = Some(r.chosen);
+            summary.fits = r
+                .fits
+                .iter()
+                .map(|f| ModelSummary {
+                    model: f.kind.as_str().to_string(),
+                    sr: f.sr.value,
+                    sr_sigma: f.sr.sigma,
+                    dr: f.dr.value,
+                    dr_sigma: f.dr.sigma,
+                    kappa: f.kappa.map(|k| k.value),
+                    kappa_sigma: f.kappa.map(|k| k.sigma),
+                    rss: f.rss,
+                    n: f.n,
+                    aic: f.aic,
+                    bic: f.bic,
+                    iterations: f.iterations,
+                })
+                .collect();
+        }
+        Err(e) => summary.error = Some(e.to_string()),
+    }
+    b.finish_and_clear();
+    // Non-finite values (a singular Jacobian's σ) become null rather than invalid JSON.
+    let text = serde_json::to_vec_pretty(&summary).unwrap_or_default();
+    write_atomic_bytes(path, &text).map_err(write_err(path))?;
+    Ok((vec![path.to_path_buf()], summary))
+}
+
+/// Figures written (relative paths and captions) and figures that could not be drawn (why).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Figures {
+    pub written: Vec<(PathBuf, String)>,
+    pub skipped: Vec<String>,
+}
+
+fn keep(
+    figs: &mut Figures,
+    name: &str,
+    caption: &str,
+    result: Result<(), crate::figures::FigureError>,
+) -> Result<(), PipelineError> {
+    match result {
+        Ok(()) => figs.written.push((PathBuf::from("figures").join(name), caption.to_string())),
+        Err(e @ crate::figures::FigureError::Write { .. }) => return Err(e.into()),
+        Err(e) => figs.skipped.push(format!("{name}: {e}")),
+    }
+    Ok(())
+}
+
+/// The figures: measured φ(z, t), centres of mass, and (with a fit and tracks) the per-cycle
+/// displacements against the fitted model.
+pub fn figures(
+    p: &Pipeline,
+    profiles: &Profiles,
+    stats: &StatsSummary,
+    fit: &FitSummary,
+    out: &Path,
+) -> Result<(Vec<PathBuf>, Figures), PipelineError> {
+    let dir = out.join("figures");
+    std::fs::create_dir_all(&dir).map_err(write_err(&dir))?;
+    let mut figs = Figures::default();
+    let h = p.raw.fit.fill_height.unwrap_or(p.box_mm.lz());
+    let title = format!("{}: measured small-particle fraction", p.raw.name);
+    let heat = Heatmap::from_profiles(profiles, 1.0 / h, &title, "relative height z/h");
+    keep(&mut figs, "phi_measured.png", "measured φ(z, t)", heat.write(&dir.join("phi_measured.png")))?;
+
+    let mut com = LineChart::new("centres of mass", "time (cycles)", "height z_com (mm)");
+    for (i, sp) in ["small", "large"].into_iter().enumerate() {
+        let pts: Vec<[f64; 2]> = stats.com.iter().filter(|c| c.0 == sp).map(|c| [c.1 as f64, c.2]).collect();
+        if !pts.is_empty() {
+            com.series.push(Series::line(&format!("{sp} spheres"), pts, i));
+        }
+    }
+    keep(&mut figs, "com.png", "centres of mass per species", com.write(&dir.join("com.png")))?;
+
+    if let (Some(c), false) = (fit.chosen, stats.mean_dz.is_empty()) {
+        let best = &fit.fits[c];
+        let kind = if best.model == "cubic" {
+            crate::theory::FluxKind::Cubic
+        } else {
+            crate::theory::FluxKind::Quadratic
+        };
+        let flux = crate::theory::Flux::new(kind, best.kappa.unwrap_or(0.0), p.fit.params().norm);
+        let a = fit.amplitude_mm;
+        let measured = |sp: &str| MeasuredDisplacement {
+            phi: stats.mean_dz.iter().filter(|m| m.0 == sp).map(|m| m.1).collect(),
+            dz_over_a: stats.mean_dz.iter().filter(|m| m.0 == sp).map(|m| m.2 / a).collect(),
+            sem: stats.mean_dz.iter().filter(|m| m.0 == sp).map(|m| m.3.unwrap_or(0.0) / a).collect(),
+        };
+        let (large, small) = (measured("large"), measured("small"));
+        match flux {
+            Ok(flux) => {
+                let charts = displacement_charts(
+                    &[DisplacementModel { flux, sr: best.sr, dashed: false }],
+                    [Some(&large), Some(&small)],
+                );
+                let path = dir.join("displacements.png");
+                keep(
+                    &mut figs,
+                    "displacements.png",
+                    "per-cycle displacements against local φ, with the fitted model",
+                    LineChart::write_panels(&path, &charts, (1400, 520)),
+                )?;
+            }
+            Err(e) => figs.skipped.push(format!("displacements.png: {e}")),
+        }
+    }
+    let outputs = figs.written.iter().map(|(f, _)| out.join(f)).collect();
+    Ok((outputs, figs))
+}
