@@ -320,3 +320,13 @@ fn a_corrupt_cycle_is_skipped_or_fatal_as_the_pipeline_says() {
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(err.contains("cycle_001.tif") && err.contains("on_bad_cycle = \"fail\""), "{err}");
 }
+
+#[test]
+fn shipped_pipeline_files_are_valid() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let demo = rims::pipeline::config::Pipeline::load(&root.join("pipelines/demo.toml")).unwrap();
+    assert!(matches!(demo.source, rims::pipeline::config::Source::Demo(_)));
+    let shearbox = rims::pipeline::config::Pipeline::load(&root.join("pipelines/shearbox.toml")).unwrap();
+    assert_eq!(shearbox.box_mm.xyz(), [51.0, 37.0, 90.0]);
+    assert_eq!(shearbox.locate.diameters, [4.0, 8.0]);
+}

@@ -441,6 +441,7 @@ impl Pipeline {
     pub fn validate(file: &Path, raw: PipelineFile) -> Result<Pipeline, ConfigError> {
         let c = Checker { file };
         let base = file.parent().map(Path::to_path_buf).unwrap_or_default();
+        let join = |rel: &Path| normalise(&base.join(rel));
         if raw.name.trim().is_empty() {
             return Err(c.bad("name", "must not be empty"));
         }
@@ -453,7 +454,7 @@ impl Pipeline {
                 {
                     return Err(c.bad("input.last", format!("must be ≥ input.first = {a} (got {b})")));
                 }
-                Source::Folder { folder: base.join(&i.folder), first: i.first, last: i.last }
+                Source::Folder { folder: join(&i.folder), first: i.first, last: i.last }
             }
             (None, Some(d)) => {
                 if d.cycles < 2 {
@@ -477,7 +478,7 @@ impl Pipeline {
         if raw.out.as_os_str().is_empty() {
             return Err(c.bad("out", "must name a folder"));
         }
-        let out = base.join(&raw.out);
+        let out = join(&raw.out);
         c.positive("memory_gb", raw.memory_gb)?;
 
         let g = &raw.geometry;
@@ -680,6 +681,22 @@ impl Pipeline {
             raw,
         })
     }
+}
+
+/// `a/b/../c` → `a/c` without touching the file system (the folders may not exist yet).
+fn normalise(path: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in path.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir if matches!(out.components().next_back(), Some(Component::Normal(_))) => {
+                out.pop();
+            }
+            other => out.push(other),
+        }
+    }
+    out
 }
 
 /// The `[table]` header in force at a byte offset, if any.

@@ -214,7 +214,10 @@ fn claim_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), PipelineErr
             }
         }
         Err(_) => {
-            let non_empty = std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
+            // Hidden entries are ignored: a concurrent shard's manifest being written is one.
+            let non_empty = std::fs::read_dir(dir)
+                .map(|d| d.flatten().any(|e| !e.file_name().to_string_lossy().starts_with('.')))
+                .unwrap_or(false);
             if non_empty && !force {
                 return Err(PipelineError::NotOutputFolder { dir: dir.to_path_buf() });
             }
@@ -272,13 +275,23 @@ struct Job {
     key: String,
 }
 
-/// The key of one cycle: its input's identity and every setting that affects locate.
+/// The key of one cycle: its input's identity and every setting that affects locate. A rendered
+/// demo stack is identified by the render key instead of its mtime: rendering is deterministic, so
+/// shards that each render their own copy still agree on the keys.
 fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, PipelineError> {
-    let id =
-        cache::identity(cycle).map_err(|source| PipelineError::Read { path: cycle.path.clone(), source })?;
+    let id = match &p.source {
+        Source::Demo(_) => {
+            let name = cycle.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            format!("{name} rendered under {}", stages::render_key(p))
+        }
+        Source::Folder { .. } => json(
+            &cache::identity(cycle)
+                .map_err(|source| PipelineError::Read { path: cycle.path.clone(), source })?,
+        ),
+    };
     let g = &p.raw.geometry;
     let settings = json(&(&p.voxel.map(|v| v.xyz()), &g.flip, &g.origin, &g.box_mm, &g.diameters));
-    Ok(key_of(&["locate", VERSION, &json(&id), &settings, &json(&p.raw.preprocess), &json(&p.raw.locate)]))
+    Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.raw.preprocess), &json(&p.raw.locate)]))
 }
 
 enum Failure {

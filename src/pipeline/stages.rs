@@ -38,7 +38,7 @@ pub fn render_demo(
     };
     let dir = out.join("demo");
     let scans = dir.join("scans");
-    let key = key_of(&["render", super::VERSION, &json(d), &json(&p.raw.geometry)]);
+    let key = render_key(p);
     let (run, ()) = stage(stages_dir, "render", &key, || {
         let voxel = p.voxel.ok_or_else(|| PipelineError::Stage {
             stage: "render",
@@ -83,6 +83,15 @@ pub fn render_demo(
         Ok((outputs, ()))
     })?;
     Ok((run, scans))
+}
+
+/// The key of the rendered demo experiment: everything that defines the scans.
+pub fn render_key(p: &Pipeline) -> String {
+    let demo = match &p.source {
+        Source::Demo(d) => json(d),
+        Source::Folder { .. } => String::new(),
+    };
+    key_of(&["render", super::VERSION, &demo, &json(&p.raw.geometry)])
 }
 
 /// What linking found.
@@ -263,7 +272,8 @@ pub fn figures(
         match flux {
             Ok(flux) => {
                 let charts = displacement_charts(
-                    &[DisplacementModel { flux, sr: best.sr, dashed: false }],
+                    // Three significant digits: the value also labels the curve.
+                    &[DisplacementModel { flux, sr: significant(best.sr, 3), dashed: false }],
                     [Some(&large), Some(&small)],
                 );
                 let path = dir.join("displacements.png");
@@ -279,4 +289,13 @@ pub fn figures(
     }
     let outputs = figs.written.iter().map(|(f, _)| out.join(f)).collect();
     Ok((outputs, figs))
+}
+
+/// `v` rounded to `digits` significant digits.
+fn significant(v: f64, digits: i32) -> f64 {
+    if v == 0.0 || !v.is_finite() {
+        return v;
+    }
+    let scale = 10f64.powi(digits - 1 - v.abs().log10().floor() as i32);
+    (v * scale).round() / scale
 }
