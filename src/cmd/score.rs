@@ -73,7 +73,7 @@ pub fn run(args: ScoreArgs, _g: &Global) -> Result<()> {
     }
     if let Some(l) = &s.locking {
         println!(
-            "pixel locking: χ² of fractional voxel positions vs flat (9 dof, ≈ 9 when flat) x {:.1}, y {:.1}, z {:.1}",
+            "pixel locking: χ² of located vs true fractional voxel positions (0 when located fractions follow the true ones; ≫ 9 means locking) x {:.1}, y {:.1}, z {:.1}",
             l.chi2[0], l.chi2[1], l.chi2[2]
         );
     }

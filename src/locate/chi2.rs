@@ -112,7 +112,7 @@ impl Chi2Bank {
         let padded = [0, 1, 2].map(|a| fast_len(grid.dims[a] + (reach / cmm[a]).ceil() as usize + 2));
         let fft = Fft3::new(padded);
         let mut mask = vec![0.0f32; fft.real_len()];
-        fill_region(&mut mask, padded, grid.dims, |_| 1.0);
+        fill_region(&mut mask, padded, grid.dims, &|_| 1.0);
         let mut f_mask = vec![Complex32::new(0.0, 0.0); fft.complex_len()];
         fft.forward(&mut mask, &mut f_mask);
         let sizes = specs
@@ -137,33 +137,32 @@ impl Chi2Bank {
     /// template lies mostly outside the volume get +∞.
     pub fn maps(&self, coarse: &Array3<f32>) -> Vec<Array3<f32>> {
         let dims = self.grid.dims;
-        let mut buf = vec![0.0f32; self.fft.real_len()];
         let src = coarse.as_slice().expect("standard layout");
-        fill_region(&mut buf, self.padded, dims, |n| src[n]);
-        let mut f_i = vec![Complex32::new(0.0, 0.0); self.fft.complex_len()];
-        self.fft.forward(&mut buf, &mut f_i);
-        buf.iter_mut().for_each(|v| *v = 0.0);
-        fill_region(&mut buf, self.padded, dims, |n| src[n] * src[n]);
-        let mut f_i2 = vec![Complex32::new(0.0, 0.0); self.fft.complex_len()];
-        self.fft.forward(&mut buf, &mut f_i2);
-        self.sizes
-            .iter()
-            .map(|s| {
-                let a = correlate(&self.fft, &f_i2, &s.f_w, self.padded, dims);
-                let b = correlate(&self.fft, &f_i, &s.f_ipw, self.padded, dims);
-                let mut out = a;
-                ndarray::Zip::from(&mut out).and(&b).and(&s.norm).par_for_each(|o, &b, &c| {
-                    *o =
-                        if c > 0.6 * s.norm_full { ((*o - 2.0 * b + c) / c).max(0.0) } else { f32::INFINITY };
-                });
-                out
-            })
-            .collect()
+        let spectrum = |value: &(dyn Fn(usize) -> f32 + Sync)| {
+            let mut buf = vec![0.0f32; self.fft.real_len()];
+            fill_region(&mut buf, self.padded, dims, value);
+            let mut f = vec![Complex32::new(0.0, 0.0); self.fft.complex_len()];
+            self.fft.forward(&mut buf, &mut f);
+            f
+        };
+        // One image spectrum alive at a time keeps the peak memory down.
+        let f_i2 = spectrum(&|n| src[n] * src[n]);
+        let mut out: Vec<Array3<f32>> =
+            self.sizes.iter().map(|s| correlate(&self.fft, &f_i2, &s.f_w, self.padded, dims)).collect();
+        drop(f_i2);
+        let f_i = spectrum(&|n| src[n]);
+        for (o, s) in out.iter_mut().zip(&self.sizes) {
+            let b = correlate(&self.fft, &f_i, &s.f_ipw, self.padded, dims);
+            ndarray::Zip::from(o).and(&b).and(&s.norm).par_for_each(|o, &b, &c| {
+                *o = if c > 0.6 * s.norm_full { ((*o - 2.0 * b + c) / c).max(0.0) } else { f32::INFINITY };
+            });
+        }
+        out
     }
 }
 
 /// Write `value(n)` (n = flat index in the coarse region) into the corner of a padded buffer.
-fn fill_region(buf: &mut [f32], padded: [usize; 3], dims: [usize; 3], value: impl Fn(usize) -> f32 + Sync) {
+fn fill_region(buf: &mut [f32], padded: [usize; 3], dims: [usize; 3], value: &(dyn Fn(usize) -> f32 + Sync)) {
     buf.par_chunks_mut(padded[1] * padded[2]).enumerate().take(dims[0]).for_each(|(j, plane)| {
         for k in 0..dims[1] {
             for i in 0..dims[2] {

@@ -66,10 +66,10 @@ impl Default for LocateSettings {
             diameters: [4.0, 8.0],
             edge: None,
             coarsen: Coarsen::Auto,
-            max_chi2: 0.45,
+            max_chi2: 0.8,
             min_separation: 0.7,
             margin: 0.35,
-            iterations: 12,
+            iterations: 8,
             fit_model: true,
             residual_rounds: 1,
             preprocess: PreprocessSettings::default(),
@@ -120,6 +120,10 @@ pub struct LocateReport {
     /// Share of particles whose residual is more than 3× the median (low confidence).
     pub low_confidence: f64,
     pub warnings: Vec<String>,
+    /// Spheres kept from the first χ² pass (before the residual search).
+    pub first_pass: usize,
+    /// Wall time of each stage in seconds.
+    pub timings: Vec<(&'static str, f64)>,
 }
 
 /// The located spheres of one stack (frame 0; the caller sets frames) and the report.
@@ -240,25 +244,32 @@ impl Locator {
                 want_voxel: self.grid.voxel.to_string(),
             });
         }
+        let mut clock = Clock::new();
         let smooth = (self.radius[0] / self.grid.voxel.dx().max(self.grid.voxel.dz())).round() as usize;
         let pre = preprocess(&mut volume, &self.settings.preprocess, smooth)?;
+        clock.lap("preprocess");
         progress.inc(1);
         let img = volume.data;
         let coarse_img = chi2::downsample(&img, &self.coarse);
         let maps = self.bank.maps(&coarse_img);
+        clock.lap("chi2 maps");
         progress.inc(1);
         let cands = self.candidates(&maps);
+        drop(maps);
         let n_candidates = cands.len();
         let mut spheres = self.select(cands, &[]);
+        let first_pass = spheres.len();
+        clock.lap("candidates");
         let mut model = Model { radius: self.radius, edge: self.edge, amp: 1.0, offset: 0.0 };
         let refine_settings = RefineSettings {
             iterations: self.settings.iterations,
             fit_model: self.settings.fit_model,
-            tolerance: 1e-4 * self.grid.voxel.dx(),
+            tolerance: 1e-3 * self.grid.voxel.dx().min(self.grid.voxel.dy()).min(self.grid.voxel.dz()),
             max_step: self.grid.voxel.dx().max(self.grid.voxel.dy()).max(self.grid.voxel.dz()),
             min_edge: 0.2 * self.grid.voxel.dx().min(self.grid.voxel.dy()).min(self.grid.voxel.dz()),
         };
         let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+        clock.lap("refine");
         progress.inc(1);
         let mut from_residual = 0;
         for _ in 0..self.settings.residual_rounds {
@@ -272,10 +283,14 @@ impl Locator {
             spheres.extend(extra);
             rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
         }
+        clock.lap("residual search");
         progress.inc(1);
         let warnings = self.prune(&mut spheres, &model);
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
         report.warnings.extend(warnings);
+        report.first_pass = first_pass;
+        clock.lap("prune");
+        report.timings = clock.laps;
         let particles = spheres
             .iter()
             .map(|s| {
@@ -492,7 +507,26 @@ impl Locator {
             refine,
             low_confidence,
             warnings,
+            first_pass: 0,
+            timings: Vec::new(),
         }
+    }
+}
+
+/// Wall-clock laps of the stages, for the report.
+struct Clock {
+    last: std::time::Instant,
+    laps: Vec<(&'static str, f64)>,
+}
+
+impl Clock {
+    fn new() -> Self {
+        Self { last: std::time::Instant::now(), laps: Vec::new() }
+    }
+    fn lap(&mut self, name: &'static str) {
+        let now = std::time::Instant::now();
+        self.laps.push((name, (now - self.last).as_secs_f64()));
+        self.last = now;
     }
 }
 

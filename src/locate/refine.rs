@@ -48,13 +48,56 @@ pub struct RefineSettings {
 }
 
 /// Shell half-width in edge widths: beyond 3w the tanh profile is flat to 0.25 %.
-const SHELL: f64 = 3.0;
+const SHELL: f64 = 2.5;
 
-#[inline]
-fn profile(r: f64, radius: f64, w: f64) -> (f64, f64) {
-    let t = ((r - radius) / w).tanh();
-    // I_p and dI_p/dR (= −dI_p/dr).
-    (0.5 * (1.0 - t), 0.5 * (1.0 - t * t) / w)
+/// The tanh profile tabulated over u = (r − R)/w ∈ [−SHELL, SHELL]: I_p and w·dI_p/dR. Linear
+/// interpolation at this spacing is exact to ~1e-6, and several times faster than `tanh`.
+struct Lut {
+    ip: Vec<f64>,
+    dip: Vec<f64>,
+    scale: f64,
+}
+
+const LUT_STEPS: usize = 4096;
+
+impl Lut {
+    fn new() -> Self {
+        let scale = LUT_STEPS as f64 / (2.0 * SHELL);
+        let (mut ip, mut dip) = (Vec::with_capacity(LUT_STEPS + 2), Vec::with_capacity(LUT_STEPS + 2));
+        for n in 0..=LUT_STEPS + 1 {
+            let t = (n as f64 / scale - SHELL).tanh();
+            ip.push(0.5 * (1.0 - t));
+            dip.push(0.5 * (1.0 - t * t));
+        }
+        Self { ip, dip, scale }
+    }
+    /// (I_p, w·dI_p/dR) at u; beyond the table I_p is 1 or 0 and the slope 0.
+    #[inline]
+    fn at(&self, u: f64) -> (f64, f64) {
+        let f = (u + SHELL) * self.scale;
+        if f <= 0.0 {
+            return (1.0, 0.0);
+        }
+        if f >= LUT_STEPS as f64 {
+            return (0.0, 0.0);
+        }
+        let n = f as usize;
+        let a = f - n as f64;
+        (self.ip[n] + a * (self.ip[n + 1] - self.ip[n]), self.dip[n] + a * (self.dip[n + 1] - self.dip[n]))
+    }
+    #[inline]
+    fn ip(&self, u: f64) -> f64 {
+        let f = (u + SHELL) * self.scale;
+        if f <= 0.0 {
+            return 1.0;
+        }
+        if f >= LUT_STEPS as f64 {
+            return 0.0;
+        }
+        let n = f as usize;
+        let a = f - n as f64;
+        self.ip[n] + a * (self.ip[n + 1] - self.ip[n])
+    }
 }
 
 struct Neighbour {
@@ -74,28 +117,58 @@ struct Accum {
     hm: [[f64; 4]; 4],
 }
 
-fn neighbours(spheres: &[Sphere], model: &Model, tree: &ImmutableKdTree<f64, 3>, n: usize) -> Vec<Neighbour> {
+fn neighbours(
+    spheres: &[Sphere],
+    model: &Model,
+    tree: &ImmutableKdTree<f64, 3>,
+    n: usize,
+) -> (Vec<Neighbour>, Vec<usize>) {
     let s = &spheres[n];
     let reach = model.radius[s.species] + model.radius[1].max(model.radius[0]) + 2.0 * SHELL * model.edge;
-    tree.query(&s.c)
+    let idx: Vec<usize> = tree
+        .query(&s.c)
         .within::<SquaredEuclidean<f64>>(reach * reach)
         .unsorted()
         .execute()
         .into_iter()
-        .filter(|q| q.item as usize != n)
-        .map(|q| {
-            let o = &spheres[q.item as usize];
+        .map(|q| q.item as usize)
+        .filter(|&m| m != n)
+        .collect();
+    let nb = idx
+        .iter()
+        .map(|&m| {
+            let o = &spheres[m];
             Neighbour { c: o.c, radius: model.radius[o.species] }
         })
-        .collect()
+        .collect();
+    (nb, idx)
 }
 
-/// Accumulate gradient, Gauss–Newton matrix and residual of particle `n` over its edge shell.
-fn accumulate(img: &Array3<f32>, grid: &Grid, s: &Sphere, nb: &[Neighbour], model: &Model) -> Accum {
+/// A neighbour's reach along one row: x interval (mm) where its profile is not yet zero.
+struct RowNeighbour {
+    cx: f64,
+    rho2: f64,
+    radius: f64,
+    lo: f64,
+    hi: f64,
+}
+
+/// Accumulate gradient, Gauss–Newton matrix and residual of particle `s` over its edge shell, with the
+/// neighbours' model included in the residual. `with_model` also accumulates the shared parameters.
+fn accumulate(
+    img: &Array3<f32>,
+    grid: &Grid,
+    s: &Sphere,
+    nb: &[Neighbour],
+    model: &Model,
+    lut: &Lut,
+    with_model: bool,
+) -> Accum {
     let (ny, nz, nx) = img.dim();
-    let [dx, dy, dz] = grid.voxel.xyz();
+    let dx = grid.voxel.dx();
     let r0 = model.radius[s.species];
     let w = model.edge;
+    let inv_w = 1.0 / w;
     let (rin, rout) = ((r0 - SHELL * w).max(0.0), r0 + SHELL * w);
     let (rin2, rout2) = (rin * rin, rout * rout);
     let mut acc = Accum::default();
@@ -107,76 +180,89 @@ fn accumulate(img: &Array3<f32>, grid: &Grid, s: &Sphere, nb: &[Neighbour], mode
     let (j0, j1) = range(grid.slice_of_y(s.c[1] - rout), grid.slice_of_y(s.c[1] + rout), ny);
     // Rows run downwards in z.
     let (k0, k1) = range(grid.row_of_z(s.c[2] + rout), grid.row_of_z(s.c[2] - rout), nz);
-    let mut row_nb: Vec<&Neighbour> = Vec::with_capacity(nb.len());
+    let amp = model.amp;
+    let mut row_nb: Vec<RowNeighbour> = Vec::with_capacity(nb.len());
     for j in j0..j1 {
-        let y = grid.y_of_slice(j as f64) - s.c[1];
+        let yv = grid.y_of_slice(j as f64);
+        let y = yv - s.c[1];
         for k in k0..k1 {
-            let z = grid.z_of_row(k as f64) - s.c[2];
+            let zv = grid.z_of_row(k as f64);
+            let z = zv - s.c[2];
             let rho2 = y * y + z * z;
             if rho2 > rout2 {
                 continue;
             }
-            // Neighbours whose shell reaches this row at all.
             row_nb.clear();
             for q in nb {
-                let qy = grid.y_of_slice(j as f64) - q.c[1];
-                let qz = grid.z_of_row(k as f64) - q.c[2];
+                let (qy, qz) = (yv - q.c[1], zv - q.c[2]);
+                let qrho2 = qy * qy + qz * qz;
                 let reach = q.radius + SHELL * w;
-                if qy * qy + qz * qz < reach * reach {
-                    row_nb.push(q);
+                if qrho2 < reach * reach {
+                    let h = (reach * reach - qrho2).sqrt();
+                    row_nb.push(RowNeighbour { cx: q.c[0], rho2: qrho2, radius: q.radius, lo: q.c[0] - h, hi: q.c[0] + h });
                 }
             }
             // The shell crosses this row in one or two x intervals.
             let xo = (rout2 - rho2).sqrt();
             let xi = if rho2 < rin2 { (rin2 - rho2).sqrt() } else { 0.0 };
-            let intervals = [(s.c[0] - xo, s.c[0] - xi), (s.c[0] + xi, s.c[0] + xo)];
             let line = img.slice(ndarray::s![j, k, ..]);
-            for (a, b) in intervals {
+            let line = line.as_slice().expect("rows are contiguous");
+            for (a, b) in [(s.c[0] - xo, s.c[0] - xi), (s.c[0] + xi, s.c[0] + xo)] {
                 let (i0, i1) = range(grid.col_of_x(a), grid.col_of_x(b), nx);
-                for i in i0..i1 {
-                    let xv = grid.x_of_col(i as f64);
+                for (i, &value) in line.iter().enumerate().take(i1).skip(i0) {
+                    let xv = (i as f64 + 0.5) * dx;
                     let x = xv - s.c[0];
                     let r2 = x * x + rho2;
                     if r2 < rin2 || r2 > rout2 {
                         continue;
                     }
                     let r = r2.sqrt().max(1e-9);
-                    let (ip, dip) = profile(r, r0, w);
+                    let u = (r - r0) * inv_w;
+                    let (ip, wdip) = lut.at(u);
                     let mut m = ip;
                     for q in &row_nb {
-                        let qx = xv - q.c[0];
-                        let qy = grid.y_of_slice(j as f64) - q.c[1];
-                        let qz = grid.z_of_row(k as f64) - q.c[2];
-                        let qr2 = qx * qx + qy * qy + qz * qz;
-                        let reach = q.radius + SHELL * w;
-                        if qr2 < reach * reach {
-                            m += profile(qr2.sqrt(), q.radius, w).0;
+                        if xv > q.lo && xv < q.hi {
+                            let qx = xv - q.cx;
+                            m += lut.ip(((qx * qx + q.rho2).sqrt() - q.radius) * inv_w);
                         }
                     }
-                    let d = model.offset + model.amp * m - line[i] as f64;
+                    let d = model.offset + amp * m - value as f64;
                     // ∂I_p/∂c = dI_p/dR · (x − c)/r.
-                    let gr = [x / r * dip * model.amp, y / r * dip * model.amp, z / r * dip * model.amp];
+                    let f = amp * wdip * inv_w / r;
+                    let gr = [x * f, y * f, z * f];
                     for p in 0..3 {
                         acc.g[p] += d * gr[p];
-                        for q in 0..3 {
+                        for q in p..3 {
                             acc.h[p][q] += gr[p] * gr[q];
                         }
                     }
                     acc.ss += d * d;
                     acc.n += 1;
-                    let u = (r - r0) / w;
-                    let jm = [m, 1.0, model.amp * dip, model.amp * dip * u];
-                    for p in 0..4 {
-                        acc.gm[p] += d * jm[p];
-                        for q in 0..4 {
-                            acc.hm[p][q] += jm[p] * jm[q];
+                    if with_model {
+                        let dr = amp * wdip * inv_w;
+                        let jm = [m, 1.0, dr, dr * u];
+                        for p in 0..4 {
+                            acc.gm[p] += d * jm[p];
+                            for q in p..4 {
+                                acc.hm[p][q] += jm[p] * jm[q];
+                            }
                         }
                     }
                 }
             }
         }
     }
-    let _ = (dx, dy, dz);
+    // Only the upper triangles were summed.
+    for p in 0..3 {
+        for q in 0..p {
+            acc.h[p][q] = acc.h[q][p];
+        }
+    }
+    for p in 0..4 {
+        for q in 0..p {
+            acc.hm[p][q] = acc.hm[q][p];
+        }
+    }
     acc
 }
 
@@ -220,13 +306,15 @@ fn inverse_diag(h: &[[f64; 3]; 3]) -> Option<[f64; 3]> {
 }
 
 /// What refinement did.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct RefineReport {
     pub iterations: usize,
     /// Largest position step of the last iteration (mm).
     pub last_step: f64,
     /// RMS residual over all shell voxels, in contrast units.
     pub rms_residual: f64,
+    /// Largest position step (mm) of each iteration: the convergence history.
+    pub steps: Vec<f64>,
 }
 
 /// Refine `spheres` and (optionally) the shared `model` against the normalised image.
@@ -237,25 +325,40 @@ pub fn refine(
     model: &mut Model,
     settings: &RefineSettings,
 ) -> RefineReport {
-    let mut report = RefineReport { iterations: 0, last_step: 0.0, rms_residual: 0.0 };
+    let mut report = RefineReport { iterations: 0, last_step: 0.0, rms_residual: 0.0, steps: Vec::new() };
     if spheres.is_empty() {
         return report;
     }
-    let mut accs: Vec<Accum> = Vec::new();
+    let mut accs: Vec<Accum> = vec![Accum::default(); spheres.len()];
+    let lut = Lut::new();
+    // A particle is re-fitted while it or a neighbour still moves; the others keep their last sums.
+    let mut active = vec![true; spheres.len()];
+    let mut moved = vec![f64::INFINITY; spheres.len()];
+    // The shared model is fitted in the first half of the iterations, then held so positions settle.
+    let model_iterations = if settings.fit_model { settings.iterations / 2 } else { 0 };
     for it in 0..settings.iterations.max(1) {
+        let with_model = it < model_iterations;
         let points: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
         let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&points).expect("finite positions");
         let snapshot: &[Sphere] = spheres;
-        accs = (0..snapshot.len())
+        let previous = &accs;
+        let fresh: Vec<(Accum, bool)> = (0..snapshot.len())
             .into_par_iter()
             .map(|n| {
-                let nb = neighbours(snapshot, model, &tree, n);
-                accumulate(img, grid, &snapshot[n], &nb, model)
+                let (nb, idx) = neighbours(snapshot, model, &tree, n);
+                let wake = with_model || active[n] || idx.iter().any(|&m| moved[m] > settings.tolerance);
+                if wake {
+                    (accumulate(img, grid, &snapshot[n], &nb, model, &lut, with_model), true)
+                } else {
+                    (previous[n], false)
+                }
             })
             .collect();
         let mut largest: f64 = 0.0;
-        for (s, a) in spheres.iter_mut().zip(&accs) {
-            if a.n < 10 {
+        for (n, (s, (a, fitted))) in spheres.iter_mut().zip(&fresh).enumerate() {
+            moved[n] = 0.0;
+            active[n] = false;
+            if !*fitted || a.n < 10 {
                 continue;
             }
             // Levenberg damping keeps a step sane where the shell is cut by the border.
@@ -269,15 +372,19 @@ pub fn refine(
                 for p in 0..3 {
                     s.c[p] += step[p] * scale;
                 }
-                largest = largest.max(len * scale);
+                moved[n] = len * scale;
+                active[n] = moved[n] > settings.tolerance;
+                largest = largest.max(moved[n]);
             }
         }
+        accs = fresh.into_iter().map(|(a, _)| a).collect();
         report.iterations = it + 1;
         report.last_step = largest;
-        if settings.fit_model && it + 1 < settings.iterations {
+        report.steps.push(largest);
+        if with_model {
             update_model(spheres, &accs, model, settings.min_edge);
         }
-        if largest < settings.tolerance && it > 0 {
+        if largest < settings.tolerance && !with_model && it > 0 {
             break;
         }
     }

@@ -40,13 +40,18 @@ pub struct SpeciesScore {
     pub wrong_size: usize,
 }
 
-/// Histogram of fractional voxel positions of located centres, per axis (x, y, z), 10 bins on [0, 1).
+/// Pixel-locking check: histograms of the fractional voxel positions of matched centres, per axis
+/// (x, y, z), 10 bins centred on 0, 0.1, …, 0.9, located and true. True centres need not be uniform (spheres resting
+/// on a wall share one fractional position), so located histograms are compared with the true ones,
+/// not with a flat line: a locator that pulls centres towards voxel centres piles counts into the outer
+/// bins whatever the truth.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Locking {
-    pub counts: [[usize; 10]; 3],
-    /// Largest relative deviation of a bin from the flat expectation, per axis.
-    pub max_deviation: [f64; 3],
-    /// Pearson χ² against a flat histogram (9 degrees of freedom; ≈ 9 ± 4 when flat), per axis.
+    pub found: [[usize; 10]; 3],
+    pub truth: [[usize; 10]; 3],
+    /// Two-sample χ² of located against true histogram per axis: near 0 when located fractions follow
+    /// the true ones (the samples are paired, so far below the 9 of independent samples); well above 9
+    /// when a locator moves centres between bins systematically.
     pub chi2: [f64; 3],
 }
 
@@ -92,6 +97,7 @@ pub fn score_detections(
         }
     }
     let mut species_scores = Vec::new();
+    let mut pairs_all: Vec<([f64; 3], [f64; 3])> = Vec::new();
     for sp in Species::BOTH {
         let mut n_truth = 0;
         let mut n_found = 0;
@@ -112,6 +118,7 @@ pub fn score_detections(
                 t_used[ti] = true;
                 let (a, b) = (t[ti].xyz(), f[fi].xyz());
                 errors.push([b[0] - a[0], b[1] - a[1], b[2] - a[2]]);
+                pairs_all.push((a, b));
             }
             for (fi, p) in f.iter().enumerate() {
                 if !f_used[fi] && (0..3).all(|a| p.xyz()[a] > lo[a] && p.xyz()[a] < hi[a]) {
@@ -164,7 +171,7 @@ pub fn score_detections(
             wrong_size: wrong,
         });
     }
-    let locking = voxel.filter(|_| !found.is_empty()).map(|v| locking(found, v));
+    let locking = voxel.filter(|_| !pairs_all.is_empty()).map(|v| locking(&pairs_all, v));
     Ok(DetectionScore { tolerance_mm: tol, species: species_scores, locking })
 }
 
@@ -248,27 +255,30 @@ pub fn match_within(truth: &[&Particle], found: &[&Particle], tol: f64) -> Vec<(
     pairs
 }
 
-fn locking(found: &Positions, voxel: VoxelSize) -> Locking {
-    let mut counts = [[0usize; 10]; 3];
+fn locking(pairs: &[([f64; 3], [f64; 3])], voxel: VoxelSize) -> Locking {
     let d = voxel.xyz();
-    for p in &found.rows {
-        for (a, v) in p.xyz().iter().enumerate() {
-            // Voxel centres sit at (n + 0.5)·d, so the fractional index is frac(v/d − 0.5).
-            let f = (v / d[a] - 0.5).rem_euclid(1.0);
-            counts[a][((f * 10.0) as usize).min(9)] += 1;
+    // Voxel centres sit at (n + 0.5)·d, so the fractional index is frac(v/d − 0.5). Bins are centred on
+    // 0, 0.1, …, 0.9: bin 0 holds centres near a voxel centre, where locking piles them, and spheres
+    // resting on a wall (often at exactly 0 or 0.5) sit mid-bin, not on an edge.
+    let bin = |v: f64, a: usize| (((v / d[a] - 0.5).rem_euclid(1.0) * 10.0 + 0.5) as usize) % 10;
+    let mut found = [[0usize; 10]; 3];
+    let mut truth = [[0usize; 10]; 3];
+    for (t, f) in pairs {
+        for a in 0..3 {
+            truth[a][bin(t[a], a)] += 1;
+            found[a][bin(f[a], a)] += 1;
         }
     }
-    let n = found.len() as f64;
-    let e = n / 10.0;
-    let mut max_deviation = [0.0; 3];
     let mut chi2 = [0.0; 3];
     for a in 0..3 {
-        for &c in &counts[a] {
-            max_deviation[a] = f64::max(max_deviation[a], (c as f64 - e).abs() / e);
-            chi2[a] += (c as f64 - e).powi(2) / e;
+        for b in 0..10 {
+            let (x, y) = (found[a][b] as f64, truth[a][b] as f64);
+            if x + y > 0.0 {
+                chi2[a] += (x - y).powi(2) / (x + y);
+            }
         }
     }
-    Locking { counts, max_deviation, chi2 }
+    Locking { found, truth, chi2 }
 }
 
 #[cfg(test)]
@@ -316,14 +326,13 @@ mod tests {
     }
 
     #[test]
-    fn flat_fractions_have_small_chi2_and_locked_ones_large() {
+    fn locking_compares_with_the_true_fractions() {
         let v = VoxelSize::isotropic(0.2).unwrap();
-        let spread: Vec<Particle> = (0..1000)
-            .map(|n| p(0, [0.1 + 0.2 * (n as f64 * 0.6180339).fract(), 1.0, 1.0], Species::Small))
-            .collect();
-        let locked: Vec<Particle> =
-            (0..1000).map(|n| p(0, [0.1 + 0.2 * n as f64, 1.0, 1.0], Species::Small)).collect();
-        assert!(locking(&Positions::new(spread), v).chi2[0] < 30.0);
-        assert!(locking(&Positions::new(locked), v).chi2[0] > 1000.0);
+        // True centres spread over the voxel; a good locator follows them, a locking one rounds them.
+        let truth: Vec<[f64; 3]> = (0..2000).map(|n| [0.2 * (n as f64 * 0.6180339), 1.0, 1.0]).collect();
+        let good: Vec<_> = truth.iter().map(|t| (*t, [t[0] + 0.001, t[1], t[2]])).collect();
+        let locked: Vec<_> = truth.iter().map(|t| (*t, [0.2 * ((t[0] / 0.2 - 0.5).round() + 0.5), t[1], t[2]])).collect();
+        assert!(locking(&good, v).chi2[0] < 30.0);
+        assert!(locking(&locked, v).chi2[0] > 1000.0);
     }
 }
