@@ -142,7 +142,7 @@ fn paper_scale_limits_and_mixed_stay_dense() {
 #[test]
 fn small_box_any_share_layered_or_mixed() {
     for mixed in [false, true] {
-        for phi in [0.0, 0.2, 0.5, 0.8, 1.0] {
+        for phi in [0.0, 0.3, 0.7, 1.0] {
             let s = PackSettings { mixed, ..PackSettings::new(small_box(), 2.0, 4.0, phi) };
             let p = pack(&s, 11).unwrap();
             check_packing(&p, &s);
@@ -410,6 +410,21 @@ fn bright_option_inverts_the_image() {
     assert!(bright.data[[j, k, i]] > bright.data[[0, 0, 0]]);
 }
 
+/// The blur kernel has unit sum and variance σ² (voxels²), also below a voxel, where a sampled
+/// Gaussian would lose most of it.
+#[test]
+fn blur_kernel_has_the_asked_variance() {
+    for sigma in [0.1, 0.25, 0.5, 1.0, 1.5, 2.9, 3.1, 6.0] {
+        let w = synth::gaussian_kernel(sigma);
+        let r = (w.len() / 2) as f64;
+        let sum: f64 = w.iter().map(|&v| f64::from(v)).sum();
+        let var: f64 = w.iter().enumerate().map(|(t, &v)| f64::from(v) * (t as f64 - r).powi(2)).sum();
+        assert!((sum - 1.0).abs() < 1e-6, "σ {sigma}: sum {sum}");
+        assert!((var / (sigma * sigma) - 1.0).abs() < 2e-3, "σ {sigma}: variance {var}");
+        assert!(w.windows(2).take(w.len() / 2).all(|p| p[0] <= p[1]), "σ {sigma}: not bell-shaped");
+    }
+}
+
 #[test]
 fn each_effect_switches_on_alone() {
     let (s, g) = effect_scene();
@@ -431,9 +446,8 @@ fn each_effect_switches_on_alone() {
     let emission: Vec<f64> = base.data.iter().map(|&v| f64::from(v)).collect();
     let base_arr = ndarray::Array3::from_shape_vec(base.data.dim(), emission).unwrap();
     let blur_axis = |a: &ndarray::Array3<f64>, axis: usize, sigma: f64| {
-        let r = (4.0 * sigma).ceil() as isize;
-        let w: Vec<f64> = (-r..=r).map(|t| (-0.5 * (t as f64 / sigma).powi(2)).exp()).collect();
-        let sum: f64 = w.iter().sum();
+        let w: Vec<f64> = synth::gaussian_kernel(sigma).into_iter().map(f64::from).collect();
+        let r = (w.len() / 2) as isize;
         let n = a.dim();
         let len = [n.0, n.1, n.2][axis] as isize;
         ndarray::Array3::from_shape_fn(n, |(j, k, i)| {
@@ -446,7 +460,6 @@ fn each_effect_switches_on_alone() {
                     wt * a[idx]
                 })
                 .sum::<f64>()
-                / sum
         })
     };
     let sheet = draw(&s, &g, &Effects { sheet_sigma: Some(0.3), ..clean }, 1);

@@ -6,7 +6,7 @@ pub mod packing;
 pub mod render;
 
 pub use packing::{PackReport, PackSettings, Packing, RelaxOptions, RelaxStats, pack, relax};
-pub use render::{Effects, Streaks, render, scene_grid};
+pub use render::{Effects, Streaks, gaussian_kernel, render, scene_grid};
 
 use crate::geometry::VoxelSize;
 use crate::table::{Particle, Positions, Species};

@@ -219,10 +219,10 @@ pub fn render(
     flat.par_iter_mut().for_each(|v| *v = if effects.bright { *v } else { 1.0 - *v });
     let d = grid.voxel;
     if let Some(s) = effects.sheet_sigma {
-        data = blur_slices(&data, &gaussian(s / d.dy()));
+        data = blur_slices(&data, &gaussian_kernel(s / d.dy()));
     }
     if let Some(s) = effects.blur_sigma {
-        let (kx, kz) = (gaussian(s / d.dx()), gaussian(s / d.dz()));
+        let (kx, kz) = (gaussian_kernel(s / d.dx()), gaussian_kernel(s / d.dz()));
         let flat = data.as_slice_mut().expect("contiguous");
         flat.par_chunks_mut(plane).for_each(|slice| blur_plane(slice, nz, nx, &kz, &kx));
     }
@@ -368,12 +368,39 @@ fn plane_coverage(depth: f64, half: [f64; 3]) -> f64 {
     (sum / (48.0 * a[0] * a[1] * a[2])).clamp(0.0, 1.0)
 }
 
-/// A normalised Gaussian kernel of σ `sigma` voxels, truncated at 4σ (at least one tap each side).
-fn gaussian(sigma: f64) -> Vec<f32> {
-    let r = ((4.0 * sigma).ceil() as usize).max(1);
-    let w: Vec<f64> = (0..=2 * r).map(|t| (-0.5 * ((t as f64 - r as f64) / sigma).powi(2)).exp()).collect();
-    let sum: f64 = w.iter().sum();
-    w.into_iter().map(|v| (v / sum) as f32).collect()
+/// A normalised Gaussian blur kernel of σ `sigma` voxels, centre tap in the middle, truncated at
+/// 4σ + 1 taps each side.
+///
+/// Up to σ = 3 voxels this is the discrete Gaussian e^{−σ²} I_n(σ²) (I_n the modified Bessel
+/// function), whose variance is exactly σ²: the sampled Gaussian loses variance below a voxel (15 %
+/// at σ = 0.5, nearly all of it at σ = 0.25, which would switch a thin sheet off at coarse dy).
+/// Above 3 voxels the two agree and the sampled Gaussian is used.
+pub fn gaussian_kernel(sigma: f64) -> Vec<f32> {
+    let r = ((4.0 * sigma).ceil() as usize + 1).max(1);
+    let w: Vec<f64> = if sigma <= 3.0 {
+        let t = sigma * sigma;
+        (0..=r)
+            .map(|n| {
+                // e^{−t} Σ_k (t/2)^{2k+n} / (k! (k+n)!), first term in logs, the rest by recurrence.
+                let ln_fact: f64 = (1..=n).map(|v| (v as f64).ln()).sum();
+                let mut term = (n as f64 * (0.5 * t).ln() - ln_fact - t).exp();
+                let mut sum = term;
+                for k in 1..200 {
+                    term *= 0.25 * t * t / (k as f64 * (k + n) as f64);
+                    sum += term;
+                    if term < 1e-18 * sum {
+                        break;
+                    }
+                }
+                sum
+            })
+            .collect()
+    } else {
+        (0..=r).map(|n| (-0.5 * (n as f64 / sigma).powi(2)).exp()).collect()
+    };
+    let full: Vec<f64> = (0..=2 * r).map(|t| w[t.abs_diff(r)]).collect();
+    let sum: f64 = full.iter().sum();
+    full.into_iter().map(|v| (v / sum) as f32).collect()
 }
 
 /// Convolve along the slice axis (y), edges replicated.
@@ -428,8 +455,8 @@ fn streak_field(grid: &Grid, streaks: Streaks, seed: u64) -> Vec<f32> {
     let (ny, nz, _) = grid.shape();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7374_7265_616b_7321);
     let mut field: Vec<f32> = (0..ny * nz).map(|_| rng.sample(StandardNormal)).collect();
-    let ky = gaussian(streaks.width / grid.voxel.dy());
-    let kz = gaussian(streaks.width / grid.voxel.dz());
+    let ky = gaussian_kernel(streaks.width / grid.voxel.dy());
+    let kz = gaussian_kernel(streaks.width / grid.voxel.dz());
     blur_plane(&mut field, ny, nz, &ky, &kz);
     // Smoothing white noise with kernels k scales its variance by Σk²; undo that for unit variance.
     let norm = (ky.iter().map(|w| w * w).sum::<f32>() * kz.iter().map(|w| w * w).sum::<f32>()).sqrt();
