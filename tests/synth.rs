@@ -166,6 +166,25 @@ fn small_box_any_share_layered_or_mixed() {
 }
 
 #[test]
+fn region_fraction_measures_solid_volume() {
+    let b = BoxMm::new(10.0, 10.0, 10.0).unwrap();
+    let one = one_sphere([5.0, 5.0, 5.0], 4.0);
+    let f = synth::packing::region_fraction(&one, [0.0; 3], [10.0; 3]).unwrap();
+    let ball = PI / 6.0 * 64.0;
+    assert!((f - ball / 1000.0).abs() < 1e-12, "{f}");
+    // Half the sphere in the lower half of the box; a cap of height 1 mm (π h²(3r − h)/3) in a slab.
+    let f = synth::packing::region_fraction(&one, [0.0; 3], [10.0, 10.0, 5.0]).unwrap();
+    assert!((f * 500.0 / (ball / 2.0) - 1.0).abs() < 2e-3, "{f}");
+    let f = synth::packing::region_fraction(&one, [0.0, 0.0, 6.0], [10.0, 10.0, 10.0]).unwrap();
+    let cap = PI * 1.0 * (3.0 * 2.0 - 1.0) / 3.0;
+    assert!((f * 400.0 / cap - 1.0).abs() < 1e-2, "{f} vs {}", cap / 400.0);
+    // A corner: an eighth of the sphere.
+    let f = synth::packing::region_fraction(&one, [5.0; 3], [10.0; 3]).unwrap();
+    assert!((f * 125.0 / (ball / 8.0) - 1.0).abs() < 2e-3, "{f}");
+    assert_eq!(synth::packing::interior_fraction(&one, b, 6.0), None);
+}
+
+#[test]
 fn packing_is_reproducible_from_its_seed() {
     let s = PackSettings { mixed: true, ..PackSettings::new(small_box(), 2.0, 4.0, 0.4) };
     let a = pack(&s, 5).unwrap();

@@ -114,7 +114,9 @@ pub struct Scene {
 pub fn make_scene(settings: &SceneSettings, bar: &ProgressBar) -> Result<Scene, SynthError> {
     settings.validate()?;
     let t0 = Instant::now();
+    bar.set_message("packing");
     let packing = pack(&settings.packing, settings.seed)?;
+    bar.set_message("rendering");
     let t1 = Instant::now();
     let grid = scene_grid(settings.packing.box_mm, settings.voxel);
     let volume = render(&packing.spheres, &grid, &settings.effects, settings.seed, bar)?;

@@ -17,6 +17,8 @@ use std::f64::consts::PI;
 
 /// Default solid fraction the packing is filled to (solid volume / box volume).
 pub const DEFAULT_FRACTION: f64 = 0.58;
+/// Most spheres a packing may hold (memory and time stay modest below this).
+pub const MAX_SPHERES: usize = 2_000_000;
 /// Default tolerance on the worst overlap, as a fraction of the small diameter.
 pub const DEFAULT_OVERLAP_TOL: f64 = 0.02;
 
@@ -146,6 +148,13 @@ impl PackSettings {
             return Err(bad("overlap_tol", self.overlap_tol, "must lie in (0, 0.5] (fraction of d_s)"));
         }
         let (ns, nl) = self.counts();
+        if ns + nl > MAX_SPHERES {
+            return Err(SynthError::Invalid {
+                name: "n_small, n_large",
+                value: format!("{ns}, {nl}"),
+                why: format!("more than {MAX_SPHERES} spheres; use a smaller box or larger diameters"),
+            });
+        }
         let solid = ns as f64 * ball(self.d_small) + nl as f64 * ball(self.d_large);
         let fill = solid / self.box_mm.volume();
         if fill > 0.64 + 1e-9 {
@@ -560,37 +569,47 @@ pub fn worst_overlap(spheres: &[Sphere]) -> f64 {
     worst
 }
 
-/// Solid fraction of the box shrunk by `margin` on every side, sampled on a regular grid of points
-/// (spacing d_min/10, so the sampling error is well below 0.005). `None` when nothing is left.
+/// Solid fraction of the box shrunk by `margin` on every side. `None` when nothing is left.
 pub fn interior_fraction(spheres: &[Sphere], bx: BoxMm, margin: f64) -> Option<f64> {
-    region_fraction(spheres, bx, [margin; 3], bx.xyz().map(|l| l - margin))
+    region_fraction(spheres, [margin; 3], bx.xyz().map(|l| l - margin))
 }
 
-/// Solid fraction of the region `lo ≤ p ≤ hi` (mm), sampled on a regular grid of points.
-pub fn region_fraction(spheres: &[Sphere], bx: BoxMm, lo: [f64; 3], hi: [f64; 3]) -> Option<f64> {
-    if (0..3).any(|a| hi[a] <= lo[a]) || spheres.is_empty() {
+/// Solid fraction of the region `lo ≤ p ≤ hi` (mm). Spheres wholly inside count in full; a sphere cut
+/// by the region's faces counts its full volume times the share of its 32³ sample points (a grid
+/// over its bounding cube) that fall inside both it and the region, which cancels the grid's error
+/// in the sphere's own volume (≪ 1 % per sphere). `None` for an empty region.
+pub fn region_fraction(spheres: &[Sphere], lo: [f64; 3], hi: [f64; 3]) -> Option<f64> {
+    if (0..3).any(|a| hi[a] <= lo[a]) {
         return None;
     }
-    let rmin = spheres.iter().map(|s| s.radius).fold(f64::INFINITY, f64::min);
-    let rmax = max_radius(spheres);
-    let h = 0.2 * rmin;
-    let n: [usize; 3] = std::array::from_fn(|a| (((hi[a] - lo[a]) / h).ceil() as usize).max(1));
-    let cells = Cells::new(spheres, 2.0 * rmax, bx);
-    let mut inside = 0usize;
-    for kz in 0..n[2] {
-        for ky in 0..n[1] {
-            for kx in 0..n[0] {
-                let k = [kx, ky, kz];
-                let p: [f64; 3] =
-                    std::array::from_fn(|a| lo[a] + (k[a] as f64 + 0.5) * (hi[a] - lo[a]) / n[a] as f64);
-                let mut hit = false;
-                cells.around(p, rmax, |i| {
-                    let s = &spheres[i];
-                    hit |= dist2(p, s.center) < s.radius * s.radius;
-                });
-                inside += hit as usize;
+    let n = 32;
+    let mut solid = 0.0;
+    for s in spheres {
+        let (c, r) = (s.center, s.radius);
+        if (0..3).any(|a| c[a] + r <= lo[a] || c[a] - r >= hi[a]) {
+            continue;
+        }
+        let full = ball(2.0 * r);
+        if (0..3).all(|a| c[a] - r >= lo[a] && c[a] + r <= hi[a]) {
+            solid += full;
+            continue;
+        }
+        let (mut in_sphere, mut in_both) = (0usize, 0usize);
+        for a in 0..n {
+            for b in 0..n {
+                for q in 0..n {
+                    let p: [f64; 3] = std::array::from_fn(|k| {
+                        c[k] + r * (2.0 * ([a, b, q][k] as f64 + 0.5) / n as f64 - 1.0)
+                    });
+                    if dist2(p, c) < r * r {
+                        in_sphere += 1;
+                        in_both += (0..3).all(|k| p[k] >= lo[k] && p[k] <= hi[k]) as usize;
+                    }
+                }
             }
         }
+        solid += full * in_both as f64 / in_sphere as f64;
     }
-    Some(inside as f64 / (n[0] * n[1] * n[2]) as f64)
+    let volume: f64 = (0..3).map(|a| hi[a] - lo[a]).product();
+    Some(solid / volume)
 }
