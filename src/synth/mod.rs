@@ -45,6 +45,8 @@ pub enum SynthError {
          solid fraction {fraction:.3}; lower the fraction or enlarge the box"
     )]
     Overlap { worst: f64, tol: f64, fraction: f64 },
+    #[error("scene file: {0}")]
+    SceneFile(String),
 }
 
 /// Everything that defines a scene, so it can be made again exactly (`OUT/scene.toml`).
@@ -136,11 +138,7 @@ pub fn scene_toml(settings: &SceneSettings, report: &PackReport) -> Result<Strin
     struct Report<'a> {
         report: &'a PackReport,
     }
-    let text = |e: toml::ser::Error| SynthError::Invalid {
-        name: "scene settings",
-        value: String::new(),
-        why: format!("cannot be written as TOML: {e}"),
-    };
+    let text = |e: toml::ser::Error| SynthError::SceneFile(format!("cannot write the settings as TOML: {e}"));
     let head = toml::to_string(settings).map_err(text)?;
     let tail = toml::to_string(&Report { report }).map_err(text)?;
     Ok(format!("# rims synthetic scene: re-render with `rims render OUT --scene scene.toml`\n{head}\n{tail}"))
@@ -148,11 +146,7 @@ pub fn scene_toml(settings: &SceneSettings, report: &PackReport) -> Result<Strin
 
 /// Read the settings back from the text of a `scene.toml` (its `[report]` table is skipped).
 pub fn parse_scene_toml(text: &str) -> Result<SceneSettings, SynthError> {
-    let bad = |e: toml::de::Error| SynthError::Invalid {
-        name: "scene file",
-        value: String::new(),
-        why: e.to_string().trim().replace('\n', " "),
-    };
+    let bad = |e: toml::de::Error| SynthError::SceneFile(e.to_string().trim().replace('\n', " "));
     let mut table: toml::Table = toml::from_str(text).map_err(bad)?;
     table.remove("report");
     let settings: SceneSettings = table.try_into().map_err(bad)?;
