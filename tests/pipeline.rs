@@ -187,6 +187,20 @@ fn resume_recomputes_only_the_missing_cycle_and_gives_identical_outputs() {
         let n = positions.lines().filter(|l| l.starts_with(&format!("{c},"))).count();
         assert_eq!(n, 28, "cycle {c}: {n} spheres");
     }
+    // The report: per-cycle counts, the fit (or why not), and links to figures that exist.
+    let report = String::from_utf8(first.iter().find(|f| f.0 == "report.md").unwrap().1.clone()).unwrap();
+    assert!(report.contains("| 2 | 2 | cycle_002.tif | 24 | 4 |"), "{report}");
+    assert!(report.contains("## Fitted model"));
+    for fig in ["figures/phi_measured.png", "figures/com.png"] {
+        assert!(report.contains(&format!("]({fig})")), "{fig} not in the report");
+        assert!(fs::read(out.join(fig)).unwrap().starts_with(b"\x89PNG"));
+    }
+    let tracks = fs::read_to_string(out.join("tracks.csv")).unwrap();
+    assert!(tracks.starts_with("frame,particle,"));
+    // Every sphere moves 0.2 mm per cycle at most: one track each, over all cycles.
+    let ids: std::collections::BTreeSet<&str> =
+        tracks.lines().skip(1).map(|l| l.split(',').nth(1).unwrap()).collect();
+    assert_eq!(ids.len(), 28);
     // A killed run: one cycle's cache record gone (and a stale temp file left behind).
     fs::remove_file(out.join("cache/locate/cycle_000002.json")).unwrap();
     fs::write(out.join("cache/locate/.cycle_000002.json.tmp-1"), b"half").unwrap();
@@ -225,7 +239,7 @@ fn changing_a_later_stage_parameter_does_not_relocate() {
     let profiles = fs::read_to_string(out.join("profiles.csv")).unwrap();
     assert_eq!(profiles.lines().count(), 1 + CYCLES as usize * 16);
     // A locate parameter re-locates every cycle.
-    fs::write(&file, text + "\n[locate]\niterations = 8\n").unwrap();
+    fs::write(&file, text + "\n[locate]\niterations = 5\n").unwrap();
     run_ok(&["run", s(&file), "--quiet"]);
     assert_eq!(located(&out), (0..CYCLES).collect::<Vec<_>>());
 }

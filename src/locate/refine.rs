@@ -199,7 +199,13 @@ fn accumulate(
                 let reach = q.radius + SHELL * w;
                 if qrho2 < reach * reach {
                     let h = (reach * reach - qrho2).sqrt();
-                    row_nb.push(RowNeighbour { cx: q.c[0], rho2: qrho2, radius: q.radius, lo: q.c[0] - h, hi: q.c[0] + h });
+                    row_nb.push(RowNeighbour {
+                        cx: q.c[0],
+                        rho2: qrho2,
+                        radius: q.radius,
+                        lo: q.c[0] - h,
+                        hi: q.c[0] + h,
+                    });
                 }
             }
             // The shell crosses this row in one or two x intervals.

@@ -56,9 +56,9 @@ pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
 /// Bytes of working memory per voxel while one cycle is located (the f32 volume, its preprocessed
 /// copy, the χ² maps and the refinement's images). Measured as the peak resident size of
-/// `rims locate` on rendered 3/6 mm scenes at 0.3 mm voxels: 76.6 MB at 0.58 M voxels, 207.8 MB at
-/// 1.94 M voxels, i.e. 96 B/voxel on top of ~21 MB fixed; rounded up.
-pub const BYTES_PER_VOXEL: f64 = 110.0;
+/// `rims locate` on rendered 3/6 mm scenes at 0.3 mm voxels: 61.4 MB at 0.58 M voxels, 164.7 MB at
+/// 1.94 M voxels, i.e. 76 B/voxel on top of ~18 MB fixed; rounded up.
+pub const BYTES_PER_VOXEL: f64 = 90.0;
 
 /// Errors of a pipeline run; each names the file, folder or key at fault.
 #[derive(Debug, thiserror::Error)]
@@ -334,9 +334,9 @@ fn locate_one(job: &Job, volume: Volume, locator: &Locator, dir: &Path) -> Resul
 }
 
 /// Cycles located at once: as many as the memory budget holds (at least one, at most the threads).
-pub fn cycles_in_flight(p: &Pipeline, voxels: usize, threads: usize) -> (usize, f64) {
+pub fn cycles_in_flight(budget_bytes: f64, voxels: usize, threads: usize) -> (usize, f64) {
     let bytes = voxels as f64 * BYTES_PER_VOXEL;
-    let k = (p.memory_bytes / bytes).floor().clamp(1.0, threads.max(1) as f64) as usize;
+    let k = (budget_bytes / bytes).floor().clamp(1.0, threads.max(1) as f64) as usize;
     (k, bytes)
 }
 
@@ -395,7 +395,7 @@ fn locate_stage(p: &Pipeline, jobs: &[Job], dir: &Path, bar: &ProgressBar) -> Re
     };
     let locator = Locator::new(volume.grid(), p.locate)
         .map_err(|source| PipelineError::Locate { path: todo[start].cycle.path.clone(), source })?;
-    let (k, bytes) = cycles_in_flight(p, volume.len(), rayon::current_num_threads());
+    let (k, bytes) = cycles_in_flight(p.memory_bytes, volume.len(), rayon::current_num_threads());
     let rest = &todo[start..];
     let pending = Mutex::new(Some(volume));
     let next = AtomicUsize::new(0);
@@ -778,4 +778,61 @@ pub fn run(
     write_atomic_bytes(&path, &serde_json::to_vec_pretty(&summary).unwrap_or_default())
         .map_err(write_err(&path))?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::VoxelSize;
+    use ndarray::Array3;
+
+    #[test]
+    fn memory_budget_bounds_the_cycles_in_flight() {
+        let gib = 1024.0 * 1024.0 * 1024.0;
+        // 10 M voxels ≈ 0.84 GiB each: a 4 GiB budget holds 4, capped by the threads.
+        assert_eq!(cycles_in_flight(4.0 * gib, 10_000_000, 8).0, 4);
+        assert_eq!(cycles_in_flight(4.0 * gib, 10_000_000, 2).0, 2);
+        // Too big for the budget: still one at a time.
+        assert_eq!(cycles_in_flight(0.1 * gib, 10_000_000, 8).0, 1);
+    }
+
+    #[test]
+    fn flip_and_crop_follow_the_box_interior() {
+        let text = r#"
+name = "t"
+out = "o"
+[input]
+folder = "s"
+[geometry]
+box = [2.0, 1.0, 3.0]
+origin = [1.0, 1.0, 2.0]
+flip = ["z"]
+diameters = [1.0, 1.0]
+"#;
+        let p = Pipeline::parse(Path::new("t.toml"), text).unwrap();
+        // 4 × 3 × 6 voxels of 1 mm (x, y, z); mark the voxel at x = 1.5, y = 1.5 and file row 1.
+        let mut data = Array3::<f32>::zeros((3, 6, 4));
+        data[[1, 1, 1]] = 7.0;
+        let v = orient_and_crop(Volume::new(data, VoxelSize::isotropic(1.0).unwrap()), &p).unwrap();
+        assert_eq!(v.data.dim(), (1, 3, 2));
+        // File row 1 from the top is row 4 after the flip, z = 6 − 4 − 0.5 = 1.5 mm: below the box
+        // floor at z = 2 mm, so the mark is cropped away...
+        assert_eq!(v.data.sum(), 0.0);
+        let mut data = Array3::<f32>::zeros((3, 6, 4));
+        // ...while file row 4 (z = 1.5 unflipped) becomes row 1, z = 4.5 mm: box height 2.5 mm, the
+        // box's row 3 − 2.5 − 0.5 = 0 from its top, at x = 1.5 − 1 = 0.5 mm.
+        data[[1, 4, 1]] = 7.0;
+        let v = orient_and_crop(Volume::new(data, VoxelSize::isotropic(1.0).unwrap()), &p).unwrap();
+        assert_eq!(v.data[[0, 0, 0]], 7.0);
+        let bad = "box = [2.0, 1.0, 3.0]\norigin = [1.0, 1.0, 4.0]";
+        let p = Pipeline::parse(
+            Path::new("t.toml"),
+            &text.replace("box = [2.0, 1.0, 3.0]\norigin = [1.0, 1.0, 2.0]", bad),
+        )
+        .unwrap();
+        let err =
+            orient_and_crop(Volume::new(Array3::zeros((3, 6, 4)), VoxelSize::isotropic(1.0).unwrap()), &p)
+                .unwrap_err();
+        assert!(err.contains("along z (4 + 3 mm) exceeds the stack"), "{err}");
+    }
 }
