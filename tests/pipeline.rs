@@ -344,3 +344,22 @@ fn shipped_pipeline_files_are_valid() {
     assert_eq!(shearbox.box_mm.xyz(), [51.0, 37.0, 90.0]);
     assert_eq!(shearbox.locate.diameters, [4.0, 8.0]);
 }
+
+#[test]
+fn a_killed_run_started_again_gives_the_results_of_an_uninterrupted_one() {
+    let dir = tmp("killed");
+    let file = experiment(&dir, "killed", "");
+    let clean = dir.join("clean");
+    run_ok(&["run", s(&file), "--out", s(&clean), "--quiet"]);
+    let out = dir.join("out");
+    // Kill it somewhere in the middle (where exactly does not matter: any point must resume).
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rims"))
+        .args(["run", s(&file), "--out", s(&out), "--quiet"])
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let _ = child.kill();
+    let _ = child.wait();
+    run_ok(&["run", s(&file), "--out", s(&out), "--quiet"]);
+    assert_eq!(results(&out), results(&clean));
+}
