@@ -27,6 +27,9 @@ use ndarray::Array3;
 use refine::{Model, RefineReport, RefineSettings, Sphere};
 use serde::{Deserialize, Serialize};
 
+/// A refined sphere must explain at least this share of the particle–liquid contrast on its own.
+const MIN_CONTRAST: f64 = 0.5;
+
 /// How coarse the χ² maps are.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -286,6 +289,12 @@ impl Locator {
         clock.lap("residual search");
         progress.inc(1);
         let warnings = self.prune(&mut spheres, &model);
+        if !warnings.is_empty() {
+            // Removing a ghost changes what its neighbours' residuals contain: let them settle.
+            let settle = RefineSettings { iterations: 3, fit_model: false, ..refine_settings };
+            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle).steps;
+            rep.steps.extend(steps);
+        }
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
         report.warnings.extend(warnings);
         report.first_pass = first_pass;
@@ -384,7 +393,14 @@ impl Locator {
                 continue;
             }
             hash.insert(c.c, r);
-            kept.push(Sphere { c: c.c, species: c.species, residual: 0.0, sigma: 0.0, voxels: 0 });
+            kept.push(Sphere {
+                c: c.c,
+                species: c.species,
+                residual: 0.0,
+                sigma: 0.0,
+                voxels: 0,
+                contrast: 0.0,
+            });
         }
         kept
     }
@@ -425,9 +441,13 @@ impl Locator {
         res
     }
 
-    /// Drop spheres that refinement pushed onto another (keep the better fit) or out of the volume.
+    /// Drop ghosts (a template that explains no contrast of its own), spheres that refinement pushed
+    /// onto another (keeping the better fit) and spheres pushed out of the volume.
     fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model) -> Vec<String> {
         let [ex, ey, ez] = self.grid.extent();
+        let before = spheres.len();
+        spheres.retain(|s| s.contrast > MIN_CONTRAST);
+        let ghosts = before - spheres.len();
         let before = spheres.len();
         spheres.retain(|s| {
             s.c.iter().all(|v| v.is_finite())
@@ -452,11 +472,16 @@ impl Locator {
         let mut it = keep.iter();
         spheres.retain(|_| *it.next().unwrap_or(&false));
         let dropped = before - spheres.len();
-        if dropped > 0 {
-            vec![format!("{dropped} duplicate or out-of-volume detections dropped after refinement")]
-        } else {
-            vec![]
+        let mut notes = Vec::new();
+        if ghosts > 0 {
+            notes.push(format!(
+                "{ghosts} candidates without contrast of their own (ghosts) dropped after refinement"
+            ));
         }
+        if dropped > 0 {
+            notes.push(format!("{dropped} duplicate or out-of-volume detections dropped after refinement"));
+        }
+        notes
     }
 
     fn report(

@@ -23,6 +23,9 @@ pub struct Sphere {
     pub sigma: f64,
     /// Shell voxels inside the volume.
     pub voxels: usize,
+    /// Least-squares amplitude of its own template against what the neighbours leave unexplained:
+    /// ≈ 1 for a real sphere, ≈ 0 for a ghost in liquid or inside another sphere.
+    pub contrast: f64,
 }
 
 /// Parameters shared by all particles.
@@ -112,6 +115,9 @@ struct Accum {
     h: [[f64; 3]; 3],
     ss: f64,
     n: usize,
+    /// Σ (I − b − a·others)·I_p and Σ I_p², for the sphere's own contrast.
+    sip: f64,
+    sip2: f64,
     // Shared parameters: amp, offset, radius(own species), edge.
     gm: [f64; 4],
     hm: [[f64; 4]; 4],
@@ -199,7 +205,13 @@ fn accumulate(
                 let reach = q.radius + SHELL * w;
                 if qrho2 < reach * reach {
                     let h = (reach * reach - qrho2).sqrt();
-                    row_nb.push(RowNeighbour { cx: q.c[0], rho2: qrho2, radius: q.radius, lo: q.c[0] - h, hi: q.c[0] + h });
+                    row_nb.push(RowNeighbour {
+                        cx: q.c[0],
+                        rho2: qrho2,
+                        radius: q.radius,
+                        lo: q.c[0] - h,
+                        hi: q.c[0] + h,
+                    });
                 }
             }
             // The shell crosses this row in one or two x intervals.
@@ -238,6 +250,8 @@ fn accumulate(
                     }
                     acc.ss += d * d;
                     acc.n += 1;
+                    acc.sip += (value as f64 - model.offset - amp * (m - ip)) * ip;
+                    acc.sip2 += ip * ip;
                     if with_model {
                         let dr = amp * wdip * inv_w;
                         let jm = [m, 1.0, dr, dr * u];
@@ -394,6 +408,7 @@ pub fn refine(
     report.rms_residual = sigma2.sqrt();
     for (s, a) in spheres.iter_mut().zip(&accs) {
         s.voxels = a.n;
+        s.contrast = if a.sip2 > 0.0 { a.sip / (model.amp * a.sip2) } else { 0.0 };
         s.residual = if a.n > 0 { (a.ss / a.n as f64).sqrt() } else { f64::INFINITY };
         s.sigma = match inverse_diag(&a.h) {
             Some(d) if a.n > 10 => (sigma2 * (d[0] + d[1] + d[2]) / 3.0).max(0.0).sqrt(),

@@ -331,7 +331,8 @@ mod tests {
         // True centres spread over the voxel; a good locator follows them, a locking one rounds them.
         let truth: Vec<[f64; 3]> = (0..2000).map(|n| [0.2 * (n as f64 * 0.6180339), 1.0, 1.0]).collect();
         let good: Vec<_> = truth.iter().map(|t| (*t, [t[0] + 0.001, t[1], t[2]])).collect();
-        let locked: Vec<_> = truth.iter().map(|t| (*t, [0.2 * ((t[0] / 0.2 - 0.5).round() + 0.5), t[1], t[2]])).collect();
+        let locked: Vec<_> =
+            truth.iter().map(|t| (*t, [0.2 * ((t[0] / 0.2 - 0.5).round() + 0.5), t[1], t[2]])).collect();
         assert!(locking(&good, v).chi2[0] < 30.0);
         assert!(locking(&locked, v).chi2[0] > 1000.0);
     }
