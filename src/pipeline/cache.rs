@@ -132,7 +132,7 @@ pub fn cycle_paths(dir: &Path, cycle: u64) -> (PathBuf, PathBuf) {
 /// Errors of the cache files.
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
-    #[error("{}: cannot write: {source}", path.display())]
+    #[error("{}: cannot write", path.display())]
     Write { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
     Table(#[from] TableError),

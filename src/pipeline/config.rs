@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 /// A pipeline file that cannot be used: the file and the key at fault.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{}: cannot read: {source}", file.display())]
+    #[error("{}: cannot read", file.display())]
     Read { file: PathBuf, source: std::io::Error },
     #[error("{}: line {line}, column {column}: {message}", file.display())]
     Parse { file: PathBuf, line: usize, column: usize, message: String },

@@ -75,11 +75,11 @@ pub enum PipelineError {
         dir.display()
     )]
     NotOutputFolder { dir: PathBuf },
-    #[error("{}: cannot write: {source}", path.display())]
+    #[error("{}: cannot write", path.display())]
     Write { path: PathBuf, source: std::io::Error },
-    #[error("{}: cannot read: {source}", path.display())]
+    #[error("{}: cannot read", path.display())]
     Read { path: PathBuf, source: std::io::Error },
-    #[error("experiment: {0}")]
+    #[error("experiment folder")]
     Experiment(#[from] StackError),
     #[error("{}: no cycle in the experiment{}", dir.display(), if *range { " within input.first..input.last" } else { "" })]
     NoCycles { dir: PathBuf, range: bool },
@@ -87,7 +87,7 @@ pub enum PipelineError {
     BadCycle { path: PathBuf, cycle: u64, reason: String },
     #[error("no cycle could be located: {count} bad cycles, the first {}: {reason}", path.display())]
     AllBad { count: usize, path: PathBuf, reason: String },
-    #[error("{}: locate settings do not suit the stacks: {source}", path.display())]
+    #[error("{}: locate settings do not suit the stacks", path.display())]
     Locate { path: PathBuf, source: LocateError },
     #[error("{stage}: {detail}")]
     Stage { stage: &'static str, detail: String },
@@ -95,15 +95,15 @@ pub enum PipelineError {
     Cache(#[from] CacheError),
     #[error(transparent)]
     Table(#[from] TableError),
-    #[error("profiles: {0}")]
+    #[error("profiles")]
     Fields(#[from] FieldError),
-    #[error("stats: {0}")]
+    #[error("stats")]
     Stats(#[from] StatsError),
-    #[error("link: {0}")]
+    #[error("link")]
     Link(#[from] crate::link::LinkError),
-    #[error("demo: {0}")]
+    #[error("demo rendering")]
     Synth(#[from] crate::synth::SynthError),
-    #[error("demo: {0}")]
+    #[error("demo series")]
     Series(#[from] crate::link::synthetic::SeriesError),
     #[error(transparent)]
     Figure(#[from] crate::figures::FigureError),
