@@ -363,3 +363,46 @@ fn a_killed_run_started_again_gives_the_results_of_an_uninterrupted_one() {
     run_ok(&["run", s(&file), "--out", s(&out), "--quiet"]);
     assert_eq!(results(&out), results(&clean));
 }
+
+#[test]
+fn a_demo_pipeline_renders_and_locates_its_own_experiment() {
+    let dir = tmp("demo");
+    let file = dir.join("demo.toml");
+    fs::write(
+        &file,
+        r#"name = "tiny demo"
+out = "out"
+[demo]
+cycles = 3
+seed = 2
+phi = 0.5
+[geometry]
+voxel = [0.4, 0.4, 0.4]
+box = [12.0, 12.0, 16.0]
+diameters = [2.4, 4.0]
+[stats]
+bootstrap = 10
+"#,
+    )
+    .unwrap();
+    let out = dir.join("out");
+    run_ok(&["run", s(&file), "--quiet"]);
+    assert_eq!(stage_state(&out, "render"), "computed");
+    assert_eq!(located(&out), vec![0, 1, 2]);
+    // Every rendered sphere is found once: the counts per cycle and species match the truth.
+    let count = |path: &Path, col: usize| {
+        let text = fs::read_to_string(path).unwrap();
+        let mut n = std::collections::BTreeMap::new();
+        for l in text.lines().skip(1) {
+            let f: Vec<&str> = l.split(',').collect();
+            *n.entry((f[0].to_string(), f[col].to_string())).or_insert(0) += 1;
+        }
+        n
+    };
+    let truth = count(&out.join("demo/truth.csv"), 6);
+    assert_eq!(truth.len(), 6, "{truth:?}");
+    assert_eq!(count(&out.join("positions.csv"), 5), truth);
+    run_ok(&["run", s(&file), "--quiet"]);
+    assert_eq!(stage_state(&out, "render"), "cached");
+    assert!(located(&out).is_empty());
+}
