@@ -207,6 +207,7 @@ fn resume_recomputes_only_the_missing_cycle_and_gives_identical_outputs() {
     run_ok(&["run", s(&file), "--quiet"]);
     assert_eq!(located(&out), vec![2]);
     assert_eq!(results(&out), first);
+    assert!(!out.join("cache/locate/.cycle_000002.json.tmp-1").exists());
     // Nothing missing: nothing located.
     run_ok(&["run", s(&file), "--quiet"]);
     assert!(located(&out).is_empty());

@@ -228,6 +228,21 @@ fn claim_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), PipelineErr
     write_atomic_bytes(&path, &text).map_err(write_err(&path))
 }
 
+/// Remove the temporary files (`.NAME.tmp-PID`, see `io::atomic`) a killed run left in the output
+/// folder's own sub-folders. Only for a whole run: shards of a job array may be writing theirs.
+fn sweep_temporaries(out: &Path) {
+    let own = format!(".tmp-{}", std::process::id());
+    for dir in ["", "stats", "figures", "cache/locate", "cache/stages", "demo", "demo/scans"] {
+        let Ok(entries) = std::fs::read_dir(out.join(dir)) else { continue };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') && name.contains(".tmp-") && !name.ends_with(&own) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
 /// Mirror the axes the pipeline file names and crop to the box interior.
 pub fn orient_and_crop(volume: Volume, p: &Pipeline) -> Result<Volume, String> {
     let voxel = volume.voxel;
@@ -533,6 +548,9 @@ pub fn run(
     let out = opts.out.as_path();
     let m = manifest(p);
     claim_output(out, &m, opts.force)?;
+    if opts.shard.is_none() {
+        sweep_temporaries(out);
+    }
     let stages_dir = out.join("cache").join("stages");
     let loc_dir = locate_cache(out);
     std::fs::create_dir_all(&loc_dir).map_err(write_err(&loc_dir))?;
