@@ -212,7 +212,7 @@ impl Default for LinkTable {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ProfilesTable {
-    /// Bin height in mm; default the small diameter.
+    /// Bin height in mm; must divide the box height. Default: the divisor nearest the small diameter.
     pub bin: Option<f64>,
     /// `"slab"`, `"gaussian"` or `"lucy"`.
     pub kernel: String,
@@ -587,12 +587,23 @@ impl Pipeline {
         .map_err(|e| c.bad("link", e.to_string()))?;
 
         let pr = &raw.profiles;
-        let bin = pr.bin.unwrap_or(ds);
+        // Default: the bin nearest the small diameter that divides the box height equally.
+        let bin = pr.bin.unwrap_or_else(|| box_mm.lz() / (box_mm.lz() / ds).round().max(1.0));
         c.positive("profiles.bin", bin)?;
         if bin > box_mm.lz() {
             return Err(
                 c.bad("profiles.bin", format!("{bin} mm is taller than the box ({} mm)", box_mm.lz()))
             );
+        }
+        let bins = box_mm.lz() / bin;
+        if (bins - bins.round()).abs() > 1e-6 * bins.max(1.0) {
+            return Err(c.bad(
+                "profiles.bin",
+                format!(
+                    "{bin} mm must divide the box height geometry.box[2] = {} mm into equal bins (the fit needs them)",
+                    box_mm.lz()
+                ),
+            ));
         }
         let kernel = match (pr.kernel.as_str(), pr.width) {
             ("slab", None) => Kernel::Slab,
@@ -745,6 +756,8 @@ diameters = [2.0, 4.0]
         assert_eq!(p.out, Path::new("pipes/out"));
         assert_eq!(p.source, Source::Folder { folder: "pipes/scans".into(), first: None, last: None });
         assert_eq!(p.profiles.bin(), 2.0);
+        let e = err("[profiles]\nbin = 3.0\n");
+        assert!(e.starts_with("p.toml: profiles.bin: 3 mm must divide the box height"), "{e}");
     }
 
     #[test]

@@ -16,8 +16,9 @@
 //! OUT/profiles.csv           φ(z, t) profiles
 //! OUT/stats/*.csv            statistics (one CSV each)
 //! OUT/fit.json               fitted segregation model (fit stage)
-//! OUT/figures/*.png          figures (figures stage)
+//! OUT/figures/*.png          phi_measured, phi_fitted, com, displacements (figures stage)
 //! OUT/run.json               what the last run computed and reused, with timings (not a result)
+//! OUT/run-shard-I-of-N.json  the same for a shard run
 //! OUT/demo/scans/…           rendered stacks (demo only)
 //! OUT/cache/locate/…         per-cycle positions and records (see `cache`)
 //! OUT/cache/stages/…         keys of the whole-experiment stages

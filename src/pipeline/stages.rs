@@ -5,7 +5,9 @@
 use super::cache::{json, key_of};
 use super::config::{Pipeline, Source};
 use super::{PipelineError, StageRun, StatsSummary, stage, write_err};
-use crate::figures::theory::{DisplacementModel, MeasuredDisplacement, displacement_charts};
+use crate::figures::theory::{
+    DisplacementModel, HeightAxis, MeasuredDisplacement, displacement_charts, solution_heatmap,
+};
 use crate::figures::{Heatmap, LineChart, Series};
 use crate::io::atomic::write_atomic_bytes;
 use crate::io::stack::write_tiff;
@@ -14,6 +16,7 @@ use crate::link::synthetic::{SeriesSpec, evolve};
 use crate::synth::{Effects, PackSettings, Sphere, pack, render, scene_grid};
 use crate::table::{Positions, Profiles};
 use crate::theory::fit::fit_profiles;
+use crate::theory::{Flux, FluxKind, Initial, SolveParams, solve};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -240,9 +243,9 @@ pub fn figures(
     let dir = out.join("figures");
     std::fs::create_dir_all(&dir).map_err(write_err(&dir))?;
     let mut figs = Figures::default();
-    let h = p.raw.fit.fill_height.unwrap_or(p.box_mm.lz());
+    let lz = p.box_mm.lz();
     let title = format!("{}: measured small-particle fraction", p.raw.name);
-    let heat = Heatmap::from_profiles(profiles, 1.0 / h, &title, "relative height z/h");
+    let heat = Heatmap::from_profiles(profiles, 1.0 / lz, &title, "relative height z/h");
     keep(&mut figs, "phi_measured.png", "measured φ(z, t)", heat.write(&dir.join("phi_measured.png")))?;
 
     let mut com = LineChart::new("centres of mass", "time (cycles)", "height z_com (mm)");
@@ -256,12 +259,8 @@ pub fn figures(
 
     if let (Some(c), false) = (fit.chosen, stats.mean_dz.is_empty()) {
         let best = &fit.fits[c];
-        let kind = if best.model == "cubic" {
-            crate::theory::FluxKind::Cubic
-        } else {
-            crate::theory::FluxKind::Quadratic
-        };
-        let flux = crate::theory::Flux::new(kind, best.kappa.unwrap_or(0.0), p.fit.params().norm);
+        let kind = if best.model == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
+        let flux = Flux::new(kind, best.kappa.unwrap_or(0.0), p.fit.params().norm);
         let a = fit.amplitude_mm;
         let measured = |sp: &str| MeasuredDisplacement {
             phi: stats.mean_dz.iter().filter(|m| m.0 == sp).map(|m| m.1).collect(),
@@ -287,8 +286,61 @@ pub fn figures(
             Err(e) => figs.skipped.push(format!("displacements.png: {e}")),
         }
     }
+    if let Some(c) = fit.chosen {
+        match fitted_heatmap(p, profiles, fit, &fit.fits[c]) {
+            Ok(heat) => keep(
+                &mut figs,
+                "phi_fitted.png",
+                "fitted model φ(z, t) from the measured first profile",
+                heat.write(&dir.join("phi_fitted.png")),
+            )?,
+            Err(why) => figs.skipped.push(format!("phi_fitted.png: {why}")),
+        }
+    }
     let outputs = figs.written.iter().map(|(f, _)| out.join(f)).collect();
     Ok((outputs, figs))
+}
+
+/// The chosen model solved from the measured first profile over the measured cycles, on the same
+/// height axis (z/h, h the box height) as the measured map.
+fn fitted_heatmap(
+    p: &Pipeline,
+    profiles: &Profiles,
+    fit: &FitSummary,
+    m: &ModelSummary,
+) -> Result<Heatmap, String> {
+    let mut frames = profiles.frames();
+    let (first, rows) = frames.next().ok_or("no profiles")?;
+    let last = profiles.frames().last().map_or(first, |(f, _)| f);
+    let initial: Option<Vec<f64>> = rows.iter().map(|r| r.phi).collect();
+    let initial = initial.ok_or("the first profile has bins without spheres")?;
+    let kind = if m.model == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
+    let flux = Flux::new(kind, m.kappa.unwrap_or(0.0), p.fit.params().norm).map_err(|e| e.to_string())?;
+    let height_hat = p.box_mm.lz() / fit.amplitude_mm;
+    let mut sp = SolveParams::new(flux, m.sr, m.dr, height_hat, 0.0, last - first);
+    sp.cells = initial.len() * 4;
+    sp.initial = Initial::Profile(initial);
+    let settings = sp.validate().map_err(|e| e.to_string())?;
+    let sol = solve(&settings, &ProgressBar::hidden());
+    let title = format!(
+        "{}: fitted {} model, S_r = {}, S_r/D_r = {}",
+        p.raw.name,
+        m.model,
+        short(m.sr),
+        short(m.sr / m.dr)
+    );
+    let mut heat = solution_heatmap(&sol, &HeightAxis::Relative, &title);
+    heat.x = heat.x.iter().map(|t| t + first as f64).collect();
+    Ok(heat)
+}
+
+/// Three significant digits, in scientific notation when far from 1.
+fn short(v: f64) -> String {
+    if v != 0.0 && !(1e-3..1e4).contains(&v.abs()) {
+        format!("{v:.2e}")
+    } else {
+        significant(v, 3).to_string()
+    }
 }
 
 /// `v` rounded to `digits` significant digits.
