@@ -43,7 +43,25 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            if matches!(
+                e.kind(),
+                ErrorKind::DisplayHelp
+                    | ErrorKind::DisplayVersion
+                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
+                e.exit();
+            }
+            // One line, like every other error: clap's first line carries the problem.
+            let text = e.render().to_string();
+            let first = text.lines().next().unwrap_or("invalid command line");
+            eprintln!("rims: {}", first.trim());
+            return ExitCode::from(2);
+        }
+    };
     let global = cmd::Global { quiet: cli.quiet };
     let result: anyhow::Result<()> = match cli.command {
         Command::Locate(a) => cmd::locate::run(a, &global),

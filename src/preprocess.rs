@@ -90,7 +90,7 @@ fn otsu(sample: &[f32]) -> Option<(f32, f32, f32)> {
         lo = lo.min(v);
         hi = hi.max(v);
     }
-    if !(hi > lo) {
+    if hi.is_nan() || lo.is_nan() || hi <= lo {
         return None;
     }
     const BINS: usize = 512;

@@ -31,10 +31,10 @@ pub struct LocateArgs {
     #[arg(required = true)]
     stacks: Vec<PathBuf>,
     /// Voxel size DX,DY,DZ in mm (default: the size recorded in the TIFF by `rims render`).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     voxel: Option<VoxelSize>,
     /// Small and large sphere diameters DS,DL in mm (equal for one size).
-    #[arg(long, value_parser = parse_diameters)]
+    #[arg(long, value_parser = parse_diameters, allow_hyphen_values = true)]
     diameters: [f64; 2],
     /// Output positions table (CSV).
     #[arg(long)]

@@ -328,7 +328,7 @@ impl Locator {
                     for k in 0..n1 {
                         for i in 0..n2 {
                             let v = map[[j, k, i]];
-                            if !(v < max) {
+                            if v.is_nan() || v >= max {
                                 continue;
                             }
                             let mut is_min = true;

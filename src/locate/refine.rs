@@ -280,6 +280,7 @@ fn accumulate(
     acc
 }
 
+#[allow(clippy::needless_range_loop)] // index form mirrors the algebra
 /// Solve a small symmetric positive system by Gaussian elimination with partial pivoting.
 fn solve<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
     for col in 0..N {
@@ -331,6 +332,7 @@ pub struct RefineReport {
     pub steps: Vec<f64>,
 }
 
+#[allow(clippy::needless_range_loop)] // index form mirrors the algebra
 /// Refine `spheres` and (optionally) the shared `model` against the normalised image.
 pub fn refine(
     img: &Array3<f32>,
@@ -418,6 +420,7 @@ pub fn refine(
     report
 }
 
+#[allow(clippy::needless_range_loop)] // index form mirrors the algebra
 /// One joint Gauss–Newton step for amplitude, offset, radii and edge width.
 fn update_model(spheres: &[Sphere], accs: &[Accum], model: &mut Model, min_edge: f64) {
     // Unknowns: [amp, offset, R_small, R_large, w].

@@ -217,8 +217,8 @@ pub fn match_within(truth: &[&Particle], found: &[&Particle], tol: f64) -> Vec<(
         }
     }
     let mut groups: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
-    for ti in 0..truth.len() {
-        if !cand[ti].is_empty() {
+    for (ti, c) in cand.iter().enumerate() {
+        if !c.is_empty() {
             let r = root(&mut parent, ti);
             groups.entry(r).or_default().push(ti);
         }
