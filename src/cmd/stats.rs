@@ -1,11 +1,17 @@
 //! `rims stats`: every statistic of a tracks table (centres of mass, segregation time,
-//! displacements, P(Δz|φ), σ(τ) and its fit, neighbour RMSD), one CSV each into a folder.
+//! displacements, P(Δz|φ), σ(τ) and its fit, neighbour RMSD), one CSV each into a folder, and the
+//! figures of them as PNGs beside the CSVs.
 
 use crate::cmd::Global;
 use crate::cmd::profile::FieldArgs;
+use crate::cmd::solve::NormArg;
+use anyhow::Context;
 use clap::Args;
+use rims::figures::stats::{StatsFigureOptions, write_figures};
+use rims::figures::theory::DisplacementModel;
 use rims::io::tables::read_positions;
 use rims::stats::{StatsOptions, StatsSettings, compute, write_report};
+use rims::theory::{Flux, Normalisation};
 use std::path::PathBuf;
 
 /// Statistics of a tracks table, one CSV per statistic into --out.
@@ -39,6 +45,43 @@ pub struct StatsArgs {
     /// Neighbour radius (mm) for the neighbour RMSD [default: 1.5 × the largest diameter].
     #[arg(long)]
     pub radius: Option<f64>,
+    /// Write only the CSVs, no figures.
+    #[arg(long)]
+    pub no_figures: bool,
+    /// Bed height h (mm) for the z/h axis of the φ map [default: estimated from the first frame].
+    #[arg(long, value_name = "H")]
+    pub height: Option<f64>,
+    /// Grain displacement amplitude A = h·tan θ_max (mm): draw |⟨Δz⟩| in units of A.
+    #[arg(long, value_name = "A")]
+    pub amplitude: Option<f64>,
+    /// Theory curve over the displacement figures, `quadratic:SR` or `cubic:SR:KAPPA` (repeatable;
+    /// needs --amplitude).
+    #[arg(long = "theory", value_name = "MODEL")]
+    pub theory: Vec<String>,
+    /// Normalisation of the cubic's A_κ for --theory.
+    #[arg(long, value_enum, default_value = "amplitude")]
+    pub normalisation: NormArg,
+}
+
+fn parse_theory(text: &str, norm: Normalisation, dashed: bool) -> anyhow::Result<DisplacementModel> {
+    let num = |s: &str, what: &str| -> anyhow::Result<f64> {
+        let v =
+            s.trim().parse::<f64>().with_context(|| format!("--theory {text:?}: {what} is not a number"))?;
+        if !(v.is_finite() && v >= 0.0) {
+            anyhow::bail!("--theory {text:?}: {what} must be finite and ≥ 0");
+        }
+        Ok(v)
+    };
+    let parts: Vec<&str> = text.split(':').collect();
+    let (flux, sr) = match parts.as_slice() {
+        ["quadratic", sr] => (Flux::quadratic(), num(sr, "S_r")?),
+        ["cubic", sr, k] => (
+            Flux::cubic(num(k, "kappa")?, norm).with_context(|| format!("--theory {text:?}"))?,
+            num(sr, "S_r")?,
+        ),
+        _ => anyhow::bail!("--theory {text:?}: expected `quadratic:SR` or `cubic:SR:KAPPA`"),
+    };
+    Ok(DisplacementModel { flux, sr, dashed })
 }
 
 pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
@@ -60,12 +103,37 @@ pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
         ..StatsOptions::default()
     };
     let settings = StatsSettings::new(args.field.settings(bin)?, opts)?;
+    for (name, v) in [("--height", args.height), ("--amplitude", args.amplitude)] {
+        if let Some(v) = v
+            && !(v.is_finite() && v > 0.0)
+        {
+            anyhow::bail!("{name} {v}: must be a length > 0 mm");
+        }
+    }
+    if !args.theory.is_empty() && args.amplitude.is_none() {
+        anyhow::bail!("--theory needs --amplitude A (mm) to put the curves in mm");
+    }
+    let norm = args.normalisation.into();
+    let figure_opts = StatsFigureOptions {
+        bed_height: args.height,
+        amplitude: args.amplitude,
+        models: args
+            .theory
+            .iter()
+            .enumerate()
+            .map(|(i, t)| parse_theory(t, norm, i > 0))
+            .collect::<anyhow::Result<_>>()?,
+    };
     let bar = g.bar(table.n_frames() as u64, "stats");
     let report = compute(&table, &settings, &bar)?;
     bar.finish_and_clear();
     let written = write_report(&args.out, &report)?;
     for w in &report.warnings {
         g.say(format!("warning: {w}"));
+    }
+    let figures = if args.no_figures { None } else { Some(write_figures(&args.out, &report, &figure_opts)?) };
+    for s in figures.iter().flat_map(|f| &f.skipped) {
+        g.say(format!("warning: figure {} not drawn: {}", s.figure, s.reason));
     }
     g.say(format!(
         "{} frames, {} particles, {} displacements; profiles in bins of {bin} mm",
@@ -91,6 +159,7 @@ pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
             f.species, f.d0, f.d0_lo, f.d0_hi, f.w2, f.w2_lo, f.w2_hi
         ));
     }
-    g.say(format!("{} tables written to {}", written.len(), args.out.display()));
+    let n_fig = figures.map_or(0, |f| f.written.len());
+    g.say(format!("{} tables and {n_fig} figures written to {}", written.len(), args.out.display()));
     Ok(())
 }

@@ -6,6 +6,7 @@
 //! plotters' ab_glyph backend, so figures render the same on a machine without any fonts.
 //! [`theory`] builds the segregation-theory figures on these primitives.
 
+pub mod stats;
 pub mod theory;
 
 use crate::io::atomic::write_atomic_bytes;
@@ -144,6 +145,13 @@ pub struct Heatmap {
     /// Colour range; values outside are clamped.
     pub range: (f64, f64),
     pub size: (u32, u32),
+    /// Column edges (`x.len() + 1`, non-decreasing) for uneven columns such as equal-count bins;
+    /// None: columns centred on `x`, evenly spaced.
+    pub x_edges: Option<Vec<f64>>,
+    /// A second height scale on the right: `(factor, label)`, showing y·factor (e.g. z/h beside z).
+    pub y_secondary: Option<(f64, String)>,
+    /// Curves drawn over the map (e.g. a conditional mean with error bars), with a legend.
+    pub overlay: Vec<Series>,
 }
 
 impl Heatmap {
@@ -172,6 +180,9 @@ impl Heatmap {
             values,
             range: (0.0, 1.0),
             size: (900, 520),
+            x_edges: None,
+            y_secondary: None,
+            overlay: Vec::new(),
         }
     }
 
@@ -189,6 +200,22 @@ impl Heatmap {
         }
         if self.x.iter().chain(&self.y).any(|v| !v.is_finite()) {
             return bad("non-finite axis value".into());
+        }
+        if let Some(e) = &self.x_edges
+            && (e.len() != self.x.len() + 1
+                || e.iter().any(|v| !v.is_finite())
+                || e.windows(2).any(|w| w[1] < w[0])
+                || e[e.len() - 1] <= e[0])
+        {
+            return bad(format!(
+                "x edges must be {} non-decreasing finite values spanning a range",
+                self.x.len() + 1
+            ));
+        }
+        if let Some((f, _)) = &self.y_secondary
+            && !(f.is_finite() && *f > 0.0)
+        {
+            return bad(format!("secondary axis factor {f} must be > 0"));
         }
         Ok(())
     }
@@ -208,17 +235,28 @@ impl Heatmap {
         let e = draw_err(&self.title);
         let half = |v: &[f64]| if v.len() > 1 { 0.5 * (v[1] - v[0]) } else { 0.5 };
         let (hx, hy) = (half(&self.x), half(&self.y));
-        let (x0, x1) = (self.x[0] - hx, self.x[self.x.len() - 1] + hx);
+        let edges: Vec<f64> = match &self.x_edges {
+            Some(v) => v.clone(),
+            None => self.x.iter().map(|x| x - hx).chain(self.x.last().map(|x| x + hx)).collect(),
+        };
+        let (x0, x1) = (edges[0], edges[edges.len() - 1]);
         let (y0, y1) = (self.y[0] - hy, self.y[self.y.len() - 1] + hy);
         let (w, _) = root.dim_in_pixel();
-        let (main, bar) = root.split_horizontally(w.saturating_sub(130));
+        // A second height axis needs its own strip left of the colour bar's label.
+        let gap = if self.y_secondary.is_some() { 30 } else { 0 };
+        let (main, bar) = root.split_horizontally(w.saturating_sub(130 + gap));
         let mut chart = ChartBuilder::on(&main)
             .caption(&self.title, (FAMILY, 22))
             .margin(12)
             .x_label_area_size(48)
             .y_label_area_size(64)
+            .right_y_label_area_size(if self.y_secondary.is_some() { 64 } else { 0 })
             .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(|x| e(x.to_string()))?
+            .set_secondary_coord(x0..x1, {
+                let f = self.y_secondary.as_ref().map_or(1.0, |s| s.0);
+                (y0 * f)..(y1 * f)
+            });
         chart
             .configure_mesh()
             .disable_mesh()
@@ -230,17 +268,43 @@ impl Heatmap {
             .axis_desc_style((FAMILY, 18))
             .draw()
             .map_err(|x| e(x.to_string()))?;
+        if let Some((_, label)) = &self.y_secondary {
+            chart
+                .configure_secondary_axes()
+                .y_desc(label)
+                .y_label_formatter(&tick)
+                .label_style((FAMILY, 15))
+                .axis_desc_style((FAMILY, 18))
+                .draw()
+                .map_err(|x| e(x.to_string()))?;
+        }
         let (lo, hi) = self.range;
         let grey = RGBColor(200, 200, 200);
-        let cells = self.x.iter().zip(&self.values).flat_map(|(&x, col)| {
+        let cells = edges.windows(2).zip(&self.values).flat_map(|(xe, col)| {
             self.y.iter().zip(col).map(move |(&y, v)| {
                 let colour = v.map_or(grey, |v| viridis((v - lo) / (hi - lo)));
-                Rectangle::new([(x - hx, y - hy), (x + hx, y + hy)], colour.filled())
+                Rectangle::new([(xe[0], y - hy), (xe[1], y + hy)], colour.filled())
             })
         });
         chart.draw_series(cells).map_err(|x| e(x.to_string()))?;
+        let mut labelled = false;
+        for s in &self.overlay {
+            let usable = |p: &[f64; 2]| p[0].is_finite() && p[1].is_finite();
+            labelled |= draw_one_series(&mut chart, s, &usable, false, &e)?;
+        }
+        if labelled {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(RGBColor(160, 160, 160))
+                .label_font((FAMILY, 15))
+                .draw()
+                .map_err(|x| e(x.to_string()))?;
+        }
         // Colour bar.
         let mut cb = ChartBuilder::on(&bar)
+            .margin_left(gap)
             .margin_top(40)
             .margin_bottom(60)
             .margin_right(12)
@@ -312,6 +376,7 @@ pub enum LegendPosition {
     UpperRight,
     LowerLeft,
     LowerRight,
+    MiddleRight,
 }
 
 impl LegendPosition {
@@ -321,6 +386,7 @@ impl LegendPosition {
             LegendPosition::UpperRight => SeriesLabelPosition::UpperRight,
             LegendPosition::LowerLeft => SeriesLabelPosition::LowerLeft,
             LegendPosition::LowerRight => SeriesLabelPosition::LowerRight,
+            LegendPosition::MiddleRight => SeriesLabelPosition::MiddleRight,
         }
     }
 }
@@ -389,7 +455,10 @@ impl LineChart {
         Ok(if log {
             let (l, h) = (lo.log10(), hi.log10().max(lo.log10() + 1e-3));
             let pad = 0.05 * (h - l);
-            (10f64.powf(l - pad), 10f64.powf(h + pad))
+            // plotters labels a log axis from the first power of ten inside it: start at the one
+            // below when the axis spans under two decades, or it carries a single label.
+            let l = if h - l < 2.0 { l.floor().min(l - pad) } else { l - pad };
+            (10f64.powf(l), 10f64.powf(h + pad))
         } else {
             let span = if hi > lo { hi - lo } else { lo.abs().max(1.0) };
             (lo - 0.05 * span, hi + 0.05 * span)
@@ -475,6 +544,10 @@ impl LineChart {
             .configure_mesh()
             .light_line_style(RGBColor(235, 235, 235))
             .bold_line_style(RGBColor(215, 215, 215))
+            // Log axes spanning less than a couple of decades need a denser key-point budget to get
+            // labels between the powers of ten.
+            .x_labels(if self.log_x { 20 } else { 10 })
+            .y_labels(if self.log_y { 20 } else { 10 })
             .x_desc(&self.x_label)
             .y_desc(&self.y_label)
             .x_label_formatter(&tick)
@@ -485,58 +558,7 @@ impl LineChart {
             .map_err(|x| e(x.to_string()))?;
         let mut labelled = false;
         for s in &self.series {
-            let c = PALETTE[s.colour % PALETTE.len()];
-            let pts: Vec<(f64, f64)> =
-                s.points.iter().filter(|p| self.usable(p)).map(|p| (p[0], p[1])).collect();
-            if let Some(errs) = &s.y_err {
-                // Drawn as paths (plotters' ErrorBar sits behind a feature the crate does not enable).
-                let ends: Vec<(f64, f64, f64)> = s
-                    .points
-                    .iter()
-                    .zip(errs)
-                    .filter(|(p, _)| self.usable(p))
-                    .map(|(p, &err)| {
-                        let lo = if self.log_y && p[1] - err.abs() <= 0.0 { p[1] } else { p[1] - err.abs() };
-                        (p[0], lo, p[1] + err.abs())
-                    })
-                    .collect();
-                let stroke = c.stroke_width(1);
-                chart
-                    .draw_series(
-                        ends.iter().map(|&(x, lo, hi)| PathElement::new(vec![(x, lo), (x, hi)], stroke)),
-                    )
-                    .map_err(|x| e(x.to_string()))?;
-                let caps = ends.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)]);
-                chart
-                    .draw_series(
-                        caps.map(|at| EmptyElement::at(at) + PathElement::new(vec![(-4, 0), (4, 0)], stroke)),
-                    )
-                    .map_err(|x| e(x.to_string()))?;
-            }
-            let style = c.stroke_width(2);
-            let anno = match s.mark {
-                Mark::Line => chart.draw_series(LineSeries::new(pts.clone(), style)),
-                Mark::Dashed => chart.draw_series(DashedLineSeries::new(pts.clone(), 10, 6, style)),
-                Mark::Points => chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled()))),
-                Mark::LinePoints => {
-                    chart.draw_series(LineSeries::new(pts.clone(), style)).map_err(|x| e(x.to_string()))?;
-                    chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
-                }
-            }
-            .map_err(|x| e(x.to_string()))?;
-            if !s.label.is_empty() {
-                labelled = true;
-                let mark = s.mark;
-                anno.label(&s.label).legend(move |(x, y)| -> DynElement<BitMapBackend, (i32, i32)> {
-                    match mark {
-                        Mark::Points => Circle::new((x + 10, y), 4, c.filled()).into_dyn(),
-                        Mark::Dashed => {
-                            PathElement::new(vec![(x, y), (x + 8, y)], c.stroke_width(2)).into_dyn()
-                        }
-                        _ => PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)).into_dyn(),
-                    }
-                });
-            }
+            labelled |= draw_one_series(&mut chart, s, &|p| self.usable(p), self.log_y, &e)?;
         }
         for sl in &self.slopes {
             let [x0, y0] = sl.through;
@@ -551,6 +573,20 @@ impl LineChart {
                 .filter(|&(x, y)| self.usable(&[x, y]))
                 .collect();
             let grey = RGBColor(120, 120, 120);
+            // The guides look alike in the legend: name each at its last point inside the plot.
+            let (ylo, yhi) = self.range(1)?;
+            let end = line.iter().rev().find(|p| p.1 >= ylo && p.1 <= yhi).copied();
+            if let (Some(at), false) = (end, sl.label.is_empty()) {
+                let style = TextStyle::from((FAMILY, 15).into_font()).color(&grey).pos(
+                    plotters::style::text_anchor::Pos::new(
+                        plotters::style::text_anchor::HPos::Right,
+                        plotters::style::text_anchor::VPos::Bottom,
+                    ),
+                );
+                chart
+                    .draw_series(std::iter::once(Text::new(sl.label.clone(), at, style)))
+                    .map_err(|x| e(x.to_string()))?;
+            }
             let anno = chart
                 .draw_series(DashedLineSeries::new(line, 4, 4, grey.stroke_width(1)))
                 .map_err(|x| e(x.to_string()))?;
@@ -571,6 +607,68 @@ impl LineChart {
         }
         Ok(())
     }
+}
+
+/// Draw one series (error bars, line or points, legend entry) into a chart with f64 axes; returns
+/// whether it added a legend entry. Shared by [`LineChart`] and the overlays of [`Heatmap`].
+fn draw_one_series<'a, 'b: 'a, XC, YC>(
+    chart: &mut ChartContext<'a, BitMapBackend<'b>, Cartesian2d<XC, YC>>,
+    s: &Series,
+    usable: &dyn Fn(&[f64; 2]) -> bool,
+    log_y: bool,
+    e: &dyn Fn(String) -> FigureError,
+) -> Result<bool, FigureError>
+where
+    XC: Ranged<ValueType = f64>,
+    YC: Ranged<ValueType = f64>,
+{
+    let c = PALETTE[s.colour % PALETTE.len()];
+    let pts: Vec<(f64, f64)> = s.points.iter().filter(|p| usable(p)).map(|p| (p[0], p[1])).collect();
+    if let Some(errs) = &s.y_err {
+        // Drawn as paths (plotters' ErrorBar sits behind a feature the crate does not enable).
+        let ends: Vec<(f64, f64, f64)> = s
+            .points
+            .iter()
+            .zip(errs)
+            .filter(|(p, _)| usable(p))
+            .map(|(p, &err)| {
+                let lo = if log_y && p[1] - err.abs() <= 0.0 { p[1] } else { p[1] - err.abs() };
+                (p[0], lo, p[1] + err.abs())
+            })
+            .collect();
+        let stroke = c.stroke_width(1);
+        chart
+            .draw_series(ends.iter().map(|&(x, lo, hi)| PathElement::new(vec![(x, lo), (x, hi)], stroke)))
+            .map_err(|x| e(x.to_string()))?;
+        let caps = ends.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)]);
+        chart
+            .draw_series(
+                caps.map(|at| EmptyElement::at(at) + PathElement::new(vec![(-4, 0), (4, 0)], stroke)),
+            )
+            .map_err(|x| e(x.to_string()))?;
+    }
+    let style = c.stroke_width(2);
+    let anno: &mut plotters::chart::SeriesAnno<'a, BitMapBackend<'b>> = match s.mark {
+        Mark::Line => chart.draw_series(LineSeries::new(pts.clone(), style)),
+        Mark::Dashed => chart.draw_series(DashedLineSeries::new(pts.clone(), 10, 6, style)),
+        Mark::Points => chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled()))),
+        Mark::LinePoints => {
+            chart.draw_series(LineSeries::new(pts.clone(), style)).map_err(|x| e(x.to_string()))?;
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
+        }
+    }
+    .map_err(|x| e(x.to_string()))?;
+    if !s.label.is_empty() {
+        let mark = s.mark;
+        anno.label(&s.label).legend(move |(x, y)| -> DynElement<BitMapBackend, (i32, i32)> {
+            match mark {
+                Mark::Points => Circle::new((x + 10, y), 4, c.filled()).into_dyn(),
+                Mark::Dashed => PathElement::new(vec![(x, y), (x + 8, y)], c.stroke_width(2)).into_dyn(),
+                _ => PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)).into_dyn(),
+            }
+        });
+    }
+    Ok(!s.label.is_empty())
 }
 
 #[cfg(test)]

@@ -34,6 +34,9 @@ pub fn solution_heatmap(sol: &Solution, axis: &HeightAxis, title: &str) -> Heatm
         values: sol.phi.iter().map(|s| s.iter().map(|&v| Some(v.clamp(0.0, 1.0))).collect()).collect(),
         range: (0.0, 1.0),
         size: (900, 520),
+        x_edges: None,
+        y_secondary: None,
+        overlay: Vec::new(),
     }
 }
 

@@ -9,8 +9,14 @@
 //! starting positions (a real packing). Detections are the true positions with
 //! optional noise, minus random misses, restricted to a field of view (spheres leave and enter).
 //! Spheres may overlap as they wander: this tests linking, not packing physics.
+//!
+//! Optionally ([`SegregationDrift`]) every sphere also drifts vertically by the segregation
+//! theory's per-cycle displacement at its local φ, with diffusive noise, so the statistics stage
+//! can be checked against the kinematics a series was made with.
 
+use crate::fields::{ProfileSettings, frame_profile};
 use crate::table::{Particle, Positions, Species};
+use crate::theory::Flux;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -54,7 +60,31 @@ pub struct SeriesSpec {
     pub noise: f64,
     /// Detections only inside [m, LX − m] × [m, LY − m] (all z), so spheres leave and enter.
     pub fov_margin: Option<f64>,
+    /// Segregation kinematics on top of the steps above; None: no segregation.
+    pub segregation: Option<SegregationDrift>,
     pub seed: u64,
+}
+
+/// Per-cycle vertical drift of the segregation theory (SCIENCE.md §4): a small sphere moves by
+/// A·Δẑ_s(φ) = −A S_r F/φ, a large one by A·Δẑ_l(φ) = +A S_r F/(1 − φ), where φ is the local small
+/// fraction at its height at the start of the cycle, measured from the current positions with
+/// `profile` exactly as the statistics stage measures it (laterally averaged, interpolated between
+/// bin centres). A sphere in a height without solids does not drift. On top, an uncaged Gaussian
+/// step of `diffusion` mm RMS in z (diffusive remixing). `walls` optionally reflect sphere
+/// surfaces at a floor and a lid; a reflected step no longer follows the drift law, so checks of
+/// the kinematics should leave them off (and keep the bed clear of the box floor instead).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SegregationDrift {
+    pub flux: Flux,
+    /// S_r, per cycle in ẑ = z/A units.
+    pub sr: f64,
+    /// Grain displacement amplitude A (mm).
+    pub amplitude: f64,
+    /// RMS of the per-cycle diffusive z step (mm).
+    pub diffusion: f64,
+    pub profile: ProfileSettings,
+    /// Floor and lid heights (mm) that reflect sphere surfaces; None: no walls.
+    pub walls: Option<[f64; 2]>,
 }
 
 impl Default for SeriesSpec {
@@ -77,6 +107,7 @@ impl Default for SeriesSpec {
             miss_rate: 0.0,
             noise: 0.0,
             fov_margin: None,
+            segregation: None,
             seed: 1,
         }
     }
@@ -134,6 +165,26 @@ impl SeriesSpec {
             && !(m >= 0.0 && 2.0 * m < self.box_mm[0].min(self.box_mm[1]))
         {
             return bad("fov_margin", m, "must be ≥ 0 and leave a field of view");
+        }
+        if let Some(g) = &self.segregation {
+            if !(g.sr.is_finite() && g.sr >= 0.0) {
+                return bad("segregation sr", g.sr, "must be finite and ≥ 0");
+            }
+            if !(g.amplitude.is_finite() && g.amplitude > 0.0) {
+                return bad("segregation amplitude", g.amplitude, "must be > 0 mm");
+            }
+            if !(g.diffusion.is_finite() && g.diffusion >= 0.0) {
+                return bad("segregation diffusion", g.diffusion, "must be ≥ 0 mm");
+            }
+            if let Some([lo, hi]) = g.walls
+                && !(lo.is_finite() && hi.is_finite() && hi - lo > self.diameters[1])
+            {
+                return bad(
+                    "segregation walls",
+                    hi - lo,
+                    "lid must be above the floor by more than a large diameter",
+                );
+            }
         }
         Ok(())
     }
@@ -273,8 +324,40 @@ fn evolve_with(
         None => true,
         Some(m) => p[0] >= m && p[0] <= spec.box_mm[0] - m && p[1] >= m && p[1] <= spec.box_mm[1] - m,
     };
+    let position = |k: usize, u: &[[f64; 3]], offset: &[[f64; 3]]| -> [f64; 3] {
+        std::array::from_fn(|c| sites[k].0[c] + u[k][c] + offset[k][c])
+    };
     for frame in 0..spec.frames {
         if frame > 0 {
+            if let Some(g) = &spec.segregation {
+                // The drift is set by the field at the start of the cycle, before anyone moves.
+                let now: Vec<Particle> = (0..sites.len())
+                    .map(|k| Particle::new(frame - 1, position(k, &u, &offset), sites[k].2, sites[k].1))
+                    .collect();
+                let field = frame_profile(frame - 1, &now, &g.profile);
+                let sigma_d = g.diffusion;
+                for (k, p) in now.iter().enumerate() {
+                    let drift = field.phi_at(p.z).map_or(0.0, |phi| match p.species {
+                        Species::Small => g.flux.dz_small(g.sr, phi),
+                        Species::Large => g.flux.dz_large(g.sr, phi),
+                    });
+                    let xi: f64 = StandardNormal.sample(rng);
+                    offset[k][2] += g.amplitude * drift + sigma_d * xi;
+                    if let Some([lo, hi]) = g.walls {
+                        let (lo, hi) = (lo + p.radius(), hi - p.radius());
+                        let z = p.z + g.amplitude * drift + sigma_d * xi;
+                        // Mirror at the wall; once is enough for steps shorter than the gap.
+                        let z_new = if z < lo {
+                            (2.0 * lo - z).min(hi)
+                        } else if z > hi {
+                            (2.0 * hi - z).max(lo)
+                        } else {
+                            z
+                        };
+                        offset[k][2] += z_new - z;
+                    }
+                }
+            }
             for (k, &(site, _, _)) in sites.iter().enumerate() {
                 let scale = if rng.random::<f64>() < spec.tail_fraction { spec.tail_scale } else { 1.0 };
                 for uc in u[k].iter_mut() {
@@ -288,8 +371,8 @@ fn evolve_with(
                 }
             }
         }
-        for (k, &(site, species, d)) in sites.iter().enumerate() {
-            let p: [f64; 3] = std::array::from_fn(|c| site[c] + u[k][c] + offset[k][c]);
+        for (k, &(_, species, d)) in sites.iter().enumerate() {
+            let p = position(k, &u, &offset);
             if !inside(p) {
                 continue;
             }
