@@ -286,3 +286,35 @@ fn cli_writes_figures_beside_the_tables() {
     assert!(!run.status.success() && stderr.contains("cubic:SR:KAPPA"), "{stderr}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn segregation_walls_keep_spheres_inside_and_are_checked() {
+    let profile = ProfileSettings::new(BoxMm::new(51.0, 37.0, 60.0).unwrap(), 4.0, Kernel::Slab).unwrap();
+    let drift = SegregationDrift {
+        flux: flux(),
+        sr: SR,
+        amplitude: amplitude(),
+        diffusion: 2.26,
+        profile,
+        walls: Some([0.0, 60.0]),
+    };
+    let spec = SeriesSpec { n_particles: 400, frames: 20, segregation: Some(drift), ..Default::default() };
+    let truth = generate(&spec).unwrap().truth;
+    for p in truth.rows.iter().filter(|p| p.frame > 0) {
+        assert!(p.z >= p.radius() - 1e-9 && p.z <= 60.0 - p.radius() + 1e-9, "{p:?}");
+    }
+    // Small spheres sink on average: the drift acts under the walls too.
+    let mean_z = |f: u32| {
+        let s: Vec<f64> =
+            truth.frame(f).iter().filter(|p| p.species == Species::Small).map(|p| p.z).collect();
+        s.iter().sum::<f64>() / s.len() as f64
+    };
+    assert!(mean_z(19) < mean_z(0) - 1.0, "{} → {}", mean_z(0), mean_z(19));
+    let bad = SeriesSpec {
+        segregation: Some(SegregationDrift { walls: Some([0.0, 5.0]), ..drift }),
+        ..spec.clone()
+    };
+    assert!(generate(&bad).unwrap_err().to_string().contains("segregation walls"));
+    let bad = SeriesSpec { segregation: Some(SegregationDrift { amplitude: 0.0, ..drift }), ..spec };
+    assert!(generate(&bad).unwrap_err().to_string().contains("segregation amplitude"));
+}

@@ -212,12 +212,22 @@ pub fn dz_map(r: &StatsReport, species: Species, opts: &StatsFigureOptions) -> R
         x,
         y,
         values,
-        range: (0.0, if top > 0.0 { top } else { 1.0 }),
+        range: (0.0, nice_ceiling(top)),
         size: (1000, 600),
         x_edges: Some(edges),
         y_secondary: None,
         overlay,
     })
+}
+
+/// The next multiple of ½ × a power of ten at or above `v` (1 for v ≤ 0), so the colour bar ends
+/// on a label.
+fn nice_ceiling(v: f64) -> f64 {
+    if !(v > 0.0 && v.is_finite()) {
+        return 1.0;
+    }
+    let step = 0.5 * 10f64.powf(v.log10().floor());
+    (v / step - 1e-9).ceil() * step
 }
 
 /// |⟨Δz⟩|(φ) with standard errors, large and small side by side; in units of A with the theory's

@@ -343,19 +343,6 @@ fn evolve_with(
                     });
                     let xi: f64 = StandardNormal.sample(rng);
                     offset[k][2] += g.amplitude * drift + sigma_d * xi;
-                    if let Some([lo, hi]) = g.walls {
-                        let (lo, hi) = (lo + p.radius(), hi - p.radius());
-                        let z = p.z + g.amplitude * drift + sigma_d * xi;
-                        // Mirror at the wall; once is enough for steps shorter than the gap.
-                        let z_new = if z < lo {
-                            (2.0 * lo - z).min(hi)
-                        } else if z > hi {
-                            (2.0 * hi - z).max(lo)
-                        } else {
-                            z
-                        };
-                        offset[k][2] += z_new - z;
-                    }
                 }
             }
             for (k, &(site, _, _)) in sites.iter().enumerate() {
@@ -368,6 +355,22 @@ fn evolve_with(
                 offset[k][0] += spec.shear * z;
                 for c in 0..3 {
                     offset[k][c] += spec.drift[c] + steady[k][c];
+                }
+            }
+            if let Some([floor, lid]) = spec.segregation.and_then(|g| g.walls) {
+                for k in 0..sites.len() {
+                    let r = 0.5 * sites[k].2;
+                    let (lo, hi) = (floor + r, lid - r);
+                    let z = position(k, &u, &offset)[2];
+                    // Mirror at the wall; once is enough for steps shorter than the gap.
+                    let z_new = if z < lo {
+                        (2.0 * lo - z).min(hi)
+                    } else if z > hi {
+                        (2.0 * hi - z).max(lo)
+                    } else {
+                        z
+                    };
+                    offset[k][2] += z_new - z;
                 }
             }
         }
