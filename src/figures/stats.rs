@@ -135,6 +135,11 @@ pub fn com_chart(r: &StatsReport) -> Result<LineChart, Skipped> {
             c.series.push(fs);
         }
     }
+    let (first, last) = r.com.iter().fold((u32::MAX, 0), |(a, b), c| (a.min(c.frame), b.max(c.frame)));
+    if first == last {
+        // One frame: a cycle either side rather than a sliver of one.
+        c.x_range = Some((f64::from(first) - 1.0, f64::from(first) + 1.0));
+    }
     if let Some(ts) = r.segregation.t_s {
         let t = f64::from(ts);
         let mut v = Series::line(&format!("t_s = {ts} cycles"), vec![[t, lo], [t, hi]], 0);
