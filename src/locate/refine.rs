@@ -187,6 +187,17 @@ fn accumulate(
     // Rows run downwards in z.
     let (k0, k1) = range(grid.row_of_z(s.c[2] + rout), grid.row_of_z(s.c[2] - rout), nz);
     let amp = model.amp;
+    // Near a border part of the shell lies outside the volume. Where the tanh model and the true edge
+    // profile differ, the lost half of the shell would leave the mismatch unbalanced and pull the
+    // centre towards the wall; so a voxel counts only if its mirror image through the edge
+    // (radius 2R − r, same direction) is inside the volume too.
+    let ext = grid.extent();
+    let near_border = (0..3).any(|a| s.c[a] - rout < 0.0 || s.c[a] + rout > ext[a]);
+    let mirrored_inside = |x: f64, y: f64, z: f64, r: f64| {
+        let f = (2.0 * r0 - r) / r;
+        let m = [s.c[0] + x * f, s.c[1] + y * f, s.c[2] + z * f];
+        (0..3).all(|a| m[a] >= 0.0 && m[a] <= ext[a])
+    };
     let mut row_nb: Vec<RowNeighbour> = Vec::with_capacity(nb.len());
     for j in j0..j1 {
         let yv = grid.y_of_slice(j as f64);
@@ -229,6 +240,9 @@ fn accumulate(
                         continue;
                     }
                     let r = r2.sqrt().max(1e-9);
+                    if near_border && !mirrored_inside(x, y, z, r) {
+                        continue;
+                    }
                     let u = (r - r0) * inv_w;
                     let (ip, wdip) = lut.at(u);
                     let mut m = ip;
