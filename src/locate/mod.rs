@@ -45,7 +45,7 @@ pub enum Coarsen {
 pub struct LocateSettings {
     /// Small and large diameters in mm (equal for a monodisperse packing).
     pub diameters: [f64; 2],
-    /// Edge width w of the tanh profile in mm; `None`: about one voxel, then fitted.
+    /// Edge width w of the tanh profile in mm; `None`: 0.6 voxel, then fitted.
     pub edge: Option<f64>,
     pub coarsen: Coarsen,
     /// Largest normalised χ̃² of a candidate.
@@ -191,7 +191,8 @@ impl Locator {
                 check("edge width", w, w > 0.0 && w < 0.5 * ds, "must be > 0 and < half the small diameter")?;
                 w
             }
-            None => dx.max(dy).max(dz),
+            // A blurred partial-volume edge fits w ≈ 0.6 voxel; the model fit refines it.
+            None => 0.6 * dx.max(dy).max(dz),
         };
         let rs = 0.5 * ds;
         let fine_mm = [dy, dz, dx];

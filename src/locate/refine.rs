@@ -189,19 +189,25 @@ fn accumulate(
     let amp = model.amp;
     // Near a border part of the shell lies outside the volume. Where the tanh model and the true edge
     // profile differ, the lost half of the shell would leave the mismatch unbalanced and pull the
-    // centre towards the wall; so a voxel counts only if its mirror image through the edge
-    // (radius 2R − r, same direction) is inside the volume too.
+    // centre towards the wall; so a voxel is weighted by how far its mirror image through the edge
+    // (radius 2R − r, same direction) lies inside the volume, ramping from 0 to 1 over one voxel so
+    // the objective stays smooth as the centre moves.
     let ext = grid.extent();
+    let ramp = 1.0 / grid.voxel.dx().max(grid.voxel.dy()).max(grid.voxel.dz());
     let near_border = (0..3).any(|a| s.c[a] - rout < 0.0 || s.c[a] + rout > ext[a]);
-    let mirrored_inside = |x: f64, y: f64, z: f64, r: f64| {
+    let mirror_weight = |x: f64, y: f64, z: f64, r: f64| {
         let f = (2.0 * r0 - r) / r;
         let m = [s.c[0] + x * f, s.c[1] + y * f, s.c[2] + z * f];
-        (0..3).all(|a| m[a] >= 0.0 && m[a] <= ext[a])
+        let inside = (0..3).map(|a| m[a].min(ext[a] - m[a])).fold(f64::INFINITY, f64::min);
+        (inside * ramp + 0.5).clamp(0.0, 1.0)
     };
     let mut row_nb: Vec<RowNeighbour> = Vec::with_capacity(nb.len());
+    let mut slice_nb: Vec<&Neighbour> = Vec::with_capacity(nb.len());
     for j in j0..j1 {
         let yv = grid.y_of_slice(j as f64);
         let y = yv - s.c[1];
+        slice_nb.clear();
+        slice_nb.extend(nb.iter().filter(|q| (yv - q.c[1]).abs() < q.radius + SHELL * w));
         for k in k0..k1 {
             let zv = grid.z_of_row(k as f64);
             let z = zv - s.c[2];
@@ -210,7 +216,7 @@ fn accumulate(
                 continue;
             }
             row_nb.clear();
-            for q in nb {
+            for q in &slice_nb {
                 let (qy, qz) = (yv - q.c[1], zv - q.c[2]);
                 let qrho2 = qy * qy + qz * qz;
                 let reach = q.radius + SHELL * w;
@@ -240,7 +246,8 @@ fn accumulate(
                         continue;
                     }
                     let r = r2.sqrt().max(1e-9);
-                    if near_border && !mirrored_inside(x, y, z, r) {
+                    let weight = if near_border { mirror_weight(x, y, z, r) } else { 1.0 };
+                    if weight == 0.0 {
                         continue;
                     }
                     let u = (r - r0) * inv_w;
@@ -257,9 +264,9 @@ fn accumulate(
                     let f = amp * wdip * inv_w / r;
                     let gr = [x * f, y * f, z * f];
                     for p in 0..3 {
-                        acc.g[p] += d * gr[p];
+                        acc.g[p] += weight * d * gr[p];
                         for q in p..3 {
-                            acc.h[p][q] += gr[p] * gr[q];
+                            acc.h[p][q] += weight * gr[p] * gr[q];
                         }
                     }
                     acc.ss += d * d;
@@ -365,7 +372,7 @@ pub fn refine(
     let mut active = vec![true; spheres.len()];
     let mut moved = vec![f64::INFINITY; spheres.len()];
     // The shared model is fitted in the first half of the iterations, then held so positions settle.
-    let model_iterations = if settings.fit_model { settings.iterations / 2 } else { 0 };
+    let model_iterations = if settings.fit_model { (settings.iterations / 2).min(3) } else { 0 };
     for it in 0..settings.iterations.max(1) {
         let with_model = it < model_iterations;
         let points: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
