@@ -78,6 +78,27 @@ pub struct DemoTable {
     /// Mixed start instead of layered (large at the bottom).
     #[serde(default)]
     pub mixed: bool,
+    /// Solid fraction of the starting packing (default: synth's dense packing). Looser packings leave
+    /// room for the spheres to pass each other with fewer overlaps in the driven series.
+    pub fraction: Option<f64>,
+    /// Segregation driven in the series: S_r per cycle (0: none, a purely diffusive series).
+    #[serde(default)]
+    pub sr: f64,
+    /// S_r/D_r of the driven segregation (sets the diffusive z step √(2 D_r)·A).
+    #[serde(default = "default_demo_ratio")]
+    pub ratio: f64,
+    /// Flux of the driven segregation: "quadratic" or "cubic" (with `kappa`).
+    #[serde(default = "default_demo_flux")]
+    pub flux: String,
+    #[serde(default)]
+    pub kappa: f64,
+}
+
+fn default_demo_ratio() -> f64 {
+    20.0
+}
+fn default_demo_flux() -> String {
+    "quadratic".into()
 }
 
 fn default_demo_cnr() -> f64 {
@@ -464,6 +485,25 @@ impl Pipeline {
                 c.positive("demo.cnr", d.cnr)?;
                 c.positive("demo.rms_step", d.rms_step)?;
                 c.fraction("demo.cage", d.cage, false, true)?;
+                if !(d.sr.is_finite() && d.sr >= 0.0) {
+                    return Err(c.bad("demo.sr", format!("must be ≥ 0 (got {})", d.sr)));
+                }
+                c.positive("demo.ratio", d.ratio)?;
+                if let Some(f) = d.fraction {
+                    c.fraction("demo.fraction", f, true, false)?;
+                }
+                match d.flux.as_str() {
+                    "quadratic" => {}
+                    "cubic" => {
+                        c.fraction("demo.kappa", d.kappa, false, false)?;
+                    }
+                    other => {
+                        return Err(c.bad(
+                            "demo.flux",
+                            format!("expected \"quadratic\" or \"cubic\" (got {other:?})"),
+                        ));
+                    }
+                }
                 if raw.geometry.voxel.is_none() {
                     return Err(c.bad("geometry.voxel", "needed for [demo] (the voxel size to render at)"));
                 }

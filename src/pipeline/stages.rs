@@ -12,7 +12,7 @@ use crate::figures::{Heatmap, LineChart, Series};
 use crate::io::atomic::write_atomic_bytes;
 use crate::io::stack::write_tiff;
 use crate::io::tables::write_positions;
-use crate::link::synthetic::{SeriesSpec, evolve};
+use crate::link::synthetic::{SegregationDrift, SeriesSpec, evolve};
 use crate::synth::{Effects, PackSettings, Sphere, pack, render, scene_grid};
 use crate::table::{Positions, Profiles};
 use crate::theory::fit::fit_profiles;
@@ -25,8 +25,9 @@ use std::path::{Path, PathBuf};
 /// `OUT/demo/truth.csv`) unless it is already there under the same settings; returns the folder.
 ///
 /// The series: a layered (or mixed) packing from `synth::pack`, moved each cycle by caged random
-/// steps (`link::synthetic::evolve`), each cycle rendered by `synth::render` with the realistic
-/// imaging effects at the given contrast-to-noise ratio. It is diffusive: no segregation is driven.
+/// steps (`link::synthetic::evolve`, with the segregation theory's per-cycle drift at the local φ
+/// when `demo.sr > 0`, reflected at floor and lid), each cycle rendered by `synth::render` with the
+/// realistic imaging effects at the given contrast-to-noise ratio.
 pub fn render_demo(
     p: &Pipeline,
     out: &Path,
@@ -50,14 +51,37 @@ pub fn render_demo(
         let [ds, dl] = p.locate.diameters;
         let mut settings = PackSettings::new(p.box_mm, ds, dl, d.phi);
         settings.mixed = d.mixed;
+        if let Some(f) = d.fraction {
+            settings.fraction = f;
+        }
         let packing = pack(&settings, d.seed)?;
         let start: Vec<_> = packing.spheres.iter().map(|s| s.particle(0)).collect();
+        let segregation = if d.sr > 0.0 {
+            let kind = if d.flux == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
+            let flux = Flux::new(kind, d.kappa, p.fit.params().norm)
+                .map_err(|e| PipelineError::Stage { stage: "render", detail: format!("demo.kappa: {e}") })?;
+            // The same A = h tan θ_max the fit assumes, so the fit can recover S_r.
+            let amplitude =
+                p.raw.fit.fill_height.unwrap_or(p.box_mm.lz()) * p.raw.fit.theta_max.to_radians().tan();
+            let lz = p.box_mm.lz();
+            Some(SegregationDrift {
+                flux,
+                sr: d.sr,
+                amplitude,
+                diffusion: (2.0 * d.sr / d.ratio).sqrt() * amplitude,
+                profile: p.profiles,
+                walls: Some([0.0, lz]),
+            })
+        } else {
+            None
+        };
         let spec = SeriesSpec {
             box_mm: p.box_mm.xyz(),
             diameters: [ds, dl],
             frames: d.cycles,
             rms_step: d.rms_step,
             cage: d.cage,
+            segregation,
             seed: d.seed,
             ..SeriesSpec::default()
         };
