@@ -16,7 +16,7 @@
 //! OUT/profiles.csv           φ(z, t) profiles
 //! OUT/stats/*.csv            statistics (one CSV each)
 //! OUT/fit.json               fitted segregation model (fit stage)
-//! OUT/figures/*.png          phi_measured, phi_fitted, com, displacements (figures stage)
+//! OUT/figures/*.png          statistics figures, phi_fitted (figures stage)
 //! OUT/run.json               what the last run computed and reused, with timings (not a result)
 //! OUT/run-shard-I-of-N.json  the same for a shard run
 //! OUT/demo/scans/…           rendered stacks (demo only)
@@ -533,10 +533,6 @@ pub struct StatsSummary {
     pub displacements: usize,
     pub files: Vec<String>,
     pub warnings: Vec<String>,
-    /// (species, frame, z_com mm) for the figures.
-    pub com: Vec<(String, u32, f64)>,
-    /// (species, φ bin mean, ⟨Δz⟩ mm, its standard error) for the figures.
-    pub mean_dz: Vec<(String, f64, f64, Option<f64>)>,
 }
 
 /// Run the pipeline `p`. `bar(stage, len)` makes each stage's progress bar.
@@ -731,12 +727,6 @@ pub fn run(
                 .map(|n| n.to_string_lossy().into_owned())
                 .collect(),
             warnings: r.warnings.clone(),
-            com: r.com.iter().map(|c| (c.species.to_string(), c.frame, c.z_com)).collect(),
-            mean_dz: r
-                .mean_dz
-                .iter()
-                .map(|b| (b.species.to_string(), b.phi_mean, b.dz_mean, b.dz_sem))
-                .collect(),
         };
         Ok((files, summary))
     })?;
@@ -759,7 +749,7 @@ pub fn run(
     let figures = if p.raw.figures.enabled {
         let (run, figs) = stage(&stages_dir, "figures", &fig_key, || {
             let table = read_profiles(&prof_path)?;
-            stages::figures(p, &table, &stats, &fit, out)
+            stages::figures(p, &table, tracks, &fit, out)
         })?;
         summary.stages.push(("figures".into(), run));
         figs

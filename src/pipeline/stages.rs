@@ -4,15 +4,17 @@
 
 use super::cache::{json, key_of};
 use super::config::{Pipeline, Source};
-use super::{PipelineError, StageRun, StatsSummary, stage, write_err};
-use crate::figures::theory::{
-    DisplacementModel, HeightAxis, MeasuredDisplacement, displacement_charts, solution_heatmap,
+use super::{PipelineError, StageRun, stage, write_err};
+use crate::figures::Heatmap;
+use crate::figures::stats::{
+    COM, DZ_MAP_LARGE, DZ_MAP_SMALL, MEAN_DZ, PHI_MAP, RMSD, StatsFigureOptions, write_figures,
 };
-use crate::figures::{Heatmap, LineChart, Series};
+use crate::figures::theory::{DisplacementModel, HeightAxis, solution_heatmap};
 use crate::io::atomic::write_atomic_bytes;
 use crate::io::stack::write_tiff;
 use crate::io::tables::write_positions;
 use crate::link::synthetic::{SegregationDrift, SeriesSpec, evolve};
+use crate::stats::compute as compute_stats;
 use crate::synth::{Effects, PackSettings, Sphere, pack, render, scene_grid};
 use crate::table::{Positions, Profiles};
 use crate::theory::fit::fit_profiles;
@@ -255,63 +257,54 @@ fn keep(
     Ok(())
 }
 
-/// The figures: measured φ(z, t), centres of mass, and (with a fit and tracks) the per-cycle
-/// displacements against the fitted model.
+/// The figures: the statistics figures of `figures::stats` (φ(z/h, t), centres of mass, P(Δz | φ)
+/// per species, ⟨Δz⟩(φ) in units of A with the fitted model's curves, σ(τ)), and the fitted model's
+/// φ(z, t) solved from the measured first profile. The statistics are recomputed from the tracks
+/// (deterministic, and cheap next to locate) rather than kept from the stats stage.
 pub fn figures(
     p: &Pipeline,
     profiles: &Profiles,
-    stats: &StatsSummary,
+    tracks: &Positions,
     fit: &FitSummary,
     out: &Path,
 ) -> Result<(Vec<PathBuf>, Figures), PipelineError> {
     let dir = out.join("figures");
     std::fs::create_dir_all(&dir).map_err(write_err(&dir))?;
     let mut figs = Figures::default();
-    let lz = p.box_mm.lz();
-    let title = format!("{}: measured small-particle fraction", p.raw.name);
-    let heat = Heatmap::from_profiles(profiles, 1.0 / lz, &title, "relative height z/h");
-    keep(&mut figs, "phi_measured.png", "measured φ(z, t)", heat.write(&dir.join("phi_measured.png")))?;
-
-    let mut com = LineChart::new("centres of mass", "time (cycles)", "height z_com (mm)");
-    for (i, sp) in ["small", "large"].into_iter().enumerate() {
-        let pts: Vec<[f64; 2]> = stats.com.iter().filter(|c| c.0 == sp).map(|c| [c.1 as f64, c.2]).collect();
-        if !pts.is_empty() {
-            com.series.push(Series::line(&format!("{sp} spheres"), pts, i));
+    let report = compute_stats(tracks, &p.stats, &ProgressBar::hidden())?;
+    let chosen = fit.chosen.map(|c| &fit.fits[c]);
+    let models = match chosen.map(|m| model_flux(p, m).map(|flux| (flux, m))) {
+        Some(Ok((flux, m))) => vec![DisplacementModel { flux, sr: significant(m.sr, 3), dashed: false }],
+        Some(Err(e)) => {
+            figs.skipped.push(format!("theory curves: {e}"));
+            Vec::new()
         }
-    }
-    keep(&mut figs, "com.png", "centres of mass per species", com.write(&dir.join("com.png")))?;
-
-    if let (Some(c), false) = (fit.chosen, stats.mean_dz.is_empty()) {
-        let best = &fit.fits[c];
-        let kind = if best.model == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
-        let flux = Flux::new(kind, best.kappa.unwrap_or(0.0), p.fit.params().norm);
-        let a = fit.amplitude_mm;
-        let measured = |sp: &str| MeasuredDisplacement {
-            phi: stats.mean_dz.iter().filter(|m| m.0 == sp).map(|m| m.1).collect(),
-            dz_over_a: stats.mean_dz.iter().filter(|m| m.0 == sp).map(|m| m.2 / a).collect(),
-            sem: stats.mean_dz.iter().filter(|m| m.0 == sp).map(|m| m.3.unwrap_or(0.0) / a).collect(),
+        None => Vec::new(),
+    };
+    let opts = StatsFigureOptions {
+        bed_height: p.raw.fit.fill_height,
+        amplitude: chosen.map(|_| fit.amplitude_mm),
+        models,
+    };
+    let written = write_figures(&dir, &report, &opts)?;
+    for path in &written.written {
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let caption = match name.as_str() {
+            PHI_MAP => "measured small-particle fraction φ(z/h, t)",
+            COM => "centres of mass per species",
+            DZ_MAP_SMALL => "P(Δz | φ), small spheres",
+            DZ_MAP_LARGE => "P(Δz | φ), large spheres",
+            MEAN_DZ => "mean per-cycle displacement against local φ, with the fitted model",
+            RMSD => "RMS displacement σ(τ)",
+            _ => "statistics figure",
         };
-        let (large, small) = (measured("large"), measured("small"));
-        match flux {
-            Ok(flux) => {
-                let charts = displacement_charts(
-                    // Three significant digits: the value also labels the curve.
-                    &[DisplacementModel { flux, sr: significant(best.sr, 3), dashed: false }],
-                    [Some(&large), Some(&small)],
-                );
-                let path = dir.join("displacements.png");
-                keep(
-                    &mut figs,
-                    "displacements.png",
-                    "per-cycle displacements against local φ, with the fitted model",
-                    LineChart::write_panels(&path, &charts, (1400, 520)),
-                )?;
-            }
-            Err(e) => figs.skipped.push(format!("displacements.png: {e}")),
-        }
+        figs.written.push((PathBuf::from("figures").join(&name), caption.to_string()));
     }
-    if let Some(c) = fit.chosen {
-        match fitted_heatmap(p, profiles, fit, &fit.fits[c]) {
+    for sk in written.skipped {
+        figs.skipped.push(format!("{}: {}", sk.figure, sk.reason));
+    }
+    if let Some(m) = chosen {
+        match fitted_heatmap(p, profiles, fit, m) {
             Ok(heat) => keep(
                 &mut figs,
                 "phi_fitted.png",
@@ -323,6 +316,11 @@ pub fn figures(
     }
     let outputs = figs.written.iter().map(|(f, _)| out.join(f)).collect();
     Ok((outputs, figs))
+}
+
+fn model_flux(p: &Pipeline, m: &ModelSummary) -> Result<Flux, String> {
+    let kind = if m.model == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
+    Flux::new(kind, m.kappa.unwrap_or(0.0), p.fit.params().norm).map_err(|e| e.to_string())
 }
 
 /// The chosen model solved from the measured first profile over the measured cycles, on the same
@@ -338,8 +336,7 @@ fn fitted_heatmap(
     let last = profiles.frames().last().map_or(first, |(f, _)| f);
     let initial: Option<Vec<f64>> = rows.iter().map(|r| r.phi).collect();
     let initial = initial.ok_or("the first profile has bins without spheres")?;
-    let kind = if m.model == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
-    let flux = Flux::new(kind, m.kappa.unwrap_or(0.0), p.fit.params().norm).map_err(|e| e.to_string())?;
+    let flux = model_flux(p, m)?;
     let height_hat = p.box_mm.lz() / fit.amplitude_mm;
     let mut sp = SolveParams::new(flux, m.sr, m.dr, height_hat, 0.0, last - first);
     sp.cells = initial.len() * 4;
