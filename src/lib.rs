@@ -9,6 +9,7 @@ pub mod fields;
 pub mod figures;
 pub mod geometry;
 pub mod io;
+pub mod linalg;
 pub mod link;
 pub mod locate;
 pub mod preprocess;

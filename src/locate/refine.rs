@@ -301,44 +301,16 @@ fn accumulate(
     acc
 }
 
-#[allow(clippy::needless_range_loop)] // index form mirrors the algebra
-/// Solve a small symmetric positive system by Gaussian elimination with partial pivoting.
-fn solve<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
-    for col in 0..N {
-        let piv = (col..N).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs()))?;
-        if a[piv][col].abs() < 1e-300 {
-            return None;
-        }
-        a.swap(col, piv);
-        b.swap(col, piv);
-        for row in col + 1..N {
-            let f = a[row][col] / a[col][col];
-            for c in col..N {
-                a[row][c] -= f * a[col][c];
-            }
-            b[row] -= f * b[col];
-        }
-    }
-    let mut x = [0.0; N];
-    for row in (0..N).rev() {
-        let mut s = b[row];
-        for c in row + 1..N {
-            s -= a[row][c] * x[c];
-        }
-        x[row] = s / a[row][row];
-    }
-    Some(x)
+/// Solve a small system with fixed size through `linalg::solve`.
+fn solve<const N: usize>(a: [[f64; N]; N], b: [f64; N]) -> Option<[f64; N]> {
+    let x = crate::linalg::solve(a.iter().map(|r| r.to_vec()).collect(), b.to_vec())?;
+    x.try_into().ok()
 }
 
-/// Diagonal of the inverse of a 3×3 symmetric matrix.
+/// Diagonal of the inverse of a 3×3 matrix.
 fn inverse_diag(h: &[[f64; 3]; 3]) -> Option<[f64; 3]> {
-    let mut out = [0.0; 3];
-    for (p, o) in out.iter_mut().enumerate() {
-        let mut e = [0.0; 3];
-        e[p] = 1.0;
-        *o = solve(*h, e)?[p];
-    }
-    Some(out)
+    let inv = crate::linalg::inverse(&h.iter().map(|r| r.to_vec()).collect::<Vec<_>>())?;
+    Some([inv[0][0], inv[1][1], inv[2][2]])
 }
 
 /// What refinement did.
