@@ -22,26 +22,26 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Locate sphere centres in stacks (one frame per stack).
-    Locate(cmd::locate::LocateArgs),
+    /// Run a whole pipeline (pipelines/*.toml) into one output folder, resumably.
+    Run(cmd::run::RunArgs),
+    /// Make a synthetic scene: packing, laser-sheet stack and ground truth.
+    Render(cmd::render::Args),
     /// Read stacks and describe them (size, bit depth, voxel size, grey levels).
     Inspect(cmd::inspect::InspectArgs),
+    /// Locate sphere centres in stacks (one frame per stack).
+    Locate(cmd::locate::LocateArgs),
     /// Score located positions against ground truth.
     Score(cmd::score::ScoreArgs),
+    /// Link per-cycle positions into tracks.
+    Link(cmd::link::LinkArgs),
     /// Volume-fraction profiles per frame in height bins.
     Profile(cmd::profile::ProfileArgs),
     /// Statistics of a tracks table, one CSV per statistic.
     Stats(cmd::stats::StatsArgs),
-    /// Link per-cycle positions into tracks.
-    Link(cmd::link::LinkArgs),
     /// Solve the segregation equation from the layered start into a profiles table.
     Solve(cmd::solve::SolveArgs),
     /// Fit S_r, D_r (and κ) to a profiles table, with model choice.
     Fit(cmd::fit::FitArgs),
-    /// Make a synthetic scene: packing, laser-sheet stack and ground truth.
-    Render(cmd::render::Args),
-    /// Run a whole pipeline (pipelines/*.toml) into one output folder, resumably.
-    Run(cmd::run::RunArgs),
 }
 
 fn main() -> ExitCode {
