@@ -1,13 +1,18 @@
 //! `rims render`: flags → validated scene settings → one library call → `OUT/stack.tif`,
 //! `OUT/truth.csv`, `OUT/scene.toml` (each written atomically), then a summary with units.
+//! With `--cycles N`, a synthetic experiment instead: `OUT/cycle_0000.tif` … one stack per cycle,
+//! `OUT/truth.csv` with the `particle` ids, and `OUT/series.toml` with every parameter.
 
 use crate::cmd::Global;
 use anyhow::{Context, Result, bail};
+use indicatif::ProgressBar;
 use rims::geometry::{BoxMm, VoxelSize, parse_pair};
 use rims::io::atomic::write_atomic_bytes;
 use rims::io::stack::{BitDepth, write_tiff};
 use rims::io::tables::write_positions;
+use rims::synth::series::{self, SeriesSettings};
 use rims::synth::{self, Effects, PackSettings, SceneSettings, Streaks, render::STREAK_WIDTH};
+use rims::theory::flux::{FluxKind, Normalisation};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -91,6 +96,94 @@ pub struct Args {
     /// Gaussian read noise σ as a fraction of full scale (0 = off).
     #[arg(long, allow_negative_numbers = true, value_name = "S")]
     pub read_noise: Option<f64>,
+    #[command(flatten)]
+    pub series: Box<SeriesArgs>,
+}
+
+/// A series of cycles moved by the segregation kinematics (SCIENCE.md §4).
+#[derive(clap::Args, Debug)]
+pub struct SeriesArgs {
+    /// Render a synthetic experiment of N cycles: OUT/cycle_0000.tif, …, truth.csv, series.toml.
+    #[arg(long, value_name = "N")]
+    pub cycles: Option<u32>,
+    /// Flux function of the drift: quadratic or cubic.
+    #[arg(long, default_value = "quadratic", requires = "cycles")]
+    pub flux: FluxKind,
+    /// κ of the cubic flux, in [0, 1).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "cycles")]
+    pub kappa: f64,
+    /// Normalisation of the cubic's A_κ: amplitude or integral.
+    #[arg(long, default_value = "amplitude", requires = "cycles")]
+    pub normalisation: Normalisation,
+    /// Segregation rate S_r per cycle (ẑ = z/A units); 0 = no drift.
+    #[arg(long, default_value_t = SeriesSettings::new(1).sr, allow_negative_numbers = true, requires = "cycles")]
+    pub sr: f64,
+    /// Shear angle θ_max in degrees (A = LZ tan θ_max).
+    #[arg(long, value_name = "DEG", default_value_t = SeriesSettings::new(1).theta_max_deg, allow_negative_numbers = true, requires = "cycles")]
+    pub theta_max: f64,
+    /// RMS length of the diffusive 3D step per cycle, mm.
+    #[arg(
+        long,
+        value_name = "MM",
+        allow_negative_numbers = true,
+        requires = "cycles",
+        conflicts_with = "diffusion"
+    )]
+    pub rms_step: Option<f64>,
+    /// Diffusivity D in mm² per cycle instead of --rms-step (RMS step √(6D)).
+    #[arg(long, value_name = "MM2", allow_negative_numbers = true, requires = "cycles")]
+    pub diffusion: Option<f64>,
+    /// Share of steps drawn --tail-scale times wider (heavy tails).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "cycles")]
+    pub tail_fraction: f64,
+    /// Width of the tail steps, in RMS steps.
+    #[arg(long, default_value_t = 3.0, allow_negative_numbers = true, requires = "cycles")]
+    pub tail_scale: f64,
+    /// Bulk shear offset per cycle: Δx = SHEAR · z.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "cycles")]
+    pub shear: f64,
+    /// Gaussian kernel width σ of the local-φ profile, mm (default d_s).
+    #[arg(long, value_name = "MM", allow_negative_numbers = true, requires = "cycles")]
+    pub phi_width: Option<f64>,
+    /// Render only x in [M, LX − M], y in [M, LY − M]: spheres leave and enter the field of view.
+    #[arg(long, value_name = "MM", allow_negative_numbers = true, requires = "cycles")]
+    pub fov_margin: Option<f64>,
+    /// Sweep budget of the overlap relaxation after each cycle.
+    #[arg(long, default_value_t = SeriesSettings::new(1).relax_sweeps, requires = "cycles")]
+    pub relax_sweeps: usize,
+}
+
+impl SeriesArgs {
+    fn settings(&self, scene: &SceneSettings) -> Result<Option<SeriesSettings>> {
+        let Some(cycles) = self.cycles else { return Ok(None) };
+        let rms_step = match (self.rms_step, self.diffusion) {
+            (Some(r), _) => r,
+            (None, Some(d)) => {
+                if !(d.is_finite() && d >= 0.0) {
+                    bail!("--diffusion = {d}: D must be a finite number ≥ 0 (mm² per cycle)");
+                }
+                (6.0 * d).sqrt()
+            }
+            (None, None) => SeriesSettings::new(cycles).rms_step,
+        };
+        let s = SeriesSettings {
+            cycles,
+            flux: self.flux,
+            kappa: self.kappa,
+            normalisation: self.normalisation,
+            sr: self.sr,
+            theta_max_deg: self.theta_max,
+            rms_step,
+            tail_fraction: self.tail_fraction,
+            tail_scale: self.tail_scale,
+            shear: self.shear,
+            phi_width: self.phi_width.unwrap_or(scene.packing.d_small),
+            fov_margin: self.fov_margin,
+            relax_sweeps: self.relax_sweeps,
+        };
+        s.validate(scene)?;
+        Ok(Some(s))
+    }
 }
 
 /// `Some(v)` for v ≠ 0, `None` for 0 (the flag switched the effect off).
@@ -179,6 +272,9 @@ impl Args {
 pub fn run(args: Args, global: Global) -> Result<()> {
     let settings = args.settings()?;
     settings.validate()?;
+    if let Some(series) = args.series.settings(&settings)? {
+        return run_series(&args.out, &settings, &series, &global);
+    }
     let grid = synth::scene_grid(settings.packing.box_mm, settings.voxel);
     global.say(format!(
         "rims render: {} × {} × {} voxels of {}, packing then rendering",
@@ -232,5 +328,83 @@ pub fn run(args: Args, global: Global) -> Result<()> {
         scene.pack_seconds, scene.render_seconds, write_seconds
     ));
     global.say(format!("wrote {}/{{stack.tif, truth.csv, scene.toml}}", out.display()));
+    Ok(())
+}
+
+/// `rims render OUT --cycles N`: pack, move through the cycles, then render and write one cycle at a
+/// time (each stack is parallel inside, so memory stays at one volume).
+fn run_series(
+    out: &std::path::Path,
+    scene: &SceneSettings,
+    series: &SeriesSettings,
+    global: &Global,
+) -> Result<()> {
+    let bx = scene.packing.box_mm;
+    let (_, view) = series.view(bx)?;
+    let grid = synth::scene_grid(view, scene.voxel);
+    global.say(format!(
+        "rims render: {} cycles of {} × {} × {} voxels of {} mm; packing then moving ({} flux, S_r = {}, θ_max = {}°, \
+         RMS step {} mm per cycle, shear {} per cycle)",
+        series.cycles,
+        grid.nx,
+        grid.ny,
+        grid.nz,
+        scene.voxel,
+        series.flux,
+        series.sr,
+        series.theta_max_deg,
+        series.rms_step,
+        series.shear
+    ));
+    let t = Instant::now();
+    let bar = global.bar(u64::from(series.cycles), "move");
+    let exp = series::make_series(scene, series, &bar)?;
+    bar.finish_and_clear();
+    let move_seconds = t.elapsed().as_secs_f64();
+
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("{}: cannot create output folder", out.display()))?;
+    let t = Instant::now();
+    let bar = global.bar(u64::from(series.cycles), "render");
+    for frame in 0..exp.cycles.len() {
+        let volume = exp.render_cycle(frame, scene, &ProgressBar::hidden())?;
+        write_tiff(&out.join(format!("cycle_{frame:04}.tif")), &volume, scene.effects.bits)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let render_seconds = t.elapsed().as_secs_f64();
+    let truth = exp.truth_in_view();
+    write_positions(&out.join("truth.csv"), &truth)?;
+    let toml = series::series_toml(scene, series, &exp)?;
+    let path = out.join("series.toml");
+    write_atomic_bytes(&path, toml.as_bytes())
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+
+    let r = &exp.pack;
+    global.say(format!(
+        "spheres: {} small (d = {} mm), {} large (d = {} mm); solid fraction {:.3}; A = {:.3} mm",
+        r.n_small, scene.packing.d_small, r.n_large, scene.packing.d_large, r.fraction, exp.amplitude
+    ));
+    let [ds, dl] = series::mean_drift(&exp.truth());
+    global.say(format!(
+        "mean vertical drift per cycle: small {ds:+.4} mm, large {dl:+.4} mm; worst overlap after relaxing \
+         {:.4} mm ({} of {} cycles not converged)",
+        exp.relax.iter().map(|s| s.worst_overlap).fold(0.0, f64::max),
+        exp.relax.iter().filter(|s| !s.converged).count(),
+        exp.relax.len()
+    ));
+    global.say(format!(
+        "truth: {} rows in the field of view ({} × {} × {} mm); time: moving {move_seconds:.2} s, rendering and \
+         writing {render_seconds:.2} s",
+        truth.len(),
+        view.lx(),
+        view.ly(),
+        view.lz()
+    ));
+    global.say(format!(
+        "wrote {}/{{cycle_0000.tif … cycle_{:04}.tif, truth.csv, series.toml}}",
+        out.display(),
+        exp.cycles.len() - 1
+    ));
     Ok(())
 }

@@ -4,6 +4,7 @@
 
 pub mod packing;
 pub mod render;
+pub mod series;
 
 pub use packing::{PackReport, PackSettings, Packing, RelaxOptions, RelaxStats, pack, relax};
 pub use render::{Effects, Streaks, gaussian_kernel, render, scene_grid};

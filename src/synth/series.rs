@@ -1,0 +1,503 @@
+//! Synthetic segregation experiments: a packed scene moved cycle by cycle by the segregation
+//! kinematics of SCIENCE.md §4, then rendered one stack per cycle, with every sphere's identity kept
+//! as ground truth.
+//!
+//! Each cycle every sphere (1) drifts vertically by the per-size displacement of the chosen flux
+//! function at its LOCAL small fraction φ (a Gaussian-kernel profile of the current positions),
+//! Δz_s = −A S_r F/φ, Δz_l = +A S_r F/(1 − φ), A = h tan θ_max with h the box height; (2) takes a
+//! diffusive random step and an optional bulk shear offset Δx = shear · z, both drawn by
+//! [`crate::link::synthetic::evolve`] (the position-level generator; this module adds the physics it
+//! lacks: drift from φ and overlap relaxation); (3) is pushed out of overlaps by
+//! [`super::relax`], which also keeps it inside the walls. A field of view narrower than the box
+//! (spheres leave and enter) is rendered as a sub-box; detection misses are rows dropped from
+//! located positions ([`drop_detections`]), the truth keeps them.
+
+use super::{RelaxOptions, RelaxStats, SceneSettings, Sphere, SynthError, pack, relax, render, scene_grid};
+use crate::fields::{Kernel, ProfileSettings, frame_profile};
+use crate::geometry::{BoxMm, Grid};
+use crate::link::synthetic::{SeriesSpec, evolve};
+use crate::table::{Particle, Positions, Species};
+use crate::theory::flux::{Flux, FluxKind, Normalisation};
+use crate::volume::Volume;
+use indicatif::ProgressBar;
+use rand::{RngExt, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+/// Parameters of the motion between cycles (written to `series.toml`). Lengths in mm, per cycle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SeriesSettings {
+    /// Number of cycles (stacks): frames 0..cycles, frame 0 the packing as made.
+    pub cycles: u32,
+    /// Flux function: `quadratic` or `cubic`.
+    #[serde(with = "flux_kind")]
+    pub flux: FluxKind,
+    /// κ of the cubic flux, in [0, 1) (ignored by the quadratic).
+    pub kappa: f64,
+    /// Normalisation of A_κ: `amplitude` or `integral`.
+    #[serde(with = "normalisation")]
+    pub normalisation: Normalisation,
+    /// Segregation rate S_r per cycle (in ẑ = z/A units); 0 switches the drift off.
+    pub sr: f64,
+    /// Shear angle θ_max in degrees: A = LZ · tan θ_max.
+    pub theta_max_deg: f64,
+    /// RMS length of the diffusive 3D step per cycle (D = rms² / 6 per cycle).
+    pub rms_step: f64,
+    /// Share of steps drawn `tail_scale` times wider (heavy tails, steps beyond the spacing).
+    #[serde(default)]
+    pub tail_fraction: f64,
+    #[serde(default = "default_tail_scale")]
+    pub tail_scale: f64,
+    /// Bulk shear offset per cycle, Δx = shear · z (dimensionless).
+    pub shear: f64,
+    /// Width σ (mm) of the Gaussian kernel of the local-φ profile.
+    pub phi_width: f64,
+    /// Field of view: render only x ∈ [m, LX − m], y ∈ [m, LY − m] (all z); `None`: the whole box.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fov_margin: Option<f64>,
+    /// Sweep budget of the overlap relaxation after each cycle's moves.
+    pub relax_sweeps: usize,
+}
+
+fn default_tail_scale() -> f64 {
+    3.0
+}
+
+mod flux_kind {
+    use crate::theory::flux::FluxKind;
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(k: &FluxKind, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(k.as_str())
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<FluxKind, D::Error> {
+        String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+mod normalisation {
+    use crate::theory::flux::Normalisation;
+    use serde::{Deserialize, Deserializer, Serializer};
+    pub fn serialize<S: Serializer>(k: &Normalisation, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(k.as_str())
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Normalisation, D::Error> {
+        String::deserialize(d)?.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl SeriesSettings {
+    /// `cycles` cycles of the paper's ±10° trajectory kinematics: quadratic flux, S_r = 0.008,
+    /// RMS step 0.2 mm (0.05 d_s for d_s = 4 mm), no shear offset, the whole box in view.
+    pub fn new(cycles: u32) -> Self {
+        Self {
+            cycles,
+            flux: FluxKind::Quadratic,
+            kappa: 0.0,
+            normalisation: Normalisation::Amplitude,
+            sr: 0.008,
+            theta_max_deg: 10.0,
+            rms_step: 0.2,
+            tail_fraction: 0.0,
+            tail_scale: default_tail_scale(),
+            shear: 0.0,
+            phi_width: 4.0,
+            fov_margin: None,
+            relax_sweeps: 2000,
+        }
+    }
+
+    /// The flux function these settings ask for.
+    pub fn flux_function(&self) -> Result<Flux, SynthError> {
+        Flux::new(self.flux, self.kappa, self.normalisation).map_err(|e| SynthError::Invalid {
+            name: "kappa",
+            value: self.kappa.to_string(),
+            why: e.to_string(),
+        })
+    }
+
+    /// Displacement amplitude A = LZ · tan θ_max (mm) in the box `bx`.
+    pub fn amplitude(&self, bx: BoxMm) -> f64 {
+        bx.lz() * self.theta_max_deg.to_radians().tan()
+    }
+
+    /// The field of view: offset of its corner in the box and its extent.
+    pub fn view(&self, bx: BoxMm) -> Result<([f64; 3], BoxMm), SynthError> {
+        let Some(m) = self.fov_margin else { return Ok(([0.0; 3], bx)) };
+        let sub =
+            BoxMm::new(bx.lx() - 2.0 * m, bx.ly() - 2.0 * m, bx.lz()).map_err(|_| SynthError::Invalid {
+                name: "fov_margin",
+                value: m.to_string(),
+                why: format!("leaves no field of view in the {} × {} mm box", bx.lx(), bx.ly()),
+            })?;
+        Ok(([m, m, 0.0], sub))
+    }
+
+    /// Check every parameter against the scene; the error names the one at fault.
+    pub fn validate(&self, scene: &SceneSettings) -> Result<(), SynthError> {
+        let bad = |name: &'static str, value: f64, why: &str| {
+            Err(SynthError::Invalid { name, value: value.to_string(), why: why.to_string() })
+        };
+        if self.cycles == 0 {
+            return bad("cycles", 0.0, "a series needs at least one cycle");
+        }
+        self.flux_function()?;
+        if !(self.sr.is_finite() && self.sr >= 0.0) {
+            return bad("S_r", self.sr, "segregation rate must be a finite number ≥ 0");
+        }
+        if !(self.theta_max_deg.is_finite() && (0.0..90.0).contains(&self.theta_max_deg)) {
+            return bad("theta_max", self.theta_max_deg, "shear angle must lie in [0, 90) degrees");
+        }
+        if !(self.rms_step.is_finite() && self.rms_step >= 0.0) {
+            return bad("rms_step", self.rms_step, "must be a finite number ≥ 0 (mm)");
+        }
+        if !(0.0..=1.0).contains(&self.tail_fraction) {
+            return bad("tail_fraction", self.tail_fraction, "share of wide steps must lie in [0, 1]");
+        }
+        if !(self.tail_scale.is_finite() && self.tail_scale >= 1.0) {
+            return bad("tail_scale", self.tail_scale, "must be a finite number ≥ 1");
+        }
+        if !self.shear.is_finite() {
+            return bad("shear", self.shear, "must be a finite number");
+        }
+        let bx = scene.packing.box_mm;
+        if !(self.phi_width.is_finite() && self.phi_width > 0.0 && self.phi_width < bx.lz()) {
+            return bad(
+                "phi_width",
+                self.phi_width,
+                "kernel width must be > 0 and below the box height (mm)",
+            );
+        }
+        if let Some(m) = self.fov_margin {
+            if !(m.is_finite() && m >= 0.0) {
+                return bad("fov_margin", m, "must be a finite number ≥ 0 (mm)");
+            }
+            let (_, sub) = self.view(bx)?;
+            let dmax = scene.voxel.xyz().into_iter().fold(0.0, f64::max);
+            if sub.lx().min(sub.ly()) < scene.packing.d_large.max(dmax) {
+                return bad("fov_margin", m, "leaves a field of view narrower than one large sphere");
+            }
+        }
+        if self.relax_sweeps == 0 {
+            return bad("relax_sweeps", 0.0, "the relaxation needs at least one sweep");
+        }
+        Ok(())
+    }
+}
+
+/// A synthetic experiment: the spheres of every cycle (full box coordinates) and what it took.
+#[derive(Debug, Clone)]
+pub struct Experiment {
+    /// Spheres per cycle, same order (index = particle id) in every cycle.
+    pub cycles: Vec<Vec<Sphere>>,
+    /// Box the spheres live in.
+    pub box_mm: BoxMm,
+    /// Corner of the field of view in the box, and its extent.
+    pub view: ([f64; 3], BoxMm),
+    /// Displacement amplitude A (mm).
+    pub amplitude: f64,
+    /// Packing report of cycle 0.
+    pub pack: super::PackReport,
+    /// Relaxation after each cycle's moves (cycles 1..).
+    pub relax: Vec<RelaxStats>,
+}
+
+impl Experiment {
+    /// Every sphere of every cycle with its `particle` id, in box coordinates.
+    pub fn truth(&self) -> Positions {
+        let rows = self.cycles.iter().enumerate().flat_map(|(f, spheres)| {
+            spheres.iter().enumerate().map(move |(k, s)| {
+                let mut p = s.particle(f as u32);
+                p.particle = Some(k as u64);
+                p
+            })
+        });
+        Positions::new(rows.collect())
+    }
+
+    /// The truth as the images see it: coordinates of the field of view, centres inside it only.
+    pub fn truth_in_view(&self) -> Positions {
+        let (o, sub) = self.view;
+        let ext = sub.xyz();
+        let rows = self.truth().rows.into_iter().filter_map(|mut p| {
+            p.x -= o[0];
+            p.y -= o[1];
+            let inside = (0..3).all(|c| (0.0..=ext[c]).contains(&p.xyz()[c]));
+            inside.then_some(p)
+        });
+        Positions::new(rows.collect())
+    }
+
+    /// Voxel grid of the field of view.
+    pub fn grid(&self, scene: &SceneSettings) -> Grid {
+        scene_grid(self.view.1, scene.voxel)
+    }
+
+    /// Render cycle `frame` in the field of view (noise seeded by the scene seed and the cycle).
+    pub fn render_cycle(
+        &self,
+        frame: usize,
+        scene: &SceneSettings,
+        bar: &ProgressBar,
+    ) -> Result<Volume, SynthError> {
+        let o = self.view.0;
+        let shifted: Vec<Sphere> = self.cycles[frame]
+            .iter()
+            .map(|s| Sphere { center: [s.center[0] - o[0], s.center[1] - o[1], s.center[2]], ..*s })
+            .collect();
+        let seed = scene.seed.wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(frame as u64 + 1));
+        render(&shifted, &self.grid(scene), &scene.effects, seed, bar)
+    }
+}
+
+/// Mean vertical displacement per cycle of each species [small, large] over the whole series (mm per
+/// cycle), from the truth: the sign check of the chosen kinematics (small down, large up).
+pub fn mean_drift(truth: &Positions) -> [f64; 2] {
+    let mut by_id: std::collections::HashMap<u64, (u32, f64, u32, f64, Species)> = Default::default();
+    for p in &truth.rows {
+        let Some(id) = p.particle else { continue };
+        let e = by_id.entry(id).or_insert((p.frame, p.z, p.frame, p.z, p.species));
+        if p.frame < e.0 {
+            (e.0, e.1) = (p.frame, p.z);
+        }
+        if p.frame > e.2 {
+            (e.2, e.3) = (p.frame, p.z);
+        }
+    }
+    let mut sum = [0.0; 2];
+    let mut cycles = [0u64; 2];
+    for (f0, z0, f1, z1, sp) in by_id.into_values() {
+        sum[sp.index()] += z1 - z0;
+        cycles[sp.index()] += u64::from(f1 - f0);
+    }
+    std::array::from_fn(|s| if cycles[s] == 0 { 0.0 } else { sum[s] / cycles[s] as f64 })
+}
+
+/// Detections with a share `rate` of rows dropped at random (reproducible from `seed`): detection
+/// misses, for the linker to bridge with its memory.
+pub fn drop_detections(positions: &Positions, rate: f64, seed: u64) -> Result<Positions, SynthError> {
+    if !(0.0..=1.0).contains(&rate) {
+        return Err(SynthError::Invalid {
+            name: "miss rate",
+            value: rate.to_string(),
+            why: "must lie in [0, 1]".into(),
+        });
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let rows = positions.rows.iter().filter(|_| rng.random::<f64>() >= rate).cloned().collect();
+    Ok(Positions::new(rows))
+}
+
+/// Pack the scene, then move it through `series.cycles − 1` cycles of kinematics. `bar` advances
+/// once per cycle.
+pub fn make_series(
+    scene: &SceneSettings,
+    series: &SeriesSettings,
+    bar: &ProgressBar,
+) -> Result<Experiment, SynthError> {
+    scene.validate()?;
+    series.validate(scene)?;
+    let packing = pack(&scene.packing, scene.seed)?;
+    let bx = scene.packing.box_mm;
+    let flux = series.flux_function()?;
+    let amplitude = series.amplitude(bx);
+    let profile_settings =
+        ProfileSettings::new(bx, 0.25 * series.phi_width, Kernel::Gaussian { width: series.phi_width })
+            .map_err(|e| SynthError::Invalid {
+                name: "phi_width",
+                value: series.phi_width.to_string(),
+                why: e.to_string(),
+            })?;
+    let opts = RelaxOptions {
+        tol: scene.packing.overlap_tol * scene.packing.d_small,
+        max_sweeps: series.relax_sweeps,
+    };
+    let step = SeriesSpec {
+        box_mm: bx.xyz(),
+        frames: 2,
+        rms_step: series.rms_step,
+        tail_fraction: series.tail_fraction,
+        tail_scale: series.tail_scale,
+        shear: series.shear,
+        ..SeriesSpec::default()
+    };
+    bar.set_length(u64::from(series.cycles));
+    bar.inc(1);
+    let mut cycles = vec![packing.spheres];
+    let mut relax_stats = Vec::new();
+    for c in 1..series.cycles {
+        let mut spheres = cycles[cycles.len() - 1].clone();
+        let particles: Vec<Particle> = spheres.iter().map(|s| s.particle(c - 1)).collect();
+        let profile = frame_profile(c - 1, &particles, &profile_settings);
+        // Random step and shear offset from the position-level generator: its frame 1.
+        let spec = SeriesSpec { seed: scene.seed ^ (0xA5A5_0000_0000 + u64::from(c)), ..step.clone() };
+        let moved = evolve(&particles, &spec).map_err(|e| SynthError::Invalid {
+            name: "series step",
+            value: String::new(),
+            why: e.to_string(),
+        })?;
+        // Drift from the local φ of the positions before the step; no solids there: no drift.
+        let mut dz: Vec<f64> = spheres
+            .iter()
+            .map(|s| {
+                profile.phi_at(s.center[2]).map_or(0.0, |phi| {
+                    let phi = phi.clamp(0.0, 1.0);
+                    amplitude
+                        * match s.species {
+                            Species::Small => flux.dz_small(series.sr, phi),
+                            Species::Large => flux.dz_large(series.sr, phi),
+                        }
+                })
+            })
+            .collect();
+        // The relaxation keeps the radius-weighted mean of each overlapping pair, not the volume
+        // weighted one the kinematics conserve: shift the frame so Σ r Δz = 0, or the bed would be
+        // pushed into the floor (relative motion of the sizes unchanged).
+        let r_sum: f64 = spheres.iter().map(|s| s.radius).sum();
+        let shift = spheres.iter().zip(&dz).map(|(s, d)| s.radius * d).sum::<f64>() / r_sum.max(1e-300);
+        dz.iter_mut().for_each(|d| *d -= shift);
+        for p in moved.truth.frame(1) {
+            let Some(k) = p.particle.map(|k| k as usize).filter(|&k| k < spheres.len()) else { continue };
+            spheres[k].center = [p.x, p.y, p.z + dz[k]];
+        }
+        relax_stats.push(relax(&mut spheres, bx, &opts));
+        cycles.push(spheres);
+        bar.inc(1);
+    }
+    Ok(Experiment {
+        cycles,
+        box_mm: bx,
+        view: series.view(bx)?,
+        amplitude,
+        pack: packing.report,
+        relax: relax_stats,
+    })
+}
+
+/// `series.toml`: the scene, the series settings, the derived quantities and the packing report.
+pub fn series_toml(
+    scene: &SceneSettings,
+    series: &SeriesSettings,
+    exp: &Experiment,
+) -> Result<String, SynthError> {
+    #[derive(Serialize)]
+    struct Derived {
+        /// A = LZ tan θ_max, mm.
+        amplitude_mm: f64,
+        /// D = rms² / 6, mm² per cycle.
+        diffusivity_mm2_per_cycle: f64,
+        /// D_r = D / A², per cycle.
+        d_r: f64,
+        /// A_κ of the flux (1 for the quadratic).
+        a_kappa: f64,
+        /// Field of view: corner in the box and extent, mm (truth.csv is in its coordinates).
+        view_origin_mm: [f64; 3],
+        view_extent_mm: [f64; 3],
+        /// Worst overlap after each cycle's relaxation, largest over the series, mm.
+        worst_relaxed_overlap_mm: f64,
+        relax_unconverged_cycles: usize,
+    }
+    #[derive(Serialize)]
+    struct File<'a> {
+        scene: &'a SceneSettings,
+        series: &'a SeriesSettings,
+        derived: Derived,
+        report: &'a super::PackReport,
+    }
+    let flux = series.flux_function()?;
+    let d = series.rms_step.powi(2) / 6.0;
+    let derived = Derived {
+        amplitude_mm: exp.amplitude,
+        diffusivity_mm2_per_cycle: d,
+        d_r: if exp.amplitude > 0.0 { d / exp.amplitude.powi(2) } else { 0.0 },
+        a_kappa: flux.amplitude_constant(),
+        view_origin_mm: exp.view.0,
+        view_extent_mm: exp.view.1.xyz(),
+        worst_relaxed_overlap_mm: exp.relax.iter().map(|r| r.worst_overlap).fold(0.0, f64::max),
+        relax_unconverged_cycles: exp.relax.iter().filter(|r| !r.converged).count(),
+    };
+    let file = File { scene, series, derived, report: &exp.pack };
+    let text = toml::to_string(&file)
+        .map_err(|e| SynthError::SceneFile(format!("cannot write the series settings as TOML: {e}")))?;
+    Ok(format!("# rims synthetic series: `rims render OUT --cycles N` with these parameters\n{text}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::VoxelSize;
+    use crate::synth::{Effects, PackSettings};
+
+    fn scene(mixed: bool) -> SceneSettings {
+        SceneSettings {
+            seed: 3,
+            voxel: VoxelSize::isotropic(0.25).unwrap(),
+            packing: PackSettings {
+                mixed,
+                ..PackSettings::new(BoxMm::new(12.0, 12.0, 16.0).unwrap(), 2.0, 4.0, 0.5)
+            },
+            effects: Effects::clean(),
+        }
+    }
+
+    #[test]
+    fn kinematics_move_small_down_and_large_up_without_overlaps() {
+        // Tall enough that the walls do not hold most spheres back.
+        let mut sc = scene(true);
+        sc.packing.box_mm = BoxMm::new(12.0, 12.0, 32.0).unwrap();
+        sc.packing.fraction = 0.5;
+        let series = SeriesSettings {
+            sr: 0.05,
+            theta_max_deg: 30.0,
+            rms_step: 0.2,
+            phi_width: 2.0,
+            ..SeriesSettings::new(6)
+        };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        assert_eq!(exp.cycles.len(), 6);
+        let [small, large] = mean_drift(&exp.truth());
+        assert!(small < 0.0 && large > 0.0, "small {small} mm, large {large} mm per cycle");
+        let tol = sc.packing.overlap_tol * sc.packing.d_small;
+        assert!(exp.relax.iter().all(|r| r.worst_overlap <= tol + 1e-9), "{:?}", exp.relax);
+        for s in exp.cycles.last().unwrap() {
+            for c in 0..3 {
+                let l = exp.box_mm.xyz()[c];
+                assert!(s.center[c] >= s.radius - 1e-9 && s.center[c] <= l - s.radius + 1e-9, "{s:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn field_of_view_and_misses() {
+        let sc = scene(false);
+        let series = SeriesSettings { fov_margin: Some(2.0), ..SeriesSettings::new(2) };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let all = exp.truth();
+        let view = exp.truth_in_view();
+        assert!(view.len() < all.len() && !view.is_empty());
+        assert!(view.rows.iter().all(|p| p.x >= 0.0 && p.x <= 8.0 && p.y >= 0.0 && p.y <= 8.0));
+        let g = exp.grid(&sc);
+        assert_eq!((g.nx, g.ny, g.nz), (32, 32, 64));
+        let kept = drop_detections(&all, 0.1, 1).unwrap();
+        let share = 1.0 - kept.len() as f64 / all.len() as f64;
+        assert!((0.05..0.15).contains(&share), "{share}");
+        let err = drop_detections(&all, 1.5, 1).unwrap_err().to_string();
+        assert!(err.contains("miss rate"), "{err}");
+    }
+
+    #[test]
+    fn bad_settings_name_the_parameter() {
+        let sc = scene(false);
+        let cases = [
+            (SeriesSettings { cycles: 0, ..SeriesSettings::new(1) }, "cycles"),
+            (SeriesSettings { sr: -1.0, ..SeriesSettings::new(2) }, "S_r"),
+            (SeriesSettings { flux: FluxKind::Cubic, kappa: 1.0, ..SeriesSettings::new(2) }, "kappa"),
+            (SeriesSettings { theta_max_deg: 90.0, ..SeriesSettings::new(2) }, "theta_max"),
+            (SeriesSettings { rms_step: f64::NAN, ..SeriesSettings::new(2) }, "rms_step"),
+            (SeriesSettings { fov_margin: Some(5.0), ..SeriesSettings::new(2) }, "fov_margin"),
+        ];
+        for (s, name) in cases {
+            let e = s.validate(&sc).unwrap_err().to_string();
+            assert!(e.contains(name), "{e} should name {name}");
+        }
+    }
+}

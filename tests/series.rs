@@ -1,0 +1,230 @@
+//! Synthetic experiments end to end: render a series, locate every cycle, link, and score the links
+//! against the true trajectories; the kinematics' drift signs from the truth; `rims render --cycles`
+//! on disk and on bad input. `paper_series_from_disk` (ignored) scores a folder made by
+//! `scripts/bench_series.sh`.
+
+use indicatif::ProgressBar;
+use rims::geometry::{BoxMm, VoxelSize};
+use rims::io::experiment::list_cycles;
+use rims::io::tables::read_positions;
+use rims::link::{LinkParams, Linked, link};
+use rims::locate::{LocateSettings, Locator};
+use rims::score::links::{LinkScore, ScoreParams, best_possible, score_links};
+use rims::synth::series::{Experiment, SeriesSettings, drop_detections, make_series, mean_drift};
+use rims::synth::{Effects, PackSettings, SceneSettings};
+use rims::theory::flux::FluxKind;
+use rims::{Particle, Positions};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn scene(lz: f64, mixed: bool, seed: u64) -> SceneSettings {
+    SceneSettings {
+        seed,
+        voxel: VoxelSize::isotropic(0.2).unwrap(),
+        packing: PackSettings {
+            mixed,
+            ..PackSettings::new(BoxMm::new(14.0, 14.0, lz).unwrap(), 2.0, 4.0, 0.5)
+        },
+        effects: Effects::realistic(),
+    }
+}
+
+/// Locate every cycle with one locator.
+fn locate_all(exp: &Experiment, scene: &SceneSettings) -> Positions {
+    let grid = exp.grid(scene);
+    let loc = Locator::new(grid, LocateSettings { diameters: [2.0, 4.0], ..Default::default() }).unwrap();
+    let mut rows: Vec<Particle> = Vec::new();
+    for frame in 0..exp.cycles.len() {
+        let volume = exp.render_cycle(frame, scene, &ProgressBar::hidden()).unwrap();
+        let found = loc.locate(volume, &ProgressBar::hidden()).unwrap();
+        rows.extend(found.particles.into_iter().map(|mut p| {
+            p.frame = frame as u32;
+            p
+        }));
+    }
+    Positions::new(rows)
+}
+
+fn link_default(det: &Positions) -> Linked {
+    link(det, &LinkParams::default().validate().unwrap(), &ProgressBar::hidden()).unwrap()
+}
+
+fn score(tracks: &Positions, truth: &Positions) -> LinkScore {
+    // A quarter of d_s: far above the location error, far below the spacing.
+    score_links(tracks, truth, &ScoreParams { tolerance: 0.5, gate: None }.validate().unwrap()).unwrap()
+}
+
+#[test]
+fn small_steps_end_to_end_link_almost_perfectly() {
+    // RMS 0.05 d_s per cycle, with the paper's ±10° drift.
+    let sc = scene(18.0, false, 5);
+    let series = SeriesSettings { rms_step: 0.1, phi_width: 2.0, ..SeriesSettings::new(5) };
+    let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+    let truth = exp.truth_in_view();
+    let det = locate_all(&exp, &sc);
+    let l = link_default(&det);
+    let s = score(&l.tracks, &truth);
+    eprintln!("small steps: {s:?}");
+    assert!(s.reference_links > 1000, "{s:?}");
+    assert!(s.correct_fraction >= 0.999, "correct links {}", s.correct_fraction);
+    assert!(s.covered_first_to_last >= 0.99, "covered first to last {}", s.covered_first_to_last);
+
+    // Detection misses (rows dropped from what the linker sees, truth kept): memory bridges them.
+    let missed = drop_detections(&det, 0.01, 9).unwrap();
+    let s = score(&link_default(&missed).tracks, &truth);
+    eprintln!("1 % misses: {s:?}");
+    assert!(s.correct_fraction >= 0.995 && s.false_fraction < 0.005, "{s:?}");
+}
+
+#[test]
+fn large_steps_end_to_end_stay_near_the_best_possible() {
+    // RMS 0.2 d_s per cycle with 5 % of the steps three times wider (tails beyond 0.5 d_s, the
+    // target), then RMS 0.5 d_s (beyond the spacing: many links are ambiguous for any method). The
+    // search radius is d_s; the ceiling is a global optimal assignment of the true positions.
+    let sc = scene(18.0, false, 6);
+    for (rms, tails, hard) in [(0.4, 0.05, false), (1.0, 0.0, true)] {
+        let series =
+            SeriesSettings { rms_step: rms, tail_fraction: tails, phi_width: 2.0, ..SeriesSettings::new(4) };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let truth = exp.truth_in_view();
+        let best = best_possible(&truth).unwrap();
+        let det = locate_all(&exp, &sc);
+        let params = LinkParams { search_radius: Some(2.0), ..LinkParams::default() };
+        let l = link(&det, &params.validate().unwrap(), &ProgressBar::hidden()).unwrap();
+        let s = score(&l.tracks, &truth);
+        eprintln!("RMS {rms} mm: best possible {best:?}\nend to end {s:?}\nwarnings {:?}", l.warnings);
+        assert!(!hard || best.fraction < 0.95, "some links should be ambiguous: {best:?}");
+        assert!(
+            s.correct_fraction >= best.fraction - 0.005,
+            "RMS {rms} mm: end to end {} vs best possible {}",
+            s.correct_fraction,
+            best.fraction
+        );
+    }
+}
+
+#[test]
+fn drift_from_truth_has_the_chosen_sign() {
+    // Mixed start, strong segregation: small sink and large rise, for both flux functions.
+    let mut sc = scene(32.0, true, 2);
+    sc.packing.box_mm = BoxMm::new(12.0, 12.0, 32.0).unwrap();
+    sc.packing.fraction = 0.5;
+    for (flux, kappa) in [(FluxKind::Quadratic, 0.0), (FluxKind::Cubic, 0.89)] {
+        let series = SeriesSettings {
+            flux,
+            kappa,
+            sr: 0.05,
+            theta_max_deg: 30.0,
+            phi_width: 2.0,
+            ..SeriesSettings::new(6)
+        };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let [small, large] = mean_drift(&exp.truth());
+        assert!(small < 0.0 && large > 0.0, "{flux}: small {small} mm, large {large} mm per cycle");
+        // No drift asked, none beyond the noise of the random steps.
+        let still = make_series(&sc, &SeriesSettings { sr: 0.0, ..series }, &ProgressBar::hidden()).unwrap();
+        let [s0, l0] = mean_drift(&still.truth());
+        assert!(s0.abs() < 0.2 * small.abs() && l0.abs() < 0.2 * large, "{flux}: {s0}, {l0}");
+    }
+}
+
+fn rims(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_rims")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rims-series-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn cli_writes_an_experiment_folder() {
+    let dir = temp("cli");
+    let d = dir.to_str().unwrap();
+    let (ok, err) = rims(&[
+        "--quiet",
+        "render",
+        d,
+        "--box",
+        "10,10,12",
+        "--voxel",
+        "0.25,0.25,0.25",
+        "--diameters",
+        "2,4",
+        "--phi",
+        "0.5",
+        "--clean",
+        "--cycles",
+        "3",
+        "--rms-step",
+        "0.1",
+        "--shear",
+        "0.01",
+        "--fov-margin",
+        "1",
+    ]);
+    assert!(ok, "{err}");
+    let cycles = list_cycles(&dir).unwrap();
+    assert_eq!(cycles.iter().map(|c| c.cycle).collect::<Vec<_>>(), vec![0, 1, 2]);
+    let truth = read_positions(&dir.join("truth.csv")).unwrap();
+    assert_eq!(truth.n_frames(), 3);
+    assert!(truth.rows.iter().all(|p| p.particle.is_some() && p.x >= 0.0 && p.x <= 8.0));
+    let toml: toml::Table = std::fs::read_to_string(dir.join("series.toml")).unwrap().parse().unwrap();
+    assert_eq!(toml["series"]["cycles"].as_integer(), Some(3));
+    assert_eq!(toml["series"]["flux"].as_str(), Some("quadratic"));
+    assert_eq!(toml["series"]["fov_margin"].as_float(), Some(1.0));
+    assert!(toml["derived"]["amplitude_mm"].as_float().unwrap() > 2.0);
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // Bad input: the message names the parameter; nothing is written.
+    let bad = temp("bad");
+    let b = bad.to_str().unwrap();
+    let base =
+        ["render", b, "--box", "10,10,12", "--voxel", "0.25,0.25,0.25", "--diameters", "2,4", "--phi", "0.5"];
+    for (extra, word) in [
+        (&["--cycles", "0"][..], "cycles"),
+        (&["--cycles", "2", "--sr", "-1"][..], "S_r"),
+        (&["--cycles", "2", "--flux", "cubic", "--kappa", "1.2"][..], "kappa"),
+        (&["--cycles", "2", "--fov-margin", "4.5"][..], "fov_margin"),
+        (&["--cycles", "2", "--flux", "linear"][..], "flux"),
+        (&["--sr", "0.1"][..], "required arguments"),
+    ] {
+        let args: Vec<&str> = base.iter().chain(extra).copied().collect();
+        let (ok, err) = rims(&args);
+        assert!(!ok && err.contains(word), "{extra:?}: {err}");
+        assert!(!Path::new(b).join("truth.csv").exists());
+    }
+}
+
+/// Scores a folder written by `scripts/bench_series.sh` (`RIMS_SERIES_DIR`, with `tracks.csv` and
+/// `truth.csv`): prints the link scores and the best possible.
+#[test]
+#[ignore]
+fn paper_series_from_disk() {
+    let dir = PathBuf::from(std::env::var("RIMS_SERIES_DIR").expect("set RIMS_SERIES_DIR"));
+    let truth = read_positions(&dir.join("truth.csv")).unwrap();
+    let tracks = read_positions(&dir.join("tracks.csv")).unwrap();
+    let s = score_links(&tracks, &truth, &ScoreParams { tolerance: 1.0, gate: None }.validate().unwrap())
+        .unwrap();
+    let best = best_possible(&truth).unwrap();
+    let [small, large] = mean_drift(&truth);
+    println!(
+        "links: {} true, {} found; correct {:.4} %, false {:.4} %; completeness {:.4} %; covered first to last \
+         {:.4} % of {} trajectories",
+        s.reference_links,
+        s.track_links,
+        100.0 * s.correct_fraction,
+        100.0 * s.false_fraction,
+        100.0 * s.completeness,
+        100.0 * s.covered_first_to_last,
+        s.true_trajectories
+    );
+    println!(
+        "ISBI α {:.4}, β {:.4}, JSC {:.4}, JSC_θ {:.4}; unmatched detections {}, missed truth points {}",
+        s.alpha, s.beta, s.jaccard_detections, s.jaccard_tracks, s.unmatched_points, s.missed_truth
+    );
+    println!("best possible (true positions): {:.4} % of {} links", 100.0 * best.fraction, best.true_links);
+    println!("mean vertical drift from truth: small {small:+.4} mm, large {large:+.4} mm per cycle");
+}
