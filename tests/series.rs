@@ -10,7 +10,9 @@ use rims::io::tables::read_positions;
 use rims::link::{LinkParams, Linked, link};
 use rims::locate::{LocateSettings, Locator};
 use rims::score::links::{LinkScore, ScoreParams, best_possible, score_links};
-use rims::synth::series::{Experiment, SeriesSettings, drop_detections, make_series, mean_drift};
+use rims::synth::series::{
+    Experiment, SeriesSettings, drop_detections, make_series, mean_drift, parse_series_toml, zone_drift,
+};
 use rims::synth::{Effects, PackSettings, SceneSettings};
 use rims::theory::flux::FluxKind;
 use rims::{Particle, Positions};
@@ -210,6 +212,13 @@ fn paper_series_from_disk() {
         .unwrap();
     let best = best_possible(&truth).unwrap();
     let [small, large] = mean_drift(&truth);
+    let text = std::fs::read_to_string(dir.join("series.toml")).unwrap();
+    let series = parse_series_toml(&text).unwrap();
+    let toml: toml::Table = text.parse().unwrap();
+    let ext: Vec<f64> =
+        toml["derived"]["view_extent_mm"].as_array().unwrap().iter().map(|v| v.as_float().unwrap()).collect();
+    let view = BoxMm::new(ext[0], ext[1], ext[2]).unwrap();
+    let zone = zone_drift(&truth, view, &series, (0.1, 0.9)).unwrap();
     println!(
         "links: {} true, {} found; correct {:.4} %, false {:.4} %; completeness {:.4} %; covered first to last \
          {:.4} % of {} trajectories",
@@ -227,4 +236,9 @@ fn paper_series_from_disk() {
     );
     println!("best possible (true positions): {:.4} % of {} links", 100.0 * best.fraction, best.true_links);
     println!("mean vertical drift from truth: small {small:+.4} mm, large {large:+.4} mm per cycle");
+    println!(
+        "in the mixed zone (0.1 ≤ local φ ≤ 0.9): small {:+.4} mm ({} steps; kinematics {:+.4} mm), large {:+.4} mm \
+         ({} steps; kinematics {:+.4} mm) per cycle",
+        zone.measured[0], zone.steps[0], zone.imposed[0], zone.measured[1], zone.steps[1], zone.imposed[1]
+    );
 }

@@ -343,7 +343,7 @@ fn run_series(
     let (_, view) = series.view(bx)?;
     let grid = synth::scene_grid(view, scene.voxel);
     global.say(format!(
-        "rims render: {} cycles of {} × {} × {} voxels of {} mm; packing then moving ({} flux, S_r = {}, θ_max = {}°, \
+        "rims render: {} cycles of {} × {} × {} voxels of {}; packing then moving ({} flux, S_r = {}, θ_max = {}°, \
          RMS step {} mm per cycle, shear {} per cycle)",
         series.cycles,
         grid.nx,

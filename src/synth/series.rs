@@ -272,6 +272,73 @@ pub fn mean_drift(truth: &Positions) -> [f64; 2] {
     std::array::from_fn(|s| if cycles[s] == 0 { 0.0 } else { sum[s] / cycles[s] as f64 })
 }
 
+/// Vertical drift in the mixed zone: per species [small, large], the mean measured Δz per cycle of
+/// spheres whose local φ (at the start of the step) lies in `phi_range`, beside the mean displacement
+/// the kinematics imposed on them before relaxation (mm per cycle), and the number of steps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ZoneDrift {
+    pub measured: [f64; 2],
+    pub imposed: [f64; 2],
+    pub steps: [usize; 2],
+}
+
+/// [`ZoneDrift`] of a truth table (with `particle` ids) in a box of height `bx.lz()`, with the local
+/// φ and the kinematics of `series`.
+pub fn zone_drift(
+    truth: &Positions,
+    bx: BoxMm,
+    series: &SeriesSettings,
+    phi_range: (f64, f64),
+) -> Result<ZoneDrift, SynthError> {
+    let flux = series.flux_function()?;
+    let amplitude = series.amplitude(bx);
+    let ps = ProfileSettings::new(bx, 0.25 * series.phi_width, Kernel::Gaussian { width: series.phi_width })
+        .map_err(|e| SynthError::Invalid {
+            name: "phi_width",
+            value: series.phi_width.to_string(),
+            why: e.to_string(),
+        })?;
+    let frames: Vec<(u32, &[Particle])> = truth.frames().collect();
+    let (mut sum, mut imposed, mut steps) = ([0.0; 2], [0.0; 2], [0usize; 2]);
+    for w in frames.windows(2) {
+        let ((f0, a), (f1, b)) = (w[0], w[1]);
+        if f1 != f0 + 1 {
+            continue;
+        }
+        let profile = frame_profile(f0, a, &ps);
+        let next: std::collections::HashMap<u64, f64> =
+            b.iter().filter_map(|p| p.particle.map(|id| (id, p.z))).collect();
+        for p in a {
+            let (Some(id), Some(phi)) = (p.particle, profile.phi_at(p.z)) else { continue };
+            let Some(&z1) = next.get(&id) else { continue };
+            if !(phi_range.0..=phi_range.1).contains(&phi) {
+                continue;
+            }
+            let s = p.species.index();
+            sum[s] += z1 - p.z;
+            imposed[s] += amplitude
+                * match p.species {
+                    Species::Small => flux.dz_small(series.sr, phi),
+                    Species::Large => flux.dz_large(series.sr, phi),
+                };
+            steps[s] += 1;
+        }
+    }
+    let mean =
+        |v: [f64; 2]| std::array::from_fn(|s| if steps[s] == 0 { 0.0 } else { v[s] / steps[s] as f64 });
+    Ok(ZoneDrift { measured: mean(sum), imposed: mean(imposed), steps })
+}
+
+/// Read the `[series]` table of a `series.toml` back.
+pub fn parse_series_toml(text: &str) -> Result<SeriesSettings, SynthError> {
+    let bad = |e: toml::de::Error| SynthError::SceneFile(e.to_string().trim().replace('\n', " "));
+    let mut table: toml::Table = toml::from_str(text).map_err(bad)?;
+    let series = table
+        .remove("series")
+        .ok_or_else(|| SynthError::SceneFile("series file has no [series] table".into()))?;
+    series.try_into().map_err(bad)
+}
+
 /// Detections with a share `rate` of rows dropped at random (reproducible from `seed`): detection
 /// misses, for the linker to bridge with its memory.
 pub fn drop_detections(positions: &Positions, rate: f64, seed: u64) -> Result<Positions, SynthError> {
@@ -482,6 +549,22 @@ mod tests {
         assert!((0.05..0.15).contains(&share), "{share}");
         let err = drop_detections(&all, 1.5, 1).unwrap_err().to_string();
         assert!(err.contains("miss rate"), "{err}");
+    }
+
+    #[test]
+    fn series_toml_round_trips() {
+        let sc = scene(false);
+        let series = SeriesSettings {
+            flux: FluxKind::Cubic,
+            kappa: 0.5,
+            fov_margin: Some(1.0),
+            ..SeriesSettings::new(2)
+        };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let text = series_toml(&sc, &series, &exp).unwrap();
+        assert_eq!(parse_series_toml(&text).unwrap(), series);
+        let err = parse_series_toml("[scene]\nseed = 1\n").unwrap_err().to_string();
+        assert!(err.contains("[series]"), "{err}");
     }
 
     #[test]
