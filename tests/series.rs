@@ -106,6 +106,34 @@ fn large_steps_end_to_end_stay_near_the_best_possible() {
 }
 
 #[test]
+fn shear_offset_and_field_of_view_end_to_end() {
+    // A bulk shear offset of up to 0.45 d_s per cycle at the top, spheres leaving and entering a view
+    // 2 mm inside the walls: the linker's drift removal takes the offset out (beyond about the search
+    // radius, 0.6 d_s, it no longer can: 55 % correct links at 0.9 d_s). Spheres cut by the image
+    // edges are located poorly or not at all: they are the misses and the false links left.
+    let sc = scene(18.0, false, 8);
+    let series = SeriesSettings {
+        rms_step: 0.1,
+        shear: 0.05,
+        fov_margin: Some(2.0),
+        phi_width: 2.0,
+        ..SeriesSettings::new(4)
+    };
+    let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+    let truth = exp.truth_in_view();
+    assert!(truth.len() < exp.truth().len());
+    let det = locate_all(&exp, &sc);
+    let params = LinkParams { drift: true, ..LinkParams::default() };
+    let l = link(&det, &params.validate().unwrap(), &ProgressBar::hidden()).unwrap();
+    let s = score(&l.tracks, &truth);
+    let plain = score(&link_default(&det).tracks, &truth);
+    eprintln!("shear + view: {s:?}\nwithout drift removal: {plain:?}");
+    assert!(s.correct_fraction >= 0.99, "{s:?}");
+    assert!((s.missed_truth as f64) < 0.15 * truth.len() as f64, "{s:?}");
+    assert!(s.correct_fraction > plain.correct_fraction, "drift removal should help: {plain:?}");
+}
+
+#[test]
 fn drift_from_truth_has_the_chosen_sign() {
     // Mixed start, strong segregation: small sink and large rise, for both flux functions.
     let mut sc = scene(32.0, true, 2);

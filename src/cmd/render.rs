@@ -139,7 +139,7 @@ pub struct SeriesArgs {
     /// Width of the tail steps, in RMS steps.
     #[arg(long, default_value_t = 3.0, allow_negative_numbers = true, requires = "cycles")]
     pub tail_scale: f64,
-    /// Bulk shear offset per cycle: Δx = SHEAR · z.
+    /// Bulk shear offset of the recorded positions per cycle: Δx = SHEAR · z (not felt by the walls).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "cycles")]
     pub shear: f64,
     /// Gaussian kernel width σ of the local-φ profile, mm (default d_s).

@@ -5,10 +5,12 @@
 //! Each cycle every sphere (1) drifts vertically by the per-size displacement of the chosen flux
 //! function at its LOCAL small fraction φ (a Gaussian-kernel profile of the current positions),
 //! Δz_s = −A S_r F/φ, Δz_l = +A S_r F/(1 − φ), A = h tan θ_max with h the box height; (2) takes a
-//! diffusive random step and an optional bulk shear offset Δx = shear · z, both drawn by
-//! [`crate::link::synthetic::evolve`] (the position-level generator; this module adds the physics it
-//! lacks: drift from φ and overlap relaxation); (3) is pushed out of overlaps by
-//! [`super::relax`], which also keeps it inside the walls. A field of view narrower than the box
+//! diffusive random step drawn by [`crate::link::synthetic::evolve`] (the position-level generator;
+//! this module adds the physics it lacks: drift from φ and overlap relaxation); (3) is pushed out of
+//! overlaps by [`super::relax`], which also keeps it inside the walls. A bulk shear offset between
+//! cycles is an offset of the recorded positions, x + c · shear · z in cycle c (each scan catching the
+//! bed further along a steady shear): hard walls would otherwise squeeze it into a non-uniform
+//! compression. Spheres it carries out of the box leave the image. A field of view narrower than the box
 //! (spheres leave and enter) is rendered as a sub-box; detection misses are rows dropped from
 //! located positions ([`drop_detections`]), the truth keeps them.
 
@@ -48,7 +50,7 @@ pub struct SeriesSettings {
     pub tail_fraction: f64,
     #[serde(default = "default_tail_scale")]
     pub tail_scale: f64,
-    /// Bulk shear offset per cycle, Δx = shear · z (dimensionless).
+    /// Bulk shear offset of the recorded positions per cycle, Δx = shear · z (dimensionless).
     pub shear: f64,
     /// Width σ (mm) of the Gaussian kernel of the local-φ profile.
     pub phi_width: f64,
@@ -187,8 +189,10 @@ impl SeriesSettings {
 /// A synthetic experiment: the spheres of every cycle (full box coordinates) and what it took.
 #[derive(Debug, Clone)]
 pub struct Experiment {
-    /// Spheres per cycle, same order (index = particle id) in every cycle.
+    /// Spheres per cycle, same order (index = particle id) in every cycle, before the shear offset.
     pub cycles: Vec<Vec<Sphere>>,
+    /// Shear offset per cycle of the recorded positions (Δx = shear · z).
+    pub shear: f64,
     /// Box the spheres live in.
     pub box_mm: BoxMm,
     /// Corner of the field of view in the box, and its extent.
@@ -202,11 +206,17 @@ pub struct Experiment {
 }
 
 impl Experiment {
-    /// Every sphere of every cycle with its `particle` id, in box coordinates.
+    /// Sphere `s` of cycle `frame` as recorded: shifted by the accumulated shear offset.
+    pub fn recorded(&self, frame: usize, s: &Sphere) -> Sphere {
+        let dx = frame as f64 * self.shear * s.center[2];
+        Sphere { center: [s.center[0] + dx, s.center[1], s.center[2]], ..*s }
+    }
+
+    /// Every sphere of every cycle as recorded, with its `particle` id, in box coordinates.
     pub fn truth(&self) -> Positions {
         let rows = self.cycles.iter().enumerate().flat_map(|(f, spheres)| {
             spheres.iter().enumerate().map(move |(k, s)| {
-                let mut p = s.particle(f as u32);
+                let mut p = self.recorded(f, s).particle(f as u32);
                 p.particle = Some(k as u64);
                 p
             })
@@ -242,7 +252,10 @@ impl Experiment {
         let o = self.view.0;
         let shifted: Vec<Sphere> = self.cycles[frame]
             .iter()
-            .map(|s| Sphere { center: [s.center[0] - o[0], s.center[1] - o[1], s.center[2]], ..*s })
+            .map(|s| {
+                let s = self.recorded(frame, s);
+                Sphere { center: [s.center[0] - o[0], s.center[1] - o[1], s.center[2]], ..s }
+            })
             .collect();
         let seed = scene.seed.wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(frame as u64 + 1));
         render(&shifted, &self.grid(scene), &scene.effects, seed, bar)
@@ -384,7 +397,6 @@ pub fn make_series(
         rms_step: series.rms_step,
         tail_fraction: series.tail_fraction,
         tail_scale: series.tail_scale,
-        shear: series.shear,
         ..SeriesSpec::default()
     };
     bar.set_length(u64::from(series.cycles));
@@ -395,7 +407,7 @@ pub fn make_series(
         let mut spheres = cycles[cycles.len() - 1].clone();
         let particles: Vec<Particle> = spheres.iter().map(|s| s.particle(c - 1)).collect();
         let profile = frame_profile(c - 1, &particles, &profile_settings);
-        // Random step and shear offset from the position-level generator: its frame 1.
+        // Random step from the position-level generator: its frame 1.
         let spec = SeriesSpec { seed: scene.seed ^ (0xA5A5_0000_0000 + u64::from(c)), ..step.clone() };
         let moved = evolve(&particles, &spec).map_err(|e| SynthError::Invalid {
             name: "series step",
@@ -432,6 +444,7 @@ pub fn make_series(
     }
     Ok(Experiment {
         cycles,
+        shear: series.shear,
         box_mm: bx,
         view: series.view(bx)?,
         amplitude,
