@@ -69,24 +69,19 @@ pub struct DemoTable {
     /// Contrast-to-noise ratio of the rendered scans.
     #[serde(default = "default_demo_cnr")]
     pub cnr: f64,
-    /// RMS random step of a sphere per cycle (mm).
+    /// RMS diffusive 3D step of a sphere per cycle (mm).
     #[serde(default = "default_demo_step")]
     pub rms_step: f64,
-    /// Pull back toward the starting position per cycle, 0 (free) to 1.
-    #[serde(default = "default_demo_cage")]
-    pub cage: f64,
     /// Mixed start instead of layered (large at the bottom).
     #[serde(default)]
     pub mixed: bool,
-    /// Solid fraction of the starting packing (default: synth's dense packing). Looser packings leave
-    /// room for the spheres to pass each other with fewer overlaps in the driven series.
+    /// Solid fraction of the starting packing (default: synth's dense packing). A looser packing leaves
+    /// the spheres room to pass each other, so the driven segregation is not all undone by the overlap
+    /// relaxation of each cycle.
     pub fraction: Option<f64>,
     /// Segregation driven in the series: S_r per cycle (0: none, a purely diffusive series).
     #[serde(default)]
     pub sr: f64,
-    /// S_r/D_r of the driven segregation (sets the diffusive z step √(2 D_r)·A).
-    #[serde(default = "default_demo_ratio")]
-    pub ratio: f64,
     /// Flux of the driven segregation: "quadratic" or "cubic" (with `kappa`).
     #[serde(default = "default_demo_flux")]
     pub flux: String,
@@ -94,9 +89,6 @@ pub struct DemoTable {
     pub kappa: f64,
 }
 
-fn default_demo_ratio() -> f64 {
-    20.0
-}
 fn default_demo_flux() -> String {
     "quadratic".into()
 }
@@ -106,9 +98,6 @@ fn default_demo_cnr() -> f64 {
 }
 fn default_demo_step() -> f64 {
     0.15
-}
-fn default_demo_cage() -> f64 {
-    0.3
 }
 
 /// An axis of the stack files that runs against CONVENTIONS.md and must be mirrored.
@@ -484,11 +473,9 @@ impl Pipeline {
                 c.fraction("demo.phi", d.phi, true, false)?;
                 c.positive("demo.cnr", d.cnr)?;
                 c.positive("demo.rms_step", d.rms_step)?;
-                c.fraction("demo.cage", d.cage, false, true)?;
                 if !(d.sr.is_finite() && d.sr >= 0.0) {
                     return Err(c.bad("demo.sr", format!("must be ≥ 0 (got {})", d.sr)));
                 }
-                c.positive("demo.ratio", d.ratio)?;
                 if let Some(f) = d.fraction {
                     c.fraction("demo.fraction", f, true, false)?;
                 }

@@ -13,9 +13,9 @@ use crate::figures::theory::{DisplacementModel, HeightAxis, solution_heatmap};
 use crate::io::atomic::write_atomic_bytes;
 use crate::io::stack::write_tiff;
 use crate::io::tables::write_positions;
-use crate::link::synthetic::{SegregationDrift, SeriesSpec, evolve};
 use crate::stats::compute as compute_stats;
-use crate::synth::{Effects, PackSettings, Sphere, pack, render, scene_grid};
+use crate::synth::series::{SeriesSettings, make_series};
+use crate::synth::{Effects, PackSettings, SceneSettings};
 use crate::table::{Positions, Profiles};
 use crate::theory::fit::fit_profiles;
 use crate::theory::{Flux, FluxKind, Initial, SolveParams, solve};
@@ -26,10 +26,9 @@ use std::path::{Path, PathBuf};
 /// Render the `[demo]` experiment into `OUT/demo/scans/cycle_NNN.tif` (ground truth in
 /// `OUT/demo/truth.csv`) unless it is already there under the same settings; returns the folder.
 ///
-/// The series: a layered (or mixed) packing from `synth::pack`, moved each cycle by caged random
-/// steps (`link::synthetic::evolve`, with the segregation theory's per-cycle drift at the local φ
-/// when `demo.sr > 0`, reflected at floor and lid), each cycle rendered by `synth::render` with the
-/// realistic imaging effects at the given contrast-to-noise ratio.
+/// The series is `synth::series`: a layered (or mixed) packing moved each cycle by the segregation
+/// theory's drift at the local φ plus diffusive steps, the overlaps relaxed and the walls kept, each
+/// cycle rendered with the realistic imaging effects at the given contrast-to-noise ratio.
 pub fn render_demo(
     p: &Pipeline,
     out: &Path,
@@ -51,63 +50,36 @@ pub fn render_demo(
             detail: "geometry.voxel is needed for [demo]".into(),
         })?;
         let [ds, dl] = p.locate.diameters;
-        let mut settings = PackSettings::new(p.box_mm, ds, dl, d.phi);
-        settings.mixed = d.mixed;
+        let mut packing = PackSettings::new(p.box_mm, ds, dl, d.phi);
+        packing.mixed = d.mixed;
         if let Some(f) = d.fraction {
-            settings.fraction = f;
+            packing.fraction = f;
         }
-        let packing = pack(&settings, d.seed)?;
-        let start: Vec<_> = packing.spheres.iter().map(|s| s.particle(0)).collect();
-        let segregation = if d.sr > 0.0 {
-            let kind = if d.flux == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
-            let flux = Flux::new(kind, d.kappa, p.fit.params().norm)
-                .map_err(|e| PipelineError::Stage { stage: "render", detail: format!("demo.kappa: {e}") })?;
-            // The same A = h tan θ_max the fit assumes, so the fit can recover S_r.
-            let amplitude =
-                p.raw.fit.fill_height.unwrap_or(p.box_mm.lz()) * p.raw.fit.theta_max.to_radians().tan();
-            let lz = p.box_mm.lz();
-            Some(SegregationDrift {
-                flux,
-                sr: d.sr,
-                amplitude,
-                diffusion: (2.0 * d.sr / d.ratio).sqrt() * amplitude,
-                profile: p.profiles,
-                walls: Some([0.0, lz]),
-            })
-        } else {
-            None
-        };
-        let spec = SeriesSpec {
-            box_mm: p.box_mm.xyz(),
-            diameters: [ds, dl],
-            frames: d.cycles,
-            rms_step: d.rms_step,
-            cage: d.cage,
-            segregation,
-            seed: d.seed,
-            ..SeriesSpec::default()
-        };
-        let series = evolve(&start, &spec)?;
-        let grid = scene_grid(p.box_mm, voxel);
-        let effects = Effects::realistic().with_cnr(d.cnr);
+        let scene = SceneSettings { seed: d.seed, voxel, packing, effects: Effects::realistic().with_cnr(d.cnr) };
+        let mut series = SeriesSettings::new(d.cycles);
+        series.flux = if d.flux == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
+        series.kappa = d.kappa;
+        series.normalisation = p.fit.params().norm;
+        series.sr = d.sr;
+        // The same A = LZ tan θ_max the fit assumes, so the fit can try to recover S_r.
+        series.theta_max_deg = p.raw.fit.theta_max;
+        series.rms_step = d.rms_step;
+        series.phi_width = ds;
+        let experiment = make_series(&scene, &series, &ProgressBar::hidden())?;
         bar.set_length(d.cycles as u64);
         let mut outputs = Vec::new();
-        for (frame, rows) in series.truth.frames() {
-            let spheres: Vec<Sphere> = rows
-                .iter()
-                .map(|r| Sphere { center: r.xyz(), radius: 0.5 * r.diameter, species: r.species })
-                .collect();
-            let volume =
-                render(&spheres, &grid, &effects, d.seed.wrapping_add(frame as u64), &ProgressBar::hidden())?;
+        std::fs::create_dir_all(&scans).map_err(write_err(&scans))?;
+        for frame in 0..experiment.cycles.len() {
+            let volume = experiment.render_cycle(frame, &scene, &ProgressBar::hidden())?;
             let path = scans.join(format!("cycle_{frame:03}.tif"));
-            std::fs::create_dir_all(&scans).map_err(write_err(&scans))?;
-            write_tiff(&path, &volume, effects.bits)
+            write_tiff(&path, &volume, scene.effects.bits)
                 .map_err(|e| PipelineError::Stage { stage: "render", detail: e.to_string() })?;
             outputs.push(path);
             bar.inc(1);
         }
+        let series_truth = experiment.truth();
         let truth = dir.join("truth.csv");
-        write_positions(&truth, &series.truth)?;
+        write_positions(&truth, &series_truth)?;
         outputs.push(truth);
         Ok((outputs, ()))
     })?;
