@@ -55,7 +55,8 @@ pub fn render_demo(
         if let Some(f) = d.fraction {
             packing.fraction = f;
         }
-        let scene = SceneSettings { seed: d.seed, voxel, packing, effects: Effects::realistic().with_cnr(d.cnr) };
+        let scene =
+            SceneSettings { seed: d.seed, voxel, packing, effects: Effects::realistic().with_cnr(d.cnr) };
         let mut series = SeriesSettings::new(d.cycles);
         series.flux = if d.flux == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
         series.kappa = d.kappa;

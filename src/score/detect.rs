@@ -4,8 +4,8 @@
 //! reveals pixel locking.
 
 use crate::geometry::VoxelSize;
+use crate::link::assign::{Problem, solve};
 use crate::table::{Particle, Positions, Species};
-use pathfinding::prelude::{Matrix, kuhn_munkres_min};
 use serde::Serialize;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -232,22 +232,16 @@ pub fn match_within(truth: &[&Particle], found: &[&Particle], tol: f64) -> Vec<(
             pairs.push((rows[0], cols[0]));
             continue;
         }
-        // Costs in nanometres (integers for the solver); unmatched costs the tolerance, forbidden pairs
-        // a large finite cost.
-        let nm = |d: f64| (d * 1.0e6).round() as i64;
-        let forbidden = nm(tol) * 4 + 1;
-        let width = cols.len() + rows.len();
-        let mut m = Matrix::new(rows.len(), width, forbidden);
+        // The sparse assignment of `link::assign`: each truth row may take one of its candidates or
+        // its own "unmatched" column, which costs the tolerance.
+        let mut problem = Problem::new(cols.len() + rows.len());
         for (r, &t) in rows.iter().enumerate() {
-            for &(fi, d) in &cand[t] {
-                let c = cols.binary_search(&fi).expect("column collected above");
-                m[(r, c)] = nm(d);
-            }
-            m[(r, cols.len() + r)] = nm(tol);
+            let edges = cand[t].iter().map(|&(fi, d)| (cols.binary_search(&fi).expect("collected above"), d));
+            problem.push_row(edges.chain(std::iter::once((cols.len() + r, tol))));
         }
-        let (_, assign) = kuhn_munkres_min(&m);
-        for (r, &c) in assign.iter().enumerate() {
-            if c < cols.len() && m[(r, c)] < nm(tol) + 1 {
+        let solution = solve(&problem).expect("every row has its unmatched column");
+        for (r, &c) in solution.row_to_col.iter().enumerate() {
+            if c < cols.len() {
                 pairs.push((rows[r], cols[c]));
             }
         }
