@@ -507,10 +507,16 @@ impl Locator {
         if spheres.is_empty() {
             warnings.push("no spheres found: the table is empty".to_string());
         }
-        if refine.rms_residual > 0.25 {
+        // The residual holds the noise too (1/CNR in contrast units). Stability sweeps: fits limited by
+        // noise alone stay below 0.95× that floor (CNR 4: residual 0.285, positions within 0.07 voxel),
+        // while the failing scenes (sheet σ 0.8 mm, streaks 0.5, light lost 88 % across the box) sit at
+        // 1.3–2.1× it; so a large residual only warns when it is also well above the noise.
+        let noise_floor = 1.0 / f64::from(pre.cnr).max(1e-6);
+        if refine.rms_residual > 0.25 && refine.rms_residual > 1.2 * noise_floor {
             warnings.push(format!(
-                "poor fit: RMS residual {:.3} of the particle–liquid contrast (good fits are below 0.1); positions may be unreliable",
-                refine.rms_residual
+                "poor fit: RMS residual {:.3} of the particle–liquid contrast, {:.2}× the noise level 1/CNR (fits limited by noise stay below 1×); positions may be unreliable",
+                refine.rms_residual,
+                refine.rms_residual / noise_floor
             ));
         }
         if low_confidence > 0.02 {
@@ -521,6 +527,20 @@ impl Locator {
         }
         if pre.cnr < 3.0 {
             warnings.push(format!("low contrast-to-noise ratio {:.1}", pre.cnr));
+        }
+        // Size-ratio sweep (docs/sweep_size_ratio.png): at d_l/d_s = 1.1 a third of the large spheres
+        // come out small while every fit still looks good; from 1.2 up the split is exact.
+        const MIN_SIZE_RATIO: f64 = 1.15;
+        let [ds, dl] = self.settings.diameters;
+        let fitted_ratio = model.radius[1] / model.radius[0];
+        if dl > ds && fitted_ratio < MIN_SIZE_RATIO {
+            warnings.push(format!(
+                "species barely separable: fitted diameters {:.3} and {:.3} mm differ by only {:.1} % (below {:.0} %); the small/large labels are unreliable",
+                2.0 * model.radius[0],
+                2.0 * model.radius[1],
+                100.0 * (fitted_ratio - 1.0),
+                100.0 * (MIN_SIZE_RATIO - 1.0)
+            ));
         }
         LocateReport {
             preprocess: pre,

@@ -1,0 +1,125 @@
+//! Behaviour at the edge: on scenes beyond the breaking points the stability sweeps found
+//! (docs/sweep_*.png), `rims locate` must refuse or warn, never return confident nonsense; and
+//! just inside the working range the same warning must stay silent. Small rendered scenes, CLI.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn rims(args: &[&str]) -> (bool, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_rims")).args(args).output().unwrap();
+    (o.status.success(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("rims-edge-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Render a scene (16 mm box unless `box_mm` says otherwise) and locate it; returns the locate
+/// run's success and stderr.
+fn render_and_locate(
+    name: &str,
+    box_mm: &str,
+    voxel: &str,
+    diameters: &str,
+    effects: &[&str],
+) -> (bool, String) {
+    let d = dir(name);
+    let scene = d.to_str().unwrap();
+    let mut args =
+        vec!["render", scene, "--quiet", "--box", box_mm, "--voxel", voxel, "--diameters", diameters];
+    args.extend(["--phi", "0.5", "--seed", "1"]);
+    args.extend(effects);
+    let (ok, err) = rims(&args);
+    assert!(ok, "render failed: {err}");
+    let stack = d.join("stack.tif");
+    let out = d.join("positions.csv");
+    rims(&["locate", stack.to_str().unwrap(), "--diameters", diameters, "--out", out.to_str().unwrap()])
+}
+
+#[test]
+fn contrast_to_noise_one_is_refused_with_the_measured_levels() {
+    let (ok, err) = render_and_locate("cnr1", "12,12,12", "0.25,0.25,0.25", "2,4", &["--cnr", "1"]);
+    assert!(!ok, "CNR 1 was located without complaint: {err}");
+    assert!(err.contains("no usable contrast") && err.contains("noise"), "{err}");
+}
+
+#[test]
+fn size_ratio_1_1_warns_that_species_are_not_separable() {
+    // At d_l/d_s = 1.1 a third of the large spheres come out small (size-ratio sweep).
+    let (ok, err) = render_and_locate("ratio11", "16,16,16", "0.25,0.25,0.25", "2,2.2", &[]);
+    assert!(ok, "{err}");
+    assert!(err.contains("warning") && err.contains("species barely separable"), "no warning: {err}");
+    // From 1.2 up the split is exact, and the warning must stay silent.
+    let (ok, err) = render_and_locate("ratio12", "16,16,16", "0.25,0.25,0.25", "2,2.4", &[]);
+    assert!(ok, "{err}");
+    assert!(!err.contains("species barely separable"), "false alarm at ratio 1.2: {err}");
+}
+
+#[test]
+fn one_size_packing_is_not_warned_about_species() {
+    let (ok, err) = render_and_locate("mono", "12,12,12", "0.25,0.25,0.25", "3,3", &[]);
+    assert!(ok, "{err}");
+    assert!(!err.contains("species barely separable"), "{err}");
+}
+
+#[test]
+fn diameter_below_three_voxels_is_refused() {
+    // d_s = 2 mm at 0.8 mm voxels: 2.5 voxels across.
+    let (ok, err) = render_and_locate("d25", "16,16,16", "0.8,0.8,0.8", "2,3", &[]);
+    assert!(!ok, "2.5-voxel spheres were located without complaint: {err}");
+    assert!(err.contains("2 mm") && err.contains("voxels"), "{err}");
+}
+
+#[test]
+fn strong_anisotropy_is_refused_along_the_coarse_axis() {
+    // dy = 4 dx = 1 mm: the small spheres span two slices.
+    let (ok, err) = render_and_locate("aniso4", "12,12,12", "0.25,1,0.25", "2,4", &[]);
+    assert!(!ok, "{err}");
+    assert!(err.contains("spans only 2.0 voxels"), "{err}");
+}
+
+/// Pooled F1 of the last located scene against its truth, via `rims score --json`.
+fn pooled_f1(name: &str) -> f64 {
+    let d = dir(name);
+    let o = Command::new(env!("CARGO_BIN_EXE_rims"))
+        .args([
+            "score",
+            d.join("truth.csv").to_str().unwrap(),
+            d.join("positions.csv").to_str().unwrap(),
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (mut t, mut f, mut m) = (0.0, 0.0, 0.0);
+    for s in v["species"].as_array().unwrap() {
+        t += s["truth"].as_f64().unwrap();
+        f += s["found"].as_f64().unwrap();
+        m += s["matched"].as_f64().unwrap();
+    }
+    2.0 * m / (t + f)
+}
+
+#[test]
+fn light_lost_across_the_box_is_a_poor_fit_warning() {
+    // Attenuation length 7 mm over a 16 mm box: the far side gets 10 % of the light, a third of the
+    // spheres are missed, and the fit residual sits well above the noise.
+    let (ok, err) = render_and_locate("att7", "16,16,16", "0.25,0.25,0.25", "2,4", &["--attenuation", "7"]);
+    assert!(ok, "{err}");
+    let f1 = pooled_f1("att7");
+    assert!(f1 < 0.9, "scene no longer beyond the breaking point: F1 {f1}");
+    assert!(err.contains("poor fit") && err.contains("noise level"), "F1 {f1} without a warning: {err}");
+}
+
+#[test]
+fn noise_limited_fit_is_not_called_poor() {
+    // CNR 4: the residual (≈ 0.28) is noise, the positions are right; no poor-fit alarm.
+    let (ok, err) = render_and_locate("cnr4", "16,16,16", "0.25,0.25,0.25", "2,4", &["--cnr", "4"]);
+    assert!(ok, "{err}");
+    let f1 = pooled_f1("cnr4");
+    assert!(f1 > 0.99, "F1 {f1}");
+    assert!(!err.contains("poor fit"), "false alarm: {err}");
+}
