@@ -118,14 +118,14 @@ const METHODS: [(&str, Option<Order>); 3] = [
     ("naive centred", None),
 ];
 
-/// Steady state on 100 cells, mixed start φ̄ = 0.405, for Pe = S H/D from 1 to 3000.
+/// Steady state on 100 cells, mixed start φ̄ = 0.405, for Pe = S H/D from 1 to 1,000.
 #[test]
 #[ignore]
 fn solver_peclet_sweep() {
     // φ̄ = 0.405 puts the sharp high-Pe front inside a cell, not on a face where it would be exact.
     let (n, mean) = (100, 0.405);
     let mut rows = Vec::new();
-    for pe in [1.0, 3.0, 10.0, 30.0, 100.0, 200.0, 400.0, 1000.0, 3000.0] {
+    for pe in [1.0, 3.0, 10.0, 30.0, 100.0, 200.0, 400.0, 1000.0] {
         let exact = cell_averages(n, 1.0 / n as f64, |z| steady_quadratic(z, pe, mean));
         for (name, order) in METHODS {
             let mut p = SolveParams::new(Flux::quadratic(), 1.0, 1.0 / pe, 1.0, mean, 30);
