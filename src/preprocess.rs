@@ -225,31 +225,21 @@ pub fn preprocess(
     let is_liquid = move |v: f32| (v - particle) / (liquid - particle) > 0.7;
 
     // Illumination map over (row, column), averaged over slices and smoothed.
+    // Parallel over rows, each summing its slices in order: the result must not depend on how rayon
+    // splits the work, or a resumed run would not repeat an uninterrupted one bit for bit.
     let mut sums = vec![0.0f64; nz * nx];
     let mut counts = vec![0.0f64; nz * nx];
-    let partial: Vec<(Vec<f64>, Vec<f64>)> = vol
-        .data
-        .axis_iter(Axis(0))
-        .into_par_iter()
-        .fold(
-            || (vec![0.0f64; nz * nx], vec![0.0f64; nz * nx]),
-            |(mut s, mut c), slice| {
-                for ((k, i), &v) in slice.indexed_iter() {
-                    if is_liquid(v) {
-                        s[k * nx + i] += (v - particle) as f64;
-                        c[k * nx + i] += 1.0;
-                    }
+    let data = &vol.data;
+    sums.par_chunks_mut(nx).zip(counts.par_chunks_mut(nx)).enumerate().for_each(|(k, (s, c))| {
+        for j in 0..ny {
+            for (i, &v) in data.slice(ndarray::s![j, k, ..]).iter().enumerate() {
+                if is_liquid(v) {
+                    s[i] += (v - particle) as f64;
+                    c[i] += 1.0;
                 }
-                (s, c)
-            },
-        )
-        .collect();
-    for (s, c) in partial {
-        for n in 0..nz * nx {
-            sums[n] += s[n];
-            counts[n] += c[n];
+            }
         }
-    }
+    });
     let mut map = smooth_map(&sums, &counts, nz, nx, smooth_voxels.max(1));
     let total: f64 = sums.iter().sum::<f64>() / counts.iter().sum::<f64>().max(1.0);
     let mean = total as f32;
