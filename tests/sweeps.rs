@@ -3,6 +3,9 @@
 //! the transient error against the exact inviscid solution as the time step (Courant number) grows.
 //! A naive centred scheme runs on the same grids as the method that is expected to break.
 
+mod common;
+
+use common::naive_centred;
 use indicatif::ProgressBar;
 use rims::theory::{Flux, Initial, Limiter, Order, SolveParams, solve};
 use std::io::Write;
@@ -45,35 +48,6 @@ fn inviscid_fan(z: f64, t: f64, mean: f64) -> f64 {
     } else {
         0.5 * (1.0 + (z - zi) / t)
     }
-}
-
-/// Centred face flux, explicit, with backward-Euler diffusion (the textbook scheme that fails).
-fn naive_centred(phi0: &[f64], sr: f64, dr: f64, dz: f64, dt: f64, steps: usize) -> Vec<f64> {
-    let n = phi0.len();
-    let mut phi = phi0.to_vec();
-    let r = dr * dt / (dz * dz);
-    for _ in 0..steps {
-        let mut face = vec![0.0; n + 1];
-        for i in 0..n - 1 {
-            let m = 0.5 * (phi[i] + phi[i + 1]);
-            face[i + 1] = -sr * m * (1.0 - m);
-        }
-        for i in 0..n {
-            phi[i] -= dt / dz * (face[i + 1] - face[i]);
-        }
-        let (mut c, mut d) = (vec![0.0; n], phi.clone());
-        for i in 0..n {
-            let diag = if i == 0 || i == n - 1 { 1.0 + r } else { 1.0 + 2.0 * r };
-            let denom = diag + if i > 0 { r * c[i - 1] } else { 0.0 };
-            c[i] = -r / denom;
-            d[i] = (d[i] + if i > 0 { r * d[i - 1] } else { 0.0 }) / denom;
-        }
-        for i in (0..n - 1).rev() {
-            d[i] -= c[i] * d[i + 1];
-        }
-        phi = d;
-    }
-    phi
 }
 
 /// Max |error| (capped at 1, NaN counted as 1) and whether φ stayed in [0, 1].

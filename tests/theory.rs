@@ -2,6 +2,9 @@
 //! numerically), its order under grid refinement, a demonstration that naive centred advection
 //! fails where it holds, and fits that recover known parameters from noisy solver output.
 
+mod common;
+
+use common::naive_centred;
 use indicatif::ProgressBar;
 use rims::theory::fit::{self, FitParams, FitSettings, ModelChoice, Scale, TimesFitParams};
 use rims::theory::{Flux, FluxKind, Initial, Limiter, Normalisation, Order, SolveParams, solve};
@@ -217,36 +220,6 @@ fn convergence_order_under_refinement() {
         eprintln!("{order:?}: L1 errors {e:?}, observed orders {p1:.2} {p2:.2}");
         assert!(p1 > lo && p1 < hi && p2 > lo && p2 < hi, "{order:?}: errors {e:?}, orders {p1:.2} {p2:.2}");
     }
-}
-
-/// Centred face flux f((φ_i + φ_{i+1})/2), explicit, with the same backward-Euler diffusion.
-fn naive_centred(phi0: &[f64], sr: f64, dr: f64, dz: f64, dt: f64, steps: usize) -> Vec<f64> {
-    let n = phi0.len();
-    let mut phi = phi0.to_vec();
-    let r = dr * dt / (dz * dz);
-    for _ in 0..steps {
-        let mut face = vec![0.0; n + 1];
-        for i in 0..n - 1 {
-            let m = 0.5 * (phi[i] + phi[i + 1]);
-            face[i + 1] = -sr * m * (1.0 - m);
-        }
-        for i in 0..n {
-            phi[i] -= dt / dz * (face[i + 1] - face[i]);
-        }
-        // Thomas algorithm for (I − r L) x = phi, zero-flux ends.
-        let (mut c, mut d) = (vec![0.0; n], phi.clone());
-        for i in 0..n {
-            let diag = if i == 0 || i == n - 1 { 1.0 + r } else { 1.0 + 2.0 * r };
-            let denom = diag + if i > 0 { r * c[i - 1] } else { 0.0 };
-            c[i] = -r / denom;
-            d[i] = (d[i] + if i > 0 { r * d[i - 1] } else { 0.0 }) / denom;
-        }
-        for i in (0..n - 1).rev() {
-            d[i] -= c[i] * d[i + 1];
-        }
-        phi = d;
-    }
-    phi
 }
 
 #[test]

@@ -205,15 +205,21 @@ pub struct LinkTable {
 }
 
 impl Default for LinkTable {
+    /// The library's defaults, so the pipeline file and `rims link` agree.
     fn default() -> Self {
+        let d = LinkParams::default();
         Self {
-            search_radius: None,
-            memory: 2,
-            predict: false,
-            drift: false,
-            method: "assignment".into(),
-            ambiguity: 0.1,
-            max_component: 4000,
+            search_radius: d.search_radius,
+            memory: d.memory as i64,
+            predict: d.predict,
+            drift: d.drift,
+            method: match d.method {
+                Method::Assignment => "assignment",
+                Method::Greedy => "greedy",
+            }
+            .into(),
+            ambiguity: d.ambiguity,
+            max_component: d.max_component as i64,
         }
     }
 }
