@@ -234,6 +234,15 @@ fn cli_links_and_rejects_bad_tables_without_writing() {
     let tracks = read_positions(&out).unwrap();
     assert!(tracks.has_tracks() && tracks.len() == s.detections.len());
     assert!(score(&tracks, &s.truth).correct_fraction >= 0.999);
+    // `rims score` scores the links too when both tables carry track ids.
+    let truth = tmp("truth.csv");
+    write_positions(&truth, &s.truth).unwrap();
+    let scored = Command::new(env!("CARGO_BIN_EXE_rims"))
+        .args(["score", truth.to_str().unwrap(), out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&scored.stdout);
+    assert!(scored.status.success() && text.contains("links: ") && text.contains("best possible"), "{text}");
     let before = std::fs::read(&out).unwrap();
     let cases = [
         ("noframe.csv", "x,y,z,diameter,species\n1,2,3,4,small\n", "missing column `frame`"),

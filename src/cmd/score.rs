@@ -5,6 +5,7 @@ use anyhow::Result;
 use rims::geometry::VoxelSize;
 use rims::io::tables::read_positions;
 use rims::score::detect::score_detections;
+use rims::score::links::{ScoreParams, best_possible, score_links};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -75,6 +76,30 @@ pub fn run(args: ScoreArgs, _g: &Global) -> Result<()> {
         println!(
             "pixel locking: χ² of located vs true fractional voxel positions (0 when located fractions follow the true ones; ≫ 9 means locking) x {:.1}, y {:.1}, z {:.1}",
             l.chi2[0], l.chi2[1], l.chi2[2]
+        );
+    }
+    // Tracks against a truth with identities: the link scores too.
+    if truth.has_tracks() && found.has_tracks() && found.n_frames() > 1 {
+        let settings = ScoreParams { tolerance: s.tolerance_mm, gate: None }.validate()?;
+        let l = score_links(&found, &truth, &settings)?;
+        let best = best_possible(&truth)?;
+        println!(
+            "links: {:.4} % of {} true links correct, {:.4} % of {} track links false; {:.2} % of {} true trajectories covered first to last by one track; completeness {:.4}; ISBI α {:.4}, β {:.4}, Jaccard detections {:.4}, tracks {:.4}",
+            100.0 * l.correct_fraction,
+            l.reference_links,
+            100.0 * l.false_fraction,
+            l.track_links,
+            100.0 * l.covered_first_to_last,
+            l.true_trajectories,
+            l.completeness,
+            l.alpha,
+            l.beta,
+            l.jaccard_detections,
+            l.jaccard_tracks
+        );
+        println!(
+            "best possible (optimal assignment of the true positions, per species and pair of cycles): {:.4} % of true links",
+            100.0 * best.fraction
         );
     }
     Ok(())
