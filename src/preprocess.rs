@@ -83,8 +83,8 @@ pub struct PreprocessReport {
     pub destreaked: bool,
 }
 
-/// Otsu threshold of a sample, with the two class means.
-fn otsu(sample: &[f32]) -> Option<(f32, f32, f32)> {
+/// Means of the two classes of an Otsu split of a sample (lower class first).
+fn otsu(sample: &[f32]) -> Option<(f32, f32)> {
     let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
     for &v in sample {
         lo = lo.min(v);
@@ -132,7 +132,7 @@ fn otsu(sample: &[f32]) -> Option<(f32, f32, f32)> {
     if na == 0 || nc == 0 {
         return None;
     }
-    Some((t, (a / na as f64) as f32, (c / nc as f64) as f32))
+    Some(((a / na as f64) as f32, (c / nc as f64) as f32))
 }
 
 /// Robust noise estimate: median absolute difference of neighbouring voxels along x. Edges are a small
@@ -207,11 +207,11 @@ pub fn preprocess(
         return Err(PreprocessError::Empty);
     }
     let (ny, nz, nx) = vol.data.dim();
-    // Work as "liquid bright": a bright-particle stack is mirrored so one code path serves both.
     let sample: Vec<f32> = vol.data.iter().step_by(7).copied().collect();
-    let Some((t, m0, m1)) = otsu(&sample) else {
+    let Some((m0, m1)) = otsu(&sample) else {
         return Err(PreprocessError::NoContrast { lo: sample[0], hi: sample[0], noise: 0.0 });
     };
+    // One code path for both polarities: everything below works with the particle and liquid levels.
     let (particle, liquid) = match settings.polarity {
         Polarity::Dark => (m0, m1),
         Polarity::Bright => (m1, m0),
@@ -220,8 +220,7 @@ pub fn preprocess(
     if (m1 - m0) < 3.0 * noise || (m1 - m0) <= f32::EPSILON * m1.abs().max(1.0) {
         return Err(PreprocessError::NoContrast { lo: m0.min(m1), hi: m0.max(m1), noise });
     }
-    let _ = t;
-    // Liquid voxels: within the upper (liquid) quarter of the particle→liquid span.
+    // Liquid voxels: beyond 70 % of the way from the particle to the liquid level.
     let is_liquid = move |v: f32| (v - particle) / (liquid - particle) > 0.7;
 
     // Illumination map over (row, column), averaged over slices and smoothed.

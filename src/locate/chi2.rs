@@ -43,17 +43,11 @@ impl CoarseGrid {
     pub fn to_fine(&self, c: [f64; 3]) -> [f64; 3] {
         [0, 1, 2].map(|a| c[a] * self.block[a] as f64 + (self.block[a] as f64 - 1.0) / 2.0)
     }
-    pub fn len(&self) -> usize {
-        self.dims.iter().product()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
 }
 
 /// Block-average a fine volume (slice, row, column) onto the coarse grid.
 pub fn downsample(fine: &Array3<f32>, g: &CoarseGrid) -> Array3<f32> {
-    let (ny, nz, nx) = fine.dim();
+    let (ny, nz, _) = fine.dim();
     let [by, bz, bx] = g.block;
     let [cy, cz, cx] = g.dims;
     let mut out = Array3::<f32>::zeros((cy, cz, cx));
@@ -71,7 +65,6 @@ pub fn downsample(fine: &Array3<f32>, g: &CoarseGrid) -> Array3<f32> {
                 }
             }
         }
-        let _ = nx;
         for (n, v) in plane.iter_mut().enumerate() {
             *v = if counts[n] > 0 { sums[n] / counts[n] as f32 } else { 0.0 };
         }

@@ -317,8 +317,6 @@ fn inverse_diag(h: &[[f64; 3]; 3]) -> Option<[f64; 3]> {
 #[derive(Debug, Clone, PartialEq)]
 pub struct RefineReport {
     pub iterations: usize,
-    /// Largest position step of the last iteration (mm).
-    pub last_step: f64,
     /// RMS residual over all shell voxels, in contrast units.
     pub rms_residual: f64,
     /// Largest position step (mm) of each iteration: the convergence history.
@@ -334,7 +332,7 @@ pub fn refine(
     model: &mut Model,
     settings: &RefineSettings,
 ) -> RefineReport {
-    let mut report = RefineReport { iterations: 0, last_step: 0.0, rms_residual: 0.0, steps: Vec::new() };
+    let mut report = RefineReport { iterations: 0, rms_residual: 0.0, steps: Vec::new() };
     if spheres.is_empty() {
         return report;
     }
@@ -388,7 +386,6 @@ pub fn refine(
         }
         accs = fresh.into_iter().map(|(a, _)| a).collect();
         report.iterations = it + 1;
-        report.last_step = largest;
         report.steps.push(largest);
         if with_model {
             update_model(spheres, &accs, model, settings.min_edge);
