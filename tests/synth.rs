@@ -205,7 +205,7 @@ fn relax_repairs_a_disturbed_packing() {
         }
     }
     assert!(brute_worst_overlap(&p.spheres, 2.0) > 0.1);
-    let stats = relax(&mut p.spheres, small_box(), &RelaxOptions { tol: 0.01 * 2.0, max_sweeps: 20_000 });
+    let stats = relax(&mut p.spheres, small_box(), &RelaxOptions::isotropic(0.01 * 2.0, 20_000));
     assert!(stats.converged, "{stats:?}");
     assert!(brute_worst_overlap(&p.spheres, 2.0) <= 0.01 + 1e-9);
     assert!(

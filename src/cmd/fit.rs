@@ -42,6 +42,10 @@ pub struct FitArgs {
     /// Normalisation of the cubic's A_κ.
     #[arg(long, value_enum, default_value = "amplitude")]
     pub normalisation: NormArg,
+    /// Leave out wall layers this thick (unit of z) at the floor and the top: sphere centres cannot
+    /// reach the walls, so φ there shows exclusion, not composition (1.5 d_l is a good choice).
+    #[arg(long, value_name = "Z", default_value_t = 0.0, allow_negative_numbers = true)]
+    pub wall_margin: f64,
     /// Solver cells per data bin.
     #[arg(long, default_value_t = 4)]
     pub refine: usize,
@@ -167,6 +171,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         p.scale = scale;
         p.height = args.height;
         p.refine = args.refine;
+        p.wall_margin = args.wall_margin;
         let iterations = (p.max_iter * if matches!(args.flux, FitFlux::Auto) { 2 } else { 1 }) as u64;
         let s = p.validate()?;
         let bar = g.bar(iterations, "fit (iterations)");

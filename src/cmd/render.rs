@@ -10,7 +10,7 @@ use rims::geometry::{BoxMm, VoxelSize, parse_pair};
 use rims::io::atomic::write_atomic_bytes;
 use rims::io::stack::{BitDepth, write_tiff};
 use rims::io::tables::write_positions;
-use rims::synth::series::{self, SeriesSettings};
+use rims::synth::series::{self, Drive, SeriesSettings};
 use rims::synth::{self, Effects, PackSettings, SceneSettings, Streaks, render::STREAK_WIDTH};
 use rims::theory::flux::{FluxKind, Normalisation};
 use std::path::PathBuf;
@@ -151,6 +151,10 @@ pub struct SeriesArgs {
     /// Sweep budget of the overlap relaxation after each cycle.
     #[arg(long, default_value_t = SeriesSettings::new(1).relax_sweeps, requires = "cycles")]
     pub relax_sweeps: usize,
+    /// Where the drift comes from: continuum (the solution of the segregation equation, so the
+    /// series follows the theory) or local (the spheres' own φ; dense packings damp it).
+    #[arg(long, default_value = "continuum", requires = "cycles")]
+    pub drive: Drive,
 }
 
 impl SeriesArgs {
@@ -180,6 +184,7 @@ impl SeriesArgs {
             phi_width: self.phi_width.unwrap_or(scene.packing.d_small),
             fov_margin: self.fov_margin,
             relax_sweeps: self.relax_sweeps,
+            drive: self.drive,
         };
         s.validate(scene)?;
         Ok(Some(s))

@@ -282,11 +282,14 @@ pub struct FitTable {
     pub theta_max: f64,
     /// Fill height h in mm; default the box height.
     pub fill_height: Option<f64>,
+    /// Wall layers (mm) left out of the fit at the floor and the top, where the measured φ shows
+    /// the walls' exclusion of the large spheres rather than the composition; default 1.5 d_l.
+    pub wall_margin: Option<f64>,
 }
 
 impl Default for FitTable {
     fn default() -> Self {
-        Self { model: "auto".into(), theta_max: 30.0, fill_height: None }
+        Self { model: "auto".into(), theta_max: 30.0, fill_height: None, wall_margin: None }
     }
 }
 
@@ -702,6 +705,13 @@ impl Pipeline {
         });
         fp.scale = Scale::ThetaMaxDeg(f.theta_max);
         fp.height = f.fill_height;
+        fp.wall_margin = match f.wall_margin {
+            Some(m) if !(m.is_finite() && m >= 0.0) => {
+                return Err(c.bad("fit.wall_margin", format!("must be a finite number ≥ 0 mm (got {m})")));
+            }
+            Some(m) => m,
+            None => 1.5 * raw.geometry.diameters[1],
+        };
         let fit = fp.validate().map_err(|e| c.bad("fit", e.to_string()))?;
         let min_particles = c.count("checks.min_particles", raw.checks.min_particles, 0)?;
         c.positive("checks.min_cnr", raw.checks.min_cnr)?;

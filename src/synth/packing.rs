@@ -236,6 +236,17 @@ pub struct RelaxOptions {
     pub tol: f64,
     /// Give up after this many sweeps.
     pub max_sweeps: usize,
+    /// Weight of the vertical component of each push (1: along the centre line). Below 1 an overlap
+    /// is resolved mostly by sliding sideways, so the vertical motion a series imposes survives the
+    /// relaxation (a pair one above the other still separates vertically).
+    pub vertical: f64,
+}
+
+impl RelaxOptions {
+    /// Pushes along the centre lines.
+    pub fn isotropic(tol: f64, max_sweeps: usize) -> Self {
+        Self { tol, max_sweeps, vertical: 1.0 }
+    }
 }
 
 /// Outcome of [`relax`].
@@ -338,7 +349,7 @@ fn attempt(settings: &PackSettings, seed: u64, stream: u64) -> Result<Packing, S
         }
         let last = step == steps;
         // Aim at half the tolerance, so the measured worst overlap has margin.
-        let opts = RelaxOptions { tol: 0.5 * tol_mm, max_sweeps: if last { 20_000 } else { 400 } };
+        let opts = RelaxOptions::isotropic(0.5 * tol_mm, if last { 20_000 } else { 400 });
         sweeps += relax(&mut spheres, bx, &opts).sweeps;
     }
     let worst = worst_overlap(&spheres);
@@ -500,6 +511,9 @@ pub fn relax(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -> RelaxSta
             }
             worst = f64::max(worst, overlap);
             let n = if dist > 1e-12 { d.map(|v| v / dist) } else { [0.0, 0.0, 1.0] };
+            // Move along (nx, ny, ε nz), scaled so the overlap closes to first order as along n.
+            let g = n[0] * n[0] + n[1] * n[1] + opts.vertical * n[2] * n[2];
+            let n = [n[0] / g, n[1] / g, opts.vertical * n[2] / g];
             let push = OVER_RELAX * overlap;
             let wa = b.radius / (a.radius + b.radius);
             let ca = &mut spheres[i].center;

@@ -20,6 +20,8 @@ use crate::geometry::{BoxMm, Grid};
 use crate::link::synthetic::{SeriesSpec, evolve};
 use crate::table::{Particle, Positions, Species};
 use crate::theory::flux::{Flux, FluxKind, Normalisation};
+use crate::theory::solve::{Initial, SolveParams, Stepper};
+use rand_distr::{Distribution, StandardNormal};
 use crate::volume::Volume;
 use indicatif::ProgressBar;
 use rand::{RngExt, SeedableRng};
@@ -59,7 +61,53 @@ pub struct SeriesSettings {
     pub fov_margin: Option<f64>,
     /// Sweep budget of the overlap relaxation after each cycle's moves.
     pub relax_sweeps: usize,
+    /// Where the drift comes from (files without the key were made by the local drive).
+    #[serde(default = "Drive::legacy")]
+    pub drive: Drive,
 }
+
+/// How each cycle's drift is found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Drive {
+    /// From the continuum solution φ(z, t) of the segregation equation (S_r, κ, D_r = D/A² with the
+    /// series' own diffusivity D), solved alongside from the packing's initial profile. Every sphere
+    /// drifts at the φ of its height and diffuses with D, in substeps of the solver's time step;
+    /// overlaps are then relaxed mostly sideways. The drift does not depend on the spheres' own noisy
+    /// φ, so their density follows the solution in expectation (the Fokker–Planck equation of each
+    /// species is the segregation equation): the series is ground truth for the theory fits.
+    Continuum,
+    /// From the local φ of the current positions (a Gaussian-kernel profile), one step per cycle,
+    /// overlaps relaxed along the centre lines. In a dense packing the relaxation pushes back much of
+    /// the drift, so the series does not follow the kinematics it was given (kept to show that).
+    Local,
+}
+
+impl Drive {
+    fn legacy() -> Self {
+        Drive::Local
+    }
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Drive::Continuum => "continuum",
+            Drive::Local => "local",
+        }
+    }
+}
+
+impl std::str::FromStr for Drive {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "continuum" => Ok(Drive::Continuum),
+            "local" => Ok(Drive::Local),
+            _ => Err(format!("unknown drive '{s}' (expected continuum or local)")),
+        }
+    }
+}
+
+/// Weight of the vertical component of the relaxation pushes under [`Drive::Continuum`].
+const CONTINUUM_VERTICAL_PUSH: f64 = 0.1;
 
 fn default_tail_scale() -> f64 {
     3.0
@@ -105,6 +153,7 @@ impl SeriesSettings {
             phi_width: 4.0,
             fov_margin: None,
             relax_sweeps: 2000,
+            drive: Drive::Continuum,
         }
     }
 
@@ -203,6 +252,9 @@ pub struct Experiment {
     pub pack: super::PackReport,
     /// Relaxation after each cycle's moves (cycles 1..).
     pub relax: Vec<RelaxStats>,
+    /// Under [`Drive::Continuum`]: the solution that drove the series, φ per cell (equal cells over
+    /// [0, LZ], bottom first) at every cycle.
+    pub continuum: Option<Vec<Vec<f64>>>,
 }
 
 impl Experiment {
@@ -380,6 +432,34 @@ pub fn make_series(
     let bx = scene.packing.box_mm;
     let flux = series.flux_function()?;
     let amplitude = series.amplitude(bx);
+    let (cycles, relax_stats, continuum) = match series.drive {
+        Drive::Continuum => continuum_cycles(scene, series, packing.spheres, &flux, amplitude, bar)?,
+        Drive::Local => local_cycles(scene, series, packing.spheres, &flux, amplitude, bar)?,
+    };
+    Ok(Experiment {
+        cycles,
+        shear: series.shear,
+        box_mm: bx,
+        view: series.view(bx)?,
+        amplitude,
+        pack: packing.report,
+        relax: relax_stats,
+        continuum,
+    })
+}
+
+type Cycles = (Vec<Vec<Sphere>>, Vec<RelaxStats>, Option<Vec<Vec<f64>>>);
+
+/// [`Drive::Local`]: drift from the local φ of the current positions, one step per cycle.
+fn local_cycles(
+    scene: &SceneSettings,
+    series: &SeriesSettings,
+    start: Vec<Sphere>,
+    flux: &Flux,
+    amplitude: f64,
+    bar: &ProgressBar,
+) -> Result<Cycles, SynthError> {
+    let bx = scene.packing.box_mm;
     let profile_settings =
         ProfileSettings::new(bx, 0.25 * series.phi_width, Kernel::Gaussian { width: series.phi_width })
             .map_err(|e| SynthError::Invalid {
@@ -387,10 +467,7 @@ pub fn make_series(
                 value: series.phi_width.to_string(),
                 why: e.to_string(),
             })?;
-    let opts = RelaxOptions {
-        tol: scene.packing.overlap_tol * scene.packing.d_small,
-        max_sweeps: series.relax_sweeps,
-    };
+    let opts = RelaxOptions::isotropic(scene.packing.overlap_tol * scene.packing.d_small, series.relax_sweeps);
     let step = SeriesSpec {
         box_mm: bx.xyz(),
         frames: 2,
@@ -401,7 +478,7 @@ pub fn make_series(
     };
     bar.set_length(u64::from(series.cycles));
     bar.inc(1);
-    let mut cycles = vec![packing.spheres];
+    let mut cycles = vec![start];
     let mut relax_stats = Vec::new();
     for c in 1..series.cycles {
         let mut spheres = cycles[cycles.len() - 1].clone();
@@ -442,15 +519,207 @@ pub fn make_series(
         cycles.push(spheres);
         bar.inc(1);
     }
-    Ok(Experiment {
-        cycles,
-        shear: series.shear,
-        box_mm: bx,
-        view: series.view(bx)?,
-        amplitude,
-        pack: packing.report,
-        relax: relax_stats,
-    })
+    Ok((cycles, relax_stats, None))
+}
+
+/// [`Drive::Continuum`]: drift from the continuum solution, advanced in the solver's time steps.
+fn continuum_cycles(
+    scene: &SceneSettings,
+    series: &SeriesSettings,
+    start: Vec<Sphere>,
+    flux: &Flux,
+    amplitude: f64,
+    bar: &ProgressBar,
+) -> Result<Cycles, SynthError> {
+    let bx = scene.packing.box_mm;
+    let h = bx.lz();
+    let invalid = |name: &'static str, e: String| SynthError::Invalid { name, value: String::new(), why: e };
+    // Cells a quarter of a small diameter high resolve the packing's initial interface.
+    let cells = ((h / (0.25 * scene.packing.d_small)).ceil() as usize).clamp(50, 4000);
+    let mean_phi = scene.packing.phi.unwrap_or(0.5);
+    let initial = centre_share(&start, h, cells, 0.5 * scene.packing.d_small, mean_phi);
+    let (f, scale) = (series.tail_fraction, series.tail_scale);
+    let d = continuum_diffusivity(series);
+    // Without a drift (S_r = 0 or θ_max = 0) the solver still needs a height scale; φ then only
+    // diffuses, which the particles do by themselves.
+    let a = if amplitude > 0.0 { amplitude } else { h };
+    let sr = if amplitude > 0.0 { series.sr } else { 0.0 };
+    let mut p = SolveParams::new(*flux, sr, d / (a * a), h / a, mean_phi, series.cycles);
+    p.cells = initial.len();
+    p.initial = Initial::Profile(initial);
+    // At least four substeps per cycle, so the drift follows φ within the cycle.
+    p.max_dt = Some(0.25);
+    let settings = p.validate().map_err(|e| invalid("series solver", e.to_string()))?;
+    let mut stepper = Stepper::new(&settings);
+    let dt = stepper.dt();
+    let substeps = (1.0 / dt).round() as usize;
+    let opts = RelaxOptions {
+        vertical: CONTINUUM_VERTICAL_PUSH,
+        ..RelaxOptions::isotropic(scene.packing.overlap_tol * scene.packing.d_small, series.relax_sweeps)
+    };
+    let step_sigma = (2.0 * series.rms_step.powi(2) / 6.0 * dt).sqrt();
+    let cell_h = h / cells as f64;
+    bar.set_length(u64::from(series.cycles));
+    bar.inc(1);
+    let mut cycles = vec![start];
+    let mut relax_stats = Vec::new();
+    let mut solution = vec![stepper.phi().to_vec()];
+    for c in 1..series.cycles {
+        let mut spheres = cycles[cycles.len() - 1].clone();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(scene.seed ^ (0x5EED_C0DE_0000 + u64::from(c)));
+        // Heavy tails: a share of the spheres takes the whole cycle's steps wider.
+        let widths: Vec<f64> =
+            spheres.iter().map(|_| if f > 0.0 && rng.random::<f64>() < f { scale } else { 1.0 }).collect();
+        for _ in 0..substeps {
+            let phi = stepper.phi();
+            let at = |z: f64| {
+                let u = (z / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
+                let i = (u.floor() as usize).min(cells - 2);
+                let t = u - i as f64;
+                (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0)
+            };
+            for (s, w) in spheres.iter_mut().zip(&widths) {
+                let map = WallMap::new(h, s.radius);
+                let mut zeta = map.to_zeta(s.center[2]);
+                let phi_here = at(zeta);
+                let drift = a * match s.species {
+                    Species::Small => flux.dz_small(sr, phi_here),
+                    Species::Large => flux.dz_large(sr, phi_here),
+                };
+                for k in 0..2 {
+                    let xi: f64 = StandardNormal.sample(&mut rng);
+                    s.center[k] = reflect(s.center[k] + w * step_sigma * xi, s.radius, bx.xyz()[k] - s.radius);
+                }
+                let xi: f64 = StandardNormal.sample(&mut rng);
+                zeta = reflect(zeta + w * step_sigma * xi + drift * dt, 0.0, h);
+                s.center[2] = map.to_z(zeta);
+            }
+            stepper.step();
+        }
+        solution.push(stepper.phi().to_vec());
+        relax_stats.push(relax(&mut spheres, bx, &opts));
+        cycles.push(spheres);
+        bar.inc(1);
+    }
+    Ok((cycles, relax_stats, Some(solution)))
+}
+
+/// Between a sphere's continuum height ζ ∈ [0, h] and its centre height z ∈ [r, h − r]. A centre
+/// cannot come closer than r to the floor or the top, which would shorten each species' domain by
+/// its diameter and speed up its segregation and remixing by d/h (20 % at h = 10 d_l, measured); so
+/// the spheres move in ζ on the continuum's whole domain, and ζ maps to z as the identity in the
+/// bulk with the wall layers ζ < 2r and ζ > h − 2r squeezed to half their height. Profiles are
+/// then exact in the bulk and distorted only within 3r of the walls.
+struct WallMap {
+    h: f64,
+    r: f64,
+    /// Thickness of each wall layer in ζ (0: a box too low for bulk, mapped affinely).
+    l: f64,
+}
+
+impl WallMap {
+    fn new(h: f64, r: f64) -> Self {
+        let l = 2.0 * r;
+        Self { h, r, l: if h > 2.0 * l { l } else { 0.0 } }
+    }
+
+    fn to_z(&self, zeta: f64) -> f64 {
+        let (h, r, l) = (self.h, self.r, self.l);
+        if l == 0.0 {
+            r + zeta * (h - 2.0 * r) / h
+        } else if zeta < l {
+            r + zeta * (l - r) / l
+        } else if zeta > h - l {
+            h - r - (h - zeta) * (l - r) / l
+        } else {
+            zeta
+        }
+    }
+
+    fn to_zeta(&self, z: f64) -> f64 {
+        let (h, r, l) = (self.h, self.r, self.l);
+        let zeta = if l == 0.0 {
+            (z - r) * h / (h - 2.0 * r).max(1e-12)
+        } else if z < l {
+            (z - r) * l / (l - r)
+        } else if z > h - l {
+            h - (h - r - z) * l / (l - r)
+        } else {
+            z
+        };
+        zeta.clamp(0.0, h)
+    }
+}
+
+/// Diffusivity (mm² per cycle, per axis) of the series' random steps, heavy tails included:
+/// D = rms²/6 · ((1 − f) + f·s²).
+pub fn continuum_diffusivity(series: &SeriesSettings) -> f64 {
+    let f = series.tail_fraction;
+    series.rms_step.powi(2) / 6.0 * ((1.0 - f) + f * series.tail_scale.powi(2))
+}
+
+/// Fold `v` back into [lo, hi] (reflecting walls); the midpoint when the range is empty.
+fn reflect(mut v: f64, lo: f64, hi: f64) -> f64 {
+    if hi <= lo {
+        return 0.5 * (lo + hi);
+    }
+    for _ in 0..8 {
+        if v < lo {
+            v = 2.0 * lo - v;
+        } else if v > hi {
+            v = 2.0 * hi - v;
+        } else {
+            return v;
+        }
+    }
+    v.clamp(lo, hi)
+}
+
+/// The small spheres' share of the volume of the centres in each of `cells` equal cells of
+/// continuum height ζ over [0, h], each sphere spread by a Gaussian of width `sigma` (truncated at
+/// the walls). It starts the continuum where the spheres are, not where their volume reaches: a
+/// volume profile is smeared by a radius at a layered interface and biased towards the small near
+/// the walls, which the spheres would then not follow. Cells without centres take the nearest
+/// defined value (`fallback` when none is).
+fn centre_share(spheres: &[Sphere], h: f64, cells: usize, sigma: f64, fallback: f64) -> Vec<f64> {
+    let dz = h / cells as f64;
+    let mut nu = [vec![0.0; cells], vec![0.0; cells]];
+    for s in spheres {
+        let zeta = WallMap::new(h, s.radius).to_zeta(s.center[2]);
+        let lo = (((zeta - 3.0 * sigma) / dz).floor().max(0.0)) as usize;
+        let hi = ((((zeta + 3.0 * sigma) / dz).ceil()) as usize).min(cells);
+        let w: Vec<f64> =
+            (lo..hi).map(|i| (-0.5 * (((i as f64 + 0.5) * dz - zeta) / sigma).powi(2)).exp()).collect();
+        let total: f64 = w.iter().sum();
+        if total <= 0.0 {
+            continue;
+        }
+        let v = s.radius.powi(3);
+        for (i, wi) in (lo..hi).zip(w) {
+            nu[s.species.index()][i] += v * wi / total;
+        }
+    }
+    let phi: Vec<Option<f64>> = (0..cells)
+        .map(|i| {
+            let t = nu[0][i] + nu[1][i];
+            (t > 0.0).then(|| nu[0][i] / t)
+        })
+        .collect();
+    fill_gaps(&phi, fallback)
+}
+
+/// φ per bin, bins without solids taking the nearest defined value (`fallback` when none is).
+fn fill_gaps(phi: &[Option<f64>], fallback: f64) -> Vec<f64> {
+    let n = phi.len();
+    let defined: Vec<(usize, f64)> = (0..n).filter_map(|k| phi[k].map(|v| (k, v))).collect();
+    (0..n)
+        .map(|k| {
+            defined
+                .iter()
+                .min_by_key(|(j, _)| j.abs_diff(k))
+                .map_or(fallback, |&(_, v)| v.clamp(0.0, 1.0))
+        })
+        .collect()
 }
 
 /// `series.toml`: the scene, the series settings, the derived quantities and the packing report.
@@ -463,7 +732,7 @@ pub fn series_toml(
     struct Derived {
         /// A = LZ tan θ_max, mm.
         amplitude_mm: f64,
-        /// D = rms² / 6, mm² per cycle.
+        /// D = rms²/6 · ((1 − f) + f·s²) with tails, mm² per cycle.
         diffusivity_mm2_per_cycle: f64,
         /// D_r = D / A², per cycle.
         d_r: f64,
@@ -484,7 +753,7 @@ pub fn series_toml(
         report: &'a super::PackReport,
     }
     let flux = series.flux_function()?;
-    let d = series.rms_step.powi(2) / 6.0;
+    let d = continuum_diffusivity(series);
     let derived = Derived {
         amplitude_mm: exp.amplitude,
         diffusivity_mm2_per_cycle: d,

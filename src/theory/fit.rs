@@ -50,6 +50,10 @@ pub struct FitParams {
     pub scale: Scale,
     /// Fill height h in the unit of z, for [`Scale::ThetaMaxDeg`]; default: top of the top bin.
     pub height: Option<f64>,
+    /// Wall layers (unit of z) left out: bins whose centre lies within this of the floor or the top
+    /// are not compared, and the initial profile there takes the nearest bulk bin's value. Sphere
+    /// centres cannot reach the walls, so a measured φ there shows exclusion, not composition.
+    pub wall_margin: f64,
     /// Solver cells per data bin (≥ 1).
     pub refine: usize,
     pub max_iter: usize,
@@ -62,6 +66,7 @@ impl FitParams {
             norm: Normalisation::Amplitude,
             scale: Scale::default(),
             height: None,
+            wall_margin: 0.0,
             refine: 4,
             max_iter: 60,
         }
@@ -79,6 +84,9 @@ impl FitParams {
             && !(h.is_finite() && h > 0.0)
         {
             return Err(FitError::Height(h));
+        }
+        if !(self.wall_margin.is_finite() && self.wall_margin >= 0.0) {
+            return Err(FitError::WallMargin(self.wall_margin));
         }
         if self.refine == 0 {
             return Err(FitError::Refine);
@@ -108,6 +116,10 @@ pub enum FitError {
     ThetaMax(f64),
     #[error("height must be finite and > 0, got {0}")]
     Height(f64),
+    #[error("wall margin must be finite and ≥ 0, got {0}")]
+    WallMargin(f64),
+    #[error("profiles: a wall margin of {margin} leaves no bulk bin between z = {bottom} and {top}")]
+    NoBulk { margin: f64, bottom: f64, top: f64 },
     #[error("refine (solver cells per bin) must be ≥ 1")]
     Refine,
     #[error("profiles: need at least 2 frames (the first is the initial condition), found {0}")]
@@ -217,6 +229,11 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
         Scale::Amplitude(a) => a,
         Scale::ThetaMaxDeg(t) => s.p.height.unwrap_or(top) * t.to_radians().tan(),
     };
+    let m = s.p.wall_margin;
+    let bulk: Vec<bool> = zs.iter().map(|&z| z - bottom >= m && top - z >= m).collect();
+    let (Some(first_bulk), Some(last_bulk)) = (bulk.iter().position(|&b| b), bulk.iter().rposition(|&b| b)) else {
+        return Err(FitError::NoBulk { margin: m, bottom, top });
+    };
     let mut initial = Vec::with_capacity(zs.len());
     let mut obs = Vec::new();
     let mut last = 0;
@@ -230,6 +247,7 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
                     return Err(FitError::PhiRange { frame, z: r.z, value: v });
                 }
                 Some(v) if frame == first => initial.push(v),
+                _ if frame != first && !bulk[bin] => {}
                 Some(v) => {
                     let t = (frame - first) as usize;
                     obs.push((t, bin, v));
@@ -238,6 +256,13 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
                 None if frame == first => return Err(FitError::Gap { frame, z: r.z }),
                 None => {}
             }
+        }
+    }
+    for (bin, v) in initial.iter_mut().enumerate() {
+        if bin < first_bulk {
+            *v = frames[0].1[first_bulk].phi.unwrap_or(*v);
+        } else if bin > last_bulk {
+            *v = frames[0].1[last_bulk].phi.unwrap_or(*v);
         }
     }
     Ok(Data { bins: zs.len(), height_hat: (top - bottom) / a, initial, obs, last })
