@@ -86,7 +86,9 @@ pub struct LinkParams {
     /// Fit and remove a global drift plus shear offset (affine in height) per pair of cycles.
     pub drift: bool,
     pub method: Method,
-    /// Components with more nodes than this are linked greedily (and reported).
+    /// Components with more nodes than this are linked greedily (and reported). In a dense 3D
+    /// packing a search radius near the spacing joins a whole species into one component (4,975
+    /// nodes in the demo): the sparse solver takes it in milliseconds, greedy linking lost 6 points.
     pub max_component: usize,
     /// Near-equal margin for the ambiguity warning, in units of R².
     pub ambiguity: f64,
@@ -100,7 +102,7 @@ impl Default for LinkParams {
             predict: false,
             drift: false,
             method: Method::Assignment,
-            max_component: 4000,
+            max_component: 50_000,
             ambiguity: 0.1,
         }
     }

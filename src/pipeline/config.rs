@@ -283,7 +283,7 @@ pub struct FitTable {
     /// Fill height h in mm; default the box height.
     pub fill_height: Option<f64>,
     /// Wall layers (mm) left out of the fit at the floor and the top, where the measured φ shows
-    /// the walls' exclusion of the large spheres rather than the composition; default 1.5 d_l.
+    /// the walls' exclusion of the large spheres rather than the composition; default 2 d_l.
     pub wall_margin: Option<f64>,
 }
 
@@ -710,7 +710,7 @@ impl Pipeline {
                 return Err(c.bad("fit.wall_margin", format!("must be a finite number ≥ 0 mm (got {m})")));
             }
             Some(m) => m,
-            None => 1.5 * raw.geometry.diameters[1],
+            None => 2.0 * raw.geometry.diameters[1],
         };
         let fit = fp.validate().map_err(|e| c.bad("fit", e.to_string()))?;
         let min_particles = c.count("checks.min_particles", raw.checks.min_particles, 0)?;

@@ -22,6 +22,7 @@ use crate::table::{Particle, Positions, Species};
 use crate::theory::flux::{Flux, FluxKind, Normalisation};
 use crate::theory::solve::{Initial, SolveParams, Stepper};
 use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
 use crate::volume::Volume;
 use indicatif::ProgressBar;
 use rand::{RngExt, SeedableRng};
@@ -547,8 +548,10 @@ fn continuum_cycles(
     let mut p = SolveParams::new(*flux, sr, d / (a * a), h / a, mean_phi, series.cycles);
     p.cells = initial.len();
     p.initial = Initial::Profile(initial);
-    // At least four substeps per cycle, so the drift follows φ within the cycle.
-    p.max_dt = Some(0.25);
+    // At least 20 substeps per cycle, so the drift follows φ through the cycle (fits of the
+    // spheres' profiles did not change, within their seed-to-seed scatter of ±5 % in D_r, between
+    // 1/200 and 1/5 of a cycle).
+    p.max_dt = Some(0.05);
     let settings = p.validate().map_err(|e| invalid("series solver", e.to_string()))?;
     let mut stepper = Stepper::new(&settings);
     let dt = stepper.dt();
@@ -566,36 +569,49 @@ fn continuum_cycles(
     let mut solution = vec![stepper.phi().to_vec()];
     for c in 1..series.cycles {
         let mut spheres = cycles[cycles.len() - 1].clone();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(scene.seed ^ (0x5EED_C0DE_0000 + u64::from(c)));
-        // Heavy tails: a share of the spheres takes the whole cycle's steps wider.
-        let widths: Vec<f64> =
-            spheres.iter().map(|_| if f > 0.0 && rng.random::<f64>() < f { scale } else { 1.0 }).collect();
+        // The continuum through this cycle at every substep boundary, then each sphere through the
+        // substeps on its own random stream (deterministic for any number of threads).
+        let mut snaps = Vec::with_capacity(substeps + 1);
+        snaps.push(stepper.phi().to_vec());
         for _ in 0..substeps {
-            let phi = stepper.phi();
-            let at = |z: f64| {
-                let u = (z / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
-                let i = (u.floor() as usize).min(cells - 2);
-                let t = u - i as f64;
-                (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0)
-            };
-            for (s, w) in spheres.iter_mut().zip(&widths) {
-                let map = WallMap::new(h, s.radius);
-                let mut zeta = map.to_zeta(s.center[2]);
-                let phi_here = at(zeta);
-                let drift = a * match s.species {
-                    Species::Small => flux.dz_small(sr, phi_here),
-                    Species::Large => flux.dz_large(sr, phi_here),
-                };
-                for k in 0..2 {
-                    let xi: f64 = StandardNormal.sample(&mut rng);
-                    s.center[k] = reflect(s.center[k] + w * step_sigma * xi, s.radius, bx.xyz()[k] - s.radius);
-                }
-                let xi: f64 = StandardNormal.sample(&mut rng);
-                zeta = reflect(zeta + w * step_sigma * xi + drift * dt, 0.0, h);
-                s.center[2] = map.to_z(zeta);
-            }
             stepper.step();
+            snaps.push(stepper.phi().to_vec());
         }
+        let speed = |phi: &[f64], sp: Species, zeta: f64| {
+            let u = (zeta / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
+            let i = (u.floor() as usize).min(cells - 2);
+            let t = u - i as f64;
+            let phi_here = (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0);
+            a * match sp {
+                Species::Small => flux.dz_small(sr, phi_here),
+                Species::Large => flux.dz_large(sr, phi_here),
+            }
+        };
+        let seed = scene.seed ^ (0x5EED_C0DE_0000 + u64::from(c));
+        let lateral = [bx.lx(), bx.ly()];
+        spheres.par_iter_mut().enumerate().for_each(|(i, s)| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            rng.set_stream(i as u64);
+            // Heavy tails: a share of the spheres takes the whole cycle's steps wider.
+            let w = if f > 0.0 && rng.random::<f64>() < f { scale } else { 1.0 };
+            let sigma = w * step_sigma;
+            let map = WallMap::new(h, s.radius);
+            let mut zeta = map.to_zeta(s.center[2]);
+            for k in 0..substeps {
+                for (axis, l) in lateral.iter().enumerate() {
+                    let xi: f64 = StandardNormal.sample(&mut rng);
+                    s.center[axis] = reflect(s.center[axis] + sigma * xi, s.radius, l - s.radius);
+                }
+                // Heun's predictor-corrector on the drift (weak order 2 for additive noise).
+                let xi: f64 = StandardNormal.sample(&mut rng);
+                let noise = sigma * xi;
+                let v0 = speed(&snaps[k], s.species, zeta);
+                let predicted = reflect(zeta + v0 * dt + noise, 0.0, h);
+                let v1 = speed(&snaps[k + 1], s.species, predicted);
+                zeta = reflect(zeta + 0.5 * (v0 + v1) * dt + noise, 0.0, h);
+            }
+            s.center[2] = map.to_z(zeta);
+        });
         solution.push(stepper.phi().to_vec());
         relax_stats.push(relax(&mut spheres, bx, &opts));
         cycles.push(spheres);
@@ -813,6 +829,59 @@ mod tests {
                 assert!(s.center[c] >= s.radius - 1e-9 && s.center[c] <= l - s.radius + 1e-9, "{s:?}");
             }
         }
+    }
+
+    #[test]
+    fn wall_map_is_the_identity_in_the_bulk_and_inverts() {
+        let m = WallMap::new(40.0, 2.0);
+        assert_eq!(m.to_z(0.0), 2.0);
+        assert_eq!(m.to_z(40.0), 38.0);
+        for zeta in [0.0, 1.0, 3.9, 4.0, 20.0, 36.0, 37.5, 40.0] {
+            let z = m.to_z(zeta);
+            assert!((m.to_zeta(z) - zeta).abs() < 1e-12, "{zeta} → {z}");
+            if (4.0..=36.0).contains(&zeta) {
+                assert_eq!(z, zeta);
+            }
+        }
+        // Too low a box for bulk: affine.
+        let m = WallMap::new(6.0, 2.0);
+        assert!((m.to_z(3.0) - 3.0).abs() < 1e-12 && m.to_z(0.0) == 2.0 && m.to_z(6.0) == 4.0);
+        assert_eq!(reflect(-0.5, 0.0, 10.0), 0.5);
+        assert_eq!(reflect(10.25, 0.0, 10.0), 9.75);
+    }
+
+    #[test]
+    fn continuum_drive_follows_its_solution_and_local_drive_lags() {
+        // A mixed bed at ±30°: the continuum drive's small spheres sink as fast as the solution
+        // says; the local drive (dense relaxation along centre lines) realises less of its drift.
+        let mut sc = scene(true);
+        sc.packing.box_mm = BoxMm::new(16.0, 16.0, 32.0).unwrap();
+        sc.packing.fraction = 0.45;
+        let series =
+            SeriesSettings { sr: 0.05, theta_max_deg: 30.0, rms_step: 0.6, ..SeriesSettings::new(8) };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let sol = exp.continuum.as_ref().expect("the continuum drive keeps its solution");
+        assert_eq!(sol.len(), 8);
+        let cell = 32.0 / sol[0].len() as f64;
+        // Centre of mass of the small spheres' share in the solution vs in the spheres, first → last.
+        let com = |phi: &[f64]| {
+            let m: f64 = phi.iter().sum();
+            phi.iter().enumerate().map(|(i, p)| (i as f64 + 0.5) * cell * p).sum::<f64>() / m
+        };
+        let small_z = |sp: &[Sphere]| {
+            let v: Vec<f64> =
+                sp.iter().filter(|s| s.species == Species::Small).map(|s| s.center[2]).collect();
+            v.iter().sum::<f64>() / v.len() as f64
+        };
+        let theory = com(&sol[7]) - com(&sol[0]);
+        let spheres = small_z(&exp.cycles[7]) - small_z(&exp.cycles[0]);
+        assert!(theory < -0.5, "the solution should sink the small spheres: {theory} mm");
+        assert!((spheres - theory).abs() < 0.25 * theory.abs(), "spheres {spheres} mm vs solution {theory} mm");
+        let local = make_series(&sc, &SeriesSettings { drive: Drive::Local, ..series }, &ProgressBar::hidden())
+            .unwrap();
+        assert!(local.continuum.is_none());
+        let lagged = small_z(&local.cycles[7]) - small_z(&local.cycles[0]);
+        assert!(lagged > spheres, "local drive {lagged} mm vs continuum drive {spheres} mm");
     }
 
     #[test]
