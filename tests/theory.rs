@@ -379,6 +379,51 @@ fn fit_rejects_bad_tables() {
     ]);
     let e = fit::fit_profiles(&out, &s, &ProgressBar::hidden()).unwrap_err().to_string();
     assert!(e.contains("[0, 1]"), "{e}");
+    // Wall margins: negative, or so wide no bulk bin is left.
+    let mut p = FitParams::new(ModelChoice::Auto);
+    p.wall_margin = -1.0;
+    assert!(p.validate().unwrap_err().to_string().contains("wall margin"));
+    let mut p = FitParams::new(ModelChoice::Fixed(FluxKind::Quadratic));
+    p.wall_margin = 3.0;
+    let wide = p.validate().unwrap();
+    let two = rims::Profiles::new(vec![
+        row(0, 1.5, Some(0.0)),
+        row(0, 4.5, Some(1.0)),
+        row(1, 1.5, Some(0.1)),
+        row(1, 4.5, Some(0.9)),
+    ]);
+    let e = fit::fit_profiles(&two, &wide, &ProgressBar::hidden()).unwrap_err().to_string();
+    assert!(e.contains("no bulk bin"), "{e}");
+}
+
+#[test]
+fn wall_margin_ignores_wall_bins() {
+    // A solver-made profile with its wall bins spoiled (as exclusion spoils measured ones): the
+    // spoiled fit is off, the fit with the margin recovers S_r and D_r.
+    let mut p = SolveParams::new(Flux::Quadratic, 0.02, 0.001, 1.0, 0.5, 120);
+    p.height = 1.0 / 30f64.to_radians().tan();
+    p.cells = 29;
+    let sol = run(p);
+    let a = 87.0 * 30f64.to_radians().tan();
+    let dz = 87.0 / 29.0;
+    let mut rows = Vec::new();
+    for (t, snap) in sol.phi.iter().enumerate().step_by(10) {
+        for (i, &v) in snap.iter().enumerate() {
+            let spoiled = if (i == 0 || i == 28) && t > 0 { (v + 0.3).min(1.0) } else { v };
+            rows.push(rims::ProfileRow { frame: t as u32, z: (i as f64 + 0.5) * dz, phi: Some(spoiled), nu_small: None, nu_large: None });
+        }
+    }
+    let table = rims::Profiles::new(rows);
+    let fit_with = |margin: f64| {
+        let mut f = FitParams::new(ModelChoice::Fixed(FluxKind::Quadratic));
+        f.scale = Scale::Amplitude(a);
+        f.wall_margin = margin;
+        fit::fit_profiles(&table, &f.validate().unwrap(), &ProgressBar::hidden()).unwrap().fits[0].clone()
+    };
+    let spoiled = fit_with(0.0);
+    let clean = fit_with(dz);
+    assert!((clean.sr.value / 0.02 - 1.0).abs() < 0.01 && (clean.dr.value / 0.001 - 1.0).abs() < 0.02, "{clean:?}");
+    assert!((spoiled.dr.value / 0.001 - 1.0).abs() > 0.05, "spoiling the wall bins should show: {spoiled:?}");
 }
 
 // ---------------------------------------------------------------- command line
@@ -445,6 +490,9 @@ fn cli_bad_input_is_one_clear_line() {
     let o = rims(&format!("fit {} --flux quadratic", bad.display()));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("gap.csv") && err.contains("gap"), "{err}");
+    let o = rims(&format!("fit {} --wall-margin -2", bad.display()));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("wall margin") && err.lines().count() == 1, "{err}");
 }
 
 #[test]

@@ -809,6 +809,9 @@ diameters = [2.0, 4.0]
         assert!(err("[profiles]\nkernel = \"box\"\n").starts_with("p.toml: profiles.kernel: expected"));
         assert!(err("[stats]\ntolerance = 2.0\n").starts_with("p.toml: stats.tolerance: must be in (0, 1)"));
         assert!(err("[locate]\nwhatever = 1\n").contains("unknown field `whatever`"));
+        assert!(err("[fit]\nwall_margin = -1.0\n").starts_with("p.toml: fit.wall_margin: must be a finite"));
+        // Default wall margin: 2 d_l.
+        assert_eq!(Pipeline::parse(Path::new("p.toml"), MIN).unwrap().fit.params().wall_margin, 8.0);
         assert!(
             err("[locate]\nwhatever = 1\n").starts_with("p.toml: line 10, column 1: [locate]: unknown field")
         );
