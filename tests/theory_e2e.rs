@@ -126,7 +126,7 @@ fn end_to_end(kappa: f64) -> (FitReport, FitReport) {
     let t1 = std::time::Instant::now();
     let located = locate_every(&exp, &sc, 5);
     let t2 = std::time::Instant::now();
-    let margin = 2.0 * sc.packing.d_large;
+    let margin = 1.5 * sc.packing.d_large;
     let measured = fit_margin(&profiles(&located, bx, 1.0), bx.lz(), margin);
     let truth = fit_margin(&profiles(&every(&exp.truth(), 5), bx, 1.0), bx.lz(), margin);
     eprintln!(
@@ -166,8 +166,9 @@ fn quadratic_series_recovers_its_parameters_and_the_quadratic_is_chosen() {
 /// The spread and bias of the truth-level fit over seeds (ignored: ~5 s per seed). Quadratic,
 /// S_r = 0.05, S_r/D_r = 10, in the box of `scene()` (default 40 × 40 × 40 mm, ~3,900 spheres);
 /// E2E_SEEDS, E2E_MARGIN (wall margin, mm), E2E_L, E2E_H, E2E_SR, E2E_RATIO, E2E_SWEEPS, E2E_SKIP
-/// (first frame kept) vary it. Measured: margin 6 mm S_r +4.4 %, D_r +5.8 % ± 2.4 % (sd over 6
-/// seeds); margin 8 mm +4.2 %, +4.1 % ± 3.1 %; margin 10 mm +4.0 %, +2.7 %.
+/// (first frame kept) vary it. Measured (6 seeds): margin 4 or 6 mm S_r +4.2 %, D_r −0.8 % ± 1.2 %
+/// (sd); 8 mm +4.2 %, −2.3 %. S_r/D_r = 30: D_r +12 %; 100: +41 % (the interface is thinner than a
+/// sphere).
 #[test]
 #[ignore]
 fn seed_spread_of_the_truth_level_fit() {

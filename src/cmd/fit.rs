@@ -43,7 +43,7 @@ pub struct FitArgs {
     #[arg(long, value_enum, default_value = "amplitude")]
     pub normalisation: NormArg,
     /// Leave out wall layers this thick (unit of z) at the floor and the top: sphere centres cannot
-    /// reach the walls, so φ there shows exclusion, not composition (2 d_l is a good choice).
+    /// reach the walls, so φ there shows exclusion, not composition (1.5 d_l is a good choice).
     #[arg(long, value_name = "Z", default_value_t = 0.0, allow_negative_numbers = true)]
     pub wall_margin: f64,
     /// Solver cells per data bin.

@@ -283,7 +283,7 @@ pub struct FitTable {
     /// Fill height h in mm; default the box height.
     pub fill_height: Option<f64>,
     /// Wall layers (mm) left out of the fit at the floor and the top, where the measured φ shows
-    /// the walls' exclusion of the large spheres rather than the composition; default 2 d_l.
+    /// the walls' exclusion of the large spheres rather than the composition; default 1.5 d_l.
     pub wall_margin: Option<f64>,
 }
 
@@ -710,7 +710,7 @@ impl Pipeline {
                 return Err(c.bad("fit.wall_margin", format!("must be a finite number ≥ 0 mm (got {m})")));
             }
             Some(m) => m,
-            None => 2.0 * raw.geometry.diameters[1],
+            None => 1.5 * raw.geometry.diameters[1],
         };
         let fit = fp.validate().map_err(|e| c.bad("fit", e.to_string()))?;
         let min_particles = c.count("checks.min_particles", raw.checks.min_particles, 0)?;
@@ -810,8 +810,8 @@ diameters = [2.0, 4.0]
         assert!(err("[stats]\ntolerance = 2.0\n").starts_with("p.toml: stats.tolerance: must be in (0, 1)"));
         assert!(err("[locate]\nwhatever = 1\n").contains("unknown field `whatever`"));
         assert!(err("[fit]\nwall_margin = -1.0\n").starts_with("p.toml: fit.wall_margin: must be a finite"));
-        // Default wall margin: 2 d_l.
-        assert_eq!(Pipeline::parse(Path::new("p.toml"), MIN).unwrap().fit.params().wall_margin, 8.0);
+        // Default wall margin: 1.5 d_l.
+        assert_eq!(Pipeline::parse(Path::new("p.toml"), MIN).unwrap().fit.params().wall_margin, 6.0);
         assert!(
             err("[locate]\nwhatever = 1\n").starts_with("p.toml: line 10, column 1: [locate]: unknown field")
         );

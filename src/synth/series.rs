@@ -596,7 +596,7 @@ fn continuum_cycles(
             let w = if f > 0.0 && rng.random::<f64>() < f { scale } else { 1.0 };
             let sigma = w * step_sigma;
             let map = WallMap::new(h, s.radius);
-            let mut zeta = map.to_zeta(s.center[2]);
+            let mut zeta = map.to_zeta(s.center[2], h);
             for k in 0..substeps {
                 for (axis, l) in lateral.iter().enumerate() {
                     let xi: f64 = StandardNormal.sample(&mut rng);
@@ -622,48 +622,30 @@ fn continuum_cycles(
 
 /// Between a sphere's continuum height ζ ∈ [0, h] and its centre height z ∈ [r, h − r]. A centre
 /// cannot come closer than r to the floor or the top, which would shorten each species' domain by
-/// its diameter and speed up its segregation and remixing by d/h (20 % at h = 10 d_l, measured); so
-/// the spheres move in ζ on the continuum's whole domain, and ζ maps to z as the identity in the
-/// bulk with the wall layers ζ < 2r and ζ > h − 2r squeezed to half their height. Profiles are
-/// then exact in the bulk and distorted only within 3r of the walls.
+/// its diameter and speed up its segregation and remixing by d/h (S_r +10 %, D_r +20 % at
+/// h = 10 d_l, measured); so the spheres move in ζ on the continuum's whole domain, mapped affinely
+/// onto the centres' range. A uniform density stays uniform, the two sizes meet undistorted at
+/// mid-height and are displaced against each other by at most (r_l − r_s)·|1 − 2z/h| elsewhere.
+/// (A map that is the identity in the bulk and squeezes wall layers of 2r to half left D_r
+/// +4.1 % ± 3.1 % high over 6 seeds, against −0.8 % ± 1.3 % for this one: the squeezed layers
+/// crowd, and the crowding leaks into the bulk.)
 struct WallMap {
-    h: f64,
     r: f64,
-    /// Thickness of each wall layer in ζ (0: a box too low for bulk, mapped affinely).
-    l: f64,
+    /// (h − 2r)/h: centre range over continuum range.
+    scale: f64,
 }
 
 impl WallMap {
     fn new(h: f64, r: f64) -> Self {
-        let l = 2.0 * r;
-        Self { h, r, l: if h > 2.0 * l { l } else { 0.0 } }
+        Self { r, scale: ((h - 2.0 * r) / h).max(0.0) }
     }
 
     fn to_z(&self, zeta: f64) -> f64 {
-        let (h, r, l) = (self.h, self.r, self.l);
-        if l == 0.0 {
-            r + zeta * (h - 2.0 * r) / h
-        } else if zeta < l {
-            r + zeta * (l - r) / l
-        } else if zeta > h - l {
-            h - r - (h - zeta) * (l - r) / l
-        } else {
-            zeta
-        }
+        self.r + zeta * self.scale
     }
 
-    fn to_zeta(&self, z: f64) -> f64 {
-        let (h, r, l) = (self.h, self.r, self.l);
-        let zeta = if l == 0.0 {
-            (z - r) * h / (h - 2.0 * r).max(1e-12)
-        } else if z < l {
-            (z - r) * l / (l - r)
-        } else if z > h - l {
-            h - (h - r - z) * l / (l - r)
-        } else {
-            z
-        };
-        zeta.clamp(0.0, h)
+    fn to_zeta(&self, z: f64, h: f64) -> f64 {
+        if self.scale == 0.0 { 0.5 * h } else { ((z - self.r) / self.scale).clamp(0.0, h) }
     }
 }
 
@@ -701,7 +683,7 @@ fn centre_share(spheres: &[Sphere], h: f64, cells: usize, sigma: f64, fallback: 
     let dz = h / cells as f64;
     let mut nu = [vec![0.0; cells], vec![0.0; cells]];
     for s in spheres {
-        let zeta = WallMap::new(h, s.radius).to_zeta(s.center[2]);
+        let zeta = WallMap::new(h, s.radius).to_zeta(s.center[2], h);
         let lo = (((zeta - 3.0 * sigma) / dz).floor().max(0.0)) as usize;
         let hi = ((((zeta + 3.0 * sigma) / dz).ceil()) as usize).min(cells);
         let w: Vec<f64> =
@@ -832,20 +814,14 @@ mod tests {
     }
 
     #[test]
-    fn wall_map_is_the_identity_in_the_bulk_and_inverts() {
+    fn wall_map_spans_the_centres_range_and_inverts() {
         let m = WallMap::new(40.0, 2.0);
         assert_eq!(m.to_z(0.0), 2.0);
         assert_eq!(m.to_z(40.0), 38.0);
-        for zeta in [0.0, 1.0, 3.9, 4.0, 20.0, 36.0, 37.5, 40.0] {
-            let z = m.to_z(zeta);
-            assert!((m.to_zeta(z) - zeta).abs() < 1e-12, "{zeta} → {z}");
-            if (4.0..=36.0).contains(&zeta) {
-                assert_eq!(z, zeta);
-            }
+        assert_eq!(m.to_z(20.0), 20.0);
+        for zeta in [0.0, 1.0, 3.9, 20.0, 37.5, 40.0] {
+            assert!((m.to_zeta(m.to_z(zeta), 40.0) - zeta).abs() < 1e-12, "{zeta}");
         }
-        // Too low a box for bulk: affine.
-        let m = WallMap::new(6.0, 2.0);
-        assert!((m.to_z(3.0) - 3.0).abs() < 1e-12 && m.to_z(0.0) == 2.0 && m.to_z(6.0) == 4.0);
         assert_eq!(reflect(-0.5, 0.0, 10.0), 0.5);
         assert_eq!(reflect(10.25, 0.0, 10.0), 9.75);
     }
