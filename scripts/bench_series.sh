@@ -4,7 +4,7 @@
 # 1,500 spheres (d = 4 and 8 mm, Φ = 0.5, layered) in 51 × 37 × 87 mm at 0.2 mm voxels, realistic
 # imaging effects; θ_max = ±10° kinematics: quadratic flux, S_r = 0.008, RMS step 0.2 mm (0.05 d_s).
 # RMS_STEP sets the RMS step in mm (default 0.2). Extra flags: RENDER_FLAGS for `rims render` (e.g.
-# "--tail-fraction 0.05" or "--mixed"),
+# "--tail-fraction 0.05", "--mixed" or "--drive local"),
 # LINK_FLAGS for `rims link` (e.g. "--search-radius 4").
 set -euo pipefail
 out="${1:-target/bench_series}"
