@@ -222,6 +222,7 @@ fn cli_writes_an_experiment_folder() {
         (&["--cycles", "2", "--flux", "cubic", "--kappa", "1.2"][..], "kappa"),
         (&["--cycles", "2", "--fov-margin", "4.5"][..], "fov_margin"),
         (&["--cycles", "2", "--flux", "linear"][..], "flux"),
+        (&["--cycles", "2", "--drive", "gravity"][..], "drive"),
         (&["--sr", "0.1"][..], "required arguments"),
     ] {
         let args: Vec<&str> = base.iter().chain(extra).copied().collect();

@@ -890,6 +890,9 @@ mod tests {
         let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
         let text = series_toml(&sc, &series, &exp).unwrap();
         assert_eq!(parse_series_toml(&text).unwrap(), series);
+        // Files written before the drive existed were made by the local drive.
+        let old: String = text.lines().filter(|l| !l.starts_with("drive =")).collect::<Vec<_>>().join("\n");
+        assert_eq!(parse_series_toml(&old).unwrap().drive, Drive::Local);
         let err = parse_series_toml("[scene]\nseed = 1\n").unwrap_err().to_string();
         assert!(err.contains("[series]"), "{err}");
     }
