@@ -410,7 +410,13 @@ fn wall_margin_ignores_wall_bins() {
     for (t, snap) in sol.phi.iter().enumerate().step_by(10) {
         for (i, &v) in snap.iter().enumerate() {
             let spoiled = if (i == 0 || i == 28) && t > 0 { (v + 0.3).min(1.0) } else { v };
-            rows.push(rims::ProfileRow { frame: t as u32, z: (i as f64 + 0.5) * dz, phi: Some(spoiled), nu_small: None, nu_large: None });
+            rows.push(rims::ProfileRow {
+                frame: t as u32,
+                z: (i as f64 + 0.5) * dz,
+                phi: Some(spoiled),
+                nu_small: None,
+                nu_large: None,
+            });
         }
     }
     let table = rims::Profiles::new(rows);
@@ -422,7 +428,10 @@ fn wall_margin_ignores_wall_bins() {
     };
     let spoiled = fit_with(0.0);
     let clean = fit_with(dz);
-    assert!((clean.sr.value / 0.02 - 1.0).abs() < 0.01 && (clean.dr.value / 0.001 - 1.0).abs() < 0.02, "{clean:?}");
+    assert!(
+        (clean.sr.value / 0.02 - 1.0).abs() < 0.01 && (clean.dr.value / 0.001 - 1.0).abs() < 0.02,
+        "{clean:?}"
+    );
     assert!((spoiled.dr.value / 0.001 - 1.0).abs() > 0.05, "spoiling the wall bins should show: {spoiled:?}");
 }
 

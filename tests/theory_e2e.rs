@@ -5,12 +5,12 @@
 use indicatif::ProgressBar;
 use rims::fields::{Kernel, ProfileSettings, frame_profiles};
 use rims::geometry::{BoxMm, VoxelSize};
+use rims::locate::{LocateSettings, Locator};
 use rims::synth::series::{Experiment, SeriesSettings, make_series};
 use rims::synth::{Effects, PackSettings, SceneSettings};
-use rims::locate::{LocateSettings, Locator};
 use rims::table::{Particle, Positions, Profiles};
-use rims::theory::fit::{FitParams, FitReport, ModelChoice, Scale, fit_profiles};
 use rims::theory::FluxKind;
+use rims::theory::fit::{FitParams, FitReport, ModelChoice, Scale, fit_profiles};
 
 fn env(name: &str, default: f64) -> f64 {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
@@ -25,7 +25,12 @@ fn scene() -> SceneSettings {
         packing: PackSettings {
             fraction: env("E2E_FRACTION", 0.45),
             mixed: env("E2E_MIXED", 0.0) > 0.0,
-            ..PackSettings::new(BoxMm::new(l, l, h).unwrap(), env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0), 0.5)
+            ..PackSettings::new(
+                BoxMm::new(l, l, h).unwrap(),
+                env("E2E_DS", 2.0),
+                2.0 * env("E2E_DS", 2.0),
+                0.5,
+            )
         },
         effects: Effects::default(),
     }
@@ -55,7 +60,15 @@ fn report(r: &FitReport) -> String {
         .map(|f| {
             format!(
                 "{:?}: S_r {:.4} ± {:.4}, D_r {:.5} ± {:.5}, κ {:?}, rss {:.3} n {} bic {:.1}",
-                f.kind, f.sr.value, f.sr.sigma, f.dr.value, f.dr.sigma, f.kappa.map(|k| k.value), f.rss, f.n, f.bic
+                f.kind,
+                f.sr.value,
+                f.sr.sigma,
+                f.dr.value,
+                f.dr.sigma,
+                f.kappa.map(|k| k.value),
+                f.rss,
+                f.n,
+                f.bic
             )
         })
         .collect::<Vec<_>>()
@@ -63,15 +76,16 @@ fn report(r: &FitReport) -> String {
         + &format!("\nchosen {:?}", r.best().kind)
 }
 
-
-
 /// The scene of the end-to-end fits: 80 × 80 × 40 mm, d 2 / 4 mm, Φ 0.5 layered (large below),
 /// solid fraction 0.45, 0.3 mm voxels (d_s = 6.7 voxels), the default imaging effects.
 fn fit_scene(seed: u64) -> SceneSettings {
     SceneSettings {
         seed,
         voxel: VoxelSize::isotropic(0.3).unwrap(),
-        packing: PackSettings { fraction: 0.45, ..PackSettings::new(BoxMm::new(80.0, 80.0, 40.0).unwrap(), 2.0, 4.0, 0.5) },
+        packing: PackSettings {
+            fraction: 0.45,
+            ..PackSettings::new(BoxMm::new(80.0, 80.0, 40.0).unwrap(), 2.0, 4.0, 0.5)
+        },
         effects: Effects::default(),
     }
 }
@@ -92,7 +106,8 @@ fn fit_series(kappa: f64) -> SeriesSettings {
 
 /// Render and locate every `k`-th cycle (frame = cycle).
 fn locate_every(exp: &Experiment, sc: &SceneSettings, k: usize) -> Positions {
-    let loc = Locator::new(exp.grid(sc), LocateSettings { diameters: [2.0, 4.0], ..Default::default() }).unwrap();
+    let loc =
+        Locator::new(exp.grid(sc), LocateSettings { diameters: [2.0, 4.0], ..Default::default() }).unwrap();
     let mut rows: Vec<Particle> = Vec::new();
     for frame in (0..exp.cycles.len()).step_by(k) {
         let volume = exp.render_cycle(frame, sc, &ProgressBar::hidden()).unwrap();
@@ -148,7 +163,9 @@ fn cubic_series_recovers_its_parameters_and_the_cubic_is_chosen() {
     let best = measured.best();
     assert_eq!(best.kind, FluxKind::Cubic, "{}", report(&measured));
     let k = best.kappa.unwrap().value;
-    for (name, err) in [("S_r", rel(best.sr.value, 0.05)), ("D_r", rel(best.dr.value, 0.005)), ("κ", rel(k, 0.89))] {
+    for (name, err) in
+        [("S_r", rel(best.sr.value, 0.05)), ("D_r", rel(best.dr.value, 0.005)), ("κ", rel(k, 0.89))]
+    {
         assert!(err.abs() < 0.10, "{name} off by {:+.1} %\n{}", 100.0 * err, report(&measured));
     }
 }
@@ -217,5 +234,9 @@ fn seed_spread_of_the_truth_level_fit() {
     let r = fit(&Profiles::new(rows), h);
     eprintln!("average of {seeds} seeds:\n{}", report(&r));
     let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
-    assert!(rel(r.fits[0].sr.value, sr).abs() < 0.1 && rel(r.fits[0].dr.value, dr).abs() < 0.1, "{}", report(&r));
+    assert!(
+        rel(r.fits[0].sr.value, sr).abs() < 0.1 && rel(r.fits[0].dr.value, dr).abs() < 0.1,
+        "{}",
+        report(&r)
+    );
 }

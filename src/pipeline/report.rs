@@ -320,5 +320,8 @@ pub fn write(out: &Path, r: &ReportInput) -> Result<(), PipelineError> {
 
 /// The diffusive part of the demo's series settings (what D_r the demo imposes).
 fn demo_series(d: &super::config::DemoTable) -> crate::synth::series::SeriesSettings {
-    crate::synth::series::SeriesSettings { rms_step: d.rms_step, ..crate::synth::series::SeriesSettings::new(d.cycles) }
+    crate::synth::series::SeriesSettings {
+        rms_step: d.rms_step,
+        ..crate::synth::series::SeriesSettings::new(d.cycles)
+    }
 }

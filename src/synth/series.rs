@@ -21,11 +21,11 @@ use crate::link::synthetic::{SeriesSpec, evolve};
 use crate::table::{Particle, Positions, Species};
 use crate::theory::flux::{Flux, FluxKind, Normalisation};
 use crate::theory::solve::{Initial, SolveParams, Stepper};
-use rand_distr::{Distribution, StandardNormal};
-use rayon::prelude::*;
 use crate::volume::Volume;
 use indicatif::ProgressBar;
 use rand::{RngExt, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Parameters of the motion between cycles (written to `series.toml`). Lengths in mm, per cycle.
@@ -72,7 +72,7 @@ pub struct SeriesSettings {
 #[serde(rename_all = "lowercase")]
 pub enum Drive {
     /// From the continuum solution φ(z, t) of the segregation equation (S_r, κ, D_r = D/A² with the
-    /// series' own diffusivity D), solved alongside from the packing's initial profile. Every sphere
+    /// series' own diffusivity D), solved alongside from the spheres' initial centre share. Every sphere
     /// drifts at the φ of its height and diffuses with D, in substeps of the solver's time step;
     /// overlaps are then relaxed mostly sideways. The drift does not depend on the spheres' own noisy
     /// φ, so their density follows the solution in expectation (the Fokker–Planck equation of each
@@ -468,7 +468,8 @@ fn local_cycles(
                 value: series.phi_width.to_string(),
                 why: e.to_string(),
             })?;
-    let opts = RelaxOptions::isotropic(scene.packing.overlap_tol * scene.packing.d_small, series.relax_sweeps);
+    let opts =
+        RelaxOptions::isotropic(scene.packing.overlap_tol * scene.packing.d_small, series.relax_sweeps);
     let step = SeriesSpec {
         box_mm: bx.xyz(),
         frames: 2,
@@ -549,8 +550,8 @@ fn continuum_cycles(
     p.cells = initial.len();
     p.initial = Initial::Profile(initial);
     // At least 20 substeps per cycle, so the drift follows φ through the cycle (fits of the
-    // spheres' profiles did not change, within their seed-to-seed scatter of ±5 % in D_r, between
-    // 1/200 and 1/5 of a cycle).
+    // spheres' profiles showed no trend beyond their seed-to-seed scatter between 1/200 and 1/5 of
+    // a cycle).
     p.max_dt = Some(0.05);
     let settings = p.validate().map_err(|e| invalid("series solver", e.to_string()))?;
     let mut stepper = Stepper::new(&settings);
@@ -712,10 +713,7 @@ fn fill_gaps(phi: &[Option<f64>], fallback: f64) -> Vec<f64> {
     let defined: Vec<(usize, f64)> = (0..n).filter_map(|k| phi[k].map(|v| (k, v))).collect();
     (0..n)
         .map(|k| {
-            defined
-                .iter()
-                .min_by_key(|(j, _)| j.abs_diff(k))
-                .map_or(fallback, |&(_, v)| v.clamp(0.0, 1.0))
+            defined.iter().min_by_key(|(j, _)| j.abs_diff(k)).map_or(fallback, |&(_, v)| v.clamp(0.0, 1.0))
         })
         .collect()
 }
@@ -852,9 +850,13 @@ mod tests {
         let theory = com(&sol[7]) - com(&sol[0]);
         let spheres = small_z(&exp.cycles[7]) - small_z(&exp.cycles[0]);
         assert!(theory < -0.5, "the solution should sink the small spheres: {theory} mm");
-        assert!((spheres - theory).abs() < 0.25 * theory.abs(), "spheres {spheres} mm vs solution {theory} mm");
-        let local = make_series(&sc, &SeriesSettings { drive: Drive::Local, ..series }, &ProgressBar::hidden())
-            .unwrap();
+        assert!(
+            (spheres - theory).abs() < 0.25 * theory.abs(),
+            "spheres {spheres} mm vs solution {theory} mm"
+        );
+        let local =
+            make_series(&sc, &SeriesSettings { drive: Drive::Local, ..series }, &ProgressBar::hidden())
+                .unwrap();
         assert!(local.continuum.is_none());
         let lagged = small_z(&local.cycles[7]) - small_z(&local.cycles[0]);
         assert!(lagged > spheres, "local drive {lagged} mm vs continuum drive {spheres} mm");

@@ -231,7 +231,8 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
     };
     let m = s.p.wall_margin;
     let bulk: Vec<bool> = zs.iter().map(|&z| z - bottom >= m && top - z >= m).collect();
-    let (Some(first_bulk), Some(last_bulk)) = (bulk.iter().position(|&b| b), bulk.iter().rposition(|&b| b)) else {
+    let (Some(first_bulk), Some(last_bulk)) = (bulk.iter().position(|&b| b), bulk.iter().rposition(|&b| b))
+    else {
         return Err(FitError::NoBulk { margin: m, bottom, top });
     };
     let mut initial = Vec::with_capacity(zs.len());
