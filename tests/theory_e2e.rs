@@ -43,11 +43,7 @@ fn profiles(positions: &Positions, bx: BoxMm, bin: f64) -> Profiles {
 }
 
 fn fit(table: &Profiles, h: f64) -> FitReport {
-    let mut p = FitParams::new(ModelChoice::Auto);
-    p.wall_margin = env("E2E_MARGIN", 0.0);
-    p.scale = Scale::ThetaMaxDeg(30.0);
-    p.height = Some(h);
-    fit_profiles(table, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap()
+    fit_margin(table, h, env("E2E_MARGIN", 0.0))
 }
 
 fn every(t: &Positions, k: u32) -> Positions {

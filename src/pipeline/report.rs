@@ -237,8 +237,9 @@ pub fn markdown(r: &ReportInput) -> String {
             if let super::config::Source::Demo(d) = &p.source {
                 // The demo's series is driven by the continuum with these coefficients, so the
                 // fit should find them (within the scatter of so few spheres).
-                let a = f.amplitude_mm;
-                let dr = crate::synth::series::continuum_diffusivity(&demo_series(d)) / (a * a);
+                let series = super::stages::demo_series(p, d);
+                let a = series.amplitude(p.box_mm);
+                let dr = crate::synth::series::continuum_diffusivity(&series) / (a * a);
                 let kappa = if d.flux == "cubic" { format!("{:.3}", d.kappa) } else { "–".into() };
                 let _ = writeln!(
                     s,
@@ -316,12 +317,4 @@ pub fn write(out: &Path, r: &ReportInput) -> Result<(), PipelineError> {
     write_atomic_bytes(&path, text.as_bytes()).map_err(write_err(&path))?;
     let path = out.join("report.md");
     write_atomic_bytes(&path, markdown(r).as_bytes()).map_err(write_err(&path))
-}
-
-/// The diffusive part of the demo's series settings (what D_r the demo imposes).
-fn demo_series(d: &super::config::DemoTable) -> crate::synth::series::SeriesSettings {
-    crate::synth::series::SeriesSettings {
-        rms_step: d.rms_step,
-        ..crate::synth::series::SeriesSettings::new(d.cycles)
-    }
 }

@@ -3,7 +3,7 @@
 //! small serialisable summary kept for the report (so a cached stage still reports).
 
 use super::cache::{json, key_of};
-use super::config::{Pipeline, Source};
+use super::config::{DemoTable, Pipeline, Source};
 use super::{PipelineError, StageRun, stage, write_err};
 use crate::figures::Heatmap;
 use crate::figures::stats::{
@@ -57,15 +57,7 @@ pub fn render_demo(
         }
         let scene =
             SceneSettings { seed: d.seed, voxel, packing, effects: Effects::realistic().with_cnr(d.cnr) };
-        let mut series = SeriesSettings::new(d.cycles);
-        series.flux = if d.flux == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
-        series.kappa = d.kappa;
-        series.normalisation = p.fit.params().norm;
-        series.sr = d.sr;
-        // The same A = LZ tan θ_max the fit assumes, so the fit can try to recover S_r.
-        series.theta_max_deg = p.raw.fit.theta_max;
-        series.rms_step = d.rms_step;
-        series.phi_width = ds;
+        let series = demo_series(p, d);
         let experiment = make_series(&scene, &series, &ProgressBar::hidden())?;
         bar.set_length(d.cycles as u64);
         let mut outputs = Vec::new();
@@ -85,6 +77,20 @@ pub fn render_demo(
         Ok((outputs, ()))
     })?;
     Ok((run, scans))
+}
+
+/// The series settings of the demo's synthetic experiment (also what the report sets beside the fit).
+pub fn demo_series(p: &Pipeline, d: &DemoTable) -> SeriesSettings {
+    let mut series = SeriesSettings::new(d.cycles);
+    series.flux = if d.flux == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
+    series.kappa = d.kappa;
+    series.normalisation = p.fit.params().norm;
+    series.sr = d.sr;
+    // The same A = LZ tan θ_max the fit assumes, so the fit can try to recover S_r.
+    series.theta_max_deg = p.raw.fit.theta_max;
+    series.rms_step = d.rms_step;
+    series.phi_width = p.locate.diameters[0];
+    series
 }
 
 /// The key of the rendered demo experiment: everything that defines the scans.

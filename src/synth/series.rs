@@ -597,7 +597,7 @@ fn continuum_cycles(
             let w = if f > 0.0 && rng.random::<f64>() < f { scale } else { 1.0 };
             let sigma = w * step_sigma;
             let map = WallMap::new(h, s.radius);
-            let mut zeta = map.to_zeta(s.center[2], h);
+            let mut zeta = map.to_zeta(s.center[2]);
             for k in 0..substeps {
                 for (axis, l) in lateral.iter().enumerate() {
                     let xi: f64 = StandardNormal.sample(&mut rng);
@@ -631,6 +631,7 @@ fn continuum_cycles(
 /// +4.1 % ± 3.1 % high over 6 seeds, against −0.8 % ± 1.3 % for this one: the squeezed layers
 /// crowd, and the crowding leaks into the bulk.)
 struct WallMap {
+    h: f64,
     r: f64,
     /// (h − 2r)/h: centre range over continuum range.
     scale: f64,
@@ -638,15 +639,15 @@ struct WallMap {
 
 impl WallMap {
     fn new(h: f64, r: f64) -> Self {
-        Self { r, scale: ((h - 2.0 * r) / h).max(0.0) }
+        Self { h, r, scale: ((h - 2.0 * r) / h).max(0.0) }
     }
 
     fn to_z(&self, zeta: f64) -> f64 {
         self.r + zeta * self.scale
     }
 
-    fn to_zeta(&self, z: f64, h: f64) -> f64 {
-        if self.scale == 0.0 { 0.5 * h } else { ((z - self.r) / self.scale).clamp(0.0, h) }
+    fn to_zeta(&self, z: f64) -> f64 {
+        if self.scale == 0.0 { 0.5 * self.h } else { ((z - self.r) / self.scale).clamp(0.0, self.h) }
     }
 }
 
@@ -684,7 +685,7 @@ fn centre_share(spheres: &[Sphere], h: f64, cells: usize, sigma: f64, fallback: 
     let dz = h / cells as f64;
     let mut nu = [vec![0.0; cells], vec![0.0; cells]];
     for s in spheres {
-        let zeta = WallMap::new(h, s.radius).to_zeta(s.center[2], h);
+        let zeta = WallMap::new(h, s.radius).to_zeta(s.center[2]);
         let lo = (((zeta - 3.0 * sigma) / dz).floor().max(0.0)) as usize;
         let hi = ((((zeta + 3.0 * sigma) / dz).ceil()) as usize).min(cells);
         let w: Vec<f64> =
@@ -818,7 +819,7 @@ mod tests {
         assert_eq!(m.to_z(40.0), 38.0);
         assert_eq!(m.to_z(20.0), 20.0);
         for zeta in [0.0, 1.0, 3.9, 20.0, 37.5, 40.0] {
-            assert!((m.to_zeta(m.to_z(zeta), 40.0) - zeta).abs() < 1e-12, "{zeta}");
+            assert!((m.to_zeta(m.to_z(zeta)) - zeta).abs() < 1e-12, "{zeta}");
         }
         assert_eq!(reflect(-0.5, 0.0, 10.0), 0.5);
         assert_eq!(reflect(10.25, 0.0, 10.0), 9.75);

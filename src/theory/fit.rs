@@ -259,13 +259,9 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
             }
         }
     }
-    for (bin, v) in initial.iter_mut().enumerate() {
-        if bin < first_bulk {
-            *v = frames[0].1[first_bulk].phi.unwrap_or(*v);
-        } else if bin > last_bulk {
-            *v = frames[0].1[last_bulk].phi.unwrap_or(*v);
-        }
-    }
+    let (low, high) = (initial[first_bulk], initial[last_bulk]);
+    initial[..first_bulk].fill(low);
+    initial[last_bulk + 1..].fill(high);
     Ok(Data { bins: zs.len(), height_hat: (top - bottom) / a, initial, obs, last })
 }
 
