@@ -24,7 +24,7 @@ use crate::volume::Volume;
 use chi2::{Chi2Bank, CoarseGrid, TemplateSpec};
 use indicatif::ProgressBar;
 use ndarray::Array3;
-use refine::{Model, RefineReport, RefineSettings, Sphere};
+use refine::{Model, Profile, RefineReport, RefineSettings, Sphere};
 use serde::{Deserialize, Serialize};
 
 /// A refined sphere must explain at least this share of the particle–liquid contrast on its own.
@@ -40,12 +40,26 @@ pub enum Coarsen {
     Factor(usize),
 }
 
+/// The shape of the edge profile across a sphere's surface (in units of the blur across it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum EdgeProfile {
+    /// ½ erfc(u/√2): a Gaussian point-spread function.
+    Gaussian,
+    /// Measured from the shells of isolated spheres after a first pass.
+    Learned,
+    /// Learned, and kept only where it lowers the residual.
+    #[default]
+    Auto,
+}
+
 /// Settings of `locate`, validated by [`Locator::new`] before any work.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LocateSettings {
     /// Small and large diameters in mm (equal for a monodisperse packing).
     pub diameters: [f64; 2],
-    /// Edge width w of the tanh profile in mm; `None`: 0.6 voxel, then fitted.
+    /// Starting width σ (mm) of the point-spread function along every axis; `None`: 0.6 of each axis'
+    /// voxel size. The model fit then measures one width per axis from the scan.
     pub edge: Option<f64>,
     pub coarsen: Coarsen,
     /// Largest normalised χ̃² of a candidate.
@@ -56,8 +70,16 @@ pub struct LocateSettings {
     pub margin: f64,
     /// Gauss–Newton iterations of the refinement.
     pub iterations: usize,
-    /// Fit radii, edge width and intensity scale along with the positions.
+    /// Fit the PSF widths, intensity scale (and species radii) along with the positions.
     pub fit_model: bool,
+    /// Every sphere fits its own radius (held near its species' mean where its shell is weak); `true`
+    /// fixes radii at the species mean.
+    pub fixed_radii: bool,
+    /// Relative width of the prior that holds a sphere's own radius near its species' mean.
+    pub radius_prior: f64,
+    /// The edge profile across the surface: Gaussian PSF, learned from the scan, or learned only
+    /// where it lowers the residual.
+    pub profile: EdgeProfile,
     /// Rounds of searching the residual for missed spheres.
     pub residual_rounds: usize,
     pub preprocess: PreprocessSettings,
@@ -72,8 +94,11 @@ impl Default for LocateSettings {
             max_chi2: 0.8,
             min_separation: 0.7,
             margin: 0.35,
-            iterations: 8,
+            iterations: 16,
             fit_model: true,
+            fixed_radii: false,
+            radius_prior: 0.05,
+            profile: EdgeProfile::Auto,
             residual_rounds: 1,
             preprocess: PreprocessSettings::default(),
         }
@@ -116,9 +141,13 @@ pub struct LocateReport {
     pub candidates: usize,
     pub from_residual: usize,
     pub count: [usize; 2],
-    /// Fitted diameters (mm) and edge width (mm).
+    /// Fitted mean diameters (mm) and PSF widths σ_x, σ_y, σ_z (mm).
     pub fitted_diameters: [f64; 2],
-    pub fitted_edge: f64,
+    pub fitted_psf: [f64; 3],
+    /// Relative spread (standard deviation / mean) of each species' fitted diameters.
+    pub diameter_spread: [f64; 2],
+    /// Whether the edge profile was learned from the scan (else the Gaussian PSF's erfc).
+    pub learned_profile: bool,
     pub refine: RefineReport,
     /// Share of particles whose residual is more than 3× the median (low confidence).
     pub low_confidence: f64,
@@ -143,7 +172,7 @@ pub struct Locator {
     coarse: CoarseGrid,
     bank: Chi2Bank,
     radius: [f64; 2],
-    edge: f64,
+    psf: [f64; 3],
     n_sizes: usize,
 }
 
@@ -172,6 +201,12 @@ impl Locator {
             "must be in (0, 1]",
         )?;
         check("iterations", settings.iterations as f64, settings.iterations >= 1, "must be ≥ 1")?;
+        check(
+            "radius prior",
+            settings.radius_prior,
+            settings.radius_prior > 0.0 && settings.radius_prior <= 0.5,
+            "must be in (0, 0.5]",
+        )?;
         let [ex, ey, ez] = grid.extent();
         if dl > ex.min(ey).min(ez) {
             return Err(LocateError::DiameterTooLarge {
@@ -186,14 +221,16 @@ impl Locator {
         if span < 3.0 {
             return Err(LocateError::DiameterTooSmall { diameter: ds, voxels: span });
         }
-        let edge = match settings.edge {
+        let psf = match settings.edge {
             Some(w) => {
                 check("edge width", w, w > 0.0 && w < 0.5 * ds, "must be > 0 and < half the small diameter")?;
-                w
+                [w; 3]
             }
-            // A blurred partial-volume edge fits w ≈ 0.6 voxel; the model fit refines it.
-            None => 0.6 * dx.max(dy).max(dz),
+            // A voxel's own averaging is σ = 0.29 voxel; a little optics blur on top is the usual start,
+            // and the model fit measures the rest per axis.
+            None => [0.6 * dx, 0.6 * dy, 0.6 * dz],
         };
+        let edge = Model { radius: [0.5 * ds, 0.5 * dl], psf, amp: 1.0, offset: 0.0 }.tanh_width();
         let rs = 0.5 * ds;
         let fine_mm = [dy, dz, dx];
         let block = match settings.coarsen {
@@ -225,7 +262,7 @@ impl Locator {
             })
             .collect();
         let bank = Chi2Bank::new(coarse, &specs);
-        Ok(Self { grid, settings, coarse, bank, radius, edge, n_sizes })
+        Ok(Self { grid, settings, coarse, bank, radius, psf, n_sizes })
     }
 
     pub fn grid(&self) -> Grid {
@@ -267,15 +304,20 @@ impl Locator {
         let mut spheres = self.select(cands, &[]);
         let first_pass = spheres.len();
         clock.lap("candidates");
-        let mut model = Model { radius: self.radius, edge: self.edge, amp: 1.0, offset: 0.0 };
+        let mut model = Model { radius: self.radius, psf: self.psf, amp: 1.0, offset: 0.0 };
+        let voxel = self.grid.voxel.xyz();
+        let (vmin, vmax) = (voxel.iter().cloned().fold(f64::INFINITY, f64::min), voxel.iter().cloned().fold(0.0, f64::max));
         let refine_settings = RefineSettings {
             iterations: self.settings.iterations,
             fit_model: self.settings.fit_model,
-            tolerance: 1e-3 * self.grid.voxel.dx().min(self.grid.voxel.dy()).min(self.grid.voxel.dz()),
-            max_step: self.grid.voxel.dx().max(self.grid.voxel.dy()).max(self.grid.voxel.dz()),
-            min_edge: 0.2 * self.grid.voxel.dx().min(self.grid.voxel.dy()).min(self.grid.voxel.dz()),
+            radius_prior: (!self.settings.fixed_radii).then_some(self.settings.radius_prior),
+            tolerance: 1e-3 * vmin,
+            max_step: vmax,
+            // A voxel's own averaging alone is σ = voxel/√12.
+            min_sigma: 0.2 * vmin,
         };
-        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+        let mut profile = Profile::gaussian();
+        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &profile, &refine_settings);
         clock.lap("refine");
         progress.inc(1);
         let mut from_residual = 0;
@@ -288,18 +330,33 @@ impl Locator {
             }
             from_residual += extra.len();
             spheres.extend(extra);
-            rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+            rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &profile, &refine_settings);
         }
         clock.lap("residual search");
+        if self.settings.profile != EdgeProfile::Gaussian
+            && let Some(learned) = Profile::learn(&img, &self.grid, &spheres, &model)
+        {
+            let (mut s2, mut m2) = (spheres.clone(), model);
+            let rep2 = refine::refine(&img, &self.grid, &mut s2, &mut m2, &learned, &refine_settings);
+            // Auto keeps the learned shape only where it explains the shells clearly better.
+            if self.settings.profile == EdgeProfile::Learned || rep2.rms_residual < 0.98 * rep.rms_residual {
+                spheres = s2;
+                model = m2;
+                rep = rep2;
+                profile = learned;
+            }
+        }
+        clock.lap("profile");
         progress.inc(1);
         let warnings = self.prune(&mut spheres, &model);
         if !warnings.is_empty() {
             // Removing a ghost changes what its neighbours' residuals contain: let them settle.
             let settle = RefineSettings { iterations: 3, fit_model: false, ..refine_settings };
-            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle).steps;
+            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &profile, &settle).steps;
             rep.steps.extend(steps);
         }
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
+        report.learned_profile = profile.learned;
         report.warnings.extend(warnings);
         report.first_pass = first_pass;
         clock.lap("prune");
@@ -308,7 +365,7 @@ impl Locator {
             .iter()
             .map(|s| {
                 let species = if s.species == 0 { Species::Small } else { Species::Large };
-                let mut p = Particle::new(0, s.c, self.settings.diameters[s.species], species);
+                let mut p = Particle::new(0, s.c, 2.0 * s.radius, species);
                 p.residual = Some(s.residual);
                 p.uncertainty = Some(s.sigma);
                 p
@@ -399,6 +456,8 @@ impl Locator {
             hash.insert(c.c, r);
             kept.push(Sphere {
                 c: c.c,
+                radius: r,
+                isolated: false,
                 species: c.species,
                 residual: 0.0,
                 sigma: 0.0,
@@ -413,10 +472,10 @@ impl Locator {
     fn coarse_residual(&self, coarse_img: &Array3<f32>, spheres: &[Sphere], model: &Model) -> Array3<f32> {
         let mut res = coarse_img.clone();
         let cmm = self.coarse.coarse_mm();
-        let w = (model.edge * model.edge + cmm.iter().fold(0.0f64, |a, &b| a.max(b)).powi(2) / 12.0).sqrt();
+        let w = (model.tanh_width().powi(2) + cmm.iter().fold(0.0f64, |a, &b| a.max(b)).powi(2) / 12.0).sqrt();
         let (n0, n1, n2) = res.dim();
         for s in spheres {
-            let r = model.radius[s.species];
+            let r = s.radius;
             let reach = r + 3.0 * w;
             let idx = self.grid.to_index(s.c);
             let lo = |ax: usize, n: usize| {
@@ -505,6 +564,14 @@ impl Locator {
         res.sort_by(f64::total_cmp);
         let median = res.get(res.len() / 2).copied().unwrap_or(0.0);
         let low = spheres.iter().filter(|s| s.residual > 3.0 * median).count();
+        let spread = [0, 1].map(|sp| {
+            let r: Vec<f64> = spheres.iter().filter(|s| s.species == sp).map(|s| s.radius).collect();
+            if r.len() < 2 {
+                return 0.0;
+            }
+            let m = r.iter().sum::<f64>() / r.len() as f64;
+            (r.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (r.len() - 1) as f64).sqrt() / m
+        });
         let low_confidence = if spheres.is_empty() { 0.0 } else { low as f64 / spheres.len() as f64 };
         let mut warnings = Vec::new();
         if spheres.is_empty() {
@@ -552,7 +619,9 @@ impl Locator {
             from_residual,
             count,
             fitted_diameters: [2.0 * model.radius[0], 2.0 * model.radius[1]],
-            fitted_edge: model.edge,
+            fitted_psf: model.psf,
+            diameter_spread: spread,
+            learned_profile: false,
             refine,
             low_confidence,
             warnings,

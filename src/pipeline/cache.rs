@@ -117,7 +117,10 @@ pub struct CycleRecord {
     pub cnr: f32,
     pub rms_residual: f64,
     pub fitted_diameters: [f64; 2],
-    pub fitted_edge: f64,
+    /// PSF widths σ_x, σ_y, σ_z (mm) measured from the scan.
+    pub fitted_psf: [f64; 3],
+    pub diameter_spread: [f64; 2],
+    pub learned_profile: bool,
     pub low_confidence: f64,
     pub flattened: bool,
     pub destreaked: bool,
