@@ -5,7 +5,7 @@ use anyhow::{Context, Result, bail};
 use rims::geometry::{VoxelSize, parse_pair};
 use rims::io::stack::read_volume;
 use rims::io::tables::write_positions;
-use rims::locate::{Coarsen, EdgeProfile, LocateSettings, Locator};
+use rims::locate::{Coarsen, LocateSettings, Locator};
 use rims::preprocess::{Polarity, PreprocessSettings, Toggle};
 use rims::table::Positions;
 use std::path::PathBuf;
@@ -13,15 +13,6 @@ use std::time::Instant;
 
 pub fn parse_diameters(s: &str) -> Result<[f64; 2], String> {
     parse_pair("diameters", s).map_err(|e| e.to_string())
-}
-
-fn parse_profile(s: &str) -> Result<EdgeProfile, String> {
-    match s {
-        "gaussian" => Ok(EdgeProfile::Gaussian),
-        "learned" => Ok(EdgeProfile::Learned),
-        "auto" => Ok(EdgeProfile::Auto),
-        _ => Err(format!("expected gaussian, learned or auto, got {s:?}")),
-    }
 }
 
 fn parse_coarsen(s: &str) -> Result<Coarsen, String> {
@@ -63,10 +54,6 @@ pub struct LocateArgs {
     /// Every sphere gets its species' mean diameter instead of fitting its own.
     #[arg(long)]
     fixed_radii: bool,
-    /// Edge profile across the surface: gaussian (erfc of the fitted PSF), learned (from the scan's
-    /// isolated spheres), auto (learned where it lowers the residual).
-    #[arg(long, default_value = "auto", value_parser = parse_profile)]
-    profile: EdgeProfile,
     /// Starting PSF width σ in mm along every axis (default: 0.6 voxel per axis, then fitted per axis).
     #[arg(long)]
     edge: Option<f64>,
@@ -97,7 +84,6 @@ impl LocateArgs {
             iterations: self.iterations,
             fit_model: !self.no_model_fit,
             fixed_radii: self.fixed_radii,
-            profile: self.profile,
             residual_rounds: self.residual_rounds,
             preprocess: PreprocessSettings {
                 polarity: if self.bright { Polarity::Bright } else { Polarity::Dark },
@@ -141,7 +127,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
         let r = &result.report;
         bar.suspend(|| {
             g.say(format!(
-                "frame {frame}: {} small + {} large spheres ({} from the residual); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm, {} edge profile; RMS residual {:.3} of contrast; CNR {:.1}{}{}",
+                "frame {frame}: {} small + {} large spheres ({} from the residual); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; RMS residual {:.3} of contrast; CNR {:.1}{}{}",
                 r.count[0],
                 r.count[1],
                 r.from_residual,
@@ -152,7 +138,6 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                 r.fitted_psf[0],
                 r.fitted_psf[1],
                 r.fitted_psf[2],
-                if r.learned_profile { "learned" } else { "Gaussian" },
                 r.refine.rms_residual,
                 r.preprocess.cnr,
                 if r.preprocess.flattened { "; illumination flattened" } else { "" },

@@ -24,7 +24,7 @@ use crate::volume::Volume;
 use chi2::{Chi2Bank, CoarseGrid, TemplateSpec};
 use indicatif::ProgressBar;
 use ndarray::Array3;
-use refine::{Model, Profile, RefineReport, RefineSettings, Sphere};
+use refine::{Model, RefineReport, RefineSettings, Sphere};
 use serde::{Deserialize, Serialize};
 
 /// A refined sphere must explain at least this share of the particle–liquid contrast on its own.
@@ -40,26 +40,13 @@ pub enum Coarsen {
     Factor(usize),
 }
 
-/// The shape of the edge profile across a sphere's surface (in units of the blur across it).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum EdgeProfile {
-    /// ½ erfc(u/√2): a Gaussian point-spread function.
-    Gaussian,
-    /// Measured from the shells of isolated spheres after a first pass.
-    Learned,
-    /// Learned, and kept only where it lowers the residual.
-    #[default]
-    Auto,
-}
-
 /// Settings of `locate`, validated by [`Locator::new`] before any work.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LocateSettings {
     /// Small and large diameters in mm (equal for a monodisperse packing).
     pub diameters: [f64; 2],
-    /// Starting width σ (mm) of the point-spread function along every axis; `None`: 0.6 of each axis'
-    /// voxel size. The model fit then measures one width per axis from the scan.
+    /// Starting width σ (mm) of the point-spread function, in-plane and along the sheet; `None`: half
+    /// a voxel. The model fit then measures the in-plane (x, z) and sheet (y) widths from the scan.
     pub edge: Option<f64>,
     pub coarsen: Coarsen,
     /// Largest normalised χ̃² of a candidate.
@@ -77,9 +64,6 @@ pub struct LocateSettings {
     pub fixed_radii: bool,
     /// Relative width of the prior that holds a sphere's own radius near its species' mean.
     pub radius_prior: f64,
-    /// The edge profile across the surface: Gaussian PSF, learned from the scan, or learned only
-    /// where it lowers the residual.
-    pub profile: EdgeProfile,
     /// Rounds of searching the residual for missed spheres.
     pub residual_rounds: usize,
     pub preprocess: PreprocessSettings,
@@ -98,7 +82,6 @@ impl Default for LocateSettings {
             fit_model: true,
             fixed_radii: false,
             radius_prior: 0.05,
-            profile: EdgeProfile::Auto,
             residual_rounds: 1,
             preprocess: PreprocessSettings::default(),
         }
@@ -141,13 +124,12 @@ pub struct LocateReport {
     pub candidates: usize,
     pub from_residual: usize,
     pub count: [usize; 2],
-    /// Fitted mean diameters (mm) and PSF widths σ_x, σ_y, σ_z (mm).
+    /// Fitted mean diameters (mm) and PSF widths σ_x, σ_y, σ_z (mm; the voxel's own averaging
+    /// excluded; x and z share the in-plane width).
     pub fitted_diameters: [f64; 2],
     pub fitted_psf: [f64; 3],
     /// Relative spread (standard deviation / mean) of each species' fitted diameters.
     pub diameter_spread: [f64; 2],
-    /// Whether the edge profile was learned from the scan (else the Gaussian PSF's erfc).
-    pub learned_profile: bool,
     pub refine: RefineReport,
     /// Share of particles whose residual is more than 3× the median (low confidence).
     pub low_confidence: f64,
@@ -172,7 +154,7 @@ pub struct Locator {
     coarse: CoarseGrid,
     bank: Chi2Bank,
     radius: [f64; 2],
-    psf: [f64; 3],
+    sigma: [f64; 2],
     n_sizes: usize,
 }
 
@@ -224,13 +206,13 @@ impl Locator {
         let psf = match settings.edge {
             Some(w) => {
                 check("edge width", w, w > 0.0 && w < 0.5 * ds, "must be > 0 and < half the small diameter")?;
-                [w; 3]
+                [w, w]
             }
-            // A voxel's own averaging is σ = 0.29 voxel; a little optics blur on top is the usual start,
-            // and the model fit measures the rest per axis.
-            None => [0.6 * dx, 0.6 * dy, 0.6 * dz],
+            // Some optics blur is the usual start; the model fit measures both widths.
+            None => [0.5 * dx.max(dz), 0.5 * dy],
         };
-        let edge = Model { radius: [0.5 * ds, 0.5 * dl], psf, amp: 1.0, offset: 0.0 }.tanh_width();
+        let sigma = Model::effective_sigma(psf, [dx, dy, dz]);
+        let edge = Model { radius: [0.5 * ds, 0.5 * dl], sigma, amp: 1.0, offset: 0.0 }.tanh_width();
         let rs = 0.5 * ds;
         let fine_mm = [dy, dz, dx];
         let block = match settings.coarsen {
@@ -262,7 +244,7 @@ impl Locator {
             })
             .collect();
         let bank = Chi2Bank::new(coarse, &specs);
-        Ok(Self { grid, settings, coarse, bank, radius, psf, n_sizes })
+        Ok(Self { grid, settings, coarse, bank, radius, sigma, n_sizes })
     }
 
     pub fn grid(&self) -> Grid {
@@ -304,7 +286,7 @@ impl Locator {
         let mut spheres = self.select(cands, &[]);
         let first_pass = spheres.len();
         clock.lap("candidates");
-        let mut model = Model { radius: self.radius, psf: self.psf, amp: 1.0, offset: 0.0 };
+        let mut model = Model { radius: self.radius, sigma: self.sigma, amp: 1.0, offset: 0.0 };
         let voxel = self.grid.voxel.xyz();
         let (vmin, vmax) = (voxel.iter().cloned().fold(f64::INFINITY, f64::min), voxel.iter().cloned().fold(0.0, f64::max));
         let refine_settings = RefineSettings {
@@ -316,8 +298,7 @@ impl Locator {
             // A voxel's own averaging alone is σ = voxel/√12.
             min_sigma: 0.2 * vmin,
         };
-        let mut profile = Profile::gaussian();
-        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &profile, &refine_settings);
+        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
         clock.lap("refine");
         progress.inc(1);
         let mut from_residual = 0;
@@ -330,33 +311,18 @@ impl Locator {
             }
             from_residual += extra.len();
             spheres.extend(extra);
-            rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &profile, &refine_settings);
+            rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
         }
         clock.lap("residual search");
-        if self.settings.profile != EdgeProfile::Gaussian
-            && let Some(learned) = Profile::learn(&img, &self.grid, &spheres, &model)
-        {
-            let (mut s2, mut m2) = (spheres.clone(), model);
-            let rep2 = refine::refine(&img, &self.grid, &mut s2, &mut m2, &learned, &refine_settings);
-            // Auto keeps the learned shape only where it explains the shells clearly better.
-            if self.settings.profile == EdgeProfile::Learned || rep2.rms_residual < 0.98 * rep.rms_residual {
-                spheres = s2;
-                model = m2;
-                rep = rep2;
-                profile = learned;
-            }
-        }
-        clock.lap("profile");
         progress.inc(1);
         let warnings = self.prune(&mut spheres, &model);
         if !warnings.is_empty() {
             // Removing a ghost changes what its neighbours' residuals contain: let them settle.
             let settle = RefineSettings { iterations: 3, fit_model: false, ..refine_settings };
-            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &profile, &settle).steps;
+            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle).steps;
             rep.steps.extend(steps);
         }
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
-        report.learned_profile = profile.learned;
         report.warnings.extend(warnings);
         report.first_pass = first_pass;
         clock.lap("prune");
@@ -619,9 +585,8 @@ impl Locator {
             from_residual,
             count,
             fitted_diameters: [2.0 * model.radius[0], 2.0 * model.radius[1]],
-            fitted_psf: model.psf,
+            fitted_psf: model.psf(self.grid.voxel.xyz()),
             diameter_spread: spread,
-            learned_profile: false,
             refine,
             low_confidence,
             warnings,

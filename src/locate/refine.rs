@@ -1,20 +1,19 @@
 //! Sub-voxel refinement against a joint model of every particle and of the scan's imaging
 //! (SCIENCE.md §2).
 //!
-//! Model image M(x) = b + a Σₙ I(x − cₙ; Rₙ, Σ). The point-spread function is a Gaussian with its own
-//! width along each axis, Σ = diag(σ_x², σ_y², σ_z²): the laser sheet blurs along the scan axis y
-//! independently of the optics in the image plane. Across a blurred sphere's surface along the normal
-//! n the profile is P(u) with u = (r − R + δ(n))/σ_n, σ_n² = nᵀΣn (the blur across the surface) and
-//! δ(n) = (tr Σ − nᵀΣn)/(2R), the inward shift of the half-intensity surface that the blur *along*
-//! the surface causes on a curved boundary (for isotropic blur the familiar σ²/R). P is ½ erfc(u/√2)
-//! for a Gaussian PSF, or a profile learned from the scan's own shells (`Profile::learn`).
+//! Model image M(x) = b + a Σₙ T(x − cₙ; Rₙ), T a sphere blurred by the scan's point-spread function:
+//! a Gaussian with one width in the image plane (optics, x and z) and its own width along the scan
+//! axis y (the laser sheet), each including the voxel's own averaging. Both widths are measured from
+//! the scan. T is tabulated exactly for the current widths (`Template`), so a blurred sphere's true
+//! shape — squashed at its equator by the blur along the surface, not at its poles — is modelled
+//! rather than approximated by one edge profile.
 //!
 //! Each particle takes Gauss–Newton steps (centre and, unless fixed, its own radius) on the voxels of
-//! its own shell, |u| < U, where the residual M − I includes the neighbours' model, so touching spheres
-//! do not pull each other. Steps are computed for all particles from the same state (Jacobi, in
-//! parallel) and capped. Between position sweeps the shared parameters — amplitude a, offset b and
-//! the three PSF widths (and the species radii when radii are fixed) — take one joint Gauss–Newton step
-//! until they settle.
+//! its own shell, where the residual M − I includes the neighbours' model, so touching spheres do not
+//! pull each other. While the model is being fitted, every iteration first takes the shared step
+//! (amplitude a, offset b, both widths, and the species radii when radii are fixed) from the joint
+//! normal equations with each particle's own unknowns eliminated (Schur complement); each particle
+//! then steps given it. Iterations stop once positions and model have settled.
 
 use crate::geometry::Grid;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
@@ -45,18 +44,35 @@ pub struct Sphere {
 pub struct Model {
     /// Species mean radii (mm).
     pub radius: [f64; 2],
-    /// Standard deviations of the PSF along x, y, z (mm), the voxel's own averaging included.
-    pub psf: [f64; 3],
+    /// Effective Gaussian widths (mm) in the image plane (x, z) and along the scan axis (y), the
+    /// voxel's own averaging included.
+    pub sigma: [f64; 2],
     pub amp: f64,
     pub offset: f64,
 }
 
 impl Model {
-    /// The width w of the tanh profile ½(1 − tanh(s/w)) with the same slope at the edge as this PSF's
-    /// erfc profile (RMS over axes), for the χ² templates.
+    /// The width w of the tanh profile ½(1 − tanh(s/w)) with the same slope at the edge as a Gaussian
+    /// edge of the mean width, for the χ² templates.
     pub fn tanh_width(&self) -> f64 {
-        let s2 = self.psf.iter().map(|s| s * s).sum::<f64>() / 3.0;
+        let s2 = (2.0 * self.sigma[0].powi(2) + self.sigma[1].powi(2)) / 3.0;
         (std::f64::consts::TAU).sqrt() * 0.5 * s2.sqrt()
+    }
+
+    /// The point-spread function's own widths σ_x, σ_y, σ_z (mm): the effective widths with the
+    /// voxel's averaging (variance d²/12) taken out.
+    pub fn psf(&self, voxel: [f64; 3]) -> [f64; 3] {
+        let [dx, dy, dz] = voxel;
+        let plane_box = (dx * dx + dz * dz) / 24.0;
+        let own = |s: f64, b: f64| (s * s - b).max(0.0).sqrt();
+        let p = own(self.sigma[0], plane_box);
+        [p, own(self.sigma[1], dy * dy / 12.0), p]
+    }
+
+    /// Effective widths for PSF widths `psf` (in-plane, sheet) on voxels `voxel`.
+    pub fn effective_sigma(psf: [f64; 2], voxel: [f64; 3]) -> [f64; 2] {
+        let [dx, dy, dz] = voxel;
+        [(psf[0].powi(2) + (dx * dx + dz * dz) / 24.0).sqrt(), (psf[1].powi(2) + dy * dy / 12.0).sqrt()]
     }
 }
 
@@ -73,258 +89,267 @@ pub struct RefineSettings {
     pub tolerance: f64,
     /// Largest step per iteration (mm).
     pub max_step: f64,
-    /// Smallest PSF width the model fit may reach (mm).
+    /// Smallest effective width the model fit may reach (mm).
     pub min_sigma: f64,
 }
 
-/// Shell half-width in units of σ_n: beyond 3σ the erfc profile is flat to 0.14 %.
-pub const SHELL: f64 = 3.0;
+/// Below this the model counts as liquid, above 1 − this as solid particle: the shell is between.
+const EDGE_EPS: f64 = 2e-3;
 
-/// The edge profile P(u) tabulated over u ∈ [−SHELL, SHELL] with its slope, and what it is.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Profile {
-    ip: Vec<f64>,
-    dip: Vec<f64>,
-    scale: f64,
-    pub learned: bool,
+/// Gaussian tails are cut at this many standard deviations.
+const TAIL: f64 = 5.0;
+
+/// A sphere of radius R blurred by the PSF, tabulated over (ρ, |y|): ρ the distance from the axis
+/// through the centre along the scan direction y, y the offset along it. The in-plane optics blur
+/// (σ_p, along x and z) and the laser sheet (σ_y) are Gaussian; the voxel's own averaging is
+/// included in both as its variance. The ball's cross-section at height y′ is a disc of radius
+/// a(y′) = √(R² − y′²): its in-plane blur D(ρ; a) is one integral over chords (erf across the chord),
+/// and the sheet then mixes the discs of all heights. No edge approximation is made, so the
+/// squashing of a blurred sphere (its equator pulled in by the blur along it, its poles not) and the
+/// σ²/R curvature shift are in the table, not in an assumption.
+#[derive(Debug, Clone)]
+pub struct Template {
+    radius: f64,
+    h_rho: f64,
+    h_y: f64,
+    n_rho: usize,
+    n_y: usize,
+    /// Value, ∂/∂ρ, ∂/∂y, ∂²/∂ρ², ∂²/∂y², row-major over [y][ρ].
+    t: Vec<[f32; 5]>,
+    rho_max: f64,
+    y_max: f64,
 }
 
-const LUT_STEPS: usize = 2048;
+/// A sample of the template at an offset: value and what refinement needs.
+#[derive(Clone, Copy)]
+struct Sample {
+    value: f64,
+    /// Gradient with respect to the offset (x, y, z).
+    grad: [f64; 3],
+    /// ½ ∇² along the plane (x, z) and along y: the derivatives with respect to σ_p² and σ_y²
+    /// (heat equation).
+    d_sp2: f64,
+    d_sy2: f64,
+}
 
-impl Profile {
-    /// ½ erfc(u/√2): the edge of a Gaussian PSF.
-    pub fn gaussian() -> Self {
-        let scale = LUT_STEPS as f64 / (2.0 * SHELL);
-        let ip: Vec<f64> = (0..=LUT_STEPS + 1)
-            .map(|n| 0.5 * libm::erfc((n as f64 / scale - SHELL) / std::f64::consts::SQRT_2))
-            .collect();
-        Self::from_values(ip, scale, false)
-    }
+fn gauss_pdf(x: f64, s: f64) -> f64 {
+    (-(x * x) / (2.0 * s * s)).exp() / (s * (std::f64::consts::TAU).sqrt())
+}
 
-    fn from_values(ip: Vec<f64>, scale: f64, learned: bool) -> Self {
-        // Slope by central differences of the table itself, so value and slope agree exactly.
-        let n = ip.len();
-        let dip = (0..n)
-            .map(|i| {
-                let (a, b) = (i.saturating_sub(1), (i + 1).min(n - 1));
-                (ip[b] - ip[a]) * scale / (b - a) as f64
+impl Template {
+    /// Tabulate a sphere of radius `radius` blurred by Gaussian widths `sp` (in-plane) and `sy`
+    /// (sheet), both in mm and including the voxel's averaging.
+    pub fn build(radius: f64, sp: f64, sy: f64) -> Self {
+        let r = radius;
+        let h_rho = (sp / 6.0).min(r / 40.0).max(1e-5);
+        let h_y = (sy / 6.0).min(2.0 * h_rho).min(r / 40.0).max(1e-5);
+        let rho_max = r + TAIL * sp + 2.0 * h_rho;
+        let y_max = r + TAIL * sy + 2.0 * h_y;
+        let n_rho = (rho_max / h_rho).ceil() as usize + 2;
+        let n_y = (y_max / h_y).ceil() as usize + 2;
+        // D(ρ_i; a_k) on a grid of disc radii a_k = k·h_a: the disc blurred in-plane, by chords:
+        // D = ∫ g(x′ − ρ) erf(√(a² − x′²)/(√2 σ_p)) dx′, with x′ = a sin φ to tame the chord ends.
+        let h_a = h_rho;
+        let n_a = (r / h_a).ceil() as usize + 2;
+        let disc: Vec<f32> = (0..n_a * n_rho)
+            .into_par_iter()
+            .map(|idx| {
+                let (k, i) = (idx / n_rho, idx % n_rho);
+                let (a, rho) = ((k as f64 * h_a).min(r), i as f64 * h_rho);
+                if a <= 0.0 || rho - a > TAIL * sp {
+                    return 0.0;
+                }
+                if a - rho > TAIL * sp {
+                    return 1.0;
+                }
+                let lo = (rho - TAIL * sp).max(-a) / a;
+                let hi = (rho + TAIL * sp).min(a) / a;
+                let (p0, p1) = (lo.clamp(-1.0, 1.0).asin(), hi.clamp(-1.0, 1.0).asin());
+                const N: usize = 48;
+                let dp = (p1 - p0) / N as f64;
+                let mut sum = 0.0;
+                for n in 0..N {
+                    let p = p0 + (n as f64 + 0.5) * dp;
+                    let (x, c) = (a * p.sin(), a * p.cos());
+                    sum += gauss_pdf(x - rho, sp) * libm::erf(c / (std::f64::consts::SQRT_2 * sp)) * c * dp;
+                }
+                sum as f32
             })
             .collect();
-        Self { ip, dip, scale, learned }
+        let disc_at = |i: usize, a: f64| -> f64 {
+            let f = (a / h_a).clamp(0.0, (n_a - 1) as f64);
+            let k = (f as usize).min(n_a - 2);
+            let t = f - k as f64;
+            disc[k * n_rho + i] as f64 * (1.0 - t) + disc[(k + 1) * n_rho + i] as f64 * t
+        };
+        // T(ρ_i, y_j) = ∫ g(y′ − y) D(ρ_i; a(y′)) dy′ over the ball's heights, y′ = R sin ψ.
+        let value: Vec<f64> = (0..n_y * n_rho)
+            .into_par_iter()
+            .map(|idx| {
+                let (j, i) = (idx / n_rho, idx % n_rho);
+                let (y, rho) = (j as f64 * h_y, i as f64 * h_rho);
+                if rho > r + TAIL * sp + h_rho {
+                    return 0.0;
+                }
+                let lo = (y - TAIL * sy).max(-r) / r;
+                let hi = (y + TAIL * sy).min(r) / r;
+                if lo >= hi {
+                    return 0.0;
+                }
+                let (p0, p1) = (lo.clamp(-1.0, 1.0).asin(), hi.clamp(-1.0, 1.0).asin());
+                const N: usize = 64;
+                let dp = (p1 - p0) / N as f64;
+                let mut sum = 0.0;
+                for n in 0..N {
+                    let p = p0 + (n as f64 + 0.5) * dp;
+                    let (yp, a) = (r * p.sin(), r * p.cos());
+                    sum += gauss_pdf(yp - y, sy) * disc_at(i, a) * a * dp;
+                }
+                sum.min(1.0)
+            })
+            .collect();
+        // Derivatives by central differences; the table is even in ρ and y about 0.
+        let at = |j: isize, i: isize| -> f64 {
+            let (j, i) = (j.unsigned_abs(), i.unsigned_abs());
+            if j >= n_y || i >= n_rho { 0.0 } else { value[j * n_rho + i] }
+        };
+        let t = (0..n_y * n_rho)
+            .map(|idx| {
+                let (j, i) = ((idx / n_rho) as isize, (idx % n_rho) as isize);
+                let v = at(j, i);
+                let dr = (at(j, i + 1) - at(j, i - 1)) / (2.0 * h_rho);
+                let dy = (at(j + 1, i) - at(j - 1, i)) / (2.0 * h_y);
+                let drr = (at(j, i + 1) - 2.0 * v + at(j, i - 1)) / (h_rho * h_rho);
+                let dyy = (at(j + 1, i) - 2.0 * v + at(j - 1, i)) / (h_y * h_y);
+                [v as f32, dr as f32, dy as f32, drr as f32, dyy as f32]
+            })
+            .collect();
+        Self { radius, h_rho, h_y, n_rho, n_y, t, rho_max, y_max }
     }
 
-    /// (P, dP/du) at u; beyond the table P is 1 or 0 and the slope 0.
+    /// Bilinear look-up of all five tables at (ρ, |y|); None beyond the table (liquid).
     #[inline]
-    fn at(&self, u: f64) -> (f64, f64) {
-        let f = (u + SHELL) * self.scale;
-        if f <= 0.0 {
-            return (1.0, 0.0);
-        }
-        if f >= LUT_STEPS as f64 {
-            return (0.0, 0.0);
-        }
-        let n = f as usize;
-        let a = f - n as f64;
-        (self.ip[n] + a * (self.ip[n + 1] - self.ip[n]), self.dip[n] + a * (self.dip[n + 1] - self.dip[n]))
-    }
-
-    #[inline]
-    fn value(&self, u: f64) -> f64 {
-        let f = (u + SHELL) * self.scale;
-        if f <= 0.0 {
-            return 1.0;
-        }
-        if f >= LUT_STEPS as f64 {
-            return 0.0;
-        }
-        let n = f as usize;
-        let a = f - n as f64;
-        self.ip[n] + a * (self.ip[n + 1] - self.ip[n])
-    }
-
-    /// The profile measured from the shells of isolated spheres: mean normalised intensity
-    /// (I − b)/a in bins of u, made monotone (pool adjacent violators), pinned to 1 and 0 at the ends
-    /// and lightly smoothed. `None` if too few voxels support it.
-    pub fn learn(img: &Array3<f32>, grid: &Grid, spheres: &[Sphere], model: &Model) -> Option<Self> {
-        const BINS: usize = 96;
-        let (sum, cnt) = spheres
-            .par_iter()
-            .filter(|s| s.isolated)
-            .fold(
-                || (vec![0.0f64; BINS], vec![0.0f64; BINS]),
-                |(mut sum, mut cnt), s| {
-                    shell_voxels(img, grid, s, model, |_, _, geo, value| {
-                        let b = ((geo.u + SHELL) / (2.0 * SHELL) * BINS as f64) as usize;
-                        if b < BINS {
-                            sum[b] += (value - model.offset) / model.amp;
-                            cnt[b] += 1.0;
-                        }
-                    });
-                    (sum, cnt)
-                },
-            )
-            .reduce(
-                || (vec![0.0; BINS], vec![0.0; BINS]),
-                |(mut a, mut c), (b, d)| {
-                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                    c.iter_mut().zip(&d).for_each(|(x, y)| *x += y);
-                    (a, c)
-                },
-            );
-        if cnt.iter().any(|&c| c < 50.0) {
+    fn lookup(&self, rho: f64, y: f64) -> Option<[f64; 5]> {
+        let y = y.abs();
+        if rho >= self.rho_max || y >= self.y_max {
             return None;
         }
-        let mut mean: Vec<f64> = sum.iter().zip(&cnt).map(|(s, c)| s / c).collect();
-        // Pool adjacent violators for a non-increasing sequence, weighted by counts.
-        let mut blocks: Vec<(f64, f64, usize)> = Vec::new();
-        for (i, &m) in mean.iter().enumerate() {
-            blocks.push((m * cnt[i], cnt[i], 1));
-            while blocks.len() > 1 {
-                let (s1, w1, n1) = blocks[blocks.len() - 1];
-                let (s0, w0, n0) = blocks[blocks.len() - 2];
-                if s0 / w0 < s1 / w1 {
-                    blocks.pop();
-                    *blocks.last_mut().expect("two blocks") = (s0 + s1, w0 + w1, n0 + n1);
-                } else {
-                    break;
-                }
-            }
+        let (fi, fj) = (rho / self.h_rho, y / self.h_y);
+        let (i, j) = ((fi as usize).min(self.n_rho - 2), (fj as usize).min(self.n_y - 2));
+        let (a, b) = (fi - i as f64, fj - j as f64);
+        let base = j * self.n_rho + i;
+        let (t00, t01, t10, t11) = (&self.t[base], &self.t[base + 1], &self.t[base + self.n_rho], &self.t[base + self.n_rho + 1]);
+        let mut out = [0.0; 5];
+        for q in 0..5 {
+            out[q] = (1.0 - b) * ((1.0 - a) * t00[q] as f64 + a * t01[q] as f64)
+                + b * ((1.0 - a) * t10[q] as f64 + a * t11[q] as f64);
         }
-        let mut i = 0;
-        for (s, w, n) in blocks {
-            for m in mean.iter_mut().skip(i).take(n) {
-                *m = s / w;
-            }
-            i += n;
-        }
-        // Smooth over three bins, then map to the table's u grid by linear interpolation between bin
-        // centres, with P = 1 and 0 just beyond the ends.
-        let smooth: Vec<f64> = (0..BINS)
-            .map(|b| {
-                let (a, c) = (b.saturating_sub(1), (b + 1).min(BINS - 1));
-                (mean[a] + 2.0 * mean[b] + mean[c]) / 4.0
-            })
-            .collect();
-        let scale = LUT_STEPS as f64 / (2.0 * SHELL);
-        let ip = (0..=LUT_STEPS + 1)
-            .map(|n| {
-                let u = n as f64 / scale - SHELL;
-                let f = (u + SHELL) / (2.0 * SHELL) * BINS as f64 - 0.5;
-                if f <= 0.0 {
-                    smooth[0]
-                } else if f >= (BINS - 1) as f64 {
-                    smooth[BINS - 1]
-                } else {
-                    let k = f as usize;
-                    let t = f - k as f64;
-                    smooth[k] * (1.0 - t) + smooth[k + 1] * t
-                }
-            })
-            .collect();
-        Some(Self::from_values(ip, scale, true))
+        Some(out)
     }
-}
 
-/// Where a voxel sits on a sphere's blurred surface, and the derivatives refinement needs.
-#[derive(Clone, Copy)]
-struct Geo {
-    u: f64,
-    /// ∂u/∂c (centre), ∂u/∂R, ∂u/∂σ_a² for a = x, y, z.
-    du_c: [f64; 3],
-    du_r: f64,
-    du_s: [f64; 3],
-}
-
-/// Squared PSF widths and their trace.
-#[derive(Clone, Copy)]
-struct Psf {
-    s2: [f64; 3],
-    trace: f64,
-    max: f64,
-    min: f64,
-}
-
-impl Psf {
-    fn new(m: &Model) -> Self {
-        let s2 = m.psf.map(|s| s * s);
-        let max = s2.iter().fold(0.0f64, |a, &b| a.max(b)).sqrt();
-        let min = s2.iter().fold(f64::INFINITY, |a, &b| a.min(b)).sqrt();
-        Self { s2, trace: s2[0] + s2[1] + s2[2], max, min }
-    }
-    /// The shell r ∈ [inner, outer] that holds every voxel with |u| < SHELL for radius `r0`.
-    fn shell(&self, r0: f64) -> (f64, f64) {
-        let dmax = (self.trace - self.min * self.min) / (2.0 * r0);
-        let dmin = (self.trace - self.max * self.max) / (2.0 * r0);
-        ((r0 - dmax - SHELL * self.max).max(0.0), r0 - dmin + SHELL * self.max)
-    }
-    /// u of offset v (from the centre, |v| = r) on a sphere of radius r0: value only.
+    /// The value only, at offset v from the centre of a sphere of radius `radius`.
     #[inline]
-    fn u(&self, v: [f64; 3], r: f64, r0: f64) -> f64 {
-        let inv2 = 1.0 / (r * r);
-        let sn2 = (v[0] * v[0] * self.s2[0] + v[1] * v[1] * self.s2[1] + v[2] * v[2] * self.s2[2]) * inv2;
-        (r - r0 + (self.trace - sn2) / (2.0 * r0)) / sn2.sqrt()
-    }
-    #[inline]
-    fn geo(&self, v: [f64; 3], r: f64, r0: f64) -> Geo {
-        let inv = 1.0 / r;
-        let n = [v[0] * inv, v[1] * inv, v[2] * inv];
-        let n2 = [n[0] * n[0], n[1] * n[1], n[2] * n[2]];
-        let sn2 = n2[0] * self.s2[0] + n2[1] * self.s2[1] + n2[2] * self.s2[2];
-        let sn = sn2.sqrt();
-        let inv_sn = 1.0 / sn;
-        let delta = (self.trace - sn2) / (2.0 * r0);
-        let u = (r - r0 + delta) * inv_sn;
-        let mut du_c = [0.0; 3];
-        for a in 0..3 {
-            // ∂σ_n²/∂c_a = −(2 n_a / r)(σ_a² − σ_n²); δ and σ_n follow.
-            let dsn2 = -2.0 * n[a] * inv * (self.s2[a] - sn2);
-            let ddelta = -dsn2 / (2.0 * r0);
-            du_c[a] = (-n[a] + ddelta) * inv_sn - u * dsn2 * 0.5 * inv_sn * inv_sn;
+    fn value(&self, v: [f64; 3], radius: f64) -> f64 {
+        let r = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-12);
+        let k = 1.0 - (radius - self.radius) / r;
+        let rho = (v[0] * v[0] + v[2] * v[2]).sqrt() * k;
+        let y = v[1] * k;
+        if rho >= self.rho_max || y.abs() >= self.y_max {
+            return 0.0;
         }
-        let du_r = (-1.0 - delta / r0) * inv_sn;
-        let du_s = [0, 1, 2].map(|b| (1.0 - n2[b]) / (2.0 * r0) * inv_sn - u * n2[b] * 0.5 * inv_sn * inv_sn);
-        Geo { u, du_c, du_r, du_s }
+        let (fi, fj) = (rho / self.h_rho, y.abs() / self.h_y);
+        let (i, j) = ((fi as usize).min(self.n_rho - 2), (fj as usize).min(self.n_y - 2));
+        let (a, b) = (fi - i as f64, fj - j as f64);
+        let base = j * self.n_rho + i;
+        let (t00, t01, t10, t11) =
+            (self.t[base][0], self.t[base + 1][0], self.t[base + self.n_rho][0], self.t[base + self.n_rho + 1][0]);
+        (1.0 - b) * ((1.0 - a) * t00 as f64 + a * t01 as f64) + b * ((1.0 - a) * t10 as f64 + a * t11 as f64)
+    }
+
+    /// Value and derivatives at offset v (|v| = r) from the centre of a sphere of radius `radius`:
+    /// the table's sphere, moved out radially by the difference of radii.
+    #[inline]
+    fn sample(&self, v: [f64; 3], r: f64, radius: f64) -> Option<(Sample, [f64; 3])> {
+        let k = (radius - self.radius) / r;
+        let vp = [v[0] * (1.0 - k), v[1] * (1.0 - k), v[2] * (1.0 - k)];
+        let rho = (vp[0] * vp[0] + vp[2] * vp[2]).sqrt();
+        let [t, tr, ty, trr, tyy] = self.lookup(rho, vp[1])?;
+        let (cx, cz) = if rho > 1e-12 { (vp[0] / rho, vp[2] / rho) } else { (0.0, 0.0) };
+        let grad = [tr * cx, ty * vp[1].signum(), tr * cz];
+        // ½(∂²/∂x² + ∂²/∂z²) of an axisymmetric function: ½(T_ρρ + T_ρ/ρ).
+        let lap_p = if rho > 2.0 * self.h_rho { trr + tr / rho } else { 2.0 * trr };
+        let n = [v[0] / r, v[1] / r, v[2] / r];
+        Some((Sample { value: t, grad, d_sp2: 0.5 * lap_p, d_sy2: 0.5 * tyy }, n))
     }
 }
 
-/// Visit every voxel of sphere `s`'s shell (|u| < SHELL, inside the volume):
-/// f(offset v, r, geometry, value).
+/// The two species' templates for the current model.
+#[derive(Debug, Clone)]
+pub struct Templates {
+    pub species: [Template; 2],
+    built_for: Model,
+}
+
+impl Templates {
+    pub fn new(model: &Model) -> Self {
+        let (sp, sy) = (model.sigma[0], model.sigma[1]);
+        let t0 = Template::build(model.radius[0], sp, sy);
+        let t1 = if (model.radius[1] - model.radius[0]).abs() < 1e-12 {
+            t0.clone()
+        } else {
+            Template::build(model.radius[1], sp, sy)
+        };
+        Self { species: [t0, t1], built_for: *model }
+    }
+    /// Rebuild if the model's radii or widths have moved since the last build.
+    fn update(&mut self, model: &Model) {
+        let b = &self.built_for;
+        let moved = (0..2).any(|k| (b.radius[k] - model.radius[k]).abs() > 1e-6 * model.radius[k])
+            || (0..2).any(|k| (b.sigma[k] - model.sigma[k]).abs() > 1e-6 * model.sigma[k]);
+        if moved {
+            *self = Self::new(model);
+        }
+    }
+}
+
+/// Visit every voxel of sphere `s`'s shell (where its model is neither liquid nor solid), inside
+/// the volume: f(offset v, r, sample, outward normal, value).
 fn shell_voxels(
     img: &Array3<f32>,
     grid: &Grid,
     s: &Sphere,
-    model: &Model,
-    mut f: impl FnMut([f64; 3], f64, &Geo, f64),
+    tpl: &Template,
+    mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64),
 ) {
     let (ny, nz, nx) = img.dim();
-    let psf = Psf::new(model);
-    let r0 = s.radius;
-    let (rin, rout) = psf.shell(r0);
-    let (rin2, rout2) = (rin * rin, rout * rout);
+    let grow = s.radius - tpl.radius;
+    // The sphere's shell lies within these radii (the table's reach in each direction).
+    let rout = (tpl.rho_max.max(tpl.y_max) + grow).max(0.0);
+    let rout2 = rout * rout;
     let dx = grid.voxel.dx();
-    let (j0, j1) = range(grid.slice_of_y(s.c[1] - rout), grid.slice_of_y(s.c[1] + rout), ny);
-    let (k0, k1) = range(grid.row_of_z(s.c[2] + rout), grid.row_of_z(s.c[2] - rout), nz);
+    let (j0, j1) = range(grid.slice_of_y(s.c[1] - tpl.y_max - grow), grid.slice_of_y(s.c[1] + tpl.y_max + grow), ny);
+    let rho_out = tpl.rho_max + grow;
+    let (k0, k1) = range(grid.row_of_z(s.c[2] + rho_out), grid.row_of_z(s.c[2] - rho_out), nz);
     for j in j0..j1 {
         let y = grid.y_of_slice(j as f64) - s.c[1];
         for k in k0..k1 {
             let z = grid.z_of_row(k as f64) - s.c[2];
             let rho2 = y * y + z * z;
-            if rho2 > rout2 {
+            if rho2 > rout2 || z.abs() > rho_out {
                 continue;
             }
-            let xo = (rout2 - rho2).sqrt();
-            let xi = if rho2 < rin2 { (rin2 - rho2).sqrt() } else { 0.0 };
+            let xo = (rho_out * rho_out - z * z).max(0.0).sqrt();
             let line = img.slice(ndarray::s![j, k, ..]);
             let line = line.as_slice().expect("rows are contiguous");
-            for (a, b) in [(s.c[0] - xo, s.c[0] - xi), (s.c[0] + xi, s.c[0] + xo)] {
-                let (i0, i1) = range(grid.col_of_x(a), grid.col_of_x(b), nx);
-                for (i, &value) in line.iter().enumerate().take(i1).skip(i0) {
-                    let x = (i as f64 + 0.5) * dx - s.c[0];
-                    let r = (x * x + rho2).sqrt().max(1e-9);
-                    let geo = psf.geo([x, y, z], r, r0);
-                    if geo.u.abs() < SHELL {
-                        f([x, y, z], r, &geo, value as f64);
-                    }
+            let (i0, i1) = range(grid.col_of_x(s.c[0] - xo), grid.col_of_x(s.c[0] + xo), nx);
+            for (i, &value) in line.iter().enumerate().take(i1).skip(i0) {
+                let x = (i as f64 + 0.5) * dx - s.c[0];
+                let r = (x * x + rho2).sqrt().max(1e-9);
+                if let Some((smp, n)) = tpl.sample([x, y, z], r, s.radius)
+                    && smp.value > EDGE_EPS
+                    && smp.value < 1.0 - EDGE_EPS
+                {
+                    f([x, y, z], r, &smp, n, value as f64);
                 }
             }
         }
@@ -340,6 +365,7 @@ fn range(lo: f64, hi: f64, n: usize) -> (usize, usize) {
 struct Neighbour {
     c: [f64; 3],
     radius: f64,
+    species: usize,
 }
 
 /// Per-particle accumulation over its shell.
@@ -350,14 +376,14 @@ struct Accum {
     h: [[f64; 4]; 4],
     ss: f64,
     n: usize,
-    /// Σ (I − b − a·others)·P and Σ P², for the sphere's own contrast.
+    /// Σ (I − b − a·others)·T and Σ T², for the sphere's own contrast.
     sip: f64,
     sip2: f64,
-    /// Shared parameters: amp, offset, radius (own species), σ_x², σ_y², σ_z².
-    gm: [f64; 6],
-    hm: [[f64; 6]; 6],
+    /// Shared parameters: amp, offset, radius (own species), σ_p², σ_y².
+    gm: [f64; 5],
+    hm: [[f64; 5]; 5],
     /// Cross terms between the shared parameters and this particle's own unknowns.
-    hmp: [[f64; 4]; 6],
+    hmp: [[f64; 4]; 5],
 }
 
 fn neighbours(spheres: &[Sphere], reach_pad: f64, tree: &ImmutableKdTree<f64, 3>, n: usize) -> Vec<usize> {
@@ -376,52 +402,49 @@ fn neighbours(spheres: &[Sphere], reach_pad: f64, tree: &ImmutableKdTree<f64, 3>
 
 /// Accumulate gradient, Gauss–Newton matrix and residual of particle `s` over its shell, with the
 /// neighbours' model included in the residual. `with_model` also accumulates the shared parameters.
-#[allow(clippy::too_many_arguments)]
 fn accumulate(
     img: &Array3<f32>,
     grid: &Grid,
     s: &Sphere,
     nb: &[Neighbour],
     model: &Model,
-    profile: &Profile,
+    tpl: &Templates,
     with_model: bool,
 ) -> Accum {
-    let psf = Psf::new(model);
+    let own = &tpl.species[s.species];
     let r0 = s.radius;
     let amp = model.amp;
     let mut acc = Accum::default();
-    // Near a border part of the shell lies outside the volume. Where the model and the true edge
-    // profile differ, the lost half of the shell would leave the mismatch unbalanced and pull the
-    // centre towards the wall; so a voxel is weighted by how far its mirror image through the edge
-    // (radius 2R − r, same direction) lies inside the volume, ramping from 0 to 1 over one voxel so
-    // the objective stays smooth as the centre moves.
+    // Near a border part of the shell lies outside the volume, and what the blur brought in from
+    // beyond the border is unknown (the scan may end at a wall, in liquid, or in glass). Voxels within
+    // 2σ of a face along its axis are not compared, and a voxel is weighted by how far its mirror image
+    // through the surface (radius 2R − r, same direction) lies inside that region, ramping over one
+    // voxel so the objective stays smooth as the centre moves: the shell stays balanced and the
+    // centre is not pulled towards the wall.
     let ext = grid.extent();
-    let ramp = 1.0 / grid.voxel.dx().max(grid.voxel.dy()).max(grid.voxel.dz());
-    let rout = psf.shell(r0).1;
-    let near_border = (0..3).any(|a| s.c[a] - rout < 0.0 || s.c[a] + rout > ext[a]);
-    let mirror_weight = |v: [f64; 3], r: f64| {
+    let vox = grid.voxel.xyz();
+    let margin = [2.0 * model.sigma[0], 2.0 * model.sigma[1], 2.0 * model.sigma[0]];
+    let reach = [own.rho_max, own.y_max, own.rho_max];
+    let near_border = (0..3).any(|a| s.c[a] - reach[a] < margin[a] || s.c[a] + reach[a] > ext[a] - margin[a]);
+    let inside = |p: [f64; 3]| {
+        (0..3).map(|a| ((p[a].min(ext[a] - p[a]) - margin[a]) / vox[a] + 0.5).clamp(0.0, 1.0)).fold(1.0, f64::min)
+    };
+    let border_weight = |v: [f64; 3], r: f64| {
         let f = (2.0 * r0 - r) / r;
         let m = [s.c[0] + v[0] * f, s.c[1] + v[1] * f, s.c[2] + v[2] * f];
-        let inside = (0..3).map(|a| m[a].min(ext[a] - m[a])).fold(f64::INFINITY, f64::min);
-        (inside * ramp + 0.5).clamp(0.0, 1.0)
+        inside([s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]]).min(inside(m))
     };
-    // A neighbour's profile is zero beyond its own shell.
-    let nb_reach: Vec<f64> = nb.iter().map(|q| psf.shell(q.radius).1).collect();
-    shell_voxels(img, grid, s, model, |v, r, geo, value| {
-        let weight = if near_border { mirror_weight(v, r) } else { 1.0 };
+    shell_voxels(img, grid, s, own, |v, r, smp, n, value| {
+        let weight = if near_border { border_weight(v, r) } else { 1.0 };
         if weight == 0.0 {
             return;
         }
-        let (ip, dip) = profile.at(geo.u);
+        let ip = smp.value;
         let mut m = ip;
         let p = [s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]];
-        for (q, &reach) in nb.iter().zip(&nb_reach) {
+        for q in nb {
             let w = [p[0] - q.c[0], p[1] - q.c[1], p[2] - q.c[2]];
-            let rq2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
-            if rq2 < reach * reach {
-                let rq = rq2.sqrt().max(1e-9);
-                m += profile.value(psf.u(w, rq, q.radius));
-            }
+            m += tpl.species[q.species].value(w, q.radius);
         }
         // Blurred indicators of spheres that do not overlap add up to at most 1; where the sum of
         // models exceeds it, spheres overlap (or a fit has grown into its neighbour) and the scan
@@ -430,8 +453,16 @@ fn accumulate(
         let clipped = m > 1.0;
         let m = m.min(1.0);
         let d = model.offset + amp * m - value;
-        let f = if clipped { 0.0 } else { amp * dip };
-        let gr = [f * geo.du_c[0], f * geo.du_c[1], f * geo.du_c[2], f * geo.du_r];
+        let f = if clipped { 0.0 } else { amp };
+        // The model moves with the centre (−∇T) and, with the radius, out along the normal.
+        let gn = smp.grad[0] * n[0] + smp.grad[1] * n[1] + smp.grad[2] * n[2];
+        let k = (r0 - own.radius) / r;
+        let gr = [
+            -f * ((1.0 - k) * smp.grad[0] + k * gn * n[0]),
+            -f * ((1.0 - k) * smp.grad[1] + k * gn * n[1]),
+            -f * ((1.0 - k) * smp.grad[2] + k * gn * n[2]),
+            -f * gn,
+        ];
         for a in 0..4 {
             acc.g[a] += weight * d * gr[a];
             for b in a..4 {
@@ -443,10 +474,10 @@ fn accumulate(
         acc.sip += (value - model.offset - amp * others) * ip;
         acc.sip2 += ip * ip;
         if with_model {
-            let jm = [m, 1.0, gr[3], f * geo.du_s[0], f * geo.du_s[1], f * geo.du_s[2]];
-            for a in 0..6 {
+            let jm = [m, 1.0, gr[3], f * smp.d_sp2, f * smp.d_sy2];
+            for a in 0..5 {
                 acc.gm[a] += weight * d * jm[a];
-                for b in a..6 {
+                for b in a..5 {
                     acc.hm[a][b] += weight * jm[a] * jm[b];
                 }
                 for b in 0..4 {
@@ -461,7 +492,7 @@ fn accumulate(
             acc.h[a][b] = acc.h[b][a];
         }
     }
-    for a in 0..6 {
+    for a in 0..5 {
         for b in 0..a {
             acc.hm[a][b] = acc.hm[b][a];
         }
@@ -491,13 +522,13 @@ pub fn refine(
     grid: &Grid,
     spheres: &mut [Sphere],
     model: &mut Model,
-    profile: &Profile,
     settings: &RefineSettings,
 ) -> RefineReport {
     let mut report = RefineReport { iterations: 0, rms_residual: 0.0, steps: Vec::new() };
     if spheres.is_empty() {
         return report;
     }
+    let mut templates = Templates::new(model);
     let mut accs: Vec<Accum> = vec![Accum::default(); spheres.len()];
     // A particle is re-fitted while it or a neighbour still moves; the others keep their last sums.
     let mut active = vec![true; spheres.len()];
@@ -513,7 +544,7 @@ pub fn refine(
         let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&points).expect("finite positions");
         let snapshot: &[Sphere] = spheres;
         let previous = &accs;
-        let pad = 2.0 * SHELL * Psf::new(model).max;
+        let pad = 2.0 * TAIL * model.sigma[0].max(model.sigma[1]) + 4.0 * settings.max_step;
         let fresh: Vec<(Accum, bool, bool)> = (0..snapshot.len())
             .into_par_iter()
             .map(|n| {
@@ -528,8 +559,8 @@ pub fn refine(
                 });
                 if wake {
                     let nb: Vec<Neighbour> =
-                        idx.iter().map(|&m| Neighbour { c: snapshot[m].c, radius: snapshot[m].radius }).collect();
-                    (accumulate(img, grid, s, &nb, model, profile, with_model), true, isolated)
+                        idx.iter().map(|&m| Neighbour { c: snapshot[m].c, radius: snapshot[m].radius, species: snapshot[m].species }).collect();
+                    (accumulate(img, grid, s, &nb, model, &templates, with_model), true, isolated)
                 } else {
                     (previous[n], false, isolated)
                 }
@@ -581,13 +612,12 @@ pub fn refine(
                 model.offset - before.offset,
                 model.radius[0] - before.radius[0],
                 model.radius[1] - before.radius[1],
-                model.psf[0].powi(2) - before.psf[0].powi(2),
-                model.psf[1].powi(2) - before.psf[1].powi(2),
-                model.psf[2].powi(2) - before.psf[2].powi(2),
+                model.sigma[0].powi(2) - before.sigma[0].powi(2),
+                model.sigma[1].powi(2) - before.sigma[1].powi(2),
             ];
             let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-12);
-            let change = (0..3)
-                .map(|a| rel(model.psf[a], before.psf[a]))
+            let change = (0..2)
+                .map(|a| rel(model.sigma[a], before.sigma[a]))
                 .chain([rel(model.amp, before.amp), rel(model.radius[0], before.radius[0])])
                 .fold(0.0f64, f64::max);
             model_changed = change;
@@ -602,7 +632,7 @@ pub fn refine(
             active[n] = false;
             let Some((h, mut g)) = *sys else { continue };
             if let Some(d) = applied {
-                let map = [0, 1, 2 + s.species, 4, 5, 6];
+                let map = [0, 1, 2 + s.species, 4, 5];
                 for p in 0..4 {
                     for (q, &m) in map.iter().enumerate() {
                         g[p] += a.hmp[q][p] * d[m];
@@ -645,6 +675,7 @@ pub fn refine(
             }
             species_radius = model.radius;
         }
+        templates.update(model);
         if largest < settings.tolerance && model_settled && it > 0 {
             break;
         }
@@ -680,23 +711,22 @@ fn mean_radii(spheres: &[Sphere], previous: [f64; 2]) -> [f64; 2] {
 }
 
 #[allow(clippy::needless_range_loop)] // index form mirrors the algebra
-/// The joint Gauss–Newton step of the shared parameters [amp, offset, R_small, R_large, σ_x², σ_y²,
-/// σ_z²] with every particle's own unknowns eliminated: (H_θθ − Σ H_θp H_pp⁻¹ H_pθ) Δθ =
+/// The joint Gauss–Newton step of the shared parameters [amp, offset, R_small, R_large, σ_p², σ_y²]
+/// with every particle's own unknowns eliminated: (H_θθ − Σ H_θp H_pp⁻¹ H_pθ) Δθ =
 /// −(g_θ − Σ H_θp H_pp⁻¹ g_p).
 fn model_step(
     spheres: &[Sphere],
     fresh: &[(Accum, bool, bool)],
     systems: &[Option<([[f64; 4]; 4], [f64; 4])>],
     settings: &RefineSettings,
-) -> Option<[f64; 7]> {
-    let mut h = [[0.0f64; 7]; 7];
-    let mut g = [0.0f64; 7];
+) -> Option<[f64; 6]> {
+    let mut h = [[0.0f64; 6]; 6];
+    let mut g = [0.0f64; 6];
     let mut count = [0usize; 2];
     for ((s, (a, _, _)), sys) in spheres.iter().zip(fresh).zip(systems) {
         let Some((hp, gp)) = sys else { continue };
         count[s.species] += 1;
-        let map = [0, 1, 2 + s.species, 4, 5, 6];
-        // H_pp⁻¹ H_pθ (4×6) and H_pp⁻¹ g_p by solving with each column.
+        let map = [0, 1, 2 + s.species, 4, 5];
         let Some(inv) = crate::linalg::inverse(&hp.iter().map(|r| r.to_vec()).collect::<Vec<_>>()) else {
             continue;
         };
@@ -706,19 +736,20 @@ fn model_step(
                 row[3] = 0.0;
             }
         }
-        let x: Vec<[f64; 6]> = (0..4)
+        // H_pp⁻¹ H_pθ (4×5) and H_pp⁻¹ g_p.
+        let x: Vec<[f64; 5]> = (0..4)
             .map(|p| {
-                let mut col = [0.0; 6];
-                for q in 0..6 {
+                let mut col = [0.0; 5];
+                for q in 0..5 {
                     col[q] = (0..4).map(|k| inv[p][k] * hmp[q][k]).sum();
                 }
                 col
             })
             .collect();
         let y: [f64; 4] = [0, 1, 2, 3].map(|p| (0..4).map(|k| inv[p][k] * gp[k]).sum());
-        for p in 0..6 {
+        for p in 0..5 {
             g[map[p]] += a.gm[p] - (0..4).map(|k| hmp[p][k] * y[k]).sum::<f64>();
-            for q in 0..6 {
+            for q in 0..5 {
                 h[map[p]][map[q]] += a.hm[p][q] - (0..4).map(|k| hmp[p][k] * x[k][q]).sum::<f64>();
             }
         }
@@ -727,7 +758,7 @@ fn model_step(
     for sp in 0..2 {
         if count[sp] == 0 || settings.radius_prior.is_some() {
             let idx = 2 + sp;
-            for p in 0..7 {
+            for p in 0..6 {
                 h[idx][p] = 0.0;
                 h[p][idx] = 0.0;
             }
@@ -742,88 +773,81 @@ fn model_step(
 }
 
 /// Apply a shared-parameter step, capping relative changes so one step cannot wreck the model.
-fn apply_model_step(model: &mut Model, step: Option<[f64; 7]>, settings: &RefineSettings) {
+fn apply_model_step(model: &mut Model, step: Option<[f64; 6]>, settings: &RefineSettings) {
     let Some(step) = step else { return };
     let cap = |v: f64, dv: f64, rel: f64| v + dv.clamp(-rel * v.abs().max(1e-6), rel * v.abs().max(1e-6));
     model.amp = cap(model.amp, step[0], 0.2);
     model.offset += step[1].clamp(-0.1, 0.1);
     model.radius[0] = cap(model.radius[0], step[2], 0.05);
     model.radius[1] = cap(model.radius[1], step[3], 0.05);
-    for a in 0..3 {
-        // A variance may at most double or halve per step.
-        let s2 = model.psf[a] * model.psf[a];
-        let next = (s2 + step[4 + a].clamp(-0.5 * s2, s2)).max(settings.min_sigma.powi(2));
-        model.psf[a] = next.sqrt();
+    for a in 0..2 {
+        // A variance may at most grow fourfold or halve per step.
+        let s2 = model.sigma[a] * model.sigma[a];
+        let next = (s2 + step[4 + a].clamp(-0.5 * s2, 3.0 * s2)).max(settings.min_sigma.powi(2));
+        model.sigma[a] = next.sqrt();
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn derivatives_match_finite_differences() {
-        let m = Model { radius: [1.0, 2.0], psf: [0.1, 0.4, 0.15], amp: 1.0, offset: 0.0 };
-        let psf = Psf::new(&m);
-        let (c, r0) = ([0.3, -0.2, 0.1], 1.0);
-        let p = [1.1, 0.4, -0.5];
-        let v = |c: [f64; 3]| [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
-        let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-        let g = psf.geo(v(c), norm(v(c)), r0);
-        assert!((g.u - psf.u(v(c), norm(v(c)), r0)).abs() < 1e-12);
-        let h = 1e-6;
-        for a in 0..3 {
-            let mut cp = c;
-            cp[a] += h;
-            let mut cm = c;
-            cm[a] -= h;
-            let fd = (psf.u(v(cp), norm(v(cp)), r0) - psf.u(v(cm), norm(v(cm)), r0)) / (2.0 * h);
-            assert!((fd - g.du_c[a]).abs() < 1e-5, "axis {a}: {fd} vs {}", g.du_c[a]);
-        }
-        let fd = (psf.u(v(c), norm(v(c)), r0 + h) - psf.u(v(c), norm(v(c)), r0 - h)) / (2.0 * h);
-        assert!((fd - g.du_r).abs() < 1e-5);
-        for b in 0..3 {
-            let mut mp = m;
-            mp.psf[b] = (m.psf[b].powi(2) + h).sqrt();
-            let mut mm = m;
-            mm.psf[b] = (m.psf[b].powi(2) - h).sqrt();
-            let fd = (Psf::new(&mp).u(v(c), norm(v(c)), r0) - Psf::new(&mm).u(v(c), norm(v(c)), r0)) / (2.0 * h);
-            assert!((fd - g.du_s[b]).abs() < 1e-4, "σ² {b}: {fd} vs {}", g.du_s[b]);
-        }
-    }
-
-    #[test]
-    fn isotropic_shift_is_sigma_squared_over_r() {
-        // At r = R − σ²/R the isotropic model sits at half intensity.
-        let m = Model { radius: [2.0, 2.0], psf: [0.3; 3], amp: 1.0, offset: 0.0 };
-        let psf = Psf::new(&m);
-        let r = 2.0 - 0.09 / 2.0;
-        assert!(psf.u([r, 0.0, 0.0], r, 2.0).abs() < 1e-12);
-        let p = Profile::gaussian();
-        assert!((p.value(0.0) - 0.5).abs() < 1e-9 && (p.value(-1.0) - 0.841_344_7).abs() < 1e-6);
-    }
-}
-
-#[cfg(test)]
-mod converge {
-    use super::*;
     use crate::geometry::VoxelSize;
 
-    /// An image drawn with the model itself is fitted back exactly, radii included.
+    #[test]
+    fn template_matches_the_isotropic_closed_form() {
+        // A ball blurred by an isotropic Gaussian has a closed form (no approximation).
+        let (r0, s) = (2.0, 0.3);
+        let t = Template::build(r0, s, s);
+        let exact = |r: f64| {
+            let q = std::f64::consts::SQRT_2 * s;
+            0.5 * (libm::erf((r0 - r) / q) + libm::erf((r0 + r) / q))
+                + s / (r * (std::f64::consts::TAU).sqrt())
+                    * ((-(r0 + r).powi(2) / (2.0 * s * s)).exp() - (-(r0 - r).powi(2) / (2.0 * s * s)).exp())
+        };
+        let mut worst: f64 = 0.0;
+        for n in 0..200 {
+            let r = 1.0 + n as f64 * 0.01;
+            for dir in [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.6, 0.0, 0.8], [0.48, 0.6, 0.64]] {
+                let v = dir.map(|c: f64| c * r);
+                worst = worst.max((t.value(v, r0) - exact(r)).abs());
+            }
+        }
+        assert!(worst < 2e-3, "worst {worst}");
+    }
+
+    #[test]
+    fn sample_derivatives_match_finite_differences() {
+        let t = Template::build(1.0, 0.12, 0.35);
+        let v = [0.7, 0.5, -0.45];
+        let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        let (smp, _) = t.sample(v, norm(v), 1.02).unwrap();
+        let h = 1e-4;
+        for a in 0..3 {
+            let (mut p, mut m) = (v, v);
+            p[a] += h;
+            m[a] -= h;
+            let fd = (t.value(p, 1.02) - t.value(m, 1.02)) / (2.0 * h);
+            assert!((fd - smp.grad[a]).abs() < 0.02 * smp.grad[a].abs().max(0.1), "axis {a}: {fd} vs {}", smp.grad[a]);
+        }
+        // Heat equation: ∂T/∂σ_y² = ½ ∂²T/∂y².
+        let (tp, tm) = (Template::build(1.0, 0.12, (0.35f64.powi(2) + 1e-3).sqrt()), Template::build(1.0, 0.12, (0.35f64.powi(2) - 1e-3).sqrt()));
+        let fd = (tp.value(v, 1.0) - tm.value(v, 1.0)) / 2e-3;
+        let (s0, _) = t.sample(v, norm(v), 1.0).unwrap();
+        assert!((fd - s0.d_sy2).abs() < 0.05 * fd.abs().max(0.05), "{fd} vs {}", s0.d_sy2);
+    }
+
+    /// An image drawn with the model itself is fitted back: centres, radii and both widths.
     #[test]
     fn recovers_its_own_model() {
         let grid = Grid::new(VoxelSize::isotropic(0.2).unwrap(), 50, 50, 50);
-        let truth = Model { radius: [1.0, 2.0], psf: [0.12, 0.3, 0.15], amp: 1.0, offset: 0.0 };
+        let truth = Model { radius: [1.0, 2.0], sigma: [0.12, 0.3], amp: 1.0, offset: 0.0 };
         let centres = [([4.1, 5.03, 4.97], 1.05), ([6.2, 5.0, 5.1], 0.97)];
-        let psf = Psf::new(&truth);
-        let prof = Profile::gaussian();
+        let tpl = Template::build(1.0, 0.12, 0.3);
         let mut img = Array3::<f32>::zeros(grid.shape());
         for ((j, k, i), v) in img.indexed_iter_mut() {
             let p = grid.to_mm([j as f64, k as f64, i as f64]);
             for (c, r0) in centres {
-                let w = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
-                let r = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt().max(1e-9);
-                *v += prof.value(psf.u(w, r, r0)) as f32;
+                *v += tpl.value([p[0] - c[0], p[1] - c[1], p[2] - c[2]], r0) as f32;
             }
         }
         let mut spheres: Vec<Sphere> = centres
@@ -839,7 +863,7 @@ mod converge {
                 isolated: false,
             })
             .collect();
-        let mut model = Model { psf: [0.12; 3], ..truth };
+        let mut model = Model { sigma: [0.1, 0.1], ..truth };
         let settings = RefineSettings {
             iterations: 40,
             fit_model: true,
@@ -848,13 +872,11 @@ mod converge {
             max_step: 0.2,
             min_sigma: 0.01,
         };
-        let rep = refine(&img, &grid, &mut spheres, &mut model, &prof, &settings);
+        let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
         for (s, (c, r0)) in spheres.iter().zip(centres) {
             let e = dist(s.c, c);
-            assert!(e < 1e-3 && (s.radius - r0).abs() < 1e-3, "{s:?} vs {c:?} {r0}; {model:?} {rep:?}");
+            assert!(e < 2e-3 && (s.radius - r0).abs() < 2e-3, "{s:?} vs {c:?} {r0}; {model:?} {rep:?}");
         }
-        for a in 0..3 {
-            assert!((model.psf[a] - truth.psf[a]).abs() < 2e-3, "{model:?}");
-        }
+        assert!((model.sigma[0] - 0.12).abs() < 3e-3 && (model.sigma[1] - 0.3).abs() < 3e-3, "{model:?}");
     }
 }

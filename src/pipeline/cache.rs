@@ -120,7 +120,6 @@ pub struct CycleRecord {
     /// PSF widths σ_x, σ_y, σ_z (mm) measured from the scan.
     pub fitted_psf: [f64; 3],
     pub diameter_spread: [f64; 2],
-    pub learned_profile: bool,
     pub low_confidence: f64,
     pub flattened: bool,
     pub destreaked: bool,

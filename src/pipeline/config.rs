@@ -5,7 +5,7 @@
 use crate::fields::{Kernel, ProfileSettings};
 use crate::geometry::{BoxMm, VoxelSize};
 use crate::link::{LinkParams, LinkSettings, Method};
-use crate::locate::{Coarsen, EdgeProfile, LocateSettings};
+use crate::locate::{Coarsen, LocateSettings};
 use crate::preprocess::{Polarity, PreprocessSettings, Toggle};
 use crate::stats::{StatsOptions, StatsSettings};
 use crate::theory::FluxKind;
@@ -170,7 +170,6 @@ pub struct LocateTable {
     pub iterations: i64,
     pub fit_model: bool,
     pub fixed_radii: bool,
-    pub profile: EdgeProfile,
     pub residual_rounds: i64,
 }
 
@@ -186,7 +185,6 @@ impl Default for LocateTable {
             iterations: d.iterations as i64,
             fit_model: d.fit_model,
             fixed_radii: d.fixed_radii,
-            profile: d.profile,
             residual_rounds: d.residual_rounds as i64,
         }
     }
@@ -597,7 +595,6 @@ impl Pipeline {
             iterations: c.count("locate.iterations", l.iterations, 1)?,
             fit_model: l.fit_model,
             fixed_radii: l.fixed_radii,
-            profile: l.profile,
             radius_prior: LocateSettings::default().radius_prior,
             residual_rounds: c.count("locate.residual_rounds", l.residual_rounds, 0)?,
             preprocess,

@@ -342,7 +342,6 @@ fn locate_one(job: &Job, volume: Volume, locator: &Locator, dir: &Path) -> Resul
         fitted_diameters: r.fitted_diameters,
         fitted_psf: r.fitted_psf,
         diameter_spread: r.diameter_spread,
-        learned_profile: r.learned_profile,
         low_confidence: r.low_confidence,
         flattened: r.preprocess.flattened,
         destreaked: r.preprocess.destreaked,

@@ -137,13 +137,13 @@ pub fn markdown(r: &ReportInput) -> String {
     );
     let _ = writeln!(
         s,
-        "| cycle | frame | file | small | large | CNR | RMS residual | fitted d_s, d_l (mm) | d spread s, l | PSF σ_x, σ_y, σ_z (mm) | edge profile | low-confidence |"
+        "| cycle | frame | file | small | large | CNR | RMS residual | fitted d_s, d_l (mm) | d spread s, l | PSF σ_x, σ_y, σ_z (mm) | low-confidence |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
     for c in r.records {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {:.1} | {:.4} | {:.3}, {:.3} | {:.1} %, {:.1} % | {:.3}, {:.3}, {:.3} | {} | {:.1} % |",
+            "| {} | {} | {} | {} | {} | {:.1} | {:.4} | {:.3}, {:.3} | {:.1} %, {:.1} % | {:.3}, {:.3}, {:.3} | {:.1} % |",
             c.cycle,
             c.cycle - r.first_cycle,
             c.file,
@@ -158,12 +158,11 @@ pub fn markdown(r: &ReportInput) -> String {
             c.fitted_psf[0],
             c.fitted_psf[1],
             c.fitted_psf[2],
-            if c.learned_profile { "learned" } else { "Gaussian" },
             100.0 * c.low_confidence
         );
     }
     for b in r.bad {
-        let _ = writeln!(s, "| {} | – | {} | bad: {} | | | | | | | | |", b.cycle, b.path.display(), b.reason);
+        let _ = writeln!(s, "| {} | – | {} | bad: {} | | | | | | | |", b.cycle, b.path.display(), b.reason);
     }
 
     let _ = writeln!(s, "\n## Tracks\n");
