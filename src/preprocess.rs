@@ -83,6 +83,10 @@ pub struct PreprocessReport {
     pub destreaked: bool,
 }
 
+/// `Auto` flattening divides the light map out only above this spread (p95/p5 − 1); below it the
+/// light is fitted as part of the imaging model.
+pub const FLATTEN_AUTO: f32 = 0.6;
+
 /// Means of the two classes of an Otsu split of a sample (lower class first).
 fn otsu(sample: &[f32]) -> Option<(f32, f32)> {
     let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
@@ -246,10 +250,14 @@ pub fn preprocess(
         *v = if v.is_finite() && *v != 0.0 { *v / mean } else { 1.0 };
     }
     let illumination_spread = spread(&mut map.clone());
+    // A smooth light map is fitted with the spheres (locate's imaging model), which is exact where
+    // this map is not: here the liquid average near sphere surfaces is pulled down by their blurred
+    // edges, so dividing by it imprints the packing on the scan. Only light that varies too much for
+    // that fit is divided out first.
     let flattened = match settings.flatten {
         Toggle::On => true,
         Toggle::Off => false,
-        Toggle::Auto => illumination_spread > settings.auto_threshold,
+        Toggle::Auto => illumination_spread > FLATTEN_AUTO,
     };
     if flattened {
         vol.data.axis_iter_mut(Axis(0)).into_par_iter().for_each(|mut slice| {
@@ -275,11 +283,33 @@ pub fn preprocess(
             if c >= 8 { (s / c as f64) as f32 / (liquid - particle) } else { f32::NAN }
         })
         .collect();
-    let finite: Vec<f32> = line_factors.iter().copied().filter(|v| v.is_finite()).collect();
-    let streak_spread = if finite.len() > 1 {
-        let m = finite.iter().sum::<f32>() / finite.len() as f32;
-        let var = finite.iter().map(|v| (v - m).powi(2)).sum::<f32>() / (finite.len() - 1) as f32;
-        var.sqrt() / m
+    // Stripes change from one line to the next; what the packing does to a line's liquid average
+    // (edges, few liquid voxels) changes over many lines, as the spheres span them. So the stripe
+    // strength is measured from differences of neighbouring lines, and only each line's departure
+    // from its neighbours' smooth trend (plus each slice's overall level, the drift) is divided out.
+    let half = (smooth_voxels / 2).max(2);
+    let mut trend = vec![f32::NAN; ny * nz];
+    let mut diffs: Vec<f32> = Vec::new();
+    for j in 0..ny {
+        let row = &line_factors[j * nz..(j + 1) * nz];
+        for k in 0..nz {
+            let (a, b) = (k.saturating_sub(half), (k + half + 1).min(nz));
+            let mut w: Vec<f32> = row[a..b].iter().copied().filter(|v| v.is_finite()).collect();
+            if w.len() >= 3 {
+                let mid = w.len() / 2;
+                let (_, m, _) = w.select_nth_unstable_by(mid, f32::total_cmp);
+                trend[j * nz + k] = *m;
+            }
+            if k + 1 < nz && row[k].is_finite() && row[k + 1].is_finite() {
+                diffs.push(row[k + 1] - row[k]);
+            }
+        }
+    }
+    let streak_spread = if diffs.len() > 8 {
+        let mid = diffs.len() / 2;
+        let mut abs: Vec<f32> = diffs.iter().map(|d| d.abs()).collect();
+        let (_, m, _) = abs.select_nth_unstable_by(mid, f32::total_cmp);
+        *m / (0.6745 * std::f32::consts::SQRT_2)
     } else {
         0.0
     };
@@ -288,11 +318,26 @@ pub fn preprocess(
     let destreaked = match settings.destreak {
         Toggle::On => true,
         Toggle::Off => false,
-        Toggle::Auto => streak_spread > settings.auto_threshold.max(2.0 * expected),
+        Toggle::Auto => streak_spread > settings.auto_threshold.max(3.0 * expected),
     };
     if destreaked {
+        let finite: Vec<f32> = trend.iter().copied().filter(|v| v.is_finite()).collect();
+        let global = if finite.is_empty() { 1.0 } else { finite.iter().sum::<f32>() / finite.len() as f32 };
+        let slice_level: Vec<f32> = (0..ny)
+            .map(|j| {
+                let t: Vec<f32> = trend[j * nz..(j + 1) * nz].iter().copied().filter(|v| v.is_finite()).collect();
+                if t.is_empty() { 1.0 } else { t.iter().sum::<f32>() / t.len() as f32 / global }
+            })
+            .collect();
+        let factors: Vec<f32> = (0..ny * nz)
+            .map(|idx| {
+                let (f, t) = (line_factors[idx], trend[idx]);
+                let ratio = if f.is_finite() && t.is_finite() && t > 0.05 { f / t } else { 1.0 };
+                ratio * slice_level[idx / nz]
+            })
+            .collect();
         Zip::from(vol.data.lanes_mut(Axis(2)))
-            .and(&ndarray::ArrayView2::from_shape((ny, nz), &line_factors).expect("line count"))
+            .and(&ndarray::ArrayView2::from_shape((ny, nz), &factors).expect("line count"))
             .par_for_each(|mut line, &f| {
                 let f = if f.is_finite() && f > 0.05 { f } else { 1.0 };
                 line.mapv_inplace(|v| particle + (v - particle) / f);

@@ -127,7 +127,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
         let r = &result.report;
         bar.suspend(|| {
             g.say(format!(
-                "frame {frame}: {} small + {} large spheres ({} from the residual); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; RMS residual {:.3} of contrast; CNR {:.1}{}{}",
+                "frame {frame}: {} small + {} large spheres ({} from the residual); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}",
                 r.count[0],
                 r.count[1],
                 r.from_residual,
@@ -138,10 +138,19 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                 r.fitted_psf[0],
                 r.fitted_psf[1],
                 r.fitted_psf[2],
+                r.light_ratio,
                 r.refine.rms_residual,
                 r.preprocess.cnr,
-                if r.preprocess.flattened { "; illumination flattened" } else { "" },
-                if r.preprocess.destreaked { "; stripes removed" } else { "" },
+                if r.preprocess.flattened {
+                    format!("; illumination flattened first (it varies by {:.0} %)", 100.0 * r.preprocess.illumination_spread)
+                } else {
+                    String::new()
+                },
+                if r.preprocess.destreaked {
+                    format!("; stripes removed ({:.1} % line to line)", 100.0 * r.preprocess.streak_spread)
+                } else {
+                    String::new()
+                },
             ));
             if args.timings {
                 let parts: Vec<String> = r.timings.iter().map(|(n, t)| format!("{n} {t:.3} s")).collect();

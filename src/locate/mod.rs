@@ -128,6 +128,10 @@ pub struct LocateReport {
     /// excluded; x and z share the in-plane width).
     pub fitted_diameters: [f64; 2],
     pub fitted_psf: [f64; 3],
+    /// Fitted light at the far side of the image relative to the near side along x (1 = uniform),
+    /// and the largest departure of the light map from uniform.
+    pub light_ratio: f64,
+    pub light_spread: f64,
     /// Relative spread (standard deviation / mean) of each species' fitted diameters.
     pub diameter_spread: [f64; 2],
     pub refine: RefineReport,
@@ -212,7 +216,7 @@ impl Locator {
             None => [0.5 * dx.max(dz), 0.5 * dy],
         };
         let sigma = Model::effective_sigma(psf, [dx, dy, dz]);
-        let edge = Model { radius: [0.5 * ds, 0.5 * dl], sigma, amp: 1.0, offset: 0.0 }.tanh_width();
+        let edge = Model::new([0.5 * ds, 0.5 * dl], sigma, true).tanh_width();
         let rs = 0.5 * ds;
         let fine_mm = [dy, dz, dx];
         let block = match settings.coarsen {
@@ -286,17 +290,22 @@ impl Locator {
         let mut spheres = self.select(cands, &[]);
         let first_pass = spheres.len();
         clock.lap("candidates");
-        let mut model = Model { radius: self.radius, sigma: self.sigma, amp: 1.0, offset: 0.0 };
+        let dark = self.settings.preprocess.polarity == crate::preprocess::Polarity::Dark;
+        let mut model = Model::new(self.radius, self.sigma, dark);
         let voxel = self.grid.voxel.xyz();
         let (vmin, vmax) = (voxel.iter().cloned().fold(f64::INFINITY, f64::min), voxel.iter().cloned().fold(0.0, f64::max));
         let refine_settings = RefineSettings {
             iterations: self.settings.iterations,
             fit_model: self.settings.fit_model,
             radius_prior: (!self.settings.fixed_radii).then_some(self.settings.radius_prior),
-            tolerance: 1e-3 * vmin,
+            // A hundredth of the accuracy the scans support (0.03 voxel) is converged.
+            tolerance: 3e-3 * vmin,
             max_step: vmax,
             // A voxel's own averaging alone is σ = voxel/√12.
             min_sigma: 0.2 * vmin,
+            // Light that varies smoothly over the image is part of the model unless the scan was
+            // flattened already.
+            fit_light: self.settings.fit_model && !pre.flattened,
         };
         let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
         clock.lap("refine");
@@ -311,16 +320,30 @@ impl Locator {
             }
             from_residual += extra.len();
             spheres.extend(extra);
-            rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+            // The model is measured; the new spheres and their neighbours settle with it.
+            let settle = RefineSettings { fit_model: false, ..refine_settings };
+            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle);
+            rep.steps.extend(steps.steps);
+            rep.rms_residual = steps.rms_residual;
         }
         clock.lap("residual search");
         progress.inc(1);
+        let before: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
         let warnings = self.prune(&mut spheres, &model);
-        if !warnings.is_empty() {
+        if spheres.len() < before.len() {
             // Removing a ghost changes what its neighbours' residuals contain: let them settle.
+            let kept: std::collections::HashSet<[u64; 3]> =
+                spheres.iter().map(|s| s.c.map(f64::to_bits)).collect();
+            let reach = 2.0 * self.radius[1] + 10.0 * model.sigma[0].max(model.sigma[1]);
+            for gone in before.iter().filter(|c| !kept.contains(&c.map(f64::to_bits))) {
+                for s in spheres.iter_mut().filter(|s| dist(s.c, *gone) < reach) {
+                    s.settled = false;
+                }
+            }
             let settle = RefineSettings { iterations: 3, fit_model: false, ..refine_settings };
-            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle).steps;
-            rep.steps.extend(steps);
+            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle);
+            rep.steps.extend(steps.steps);
+            rep.rms_residual = steps.rms_residual;
         }
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
         report.warnings.extend(warnings);
@@ -423,7 +446,7 @@ impl Locator {
             kept.push(Sphere {
                 c: c.c,
                 radius: r,
-                isolated: false,
+                settled: false,
                 species: c.species,
                 residual: 0.0,
                 sigma: 0.0,
@@ -436,10 +459,11 @@ impl Locator {
 
     /// The coarse image minus the coarse model of the spheres found so far.
     fn coarse_residual(&self, coarse_img: &Array3<f32>, spheres: &[Sphere], model: &Model) -> Array3<f32> {
-        let mut res = coarse_img.clone();
+        // The spheres' summed occupancy first, then the imaging model (light included) on top of it.
+        let mut occ = Array3::<f32>::zeros(coarse_img.dim());
         let cmm = self.coarse.coarse_mm();
         let w = (model.tanh_width().powi(2) + cmm.iter().fold(0.0f64, |a, &b| a.max(b)).powi(2) / 12.0).sqrt();
-        let (n0, n1, n2) = res.dim();
+        let (n0, n1, n2) = occ.dim();
         for s in spheres {
             let r = s.radius;
             let reach = r + 3.0 * w;
@@ -460,13 +484,18 @@ impl Locator {
                         let p = self.grid.to_mm(self.coarse.to_fine([j as f64, k as f64, i as f64]));
                         let d = dist(p, s.c);
                         if d < reach {
-                            res[[j, k, i]] -= (model.amp * chi2::ideal(d, r, w)) as f32;
+                            occ[[j, k, i]] += chi2::ideal(d, r, w) as f32;
                         }
                     }
                 }
             }
         }
-        res.mapv_inplace(|v| v - model.offset as f32);
+        let ext = self.grid.extent();
+        let mut res = coarse_img.clone();
+        for ((j, k, i), v) in res.indexed_iter_mut() {
+            let p = self.grid.to_mm(self.coarse.to_fine([j as f64, k as f64, i as f64]));
+            *v -= model.image(p, ext, occ[[j, k, i]].min(1.0) as f64) as f32;
+        }
         res
     }
 
@@ -586,6 +615,8 @@ impl Locator {
             count,
             fitted_diameters: [2.0 * model.radius[0], 2.0 * model.radius[1]],
             fitted_psf: model.psf(self.grid.voxel.xyz()),
+            light_ratio: model.light_ratio(),
+            light_spread: model.light_spread(),
             diameter_spread: spread,
             refine,
             low_confidence,

@@ -35,8 +35,8 @@ pub struct Sphere {
     /// Least-squares amplitude of its own template against what the neighbours leave unexplained:
     /// ≈ 1 for a real sphere, ≈ 0 for a ghost in liquid or inside another sphere.
     pub contrast: f64,
-    /// Whether its shell determined its radius (otherwise the radius stayed near the species mean).
-    pub isolated: bool,
+    /// Refined already: a later call wakes it only if a neighbour moves.
+    pub settled: bool,
 }
 
 /// Parameters shared by all particles: the imaging model.
@@ -49,9 +49,58 @@ pub struct Model {
     pub sigma: [f64; 2],
     pub amp: f64,
     pub offset: f64,
+    /// Relative illumination over the image plane, L = 1 + Σ lightᵢ·termᵢ(x, z): laser attenuation
+    /// across x and fan-out, fitted with the spheres. It multiplies what fluoresces: the liquid for
+    /// dark particles, the particles for bright ones.
+    pub light: [f64; NL],
+    /// Particles are dark (the light falls on the liquid).
+    pub dark: bool,
 }
 
 impl Model {
+    /// A model with uniform light.
+    pub fn new(radius: [f64; 2], sigma: [f64; 2], dark: bool) -> Self {
+        Self { radius, sigma, amp: 1.0, offset: 0.0, light: [0.0; NL], dark }
+    }
+
+    /// The light map's terms at (x, z) in a volume of extent `ext` (mm).
+    #[inline]
+    fn light_terms(p: [f64; 3], ext: [f64; 3]) -> [f64; NL] {
+        let u = 2.0 * p[0] / ext[0] - 1.0;
+        let w = 2.0 * p[2] / ext[2] - 1.0;
+        [u, w, u * u, u * w, w * w]
+    }
+
+    /// The model image at point p (mm) of a volume of extent `ext` where the spheres' summed
+    /// occupancy is `occupancy` (≤ 1).
+    pub fn image(&self, p: [f64; 3], ext: [f64; 3], occupancy: f64) -> f64 {
+        let t = Self::light_terms(p, ext);
+        let light = 1.0 + (0..NL).map(|i| self.light[i] * t[i]).sum::<f64>();
+        let shape = if self.dark { 1.0 - light * (1.0 - occupancy) } else { light * occupancy };
+        self.offset + self.amp * shape
+    }
+
+    /// Light at the far side of the beam relative to the near side (x = extent vs x = 0) at mid-height:
+    /// 1 means uniform.
+    pub fn light_ratio(&self) -> f64 {
+        let l = |u: f64| 1.0 + self.light[0] * u + self.light[2] * u * u;
+        l(1.0) / l(-1.0)
+    }
+
+    /// Largest relative departure of the light map from uniform over the image plane.
+    pub fn light_spread(&self) -> f64 {
+        let mut worst: f64 = 0.0;
+        for a in 0..=10 {
+            for b in 0..=10 {
+                let (u, w) = (a as f64 / 5.0 - 1.0, b as f64 / 5.0 - 1.0);
+                let t = [u, w, u * u, u * w, w * w];
+                let l: f64 = 1.0 + (0..NL).map(|i| self.light[i] * t[i]).sum::<f64>();
+                worst = worst.max((l - 1.0).abs());
+            }
+        }
+        worst
+    }
+
     /// The width w of the tanh profile ½(1 − tanh(s/w)) with the same slope at the edge as a Gaussian
     /// edge of the mean width, for the χ² templates.
     pub fn tanh_width(&self) -> f64 {
@@ -91,6 +140,8 @@ pub struct RefineSettings {
     pub max_step: f64,
     /// Smallest effective width the model fit may reach (mm).
     pub min_sigma: f64,
+    /// Fit the illumination map over the image plane with the model.
+    pub fit_light: bool,
 }
 
 /// Below this the model counts as liquid, above 1 − this as solid particle: the shell is between.
@@ -118,6 +169,8 @@ pub struct Template {
     t: Vec<[f32; 5]>,
     rho_max: f64,
     y_max: f64,
+    /// Per table row (|y| = j·h_y): the ρ range where the model is neither liquid nor solid.
+    band: Vec<(f64, f64)>,
 }
 
 /// A sample of the template at an offset: value and what refinement needs.
@@ -138,11 +191,12 @@ fn gauss_pdf(x: f64, s: f64) -> f64 {
 
 impl Template {
     /// Tabulate a sphere of radius `radius` blurred by Gaussian widths `sp` (in-plane) and `sy`
-    /// (sheet), both in mm and including the voxel's averaging.
-    pub fn build(radius: f64, sp: f64, sy: f64) -> Self {
+    /// (sheet), both in mm and including the voxel's averaging, at spacings `h` (ρ, y; mm). The
+    /// spacings stay fixed while the widths are fitted, so the objective does not jump between
+    /// tables.
+    pub fn build(radius: f64, sp: f64, sy: f64, h: [f64; 2]) -> Self {
         let r = radius;
-        let h_rho = (sp / 6.0).min(r / 40.0).max(1e-5);
-        let h_y = (sy / 6.0).min(2.0 * h_rho).min(r / 40.0).max(1e-5);
+        let [h_rho, h_y] = h;
         let rho_max = r + TAIL * sp + 2.0 * h_rho;
         let y_max = r + TAIL * sy + 2.0 * h_y;
         let n_rho = (rho_max / h_rho).ceil() as usize + 2;
@@ -224,7 +278,32 @@ impl Template {
                 [v as f32, dr as f32, dy as f32, drr as f32, dyy as f32]
             })
             .collect();
-        Self { radius, h_rho, h_y, n_rho, n_y, t, rho_max, y_max }
+        let band = (0..n_y)
+            .map(|j| {
+                let row = &value[j * n_rho..(j + 1) * n_rho];
+                let inner = row.iter().position(|&v| v < 1.0 - EDGE_EPS);
+                let outer = row.iter().rposition(|&v| v > EDGE_EPS);
+                match (inner, outer) {
+                    (Some(a), Some(b)) => ((a as f64 - 1.0).max(0.0) * h_rho, (b as f64 + 1.0) * h_rho),
+                    _ => (0.0, -1.0),
+                }
+            })
+            .collect();
+        Self { radius, h_rho, h_y, n_rho, n_y, t, rho_max, y_max, band }
+    }
+
+    /// The ρ range of the shell for table heights |y| ∈ [lo, hi] (mm); empty if lo > hi.
+    fn band_over(&self, lo: f64, hi: f64) -> (f64, f64) {
+        let j0 = ((lo.max(0.0) / self.h_y).floor() as usize).min(self.n_y - 1);
+        let j1 = ((hi.max(0.0) / self.h_y).ceil() as usize + 1).min(self.n_y - 1);
+        let mut out = (f64::INFINITY, -1.0f64);
+        for &(a, b) in &self.band[j0..=j1] {
+            if b >= a {
+                out.0 = out.0.min(a);
+                out.1 = out.1.max(b);
+            }
+        }
+        out
     }
 
     /// Bilinear look-up of all five tables at (ρ, |y|); None beyond the table (liquid).
@@ -288,68 +367,119 @@ impl Template {
 pub struct Templates {
     pub species: [Template; 2],
     built_for: Model,
+    spacing: [f64; 2],
 }
 
 impl Templates {
-    pub fn new(model: &Model) -> Self {
+    /// Templates for `model` on voxels `voxel` (mm): tables at a tenth of a voxel.
+    pub fn new(model: &Model, voxel: [f64; 3]) -> Self {
+        let h_rho = voxel[0].min(voxel[2]) / 10.0;
+        let spacing = [h_rho, (voxel[1] / 10.0).min(2.0 * h_rho)];
+        Self::with_spacing(model, spacing)
+    }
+    fn with_spacing(model: &Model, spacing: [f64; 2]) -> Self {
         let (sp, sy) = (model.sigma[0], model.sigma[1]);
-        let t0 = Template::build(model.radius[0], sp, sy);
+        let t0 = Template::build(model.radius[0], sp, sy, spacing);
         let t1 = if (model.radius[1] - model.radius[0]).abs() < 1e-12 {
             t0.clone()
         } else {
-            Template::build(model.radius[1], sp, sy)
+            Template::build(model.radius[1], sp, sy, spacing)
         };
-        Self { species: [t0, t1], built_for: *model }
+        Self { species: [t0, t1], built_for: *model, spacing }
     }
     /// Rebuild if the model's radii or widths have moved since the last build.
     fn update(&mut self, model: &Model) {
         let b = &self.built_for;
-        let moved = (0..2).any(|k| (b.radius[k] - model.radius[k]).abs() > 1e-6 * model.radius[k])
+        // Radii are followed by moving the table's sphere radially; rebuild only when that shift grows.
+        let moved = (0..2).any(|k| (b.radius[k] - model.radius[k]).abs() > 0.01 * model.radius[k])
             || (0..2).any(|k| (b.sigma[k] - model.sigma[k]).abs() > 1e-6 * model.sigma[k]);
         if moved {
-            *self = Self::new(model);
+            *self = Self::with_spacing(model, self.spacing);
         }
     }
 }
 
+/// A neighbour's reach along one image row: the x interval (mm) where its model is not liquid.
+struct RowNeighbour<'a> {
+    c: [f64; 3],
+    radius: f64,
+    tpl: &'a Template,
+    lo: f64,
+    hi: f64,
+}
+
 /// Visit every voxel of sphere `s`'s shell (where its model is neither liquid nor solid), inside
-/// the volume: f(offset v, r, sample, outward normal, value).
+/// the volume: f(offset v, r, sample, outward normal, value, neighbours' model there).
 fn shell_voxels(
     img: &Array3<f32>,
     grid: &Grid,
     s: &Sphere,
-    tpl: &Template,
-    mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64),
+    tpls: &Templates,
+    nb: &[Neighbour],
+    sparse: bool,
+    mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64, f64),
 ) {
+    let tpl = &tpls.species[s.species];
     let (ny, nz, nx) = img.dim();
     let grow = s.radius - tpl.radius;
-    // The sphere's shell lies within these radii (the table's reach in each direction).
-    let rout = (tpl.rho_max.max(tpl.y_max) + grow).max(0.0);
-    let rout2 = rout * rout;
+    let slack = grow.abs() + tpl.h_rho.max(tpl.h_y);
     let dx = grid.voxel.dx();
-    let (j0, j1) = range(grid.slice_of_y(s.c[1] - tpl.y_max - grow), grid.slice_of_y(s.c[1] + tpl.y_max + grow), ny);
-    let rho_out = tpl.rho_max + grow;
-    let (k0, k1) = range(grid.row_of_z(s.c[2] + rho_out), grid.row_of_z(s.c[2] - rho_out), nz);
+    let y_reach = tpl.y_max + grow.max(0.0);
+    let rho_reach = tpl.rho_max + grow.max(0.0);
+    let (j0, j1) = range(grid.slice_of_y(s.c[1] - y_reach), grid.slice_of_y(s.c[1] + y_reach), ny);
+    let (k0, k1) = range(grid.row_of_z(s.c[2] + rho_reach), grid.row_of_z(s.c[2] - rho_reach), nz);
+    let mut row_nb: Vec<RowNeighbour> = Vec::with_capacity(nb.len());
     for j in j0..j1 {
-        let y = grid.y_of_slice(j as f64) - s.c[1];
+        let yv = grid.y_of_slice(j as f64);
+        let y = yv - s.c[1];
+        let (lo, hi) = tpl.band_over(y.abs() - slack, y.abs() + slack);
+        if hi < 0.0 {
+            continue;
+        }
+        let (lo, hi) = ((lo - slack).max(0.0), hi + slack);
         for k in k0..k1 {
-            let z = grid.z_of_row(k as f64) - s.c[2];
-            let rho2 = y * y + z * z;
-            if rho2 > rout2 || z.abs() > rho_out {
+            let zv = grid.z_of_row(k as f64);
+            let z = zv - s.c[2];
+            if z.abs() >= hi {
                 continue;
             }
-            let xo = (rho_out * rho_out - z * z).max(0.0).sqrt();
+            let xo = (hi * hi - z * z).sqrt();
+            let xi = if lo > z.abs() { (lo * lo - z * z).sqrt() } else { 0.0 };
+            row_nb.clear();
+            for q in nb {
+                let qt = &tpls.species[q.species];
+                let qg = (q.radius - qt.radius).max(0.0);
+                let (qy, qz) = (yv - q.c[1], zv - q.c[2]);
+                let reach = qt.rho_max + qg;
+                if qy.abs() < qt.y_max + qg && qz.abs() < reach {
+                    let h = (reach * reach - qz * qz).sqrt();
+                    row_nb.push(RowNeighbour { c: q.c, radius: q.radius, tpl: qt, lo: q.c[0] - h, hi: q.c[0] + h });
+                }
+            }
             let line = img.slice(ndarray::s![j, k, ..]);
             let line = line.as_slice().expect("rows are contiguous");
-            let (i0, i1) = range(grid.col_of_x(s.c[0] - xo), grid.col_of_x(s.c[0] + xo), nx);
-            for (i, &value) in line.iter().enumerate().take(i1).skip(i0) {
-                let x = (i as f64 + 0.5) * dx - s.c[0];
-                let r = (x * x + rho2).sqrt().max(1e-9);
-                if let Some((smp, n)) = tpl.sample([x, y, z], r, s.radius)
-                    && smp.value > EDGE_EPS
-                    && smp.value < 1.0 - EDGE_EPS
-                {
-                    f([x, y, z], r, &smp, n, value as f64);
+            for (a, b) in [(s.c[0] - xo, s.c[0] - xi), (s.c[0] + xi, s.c[0] + xo)] {
+                let (i0, i1) = range(grid.col_of_x(a), grid.col_of_x(b), nx);
+                for (i, &value) in line.iter().enumerate().take(i1).skip(i0) {
+                    // Early steps need direction, not precision: half the voxels (a checkerboard) do.
+                    if sparse && (i + j + k) % 2 == 1 {
+                        continue;
+                    }
+                    let xv = (i as f64 + 0.5) * dx;
+                    let x = xv - s.c[0];
+                    let r = (x * x + y * y + z * z).sqrt().max(1e-9);
+                    if let Some((smp, n)) = tpl.sample([x, y, z], r, s.radius)
+                        && smp.value > EDGE_EPS
+                        && smp.value < 1.0 - EDGE_EPS
+                    {
+                        let mut others = 0.0;
+                        for q in &row_nb {
+                            if xv > q.lo && xv < q.hi {
+                                others += q.tpl.value([xv - q.c[0], yv - q.c[1], zv - q.c[2]], q.radius);
+                            }
+                        }
+                        f([x, y, z], r, &smp, n, value as f64, others);
+                    }
                 }
             }
         }
@@ -368,8 +498,24 @@ struct Neighbour {
     species: usize,
 }
 
+impl Default for Accum {
+    fn default() -> Self {
+        Self {
+            g: [0.0; 4],
+            h: [[0.0; 4]; 4],
+            ss: 0.0,
+            n: 0,
+            sip: 0.0,
+            sip2: 0.0,
+            gm: [0.0; NS],
+            hm: [[0.0; NS]; NS],
+            hmp: [[0.0; 4]; NS],
+        }
+    }
+}
+
 /// Per-particle accumulation over its shell.
-#[derive(Default, Clone, Copy)]
+#[derive(Clone, Copy)]
 struct Accum {
     /// Unknowns: centre x, y, z and radius.
     g: [f64; 4],
@@ -380,10 +526,10 @@ struct Accum {
     sip: f64,
     sip2: f64,
     /// Shared parameters: amp, offset, radius (own species), σ_p², σ_y².
-    gm: [f64; 5],
-    hm: [[f64; 5]; 5],
+    gm: [f64; NS],
+    hm: [[f64; NS]; NS],
     /// Cross terms between the shared parameters and this particle's own unknowns.
-    hmp: [[f64; 4]; 5],
+    hmp: [[f64; 4]; NS],
 }
 
 fn neighbours(spheres: &[Sphere], reach_pad: f64, tree: &ImmutableKdTree<f64, 3>, n: usize) -> Vec<usize> {
@@ -410,6 +556,7 @@ fn accumulate(
     model: &Model,
     tpl: &Templates,
     with_model: bool,
+    sparse: bool,
 ) -> Accum {
     let own = &tpl.species[s.species];
     let r0 = s.radius;
@@ -434,26 +581,29 @@ fn accumulate(
         let m = [s.c[0] + v[0] * f, s.c[1] + v[1] * f, s.c[2] + v[2] * f];
         inside([s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]]).min(inside(m))
     };
-    shell_voxels(img, grid, s, own, |v, r, smp, n, value| {
+    shell_voxels(img, grid, s, tpl, nb, sparse, |v, r, smp, n, value, others| {
         let weight = if near_border { border_weight(v, r) } else { 1.0 };
         if weight == 0.0 {
             return;
         }
         let ip = smp.value;
-        let mut m = ip;
-        let p = [s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]];
-        for q in nb {
-            let w = [p[0] - q.c[0], p[1] - q.c[1], p[2] - q.c[2]];
-            m += tpl.species[q.species].value(w, q.radius);
-        }
+        let m = ip + others;
         // Blurred indicators of spheres that do not overlap add up to at most 1; where the sum of
         // models exceeds it, spheres overlap (or a fit has grown into its neighbour) and the scan
         // shows solid particle, which no small change of this sphere alters.
-        let others = m - ip;
         let clipped = m > 1.0;
         let m = m.min(1.0);
-        let d = model.offset + amp * m - value;
-        let f = if clipped { 0.0 } else { amp };
+        let p = [s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]];
+        let terms = Model::light_terms(p, ext);
+        let light = 1.0 + (0..NL).map(|i| model.light[i] * terms[i]).sum::<f64>();
+        // Normalised so particle ≈ 1: dark particles are where the lit liquid is missing.
+        let (shape, d_light, background) = if model.dark {
+            (1.0 - light * (1.0 - m), -(1.0 - m), 1.0 - light * (1.0 - others.min(1.0)))
+        } else {
+            (light * m, m, light * others)
+        };
+        let d = model.offset + amp * shape - value;
+        let f = if clipped { 0.0 } else { amp * light };
         // The model moves with the centre (−∇T) and, with the radius, out along the normal.
         let gn = smp.grad[0] * n[0] + smp.grad[1] * n[1] + smp.grad[2] * n[2];
         let k = (r0 - own.radius) / r;
@@ -471,13 +621,17 @@ fn accumulate(
         }
         acc.ss += d * d;
         acc.n += 1;
-        acc.sip += (value - model.offset - amp * others) * ip;
-        acc.sip2 += ip * ip;
+        acc.sip += (value - model.offset - amp * background) * light * ip;
+        acc.sip2 += (light * ip) * (light * ip);
         if with_model {
-            let jm = [m, 1.0, gr[3], f * smp.d_sp2, f * smp.d_sy2];
-            for a in 0..5 {
+            let mut jm = [0.0; NS];
+            jm[..5].copy_from_slice(&[shape, 1.0, gr[3], f * smp.d_sp2, f * smp.d_sy2]);
+            for i in 0..NL {
+                jm[5 + i] = amp * d_light * terms[i];
+            }
+            for a in 0..NS {
                 acc.gm[a] += weight * d * jm[a];
-                for b in a..5 {
+                for b in a..NS {
                     acc.hm[a][b] += weight * jm[a] * jm[b];
                 }
                 for b in 0..4 {
@@ -492,12 +646,34 @@ fn accumulate(
             acc.h[a][b] = acc.h[b][a];
         }
     }
-    for a in 0..5 {
+    for a in 0..NS {
         for b in 0..a {
             acc.hm[a][b] = acc.hm[b][a];
         }
     }
     acc
+}
+
+/// Terms of the illumination map: u, w, u², u·w, w² over the image plane (x, z scaled to [−1, 1]).
+const NL: usize = 5;
+/// Shared parameters seen from one voxel: amp, offset, own species' radius, σ_p², σ_y², the light.
+const NS: usize = 5 + NL;
+/// All shared parameters: amp, offset, R_small, R_large, σ_p², σ_y², the light.
+const NG: usize = 6 + NL;
+
+/// Spheres in the sample the model is first measured on.
+const MODEL_SAMPLE: usize = 300;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Model and a sample of spheres.
+    Sample,
+    /// Every sphere, model held.
+    Spread,
+    /// Model and every sphere.
+    Joint,
+    /// Every sphere, model held, until converged.
+    Settle,
 }
 
 /// Solve a small system with fixed size through `linalg::solve`.
@@ -528,18 +704,35 @@ pub fn refine(
     if spheres.is_empty() {
         return report;
     }
-    let mut templates = Templates::new(model);
+    let mut templates = Templates::new(model, grid.voxel.xyz());
     let mut accs: Vec<Accum> = vec![Accum::default(); spheres.len()];
     // A particle is re-fitted while it or a neighbour still moves; the others keep their last sums.
-    let mut active = vec![true; spheres.len()];
-    let mut moved = vec![f64::INFINITY; spheres.len()];
-    let mut model_settled = !settings.fit_model;
+    let mut active: Vec<bool> = spheres.iter().map(|s| !s.settled).collect();
+    let mut moved: Vec<f64> = spheres.iter().map(|s| if s.settled { 0.0 } else { f64::INFINITY }).collect();
+    // The model is measured first on a sample of spheres spread through the volume (their
+    // neighbours held where the χ² maps put them), then every sphere is refined with it, then model
+    // and spheres take joint steps until both settle, and the spheres settle once more.
+    let sample: Vec<bool> = {
+        let stride = spheres.len().div_ceil(MODEL_SAMPLE).max(1);
+        (0..spheres.len()).map(|n| n % stride == 0).collect()
+    };
+    let mut phase = if !settings.fit_model {
+        Phase::Settle
+    } else if spheres.len() > MODEL_SAMPLE {
+        Phase::Sample
+    } else {
+        Phase::Joint
+    };
+    let mut phase_iterations = 0;
+    let mut last_step = vec![[0.0f64; 3]; spheres.len()];
     // Residual variance for the radius prior's weight, updated as the fit improves.
     let mut sigma2 = 0.01;
     let mut species_radius = model.radius;
     let mut model_changed = f64::INFINITY;
-    for it in 0..settings.iterations.max(1) {
-        let with_model = !model_settled;
+    for it in 0..4 * settings.iterations.max(1) {
+        let with_model = matches!(phase, Phase::Sample | Phase::Joint);
+        let only_sample = phase == Phase::Sample;
+        let sparse = phase != Phase::Settle;
         let points: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
         let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&points).expect("finite positions");
         let snapshot: &[Sphere] = spheres;
@@ -548,19 +741,17 @@ pub fn refine(
         let fresh: Vec<(Accum, bool, bool)> = (0..snapshot.len())
             .into_par_iter()
             .map(|n| {
+                if only_sample && !sample[n] {
+                    return (previous[n], false, false);
+                }
                 let idx = neighbours(snapshot, pad, &tree, n);
-                let wake = with_model || active[n] || idx.iter().any(|&m| moved[m] > settings.tolerance);
-                // Isolated: no neighbour's shell reaches into this sphere's shell.
+                let wake = with_model || active[n] || idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance);
                 let s = &snapshot[n];
-                let isolated = idx.iter().all(|&m| {
-                    let q = &snapshot[m];
-                    let gap = dist(q.c, s.c) - q.radius - s.radius;
-                    gap > pad
-                });
+                let isolated = false;
                 if wake {
                     let nb: Vec<Neighbour> =
                         idx.iter().map(|&m| Neighbour { c: snapshot[m].c, radius: snapshot[m].radius, species: snapshot[m].species }).collect();
-                    (accumulate(img, grid, s, &nb, model, &templates, with_model), true, isolated)
+                    (accumulate(img, grid, s, &nb, model, &templates, with_model, sparse), true, isolated)
                 } else {
                     (previous[n], false, isolated)
                 }
@@ -607,18 +798,23 @@ pub fn refine(
             let before = *model;
             let step = model_step(spheres, &fresh, &systems, settings);
             apply_model_step(model, step, settings);
-            let d = [
+            let mut d = [0.0; NG];
+            d[..6].copy_from_slice(&[
                 model.amp - before.amp,
                 model.offset - before.offset,
                 model.radius[0] - before.radius[0],
                 model.radius[1] - before.radius[1],
                 model.sigma[0].powi(2) - before.sigma[0].powi(2),
                 model.sigma[1].powi(2) - before.sigma[1].powi(2),
-            ];
+            ]);
+            for i in 0..NL {
+                d[6 + i] = model.light[i] - before.light[i];
+            }
             let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1e-12);
             let change = (0..2)
                 .map(|a| rel(model.sigma[a], before.sigma[a]))
                 .chain([rel(model.amp, before.amp), rel(model.radius[0], before.radius[0])])
+                .chain((0..NL).map(|i| (model.light[i] - before.light[i]).abs()))
                 .fold(0.0f64, f64::max);
             model_changed = change;
             Some(d)
@@ -626,13 +822,15 @@ pub fn refine(
             None
         };
         let mut largest: f64 = 0.0;
-        for (n, (s, ((a, _, isolated), sys))) in spheres.iter_mut().zip(fresh.iter().zip(&systems)).enumerate() {
-            s.isolated = *isolated;
+        for (n, (s, ((a, fitted, _), sys))) in spheres.iter_mut().zip(fresh.iter().zip(&systems)).enumerate() {
+            if only_sample && !*fitted {
+                continue;
+            }
             moved[n] = 0.0;
             active[n] = false;
             let Some((h, mut g)) = *sys else { continue };
             if let Some(d) = applied {
-                let map = [0, 1, 2 + s.species, 4, 5];
+                let map = global_map(s.species);
                 for p in 0..4 {
                     for (q, &m) in map.iter().enumerate() {
                         g[p] += a.hmp[q][p] * d[m];
@@ -645,7 +843,15 @@ pub fn refine(
             let mean_r = species_radius[s.species];
             if let Some(step) = solve(h, g.map(|v| -v)) {
                 let len = (step[0] * step[0] + step[1] * step[1] + step[2] * step[2]).sqrt();
-                let scale = if len > settings.max_step { settings.max_step / len } else { 1.0 };
+                let mut scale = if len > settings.max_step { settings.max_step / len } else { 1.0 };
+                // Touching spheres whose shells share many voxels (along the sheet, where the blur is
+                // wide) step from the same state and overshoot each other (Jacobi); a step that turns
+                // back is halved, which damps the see-saw to a few iterations.
+                let p = last_step[n];
+                if p[0] * step[0] + p[1] * step[1] + p[2] * step[2] < 0.0 {
+                    scale *= 0.5;
+                }
+                last_step[n] = [step[0] * scale, step[1] * scale, step[2] * scale];
                 for p in 0..3 {
                     s.c[p] += step[p] * scale;
                 }
@@ -656,6 +862,16 @@ pub fn refine(
                 largest = largest.max(moved[n]);
             }
         }
+        let fresh_count = fresh.iter().filter(|f| f.1).count();
+        if std::env::var_os("RIMS_DEBUG").is_some() {
+            let mut order: Vec<usize> = (0..spheres.len()).collect();
+            order.sort_by(|&a, &b| moved[b].total_cmp(&moved[a]));
+            for &n in order.iter().take(3) {
+                let a = &fresh[n].0;
+                let c = if a.sip2 > 0.0 { a.sip / (model.amp * a.sip2) } else { 0.0 };
+                eprintln!("   moved {:.2e} contrast {c:.3} species {} n {} c {:?}", moved[n], spheres[n].species, a.n, spheres[n].c);
+            }
+        }
         accs = fresh.into_iter().map(|(a, _, _)| a).collect();
         let (ss, cnt): (f64, usize) = accs.iter().fold((0.0, 0), |(s, c), a| (s + a.ss, c + a.n));
         if cnt > 0 {
@@ -663,9 +879,21 @@ pub fn refine(
         }
         report.iterations = it + 1;
         report.steps.push(largest);
-        if with_model {
-            model_settled = model_changed < 1e-3;
-        }
+        if std::env::var_os("RIMS_DEBUG").is_some() { let woke = fresh_count; eprintln!("it {it} model {with_model} largest {largest:.2e} woke {woke} sigma {:?} amp {:.4} changed {model_changed:.2e} rms {:.4}", model.sigma, model.amp, sigma2.sqrt()); }
+        phase_iterations += 1;
+        let limit = phase_iterations >= settings.iterations.max(1);
+        let next = match phase {
+            Phase::Sample if model_changed < 2e-3 || limit => {
+                // Every sphere now starts from the sample's model.
+                active.iter_mut().for_each(|a| *a = true);
+                moved.iter_mut().for_each(|m| *m = f64::INFINITY);
+                Some(Phase::Spread)
+            }
+            Phase::Spread if largest < 30.0 * settings.tolerance || limit => Some(Phase::Joint),
+            Phase::Joint if model_changed < 2e-3 || phase_iterations >= 3 || limit => Some(Phase::Settle),
+            Phase::Settle if largest < settings.tolerance || limit => None,
+            p => Some(p),
+        };
         if settings.radius_prior.is_some() {
             species_radius = mean_radii(spheres, model.radius);
             model.radius = species_radius;
@@ -676,13 +904,22 @@ pub fn refine(
             species_radius = model.radius;
         }
         templates.update(model);
-        if largest < settings.tolerance && model_settled && it > 0 {
-            break;
+        match next {
+            None => break,
+            Some(p) if p != phase => {
+                phase = p;
+                phase_iterations = 0;
+            }
+            Some(_) => {}
         }
     }
-    // Final residuals and uncertainties from the last accumulation.
-    report.rms_residual = sigma2.sqrt();
+
+    // Final residuals and uncertainties from each sphere's last accumulation; a sphere this call
+    // never woke keeps the figures of the call that did.
     for (s, a) in spheres.iter_mut().zip(&accs) {
+        if a.n == 0 && s.settled {
+            continue;
+        }
         s.voxels = a.n;
         s.contrast = if a.sip2 > 0.0 { a.sip / (model.amp * a.sip2) } else { 0.0 };
         s.residual = if a.n > 0 { (a.ss / a.n as f64).sqrt() } else { f64::INFINITY };
@@ -692,12 +929,15 @@ pub fn refine(
             _ => f64::INFINITY,
         };
     }
+    let (ss, n) = spheres
+        .iter()
+        .filter(|s| s.residual.is_finite())
+        .fold((0.0, 0usize), |(ss, n), s| (ss + s.residual * s.residual * s.voxels as f64, n + s.voxels));
+    report.rms_residual = if n > 0 { (ss / n as f64).sqrt() } else { sigma2.sqrt() };
+    spheres.iter_mut().for_each(|s| s.settled = true);
     report
 }
 
-fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
-}
 
 /// Mean radius of each species (the previous value where a species has no particle).
 fn mean_radii(spheres: &[Sphere], previous: [f64; 2]) -> [f64; 2] {
@@ -719,14 +959,14 @@ fn model_step(
     fresh: &[(Accum, bool, bool)],
     systems: &[Option<([[f64; 4]; 4], [f64; 4])>],
     settings: &RefineSettings,
-) -> Option<[f64; 6]> {
-    let mut h = [[0.0f64; 6]; 6];
-    let mut g = [0.0f64; 6];
+) -> Option<[f64; NG]> {
+    let mut h = [[0.0f64; NG]; NG];
+    let mut g = [0.0f64; NG];
     let mut count = [0usize; 2];
     for ((s, (a, _, _)), sys) in spheres.iter().zip(fresh).zip(systems) {
         let Some((hp, gp)) = sys else { continue };
         count[s.species] += 1;
-        let map = [0, 1, 2 + s.species, 4, 5];
+        let map = global_map(s.species);
         let Some(inv) = crate::linalg::inverse(&hp.iter().map(|r| r.to_vec()).collect::<Vec<_>>()) else {
             continue;
         };
@@ -736,20 +976,20 @@ fn model_step(
                 row[3] = 0.0;
             }
         }
-        // H_pp⁻¹ H_pθ (4×5) and H_pp⁻¹ g_p.
-        let x: Vec<[f64; 5]> = (0..4)
+        // H_pp⁻¹ H_pθ (4×NS) and H_pp⁻¹ g_p.
+        let x: Vec<[f64; NS]> = (0..4)
             .map(|p| {
-                let mut col = [0.0; 5];
-                for q in 0..5 {
+                let mut col = [0.0; NS];
+                for q in 0..NS {
                     col[q] = (0..4).map(|k| inv[p][k] * hmp[q][k]).sum();
                 }
                 col
             })
             .collect();
         let y: [f64; 4] = [0, 1, 2, 3].map(|p| (0..4).map(|k| inv[p][k] * gp[k]).sum());
-        for p in 0..5 {
+        for p in 0..NS {
             g[map[p]] += a.gm[p] - (0..4).map(|k| hmp[p][k] * y[k]).sum::<f64>();
-            for q in 0..5 {
+            for q in 0..NS {
                 h[map[p]][map[q]] += a.hm[p][q] - (0..4).map(|k| hmp[p][k] * x[k][q]).sum::<f64>();
             }
         }
@@ -758,7 +998,17 @@ fn model_step(
     for sp in 0..2 {
         if count[sp] == 0 || settings.radius_prior.is_some() {
             let idx = 2 + sp;
-            for p in 0..6 {
+            for p in 0..NG {
+                h[idx][p] = 0.0;
+                h[p][idx] = 0.0;
+            }
+            h[idx][idx] = 1.0;
+            g[idx] = 0.0;
+        }
+    }
+    if !settings.fit_light {
+        for idx in 6..NG {
+            for p in 0..NG {
                 h[idx][p] = 0.0;
                 h[p][idx] = 0.0;
             }
@@ -773,7 +1023,7 @@ fn model_step(
 }
 
 /// Apply a shared-parameter step, capping relative changes so one step cannot wreck the model.
-fn apply_model_step(model: &mut Model, step: Option<[f64; 6]>, settings: &RefineSettings) {
+fn apply_model_step(model: &mut Model, step: Option<[f64; NG]>, settings: &RefineSettings) {
     let Some(step) = step else { return };
     let cap = |v: f64, dv: f64, rel: f64| v + dv.clamp(-rel * v.abs().max(1e-6), rel * v.abs().max(1e-6));
     model.amp = cap(model.amp, step[0], 0.2);
@@ -786,6 +1036,21 @@ fn apply_model_step(model: &mut Model, step: Option<[f64; 6]>, settings: &Refine
         let next = (s2 + step[4 + a].clamp(-0.5 * s2, 3.0 * s2)).max(settings.min_sigma.powi(2));
         model.sigma[a] = next.sqrt();
     }
+    if settings.fit_light {
+        for i in 0..NL {
+            model.light[i] += step[6 + i].clamp(-0.2, 0.2);
+        }
+    }
+}
+
+/// Where a voxel's shared-parameter entries go in the global vector.
+fn global_map(species: usize) -> [usize; NS] {
+    let mut map = [0; NS];
+    map[..5].copy_from_slice(&[0, 1, 2 + species, 4, 5]);
+    for i in 0..NL {
+        map[5 + i] = 6 + i;
+    }
+    map
 }
 
 #[cfg(test)]
@@ -797,7 +1062,7 @@ mod tests {
     fn template_matches_the_isotropic_closed_form() {
         // A ball blurred by an isotropic Gaussian has a closed form (no approximation).
         let (r0, s) = (2.0, 0.3);
-        let t = Template::build(r0, s, s);
+        let t = Template::build(r0, s, s, [0.01, 0.01]);
         let exact = |r: f64| {
             let q = std::f64::consts::SQRT_2 * s;
             0.5 * (libm::erf((r0 - r) / q) + libm::erf((r0 + r) / q))
@@ -817,7 +1082,7 @@ mod tests {
 
     #[test]
     fn sample_derivatives_match_finite_differences() {
-        let t = Template::build(1.0, 0.12, 0.35);
+        let t = Template::build(1.0, 0.12, 0.35, [0.01, 0.01]);
         let v = [0.7, 0.5, -0.45];
         let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
         let (smp, _) = t.sample(v, norm(v), 1.02).unwrap();
@@ -830,7 +1095,7 @@ mod tests {
             assert!((fd - smp.grad[a]).abs() < 0.02 * smp.grad[a].abs().max(0.1), "axis {a}: {fd} vs {}", smp.grad[a]);
         }
         // Heat equation: ∂T/∂σ_y² = ½ ∂²T/∂y².
-        let (tp, tm) = (Template::build(1.0, 0.12, (0.35f64.powi(2) + 1e-3).sqrt()), Template::build(1.0, 0.12, (0.35f64.powi(2) - 1e-3).sqrt()));
+        let (tp, tm) = (Template::build(1.0, 0.12, (0.35f64.powi(2) + 1e-3).sqrt(), [0.01, 0.01]), Template::build(1.0, 0.12, (0.35f64.powi(2) - 1e-3).sqrt(), [0.01, 0.01]));
         let fd = (tp.value(v, 1.0) - tm.value(v, 1.0)) / 2e-3;
         let (s0, _) = t.sample(v, norm(v), 1.0).unwrap();
         assert!((fd - s0.d_sy2).abs() < 0.05 * fd.abs().max(0.05), "{fd} vs {}", s0.d_sy2);
@@ -840,9 +1105,9 @@ mod tests {
     #[test]
     fn recovers_its_own_model() {
         let grid = Grid::new(VoxelSize::isotropic(0.2).unwrap(), 50, 50, 50);
-        let truth = Model { radius: [1.0, 2.0], sigma: [0.12, 0.3], amp: 1.0, offset: 0.0 };
+        let truth = Model::new([1.0, 2.0], [0.12, 0.3], true);
         let centres = [([4.1, 5.03, 4.97], 1.05), ([6.2, 5.0, 5.1], 0.97)];
-        let tpl = Template::build(1.0, 0.12, 0.3);
+        let tpl = Template::build(1.0, 0.12, 0.3, [0.02, 0.02]);
         let mut img = Array3::<f32>::zeros(grid.shape());
         for ((j, k, i), v) in img.indexed_iter_mut() {
             let p = grid.to_mm([j as f64, k as f64, i as f64]);
@@ -860,7 +1125,7 @@ mod tests {
                 sigma: 0.0,
                 voxels: 0,
                 contrast: 0.0,
-                isolated: false,
+                settled: false,
             })
             .collect();
         let mut model = Model { sigma: [0.1, 0.1], ..truth };
@@ -871,6 +1136,7 @@ mod tests {
             tolerance: 1e-5,
             max_step: 0.2,
             min_sigma: 0.01,
+            fit_light: false,
         };
         let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
         for (s, (c, r0)) in spheres.iter().zip(centres) {
