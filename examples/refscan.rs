@@ -18,7 +18,10 @@ use rims::table::{Particle, Positions, Species};
 use rims::volume::Volume;
 
 fn triple(v: &str) -> Result<[f64; 3], String> {
-    let p: Vec<f64> = v.split(',').map(|t| t.trim().parse::<f64>().map_err(|e| format!("{v}: {e}"))).collect::<Result<_, _>>()?;
+    let p: Vec<f64> = v
+        .split(',')
+        .map(|t| t.trim().parse::<f64>().map_err(|e| format!("{v}: {e}")))
+        .collect::<Result<_, _>>()?;
     p.try_into().map_err(|_| format!("{v}: expected three numbers"))
 }
 

@@ -7,13 +7,15 @@ use ndarray::{Axis, Zip};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-/// Whether particles are darker (RIMS with dyed liquid, the default) or brighter than the liquid.
+/// Whether particles are darker (RIMS with dyed liquid) or brighter than the liquid, or found out
+/// from the scan (both tried, the better fit kept: the default).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Polarity {
-    #[default]
     Dark,
     Bright,
+    #[default]
+    Auto,
 }
 
 /// An optional step: never, always, or when the data show the defect.
@@ -51,7 +53,7 @@ pub struct PreprocessSettings {
 
 impl Default for PreprocessSettings {
     fn default() -> Self {
-        Self { polarity: Polarity::Dark, flatten: Toggle::Auto, destreak: Toggle::Auto, auto_threshold: 0.02 }
+        Self { polarity: Polarity::Auto, flatten: Toggle::Auto, destreak: Toggle::Auto, auto_threshold: 0.02 }
     }
 }
 
@@ -81,6 +83,10 @@ pub struct PreprocessReport {
     /// Relative standard deviation of the per-line stripe factors, and whether they were divided out.
     pub streak_spread: f32,
     pub destreaked: bool,
+    /// The polarity the scan was located with, and the share of the scan's variance left unexplained
+    /// by the candidates found as dark and as bright particles (both measured when `Auto`).
+    pub polarity: Polarity,
+    pub polarity_fit: [f32; 2],
 }
 
 /// `Auto` flattening divides the light map out only above this spread (p95/p5 − 1); below it the
@@ -216,8 +222,9 @@ pub fn preprocess(
         return Err(PreprocessError::NoContrast { lo: sample[0], hi: sample[0], noise: 0.0 });
     };
     // One code path for both polarities: everything below works with the particle and liquid levels.
+    // `Auto` is normalised as dark here; locate tries the other polarity on the result.
     let (particle, liquid) = match settings.polarity {
-        Polarity::Dark => (m0, m1),
+        Polarity::Dark | Polarity::Auto => (m0, m1),
         Polarity::Bright => (m1, m0),
     };
     let noise = noise_sigma(vol);
@@ -325,7 +332,8 @@ pub fn preprocess(
         let global = if finite.is_empty() { 1.0 } else { finite.iter().sum::<f32>() / finite.len() as f32 };
         let slice_level: Vec<f32> = (0..ny)
             .map(|j| {
-                let t: Vec<f32> = trend[j * nz..(j + 1) * nz].iter().copied().filter(|v| v.is_finite()).collect();
+                let t: Vec<f32> =
+                    trend[j * nz..(j + 1) * nz].iter().copied().filter(|v| v.is_finite()).collect();
                 if t.is_empty() { 1.0 } else { t.iter().sum::<f32>() / t.len() as f32 / global }
             })
             .collect();
@@ -356,6 +364,8 @@ pub fn preprocess(
         flattened,
         streak_spread,
         destreaked,
+        polarity: if settings.polarity == Polarity::Bright { Polarity::Bright } else { Polarity::Dark },
+        polarity_fit: [f32::INFINITY; 2],
     })
 }
 

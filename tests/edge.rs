@@ -107,8 +107,13 @@ fn pooled_f1(name: &str) -> f64 {
 fn light_lost_across_the_box_is_a_poor_fit_warning() {
     // Attenuation length 7 mm over a 16 mm box: the far side gets 10 % of the light, a third of the
     // spheres are missed, and the fit residual sits well above the noise.
+    // Either refused outright (the candidates explain too little of the scan) or located with the
+    // poor-fit warning: never silently wrong.
     let (ok, err) = render_and_locate("att7", "16,16,16", "0.25,0.25,0.25", "2,4", &["--attenuation", "7"]);
-    assert!(ok, "{err}");
+    if !ok {
+        assert!(err.contains("unexplained") && err.lines().count() == 1, "{err}");
+        return;
+    }
     let f1 = pooled_f1("att7");
     assert!(f1 < 0.9, "scene no longer beyond the breaking point: F1 {f1}");
     assert!(err.contains("poor fit") && err.contains("noise level"), "F1 {f1} without a warning: {err}");

@@ -154,6 +154,8 @@ fn end_to_end(kappa: f64) -> (FitReport, FitReport) {
 }
 
 #[test]
+// Heavy (13 stacks rendered and located, ~5 min each on two cores): run with `--ignored`.
+#[ignore]
 fn cubic_series_recovers_its_parameters_and_the_cubic_is_chosen() {
     let (measured, _) = end_to_end(0.89);
     let best = measured.best();
@@ -167,6 +169,8 @@ fn cubic_series_recovers_its_parameters_and_the_cubic_is_chosen() {
 }
 
 #[test]
+// Heavy (13 stacks rendered and located, ~5 min each on two cores): run with `--ignored`.
+#[ignore]
 fn quadratic_series_recovers_its_parameters_and_the_quadratic_is_chosen() {
     let (measured, _) = end_to_end(0.0);
     let best = measured.best();

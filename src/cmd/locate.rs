@@ -39,9 +39,12 @@ pub struct LocateArgs {
     /// Output positions table (CSV).
     #[arg(long)]
     out: PathBuf,
-    /// Particles are brighter than the liquid.
-    #[arg(long)]
+    /// Particles are brighter than the liquid (default: found from the scan, both tried).
+    #[arg(long, conflicts_with = "dark")]
     bright: bool,
+    /// Particles are darker than the liquid (default: found from the scan, both tried).
+    #[arg(long)]
+    dark: bool,
     /// Block size of the coarse χ² maps: `auto` or a whole number of voxels (1 = full resolution).
     #[arg(long, default_value = "auto", value_parser = parse_coarsen)]
     coarsen: Coarsen,
@@ -86,7 +89,13 @@ impl LocateArgs {
             fixed_radii: self.fixed_radii,
             residual_rounds: self.residual_rounds,
             preprocess: PreprocessSettings {
-                polarity: if self.bright { Polarity::Bright } else { Polarity::Dark },
+                polarity: if self.bright {
+                    Polarity::Bright
+                } else if self.dark {
+                    Polarity::Dark
+                } else {
+                    Polarity::Auto
+                },
                 flatten: self.flatten,
                 destreak: self.destreak,
                 ..Default::default()
@@ -127,7 +136,15 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
         let r = &result.report;
         bar.suspend(|| {
             g.say(format!(
-                "frame {frame}: {} small + {} large spheres ({} from the residual); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}",
+                "frame {frame}: {} particles{}; {} small + {} large spheres ({} from the residual); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}",
+                match r.preprocess.polarity {
+                    Polarity::Bright => "bright",
+                    _ => "dark",
+                },
+                match r.preprocess.polarity_fit {
+                    [d, b] if d.is_finite() && b.is_finite() => format!(" (candidates leave {:.0} % of the variance unexplained as dark, {:.0} % as bright)", 100.0 * d, 100.0 * b),
+                    _ => String::new(),
+                },
                 r.count[0],
                 r.count[1],
                 r.from_residual,

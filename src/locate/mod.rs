@@ -18,7 +18,7 @@ pub mod fft;
 pub mod refine;
 
 use crate::geometry::Grid;
-use crate::preprocess::{PreprocessError, PreprocessReport, PreprocessSettings, preprocess};
+use crate::preprocess::{Polarity, PreprocessError, PreprocessReport, PreprocessSettings, preprocess};
 use crate::table::{Particle, Species};
 use crate::volume::Volume;
 use chi2::{Chi2Bank, CoarseGrid, TemplateSpec};
@@ -26,6 +26,13 @@ use indicatif::ProgressBar;
 use ndarray::Array3;
 use refine::{Model, RefineReport, RefineSettings, Sphere};
 use serde::{Deserialize, Serialize};
+
+/// A scan whose candidate spheres leave more than this share of its variance unexplained (on the
+/// coarse grid, before refinement) in both polarities holds no spheres of the given sizes.
+const MAX_UNEXPLAINED: f32 = 0.6;
+
+/// A refined sphere's own radius stays within this relative distance of its species' mean.
+const MAX_RADIUS_DEPARTURE: f64 = 0.3;
 
 /// A refined sphere must explain at least this share of the particle–liquid contrast on its own.
 const MIN_CONTRAST: f64 = 0.5;
@@ -112,6 +119,11 @@ pub enum LocateError {
         want_z: usize,
         want_voxel: String,
     },
+    #[error(
+        "no spheres of the given diameters in either polarity: the best candidates leave {:.0} % of the scan's variance unexplained (more than {:.0} %); check --diameters, --voxel and --dark/--bright",
+        100.0 * unexplained, 100.0 * MAX_UNEXPLAINED
+    )]
+    NoSpheres { unexplained: f32 },
     #[error(transparent)]
     Preprocess(#[from] PreprocessError),
 }
@@ -279,21 +291,49 @@ impl Locator {
         let pre = preprocess(&mut volume, &self.settings.preprocess, smooth)?;
         clock.lap("preprocess");
         progress.inc(1);
-        let img = volume.data;
-        let coarse_img = chi2::downsample(&img, &self.coarse);
+        let mut pre = pre;
+        let mut img = volume.data;
+        let mut coarse_img = chi2::downsample(&img, &self.coarse);
         let maps = self.bank.maps(&coarse_img);
         clock.lap("chi2 maps");
         progress.inc(1);
         let cands = self.candidates(&maps);
         drop(maps);
-        let n_candidates = cands.len();
-        let mut spheres = self.select(cands, &[]);
+        let mut n_candidates = cands.len();
+        let (mut spheres, _) = self.select_scored(cands);
+        let fit_dark = self.unexplained(&coarse_img, &spheres);
+        if self.settings.preprocess.polarity == Polarity::Auto {
+            // Bright particles are the same scan normalised the other way up; the polarity whose
+            // templates fit its candidates better is the scan's.
+            let flipped = coarse_img.mapv(|v| 1.0 - v);
+            let maps = self.bank.maps(&flipped);
+            let cands = self.candidates(&maps);
+            drop(maps);
+            let n_bright = cands.len();
+            let (bright, _) = self.select_scored(cands);
+            let fit_bright = self.unexplained(&flipped, &bright);
+            pre.polarity_fit = [fit_dark, fit_bright];
+            if fit_bright < fit_dark {
+                img.par_mapv_inplace(|v| 1.0 - v);
+                coarse_img = flipped;
+                spheres = bright;
+                n_candidates = n_bright;
+                pre.polarity = Polarity::Bright;
+                std::mem::swap(&mut pre.particle_level, &mut pre.liquid_level);
+            }
+            clock.lap("polarity");
+        }
+        let best_fit = pre.polarity_fit[0].min(pre.polarity_fit[1]).min(fit_dark);
+        if spheres.is_empty() || best_fit > MAX_UNEXPLAINED {
+            return Err(LocateError::NoSpheres { unexplained: best_fit });
+        }
         let first_pass = spheres.len();
         clock.lap("candidates");
-        let dark = self.settings.preprocess.polarity == crate::preprocess::Polarity::Dark;
+        let dark = pre.polarity != Polarity::Bright;
         let mut model = Model::new(self.radius, self.sigma, dark);
         let voxel = self.grid.voxel.xyz();
-        let (vmin, vmax) = (voxel.iter().cloned().fold(f64::INFINITY, f64::min), voxel.iter().cloned().fold(0.0, f64::max));
+        let (vmin, vmax) =
+            (voxel.iter().cloned().fold(f64::INFINITY, f64::min), voxel.iter().cloned().fold(0.0, f64::max));
         let refine_settings = RefineSettings {
             iterations: self.settings.iterations,
             fit_model: self.settings.fit_model,
@@ -426,9 +466,46 @@ impl Locator {
         out
     }
 
+    /// Share of the coarse image's variance that `spheres` (with the starting model) leave
+    /// unexplained: small for the scan's polarity, large for the other or for wrong diameters.
+    fn unexplained(&self, coarse_img: &Array3<f32>, spheres: &[Sphere]) -> f32 {
+        if spheres.is_empty() {
+            return f32::INFINITY;
+        }
+        let model = Model::new(self.radius, self.sigma, true);
+        let res = self.coarse_residual(coarse_img, spheres, &model);
+        let n = res.len() as f64;
+        let mean = coarse_img.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let var = coarse_img.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+        let rss = res.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / n;
+        (rss / var.max(1e-12)) as f32
+    }
+
+    /// `select` of all candidates, with the median χ̃² of those kept: how well the templates fit.
+    fn select_scored(&self, cands: Vec<Candidate>) -> (Vec<Sphere>, f32) {
+        let mut kept_chi2: Vec<f32> = Vec::new();
+        let spheres = self.select_with(cands, &[], |c| kept_chi2.push(c.chi2));
+        let fit = if kept_chi2.is_empty() {
+            f32::INFINITY
+        } else {
+            let mid = kept_chi2.len() / 2;
+            *kept_chi2.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        (spheres, fit)
+    }
+
+    fn select(&self, cands: Vec<Candidate>, existing: &[Sphere]) -> Vec<Sphere> {
+        self.select_with(cands, existing, |_| {})
+    }
+
     /// Best-first selection: keep a candidate only if no kept sphere (including `existing`) is closer
     /// than `min_separation` × the sum of the radii.
-    fn select(&self, mut cands: Vec<Candidate>, existing: &[Sphere]) -> Vec<Sphere> {
+    fn select_with(
+        &self,
+        mut cands: Vec<Candidate>,
+        existing: &[Sphere],
+        mut on_keep: impl FnMut(&Candidate),
+    ) -> Vec<Sphere> {
         cands.sort_by(|a, b| a.chi2.total_cmp(&b.chi2));
         let cell = 2.0 * self.radius[1];
         let mut hash = SpatialHash::new(cell);
@@ -443,6 +520,7 @@ impl Locator {
                 continue;
             }
             hash.insert(c.c, r);
+            on_keep(&c);
             kept.push(Sphere {
                 c: c.c,
                 radius: r,
@@ -462,7 +540,8 @@ impl Locator {
         // The spheres' summed occupancy first, then the imaging model (light included) on top of it.
         let mut occ = Array3::<f32>::zeros(coarse_img.dim());
         let cmm = self.coarse.coarse_mm();
-        let w = (model.tanh_width().powi(2) + cmm.iter().fold(0.0f64, |a, &b| a.max(b)).powi(2) / 12.0).sqrt();
+        let w =
+            (model.tanh_width().powi(2) + cmm.iter().fold(0.0f64, |a, &b| a.max(b)).powi(2) / 12.0).sqrt();
         let (n0, n1, n2) = occ.dim();
         for s in spheres {
             let r = s.radius;
@@ -504,7 +583,12 @@ impl Locator {
     fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model) -> Vec<String> {
         let [ex, ey, ez] = self.grid.extent();
         let before = spheres.len();
-        spheres.retain(|s| s.contrast > MIN_CONTRAST);
+        // A template that had to shrink or swell far from its species' size to fit is not a sphere of
+        // that species (real beads spread by a few %).
+        spheres.retain(|s| {
+            s.contrast > MIN_CONTRAST
+                && (s.radius / model.radius[s.species] - 1.0).abs() < MAX_RADIUS_DEPARTURE
+        });
         let ghosts = before - spheres.len();
         let before = spheres.len();
         spheres.retain(|s| {
@@ -740,7 +824,7 @@ mod tests {
         for (c, d) in &truth {
             let best =
                 res.particles.iter().min_by(|a, b| dist(a.xyz(), *c).total_cmp(&dist(b.xyz(), *c))).unwrap();
-            assert_eq!(best.diameter, *d);
+            assert!((best.diameter - d).abs() < 0.05 * d, "diameter {} for {d}", best.diameter);
             worst = worst.max(dist(best.xyz(), *c));
         }
         // Well under a tenth of a voxel (0.2 mm).

@@ -317,7 +317,8 @@ impl Template {
         let (i, j) = ((fi as usize).min(self.n_rho - 2), (fj as usize).min(self.n_y - 2));
         let (a, b) = (fi - i as f64, fj - j as f64);
         let base = j * self.n_rho + i;
-        let (t00, t01, t10, t11) = (&self.t[base], &self.t[base + 1], &self.t[base + self.n_rho], &self.t[base + self.n_rho + 1]);
+        let (t00, t01, t10, t11) =
+            (&self.t[base], &self.t[base + 1], &self.t[base + self.n_rho], &self.t[base + self.n_rho + 1]);
         let mut out = [0.0; 5];
         for q in 0..5 {
             out[q] = (1.0 - b) * ((1.0 - a) * t00[q] as f64 + a * t01[q] as f64)
@@ -340,8 +341,12 @@ impl Template {
         let (i, j) = ((fi as usize).min(self.n_rho - 2), (fj as usize).min(self.n_y - 2));
         let (a, b) = (fi - i as f64, fj - j as f64);
         let base = j * self.n_rho + i;
-        let (t00, t01, t10, t11) =
-            (self.t[base][0], self.t[base + 1][0], self.t[base + self.n_rho][0], self.t[base + self.n_rho + 1][0]);
+        let (t00, t01, t10, t11) = (
+            self.t[base][0],
+            self.t[base + 1][0],
+            self.t[base + self.n_rho][0],
+            self.t[base + self.n_rho + 1][0],
+        );
         (1.0 - b) * ((1.0 - a) * t00 as f64 + a * t01 as f64) + b * ((1.0 - a) * t10 as f64 + a * t11 as f64)
     }
 
@@ -453,7 +458,13 @@ fn shell_voxels(
                 let reach = qt.rho_max + qg;
                 if qy.abs() < qt.y_max + qg && qz.abs() < reach {
                     let h = (reach * reach - qz * qz).sqrt();
-                    row_nb.push(RowNeighbour { c: q.c, radius: q.radius, tpl: qt, lo: q.c[0] - h, hi: q.c[0] + h });
+                    row_nb.push(RowNeighbour {
+                        c: q.c,
+                        radius: q.radius,
+                        tpl: qt,
+                        lo: q.c[0] - h,
+                        hi: q.c[0] + h,
+                    });
                 }
             }
             let line = img.slice(ndarray::s![j, k, ..]);
@@ -574,7 +585,9 @@ fn accumulate(
     let reach = [own.rho_max, own.y_max, own.rho_max];
     let near_border = (0..3).any(|a| s.c[a] - reach[a] < margin[a] || s.c[a] + reach[a] > ext[a] - margin[a]);
     let inside = |p: [f64; 3]| {
-        (0..3).map(|a| ((p[a].min(ext[a] - p[a]) - margin[a]) / vox[a] + 0.5).clamp(0.0, 1.0)).fold(1.0, f64::min)
+        (0..3)
+            .map(|a| ((p[a].min(ext[a] - p[a]) - margin[a]) / vox[a] + 0.5).clamp(0.0, 1.0))
+            .fold(1.0, f64::min)
     };
     let border_weight = |v: [f64; 3], r: f64| {
         let f = (2.0 * r0 - r) / r;
@@ -724,6 +737,7 @@ pub fn refine(
         Phase::Joint
     };
     let mut phase_iterations = 0;
+    let sampled = phase == Phase::Sample;
     let mut last_step = vec![[0.0f64; 3]; spheres.len()];
     // Residual variance for the radius prior's weight, updated as the fit improves.
     let mut sigma2 = 0.01;
@@ -745,12 +759,19 @@ pub fn refine(
                     return (previous[n], false, false);
                 }
                 let idx = neighbours(snapshot, pad, &tree, n);
-                let wake = with_model || active[n] || idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance);
+                let wake =
+                    with_model || active[n] || idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance);
                 let s = &snapshot[n];
                 let isolated = false;
                 if wake {
-                    let nb: Vec<Neighbour> =
-                        idx.iter().map(|&m| Neighbour { c: snapshot[m].c, radius: snapshot[m].radius, species: snapshot[m].species }).collect();
+                    let nb: Vec<Neighbour> = idx
+                        .iter()
+                        .map(|&m| Neighbour {
+                            c: snapshot[m].c,
+                            radius: snapshot[m].radius,
+                            species: snapshot[m].species,
+                        })
+                        .collect();
                     (accumulate(img, grid, s, &nb, model, &templates, with_model, sparse), true, isolated)
                 } else {
                     (previous[n], false, isolated)
@@ -822,7 +843,8 @@ pub fn refine(
             None
         };
         let mut largest: f64 = 0.0;
-        for (n, (s, ((a, fitted, _), sys))) in spheres.iter_mut().zip(fresh.iter().zip(&systems)).enumerate() {
+        for (n, (s, ((a, fitted, _), sys))) in spheres.iter_mut().zip(fresh.iter().zip(&systems)).enumerate()
+        {
             if only_sample && !*fitted {
                 continue;
             }
@@ -862,16 +884,6 @@ pub fn refine(
                 largest = largest.max(moved[n]);
             }
         }
-        let fresh_count = fresh.iter().filter(|f| f.1).count();
-        if std::env::var_os("RIMS_DEBUG").is_some() {
-            let mut order: Vec<usize> = (0..spheres.len()).collect();
-            order.sort_by(|&a, &b| moved[b].total_cmp(&moved[a]));
-            for &n in order.iter().take(3) {
-                let a = &fresh[n].0;
-                let c = if a.sip2 > 0.0 { a.sip / (model.amp * a.sip2) } else { 0.0 };
-                eprintln!("   moved {:.2e} contrast {c:.3} species {} n {} c {:?}", moved[n], spheres[n].species, a.n, spheres[n].c);
-            }
-        }
         accs = fresh.into_iter().map(|(a, _, _)| a).collect();
         let (ss, cnt): (f64, usize) = accs.iter().fold((0.0, 0), |(s, c), a| (s + a.ss, c + a.n));
         if cnt > 0 {
@@ -879,7 +891,6 @@ pub fn refine(
         }
         report.iterations = it + 1;
         report.steps.push(largest);
-        if std::env::var_os("RIMS_DEBUG").is_some() { let woke = fresh_count; eprintln!("it {it} model {with_model} largest {largest:.2e} woke {woke} sigma {:?} amp {:.4} changed {model_changed:.2e} rms {:.4}", model.sigma, model.amp, sigma2.sqrt()); }
         phase_iterations += 1;
         let limit = phase_iterations >= settings.iterations.max(1);
         let next = match phase {
@@ -890,7 +901,10 @@ pub fn refine(
                 Some(Phase::Spread)
             }
             Phase::Spread if largest < 30.0 * settings.tolerance || limit => Some(Phase::Joint),
-            Phase::Joint if model_changed < 2e-3 || phase_iterations >= 3 || limit => Some(Phase::Settle),
+            // After the sample's fit the joint steps only polish the model.
+            Phase::Joint if model_changed < 2e-3 || (sampled && phase_iterations >= 3) || limit => {
+                Some(Phase::Settle)
+            }
             Phase::Settle if largest < settings.tolerance || limit => None,
             p => Some(p),
         };
@@ -937,7 +951,6 @@ pub fn refine(
     spheres.iter_mut().for_each(|s| s.settled = true);
     report
 }
-
 
 /// Mean radius of each species (the previous value where a species has no particle).
 fn mean_radii(spheres: &[Sphere], previous: [f64; 2]) -> [f64; 2] {
@@ -1092,10 +1105,17 @@ mod tests {
             p[a] += h;
             m[a] -= h;
             let fd = (t.value(p, 1.02) - t.value(m, 1.02)) / (2.0 * h);
-            assert!((fd - smp.grad[a]).abs() < 0.02 * smp.grad[a].abs().max(0.1), "axis {a}: {fd} vs {}", smp.grad[a]);
+            assert!(
+                (fd - smp.grad[a]).abs() < 0.02 * smp.grad[a].abs().max(0.1),
+                "axis {a}: {fd} vs {}",
+                smp.grad[a]
+            );
         }
         // Heat equation: ∂T/∂σ_y² = ½ ∂²T/∂y².
-        let (tp, tm) = (Template::build(1.0, 0.12, (0.35f64.powi(2) + 1e-3).sqrt(), [0.01, 0.01]), Template::build(1.0, 0.12, (0.35f64.powi(2) - 1e-3).sqrt(), [0.01, 0.01]));
+        let (tp, tm) = (
+            Template::build(1.0, 0.12, (0.35f64.powi(2) + 1e-3).sqrt(), [0.01, 0.01]),
+            Template::build(1.0, 0.12, (0.35f64.powi(2) - 1e-3).sqrt(), [0.01, 0.01]),
+        );
         let fd = (tp.value(v, 1.0) - tm.value(v, 1.0)) / 2e-3;
         let (s0, _) = t.sample(v, norm(v), 1.0).unwrap();
         assert!((fd - s0.d_sy2).abs() < 0.05 * fd.abs().max(0.05), "{fd} vs {}", s0.d_sy2);
@@ -1140,7 +1160,7 @@ mod tests {
         };
         let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
         for (s, (c, r0)) in spheres.iter().zip(centres) {
-            let e = dist(s.c, c);
+            let e = ((s.c[0] - c[0]).powi(2) + (s.c[1] - c[1]).powi(2) + (s.c[2] - c[2]).powi(2)).sqrt();
             assert!(e < 2e-3 && (s.radius - r0).abs() < 2e-3, "{s:?} vs {c:?} {r0}; {model:?} {rep:?}");
         }
         assert!((model.sigma[0] - 0.12).abs() < 3e-3 && (model.sigma[1] - 0.3).abs() < 3e-3, "{model:?}");

@@ -1,5 +1,7 @@
 //! Helpers shared by integration tests.
 
+pub mod refrender;
+
 /// The textbook scheme that fails: centred face flux f((φ_i + φ_{i+1})/2) of the quadratic flux,
 /// explicit, with backward-Euler diffusion and zero-flux ends. It oscillates above cell Péclet ≈ 2 and
 /// leaves [0, 1], which the tests and sweeps hold against `rims::theory::solve`.

@@ -117,7 +117,8 @@ pub fn pack(s: &RefScene) -> Vec<Ball> {
     let [lx, ly, lz] = s.box_mm;
     let vol = |d: f64| std::f64::consts::PI / 6.0 * d * d * d;
     let solid = s.fraction * lx * ly * lz;
-    let n_small = if s.phi > 0.0 { (s.phi * solid / vol(s.diameters[0])).round().max(1.0) as usize } else { 0 };
+    let n_small =
+        if s.phi > 0.0 { (s.phi * solid / vol(s.diameters[0])).round().max(1.0) as usize } else { 0 };
     let n_large =
         if s.phi < 1.0 { ((1.0 - s.phi) * solid / vol(s.diameters[1])).round().max(1.0) as usize } else { 0 };
     let h_large = lz * (1.0 - s.phi);
@@ -238,7 +239,8 @@ pub fn occupancy(s: &RefScene, balls: &[Ball]) -> Array3<f32> {
             }
             EdgeFamily::PartialVolume { sub } => {
                 let sub = sub.clamp(1, 5);
-                let full: u128 = if sub * sub * sub == 128 { u128::MAX } else { (1u128 << (sub * sub * sub)) - 1 };
+                let full: u128 =
+                    if sub * sub * sub == 128 { u128::MAX } else { (1u128 << (sub * sub * sub)) - 1 };
                 let mut masks = vec![0u128; nz * nx];
                 for &n in &by_slice[j] {
                     let b = balls[n];
@@ -301,7 +303,8 @@ fn blur_axis(a: &mut Array3<f32>, axis: usize, sigma: f64) {
         return;
     }
     let half = (4.0 * sigma).ceil() as isize;
-    let mut k: Vec<f64> = (-half..=half).map(|t| (-(t as f64).powi(2) / (2.0 * sigma * sigma)).exp()).collect();
+    let mut k: Vec<f64> =
+        (-half..=half).map(|t| (-(t as f64).powi(2) / (2.0 * sigma * sigma)).exp()).collect();
     let sum: f64 = k.iter().sum();
     k.iter_mut().for_each(|v| *v /= sum);
     let n = a.len_of(Axis(axis)) as isize;
@@ -342,7 +345,8 @@ pub fn render(s: &RefScene) -> (Array3<f32>, Vec<Ball>) {
         let mut r = ChaCha8Rng::seed_from_u64(s.seed ^ (j as u64 + 1).wrapping_mul(0x2545_f491_4f6c_dd1d));
         for ((k, i), v) in slice.indexed_iter_mut() {
             let light = (1.0 - s.falloff * (i as f64 + 0.5) / nx as f64) * stripes[j * nz + k];
-            let value = s.particle + contrast * light * (1.0 - *v as f64) + s.noise * contrast * gauss(&mut r);
+            let value =
+                s.particle + contrast * light * (1.0 - *v as f64) + s.noise * contrast * gauss(&mut r);
             *v = value as f32;
         }
     });
