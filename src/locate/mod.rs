@@ -351,6 +351,11 @@ impl Locator {
         clock.lap("refine");
         progress.inc(1);
         let mut from_residual = 0;
+        // A template that swelled to cover two spheres merged by the blur (touching along the sheet)
+        // is taken out before the residual search, which then finds the two.
+        if self.settings.residual_rounds > 0 {
+            spheres.retain(|s| (s.radius / model.radius[s.species] - 1.0).abs() < MAX_RADIUS_DEPARTURE / 2.0);
+        }
         for _ in 0..self.settings.residual_rounds {
             let residual = self.coarse_residual(&coarse_img, &spheres, &model);
             let maps = self.bank.maps(&residual);

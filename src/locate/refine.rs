@@ -185,6 +185,24 @@ struct Sample {
     d_sy2: f64,
 }
 
+/// ∫ f(x, √(a² − x²)) dx over [lo, hi] ∩ [−a, a], by the midpoint rule in φ with x = a sin φ, which
+/// makes the square root at the chord's ends smooth.
+fn chord_integral(a: f64, lo: f64, hi: f64, nodes: usize, f: impl Fn(f64, f64) -> f64) -> f64 {
+    let (lo, hi) = (lo.max(-a) / a, hi.min(a) / a);
+    if lo >= hi {
+        return 0.0;
+    }
+    let (p0, p1) = (lo.clamp(-1.0, 1.0).asin(), hi.clamp(-1.0, 1.0).asin());
+    let dp = (p1 - p0) / nodes as f64;
+    (0..nodes)
+        .map(|n| {
+            let p = p0 + (n as f64 + 0.5) * dp;
+            let c = a * p.cos();
+            f(a * p.sin(), c) * c * dp
+        })
+        .sum()
+}
+
 fn gauss_pdf(x: f64, s: f64) -> f64 {
     (-(x * x) / (2.0 * s * s)).exp() / (s * (std::f64::consts::TAU).sqrt())
 }
@@ -216,17 +234,9 @@ impl Template {
                 if a - rho > TAIL * sp {
                     return 1.0;
                 }
-                let lo = (rho - TAIL * sp).max(-a) / a;
-                let hi = (rho + TAIL * sp).min(a) / a;
-                let (p0, p1) = (lo.clamp(-1.0, 1.0).asin(), hi.clamp(-1.0, 1.0).asin());
-                const N: usize = 48;
-                let dp = (p1 - p0) / N as f64;
-                let mut sum = 0.0;
-                for n in 0..N {
-                    let p = p0 + (n as f64 + 0.5) * dp;
-                    let (x, c) = (a * p.sin(), a * p.cos());
-                    sum += gauss_pdf(x - rho, sp) * libm::erf(c / (std::f64::consts::SQRT_2 * sp)) * c * dp;
-                }
+                let sum = chord_integral(a, rho - TAIL * sp, rho + TAIL * sp, 48, |x, c| {
+                    gauss_pdf(x - rho, sp) * libm::erf(c / (std::f64::consts::SQRT_2 * sp))
+                });
                 sum as f32
             })
             .collect();
@@ -245,21 +255,10 @@ impl Template {
                 if rho > r + TAIL * sp + h_rho {
                     return 0.0;
                 }
-                let lo = (y - TAIL * sy).max(-r) / r;
-                let hi = (y + TAIL * sy).min(r) / r;
-                if lo >= hi {
-                    return 0.0;
-                }
-                let (p0, p1) = (lo.clamp(-1.0, 1.0).asin(), hi.clamp(-1.0, 1.0).asin());
-                const N: usize = 64;
-                let dp = (p1 - p0) / N as f64;
-                let mut sum = 0.0;
-                for n in 0..N {
-                    let p = p0 + (n as f64 + 0.5) * dp;
-                    let (yp, a) = (r * p.sin(), r * p.cos());
-                    sum += gauss_pdf(yp - y, sy) * disc_at(i, a) * a * dp;
-                }
-                sum.min(1.0)
+                chord_integral(r, y - TAIL * sy, y + TAIL * sy, 64, |yp, a| {
+                    gauss_pdf(yp - y, sy) * disc_at(i, a)
+                })
+                .min(1.0)
             })
             .collect();
         // Derivatives by central differences; the table is even in ρ and y about 0.
