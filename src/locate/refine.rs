@@ -145,10 +145,14 @@ pub struct RefineSettings {
 }
 
 /// Below this the model counts as liquid, above 1 − this as solid particle: the shell is between.
-const EDGE_EPS: f64 = 2e-3;
+const EDGE_EPS: f64 = 5e-3;
 
 /// Gaussian tails are cut at this many standard deviations.
 const TAIL: f64 = 5.0;
+
+/// The table (and so a sphere's reach into its neighbours' shells) ends this many widths out, where
+/// the blurred sphere is below 3·10⁻⁴ of the contrast.
+const REACH: f64 = 3.5;
 
 /// A sphere of radius R blurred by the PSF, tabulated over (ρ, |y|): ρ the distance from the axis
 /// through the centre along the scan direction y, y the offset along it. The in-plane optics blur
@@ -215,8 +219,8 @@ impl Template {
     pub fn build(radius: f64, sp: f64, sy: f64, h: [f64; 2]) -> Self {
         let r = radius;
         let [h_rho, h_y] = h;
-        let rho_max = r + TAIL * sp + 2.0 * h_rho;
-        let y_max = r + TAIL * sy + 2.0 * h_y;
+        let rho_max = r + REACH * sp + 2.0 * h_rho;
+        let y_max = r + REACH * sy + 2.0 * h_y;
         let n_rho = (rho_max / h_rho).ceil() as usize + 2;
         let n_y = (y_max / h_y).ceil() as usize + 2;
         // D(ρ_i; a_k) on a grid of disc radii a_k = k·h_a: the disc blurred in-plane, by chords:
@@ -305,9 +309,9 @@ impl Template {
         out
     }
 
-    /// Bilinear look-up of all five tables at (ρ, |y|); None beyond the table (liquid).
+    /// Bilinear look-up of the first Q tables at (ρ, |y|); None beyond the table (liquid).
     #[inline]
-    fn lookup(&self, rho: f64, y: f64) -> Option<[f64; 5]> {
+    fn lookup<const Q: usize>(&self, rho: f64, y: f64) -> Option<[f64; Q]> {
         let y = y.abs();
         if rho >= self.rho_max || y >= self.y_max {
             return None;
@@ -318,8 +322,8 @@ impl Template {
         let base = j * self.n_rho + i;
         let (t00, t01, t10, t11) =
             (&self.t[base], &self.t[base + 1], &self.t[base + self.n_rho], &self.t[base + self.n_rho + 1]);
-        let mut out = [0.0; 5];
-        for q in 0..5 {
+        let mut out = [0.0; Q];
+        for q in 0..Q {
             out[q] = (1.0 - b) * ((1.0 - a) * t00[q] as f64 + a * t01[q] as f64)
                 + b * ((1.0 - a) * t10[q] as f64 + a * t11[q] as f64);
         }
@@ -352,11 +356,17 @@ impl Template {
     /// Value and derivatives at offset v (|v| = r) from the centre of a sphere of radius `radius`:
     /// the table's sphere, moved out radially by the difference of radii.
     #[inline]
-    fn sample(&self, v: [f64; 3], r: f64, radius: f64) -> Option<(Sample, [f64; 3])> {
+    fn sample(&self, v: [f64; 3], r: f64, radius: f64, full: bool) -> Option<(Sample, [f64; 3])> {
         let k = (radius - self.radius) / r;
         let vp = [v[0] * (1.0 - k), v[1] * (1.0 - k), v[2] * (1.0 - k)];
         let rho = (vp[0] * vp[0] + vp[2] * vp[2]).sqrt();
-        let [t, tr, ty, trr, tyy] = self.lookup(rho, vp[1])?;
+        // The second derivatives serve the model's widths only.
+        let [t, tr, ty, trr, tyy] = if full {
+            self.lookup::<5>(rho, vp[1])?
+        } else {
+            let [t, tr, ty] = self.lookup::<3>(rho, vp[1])?;
+            [t, tr, ty, 0.0, 0.0]
+        };
         let (cx, cz) = if rho > 1e-12 { (vp[0] / rho, vp[2] / rho) } else { (0.0, 0.0) };
         let grad = [tr * cx, ty * vp[1].signum(), tr * cz];
         // ½(∂²/∂x² + ∂²/∂z²) of an axisymmetric function: ½(T_ρρ + T_ρ/ρ).
@@ -421,6 +431,7 @@ fn shell_voxels(
     tpls: &Templates,
     nb: &[Neighbour],
     sparse: bool,
+    full: bool,
     mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64, f64),
 ) {
     let tpl = &tpls.species[s.species];
@@ -478,7 +489,7 @@ fn shell_voxels(
                     let xv = (i as f64 + 0.5) * dx;
                     let x = xv - s.c[0];
                     let r = (x * x + y * y + z * z).sqrt().max(1e-9);
-                    if let Some((smp, n)) = tpl.sample([x, y, z], r, s.radius)
+                    if let Some((smp, n)) = tpl.sample([x, y, z], r, s.radius, full)
                         && smp.value > EDGE_EPS
                         && smp.value < 1.0 - EDGE_EPS
                     {
@@ -593,7 +604,7 @@ fn accumulate(
         let m = [s.c[0] + v[0] * f, s.c[1] + v[1] * f, s.c[2] + v[2] * f];
         inside([s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]]).min(inside(m))
     };
-    shell_voxels(img, grid, s, tpl, nb, sparse, |v, r, smp, n, value, others| {
+    shell_voxels(img, grid, s, tpl, nb, sparse, with_model, |v, r, smp, n, value, others| {
         let weight = if near_border { border_weight(v, r) } else { 1.0 };
         if weight == 0.0 {
             return;
@@ -750,7 +761,7 @@ pub fn refine(
         let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&points).expect("finite positions");
         let snapshot: &[Sphere] = spheres;
         let previous = &accs;
-        let pad = 2.0 * TAIL * model.sigma[0].max(model.sigma[1]) + 4.0 * settings.max_step;
+        let pad = 2.0 * REACH * model.sigma[0].max(model.sigma[1]) + 4.0 * settings.max_step;
         let fresh: Vec<(Accum, bool, bool)> = (0..snapshot.len())
             .into_par_iter()
             .map(|n| {
@@ -1097,7 +1108,7 @@ mod tests {
         let t = Template::build(1.0, 0.12, 0.35, [0.01, 0.01]);
         let v = [0.7, 0.5, -0.45];
         let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-        let (smp, _) = t.sample(v, norm(v), 1.02).unwrap();
+        let (smp, _) = t.sample(v, norm(v), 1.02, true).unwrap();
         let h = 1e-4;
         for a in 0..3 {
             let (mut p, mut m) = (v, v);
@@ -1116,7 +1127,7 @@ mod tests {
             Template::build(1.0, 0.12, (0.35f64.powi(2) - 1e-3).sqrt(), [0.01, 0.01]),
         );
         let fd = (tp.value(v, 1.0) - tm.value(v, 1.0)) / 2e-3;
-        let (s0, _) = t.sample(v, norm(v), 1.0).unwrap();
+        let (s0, _) = t.sample(v, norm(v), 1.0, true).unwrap();
         assert!((fd - s0.d_sy2).abs() < 0.05 * fd.abs().max(0.05), "{fd} vs {}", s0.d_sy2);
     }
 
