@@ -602,6 +602,9 @@ impl Locator {
                 && (0.0..=ey).contains(&s.c[1])
                 && (0.0..=ez).contains(&s.c[2])
                 && s.residual.is_finite()
+                // A sphere whose shell does not determine its centre (too few voxels inside the
+                // volume) has no uncertainty to report and is no measurement.
+                && s.sigma.is_finite()
         });
         let mut order: Vec<usize> = (0..spheres.len()).collect();
         order.sort_by(|&a, &b| spheres[a].residual.total_cmp(&spheres[b].residual));
