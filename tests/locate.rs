@@ -118,6 +118,14 @@ fn cli_locates_scores_and_refuses_nonsense() {
     let (ok, err) =
         rims(&["score", "testdata/mixed_default/truth.csv", out_s, "--voxel", "0.2,0.2,0.2", "--json"]);
     assert!(ok, "{err}");
+    // The imaging model measured from the stack sits beside the table.
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("positions.csv.json")).unwrap()).unwrap();
+    let frame = &meta["frames"][0];
+    assert_eq!(frame["polarity"], "dark");
+    let psf: Vec<f64> =
+        frame["psf_sigma_xyz_mm"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!(psf.len() == 3 && psf.iter().all(|s| s.is_finite() && *s >= 0.0 && *s < 0.5), "{psf:?}");
     let before = std::fs::read(&out).unwrap();
     for (args, needle) in [
         (vec!["--voxel", "-0.2,0.2,0.2", "--diameters", "2,4"], "dx"),

@@ -110,6 +110,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;
     let mut rows = Vec::new();
+    let mut frames_meta = Vec::new();
     let start = Instant::now();
     for (frame, path) in args.stacks.iter().enumerate() {
         let volume = read_volume(path, args.voxel)?;
@@ -177,6 +178,21 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                 eprintln!("rims: warning: {}: {w}", path.display());
             }
         });
+        frames_meta.push(serde_json::json!({
+            "frame": frame,
+            "file": path.display().to_string(),
+            "polarity": if r.preprocess.polarity == Polarity::Bright { "bright" } else { "dark" },
+            "unexplained_as_dark_bright": r.preprocess.polarity_fit.map(|v| if v.is_finite() { Some(v) } else { None }),
+            "psf_sigma_xyz_mm": r.fitted_psf,
+            "mean_diameters_mm": r.fitted_diameters,
+            "diameter_spread": r.diameter_spread,
+            "light_ratio_across_x": r.light_ratio,
+            "flattened": r.preprocess.flattened,
+            "destreaked": r.preprocess.destreaked,
+            "rms_residual": r.refine.rms_residual,
+            "cnr": r.preprocess.cnr,
+            "timings_s": r.timings.iter().map(|(n, t)| (n.to_string(), *t)).collect::<std::collections::BTreeMap<_, _>>(),
+        }));
         rows.extend(result.particles.into_iter().map(|mut p| {
             p.frame = frame as u32;
             p
@@ -185,6 +201,15 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     bar.finish_and_clear();
     let table = Positions::new(rows);
     write_positions(&args.out, &table)?;
+    // The imaging model measured from each stack, beside the table (`positions.csv.json`).
+    let meta_path = {
+        let mut name = args.out.as_os_str().to_owned();
+        name.push(".json");
+        PathBuf::from(name)
+    };
+    let meta = serde_json::json!({ "rims_version": env!("CARGO_PKG_VERSION"), "frames": frames_meta });
+    rims::io::atomic::write_atomic_bytes(&meta_path, serde_json::to_string_pretty(&meta)?.as_bytes())
+        .with_context(|| format!("{}: cannot write", meta_path.display()))?;
     g.say(format!(
         "wrote {} positions in {} frames to {} ({:.2} s)",
         table.len(),
