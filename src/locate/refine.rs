@@ -685,7 +685,7 @@ const NS: usize = 5 + NL;
 const NG: usize = 6 + NL;
 
 /// Spheres in the sample the model is first measured on.
-const MODEL_SAMPLE: usize = 300;
+const MODEL_SAMPLE: usize = 150;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Phase {
@@ -910,9 +910,9 @@ pub fn refine(
                 moved.iter_mut().for_each(|m| *m = f64::INFINITY);
                 Some(Phase::Spread)
             }
-            Phase::Spread if largest < 30.0 * settings.tolerance || limit => Some(Phase::Joint),
+            Phase::Spread if largest < 100.0 * settings.tolerance || limit => Some(Phase::Joint),
             // After the sample's fit the joint steps only polish the model.
-            Phase::Joint if model_changed < 2e-3 || (sampled && phase_iterations >= 3) || limit => {
+            Phase::Joint if model_changed < 2e-3 || (sampled && phase_iterations >= 2) || limit => {
                 Some(Phase::Settle)
             }
             Phase::Settle if largest < settings.tolerance || limit => None,
