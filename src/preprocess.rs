@@ -18,6 +18,17 @@ pub enum Polarity {
     Auto,
 }
 
+impl Polarity {
+    /// The name used on the command line and in reports.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Polarity::Dark => "dark",
+            Polarity::Bright => "bright",
+            Polarity::Auto => "auto",
+        }
+    }
+}
+
 /// An optional step: never, always, or when the data show the defect.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
@@ -160,12 +171,17 @@ fn noise_sigma(vol: &Volume) -> f32 {
             prev = Some(v);
         }
     }
-    if diffs.is_empty() {
+    sigma_of_differences(&mut diffs)
+}
+
+/// σ of Gaussian variables from absolute differences of pairs of them: median |a − b| = 0.6745·√2·σ,
+/// robust to the few pairs that straddle an edge. 0 for no pairs.
+fn sigma_of_differences(abs_diffs: &mut [f32]) -> f32 {
+    if abs_diffs.is_empty() {
         return 0.0;
     }
-    let mid = diffs.len() / 2;
-    let (_, m, _) = diffs.select_nth_unstable_by(mid, f32::total_cmp);
-    // For Gaussian noise, median |a − b| = 0.6745·√2·σ.
+    let mid = abs_diffs.len() / 2;
+    let (_, m, _) = abs_diffs.select_nth_unstable_by(mid, f32::total_cmp);
     *m / (0.6745 * std::f32::consts::SQRT_2)
 }
 
@@ -308,18 +324,11 @@ pub fn preprocess(
                 trend[j * nz + k] = *m;
             }
             if k + 1 < nz && row[k].is_finite() && row[k + 1].is_finite() {
-                diffs.push(row[k + 1] - row[k]);
+                diffs.push((row[k + 1] - row[k]).abs());
             }
         }
     }
-    let streak_spread = if diffs.len() > 8 {
-        let mid = diffs.len() / 2;
-        let mut abs: Vec<f32> = diffs.iter().map(|d| d.abs()).collect();
-        let (_, m, _) = abs.select_nth_unstable_by(mid, f32::total_cmp);
-        *m / (0.6745 * std::f32::consts::SQRT_2)
-    } else {
-        0.0
-    };
+    let streak_spread = if diffs.len() > 8 { sigma_of_differences(&mut diffs) } else { 0.0 };
     // Noise alone spreads line means by about noise/(contrast·√(liquid voxels per line)).
     let expected = noise / (liquid - particle).abs() / ((nx as f32) * 0.3).sqrt();
     let destreaked = match settings.destreak {

@@ -138,10 +138,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
         bar.suspend(|| {
             g.say(format!(
                 "frame {frame}: {} particles{}; {} small + {} large spheres ({} from the residual); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}",
-                match r.preprocess.polarity {
-                    Polarity::Bright => "bright",
-                    _ => "dark",
-                },
+                r.preprocess.polarity.name(),
                 match r.preprocess.polarity_fit {
                     [d, b] if d.is_finite() && b.is_finite() => format!(" (candidates leave {:.0} % of the variance unexplained as dark, {:.0} % as bright)", 100.0 * d, 100.0 * b),
                     _ => String::new(),
@@ -181,7 +178,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
         frames_meta.push(serde_json::json!({
             "frame": frame,
             "file": path.display().to_string(),
-            "polarity": if r.preprocess.polarity == Polarity::Bright { "bright" } else { "dark" },
+            "polarity": r.preprocess.polarity.name(),
             "unexplained_as_dark_bright": r.preprocess.polarity_fit.map(|v| if v.is_finite() { Some(v) } else { None }),
             "psf_sigma_xyz_mm": r.fitted_psf,
             "mean_diameters_mm": r.fitted_diameters,

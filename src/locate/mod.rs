@@ -140,10 +140,8 @@ pub struct LocateReport {
     /// excluded; x and z share the in-plane width).
     pub fitted_diameters: [f64; 2],
     pub fitted_psf: [f64; 3],
-    /// Fitted light at the far side of the image relative to the near side along x (1 = uniform),
-    /// and the largest departure of the light map from uniform.
+    /// Fitted light at the far side of the image relative to the near side along x (1 = uniform).
     pub light_ratio: f64,
-    pub light_spread: f64,
     /// Relative spread (standard deviation / mean) of each species' fitted diameters.
     pub diameter_spread: [f64; 2],
     pub refine: RefineReport,
@@ -288,10 +286,9 @@ impl Locator {
         }
         let mut clock = Clock::new();
         let smooth = (self.radius[0] / self.grid.voxel.dx().max(self.grid.voxel.dz())).round() as usize;
-        let pre = preprocess(&mut volume, &self.settings.preprocess, smooth)?;
+        let mut pre = preprocess(&mut volume, &self.settings.preprocess, smooth)?;
         clock.lap("preprocess");
         progress.inc(1);
-        let mut pre = pre;
         let mut img = volume.data;
         let mut coarse_img = chi2::downsample(&img, &self.coarse);
         let maps = self.bank.maps(&coarse_img);
@@ -300,17 +297,17 @@ impl Locator {
         let cands = self.candidates(&maps);
         drop(maps);
         let mut n_candidates = cands.len();
-        let (mut spheres, _) = self.select_scored(cands);
+        let mut spheres = self.select(cands, &[]);
         let fit_dark = self.unexplained(&coarse_img, &spheres);
         if self.settings.preprocess.polarity == Polarity::Auto {
             // Bright particles are the same scan normalised the other way up; the polarity whose
-            // templates fit its candidates better is the scan's.
+            // candidates explain more of the scan is the scan's.
             let flipped = coarse_img.mapv(|v| 1.0 - v);
             let maps = self.bank.maps(&flipped);
             let cands = self.candidates(&maps);
             drop(maps);
             let n_bright = cands.len();
-            let (bright, _) = self.select_scored(cands);
+            let bright = self.select(cands, &[]);
             let fit_bright = self.unexplained(&flipped, &bright);
             pre.polarity_fit = [fit_dark, fit_bright];
             if fit_bright < fit_dark {
@@ -354,7 +351,7 @@ impl Locator {
         // A template that swelled to cover two spheres merged by the blur (touching along the sheet)
         // is taken out before the residual search, which then finds the two.
         if self.settings.residual_rounds > 0 {
-            spheres.retain(|s| (s.radius / model.radius[s.species] - 1.0).abs() < MAX_RADIUS_DEPARTURE / 2.0);
+            spheres.retain(|s| radius_departure(s, &model) < MAX_RADIUS_DEPARTURE / 2.0);
         }
         for _ in 0..self.settings.residual_rounds {
             let residual = self.coarse_residual(&coarse_img, &spheres, &model);
@@ -373,14 +370,11 @@ impl Locator {
         }
         clock.lap("residual search");
         progress.inc(1);
-        let before: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
-        let warnings = self.prune(&mut spheres, &model);
-        if spheres.len() < before.len() {
+        let (warnings, removed) = self.prune(&mut spheres, &model);
+        if !removed.is_empty() {
             // Removing a ghost changes what its neighbours' residuals contain: let them settle.
-            let kept: std::collections::HashSet<[u64; 3]> =
-                spheres.iter().map(|s| s.c.map(f64::to_bits)).collect();
             let reach = 2.0 * self.radius[1] + 10.0 * model.sigma[0].max(model.sigma[1]);
-            for gone in before.iter().filter(|c| !kept.contains(&c.map(f64::to_bits))) {
+            for gone in &removed {
                 for s in spheres.iter_mut().filter(|s| dist(s.c, *gone) < reach) {
                     s.settled = false;
                 }
@@ -486,31 +480,9 @@ impl Locator {
         (rss / var.max(1e-12)) as f32
     }
 
-    /// `select` of all candidates, with the median χ̃² of those kept: how well the templates fit.
-    fn select_scored(&self, cands: Vec<Candidate>) -> (Vec<Sphere>, f32) {
-        let mut kept_chi2: Vec<f32> = Vec::new();
-        let spheres = self.select_with(cands, &[], |c| kept_chi2.push(c.chi2));
-        let fit = if kept_chi2.is_empty() {
-            f32::INFINITY
-        } else {
-            let mid = kept_chi2.len() / 2;
-            *kept_chi2.select_nth_unstable_by(mid, f32::total_cmp).1
-        };
-        (spheres, fit)
-    }
-
-    fn select(&self, cands: Vec<Candidate>, existing: &[Sphere]) -> Vec<Sphere> {
-        self.select_with(cands, existing, |_| {})
-    }
-
     /// Best-first selection: keep a candidate only if no kept sphere (including `existing`) is closer
     /// than `min_separation` × the sum of the radii.
-    fn select_with(
-        &self,
-        mut cands: Vec<Candidate>,
-        existing: &[Sphere],
-        mut on_keep: impl FnMut(&Candidate),
-    ) -> Vec<Sphere> {
+    fn select(&self, mut cands: Vec<Candidate>, existing: &[Sphere]) -> Vec<Sphere> {
         cands.sort_by(|a, b| a.chi2.total_cmp(&b.chi2));
         let cell = 2.0 * self.radius[1];
         let mut hash = SpatialHash::new(cell);
@@ -525,7 +497,6 @@ impl Locator {
                 continue;
             }
             hash.insert(c.c, r);
-            on_keep(&c);
             kept.push(Sphere {
                 c: c.c,
                 radius: r,
@@ -585,18 +556,17 @@ impl Locator {
 
     /// Drop ghosts (a template that explains no contrast of its own), spheres that refinement pushed
     /// onto another (keeping the better fit) and spheres pushed out of the volume.
-    fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model) -> Vec<String> {
+    /// Returns the notes and the centres of the spheres dropped.
+    fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model) -> (Vec<String>, Vec<[f64; 3]>) {
         let [ex, ey, ez] = self.grid.extent();
-        let before = spheres.len();
+        let mut removed = Vec::new();
         // A template that had to shrink or swell far from its species' size to fit is not a sphere of
         // that species (real beads spread by a few %).
-        spheres.retain(|s| {
-            s.contrast > MIN_CONTRAST
-                && (s.radius / model.radius[s.species] - 1.0).abs() < MAX_RADIUS_DEPARTURE
+        retain_noting(spheres, &mut removed, |s| {
+            s.contrast > MIN_CONTRAST && radius_departure(s, model) < MAX_RADIUS_DEPARTURE
         });
-        let ghosts = before - spheres.len();
-        let before = spheres.len();
-        spheres.retain(|s| {
+        let ghosts = removed.len();
+        retain_noting(spheres, &mut removed, |s| {
             s.c.iter().all(|v| v.is_finite())
                 && (0.0..=ex).contains(&s.c[0])
                 && (0.0..=ey).contains(&s.c[1])
@@ -620,8 +590,8 @@ impl Locator {
             keep[n] = true;
         }
         let mut it = keep.iter();
-        spheres.retain(|_| *it.next().unwrap_or(&false));
-        let dropped = before - spheres.len();
+        retain_noting(spheres, &mut removed, |_| *it.next().unwrap_or(&false));
+        let dropped = removed.len() - ghosts;
         let mut notes = Vec::new();
         if ghosts > 0 {
             notes.push(format!(
@@ -631,7 +601,7 @@ impl Locator {
         if dropped > 0 {
             notes.push(format!("{dropped} duplicate or out-of-volume detections dropped after refinement"));
         }
-        notes
+        (notes, removed)
     }
 
     fn report(
@@ -708,7 +678,6 @@ impl Locator {
             fitted_diameters: [2.0 * model.radius[0], 2.0 * model.radius[1]],
             fitted_psf: model.psf(self.grid.voxel.xyz()),
             light_ratio: model.light_ratio(),
-            light_spread: model.light_spread(),
             diameter_spread: spread,
             refine,
             low_confidence,
@@ -741,6 +710,26 @@ struct Candidate {
     c: [f64; 3],
     species: usize,
     chi2: f32,
+}
+
+/// How far a sphere's own radius is from its species' mean, relative to the mean.
+fn radius_departure(s: &Sphere, model: &Model) -> f64 {
+    (s.radius / model.radius[s.species] - 1.0).abs()
+}
+
+/// `retain` that notes the centres of the spheres it drops.
+fn retain_noting(
+    spheres: &mut Vec<Sphere>,
+    removed: &mut Vec<[f64; 3]>,
+    mut keep: impl FnMut(&Sphere) -> bool,
+) {
+    spheres.retain(|s| {
+        let k = keep(s);
+        if !k {
+            removed.push(s.c);
+        }
+        k
+    });
 }
 
 fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {

@@ -71,11 +71,16 @@ impl Model {
         [u, w, u * u, u * w, w * w]
     }
 
+    /// The relative light for the map's terms `t`.
+    #[inline]
+    fn light_at(&self, t: &[f64; NL]) -> f64 {
+        1.0 + (0..NL).map(|i| self.light[i] * t[i]).sum::<f64>()
+    }
+
     /// The model image at point p (mm) of a volume of extent `ext` where the spheres' summed
     /// occupancy is `occupancy` (≤ 1).
     pub fn image(&self, p: [f64; 3], ext: [f64; 3], occupancy: f64) -> f64 {
-        let t = Self::light_terms(p, ext);
-        let light = 1.0 + (0..NL).map(|i| self.light[i] * t[i]).sum::<f64>();
+        let light = self.light_at(&Self::light_terms(p, ext));
         let shape = if self.dark { 1.0 - light * (1.0 - occupancy) } else { light * occupancy };
         self.offset + self.amp * shape
     }
@@ -83,22 +88,9 @@ impl Model {
     /// Light at the far side of the beam relative to the near side (x = extent vs x = 0) at mid-height:
     /// 1 means uniform.
     pub fn light_ratio(&self) -> f64 {
-        let l = |u: f64| 1.0 + self.light[0] * u + self.light[2] * u * u;
-        l(1.0) / l(-1.0)
-    }
-
-    /// Largest relative departure of the light map from uniform over the image plane.
-    pub fn light_spread(&self) -> f64 {
-        let mut worst: f64 = 0.0;
-        for a in 0..=10 {
-            for b in 0..=10 {
-                let (u, w) = (a as f64 / 5.0 - 1.0, b as f64 / 5.0 - 1.0);
-                let t = [u, w, u * u, u * w, w * w];
-                let l: f64 = 1.0 + (0..NL).map(|i| self.light[i] * t[i]).sum::<f64>();
-                worst = worst.max((l - 1.0).abs());
-            }
-        }
-        worst
+        // x = 0 and x = extent at mid-height (z = extent / 2) of a unit box.
+        let at = |x: f64| self.light_at(&Self::light_terms([x, 0.0, 0.5], [1.0; 3]));
+        at(1.0) / at(0.0)
     }
 
     /// The width w of the tanh profile ½(1 − tanh(s/w)) with the same slope at the edge as a Gaussian
@@ -336,21 +328,7 @@ impl Template {
         let r = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-12);
         let k = 1.0 - (radius - self.radius) / r;
         let rho = (v[0] * v[0] + v[2] * v[2]).sqrt() * k;
-        let y = v[1] * k;
-        if rho >= self.rho_max || y.abs() >= self.y_max {
-            return 0.0;
-        }
-        let (fi, fj) = (rho / self.h_rho, y.abs() / self.h_y);
-        let (i, j) = ((fi as usize).min(self.n_rho - 2), (fj as usize).min(self.n_y - 2));
-        let (a, b) = (fi - i as f64, fj - j as f64);
-        let base = j * self.n_rho + i;
-        let (t00, t01, t10, t11) = (
-            self.t[base][0],
-            self.t[base + 1][0],
-            self.t[base + self.n_rho][0],
-            self.t[base + self.n_rho + 1][0],
-        );
-        (1.0 - b) * ((1.0 - a) * t00 as f64 + a * t01 as f64) + b * ((1.0 - a) * t10 as f64 + a * t11 as f64)
+        self.lookup::<1>(rho, v[1] * k).map_or(0.0, |[t]| t)
     }
 
     /// Value and derivatives at offset v (|v| = r) from the centre of a sphere of radius `radius`:
@@ -618,7 +596,7 @@ fn accumulate(
         let m = m.min(1.0);
         let p = [s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]];
         let terms = Model::light_terms(p, ext);
-        let light = 1.0 + (0..NL).map(|i| model.light[i] * terms[i]).sum::<f64>();
+        let light = model.light_at(&terms);
         // Normalised so particle ≈ 1: dark particles are where the lit liquid is missing.
         let (shape, d_light, background) = if model.dark {
             (1.0 - light * (1.0 - m), -(1.0 - m), 1.0 - light * (1.0 - others.min(1.0)))
@@ -762,17 +740,16 @@ pub fn refine(
         let snapshot: &[Sphere] = spheres;
         let previous = &accs;
         let pad = 2.0 * REACH * model.sigma[0].max(model.sigma[1]) + 4.0 * settings.max_step;
-        let fresh: Vec<(Accum, bool, bool)> = (0..snapshot.len())
+        let fresh: Vec<(Accum, bool)> = (0..snapshot.len())
             .into_par_iter()
             .map(|n| {
                 if only_sample && !sample[n] {
-                    return (previous[n], false, false);
+                    return (previous[n], false);
                 }
                 let idx = neighbours(snapshot, pad, &tree, n);
                 let wake =
                     with_model || active[n] || idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance);
                 let s = &snapshot[n];
-                let isolated = false;
                 if wake {
                     let nb: Vec<Neighbour> = idx
                         .iter()
@@ -782,9 +759,9 @@ pub fn refine(
                             species: snapshot[m].species,
                         })
                         .collect();
-                    (accumulate(img, grid, s, &nb, model, &templates, with_model, sparse), true, isolated)
+                    (accumulate(img, grid, s, &nb, model, &templates, with_model, sparse), true)
                 } else {
-                    (previous[n], false, isolated)
+                    (previous[n], false)
                 }
             })
             .collect();
@@ -792,7 +769,7 @@ pub fn refine(
         let systems: Vec<Option<([[f64; 4]; 4], [f64; 4])>> = spheres
             .iter()
             .zip(&fresh)
-            .map(|(s, (a, fitted, _))| {
+            .map(|(s, (a, fitted))| {
                 if !*fitted || a.n < 10 {
                     return None;
                 }
@@ -853,8 +830,7 @@ pub fn refine(
             None
         };
         let mut largest: f64 = 0.0;
-        for (n, (s, ((a, fitted, _), sys))) in spheres.iter_mut().zip(fresh.iter().zip(&systems)).enumerate()
-        {
+        for (n, (s, ((a, fitted), sys))) in spheres.iter_mut().zip(fresh.iter().zip(&systems)).enumerate() {
             if only_sample && !*fitted {
                 continue;
             }
@@ -894,7 +870,7 @@ pub fn refine(
                 largest = largest.max(moved[n]);
             }
         }
-        accs = fresh.into_iter().map(|(a, _, _)| a).collect();
+        accs = fresh.into_iter().map(|(a, _)| a).collect();
         let (ss, cnt): (f64, usize) = accs.iter().fold((0.0, 0), |(s, c), a| (s + a.ss, c + a.n));
         if cnt > 0 {
             sigma2 = (ss / cnt as f64).max(1e-8);
@@ -979,14 +955,14 @@ fn mean_radii(spheres: &[Sphere], previous: [f64; 2]) -> [f64; 2] {
 /// −(g_θ − Σ H_θp H_pp⁻¹ g_p).
 fn model_step(
     spheres: &[Sphere],
-    fresh: &[(Accum, bool, bool)],
+    fresh: &[(Accum, bool)],
     systems: &[Option<([[f64; 4]; 4], [f64; 4])>],
     settings: &RefineSettings,
 ) -> Option<[f64; NG]> {
     let mut h = [[0.0f64; NG]; NG];
     let mut g = [0.0f64; NG];
     let mut count = [0usize; 2];
-    for ((s, (a, _, _)), sys) in spheres.iter().zip(fresh).zip(systems) {
+    for ((s, (a, _)), sys) in spheres.iter().zip(fresh).zip(systems) {
         let Some((hp, gp)) = sys else { continue };
         count[s.species] += 1;
         let map = global_map(s.species);
