@@ -66,8 +66,12 @@ impl Model {
     /// The light map's terms at (x, z) in a volume of extent `ext` (mm).
     #[inline]
     fn light_terms(p: [f64; 3], ext: [f64; 3]) -> [f64; NL] {
-        let u = 2.0 * p[0] / ext[0] - 1.0;
-        let w = 2.0 * p[2] / ext[2] - 1.0;
+        Self::light_terms_uw(2.0 * p[0] / ext[0] - 1.0, 2.0 * p[2] / ext[2] - 1.0)
+    }
+
+    /// The light map's terms at scaled image-plane coordinates u, w ∈ [−1, 1].
+    #[inline]
+    fn light_terms_uw(u: f64, w: f64) -> [f64; NL] {
         [u, w, u * u, u * w, w * w]
     }
 
@@ -159,6 +163,7 @@ pub struct Template {
     radius: f64,
     h_rho: f64,
     h_y: f64,
+    inv_h: [f64; 2],
     n_rho: usize,
     n_y: usize,
     /// Value, ∂/∂ρ, ∂/∂y, ∂²/∂ρ², ∂²/∂y², row-major over [y][ρ].
@@ -179,6 +184,9 @@ struct Sample {
     /// (heat equation).
     d_sp2: f64,
     d_sy2: f64,
+    /// The radial shift of the table's sphere to this one's radius, relative to the distance:
+    /// (R − R_table)/r.
+    k: f64,
 }
 
 /// ∫ f(x, √(a² − x²)) dx over [lo, hi] ∩ [−a, a], by the midpoint rule in φ with x = a sin φ, which
@@ -284,7 +292,7 @@ impl Template {
                 }
             })
             .collect();
-        Self { radius, h_rho, h_y, n_rho, n_y, t, rho_max, y_max, band }
+        Self { radius, h_rho, h_y, inv_h: [1.0 / h_rho, 1.0 / h_y], n_rho, n_y, t, rho_max, y_max, band }
     }
 
     /// The ρ range of the shell for table heights |y| ∈ [lo, hi] (mm); empty if lo > hi.
@@ -308,7 +316,7 @@ impl Template {
         if rho >= self.rho_max || y >= self.y_max {
             return None;
         }
-        let (fi, fj) = (rho / self.h_rho, y / self.h_y);
+        let (fi, fj) = (rho * self.inv_h[0], y * self.inv_h[1]);
         let (i, j) = ((fi as usize).min(self.n_rho - 2), (fj as usize).min(self.n_y - 2));
         let (a, b) = (fi - i as f64, fj - j as f64);
         let base = j * self.n_rho + i;
@@ -335,7 +343,9 @@ impl Template {
     /// the table's sphere, moved out radially by the difference of radii.
     #[inline]
     fn sample(&self, v: [f64; 3], r: f64, radius: f64, full: bool) -> Option<(Sample, [f64; 3])> {
-        let k = (radius - self.radius) / r;
+        // Divisions are a good part of the per-voxel cost: one per distance.
+        let inv_r = 1.0 / r;
+        let k = (radius - self.radius) * inv_r;
         let vp = [v[0] * (1.0 - k), v[1] * (1.0 - k), v[2] * (1.0 - k)];
         let rho = (vp[0] * vp[0] + vp[2] * vp[2]).sqrt();
         // The second derivatives serve the model's widths only.
@@ -345,12 +355,12 @@ impl Template {
             let [t, tr, ty] = self.lookup::<3>(rho, vp[1])?;
             [t, tr, ty, 0.0, 0.0]
         };
-        let (cx, cz) = if rho > 1e-12 { (vp[0] / rho, vp[2] / rho) } else { (0.0, 0.0) };
-        let grad = [tr * cx, ty * vp[1].signum(), tr * cz];
+        let inv_rho = if rho > 1e-12 { 1.0 / rho } else { 0.0 };
+        let grad = [tr * vp[0] * inv_rho, ty * vp[1].signum(), tr * vp[2] * inv_rho];
         // ½(∂²/∂x² + ∂²/∂z²) of an axisymmetric function: ½(T_ρρ + T_ρ/ρ).
-        let lap_p = if rho > 2.0 * self.h_rho { trr + tr / rho } else { 2.0 * trr };
-        let n = [v[0] / r, v[1] / r, v[2] / r];
-        Some((Sample { value: t, grad, d_sp2: 0.5 * lap_p, d_sy2: 0.5 * tyy }, n))
+        let lap_p = if rho > 2.0 * self.h_rho { trr + tr * inv_rho } else { 2.0 * trr };
+        let n = [v[0] * inv_r, v[1] * inv_r, v[2] * inv_r];
+        Some((Sample { value: t, grad, d_sp2: 0.5 * lap_p, d_sy2: 0.5 * tyy, k }, n))
     }
 }
 
@@ -393,6 +403,8 @@ impl Templates {
 
 /// A neighbour's reach along one image row: the x interval (mm) where its model is not liquid.
 struct RowNeighbour<'a> {
+    /// Index into the neighbour list.
+    slot: usize,
     c: [f64; 3],
     radius: f64,
     tpl: &'a Template,
@@ -400,8 +412,25 @@ struct RowNeighbour<'a> {
     hi: f64,
 }
 
+/// Where a sphere's own model moves at a voxel: its value's derivatives with respect to the centre
+/// (x, y, z) and the radius.
+#[inline]
+fn model_derivatives(smp: &Sample, n: [f64; 3]) -> [f64; 4] {
+    // The model moves with the centre (−∇T) and, with the radius, out along the normal.
+    let gn = smp.grad[0] * n[0] + smp.grad[1] * n[1] + smp.grad[2] * n[2];
+    let k = smp.k;
+    [
+        -((1.0 - k) * smp.grad[0] + k * gn * n[0]),
+        -((1.0 - k) * smp.grad[1] + k * gn * n[1]),
+        -((1.0 - k) * smp.grad[2] + k * gn * n[2]),
+        -gn,
+    ]
+}
+
 /// Visit every voxel of sphere `s`'s shell (where its model is neither liquid nor solid), inside
-/// the volume: f(offset v, r, sample, outward normal, value, neighbours' model there).
+/// the volume: f(offset v, r, sample, outward normal, value, neighbours' model there, and — with
+/// `couple` — the neighbours whose own shell the voxel is in, with their model's derivatives).
+#[allow(clippy::too_many_arguments)]
 fn shell_voxels(
     img: &Array3<f32>,
     grid: &Grid,
@@ -410,8 +439,10 @@ fn shell_voxels(
     nb: &[Neighbour],
     sparse: bool,
     full: bool,
-    mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64, f64),
+    couple: bool,
+    mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64, f64, &[(usize, [f64; 4])]),
 ) {
+    let mut coupled: Vec<(usize, [f64; 4])> = Vec::with_capacity(8);
     let tpl = &tpls.species[s.species];
     let (ny, nz, nx) = img.dim();
     let grow = s.radius - tpl.radius;
@@ -422,6 +453,7 @@ fn shell_voxels(
     let (j0, j1) = range(grid.slice_of_y(s.c[1] - y_reach), grid.slice_of_y(s.c[1] + y_reach), ny);
     let (k0, k1) = range(grid.row_of_z(s.c[2] + rho_reach), grid.row_of_z(s.c[2] - rho_reach), nz);
     let mut row_nb: Vec<RowNeighbour> = Vec::with_capacity(nb.len());
+    let mut slice_nb: Vec<usize> = Vec::with_capacity(nb.len());
     for j in j0..j1 {
         let yv = grid.y_of_slice(j as f64);
         let y = yv - s.c[1];
@@ -429,8 +461,19 @@ fn shell_voxels(
         if hi < 0.0 {
             continue;
         }
+        // The neighbours that reach this slice, once per slice rather than once per row.
+        slice_nb.clear();
+        slice_nb.extend((0..nb.len()).filter(|&q| {
+            let qt = &tpls.species[nb[q].species];
+            (yv - nb[q].c[1]).abs() < qt.y_max + (nb[q].radius - qt.radius).max(0.0)
+        }));
         let (lo, hi) = ((lo - slack).max(0.0), hi + slack);
         for k in k0..k1 {
+            // Early steps need direction, not precision: a quarter of the voxels (every other row,
+            // a checkerboard along it) do.
+            if sparse && k % 2 == 1 {
+                continue;
+            }
             let zv = grid.z_of_row(k as f64);
             let z = zv - s.c[2];
             if z.abs() >= hi {
@@ -439,14 +482,16 @@ fn shell_voxels(
             let xo = (hi * hi - z * z).sqrt();
             let xi = if lo > z.abs() { (lo * lo - z * z).sqrt() } else { 0.0 };
             row_nb.clear();
-            for q in nb {
+            for &slot in &slice_nb {
+                let q = &nb[slot];
                 let qt = &tpls.species[q.species];
                 let qg = (q.radius - qt.radius).max(0.0);
-                let (qy, qz) = (yv - q.c[1], zv - q.c[2]);
+                let qz = zv - q.c[2];
                 let reach = qt.rho_max + qg;
-                if qy.abs() < qt.y_max + qg && qz.abs() < reach {
+                if qz.abs() < reach {
                     let h = (reach * reach - qz * qz).sqrt();
                     row_nb.push(RowNeighbour {
+                        slot,
                         c: q.c,
                         radius: q.radius,
                         tpl: qt,
@@ -460,8 +505,7 @@ fn shell_voxels(
             for (a, b) in [(s.c[0] - xo, s.c[0] - xi), (s.c[0] + xi, s.c[0] + xo)] {
                 let (i0, i1) = range(grid.col_of_x(a), grid.col_of_x(b), nx);
                 for (i, &value) in line.iter().enumerate().take(i1).skip(i0) {
-                    // Early steps need direction, not precision: half the voxels (a checkerboard) do.
-                    if sparse && (i + j + k) % 2 == 1 {
+                    if sparse && (i + j) % 2 == 1 {
                         continue;
                     }
                     let xv = (i as f64 + 0.5) * dx;
@@ -472,12 +516,24 @@ fn shell_voxels(
                         && smp.value < 1.0 - EDGE_EPS
                     {
                         let mut others = 0.0;
+                        coupled.clear();
                         for q in &row_nb {
                             if xv > q.lo && xv < q.hi {
-                                others += q.tpl.value([xv - q.c[0], yv - q.c[1], zv - q.c[2]], q.radius);
+                                let vq = [xv - q.c[0], yv - q.c[1], zv - q.c[2]];
+                                if !couple {
+                                    others += q.tpl.value(vq, q.radius);
+                                    continue;
+                                }
+                                let rq = (vq[0] * vq[0] + vq[1] * vq[1] + vq[2] * vq[2]).sqrt().max(1e-9);
+                                if let Some((sq, nq)) = q.tpl.sample(vq, rq, q.radius, false) {
+                                    others += sq.value;
+                                    if sq.value > EDGE_EPS && sq.value < 1.0 - EDGE_EPS {
+                                        coupled.push((q.slot, model_derivatives(&sq, nq)));
+                                    }
+                                }
                             }
                         }
-                        f([x, y, z], r, &smp, n, value as f64, others);
+                        f([x, y, z], r, &smp, n, value as f64, others, &coupled);
                     }
                 }
             }
@@ -545,6 +601,7 @@ fn neighbours(spheres: &[Sphere], reach_pad: f64, tree: &ImmutableKdTree<f64, 3>
         .collect()
 }
 
+#[allow(clippy::too_many_arguments)]
 /// Accumulate gradient, Gauss–Newton matrix and residual of particle `s` over its shell, with the
 /// neighbours' model included in the residual. `with_model` also accumulates the shared parameters.
 fn accumulate(
@@ -556,11 +613,15 @@ fn accumulate(
     tpl: &Templates,
     with_model: bool,
     sparse: bool,
-) -> Accum {
+    couple: bool,
+) -> (Accum, Vec<Block>) {
     let own = &tpl.species[s.species];
     let r0 = s.radius;
     let amp = model.amp;
     let mut acc = Accum::default();
+    // Gauss–Newton cross terms with each neighbour, from the voxels both shells share: touching
+    // spheres are solved together, not by each stepping from the other's old place.
+    let mut cross = vec![[[0.0f64; 4]; 4]; if couple { nb.len() } else { 0 }];
     // Near a border part of the shell lies outside the volume, and what the blur brought in from
     // beyond the border is unknown (the scan may end at a wall, in liquid, or in glass). Voxels within
     // 2σ of a face along its axis are not compared, and a voxel is weighted by how far its mirror image
@@ -568,6 +629,7 @@ fn accumulate(
     // voxel so the objective stays smooth as the centre moves: the shell stays balanced and the
     // centre is not pulled towards the wall.
     let ext = grid.extent();
+    let uw_scale = [2.0 / ext[0], 2.0 / ext[2]];
     let vox = grid.voxel.xyz();
     let margin = [2.0 * model.sigma[0], 2.0 * model.sigma[1], 2.0 * model.sigma[0]];
     let reach = [own.rho_max, own.y_max, own.rho_max];
@@ -582,7 +644,7 @@ fn accumulate(
         let m = [s.c[0] + v[0] * f, s.c[1] + v[1] * f, s.c[2] + v[2] * f];
         inside([s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]]).min(inside(m))
     };
-    shell_voxels(img, grid, s, tpl, nb, sparse, with_model, |v, r, smp, n, value, others| {
+    shell_voxels(img, grid, s, tpl, nb, sparse, with_model, couple, |v, r, smp, n, value, others, coupled| {
         let weight = if near_border { border_weight(v, r) } else { 1.0 };
         if weight == 0.0 {
             return;
@@ -595,7 +657,7 @@ fn accumulate(
         let clipped = m > 1.0;
         let m = m.min(1.0);
         let p = [s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]];
-        let terms = Model::light_terms(p, ext);
+        let terms = Model::light_terms_uw(p[0] * uw_scale[0] - 1.0, p[2] * uw_scale[1] - 1.0);
         let light = model.light_at(&terms);
         // Normalised so particle ≈ 1: dark particles are where the lit liquid is missing.
         let (shape, d_light, background) = if model.dark {
@@ -605,19 +667,20 @@ fn accumulate(
         };
         let d = model.offset + amp * shape - value;
         let f = if clipped { 0.0 } else { amp * light };
-        // The model moves with the centre (−∇T) and, with the radius, out along the normal.
-        let gn = smp.grad[0] * n[0] + smp.grad[1] * n[1] + smp.grad[2] * n[2];
-        let k = (r0 - own.radius) / r;
-        let gr = [
-            -f * ((1.0 - k) * smp.grad[0] + k * gn * n[0]),
-            -f * ((1.0 - k) * smp.grad[1] + k * gn * n[1]),
-            -f * ((1.0 - k) * smp.grad[2] + k * gn * n[2]),
-            -f * gn,
-        ];
+        let gr = model_derivatives(smp, n).map(|t| f * t);
         for a in 0..4 {
             acc.g[a] += weight * d * gr[a];
             for b in a..4 {
                 acc.h[a][b] += weight * gr[a] * gr[b];
+            }
+        }
+        if f != 0.0 {
+            for (slot, tq) in coupled {
+                for (row, ga) in cross[*slot].iter_mut().zip(gr) {
+                    for (c, tb) in row.iter_mut().zip(tq) {
+                        *c += weight * ga * f * tb;
+                    }
+                }
             }
         }
         acc.ss += d * d;
@@ -652,8 +715,15 @@ fn accumulate(
             acc.hm[a][b] = acc.hm[b][a];
         }
     }
-    acc
+    (acc, cross)
 }
+
+/// A 4×4 block over one sphere's unknowns (centre x, y, z and radius).
+type Block = [[f64; 4]; 4];
+/// One sphere's normal equations: its Gauss–Newton matrix and gradient.
+type System = (Block, [f64; 4]);
+/// The neighbours one sphere shares shell voxels with, and the cross blocks with each.
+type Coupling = (Vec<usize>, Vec<Block>);
 
 /// Terms of the illumination map: u, w, u², u·w, w² over the image plane (x, z scaled to [−1, 1]).
 const NL: usize = 5;
@@ -733,18 +803,24 @@ pub fn refine(
     let mut model_changed = f64::INFINITY;
     for it in 0..4 * settings.iterations.max(1) {
         let with_model = matches!(phase, Phase::Sample | Phase::Joint);
-        let only_sample = phase == Phase::Sample;
+        // Once every sphere has been placed with the sample's model, the model's polish is measured on
+        // the sample again, now among placed neighbours. (The full set: 0.0216 against 0.0227 voxel on
+        // the paper-scale reference scan for ~25 % more time, and on the 1 mm sheet at dy = 2·dx it
+        // merged a pair of spheres stacked along y that the sample-only polish keeps apart.)
+        let only_sample = phase == Phase::Sample || (sampled && phase == Phase::Joint);
         let sparse = phase != Phase::Settle;
         let points: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
         let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&points).expect("finite positions");
         let snapshot: &[Sphere] = spheres;
         let previous = &accs;
         let pad = 2.0 * REACH * model.sigma[0].max(model.sigma[1]) + 4.0 * settings.max_step;
-        let fresh: Vec<(Accum, bool)> = (0..snapshot.len())
+        // In the sample phase the neighbours are held, so nothing is solved jointly.
+        let couple = !only_sample;
+        let computed: Vec<(Accum, bool, Coupling)> = (0..snapshot.len())
             .into_par_iter()
             .map(|n| {
                 if only_sample && !sample[n] {
-                    return (previous[n], false);
+                    return (previous[n], false, (Vec::new(), Vec::new()));
                 }
                 let idx = neighbours(snapshot, pad, &tree, n);
                 let wake =
@@ -759,14 +835,27 @@ pub fn refine(
                             species: snapshot[m].species,
                         })
                         .collect();
-                    (accumulate(img, grid, s, &nb, model, &templates, with_model, sparse), true)
+                    let (acc, cross) = accumulate(img, grid, s, &nb, model, &templates, with_model, sparse, couple);
+                    // Most spheres within reach share no shell voxel with this one: keep the others.
+                    let coupling: Coupling = idx
+                        .into_iter()
+                        .zip(cross)
+                        .filter(|(_, c)| c.iter().flatten().any(|&v| v != 0.0))
+                        .unzip();
+                    (acc, true, coupling)
                 } else {
-                    (previous[n], false)
+                    (previous[n], false, (Vec::new(), Vec::new()))
                 }
             })
             .collect();
+        let mut fresh: Vec<(Accum, bool)> = Vec::with_capacity(computed.len());
+        let mut couplings: Vec<Coupling> = Vec::with_capacity(computed.len());
+        for (a, fitted, coupling) in computed {
+            fresh.push((a, fitted));
+            couplings.push(coupling);
+        }
         // Each particle's own normal equations (centre, radius), with the radius prior or pinned.
-        let systems: Vec<Option<([[f64; 4]; 4], [f64; 4])>> = spheres
+        let systems: Vec<Option<System>> = spheres
             .iter()
             .zip(&fresh)
             .map(|(s, (a, fitted))| {
@@ -829,34 +918,42 @@ pub fn refine(
         } else {
             None
         };
+        // Each particle's gradient with the model's step folded in.
+        let systems: Vec<Option<System>> = systems
+            .into_iter()
+            .zip(spheres.iter().zip(&fresh))
+            .map(|(sys, (s, (a, _)))| {
+                let (h, mut g) = sys?;
+                if let Some(d) = applied {
+                    let map = global_map(s.species);
+                    for p in 0..4 {
+                        for (q, &m) in map.iter().enumerate() {
+                            g[p] += a.hmp[q][p] * d[m];
+                        }
+                    }
+                    if settings.radius_prior.is_none() {
+                        g[3] = 0.0;
+                    }
+                }
+                Some((h, g))
+            })
+            .collect();
+        let steps = coupled_steps(spheres, &systems, &couplings, settings.radius_prior.is_none());
         let mut largest: f64 = 0.0;
-        for (n, (s, ((a, fitted), sys))) in spheres.iter_mut().zip(fresh.iter().zip(&systems)).enumerate() {
-            if only_sample && !*fitted {
+        for (n, (s, (fitted, step))) in spheres.iter_mut().zip(fresh.iter().map(|f| f.1).zip(&steps)).enumerate() {
+            if only_sample && !fitted {
                 continue;
             }
             moved[n] = 0.0;
             active[n] = false;
-            let Some((h, mut g)) = *sys else { continue };
-            if let Some(d) = applied {
-                let map = global_map(s.species);
-                for p in 0..4 {
-                    for (q, &m) in map.iter().enumerate() {
-                        g[p] += a.hmp[q][p] * d[m];
-                    }
-                }
-                if settings.radius_prior.is_none() {
-                    g[3] = 0.0;
-                }
-            }
             let mean_r = species_radius[s.species];
-            if let Some(step) = solve(h, g.map(|v| -v)) {
+            if let Some(step) = *step {
                 let len = (step[0] * step[0] + step[1] * step[1] + step[2] * step[2]).sqrt();
                 let mut scale = if len > settings.max_step { settings.max_step / len } else { 1.0 };
-                // Touching spheres whose shells share many voxels (along the sheet, where the blur is
-                // wide) step from the same state and overshoot each other (Jacobi); a step that turns
-                // back is halved, which damps the see-saw to a few iterations.
+                // Where the neighbours are held (the sample phase) touching spheres still step from
+                // each other's old state and may overshoot (Jacobi); a step that turns back is halved.
                 let p = last_step[n];
-                if p[0] * step[0] + p[1] * step[1] + p[2] * step[2] < 0.0 {
+                if !couple && p[0] * step[0] + p[1] * step[1] + p[2] * step[2] < 0.0 {
                     scale *= 0.5;
                 }
                 last_step[n] = [step[0] * scale, step[1] * scale, step[2] * scale];
@@ -886,9 +983,16 @@ pub fn refine(
                 moved.iter_mut().for_each(|m| *m = f64::INFINITY);
                 Some(Phase::Spread)
             }
-            Phase::Spread if largest < 100.0 * settings.tolerance || limit => Some(Phase::Joint),
+            // A few candidates that are not spheres (ghosts, about to be pruned) wander for longer:
+            // the bulk decides.
+            Phase::Spread if quantile(&moved, 0.95) < 20.0 * settings.tolerance || limit => Some(Phase::Joint),
             // After the sample's fit the joint steps only polish the model.
             Phase::Joint if model_changed < 2e-3 || (sampled && phase_iterations >= 2) || limit => {
+                if sampled {
+                    // The spheres outside the sample have not seen the polished model yet.
+                    active.iter_mut().for_each(|a| *a = true);
+                    moved.iter_mut().for_each(|m| *m = f64::INFINITY);
+                }
                 Some(Phase::Settle)
             }
             Phase::Settle if largest < settings.tolerance || limit => None,
@@ -938,6 +1042,152 @@ pub fn refine(
     report
 }
 
+// `!(a > b)` is meant: it is also true when a is NaN, which must stop the iteration.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
+/// Every fitted particle's Gauss–Newton step from the joint system over all of them: each
+/// particle's own 4×4 normal equations coupled to its neighbours' by the cross terms of the voxels
+/// their shells share (averaged over the two sides so the system is symmetric), solved by
+/// conjugate gradients preconditioned with the particles' own blocks. Particles without a system
+/// are held. Sums run in a fixed order, so the result does not depend on the thread count.
+fn coupled_steps(
+    spheres: &[Sphere],
+    systems: &[Option<System>],
+    couplings: &[Coupling],
+    fixed_radius: bool,
+) -> Vec<Option<[f64; 4]>> {
+    let n = systems.len();
+    // Symmetric off-diagonal blocks between fitted particles: B_nm = ½(C_nm + C_mnᵀ).
+    let offdiag: Vec<Vec<(usize, Block)>> = (0..n)
+        .into_par_iter()
+        .map(|a| {
+            let (idx, cross) = &couplings[a];
+            if systems[a].is_none() || cross.is_empty() {
+                return Vec::new();
+            }
+            idx.iter()
+                .zip(cross)
+                .filter(|&(&b, _)| systems[b].is_some())
+                // Two candidates for one sphere (a duplicate or a ghost inside it, not yet pruned)
+                // make the joint system singular along their difference: they are left to step
+                // each from the other's place.
+                .filter(|&(&b, _)| {
+                    let (p, q) = (&spheres[a], &spheres[b]);
+                    let d2: f64 = (0..3).map(|k| (p.c[k] - q.c[k]).powi(2)).sum();
+                    d2 > (OVERLAPPING * (p.radius + q.radius)).powi(2)
+                })
+                .filter_map(|(&b, c_ab)| {
+                    let (idx_b, cross_b) = &couplings[b];
+                    let back = idx_b.iter().position(|&m| m == a).and_then(|p| cross_b.get(p));
+                    let mut blk = [[0.0; 4]; 4];
+                    for p in 0..4 {
+                        for q in 0..4 {
+                            blk[p][q] = match back {
+                                Some(c_ba) => 0.5 * (c_ab[p][q] + c_ba[q][p]),
+                                None => c_ab[p][q],
+                            };
+                            if fixed_radius && (p == 3 || q == 3) {
+                                blk[p][q] = 0.0;
+                            }
+                        }
+                    }
+                    (blk.iter().flatten().any(|&v| v != 0.0)).then_some((b, blk))
+                })
+                .collect()
+        })
+        .collect();
+    let inv: Vec<Option<Block>> = systems
+        .iter()
+        .map(|sys| {
+            let (h, _) = sys.as_ref()?;
+            let m = crate::linalg::inverse(&h.iter().map(|r| r.to_vec()).collect::<Vec<_>>())?;
+            let mut out = [[0.0; 4]; 4];
+            for p in 0..4 {
+                for q in 0..4 {
+                    out[p][q] = m[p][q];
+                }
+            }
+            Some(out)
+        })
+        .collect();
+    let mul = |m: &Block, v: &[f64; 4]| -> [f64; 4] { [0, 1, 2, 3].map(|p| (0..4).map(|q| m[p][q] * v[q]).sum()) };
+    let dot = |a: &[[f64; 4]], b: &[[f64; 4]]| -> f64 {
+        a.iter().zip(b).map(|(x, y)| x[0] * y[0] + x[1] * y[1] + x[2] * y[2] + x[3] * y[3]).sum()
+    };
+    let live = |a: usize| systems[a].is_some() && inv[a].is_some();
+    let apply = |x: &[[f64; 4]]| -> Vec<[f64; 4]> {
+        (0..n)
+            .into_par_iter()
+            .map(|a| {
+                if !live(a) {
+                    return [0.0; 4];
+                }
+                let (h, _) = systems[a].as_ref().expect("live");
+                let mut y = mul(h, &x[a]);
+                for (b, blk) in &offdiag[a] {
+                    if live(*b) {
+                        let t = mul(blk, &x[*b]);
+                        for p in 0..4 {
+                            y[p] += t[p];
+                        }
+                    }
+                }
+                y
+            })
+            .collect()
+    };
+    let precondition = |r: &[[f64; 4]]| -> Vec<[f64; 4]> {
+        (0..n).map(|a| if live(a) { mul(inv[a].as_ref().expect("live"), &r[a]) } else { [0.0; 4] }).collect()
+    };
+    // Solve A x = −g from x = 0.
+    let mut x = vec![[0.0f64; 4]; n];
+    let mut r: Vec<[f64; 4]> =
+        (0..n).map(|a| if live(a) { systems[a].as_ref().expect("live").1.map(|v| -v) } else { [0.0; 4] }).collect();
+    let mut z = precondition(&r);
+    let mut p = z.clone();
+    let mut rz = dot(&r, &z);
+    let start = rz;
+    for _ in 0..100 {
+        if !(rz > 1e-14 * start) {
+            break;
+        }
+        let ap = apply(&p);
+        let pap = dot(&p, &ap);
+        if !(pap > 0.0) {
+            break;
+        }
+        let alpha = rz / pap;
+        for a in 0..n {
+            for q in 0..4 {
+                x[a][q] += alpha * p[a][q];
+                r[a][q] -= alpha * ap[a][q];
+            }
+        }
+        z = precondition(&r);
+        let rz_next = dot(&r, &z);
+        let beta = rz_next / rz;
+        rz = rz_next;
+        for a in 0..n {
+            for q in 0..4 {
+                p[a][q] = z[a][q] + beta * p[a][q];
+            }
+        }
+    }
+    (0..n).map(|a| live(a).then_some(x[a]).filter(|v| v.iter().all(|c| c.is_finite()))).collect()
+}
+
+/// The q-quantile of the finite values (0 if none).
+fn quantile(values: &[f64], q: f64) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Centres closer than this fraction of the sum of radii are one sphere found twice, not two that touch.
+const OVERLAPPING: f64 = 0.8;
+
 /// Mean radius of each species (the previous value where a species has no particle).
 fn mean_radii(spheres: &[Sphere], previous: [f64; 2]) -> [f64; 2] {
     let mut sum = [0.0; 2];
@@ -956,7 +1206,7 @@ fn mean_radii(spheres: &[Sphere], previous: [f64; 2]) -> [f64; 2] {
 fn model_step(
     spheres: &[Sphere],
     fresh: &[(Accum, bool)],
-    systems: &[Option<([[f64; 4]; 4], [f64; 4])>],
+    systems: &[Option<System>],
     settings: &RefineSettings,
 ) -> Option<[f64; NG]> {
     let mut h = [[0.0f64; NG]; NG];
