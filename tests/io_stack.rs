@@ -381,3 +381,54 @@ fn read_speed() {
     );
     fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A little-endian TIFF of one 8-bit page whose header claims `width` × `height` pixels in one strip
+/// of `count` bytes starting at `offset`, with `compression`: the file itself is only its header.
+fn claimed_tiff(width: u32, height: u32, compression: u16, offset: u32, count: u32) -> Vec<u8> {
+    let entries: [(u16, u16, u32); 8] = [
+        (256, 4, width),       // ImageWidth
+        (257, 4, height),      // ImageLength
+        (258, 3, 8),           // BitsPerSample
+        (259, 3, compression as u32),
+        (262, 3, 1),           // BlackIsZero
+        (273, 4, offset),      // StripOffsets
+        (278, 4, height),      // RowsPerStrip
+        (279, 4, count),       // StripByteCounts
+    ];
+    let mut b = b"II*\0".to_vec();
+    b.extend_from_slice(&8u32.to_le_bytes());
+    b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    for (tag, kind, value) in entries {
+        b.extend_from_slice(&tag.to_le_bytes());
+        b.extend_from_slice(&kind.to_le_bytes());
+        b.extend_from_slice(&1u32.to_le_bytes());
+        if kind == 3 {
+            b.extend_from_slice(&(value as u16).to_le_bytes());
+            b.extend_from_slice(&[0, 0]);
+        } else {
+            b.extend_from_slice(&value.to_le_bytes());
+        }
+    }
+    b.extend_from_slice(&0u32.to_le_bytes());
+    b
+}
+
+#[test]
+fn a_header_claiming_more_than_the_file_holds_is_refused_before_allocating() {
+    let dir = scratch("bomb");
+    // 10¹⁰ pixels claimed, uncompressed, in a file of ~100 bytes: would need 40 GB as f32.
+    let bomb = dir.join("bomb.tif");
+    fs::write(&bomb, claimed_tiff(100_000, 100_000, 1, 200, 4_000_000_000)).unwrap();
+    let msg = expect_err(&bomb);
+    assert!(msg.contains("bomb.tif") && msg.contains("truncated TIFF") && msg.contains("past the end"), "{msg}");
+    // The strip's count fits the file but not the page.
+    let short = dir.join("short.tif");
+    fs::write(&short, claimed_tiff(100_000, 100_000, 1, 8, 50)).unwrap();
+    let msg = expect_err(&short);
+    assert!(msg.contains("short.tif") && msg.contains("truncated TIFF") && msg.contains("needs"), "{msg}");
+    // Deflate-compressed: 10¹⁰ pixels from 50 stored bytes is no real compression.
+    let packed = dir.join("packed.tif");
+    fs::write(&packed, claimed_tiff(100_000, 100_000, 8, 8, 50)).unwrap();
+    let msg = expect_err(&packed);
+    assert!(msg.contains("packed.tif") && msg.contains("corrupt TIFF") && msg.contains("compression"), "{msg}");
+}

@@ -324,7 +324,58 @@ fn tiff_page_info(
         ColorType::GrayA(_) => return Err(colour_err("grey with alpha")),
         other => return Err(colour_err(&format!("{other:?}"))),
     };
-    Ok(SliceInfo { width, height, depth })
+    let info = SliceInfo { width, height, depth };
+    check_page_data(dec, path, page, info)?;
+    Ok(info)
+}
+
+/// No TIFF compression (deflate's limit is ~1032:1) packs more pixels bytes into one stored byte.
+const MAX_COMPRESSION: u128 = 1100;
+
+/// Check a page's declared size against the data the file holds for it, before anything is
+/// allocated for it: a header can claim any size (100000² pixels in a 186-byte file), and
+/// allocating from the header alone aborts the process on an out-of-memory.
+fn check_page_data(
+    dec: &mut Decoder<BufReader<File>>,
+    path: &Path,
+    page: Option<usize>,
+    info: SliceInfo,
+) -> Result<(), StackError> {
+    let declared = u128::from(info.width) * u128::from(info.height) * u128::from(info.depth.bits() / 8);
+    let file_len = std::fs::metadata(path).map_err(|e| open_error(path, e))?.len();
+    let counts = match dec.get_tag_u64_vec(Tag::StripByteCounts) {
+        Ok(v) => v,
+        Err(_) => dec.get_tag_u64_vec(Tag::TileByteCounts).map_err(|_| StackError::Corrupt {
+            path: path.to_path_buf(),
+            format: "TIFF",
+            page,
+            detail: "the page says neither where its strips nor its tiles end".into(),
+        })?,
+    };
+    let stored: u128 = counts.iter().map(|&c| u128::from(c)).sum();
+    let truncated = |detail: String| StackError::Truncated { path: path.to_path_buf(), format: "TIFF", page, detail };
+    if stored > u128::from(file_len) {
+        return Err(truncated(format!("the page's data ({stored} bytes) runs past the end of the file ({file_len} bytes)")));
+    }
+    let compression = dec.find_tag_unsigned::<u16>(Tag::Compression).ok().flatten().unwrap_or(1);
+    if compression == 1 && stored < declared {
+        return Err(truncated(format!(
+            "a {} × {} page needs {declared} bytes, the file stores {stored}",
+            info.width, info.height
+        )));
+    }
+    if declared > MAX_COMPRESSION * stored.max(1) {
+        return Err(StackError::Corrupt {
+            path: path.to_path_buf(),
+            format: "TIFF",
+            page,
+            detail: format!(
+                "a {} × {} page ({declared} bytes) from {stored} stored bytes is more than any compression packs",
+                info.width, info.height
+            ),
+        });
+    }
+    Ok(())
 }
 
 fn tiff_description(dec: &mut Decoder<BufReader<File>>) -> Option<VoxelSize> {
