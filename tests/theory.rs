@@ -526,3 +526,26 @@ fn transient_fan_converges_under_refinement() {
     }
     assert!(err(200, Order::Second(Limiter::VanLeer)) < 0.25 * err(200, Order::First));
 }
+
+#[test]
+fn a_solve_too_large_to_hold_is_refused_before_any_work() {
+    use rims::theory::solve::{MAX_CELLS, MAX_SOLUTION_VALUES, SolveError};
+    let p = SolveParams::new(Flux::Quadratic, 0.04, 0.004, 2.0, 0.5, 1_000_000_000);
+    match p.validate() {
+        Err(e @ SolveError::TooLarge { .. }) => {
+            let m = e.to_string();
+            assert!(m.contains("1000000000 cycles") && m.contains("MB"), "{m}");
+        }
+        other => panic!("expected TooLarge, got {other:?}"),
+    }
+    let mut p = SolveParams::new(Flux::Quadratic, 0.04, 0.004, 2.0, 0.5, 10);
+    p.cells = 1_000_000_000;
+    assert!(matches!(p.validate(), Err(SolveError::TooManyCells { .. })));
+    // The limits themselves are accepted.
+    let mut p = SolveParams::new(Flux::Quadratic, 0.04, 0.004, 2.0, 0.5, (MAX_SOLUTION_VALUES / 200 - 1) as u32);
+    p.cells = 200;
+    assert!(p.validate().is_ok());
+    let mut p = SolveParams::new(Flux::Quadratic, 0.04, 0.004, 2.0, 0.5, 1);
+    p.cells = MAX_CELLS;
+    assert!(p.validate().is_ok());
+}

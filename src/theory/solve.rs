@@ -126,6 +126,15 @@ impl SolveParams {
         if self.cells < 2 {
             return Err(SolveError::Cells(self.cells));
         }
+        // Refused before any work: the explicit steps grow as cells² per cycle, and every cycle's
+        // snapshot is kept (and written by `rims solve`).
+        if self.cells > MAX_CELLS {
+            return Err(SolveError::TooManyCells { cells: self.cells, max: MAX_CELLS });
+        }
+        let values = (u64::from(self.cycles) + 1) * self.cells as u64;
+        if values > MAX_SOLUTION_VALUES {
+            return Err(SolveError::TooLarge { cycles: self.cycles, cells: self.cells, values, max: MAX_SOLUTION_VALUES });
+        }
         let cfl_max = match self.order {
             Order::First => 1.0,
             Order::Second(_) => 0.5,
@@ -210,6 +219,15 @@ pub enum SolveError {
     Height(f64),
     #[error("cells must be ≥ 2, got {0}")]
     Cells(usize),
+    #[error("cells = {cells} is finer than the solver takes (at most {max}; a scan's profile has ~100 bins)")]
+    TooManyCells { cells: usize, max: usize },
+    #[error(
+        "{cycles} cycles × {cells} cells would keep {values} values ({} MB of snapshots); at most {max} \
+         ({} MB): solve fewer cycles or cells",
+        values * 8 / 1_000_000,
+        max * 8 / 1_000_000
+    )]
+    TooLarge { cycles: u32, cells: usize, values: u64, max: u64 },
     #[error("cfl must be in (0, {max}] for this order, got {value}")]
     Cfl { value: f64, max: f64 },
     #[error("max_dt must be finite and > 0 cycles, got {0}")]
@@ -223,6 +241,11 @@ pub enum SolveError {
     #[error("initial profile: phi at cell {cell} (0 = bottom) is {value}, outside [0, 1]")]
     ProfileRange { cell: usize, value: f64 },
 }
+
+/// Most cells the solver takes.
+pub const MAX_CELLS: usize = 20_000;
+/// Most φ values a solution keeps over all its snapshots (cycles + 1 times cells): 160 MB of f64.
+pub const MAX_SOLUTION_VALUES: u64 = 20_000_000;
 
 /// Snapshots of φ at whole cycles.
 #[derive(Debug, Clone, PartialEq)]
