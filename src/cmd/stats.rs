@@ -9,7 +9,7 @@ use anyhow::Context;
 use clap::Args;
 use rims::figures::stats::{StatsFigureOptions, write_figures};
 use rims::figures::theory::DisplacementModel;
-use rims::io::tables::read_positions;
+use rims::io::tables::read_tracks;
 use rims::stats::{StatsOptions, StatsSettings, compute, write_report};
 use rims::theory::{Flux, Normalisation};
 use std::path::PathBuf;
@@ -85,7 +85,7 @@ fn parse_theory(text: &str, norm: Normalisation, dashed: bool) -> anyhow::Result
 }
 
 pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
-    let table = read_positions(&args.tracks)?;
+    let table = read_tracks(&args.tracks)?;
     let bin = match args.bin {
         Some(b) => b,
         None => table.rows.iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min),

@@ -21,6 +21,103 @@ pub enum TableError {
     FramesOutOfOrder { path: PathBuf, line: u64, frame: u32, previous: u32 },
     #[error("{}: cannot write: {source}", path.display())]
     Write { path: PathBuf, source: io::Error },
+    #[error(
+        "{}: lines {line} and {other}: two rows of frame {frame} are {distance:.3} mm apart, one particle \
+         listed twice (rows repeated?); remove the duplicates",
+        path.display()
+    )]
+    Coincident { path: PathBuf, line: u64, other: u64, frame: u32, distance: f64 },
+    #[error("{}: line {line}: a tracks table needs a `particle` id on every row", path.display())]
+    NoParticle { path: PathBuf, line: u64 },
+    #[error("{}: lines {other} and {line}: particle {id} appears twice in frame {frame}", path.display())]
+    IdTwice { path: PathBuf, line: u64, other: u64, id: u64, frame: u32 },
+    #[error("{}: line {line}: particle {id} is {now} here but {before} on line {other}: a track keeps its species", path.display())]
+    SpeciesSwitch { path: PathBuf, line: u64, other: u64, id: u64, now: Species, before: Species },
+}
+
+/// Rows of one frame closer than this fraction of the smallest diameter are one particle listed
+/// twice: no two spheres of a packing come near it (and a locator's centres are far better than it).
+/// It is kept well below a tenth of d so that synthetic kinematics without excluded volume, whose
+/// random steps bring centres within a few tenths of a millimetre now and then, still read.
+const COINCIDENT: f64 = 0.01;
+
+/// Refuse two rows of one frame at (nearly) the same place: a table with every row twice would
+/// otherwise double every volume fraction downstream without a word.
+fn check_coincident(path: &Path, rows: &[Particle], lines: &[u64]) -> Result<(), TableError> {
+    let mut start = 0;
+    while start < rows.len() {
+        let frame = rows[start].frame;
+        let end = start + rows[start..].iter().take_while(|p| p.frame == frame).count();
+        let pts: Vec<[f64; 3]> = rows[start..end].iter().map(|p| [p.x, p.y, p.z]).collect();
+        let d_min = rows[start..end].iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min);
+        let r = COINCIDENT * d_min;
+        let tree = (pts.len() > 1).then(|| kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&pts).ok()).flatten();
+        if let Some(tree) = tree {
+            for (a, p) in pts.iter().enumerate() {
+                let near = tree.query(p).within::<kiddo::SquaredEuclidean<f64>>(r * r).unsorted().execute();
+                if let Some(b) = near.into_iter().map(|n| n.item as usize).filter(|&b| b != a).min() {
+                    let (a, b) = (a.min(b), a.max(b));
+                    let distance = (0..3).map(|k| (pts[a][k] - pts[b][k]).powi(2)).sum::<f64>().sqrt();
+                    return Err(TableError::Coincident {
+                        path: path.to_path_buf(),
+                        line: lines[start + a],
+                        other: lines[start + b],
+                        frame,
+                        distance,
+                    });
+                }
+            }
+        }
+        start = end;
+    }
+    Ok(())
+}
+
+/// One check of a tracks table for every reader: each row has an id, no id twice in a frame, and a
+/// track keeps its species.
+fn check_tracks(path: &Path, rows: &[Particle], lines: &[u64]) -> Result<(), TableError> {
+    let mut species: std::collections::HashMap<u64, (Species, u64)> = std::collections::HashMap::new();
+    let mut in_frame: std::collections::HashMap<u64, u64> = std::collections::HashMap::new();
+    let mut frame = None;
+    for (p, &line) in rows.iter().zip(lines) {
+        let Some(id) = p.particle else {
+            return Err(TableError::NoParticle { path: path.to_path_buf(), line });
+        };
+        if frame != Some(p.frame) {
+            in_frame.clear();
+            frame = Some(p.frame);
+        }
+        if let Some(&other) = in_frame.get(&id) {
+            return Err(TableError::IdTwice { path: path.to_path_buf(), line, other, id, frame: p.frame });
+        }
+        in_frame.insert(id, line);
+        match species.get(&id) {
+            Some(&(before, other)) if before != p.species => {
+                return Err(TableError::SpeciesSwitch {
+                    path: path.to_path_buf(),
+                    line,
+                    other,
+                    id,
+                    now: p.species,
+                    before,
+                });
+            }
+            Some(_) => {}
+            None => {
+                species.insert(id, (p.species, line));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Read a tracks table (positions with a `particle` id on every row), checked as a whole: see
+/// [`read_positions`] and the track rules (ids unique per frame, species kept along a track).
+pub fn read_tracks(path: &Path) -> Result<Positions, TableError> {
+    let (table, lines) = read_rows(path)?;
+    check_coincident(path, &table.rows, &lines)?;
+    check_tracks(path, &table.rows, &lines)?;
+    Ok(table)
 }
 
 struct Header {
@@ -87,8 +184,20 @@ fn reader(path: &Path) -> Result<(csv::Reader<std::fs::File>, Header), TableErro
     Ok((rdr, Header { names }))
 }
 
-/// Read a positions or tracks table. Frames must be non-decreasing (CONVENTIONS.md: `frame` sorted).
+/// Read a positions or tracks table. Frames must be non-decreasing (CONVENTIONS.md: `frame` sorted),
+/// no particle may be listed twice in a frame, and a table with `particle` ids is checked as tracks
+/// (see [`read_tracks`]).
 pub fn read_positions(path: &Path) -> Result<Positions, TableError> {
+    let (table, lines) = read_rows(path)?;
+    check_coincident(path, &table.rows, &lines)?;
+    if table.rows.iter().any(|p| p.particle.is_some()) {
+        check_tracks(path, &table.rows, &lines)?;
+    }
+    Ok(table)
+}
+
+/// The rows and the line each came from.
+fn read_rows(path: &Path) -> Result<(Positions, Vec<u64>), TableError> {
     let (mut rdr, h) = reader(path)?;
     let c_frame = h.need(path, "frame")?;
     let c_x = h.need(path, "x")?;
@@ -100,10 +209,15 @@ pub fn read_positions(path: &Path) -> Result<Positions, TableError> {
     let c_res = h.find("residual");
     let c_unc = h.find("uncertainty");
     let mut rows = Vec::new();
+    let mut lines = Vec::new();
     let mut previous: Option<u32> = None;
+    // After a CRLF header the csv crate numbers every record one line short (the first data row
+    // as line 1, which is the header's); the header is line 1, so the first row is at least line 2.
+    let mut offset = None;
     for rec in rdr.records() {
         let rec = rec.map_err(|source| TableError::Read { path: path.to_path_buf(), source })?;
-        let line = rec.position().map_or(0, |p| p.line());
+        let raw = rec.position().map_or(0, |p| p.line());
+        let line = raw + *offset.get_or_insert(if raw < 2 { 2 - raw } else { 0 });
         let cell = Cell { path, line };
         let frame = cell.uint(&rec, c_frame, "frame")?;
         let frame = u32::try_from(frame).map_err(|_| cell.bad("frame", &frame.to_string(), "too large"))?;
@@ -137,8 +251,9 @@ pub fn read_positions(path: &Path) -> Result<Positions, TableError> {
         p.residual = cell.opt_float(&rec, c_res, "residual")?;
         p.uncertainty = cell.opt_float(&rec, c_unc, "uncertainty")?;
         rows.push(p);
+        lines.push(line);
     }
-    Ok(Positions { rows })
+    Ok((Positions { rows }, lines))
 }
 
 fn fmt_opt(v: Option<f64>) -> String {

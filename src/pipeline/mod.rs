@@ -37,7 +37,7 @@ use crate::fields::{FieldError, profiles as compute_profiles};
 use crate::io::atomic::write_atomic_bytes;
 use crate::io::experiment::{CyclePath, scan_cycles};
 use crate::io::stack::{StackError, read_volume};
-use crate::io::tables::{TableError, read_positions, read_profiles, write_positions, write_profiles};
+use crate::io::tables::{TableError, read_profiles, read_tracks, write_positions, write_profiles};
 use crate::locate::{LocateError, Locator};
 use crate::stats::{StatsError, compute as compute_stats, write_report as write_stats};
 use crate::table::{Particle, Positions};
@@ -683,7 +683,7 @@ pub fn run(
         stage(&stages_dir, "link", &link_key, || stages::link(p, &positions, &tracks_path, bar))?;
     summary.stages.push(("link".into(), run));
     summary.seconds.push(("link".into(), t.elapsed().as_secs_f64()));
-    let tracks = read_positions(&tracks_path)?;
+    let tracks = read_tracks(&tracks_path)?;
     let (tracks, tracks_key) = (&tracks, link_key.clone());
 
     // Profiles.
