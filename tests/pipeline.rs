@@ -131,7 +131,8 @@ fn results(out: &Path) -> Vec<(String, Vec<u8>)> {
         for e in fs::read_dir(&d).unwrap() {
             let p = e.unwrap().path();
             let rel = p.strip_prefix(out).unwrap().to_string_lossy().into_owned();
-            if rel.starts_with("cache") || rel.starts_with("run") {
+            // The lock file notes which process last held the folder.
+            if rel.starts_with("cache") || rel.starts_with("run") || rel == ".lock" {
                 continue;
             }
             if p.is_dir() {
@@ -406,4 +407,43 @@ bootstrap = 10
     run_ok(&["run", s(&file), "--quiet"]);
     assert_eq!(stage_state(&out, "render"), "cached");
     assert!(located(&out).is_empty());
+}
+
+#[test]
+fn a_second_run_on_a_busy_output_folder_refuses_at_once() {
+    let dir = tmp("busy");
+    let a = experiment(&dir, "alpha", "");
+    let out = dir.join("out");
+    run_ok(&["run", s(&a), "--quiet"]);
+    let before = results(&out);
+    // Another run holds the folder (here: this test, through the same lock file).
+    let lock = fs::OpenOptions::new().read(true).write(true).open(out.join(".lock")).unwrap();
+    lock.try_lock().unwrap();
+    fs::write(out.join(".lock"), "rims run, process 4242").unwrap();
+    let res = rims(&["run", s(&a), "--quiet"]);
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("in use by another rims run") && err.contains("process 4242"), "{err}");
+    // Also when forced, and a shard too: nothing of the first run is touched.
+    assert!(!rims(&["run", s(&a), "--quiet", "--force"]).status.success());
+    assert!(!rims(&["run", s(&a), "--quiet", "--shard", "1/2"]).status.success());
+    assert_eq!(results(&out), before);
+    drop(lock);
+    run_ok(&["run", s(&a), "--quiet"]);
+}
+
+#[test]
+fn a_mistyped_input_folder_writes_nothing() {
+    let dir = tmp("typo");
+    experiment(&dir, "alpha", "");
+    let text = fs::read_to_string(dir.join("alpha.toml")).unwrap().replace("folder = \"scans\"", "folder = \"scnas\"");
+    let typo = dir.join("typo.toml");
+    fs::write(&typo, text).unwrap();
+    let res = rims(&["run", s(&typo), "--quiet"]);
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("scnas"), "{err}");
+    assert!(!dir.join("out").join("manifest.json").exists());
+    // The corrected pipeline runs there without --force.
+    run_ok(&["run", s(&dir.join("alpha.toml")), "--quiet"]);
 }

@@ -78,6 +78,11 @@ pub enum PipelineError {
     NotOutputFolder { dir: PathBuf },
     #[error("{}: cannot write", path.display())]
     Write { path: PathBuf, source: std::io::Error },
+    #[error(
+        "{}: output folder is in use by another rims run ({holder}); wait for it to finish or use another --out",
+        dir.display()
+    )]
+    Busy { dir: PathBuf, holder: String },
     #[error("{}: cannot read", path.display())]
     Read { path: PathBuf, source: std::io::Error },
     #[error("experiment folder")]
@@ -197,8 +202,8 @@ pub fn manifest(p: &Pipeline) -> Manifest {
     }
 }
 
-/// Check that `dir` is new, empty, or ours; then (re)write the manifest.
-fn claim_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), PipelineError> {
+/// Check that `dir` is new, empty, or ours, writing nothing.
+fn check_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), PipelineError> {
     let path = dir.join("manifest.json");
     match std::fs::read(&path) {
         Ok(bytes) => {
@@ -224,9 +229,54 @@ fn claim_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), PipelineErr
             }
         }
     }
-    std::fs::create_dir_all(dir).map_err(write_err(dir))?;
+    Ok(())
+}
+
+/// Claim `dir` for `m`: checked, locked for this run (see [`lock_output`]), checked again under the
+/// lock (another pipeline may have claimed it in between), then the manifest (re)written.
+fn claim_output(dir: &Path, m: &Manifest, force: bool, shared: bool) -> Result<std::fs::File, PipelineError> {
+    check_output(dir, m, force)?;
+    let lock = lock_output(dir, shared)?;
+    check_output(dir, m, force)?;
+    let path = dir.join("manifest.json");
     let text = serde_json::to_vec_pretty(m).unwrap_or_default();
-    write_atomic_bytes(&path, &text).map_err(write_err(&path))
+    write_atomic_bytes(&path, &text).map_err(write_err(&path))?;
+    Ok(lock)
+}
+
+/// Hold the output folder for this run: an exclusive lock for a whole run, a shared one for a shard
+/// (the shards of one job array write into one folder together, a whole run never beside them).
+/// The lock file says who holds it; the lock goes with the process, however it ends.
+fn lock_output(dir: &Path, shared: bool) -> Result<std::fs::File, PipelineError> {
+    std::fs::create_dir_all(dir).map_err(write_err(dir))?;
+    let path = dir.join(".lock");
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(write_err(&path))?;
+    let taken = if shared { file.try_lock_shared() } else { file.try_lock() };
+    match taken {
+        Ok(()) => {
+            let me = format!(
+                "rims run{}, process {}, started {} s after the epoch",
+                if shared { " shard" } else { "" },
+                std::process::id(),
+                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
+            );
+            // Shards share the file: the last one's note is kept.
+            let _ = file.set_len(0);
+            let _ = std::io::Write::write_all(&mut &file, me.as_bytes());
+            Ok(file)
+        }
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let holder = std::fs::read_to_string(&path).ok().filter(|t| !t.trim().is_empty());
+            Err(PipelineError::Busy { dir: dir.to_path_buf(), holder: holder.unwrap_or_else(|| "unknown process".into()) })
+        }
+        Err(std::fs::TryLockError::Error(source)) => Err(PipelineError::Write { path, source }),
+    }
 }
 
 /// Remove the temporary files (`.NAME.tmp-PID`, see `io::atomic`) a killed run left in the output
@@ -545,7 +595,12 @@ pub fn run(
     let t0 = Instant::now();
     let out = opts.out.as_path();
     let m = manifest(p);
-    claim_output(out, &m, opts.force)?;
+    // A mistyped input folder is reported before anything is written: the output folder is not
+    // claimed for a run that cannot start.
+    if let Source::Folder { folder, .. } = &p.source {
+        list_input(p, folder)?;
+    }
+    let _lock = claim_output(out, &m, opts.force, opts.shard.is_some())?;
     if opts.shard.is_none() {
         sweep_temporaries(out);
     }
