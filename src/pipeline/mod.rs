@@ -275,7 +275,9 @@ fn lock_output(dir: &Path, shared: bool) -> Result<std::fs::File, PipelineError>
             let holder = std::fs::read_to_string(&path).ok().filter(|t| !t.trim().is_empty());
             Err(PipelineError::Busy { dir: dir.to_path_buf(), holder: holder.unwrap_or_else(|| "unknown process".into()) })
         }
-        Err(std::fs::TryLockError::Error(source)) => Err(PipelineError::Write { path, source }),
+        // Some network file systems (NFS without a lock daemon) refuse locks outright: the folder
+        // is then used unprotected, as before locks existed, rather than not at all.
+        Err(std::fs::TryLockError::Error(_)) => Ok(file),
     }
 }
 
