@@ -45,13 +45,9 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    // Rust ignores SIGPIPE, so printing into a closed pipe (`rims score … | head`) would panic; a
-    // command-line tool should simply stop, as every Unix filter does.
-    #[cfg(unix)]
-    // SAFETY: called once at start-up, before any other thread exists.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
+    // SIGPIPE stays ignored (Rust's default): a closed stderr must not kill a run before it writes
+    // its results. Printing goes through `cmd::to_stdout` / `cmd::to_stderr`, which handle a closed
+    // pipe themselves.
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
@@ -67,7 +63,7 @@ fn main() -> ExitCode {
             // One line, like every other error: clap's first line carries the problem.
             let text = e.render().to_string();
             let first = text.lines().next().unwrap_or("invalid command line");
-            eprintln!("rims: {}", first.trim());
+            cmd::to_stderr(&format!("rims: {}", first.trim()));
             return ExitCode::from(2);
         }
     };
@@ -87,7 +83,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("rims: error: {e:#}");
+            cmd::to_stderr(&format!("rims: error: {e:#}"));
             ExitCode::FAILURE
         }
     }

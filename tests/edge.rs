@@ -128,3 +128,26 @@ fn noise_limited_fit_is_not_called_poor() {
     assert!(f1 > 0.99, "F1 {f1}");
     assert!(!err.contains("poor fit"), "false alarm: {err}");
 }
+
+#[test]
+fn a_closed_stderr_costs_messages_not_results() {
+    use std::process::{Command, Stdio};
+    let dir = std::env::temp_dir().join(format!("rims-closed-stderr-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("positions.csv");
+    let stack = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/layered_default/stack.tif");
+    // Two frames: the second frame's summary is written after the reader has gone.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rims"))
+        .args(["locate", stack, stack, "--diameters", "2,4", "--out"])
+        .arg(&out)
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    drop(child.stderr.take());
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+    let table = rims::io::tables::read_positions(&out).unwrap();
+    assert_eq!(table.n_frames(), 2);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

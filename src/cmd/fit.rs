@@ -180,20 +180,20 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         (report.best().clone(), report.fits)
     };
     if args.json {
-        println!("{}", json(&best, &fits));
+        super::to_stdout(&format!("{}", json(&best, &fits)));
         return Ok(());
     }
     if !g.quiet {
         for f in &fits {
             let mark = if f.kind == best.kind { "*" } else { " " };
-            println!("{mark} {}", describe(f));
+            super::to_stdout(&format!("{mark} {}", describe(f)));
         }
         if fits.len() > 1 {
-            println!(
+            super::to_stdout(&format!(
                 "chosen: {} (the cubic only when its BIC is lower by more than {BIC_MARGIN}; ΔBIC = {:.1})",
                 best.kind.as_str(),
                 fits[1].bic - fits[0].bic
-            );
+            ));
         }
     }
     Ok(())

@@ -29,13 +29,13 @@ pub fn run(args: InspectArgs, g: &Global) -> Result<()> {
         let voxel = s.voxel.map(|v| v.to_string()).unwrap_or_else(|| "not recorded".into());
         let mvox = (nx * ny * nz) as f64 / 1e6;
         if !g.quiet {
-            println!(
+            super::to_stdout(&format!(
                 "{}: {nx} × {ny} × {nz} voxels (x × y × z, {mvox:.1} M), {}-bit, voxel {voxel}, grey {lo}–{hi} (mean {:.1}), read in {secs:.3} s ({:.0} M voxels/s)",
                 path.display(),
                 s.depth.bits(),
                 sum / (nx * ny * nz).max(1) as f64,
                 mvox / secs.max(1e-9)
-            );
+            ));
         }
     }
     Ok(())

@@ -39,7 +39,23 @@ impl Global {
     /// Print a line unless `--quiet`.
     pub fn say(&self, line: impl AsRef<str>) {
         if !self.quiet {
-            eprintln!("{}", line.as_ref());
+            to_stderr(line.as_ref());
         }
     }
+}
+
+/// One line of results on stdout. A reader that has stopped (`rims score … | head`) ends the
+/// command quietly, as it would end any Unix filter.
+pub fn to_stdout(line: &str) {
+    use std::io::Write;
+    if writeln!(std::io::stdout().lock(), "{line}").is_err() {
+        std::process::exit(141);
+    }
+}
+
+/// One line on stderr. A closed or broken stderr (`… 2>&1 | head -c 10`) loses the message, never
+/// the result: `eprintln!` would panic there, before the output is written.
+pub fn to_stderr(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "{line}");
 }

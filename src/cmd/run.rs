@@ -42,7 +42,7 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
     let s = run_pipeline(&pipeline, &opts, &bar)?;
     // A skipped cycle is lost data: shown even with --quiet.
     for b in &s.bad {
-        eprintln!("rims: error: {}: cycle {} skipped: {}", b.path.display(), b.cycle, b.reason);
+        super::to_stderr(&format!("rims: error: {}: cycle {} skipped: {}", b.path.display(), b.cycle, b.reason));
     }
     let secs = |name: &str| s.seconds.iter().find(|(n, _)| n == name).map_or(0.0, |(_, t)| *t);
     let shard = s.shard.as_ref().map(|x| format!(" (shard {x})")).unwrap_or_default();
