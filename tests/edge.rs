@@ -151,3 +151,26 @@ fn a_closed_stderr_costs_messages_not_results() {
     assert_eq!(table.n_frames(), 2);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn an_output_that_cannot_be_written_is_refused_before_the_work() {
+    let dir = std::env::temp_dir().join(format!("rims-unwritable-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let blocker = dir.join("a_file");
+    std::fs::write(&blocker, "x").unwrap();
+    let stack = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/layered_default/stack.tif");
+    for (out, says) in [(blocker.join("p.csv"), "is not a folder"), (dir.clone(), "is a folder")] {
+        let res = Command::new(env!("CARGO_BIN_EXE_rims"))
+            .args(["locate", stack, "--diameters", "2,4", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(!res.status.success());
+        let err = String::from_utf8_lossy(&res.stderr);
+        // Refused before locating: no frame summary was printed.
+        assert!(err.starts_with("rims: error: ") && err.contains("cannot write") && err.contains(says), "{err}");
+        assert!(!err.contains("frame 0"), "{err}");
+    }
+    assert_eq!(std::fs::read(&blocker).unwrap(), b"x");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -32,6 +32,7 @@ pub struct LinkArgs {
 }
 
 pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
+    super::writable(&args.out)?;
     let settings = LinkParams {
         search_radius: args.search_radius,
         memory: args.memory,

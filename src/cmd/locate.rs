@@ -106,6 +106,7 @@ impl LocateArgs {
 }
 
 pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
+    super::writable(&args.out)?;
     let settings = args.settings();
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;

@@ -44,6 +44,17 @@ impl Global {
     }
 }
 
+/// Refuse, before any work, an output file that could not be written at the end.
+pub fn writable(path: &std::path::Path) -> anyhow::Result<()> {
+    rims::io::atomic::check_writable(path).map_err(|e| anyhow::anyhow!("{}: cannot write the output here: {e}", path.display()))
+}
+
+/// Refuse, before any work, an output folder that could not take the results at the end.
+pub fn writable_folder(dir: &std::path::Path) -> anyhow::Result<()> {
+    rims::io::atomic::check_folder_writable(dir)
+        .map_err(|e| anyhow::anyhow!("{}: cannot write the outputs here: {e}", dir.display()))
+}
+
 /// One line of results on stdout. A reader that has stopped (`rims score … | head`) ends the
 /// command quietly, as it would end any Unix filter.
 pub fn to_stdout(line: &str) {

@@ -62,6 +62,7 @@ pub struct ProfileArgs {
 }
 
 pub fn run(args: ProfileArgs, g: &Global) -> anyhow::Result<()> {
+    super::writable(&args.out)?;
     let settings = args.field.settings(args.bin)?;
     let table = read_positions(&args.positions)?;
     let bar = g.bar(table.n_frames() as u64, "profile");

@@ -167,6 +167,7 @@ pub fn amplitude(scale: &ScaleArgs, height: f64) -> Result<f64> {
 }
 
 pub fn run(args: &SolveArgs, g: &Global) -> Result<()> {
+    super::writable(&args.out)?;
     if !(args.height.is_finite() && args.height > 0.0) {
         bail!("--height must be finite and > 0, got {}", args.height);
     }

@@ -85,6 +85,7 @@ fn parse_theory(text: &str, norm: Normalisation, dashed: bool) -> anyhow::Result
 }
 
 pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
+    super::writable_folder(&args.out)?;
     let table = read_tracks(&args.tracks)?;
     let bin = match args.bin {
         Some(b) => b,

@@ -37,6 +37,34 @@ where
     }
 }
 
+/// Check, before any work, that `path` can be written: it is not a folder, and its folder (or the
+/// nearest existing folder above it, where the missing ones would be made) takes a new file. Nothing
+/// is left behind.
+pub fn check_writable(path: &Path) -> io::Result<()> {
+    if path.is_dir() {
+        return Err(io::Error::new(io::ErrorKind::IsADirectory, "is a folder, not a file"));
+    }
+    check_folder_writable(path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new(".")))
+}
+
+/// Check that files can be made in folder `dir` (or, if it does not exist yet, in the nearest
+/// existing folder above it). Nothing is left behind.
+pub fn check_folder_writable(dir: &Path) -> io::Result<()> {
+    let mut dir = dir.to_path_buf();
+    while !dir.exists() {
+        match dir.parent().filter(|d| !d.as_os_str().is_empty()) {
+            Some(up) => dir = up.to_path_buf(),
+            None => dir = PathBuf::from("."),
+        }
+    }
+    if !dir.is_dir() {
+        return Err(io::Error::new(io::ErrorKind::NotADirectory, format!("{} is not a folder", dir.display())));
+    }
+    let probe = dir.join(format!(".rims-write-probe.tmp-{}", std::process::id()));
+    File::create_new(&probe)?;
+    fs::remove_file(&probe)
+}
+
 /// Write a byte buffer to `path` atomically.
 pub fn write_atomic_bytes(path: &Path, bytes: &[u8]) -> io::Result<()> {
     write_atomic(path, |w| w.write_all(bytes))
