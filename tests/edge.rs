@@ -174,3 +174,18 @@ fn an_output_that_cannot_be_written_is_refused_before_the_work() {
     assert_eq!(std::fs::read(&blocker).unwrap(), b"x");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_negative_value_in_a_comma_list_is_named_not_taken_for_a_flag() {
+    let dir = std::env::temp_dir().join(format!("rims-negative-{}", std::process::id()));
+    let res = Command::new(env!("CARGO_BIN_EXE_rims"))
+        .args(["render"])
+        .arg(&dir)
+        .args(["--box", "10,10,10", "--voxel", "-0.25,0.25,0.25", "--diameters", "2,4"])
+        .output()
+        .unwrap();
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("--voxel") && err.contains("must be a finite number > 0, got -0.25"), "{err}");
+    assert!(!dir.exists());
+}

@@ -321,6 +321,8 @@ fn a_corrupt_cycle_is_skipped_or_fatal_as_the_pipeline_says() {
     let res = run_ok(&["run", s(&file), "--quiet"]);
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(err.contains("cycle_001.tif") && err.contains("skipped"), "{err}");
+    // A deliberate skip is not an error line, but the run says its results are partial.
+    assert!(!err.contains("rims: error:") && err.contains("results are partial: 1 of 4 cycles skipped"), "{err}");
     let out = dir.join("out");
     assert_eq!(located(&out), vec![0, 2, 3]);
     let report = fs::read_to_string(out.join("report.md")).unwrap();

@@ -173,7 +173,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                 g.say(format!("frame {frame} timings: {}", parts.join(", ")));
             }
             for w in &r.warnings {
-                super::to_stderr(&format!("rims: warning: {}: {w}", path.display()));
+                g.say(format!("rims: warning: {}: {w}", path.display()));
             }
         });
         frames_meta.push(serde_json::json!({

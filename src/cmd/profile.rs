@@ -22,7 +22,7 @@ pub enum KernelArg {
 #[derive(Debug, Clone, Args)]
 pub struct FieldArgs {
     /// Box LX,LY,LZ (mm): the volume 0 ≤ x ≤ LX, 0 ≤ y ≤ LY, 0 ≤ z ≤ LZ.
-    #[arg(long = "box", value_name = "LX,LY,LZ")]
+    #[arg(long = "box", value_name = "LX,LY,LZ", allow_hyphen_values = true)]
     pub box_mm: BoxMm,
     /// How sphere volume is spread over height.
     #[arg(long, value_enum, default_value = "slab")]

@@ -40,9 +40,17 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
     };
     let bar = |stage: &str, len: u64| g.bar(len, stage);
     let s = run_pipeline(&pipeline, &opts, &bar)?;
-    // A skipped cycle is lost data: shown even with --quiet.
+    // A skipped cycle is lost data: shown even with --quiet, and the run says its results are partial
+    // (it exits 0: the pipeline asked to skip bad cycles rather than fail).
     for b in &s.bad {
-        super::to_stderr(&format!("rims: error: {}: cycle {} skipped: {}", b.path.display(), b.cycle, b.reason));
+        super::to_stderr(&format!("rims: warning: {}: cycle {} skipped: {}", b.path.display(), b.cycle, b.reason));
+    }
+    if !s.bad.is_empty() {
+        super::to_stderr(&format!(
+            "rims: warning: results are partial: {} of {} cycles skipped (on_bad_cycle = \"skip\"); fix or remove them and run again, or set on_bad_cycle = \"fail\"",
+            s.bad.len(),
+            s.cycles
+        ));
     }
     let secs = |name: &str| s.seconds.iter().find(|(n, _)| n == name).map_or(0.0, |(_, t)| *t);
     let shard = s.shard.as_ref().map(|x| format!(" (shard {x})")).unwrap_or_default();

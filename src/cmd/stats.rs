@@ -130,11 +130,11 @@ pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
     bar.finish_and_clear();
     let written = write_report(&args.out, &report)?;
     for w in &report.warnings {
-        g.say(format!("warning: {w}"));
+        g.say(format!("rims: warning: {w}"));
     }
     let figures = if args.no_figures { None } else { Some(write_figures(&args.out, &report, &figure_opts)?) };
     for s in figures.iter().flat_map(|f| &f.skipped) {
-        g.say(format!("warning: figure {} not drawn: {}", s.figure, s.reason));
+        g.say(format!("rims: warning: figure {} not drawn: {}", s.figure, s.reason));
     }
     g.say(format!(
         "{} frames, {} particles, {} displacements; profiles in bins of {bin} mm",
