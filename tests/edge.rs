@@ -189,3 +189,23 @@ fn a_negative_value_in_a_comma_list_is_named_not_taken_for_a_flag() {
     assert!(err.contains("--voxel") && err.contains("must be a finite number > 0, got -0.25"), "{err}");
     assert!(!dir.exists());
 }
+
+#[test]
+fn a_box_that_misses_the_positions_is_warned_about() {
+    let truth = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/layered_default/truth.csv");
+    let out = std::env::temp_dir().join(format!("rims-box-{}.csv", std::process::id()));
+    let run = |b: &str| {
+        let res = Command::new(env!("CARGO_BIN_EXE_rims"))
+            .args(["profile", truth, "--box", b, "--bin", "1", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(res.status.success());
+        String::from_utf8_lossy(&res.stderr).into_owned()
+    };
+    let err = run("5,5,5");
+    assert!(err.contains("rims: warning:") && err.contains("lie outside --box 5,5,5 mm"), "{err}");
+    let err = run("16,16,20");
+    assert!(!err.contains("warning"), "{err}");
+    let _ = std::fs::remove_file(&out);
+}

@@ -65,6 +65,22 @@ pub fn run(args: ProfileArgs, g: &Global) -> anyhow::Result<()> {
     super::writable(&args.out)?;
     let settings = args.field.settings(args.bin)?;
     let table = read_positions(&args.positions)?;
+    // Centres outside the box add nothing to φ(z): most of them outside means the box (or the
+    // axes) do not match the table, and the profile would be silently near empty.
+    let [lx, ly, lz] = args.field.box_mm.xyz();
+    let outside = table
+        .rows
+        .iter()
+        .filter(|p| !((0.0..=lx).contains(&p.x) && (0.0..=ly).contains(&p.y) && (0.0..=lz).contains(&p.z)))
+        .count();
+    if 2 * outside > table.len() {
+        g.say(format!(
+            "rims: warning: {}: {outside} of {} centres lie outside --box {lx},{ly},{lz} mm; check --box and the \
+             table's axes (x, y, z in mm, CONVENTIONS.md)",
+            args.positions.display(),
+            table.len()
+        ));
+    }
     let bar = g.bar(table.n_frames() as u64, "profile");
     let result = profiles(&table, &settings, &bar)?;
     bar.finish_and_clear();
