@@ -168,7 +168,10 @@ fn an_output_that_cannot_be_written_is_refused_before_the_work() {
         assert!(!res.status.success());
         let err = String::from_utf8_lossy(&res.stderr);
         // Refused before locating: no frame summary was printed.
-        assert!(err.starts_with("rims: error: ") && err.contains("cannot write") && err.contains(says), "{err}");
+        assert!(
+            err.starts_with("rims: error: ") && err.contains("cannot write") && err.contains(says),
+            "{err}"
+        );
         assert!(!err.contains("frame 0"), "{err}");
     }
     assert_eq!(std::fs::read(&blocker).unwrap(), b"x");

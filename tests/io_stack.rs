@@ -386,14 +386,14 @@ fn read_speed() {
 /// of `count` bytes starting at `offset`, with `compression`: the file itself is only its header.
 fn claimed_tiff(width: u32, height: u32, compression: u16, offset: u32, count: u32) -> Vec<u8> {
     let entries: [(u16, u16, u32); 8] = [
-        (256, 4, width),       // ImageWidth
-        (257, 4, height),      // ImageLength
-        (258, 3, 8),           // BitsPerSample
+        (256, 4, width),  // ImageWidth
+        (257, 4, height), // ImageLength
+        (258, 3, 8),      // BitsPerSample
         (259, 3, compression as u32),
-        (262, 3, 1),           // BlackIsZero
-        (273, 4, offset),      // StripOffsets
-        (278, 4, height),      // RowsPerStrip
-        (279, 4, count),       // StripByteCounts
+        (262, 3, 1),      // BlackIsZero
+        (273, 4, offset), // StripOffsets
+        (278, 4, height), // RowsPerStrip
+        (279, 4, count),  // StripByteCounts
     ];
     let mut b = b"II*\0".to_vec();
     b.extend_from_slice(&8u32.to_le_bytes());
@@ -420,7 +420,10 @@ fn a_header_claiming_more_than_the_file_holds_is_refused_before_allocating() {
     let bomb = dir.join("bomb.tif");
     fs::write(&bomb, claimed_tiff(100_000, 100_000, 1, 200, 4_000_000_000)).unwrap();
     let msg = expect_err(&bomb);
-    assert!(msg.contains("bomb.tif") && msg.contains("truncated TIFF") && msg.contains("past the end"), "{msg}");
+    assert!(
+        msg.contains("bomb.tif") && msg.contains("truncated TIFF") && msg.contains("past the end"),
+        "{msg}"
+    );
     // The strip's count fits the file but not the page.
     let short = dir.join("short.tif");
     fs::write(&short, claimed_tiff(100_000, 100_000, 1, 8, 50)).unwrap();
@@ -430,5 +433,8 @@ fn a_header_claiming_more_than_the_file_holds_is_refused_before_allocating() {
     let packed = dir.join("packed.tif");
     fs::write(&packed, claimed_tiff(100_000, 100_000, 8, 8, 50)).unwrap();
     let msg = expect_err(&packed);
-    assert!(msg.contains("packed.tif") && msg.contains("corrupt TIFF") && msg.contains("compression"), "{msg}");
+    assert!(
+        msg.contains("packed.tif") && msg.contains("corrupt TIFF") && msg.contains("compression"),
+        "{msg}"
+    );
 }

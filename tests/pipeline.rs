@@ -322,7 +322,10 @@ fn a_corrupt_cycle_is_skipped_or_fatal_as_the_pipeline_says() {
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(err.contains("cycle_001.tif") && err.contains("skipped"), "{err}");
     // A deliberate skip is not an error line, but the run says its results are partial.
-    assert!(!err.contains("rims: error:") && err.contains("results are partial: 1 of 4 cycles skipped"), "{err}");
+    assert!(
+        !err.contains("rims: error:") && err.contains("results are partial: 1 of 4 cycles skipped"),
+        "{err}"
+    );
     let out = dir.join("out");
     assert_eq!(located(&out), vec![0, 2, 3]);
     let report = fs::read_to_string(out.join("report.md")).unwrap();
@@ -438,7 +441,9 @@ fn a_second_run_on_a_busy_output_folder_refuses_at_once() {
 fn a_mistyped_input_folder_writes_nothing() {
     let dir = tmp("typo");
     experiment(&dir, "alpha", "");
-    let text = fs::read_to_string(dir.join("alpha.toml")).unwrap().replace("folder = \"scans\"", "folder = \"scnas\"");
+    let text = fs::read_to_string(dir.join("alpha.toml"))
+        .unwrap()
+        .replace("folder = \"scans\"", "folder = \"scnas\"");
     let typo = dir.join("typo.toml");
     fs::write(&typo, text).unwrap();
     let res = rims(&["run", s(&typo), "--quiet"]);

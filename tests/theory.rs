@@ -542,7 +542,8 @@ fn a_solve_too_large_to_hold_is_refused_before_any_work() {
     p.cells = 1_000_000_000;
     assert!(matches!(p.validate(), Err(SolveError::TooManyCells { .. })));
     // The limits themselves are accepted.
-    let mut p = SolveParams::new(Flux::Quadratic, 0.04, 0.004, 2.0, 0.5, (MAX_SOLUTION_VALUES / 200 - 1) as u32);
+    let mut p =
+        SolveParams::new(Flux::Quadratic, 0.04, 0.004, 2.0, 0.5, (MAX_SOLUTION_VALUES / 200 - 1) as u32);
     p.cells = 200;
     assert!(p.validate().is_ok());
     let mut p = SolveParams::new(Flux::Quadratic, 0.04, 0.004, 2.0, 0.5, 1);

@@ -46,7 +46,8 @@ impl Global {
 
 /// Refuse, before any work, an output file that could not be written at the end.
 pub fn writable(path: &std::path::Path) -> anyhow::Result<()> {
-    rims::io::atomic::check_writable(path).map_err(|e| anyhow::anyhow!("{}: cannot write the output here: {e}", path.display()))
+    rims::io::atomic::check_writable(path)
+        .map_err(|e| anyhow::anyhow!("{}: cannot write the output here: {e}", path.display()))
 }
 
 /// Refuse, before any work, an output folder that could not take the results at the end.

@@ -37,7 +37,13 @@ pub struct Args {
     #[arg(long, value_name = "DX,DY,DZ", allow_hyphen_values = true, required_unless_present = "scene")]
     pub voxel: Option<VoxelSize>,
     /// Sphere diameters DS,DL in mm (small, large).
-    #[arg(long, value_name = "DS,DL", allow_hyphen_values = true, required_unless_present = "scene", conflicts_with = "scene")]
+    #[arg(
+        long,
+        value_name = "DS,DL",
+        allow_hyphen_values = true,
+        required_unless_present = "scene",
+        conflicts_with = "scene"
+    )]
     pub diameters: Option<String>,
     /// Small spheres' share of the solid volume, 0 to 1.
     #[arg(long, allow_negative_numbers = true, required_unless_present_any = ["scene", "n_small", "n_large"], conflicts_with_all = ["scene", "n_small", "n_large"])]

@@ -43,7 +43,12 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
     // A skipped cycle is lost data: shown even with --quiet, and the run says its results are partial
     // (it exits 0: the pipeline asked to skip bad cycles rather than fail).
     for b in &s.bad {
-        super::to_stderr(&format!("rims: warning: {}: cycle {} skipped: {}", b.path.display(), b.cycle, b.reason));
+        super::to_stderr(&format!(
+            "rims: warning: {}: cycle {} skipped: {}",
+            b.path.display(),
+            b.cycle,
+            b.reason
+        ));
     }
     if !s.bad.is_empty() {
         super::to_stderr(&format!(

@@ -58,7 +58,10 @@ pub fn check_folder_writable(dir: &Path) -> io::Result<()> {
         }
     }
     if !dir.is_dir() {
-        return Err(io::Error::new(io::ErrorKind::NotADirectory, format!("{} is not a folder", dir.display())));
+        return Err(io::Error::new(
+            io::ErrorKind::NotADirectory,
+            format!("{} is not a folder", dir.display()),
+        ));
     }
     let probe = dir.join(format!(".rims-write-probe.tmp-{}", std::process::id()));
     File::create_new(&probe)?;

@@ -353,9 +353,12 @@ fn check_page_data(
         })?,
     };
     let stored: u128 = counts.iter().map(|&c| u128::from(c)).sum();
-    let truncated = |detail: String| StackError::Truncated { path: path.to_path_buf(), format: "TIFF", page, detail };
+    let truncated =
+        |detail: String| StackError::Truncated { path: path.to_path_buf(), format: "TIFF", page, detail };
     if stored > u128::from(file_len) {
-        return Err(truncated(format!("the page's data ({stored} bytes) runs past the end of the file ({file_len} bytes)")));
+        return Err(truncated(format!(
+            "the page's data ({stored} bytes) runs past the end of the file ({file_len} bytes)"
+        )));
     }
     let compression = dec.find_tag_unsigned::<u16>(Tag::Compression).ok().flatten().unwrap_or(1);
     if compression == 1 && stored < declared {

@@ -51,7 +51,8 @@ fn check_coincident(path: &Path, rows: &[Particle], lines: &[u64]) -> Result<(),
         let pts: Vec<[f64; 3]> = rows[start..end].iter().map(|p| [p.x, p.y, p.z]).collect();
         let d_min = rows[start..end].iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min);
         let r = COINCIDENT * d_min;
-        let tree = (pts.len() > 1).then(|| kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&pts).ok()).flatten();
+        let tree =
+            (pts.len() > 1).then(|| kiddo::ImmutableKdTree::<f64, 3>::new_from_slice(&pts).ok()).flatten();
         if let Some(tree) = tree {
             for (a, p) in pts.iter().enumerate() {
                 let near = tree.query(p).within::<kiddo::SquaredEuclidean<f64>>(r * r).unsorted().execute();

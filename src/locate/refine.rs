@@ -644,66 +644,76 @@ fn accumulate(
         let m = [s.c[0] + v[0] * f, s.c[1] + v[1] * f, s.c[2] + v[2] * f];
         inside([s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]]).min(inside(m))
     };
-    shell_voxels(img, grid, s, tpl, nb, sparse, with_model, couple, |v, r, smp, n, value, others, coupled| {
-        let weight = if near_border { border_weight(v, r) } else { 1.0 };
-        if weight == 0.0 {
-            return;
-        }
-        let ip = smp.value;
-        let m = ip + others;
-        // Blurred indicators of spheres that do not overlap add up to at most 1; where the sum of
-        // models exceeds it, spheres overlap (or a fit has grown into its neighbour) and the scan
-        // shows solid particle, which no small change of this sphere alters.
-        let clipped = m > 1.0;
-        let m = m.min(1.0);
-        let p = [s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]];
-        let terms = Model::light_terms_uw(p[0] * uw_scale[0] - 1.0, p[2] * uw_scale[1] - 1.0);
-        let light = model.light_at(&terms);
-        // Normalised so particle ≈ 1: dark particles are where the lit liquid is missing.
-        let (shape, d_light, background) = if model.dark {
-            (1.0 - light * (1.0 - m), -(1.0 - m), 1.0 - light * (1.0 - others.min(1.0)))
-        } else {
-            (light * m, m, light * others)
-        };
-        let d = model.offset + amp * shape - value;
-        let f = if clipped { 0.0 } else { amp * light };
-        let gr = model_derivatives(smp, n).map(|t| f * t);
-        for a in 0..4 {
-            acc.g[a] += weight * d * gr[a];
-            for b in a..4 {
-                acc.h[a][b] += weight * gr[a] * gr[b];
+    shell_voxels(
+        img,
+        grid,
+        s,
+        tpl,
+        nb,
+        sparse,
+        with_model,
+        couple,
+        |v, r, smp, n, value, others, coupled| {
+            let weight = if near_border { border_weight(v, r) } else { 1.0 };
+            if weight == 0.0 {
+                return;
             }
-        }
-        if f != 0.0 {
-            for (slot, tq) in coupled {
-                for (row, ga) in cross[*slot].iter_mut().zip(gr) {
-                    for (c, tb) in row.iter_mut().zip(tq) {
-                        *c += weight * ga * f * tb;
+            let ip = smp.value;
+            let m = ip + others;
+            // Blurred indicators of spheres that do not overlap add up to at most 1; where the sum of
+            // models exceeds it, spheres overlap (or a fit has grown into its neighbour) and the scan
+            // shows solid particle, which no small change of this sphere alters.
+            let clipped = m > 1.0;
+            let m = m.min(1.0);
+            let p = [s.c[0] + v[0], s.c[1] + v[1], s.c[2] + v[2]];
+            let terms = Model::light_terms_uw(p[0] * uw_scale[0] - 1.0, p[2] * uw_scale[1] - 1.0);
+            let light = model.light_at(&terms);
+            // Normalised so particle ≈ 1: dark particles are where the lit liquid is missing.
+            let (shape, d_light, background) = if model.dark {
+                (1.0 - light * (1.0 - m), -(1.0 - m), 1.0 - light * (1.0 - others.min(1.0)))
+            } else {
+                (light * m, m, light * others)
+            };
+            let d = model.offset + amp * shape - value;
+            let f = if clipped { 0.0 } else { amp * light };
+            let gr = model_derivatives(smp, n).map(|t| f * t);
+            for a in 0..4 {
+                acc.g[a] += weight * d * gr[a];
+                for b in a..4 {
+                    acc.h[a][b] += weight * gr[a] * gr[b];
+                }
+            }
+            if f != 0.0 {
+                for (slot, tq) in coupled {
+                    for (row, ga) in cross[*slot].iter_mut().zip(gr) {
+                        for (c, tb) in row.iter_mut().zip(tq) {
+                            *c += weight * ga * f * tb;
+                        }
                     }
                 }
             }
-        }
-        acc.ss += d * d;
-        acc.n += 1;
-        acc.sip += (value - model.offset - amp * background) * light * ip;
-        acc.sip2 += (light * ip) * (light * ip);
-        if with_model {
-            let mut jm = [0.0; NS];
-            jm[..5].copy_from_slice(&[shape, 1.0, gr[3], f * smp.d_sp2, f * smp.d_sy2]);
-            for i in 0..NL {
-                jm[5 + i] = amp * d_light * terms[i];
-            }
-            for a in 0..NS {
-                acc.gm[a] += weight * d * jm[a];
-                for b in a..NS {
-                    acc.hm[a][b] += weight * jm[a] * jm[b];
+            acc.ss += d * d;
+            acc.n += 1;
+            acc.sip += (value - model.offset - amp * background) * light * ip;
+            acc.sip2 += (light * ip) * (light * ip);
+            if with_model {
+                let mut jm = [0.0; NS];
+                jm[..5].copy_from_slice(&[shape, 1.0, gr[3], f * smp.d_sp2, f * smp.d_sy2]);
+                for i in 0..NL {
+                    jm[5 + i] = amp * d_light * terms[i];
                 }
-                for b in 0..4 {
-                    acc.hmp[a][b] += weight * jm[a] * gr[b];
+                for a in 0..NS {
+                    acc.gm[a] += weight * d * jm[a];
+                    for b in a..NS {
+                        acc.hm[a][b] += weight * jm[a] * jm[b];
+                    }
+                    for b in 0..4 {
+                        acc.hmp[a][b] += weight * jm[a] * gr[b];
+                    }
                 }
             }
-        }
-    });
+        },
+    );
     // Only the upper triangles were summed.
     for a in 0..4 {
         for b in 0..a {
@@ -835,7 +845,8 @@ pub fn refine(
                             species: snapshot[m].species,
                         })
                         .collect();
-                    let (acc, cross) = accumulate(img, grid, s, &nb, model, &templates, with_model, sparse, couple);
+                    let (acc, cross) =
+                        accumulate(img, grid, s, &nb, model, &templates, with_model, sparse, couple);
                     // Most spheres within reach share no shell voxel with this one: keep the others.
                     let coupling: Coupling = idx
                         .into_iter()
@@ -940,7 +951,9 @@ pub fn refine(
             .collect();
         let steps = coupled_steps(spheres, &systems, &couplings, settings.radius_prior.is_none());
         let mut largest: f64 = 0.0;
-        for (n, (s, (fitted, step))) in spheres.iter_mut().zip(fresh.iter().map(|f| f.1).zip(&steps)).enumerate() {
+        for (n, (s, (fitted, step))) in
+            spheres.iter_mut().zip(fresh.iter().map(|f| f.1).zip(&steps)).enumerate()
+        {
             if only_sample && !fitted {
                 continue;
             }
@@ -985,7 +998,9 @@ pub fn refine(
             }
             // A few candidates that are not spheres (ghosts, about to be pruned) wander for longer:
             // the bulk decides.
-            Phase::Spread if quantile(&moved, 0.95) < 20.0 * settings.tolerance || limit => Some(Phase::Joint),
+            Phase::Spread if quantile(&moved, 0.95) < 20.0 * settings.tolerance || limit => {
+                Some(Phase::Joint)
+            }
             // After the sample's fit the joint steps only polish the model.
             Phase::Joint if model_changed < 2e-3 || (sampled && phase_iterations >= 2) || limit => {
                 if sampled {
@@ -1109,7 +1124,8 @@ fn coupled_steps(
             Some(out)
         })
         .collect();
-    let mul = |m: &Block, v: &[f64; 4]| -> [f64; 4] { [0, 1, 2, 3].map(|p| (0..4).map(|q| m[p][q] * v[q]).sum()) };
+    let mul =
+        |m: &Block, v: &[f64; 4]| -> [f64; 4] { [0, 1, 2, 3].map(|p| (0..4).map(|q| m[p][q] * v[q]).sum()) };
     let dot = |a: &[[f64; 4]], b: &[[f64; 4]]| -> f64 {
         a.iter().zip(b).map(|(x, y)| x[0] * y[0] + x[1] * y[1] + x[2] * y[2] + x[3] * y[3]).sum()
     };
@@ -1140,8 +1156,9 @@ fn coupled_steps(
     };
     // Solve A x = −g from x = 0.
     let mut x = vec![[0.0f64; 4]; n];
-    let mut r: Vec<[f64; 4]> =
-        (0..n).map(|a| if live(a) { systems[a].as_ref().expect("live").1.map(|v| -v) } else { [0.0; 4] }).collect();
+    let mut r: Vec<[f64; 4]> = (0..n)
+        .map(|a| if live(a) { systems[a].as_ref().expect("live").1.map(|v| -v) } else { [0.0; 4] })
+        .collect();
     let mut z = precondition(&r);
     let mut p = z.clone();
     let mut rz = dot(&r, &z);

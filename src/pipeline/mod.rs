@@ -273,7 +273,10 @@ fn lock_output(dir: &Path, shared: bool) -> Result<std::fs::File, PipelineError>
         }
         Err(std::fs::TryLockError::WouldBlock) => {
             let holder = std::fs::read_to_string(&path).ok().filter(|t| !t.trim().is_empty());
-            Err(PipelineError::Busy { dir: dir.to_path_buf(), holder: holder.unwrap_or_else(|| "unknown process".into()) })
+            Err(PipelineError::Busy {
+                dir: dir.to_path_buf(),
+                holder: holder.unwrap_or_else(|| "unknown process".into()),
+            })
         }
         // Some network file systems (NFS without a lock daemon) refuse locks outright: the folder
         // is then used unprotected, as before locks existed, rather than not at all.

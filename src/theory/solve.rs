@@ -133,7 +133,12 @@ impl SolveParams {
         }
         let values = (u64::from(self.cycles) + 1) * self.cells as u64;
         if values > MAX_SOLUTION_VALUES {
-            return Err(SolveError::TooLarge { cycles: self.cycles, cells: self.cells, values, max: MAX_SOLUTION_VALUES });
+            return Err(SolveError::TooLarge {
+                cycles: self.cycles,
+                cells: self.cells,
+                values,
+                max: MAX_SOLUTION_VALUES,
+            });
         }
         let cfl_max = match self.order {
             Order::First => 1.0,
