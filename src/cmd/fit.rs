@@ -180,7 +180,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         (report.best().clone(), report.fits)
     };
     if args.json {
-        super::to_stdout(&format!("{}", json(&best, &fits)));
+        super::to_stdout(&json(&best, &fits).to_string());
         return Ok(());
     }
     if !g.quiet {

@@ -30,7 +30,7 @@ pub fn run(args: ScoreArgs, _g: &Global) -> Result<()> {
     let found = read_positions(&args.positions)?;
     let s = score_detections(&truth, &found, args.tolerance, args.voxel)?;
     if args.json {
-        super::to_stdout(&format!("{}", serde_json::to_string(&s)?));
+        super::to_stdout(&serde_json::to_string(&s)?);
         return Ok(());
     }
     super::to_stdout(&format!("matching tolerance {:.3} mm", s.tolerance_mm));

@@ -92,21 +92,16 @@ fn check_tracks(path: &Path, rows: &[Particle], lines: &[u64]) -> Result<(), Tab
             return Err(TableError::IdTwice { path: path.to_path_buf(), line, other, id, frame: p.frame });
         }
         in_frame.insert(id, line);
-        match species.get(&id) {
-            Some(&(before, other)) if before != p.species => {
-                return Err(TableError::SpeciesSwitch {
-                    path: path.to_path_buf(),
-                    line,
-                    other,
-                    id,
-                    now: p.species,
-                    before,
-                });
-            }
-            Some(_) => {}
-            None => {
-                species.insert(id, (p.species, line));
-            }
+        let &mut (before, other) = species.entry(id).or_insert((p.species, line));
+        if before != p.species {
+            return Err(TableError::SpeciesSwitch {
+                path: path.to_path_buf(),
+                line,
+                other,
+                id,
+                now: p.species,
+                before,
+            });
         }
     }
     Ok(())
@@ -218,7 +213,7 @@ fn read_rows(path: &Path) -> Result<(Positions, Vec<u64>), TableError> {
     for rec in rdr.records() {
         let rec = rec.map_err(|source| TableError::Read { path: path.to_path_buf(), source })?;
         let raw = rec.position().map_or(0, |p| p.line());
-        let line = raw + *offset.get_or_insert(if raw < 2 { 2 - raw } else { 0 });
+        let line = raw + *offset.get_or_insert(2u64.saturating_sub(raw));
         let cell = Cell { path, line };
         let frame = cell.uint(&rec, c_frame, "frame")?;
         let frame = u32::try_from(frame).map_err(|_| cell.bad("frame", &frame.to_string(), "too large"))?;

@@ -343,7 +343,7 @@ impl Template {
     /// the table's sphere, moved out radially by the difference of radii.
     #[inline]
     fn sample(&self, v: [f64; 3], r: f64, radius: f64, full: bool) -> Option<(Sample, [f64; 3])> {
-        // Divisions are a good part of the per-voxel cost: one per distance.
+        // One division per distance instead of seven (measured: it made no difference to the time).
         let inv_r = 1.0 / r;
         let k = (radius - self.radius) * inv_r;
         let vp = [v[0] * (1.0 - k), v[1] * (1.0 - k), v[2] * (1.0 - k)];
@@ -826,11 +826,11 @@ pub fn refine(
         let pad = 2.0 * REACH * model.sigma[0].max(model.sigma[1]) + 4.0 * settings.max_step;
         // In the sample phase the neighbours are held, so nothing is solved jointly.
         let couple = !only_sample;
-        let computed: Vec<(Accum, bool, Coupling)> = (0..snapshot.len())
+        let (fresh, couplings): (Vec<(Accum, bool)>, Vec<Coupling>) = (0..snapshot.len())
             .into_par_iter()
             .map(|n| {
                 if only_sample && !sample[n] {
-                    return (previous[n], false, (Vec::new(), Vec::new()));
+                    return ((previous[n], false), (Vec::new(), Vec::new()));
                 }
                 let idx = neighbours(snapshot, pad, &tree, n);
                 let wake =
@@ -853,18 +853,12 @@ pub fn refine(
                         .zip(cross)
                         .filter(|(_, c)| c.iter().flatten().any(|&v| v != 0.0))
                         .unzip();
-                    (acc, true, coupling)
+                    ((acc, true), coupling)
                 } else {
-                    (previous[n], false, (Vec::new(), Vec::new()))
+                    ((previous[n], false), (Vec::new(), Vec::new()))
                 }
             })
-            .collect();
-        let mut fresh: Vec<(Accum, bool)> = Vec::with_capacity(computed.len());
-        let mut couplings: Vec<Coupling> = Vec::with_capacity(computed.len());
-        for (a, fitted, coupling) in computed {
-            fresh.push((a, fitted));
-            couplings.push(coupling);
-        }
+            .unzip();
         // Each particle's own normal equations (centre, radius), with the radius prior or pinned.
         let systems: Vec<Option<System>> = spheres
             .iter()
@@ -1129,7 +1123,8 @@ fn coupled_steps(
     let dot = |a: &[[f64; 4]], b: &[[f64; 4]]| -> f64 {
         a.iter().zip(b).map(|(x, y)| x[0] * y[0] + x[1] * y[1] + x[2] * y[2] + x[3] * y[3]).sum()
     };
-    let live = |a: usize| systems[a].is_some() && inv[a].is_some();
+    // A particle without a system has no inverse either.
+    let live = |a: usize| inv[a].is_some();
     let apply = |x: &[[f64; 4]]| -> Vec<[f64; 4]> {
         (0..n)
             .into_par_iter()

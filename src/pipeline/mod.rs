@@ -601,10 +601,11 @@ pub fn run(
     let out = opts.out.as_path();
     let m = manifest(p);
     // A mistyped input folder is reported before anything is written: the output folder is not
-    // claimed for a run that cannot start.
-    if let Source::Folder { folder, .. } = &p.source {
-        list_input(p, folder)?;
-    }
+    // claimed for a run that cannot start. (A demo's folder exists only once it is rendered.)
+    let listed = match &p.source {
+        Source::Folder { folder, .. } => Some(list_input(p, folder)?),
+        Source::Demo(_) => None,
+    };
     let _lock = claim_output(out, &m, opts.force, opts.shard.is_some())?;
     if opts.shard.is_none() {
         sweep_temporaries(out);
@@ -616,19 +617,18 @@ pub fn run(
 
     // Render (demo only).
     let mut stage_runs = Vec::new();
-    let folder = match &p.source {
-        Source::Folder { folder, .. } => folder.clone(),
-        Source::Demo(_) => {
+    let (cycles, gaps) = match listed {
+        Some(listed) => listed,
+        None => {
             let t = Instant::now();
             let b = bar("render", 0);
-            let (run, f) = stages::render_demo(p, out, &stages_dir, &b)?;
+            let (run, folder) = stages::render_demo(p, out, &stages_dir, &b)?;
             b.finish_and_clear();
             stage_runs.push(("render".to_string(), run));
             seconds.push(("render".to_string(), t.elapsed().as_secs_f64()));
-            f
+            list_input(p, &folder)?
         }
     };
-    let (cycles, gaps) = list_input(p, &folder)?;
     let first_cycle = cycles[0].cycle.min(gaps.first().map_or(u64::MAX, |g| g.cycle));
     let mut jobs = Vec::new();
     for c in cycles.into_iter().filter(|c| opts.shard.is_none_or(|s| s.owns(c.cycle))) {
