@@ -35,7 +35,7 @@ pub enum FieldError {
 const MAX_BINS: f64 = 1.0e6;
 
 /// How a sphere's volume is spread over height.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub enum Kernel {
     /// Exact sphere–slab volumes.
     Slab,
@@ -45,12 +45,95 @@ pub enum Kernel {
     Lucy { width: f64 },
 }
 
+/// The kernel's family, as written in a pipeline file or on the command line (its width is a key
+/// of its own).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KernelKind {
+    #[default]
+    Slab,
+    Gaussian,
+    Lucy,
+}
+
+/// Settings of the profiles (the pipeline's `[profiles]` table); [`ProfileParams::resolve`] checks
+/// them against the box and turns them into [`ProfileSettings`].
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProfileParams {
+    /// Bin height in mm. A height that does not divide the box is replaced by the nearest that does
+    /// (equal bins, which the fit needs), and the settings say so. Default: the nearest divisor of
+    /// the box height to the small diameter.
+    pub bin: Option<f64>,
+    pub kernel: KernelKind,
+    /// Kernel width in mm (gaussian, lucy only).
+    pub width: Option<f64>,
+}
+
+impl ProfileParams {
+    /// Check the settings for a box and a small diameter (for the default bin).
+    pub fn resolve(
+        &self,
+        box_mm: BoxMm,
+        small_diameter: f64,
+    ) -> Result<ProfileSettings, crate::settings::Invalid> {
+        use crate::settings::{self, Invalid};
+        let lz = box_mm.lz();
+        let asked = match self.bin {
+            Some(b) => settings::positive("bin", b)?,
+            None => settings::positive("diameters[0]", small_diameter)?,
+        };
+        if asked > lz {
+            return Err(Invalid::new("bin", format!("{asked} mm is taller than the box ({lz} mm)")));
+        }
+        if lz / asked > MAX_BINS {
+            return Err(Invalid::new(
+                "bin",
+                format!("{asked} mm cuts the box height {lz} mm into more than 1000000 bins"),
+            ));
+        }
+        let n = (lz / asked).round().max(1.0);
+        let bin = lz / n;
+        let kernel = match (self.kernel, self.width) {
+            (KernelKind::Slab, None) => Kernel::Slab,
+            (KernelKind::Slab, Some(_)) => {
+                return Err(Invalid::new("width", "only for kernel gaussian or lucy"));
+            }
+            (KernelKind::Gaussian | KernelKind::Lucy, None) => {
+                return Err(Invalid::new("width", "kernel gaussian or lucy needs a width (mm)"));
+            }
+            (k, Some(w)) => {
+                settings::positive("width", w)?;
+                if w >= lz {
+                    return Err(Invalid::new(
+                        "width",
+                        format!("{w} mm must be below the box height {lz} mm"),
+                    ));
+                }
+                if k == KernelKind::Gaussian {
+                    Kernel::Gaussian { width: w }
+                } else {
+                    Kernel::Lucy { width: w }
+                }
+            }
+        };
+        let mut s =
+            ProfileSettings::new(box_mm, bin, kernel).map_err(|e| Invalid::new("bin", e.to_string()))?;
+        if self.bin.is_some() && (bin - asked).abs() > 1e-9 * asked {
+            s.asked = Some(asked);
+        }
+        Ok(s)
+    }
+}
+
 /// Validated settings for volume-fraction profiles.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct ProfileSettings {
     box_mm: BoxMm,
     bin: f64,
     kernel: Kernel,
+    /// The bin height asked for, when it did not divide the box and `bin` is the nearest that does.
+    asked: Option<f64>,
 }
 
 impl ProfileSettings {
@@ -68,7 +151,23 @@ impl ProfileSettings {
         {
             return Err(FieldError::BadWidth { width, height });
         }
-        Ok(Self { box_mm, bin, kernel })
+        Ok(Self { box_mm, bin, kernel, asked: None })
+    }
+    /// The bin height asked for, when it did not divide the box height and [`Self::bin`] is the
+    /// nearest that does.
+    pub fn asked_bin(&self) -> Option<f64> {
+        self.asked
+    }
+    /// One sentence on an adjusted bin height, for reports.
+    pub fn bin_note(&self) -> Option<String> {
+        self.asked.map(|a| {
+            let n = (self.box_mm.lz() / self.bin).round();
+            format!(
+                "bins of {a} mm do not divide the box height {} mm: {n} equal bins of {:.4} mm used instead",
+                self.box_mm.lz(),
+                self.bin
+            )
+        })
     }
     pub fn box_mm(&self) -> BoxMm {
         self.box_mm

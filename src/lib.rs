@@ -15,6 +15,7 @@ pub mod locate;
 pub mod pipeline;
 pub mod preprocess;
 pub mod score;
+pub mod settings;
 pub mod stats;
 pub mod synth;
 pub mod table;

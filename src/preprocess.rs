@@ -39,6 +39,16 @@ pub enum Toggle {
     Auto,
 }
 
+impl std::fmt::Display for Toggle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Toggle::Off => "off",
+            Toggle::On => "on",
+            Toggle::Auto => "auto",
+        })
+    }
+}
+
 impl std::str::FromStr for Toggle {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -51,7 +61,9 @@ impl std::str::FromStr for Toggle {
     }
 }
 
+/// Settings of the preprocessing (the pipeline's `[preprocess]` table).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct PreprocessSettings {
     pub polarity: Polarity,
     /// Divide out the in-plane illumination map (attenuation along the beam, fan-out).
@@ -65,6 +77,12 @@ pub struct PreprocessSettings {
 impl Default for PreprocessSettings {
     fn default() -> Self {
         Self { polarity: Polarity::Auto, flatten: Toggle::Auto, destreak: Toggle::Auto, auto_threshold: 0.02 }
+    }
+}
+
+impl PreprocessSettings {
+    pub fn validate(&self) -> Result<(), crate::settings::Invalid> {
+        crate::settings::positive("auto_threshold", self.auto_threshold as f64).map(|_| ())
     }
 }
 

@@ -10,6 +10,7 @@
 use crate::fields::{FieldError, FrameProfile, ProfileSettings, frame_profiles};
 use crate::io::atomic::write_atomic;
 use crate::io::tables::{TableError, write_profiles};
+use crate::settings::{self, Invalid};
 use crate::table::{Particle, Positions, Profiles, Species};
 use indicatif::ProgressBar;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
@@ -23,17 +24,18 @@ use std::path::{Path, PathBuf};
 pub enum StatsError {
     #[error(transparent)]
     Fields(#[from] FieldError),
-    #[error("{name} = {value}: {why}")]
-    BadSetting { name: &'static str, value: f64, why: &'static str },
+    #[error(transparent)]
+    Invalid(#[from] Invalid),
     #[error("{}: cannot write: {source}", path.display())]
     Write { path: PathBuf, source: io::Error },
     #[error(transparent)]
     Table(#[from] TableError),
 }
 
-/// Raw options for [`StatsSettings::new`] (checked there).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StatsOptions {
+/// Settings of the statistics (the pipeline's `[stats]` table), checked by [`StatsParams::validate`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StatsParams {
     /// Segregation time: both centres of mass within this fraction of their total change from
     /// their final values.
     pub tolerance: f64,
@@ -52,7 +54,7 @@ pub struct StatsOptions {
     pub neighbour_radius: Option<f64>,
 }
 
-impl Default for StatsOptions {
+impl Default for StatsParams {
     fn default() -> Self {
         Self {
             tolerance: 0.1,
@@ -67,42 +69,38 @@ impl Default for StatsOptions {
     }
 }
 
+impl StatsParams {
+    pub fn validate(&self) -> Result<(), Invalid> {
+        settings::fraction("tolerance", self.tolerance, true, false)?;
+        settings::at_least("final_window", self.final_window, 1)?;
+        settings::at_least("phi_bins", self.phi_bins, 1)?;
+        settings::at_least("dz_bins", self.dz_bins, 1)?;
+        if let Some(t) = self.tau_max {
+            settings::at_least("tau_max", t as usize, 1)?;
+        }
+        if let Some(r) = self.neighbour_radius {
+            settings::positive("neighbour_radius", r)?;
+        }
+        Ok(())
+    }
+}
+
 /// Validated statistics settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct StatsSettings {
     profile: ProfileSettings,
-    opts: StatsOptions,
+    opts: StatsParams,
 }
 
 impl StatsSettings {
-    pub fn new(profile: ProfileSettings, opts: StatsOptions) -> Result<Self, StatsError> {
-        let bad = |name, value: f64, why| Err(StatsError::BadSetting { name, value, why });
-        if !(opts.tolerance.is_finite() && opts.tolerance > 0.0 && opts.tolerance < 1.0) {
-            return bad("tolerance", opts.tolerance, "must be a fraction between 0 and 1");
-        }
-        if opts.final_window == 0 {
-            return bad("final window", 0.0, "must be at least one frame");
-        }
-        if opts.phi_bins == 0 {
-            return bad("phi bins", 0.0, "must be at least 1");
-        }
-        if opts.dz_bins == 0 {
-            return bad("dz bins", 0.0, "must be at least 1");
-        }
-        if opts.tau_max == Some(0) {
-            return bad("tau max", 0.0, "must be at least one cycle");
-        }
-        if let Some(r) = opts.neighbour_radius
-            && !(r.is_finite() && r > 0.0)
-        {
-            return bad("neighbour radius", r, "must be a finite number of mm > 0");
-        }
+    pub fn new(profile: ProfileSettings, opts: StatsParams) -> Result<Self, StatsError> {
+        opts.validate()?;
         Ok(Self { profile, opts })
     }
     pub fn profile(&self) -> &ProfileSettings {
         &self.profile
     }
-    pub fn options(&self) -> &StatsOptions {
+    pub fn options(&self) -> &StatsParams {
         &self.opts
     }
 }
@@ -334,7 +332,7 @@ pub fn fit_exponential(t: &[f64], z: &[f64]) -> Option<(f64, f64, f64, f64)> {
     Some((tau, c0, c1, (s / t.len() as f64).sqrt()))
 }
 
-fn segregation_time(com: &[ComRow], opts: &StatsOptions, warnings: &mut Vec<String>) -> SegregationTime {
+fn segregation_time(com: &[ComRow], opts: &StatsParams, warnings: &mut Vec<String>) -> SegregationTime {
     let mut series: [Vec<(u32, f64)>; 2] = [Vec::new(), Vec::new()];
     for r in com {
         series[r.species.index()].push((r.frame, r.z_com));
@@ -500,7 +498,7 @@ pub fn fit_rmsd(tau: &[f64], sigma2: &[f64]) -> Option<(f64, f64)> {
 /// σ(τ) per species, its fit and bootstrap intervals.
 fn rmsd(
     positions: &Positions,
-    opts: &StatsOptions,
+    opts: &StatsParams,
     warnings: &mut Vec<String>,
 ) -> (Vec<RmsdRow>, Vec<RmsdFit>) {
     let (mut rows, mut fits) = (Vec::new(), Vec::new());

@@ -10,7 +10,7 @@ use rims::fields::{
     volume_in_box,
 };
 use rims::io::tables::{read_profiles, write_positions};
-use rims::stats::{StatsOptions, StatsSettings, compute, fit_exponential, neighbour_rmsd};
+use rims::stats::{StatsParams, StatsSettings, compute, fit_exponential, neighbour_rmsd};
 use rims::{BoxMm, Particle, Positions, Species};
 use std::f64::consts::PI;
 use std::path::PathBuf;
@@ -201,7 +201,7 @@ fn settings_are_checked_once_with_clear_errors() {
     let s = ProfileSettings::new(b, 1.0, Kernel::Slab).unwrap();
     let msg = profiles(&t, &s, &indicatif::ProgressBar::hidden()).unwrap_err().to_string();
     assert!(msg.contains("frame 3") && msg.contains("diameter -2"), "{msg}");
-    let opts = StatsOptions { tolerance: 1.5, ..StatsOptions::default() };
+    let opts = StatsParams { tolerance: 1.5, ..StatsParams::default() };
     let msg = StatsSettings::new(s, opts).unwrap_err().to_string();
     assert!(msg.contains("tolerance"), "{msg}");
 }
@@ -258,7 +258,7 @@ fn conditional_displacements_recover_the_law() {
     let (tracks, b) = law_tracks(a);
     let settings = StatsSettings::new(
         ProfileSettings::new(b, 4.0, Kernel::Slab).unwrap(),
-        StatsOptions { phi_bins: 6, ..StatsOptions::default() },
+        StatsParams { phi_bins: 6, ..StatsParams::default() },
     )
     .unwrap();
     let r = compute(&tracks, &settings, &indicatif::ProgressBar::hidden()).unwrap();
@@ -321,7 +321,7 @@ fn rmsd_fit_recovers_diffusion_and_drift() {
     let tracks = Positions::new(rows);
     let settings = StatsSettings::new(
         ProfileSettings::new(b, 5.0, Kernel::Slab).unwrap(),
-        StatsOptions { tau_max: Some(10), bootstrap: 100, ..StatsOptions::default() },
+        StatsParams { tau_max: Some(10), bootstrap: 100, ..StatsParams::default() },
     )
     .unwrap();
     let r = compute(&tracks, &settings, &indicatif::ProgressBar::hidden()).unwrap();
@@ -354,7 +354,7 @@ fn segregation_time_and_exponential_fit() {
     }
     let settings = StatsSettings::new(
         ProfileSettings::new(b, 4.0, Kernel::Slab).unwrap(),
-        StatsOptions { tolerance: 0.1, final_window: 1, ..StatsOptions::default() },
+        StatsParams { tolerance: 0.1, final_window: 1, ..StatsParams::default() },
     )
     .unwrap();
     let r = compute(&Positions::new(rows), &settings, &indicatif::ProgressBar::hidden()).unwrap();
@@ -389,7 +389,7 @@ fn neighbour_rmsd_sees_the_odd_one_out() {
     let b = BoxMm::new(40.0, 40.0, 60.0).unwrap();
     let settings = StatsSettings::new(
         ProfileSettings::new(b, 4.0, Kernel::Slab).unwrap(),
-        StatsOptions { neighbour_radius: Some(4.5), ..StatsOptions::default() },
+        StatsParams { neighbour_radius: Some(4.5), ..StatsParams::default() },
     )
     .unwrap();
     let r = compute(&Positions::new(rows), &settings, &indicatif::ProgressBar::hidden()).unwrap();
@@ -452,6 +452,15 @@ fn cli_profile_and_stats() {
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(!run.status.success() && stderr.contains("bin height 0"), "{stderr}");
+    assert!(!run.status.success() && stderr.contains("--bin: must be > 0 (got 0)"), "{stderr}");
+    // A bin that does not divide the box: the nearest equal bins, and a line saying so.
+    let run = Command::new(env!("CARGO_BIN_EXE_rims"))
+        .args(["profile", input.to_str().unwrap(), "--box", "40,40,60", "--bin", "7", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success() && stderr.contains("9 equal bins of 6.6667 mm"), "{stderr}");
+    assert_eq!(read_profiles(&out).unwrap().rows.len(), 2 * 9);
     std::fs::remove_dir_all(&dir).unwrap();
 }

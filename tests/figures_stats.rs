@@ -11,7 +11,7 @@ use rims::figures::stats::{
 use rims::figures::theory::DisplacementModel;
 use rims::io::tables::write_positions;
 use rims::link::synthetic::{SegregationDrift, SeriesSpec, evolve, generate};
-use rims::stats::{StatsOptions, StatsReport, StatsSettings, compute};
+use rims::stats::{StatsParams, StatsReport, StatsSettings, compute};
 use rims::theory::{Flux, Normalisation};
 use rims::{BoxMm, Particle, Positions, Species};
 use std::path::{Path, PathBuf};
@@ -54,7 +54,7 @@ fn paper_series(n: usize, frames: u32, seed: u64) -> (Positions, ProfileSettings
 }
 
 fn stats_of(tracks: &Positions, profile: ProfileSettings, bootstrap: usize) -> StatsReport {
-    let opts = StatsOptions { phi_bins: 10, bootstrap, ..StatsOptions::default() };
+    let opts = StatsParams { phi_bins: 10, bootstrap, ..StatsParams::default() };
     compute(tracks, &StatsSettings::new(profile, opts).unwrap(), &indicatif::ProgressBar::hidden()).unwrap()
 }
 

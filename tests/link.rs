@@ -179,7 +179,7 @@ fn bad_input_is_named() {
         |s: &str| LinkParams { search_radius: Some(1.0), ..Default::default() }.validate().map(|_| s.len());
     assert!(ok("x").is_ok());
     let e = LinkParams { search_radius: Some(-1.0), ..Default::default() }.validate().unwrap_err();
-    assert!(e.to_string().contains("search radius"), "{e}");
+    assert_eq!(e.to_string(), "search_radius: must be > 0 (got -1)");
     let e = LinkParams { ambiguity: f64::NAN, ..Default::default() }.validate().unwrap_err();
     assert!(e.to_string().contains("ambiguity"), "{e}");
     let settings = LinkParams::default().validate().unwrap();
@@ -261,7 +261,7 @@ fn cli_links_and_rejects_bad_tables_without_writing() {
     }
     let (ok, err) =
         rims(&["link", pos.to_str().unwrap(), "--out", out.to_str().unwrap(), "--search-radius", "0"]);
-    assert!(!ok && err.contains("search radius"), "{err}");
+    assert!(!ok && err.trim() == "rims: error: --search-radius: must be > 0 (got 0)", "{err}");
     // Frame gap: a warning, tracks still written.
     let gap = tmp("gap.csv");
     std::fs::write(&gap, "frame,x,y,z,diameter,species\n0,1,2,3,4,small\n2,1.1,2,3,4,small\n").unwrap();

@@ -91,8 +91,8 @@ fn bad_parameters_and_stacks_give_clear_errors() {
         Locator::new(grid, LocateSettings { diameters: d, ..Default::default() }).err().unwrap()
     };
     assert!(matches!(err([2.0, 40.0]), LocateError::DiameterTooLarge { .. }));
-    assert!(err([-2.0, 4.0]).to_string().contains("small diameter"));
-    assert!(err([4.0, 2.0]).to_string().contains("large diameter"));
+    assert_eq!(err([-2.0, 4.0]).to_string(), "diameters[0]: must be > 0 (got -2)");
+    assert!(err([4.0, 2.0]).to_string().contains("large diameter 2 mm is below the small 4 mm"));
     // A featureless stack is refused, not answered with confident nonsense.
     let mut flat = volume.clone();
     flat.data.fill(120.0);

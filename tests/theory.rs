@@ -6,7 +6,7 @@ mod common;
 
 use common::naive_centred;
 use indicatif::ProgressBar;
-use rims::theory::fit::{self, FitParams, FitSettings, ModelChoice, Scale, TimesFitParams};
+use rims::theory::fit::{self, FitParams, FitSettings, ModelChoice, TimesFitParams};
 use rims::theory::{Flux, FluxKind, Initial, Limiter, Normalisation, Order, SolveParams, solve};
 
 fn cubic(k: f64) -> Flux {
@@ -308,7 +308,7 @@ fn noisy_profiles(flux: Flux, sr: f64, dr: f64, sigma: f64, seed: u64) -> rims::
 
 fn settings(choice: ModelChoice) -> FitSettings {
     let mut s = FitParams::new(choice);
-    s.scale = Scale::Amplitude(87.0 * 30f64.to_radians().tan());
+    s.amplitude = Some(87.0 * 30f64.to_radians().tan());
     s.validate().unwrap()
 }
 
@@ -358,7 +358,7 @@ fn fit_segregation_times_recovers_sr_and_kappa() {
 
 #[test]
 fn fit_rejects_bad_tables() {
-    let s = settings(ModelChoice::Fixed(FluxKind::Quadratic));
+    let s = settings(ModelChoice::Quadratic);
     let row = |frame, z, phi| rims::ProfileRow { frame, z, phi, nu_small: None, nu_large: None };
     let one_frame = rims::Profiles::new(vec![row(0, 1.5, Some(0.0)), row(0, 4.5, Some(1.0))]);
     let e = fit::fit_profiles(&one_frame, &s, &ProgressBar::hidden()).unwrap_err().to_string();
@@ -381,10 +381,10 @@ fn fit_rejects_bad_tables() {
     assert!(e.contains("[0, 1]"), "{e}");
     // Wall margins: negative, or so wide no bulk bin is left.
     let mut p = FitParams::new(ModelChoice::Auto);
-    p.wall_margin = -1.0;
-    assert!(p.validate().unwrap_err().to_string().contains("wall margin"));
-    let mut p = FitParams::new(ModelChoice::Fixed(FluxKind::Quadratic));
-    p.wall_margin = 3.0;
+    p.wall_margin = Some(-1.0);
+    assert_eq!(p.validate().unwrap_err().to_string(), "wall_margin: must be ≥ 0 (got -1)");
+    let mut p = FitParams::new(ModelChoice::Quadratic);
+    p.wall_margin = Some(3.0);
     let wide = p.validate().unwrap();
     let two = rims::Profiles::new(vec![
         row(0, 1.5, Some(0.0)),
@@ -421,9 +421,9 @@ fn wall_margin_ignores_wall_bins() {
     }
     let table = rims::Profiles::new(rows);
     let fit_with = |margin: f64| {
-        let mut f = FitParams::new(ModelChoice::Fixed(FluxKind::Quadratic));
-        f.scale = Scale::Amplitude(a);
-        f.wall_margin = margin;
+        let mut f = FitParams::new(ModelChoice::Quadratic);
+        f.amplitude = Some(a);
+        f.wall_margin = Some(margin);
         fit::fit_profiles(&table, &f.validate().unwrap(), &ProgressBar::hidden()).unwrap().fits[0].clone()
     };
     let spoiled = fit_with(0.0);
@@ -501,7 +501,10 @@ fn cli_bad_input_is_one_clear_line() {
     assert!(!o.status.success() && err.contains("gap.csv") && err.contains("gap"), "{err}");
     let o = rims(&format!("fit {} --wall-margin -2", bad.display()));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("wall margin") && err.lines().count() == 1, "{err}");
+    assert!(
+        !o.status.success() && err.contains("--wall-margin: must be ≥ 0") && err.lines().count() == 1,
+        "{err}"
+    );
 }
 
 #[test]

@@ -10,7 +10,7 @@ use rims::synth::series::{Experiment, SeriesSettings, make_series};
 use rims::synth::{Effects, PackSettings, SceneSettings};
 use rims::table::{Particle, Positions, Profiles};
 use rims::theory::FluxKind;
-use rims::theory::fit::{FitParams, FitReport, ModelChoice, Scale, fit_profiles};
+use rims::theory::fit::{FitParams, FitReport, ModelChoice, fit_profiles};
 
 fn env(name: &str, default: f64) -> f64 {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
@@ -118,9 +118,9 @@ fn locate_every(exp: &Experiment, sc: &SceneSettings, k: usize) -> Positions {
 
 fn fit_margin(table: &Profiles, h: f64, margin: f64) -> FitReport {
     let mut p = FitParams::new(ModelChoice::Auto);
-    p.wall_margin = margin;
-    p.scale = Scale::ThetaMaxDeg(30.0);
-    p.height = Some(h);
+    p.wall_margin = Some(margin);
+    p.theta_max = 30.0;
+    p.fill_height = Some(h);
     fit_profiles(table, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap()
 }
 

@@ -9,10 +9,7 @@ use crate::cmd::Global;
 use crate::cmd::solve::{NormArg, ScaleArgs};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
-use rims::theory::FluxKind;
-use rims::theory::fit::{
-    self, BIC_MARGIN, Estimate, FitParams, ModelChoice, ModelFit, Scale, TimesFitParams,
-};
+use rims::theory::fit::{self, BIC_MARGIN, Estimate, FitParams, ModelChoice, ModelFit, TimesFitParams};
 use std::path::PathBuf;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -22,6 +19,26 @@ pub enum FitFlux {
     Auto,
 }
 
+impl From<FitFlux> for ModelChoice {
+    fn from(f: FitFlux) -> Self {
+        match f {
+            FitFlux::Quadratic => ModelChoice::Quadratic,
+            FitFlux::Cubic => ModelChoice::Cubic,
+            FitFlux::Auto => ModelChoice::Auto,
+        }
+    }
+}
+
+impl From<ModelChoice> for FitFlux {
+    fn from(m: ModelChoice) -> Self {
+        match m {
+            ModelChoice::Quadratic => FitFlux::Quadratic,
+            ModelChoice::Cubic => FitFlux::Cubic,
+            ModelChoice::Auto => FitFlux::Auto,
+        }
+    }
+}
+
 /// Fit the segregation equation to a profiles table (or to segregation times with --times).
 #[derive(Debug, Clone, Args)]
 pub struct FitArgs {
@@ -29,7 +46,7 @@ pub struct FitArgs {
     /// table `phi,t_s` (global small fraction, segregation time in cycles).
     pub table: PathBuf,
     /// Model: quadratic, cubic, or auto (both, reporting the simplest the data support).
-    #[arg(long, value_enum, default_value = "auto")]
+    #[arg(long, value_enum, default_value_t = FitParams::default().model.into())]
     pub flux: FitFlux,
     /// Print one JSON object {model, sr, dr, kappa, ...} on stdout.
     #[arg(long)]
@@ -37,17 +54,21 @@ pub struct FitArgs {
     #[command(flatten)]
     pub scale: ScaleArgs,
     /// Fill height h for A = h·tan θ_max (default: top of the top bin).
-    #[arg(long)]
-    pub height: Option<f64>,
+    #[arg(long, alias = "height")]
+    pub fill_height: Option<f64>,
     /// Normalisation of the cubic's A_κ.
-    #[arg(long, value_enum, default_value = "amplitude")]
+    #[arg(long, value_enum, default_value_t = FitParams::default().normalisation.into())]
     pub normalisation: NormArg,
     /// Leave out wall layers this thick (unit of z) at the floor and the top: sphere centres cannot
-    /// reach the walls, so φ there shows exclusion, not composition (1.5 d_l is a good choice).
-    #[arg(long, value_name = "Z", default_value_t = 0.0, allow_negative_numbers = true)]
-    pub wall_margin: f64,
+    /// reach the walls, so φ there shows exclusion, not composition [default: 1.5 d_l with
+    /// --diameters, else none].
+    #[arg(long, value_name = "Z", allow_negative_numbers = true)]
+    pub wall_margin: Option<f64>,
+    /// Small and large diameters DS,DL (mm), for the default wall margin.
+    #[arg(long, value_parser = crate::cmd::locate::parse_diameters, allow_hyphen_values = true)]
+    pub diameters: Option<[f64; 2]>,
     /// Solver cells per data bin.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = FitParams::default().refine)]
     pub refine: usize,
     /// Fit segregation times t̂_s(Φ) instead of profiles (S_r/D_r held at --ratio).
     #[arg(long)]
@@ -123,31 +144,42 @@ fn read_times(path: &PathBuf) -> Result<Vec<(f64, f64)>> {
     Ok(out)
 }
 
+impl FitArgs {
+    /// The library's fit settings from the flags (defaults from [`FitParams::default`]).
+    pub fn params(&self) -> FitParams {
+        let mut p = FitParams {
+            model: self.flux.into(),
+            fill_height: self.fill_height,
+            normalisation: self.normalisation.into(),
+            wall_margin: self.wall_margin,
+            refine: self.refine,
+            ..FitParams::default()
+        };
+        self.scale.apply(&mut p);
+        match self.diameters {
+            Some(d) => p.for_diameters(d),
+            None => p,
+        }
+    }
+}
+
 pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
-    let norm = args.normalisation.into();
-    let scale = match args.scale.amplitude {
-        Some(a) => Scale::Amplitude(a),
-        None => Scale::ThetaMaxDeg(args.scale.theta_max),
-    };
+    let params = args.params();
+    let settings = params.clone().validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
     let (best, fits) = if args.times {
         let data = read_times(&args.table)?;
-        let theta = args.scale.theta_max;
-        if args.scale.amplitude.is_some() {
-            bail!("--times works in ẑ = z/A with A = h·tan θ_max: give --theta-max, not --amplitude");
+        if params.amplitude.is_some() || params.fill_height.is_some() {
+            bail!(
+                "--times works in ẑ = z/A with A = h·tan θ_max: give --theta-max, not --amplitude or --fill-height"
+            );
         }
-        if !(theta > 0.0 && theta < 90.0) {
-            bail!("--theta-max must be in (0, 90) degrees, got {theta}");
-        }
-        let kinds: &[FluxKind] = match args.flux {
-            FitFlux::Quadratic => &[FluxKind::Quadratic],
-            FitFlux::Cubic => &[FluxKind::Cubic],
-            FitFlux::Auto => &[FluxKind::Quadratic, FluxKind::Cubic],
-        };
+        let kinds = params.model.kinds();
         let bar = g.bar((40 * kinds.len()) as u64, "fit (iterations)");
         let mut fits = Vec::new();
         for &k in kinds {
-            let mut p = TimesFitParams::new(k, args.ratio, 1.0 / theta.to_radians().tan());
-            p.norm = norm;
+            // Ĥ = h/A = 1/tan θ_max.
+            let mut p = TimesFitParams::new(k, args.ratio, 1.0 / params.amplitude_for(1.0));
+            p.norm = params.normalisation;
             let s = p.validate()?;
             fits.push(
                 fit::fit_segregation_times(&data, &s, &bar)
@@ -162,21 +194,14 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         (fits[chosen].clone(), fits)
     } else {
         let table = rims::io::tables::read_profiles(&args.table)?;
-        let mut p = FitParams::new(match args.flux {
-            FitFlux::Quadratic => ModelChoice::Fixed(FluxKind::Quadratic),
-            FitFlux::Cubic => ModelChoice::Fixed(FluxKind::Cubic),
-            FitFlux::Auto => ModelChoice::Auto,
-        });
-        p.norm = norm;
-        p.scale = scale;
-        p.height = args.height;
-        p.refine = args.refine;
-        p.wall_margin = args.wall_margin;
-        let iterations = (p.max_iter * if matches!(args.flux, FitFlux::Auto) { 2 } else { 1 }) as u64;
-        let s = p.validate()?;
+        let iterations = (params.max_iter * params.model.kinds().len()) as u64;
         let bar = g.bar(iterations, "fit (iterations)");
-        let report = fit::fit_profiles(&table, &s, &bar).with_context(|| args.table.display().to_string())?;
+        let report =
+            fit::fit_profiles(&table, &settings, &bar).with_context(|| args.table.display().to_string())?;
         bar.finish_and_clear();
+        if params.wall_margin.is_none() && !args.json {
+            g.say("no wall layers left out: give --diameters DS,DL (1.5 d_l) or --wall-margin Z to leave out the floor and top layers that sphere centres cannot reach");
+        }
         (report.best().clone(), report.fits)
     };
     if args.json {

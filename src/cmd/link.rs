@@ -15,10 +15,10 @@ pub struct LinkArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Search radius in mm (both species) [default: 0.6 × each species' median diameter].
-    #[arg(long, value_name = "MM")]
+    #[arg(long, value_name = "MM", allow_negative_numbers = true)]
     pub search_radius: Option<f64>,
     /// Cycles a particle may go undetected and still continue its track.
-    #[arg(long, default_value_t = 2, value_name = "N")]
+    #[arg(long, default_value_t = LinkParams::default().memory, value_name = "N")]
     pub memory: u32,
     /// Predict each track's position from its previous displacement (steady motion).
     #[arg(long)]
@@ -29,19 +29,33 @@ pub struct LinkArgs {
     /// Greedy nearest-neighbour linking instead of optimal assignment (a baseline).
     #[arg(long)]
     pub greedy: bool,
+    /// Near-equal margin (units of R²) within which another set of links counts as ambiguous.
+    #[arg(long, default_value_t = LinkParams::default().ambiguity, allow_negative_numbers = true)]
+    pub ambiguity: f64,
+    /// Components with more nodes than this are linked greedily (and reported).
+    #[arg(long, default_value_t = LinkParams::default().max_component)]
+    pub max_component: usize,
+}
+
+impl LinkArgs {
+    /// The library's settings from the flags.
+    pub fn params(&self) -> LinkParams {
+        let d = LinkParams::default();
+        LinkParams {
+            search_radius: self.search_radius,
+            memory: self.memory,
+            predict: d.predict || self.predict,
+            drift: d.drift || self.drift,
+            method: if self.greedy { rims::link::Method::Greedy } else { d.method },
+            max_component: self.max_component,
+            ambiguity: self.ambiguity,
+        }
+    }
 }
 
 pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
     super::writable(&args.out)?;
-    let settings = LinkParams {
-        search_radius: args.search_radius,
-        memory: args.memory,
-        predict: args.predict,
-        drift: args.drift,
-        method: if args.greedy { rims::link::Method::Greedy } else { rims::link::Method::Assignment },
-        ..LinkParams::default()
-    }
-    .validate()?;
+    let settings = args.params().validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
     let positions = read_positions(&args.positions)?;
     let bar = g.bar(0, "linking");
     let linked =

@@ -15,14 +15,9 @@ pub fn parse_diameters(s: &str) -> Result<[f64; 2], String> {
     parse_pair("diameters", s).map_err(|e| e.to_string())
 }
 
-fn parse_coarsen(s: &str) -> Result<Coarsen, String> {
-    match s {
-        "auto" => Ok(Coarsen::Auto),
-        n => n
-            .parse::<usize>()
-            .map(Coarsen::Factor)
-            .map_err(|_| format!("expected `auto` or a whole number, got {n:?}")),
-    }
+/// The library's defaults, the only ones the flags show and use.
+fn d() -> LocateSettings {
+    LocateSettings::default()
 }
 
 #[derive(clap::Args, Debug)]
@@ -46,10 +41,10 @@ pub struct LocateArgs {
     #[arg(long)]
     dark: bool,
     /// Block size of the coarse χ² maps: `auto` or a whole number of voxels (1 = full resolution).
-    #[arg(long, default_value = "auto", value_parser = parse_coarsen)]
+    #[arg(long, default_value_t = d().coarsen)]
     coarsen: Coarsen,
     /// Gauss–Newton iterations of the sub-voxel refinement.
-    #[arg(long, default_value_t = LocateSettings::default().iterations)]
+    #[arg(long, default_value_t = d().iterations)]
     iterations: usize,
     /// Keep diameters, PSF widths and intensity scale fixed during refinement.
     #[arg(long)]
@@ -57,36 +52,54 @@ pub struct LocateArgs {
     /// Every sphere gets its species' mean diameter instead of fitting its own.
     #[arg(long)]
     fixed_radii: bool,
-    /// Starting PSF width σ in mm along every axis (default: 0.6 voxel per axis, then fitted per axis).
-    #[arg(long)]
+    /// Starting PSF width σ in mm along every axis [default: half a voxel per axis], then fitted per
+    /// axis.
+    #[arg(long, allow_negative_numbers = true)]
     edge: Option<f64>,
     /// Print the wall time of each stage per frame.
     #[arg(long)]
     timings: bool,
     /// Largest normalised χ² of a candidate.
-    #[arg(long, default_value_t = LocateSettings::default().max_chi2)]
+    #[arg(long, default_value_t = d().max_chi2, allow_negative_numbers = true)]
     max_chi2: f64,
+    /// Two kept spheres are at least this fraction of the sum of their radii apart.
+    #[arg(long, default_value_t = d().min_separation, allow_negative_numbers = true)]
+    min_separation: f64,
+    /// Width of the liquid ring of the template, as a fraction of the radius.
+    #[arg(long, default_value_t = d().margin, allow_negative_numbers = true)]
+    margin: f64,
+    /// Relative width of the prior holding each sphere's own radius near its species' mean.
+    #[arg(long, default_value_t = d().radius_prior, allow_negative_numbers = true)]
+    radius_prior: f64,
     /// Rounds of searching the residual image for missed spheres.
-    #[arg(long, default_value_t = LocateSettings::default().residual_rounds)]
+    #[arg(long, default_value_t = d().residual_rounds)]
     residual_rounds: usize,
     /// Flatten the illumination across the image: auto (when detected), on, off.
-    #[arg(long, default_value = "auto")]
+    #[arg(long, default_value_t = d().preprocess.flatten)]
     flatten: Toggle,
     /// Remove stripes along the beam and per-slice drift: auto, on, off.
-    #[arg(long, default_value = "auto")]
+    #[arg(long, default_value_t = d().preprocess.destreak)]
     destreak: Toggle,
+    /// Relative illumination variation above which `auto` flattening and destreaking switch on.
+    #[arg(long, default_value_t = d().preprocess.auto_threshold, allow_negative_numbers = true)]
+    auto_threshold: f32,
 }
 
 impl LocateArgs {
-    fn settings(&self) -> LocateSettings {
+    /// The library's settings from the flags.
+    pub fn settings(&self) -> LocateSettings {
         LocateSettings {
             diameters: self.diameters,
             edge: self.edge,
             coarsen: self.coarsen,
             max_chi2: self.max_chi2,
+            min_separation: self.min_separation,
+            margin: self.margin,
             iterations: self.iterations,
-            fit_model: !self.no_model_fit,
-            fixed_radii: self.fixed_radii,
+            // The flags switch the defaults over, so they start from them.
+            fit_model: d().fit_model && !self.no_model_fit,
+            fixed_radii: d().fixed_radii || self.fixed_radii,
+            radius_prior: self.radius_prior,
             residual_rounds: self.residual_rounds,
             preprocess: PreprocessSettings {
                 polarity: if self.bright {
@@ -94,13 +107,12 @@ impl LocateArgs {
                 } else if self.dark {
                     Polarity::Dark
                 } else {
-                    Polarity::Auto
+                    d().preprocess.polarity
                 },
                 flatten: self.flatten,
                 destreak: self.destreak,
-                ..Default::default()
+                auto_threshold: self.auto_threshold,
             },
-            ..Default::default()
         }
     }
 }
@@ -108,6 +120,7 @@ impl LocateArgs {
 pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     super::writable(&args.out)?;
     let settings = args.settings();
+    settings.validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;
     let mut rows = Vec::new();

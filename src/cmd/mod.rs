@@ -1,6 +1,8 @@
 //! Command-line front ends: each subcommand turns raw flags into validated settings, then makes one
 //! library call. Only this layer prints and owns progress bars.
 
+#[cfg(test)]
+mod defaults;
 pub mod fit;
 pub mod inspect;
 pub mod link;

@@ -4,8 +4,9 @@ use crate::cmd::Global;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use rims::BoxMm;
-use rims::fields::{Kernel, ProfileSettings, profiles};
+use rims::fields::{KernelKind, ProfileParams, ProfileSettings, profiles};
 use rims::io::tables::{read_positions, write_profiles};
+use rims::table::Positions;
 use std::path::PathBuf;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -18,6 +19,26 @@ pub enum KernelArg {
     Lucy,
 }
 
+impl From<KernelKind> for KernelArg {
+    fn from(k: KernelKind) -> Self {
+        match k {
+            KernelKind::Slab => KernelArg::Slab,
+            KernelKind::Gaussian => KernelArg::Gaussian,
+            KernelKind::Lucy => KernelArg::Lucy,
+        }
+    }
+}
+
+impl From<KernelArg> for KernelKind {
+    fn from(k: KernelArg) -> Self {
+        match k {
+            KernelArg::Slab => KernelKind::Slab,
+            KernelArg::Gaussian => KernelKind::Gaussian,
+            KernelArg::Lucy => KernelKind::Lucy,
+        }
+    }
+}
+
 /// Coarse-graining flags shared by `profile` and `stats`.
 #[derive(Debug, Clone, Args)]
 pub struct FieldArgs {
@@ -25,24 +46,30 @@ pub struct FieldArgs {
     #[arg(long = "box", value_name = "LX,LY,LZ", allow_hyphen_values = true)]
     pub box_mm: BoxMm,
     /// How sphere volume is spread over height.
-    #[arg(long, value_enum, default_value = "slab")]
+    #[arg(long, value_enum, default_value_t = ProfileParams::default().kernel.into())]
     pub kernel: KernelArg,
     /// Kernel width w (mm) for gaussian/lucy.
-    #[arg(long, value_name = "W")]
+    #[arg(long, value_name = "W", allow_negative_numbers = true)]
     pub width: Option<f64>,
+    /// Bin height DZ (mm); one that does not divide the box height is replaced by the nearest that
+    /// does [default: the smallest diameter in the table].
+    #[arg(long, value_name = "DZ", allow_negative_numbers = true)]
+    pub bin: Option<f64>,
 }
 
 impl FieldArgs {
-    pub fn settings(&self, bin: f64) -> anyhow::Result<ProfileSettings> {
-        let kernel = match (self.kernel, self.width) {
-            (KernelArg::Slab, None) => Kernel::Slab,
-            (KernelArg::Slab, Some(_)) => anyhow::bail!("--width needs --kernel gaussian or --kernel lucy"),
-            (KernelArg::Gaussian, None) => anyhow::bail!("--kernel gaussian needs --width W (mm)"),
-            (KernelArg::Lucy, None) => anyhow::bail!("--kernel lucy needs --width W (mm)"),
-            (KernelArg::Gaussian, Some(width)) => Kernel::Gaussian { width },
-            (KernelArg::Lucy, Some(width)) => Kernel::Lucy { width },
-        };
-        Ok(ProfileSettings::new(self.box_mm, bin, kernel)?)
+    /// The library's settings from the flags.
+    pub fn params(&self) -> ProfileParams {
+        ProfileParams { bin: self.bin, kernel: self.kernel.into(), width: self.width }
+    }
+
+    /// Checked for the box, with the table's smallest diameter as the default bin.
+    pub fn settings(&self, table: &Positions) -> anyhow::Result<ProfileSettings> {
+        let small = table.rows.iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min);
+        if self.bin.is_none() && !small.is_finite() {
+            anyhow::bail!("the table has no rows: give --bin DZ (mm)");
+        }
+        self.params().resolve(self.box_mm, small).map_err(|e| anyhow::anyhow!(e.for_flag()))
     }
 }
 
@@ -53,9 +80,6 @@ pub struct ProfileArgs {
     pub positions: PathBuf,
     #[command(flatten)]
     pub field: FieldArgs,
-    /// Bin height DZ (mm).
-    #[arg(long, value_name = "DZ")]
-    pub bin: f64,
     /// Output profiles CSV (frame,z,phi,nu_small,nu_large).
     #[arg(long)]
     pub out: PathBuf,
@@ -63,8 +87,11 @@ pub struct ProfileArgs {
 
 pub fn run(args: ProfileArgs, g: &Global) -> anyhow::Result<()> {
     super::writable(&args.out)?;
-    let settings = args.field.settings(args.bin)?;
     let table = read_positions(&args.positions)?;
+    let settings = args.field.settings(&table).with_context(|| args.positions.display().to_string())?;
+    if let Some(note) = settings.bin_note() {
+        g.say(note);
+    }
     // Centres outside the box add nothing to φ(z): most of them outside means the box (or the
     // axes) do not match the table, and the profile would be silently near empty.
     let [lx, ly, lz] = args.field.box_mm.xyz();

@@ -11,6 +11,7 @@ use clap::{Args, ValueEnum};
 use rims::figures::LineChart;
 use rims::figures::theory::{DisplacementModel, HeightAxis, displacement_charts, solution_heatmap};
 use rims::table::{ProfileRow, Profiles};
+use rims::theory::fit::FitParams;
 use rims::theory::{Flux, FluxKind, Initial, Limiter, Normalisation, Order, SolveParams};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -36,6 +37,15 @@ pub enum NormArg {
     Amplitude,
     /// ∫F dφ = 1/6 (the quadratic's integral): A_κ = 2/(2 − κ).
     Integral,
+}
+
+impl From<Normalisation> for NormArg {
+    fn from(n: Normalisation) -> Self {
+        match n {
+            Normalisation::Amplitude => NormArg::Amplitude,
+            Normalisation::EqualIntegral => NormArg::Integral,
+        }
+    }
 }
 
 impl From<NormArg> for Normalisation {
@@ -64,7 +74,7 @@ pub struct ScaleArgs {
     #[arg(long)]
     pub amplitude: Option<f64>,
     /// Wall angle θ_max in degrees; A = h·tan θ_max.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = FitParams::default().theta_max)]
     pub theta_max: f64,
     /// Unit of the heights, for labels only.
     #[arg(long, default_value = "mm")]
@@ -149,21 +159,20 @@ fn parse_model(text: &str, norm: Normalisation) -> Result<DisplacementModel> {
     Ok(DisplacementModel { flux, sr, dashed: true })
 }
 
-/// The amplitude A from the height and the scale flags.
-pub fn amplitude(scale: &ScaleArgs, height: f64) -> Result<f64> {
-    let a = match scale.amplitude {
-        Some(a) => a,
-        None => {
-            if !(scale.theta_max > 0.0 && scale.theta_max < 90.0) {
-                bail!("--theta-max must be in (0, 90) degrees, got {}", scale.theta_max);
-            }
-            height * scale.theta_max.to_radians().tan()
-        }
-    };
-    if !(a.is_finite() && a > 0.0) {
-        bail!("--amplitude must be finite and > 0, got {a}");
+impl ScaleArgs {
+    /// Put θ_max and A into the fit settings.
+    pub fn apply(&self, p: &mut FitParams) {
+        p.theta_max = self.theta_max;
+        p.amplitude = self.amplitude;
     }
-    Ok(a)
+}
+
+/// The amplitude A from the height and the scale flags (checked as the fit's settings are).
+pub fn amplitude(scale: &ScaleArgs, height: f64) -> Result<f64> {
+    let mut p = FitParams { fill_height: Some(height), ..FitParams::default() };
+    scale.apply(&mut p);
+    let s = p.validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
+    Ok(s.params().amplitude_for(height))
 }
 
 pub fn run(args: &SolveArgs, g: &Global) -> Result<()> {

@@ -10,7 +10,7 @@ use clap::Args;
 use rims::figures::stats::{StatsFigureOptions, write_figures};
 use rims::figures::theory::DisplacementModel;
 use rims::io::tables::read_tracks;
-use rims::stats::{StatsOptions, StatsSettings, compute, write_report};
+use rims::stats::{StatsParams, StatsSettings, compute, write_report};
 use rims::theory::{Flux, Normalisation};
 use std::path::PathBuf;
 
@@ -24,27 +24,30 @@ pub struct StatsArgs {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Bin height DZ (mm) of the φ profiles behind the local φ [default: the smallest diameter].
-    #[arg(long, value_name = "DZ")]
-    pub bin: Option<f64>,
     /// Segregation time tolerance, as a fraction of the total centre-of-mass change.
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = d().tolerance, allow_negative_numbers = true)]
     pub tolerance: f64,
+    /// Last frames averaged for the final centre of mass.
+    #[arg(long, default_value_t = d().final_window)]
+    pub final_window: usize,
     /// Equal-count φ bins for ⟨Δz⟩(φ) and P(Δz|φ).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = d().phi_bins)]
     pub phi_bins: usize,
+    /// Δz bins of the P(Δz|φ) histogram.
+    #[arg(long, default_value_t = d().dz_bins)]
+    pub dz_bins: usize,
     /// Largest lag τ (cycles) for σ(τ) [default: half the span of frames].
     #[arg(long)]
     pub tau_max: Option<u32>,
     /// Bootstrap resamples for the σ(τ) intervals.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = d().bootstrap)]
     pub bootstrap: usize,
     /// Seed of the bootstrap.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = d().seed)]
     pub seed: u64,
     /// Neighbour radius (mm) for the neighbour RMSD [default: 1.5 × the largest diameter].
-    #[arg(long)]
-    pub radius: Option<f64>,
+    #[arg(long, alias = "radius", allow_negative_numbers = true)]
+    pub neighbour_radius: Option<f64>,
     /// Write only the CSVs, no figures.
     #[arg(long)]
     pub no_figures: bool,
@@ -61,6 +64,26 @@ pub struct StatsArgs {
     /// Normalisation of the cubic's A_κ for --theory.
     #[arg(long, value_enum, default_value = "amplitude")]
     pub normalisation: NormArg,
+}
+
+fn d() -> StatsParams {
+    StatsParams::default()
+}
+
+impl StatsArgs {
+    /// The library's settings from the flags.
+    pub fn params(&self) -> StatsParams {
+        StatsParams {
+            tolerance: self.tolerance,
+            final_window: self.final_window,
+            phi_bins: self.phi_bins,
+            dz_bins: self.dz_bins,
+            tau_max: self.tau_max,
+            bootstrap: self.bootstrap,
+            seed: self.seed,
+            neighbour_radius: self.neighbour_radius,
+        }
+    }
 }
 
 fn parse_theory(text: &str, norm: Normalisation, dashed: bool) -> anyhow::Result<DisplacementModel> {
@@ -87,23 +110,17 @@ fn parse_theory(text: &str, norm: Normalisation, dashed: bool) -> anyhow::Result
 pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
     super::writable_folder(&args.out)?;
     let table = read_tracks(&args.tracks)?;
-    let bin = match args.bin {
-        Some(b) => b,
-        None => table.rows.iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min),
-    };
-    if !bin.is_finite() {
+    if table.is_empty() {
         anyhow::bail!("{}: table has no rows; nothing to compute", args.tracks.display());
     }
-    let opts = StatsOptions {
-        tolerance: args.tolerance,
-        phi_bins: args.phi_bins,
-        tau_max: args.tau_max,
-        bootstrap: args.bootstrap,
-        seed: args.seed,
-        neighbour_radius: args.radius,
-        ..StatsOptions::default()
-    };
-    let settings = StatsSettings::new(args.field.settings(bin)?, opts)?;
+    let opts = args.params();
+    opts.validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
+    let profile = args.field.settings(&table).with_context(|| args.tracks.display().to_string())?;
+    if let Some(note) = profile.bin_note() {
+        g.say(note);
+    }
+    let bin = profile.bin();
+    let settings = StatsSettings::new(profile, opts)?;
     for (name, v) in [("--height", args.height), ("--amplitude", args.amplitude)] {
         if let Some(v) = v
             && !(v.is_finite() && v > 0.0)

@@ -46,12 +46,8 @@ const DRIFT_MIN_LINKS: usize = 8;
 /// Errors from settings or input positions. Rows are counted from 1 (data rows, after the header).
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
-    #[error("search radius must be a finite number > 0 mm, got {0}")]
-    BadRadius(f64),
-    #[error("ambiguity margin must be a finite number in [0, 1) (units of R²), got {0}")]
-    BadAmbiguity(f64),
-    #[error("largest component solved optimally must be at least 2 nodes, got {0}")]
-    BadComponentCap(usize),
+    #[error(transparent)]
+    Invalid(#[from] crate::settings::Invalid),
     #[error("the positions table is empty: nothing to link")]
     Empty,
     #[error("row {row}: `{column}` is not a finite number ({value})")]
@@ -63,7 +59,8 @@ pub enum LinkError {
 }
 
 /// How each component is solved.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Method {
     /// Optimal linear assignment (the default).
     #[default]
@@ -73,8 +70,10 @@ pub enum Method {
     Greedy,
 }
 
-/// Raw linking parameters; turn them into [`LinkSettings`] with [`LinkParams::validate`].
-#[derive(Debug, Clone, PartialEq)]
+/// Linking parameters (the pipeline's `[link]` table); turn them into [`LinkSettings`] with
+/// [`LinkParams::validate`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LinkParams {
     /// Search radius R in mm, both species. `None`: 0.6 × each species' median diameter.
     pub search_radius: Option<f64>,
@@ -109,24 +108,19 @@ impl Default for LinkParams {
 }
 
 impl LinkParams {
-    pub fn validate(self) -> Result<LinkSettings, LinkError> {
-        if let Some(r) = self.search_radius
-            && !(r.is_finite() && r > 0.0)
-        {
-            return Err(LinkError::BadRadius(r));
+    pub fn validate(self) -> Result<LinkSettings, crate::settings::Invalid> {
+        use crate::settings;
+        if let Some(r) = self.search_radius {
+            settings::positive("search_radius", r)?;
         }
-        if !(self.ambiguity.is_finite() && (0.0..1.0).contains(&self.ambiguity)) {
-            return Err(LinkError::BadAmbiguity(self.ambiguity));
-        }
-        if self.max_component < 2 {
-            return Err(LinkError::BadComponentCap(self.max_component));
-        }
+        settings::fraction("ambiguity", self.ambiguity, false, false)?;
+        settings::at_least("max_component", self.max_component, 2)?;
         Ok(LinkSettings(self))
     }
 }
 
 /// Validated linking settings.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct LinkSettings(LinkParams);
 
 impl LinkSettings {

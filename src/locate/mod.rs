@@ -19,6 +19,7 @@ pub mod refine;
 
 use crate::geometry::Grid;
 use crate::preprocess::{Polarity, PreprocessError, PreprocessReport, PreprocessSettings, preprocess};
+use crate::settings::{self, Invalid};
 use crate::table::{Particle, Species};
 use crate::volume::Volume;
 use chi2::{Chi2Bank, CoarseGrid, TemplateSpec};
@@ -37,9 +38,9 @@ const MAX_RADIUS_DEPARTURE: f64 = 0.3;
 /// A refined sphere must explain at least this share of the particle–liquid contrast on its own.
 const MIN_CONTRAST: f64 = 0.5;
 
-/// How coarse the χ² maps are.
+/// How coarse the χ² maps are: `"auto"` or a whole number in a pipeline file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(try_from = "CoarsenRepr", into = "CoarsenRepr")]
 pub enum Coarsen {
     /// Blocks chosen so a small sphere's radius spans at least 2.5 coarse voxels.
     Auto,
@@ -47,10 +48,66 @@ pub enum Coarsen {
     Factor(usize),
 }
 
-/// Settings of `locate`, validated by [`Locator::new`] before any work.
+/// How [`Coarsen`] is written: a word or a number.
+#[derive(Serialize, Deserialize)]
+#[serde(untagged)]
+enum CoarsenRepr {
+    Factor(u64),
+    Word(String),
+}
+
+impl TryFrom<CoarsenRepr> for Coarsen {
+    type Error = String;
+    fn try_from(r: CoarsenRepr) -> Result<Self, String> {
+        match r {
+            CoarsenRepr::Word(w) if w == "auto" => Ok(Coarsen::Auto),
+            CoarsenRepr::Factor(f) if f >= 1 => Ok(Coarsen::Factor(f.min(usize::MAX as u64) as usize)),
+            CoarsenRepr::Factor(f) => Err(format!("expected \"auto\" or a whole number ≥ 1 (got {f})")),
+            CoarsenRepr::Word(w) => Err(format!("expected \"auto\" or a whole number ≥ 1 (got {w:?})")),
+        }
+    }
+}
+
+impl From<Coarsen> for CoarsenRepr {
+    fn from(c: Coarsen) -> Self {
+        match c {
+            Coarsen::Auto => CoarsenRepr::Word("auto".into()),
+            Coarsen::Factor(f) => CoarsenRepr::Factor(f as u64),
+        }
+    }
+}
+
+impl std::fmt::Display for Coarsen {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Coarsen::Auto => f.write_str("auto"),
+            Coarsen::Factor(n) => write!(f, "{n}"),
+        }
+    }
+}
+
+impl std::str::FromStr for Coarsen {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "auto" => Ok(Coarsen::Auto),
+            n => match n.parse::<u64>() {
+                Ok(f) => CoarsenRepr::Factor(f).try_into(),
+                Err(_) => Err(format!("expected `auto` or a whole number, got {n:?}")),
+            },
+        }
+    }
+}
+
+/// Settings of `locate` (the pipeline's `[locate]` table), checked by [`LocateSettings::validate`]
+/// and, against the scan's grid, by [`Locator::new`] before any work. The diameters come from the
+/// pipeline's `[geometry]` and the preprocessing from its `[preprocess]`, so neither is a key of
+/// `[locate]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LocateSettings {
     /// Small and large diameters in mm (equal for a monodisperse packing).
+    #[serde(skip)]
     pub diameters: [f64; 2],
     /// Starting width σ (mm) of the point-spread function, in-plane and along the sheet; `None`: half
     /// a voxel. The model fit then measures the in-plane (x, z) and sheet (y) widths from the scan.
@@ -73,6 +130,7 @@ pub struct LocateSettings {
     pub radius_prior: f64,
     /// Rounds of searching the residual for missed spheres.
     pub residual_rounds: usize,
+    #[serde(skip)]
     pub preprocess: PreprocessSettings,
 }
 
@@ -98,8 +156,8 @@ impl Default for LocateSettings {
 /// Errors of the locate stage; each names the parameter or the problem.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum LocateError {
-    #[error("{name} = {value}: {problem}")]
-    BadParameter { name: &'static str, value: f64, problem: &'static str },
+    #[error(transparent)]
+    Invalid(#[from] Invalid),
     #[error(
         "diameter {diameter} mm does not fit the volume ({extent_x:.2} × {extent_y:.2} × {extent_z:.2} mm)"
     )]
@@ -172,37 +230,46 @@ pub struct Locator {
     n_sizes: usize,
 }
 
-fn check(name: &'static str, value: f64, ok: bool, problem: &'static str) -> Result<(), LocateError> {
-    if ok && value.is_finite() { Ok(()) } else { Err(LocateError::BadParameter { name, value, problem }) }
+impl LocateSettings {
+    /// Every check that does not need the scan (the grid's are in [`Locator::new`]).
+    pub fn validate(&self) -> Result<(), Invalid> {
+        let [ds, dl] = self.diameters;
+        settings::positive("diameters[0]", ds)?;
+        settings::positive("diameters[1]", dl)?;
+        if dl < ds {
+            return Err(Invalid::new(
+                "diameters",
+                format!("large diameter {dl} mm is below the small {ds} mm"),
+            ));
+        }
+        if let Some(w) = self.edge {
+            settings::positive("edge", w)?;
+            if w >= 0.5 * ds {
+                return Err(Invalid::new("edge", format!("{w} mm must be below half the small diameter")));
+            }
+        }
+        settings::positive("max_chi2", self.max_chi2)?;
+        settings::fraction("min_separation", self.min_separation, true, false)?;
+        settings::fraction("margin", self.margin, true, true)?;
+        settings::at_least("iterations", self.iterations, 1)?;
+        if !(self.radius_prior.is_finite() && self.radius_prior > 0.0 && self.radius_prior <= 0.5) {
+            return Err(Invalid::new(
+                "radius_prior",
+                format!("must be in (0, 0.5] (got {})", self.radius_prior),
+            ));
+        }
+        if let Coarsen::Factor(0) = self.coarsen {
+            return Err(Invalid::new("coarsen", "must be ≥ 1"));
+        }
+        self.preprocess.validate()
+    }
 }
 
 impl Locator {
     /// Validate `settings` against `grid` and plan the χ² maps.
     pub fn new(grid: Grid, settings: LocateSettings) -> Result<Self, LocateError> {
+        settings.validate()?;
         let [ds, dl] = settings.diameters;
-        check("small diameter", ds, ds > 0.0, "must be > 0 mm")?;
-        check("large diameter", dl, dl > 0.0, "must be > 0 mm")?;
-        check("large diameter", dl, dl >= ds, "must be ≥ the small diameter")?;
-        check("max chi2", settings.max_chi2, settings.max_chi2 > 0.0, "must be > 0")?;
-        check(
-            "min separation",
-            settings.min_separation,
-            settings.min_separation > 0.0 && settings.min_separation < 1.0,
-            "must be in (0, 1)",
-        )?;
-        check(
-            "margin",
-            settings.margin,
-            settings.margin > 0.0 && settings.margin <= 1.0,
-            "must be in (0, 1]",
-        )?;
-        check("iterations", settings.iterations as f64, settings.iterations >= 1, "must be ≥ 1")?;
-        check(
-            "radius prior",
-            settings.radius_prior,
-            settings.radius_prior > 0.0 && settings.radius_prior <= 0.5,
-            "must be in (0, 0.5]",
-        )?;
         let [ex, ey, ez] = grid.extent();
         if dl > ex.min(ey).min(ez) {
             return Err(LocateError::DiameterTooLarge {
@@ -218,10 +285,7 @@ impl Locator {
             return Err(LocateError::DiameterTooSmall { diameter: ds, voxels: span });
         }
         let psf = match settings.edge {
-            Some(w) => {
-                check("edge width", w, w > 0.0 && w < 0.5 * ds, "must be > 0 and < half the small diameter")?;
-                [w, w]
-            }
+            Some(w) => [w, w],
             // Some optics blur is the usual start; the model fit measures both widths.
             None => [0.5 * dx.max(dz), 0.5 * dy],
         };
@@ -231,12 +295,15 @@ impl Locator {
         let fine_mm = [dy, dz, dx];
         let block = match settings.coarsen {
             Coarsen::Factor(f) => {
-                check(
-                    "coarsen factor",
-                    f as f64,
-                    f >= 1 && (f as f64) < span / 2.0,
-                    "must be ≥ 1 and leave ≥ 2 coarse voxels per diameter",
-                )?;
+                if (f as f64) >= span / 2.0 {
+                    return Err(Invalid::new(
+                        "coarsen",
+                        format!(
+                            "{f} leaves fewer than 2 coarse voxels per small diameter ({span:.1} voxels)"
+                        ),
+                    )
+                    .into());
+                }
                 [f; 3]
             }
             // Candidates need only be within a voxel or so: refinement does the rest. A small radius of
@@ -837,7 +904,7 @@ mod tests {
         let too_big = Locator::new(grid, LocateSettings { diameters: [2.0, 8.0], ..Default::default() });
         assert!(matches!(too_big, Err(LocateError::DiameterTooLarge { .. })));
         let neg = Locator::new(grid, LocateSettings { diameters: [-2.0, 4.0], ..Default::default() });
-        assert!(neg.err().unwrap().to_string().contains("small diameter"));
+        assert_eq!(neg.err().unwrap().to_string(), "diameters[0]: must be > 0 (got -2)");
         let tiny = Locator::new(grid, LocateSettings { diameters: [0.4, 4.0], ..Default::default() });
         assert!(matches!(tiny, Err(LocateError::DiameterTooSmall { .. })));
     }

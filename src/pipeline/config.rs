@@ -1,15 +1,17 @@
-//! Pipeline files (`pipelines/*.toml`): the raw TOML tables (serde, unknown keys rejected) and
-//! [`Pipeline::load`], the one place where every value is checked before any work. Each error names
-//! the file and the key (`pipelines/x.toml: locate.max_chi2: must be > 0`).
+//! Pipeline files (`pipelines/*.toml`): the file's tables are the stages' own settings types (serde,
+//! unknown keys rejected, defaults from each type's `Default`), and [`Pipeline::load`] runs each
+//! type's `validate` before any work. Each error names the file and the key
+//! (`pipelines/x.toml: locate.max_chi2: must be > 0`).
 
-use crate::fields::{Kernel, ProfileSettings};
+use crate::fields::{ProfileParams, ProfileSettings};
 use crate::geometry::{BoxMm, VoxelSize};
-use crate::link::{LinkParams, LinkSettings, Method};
-use crate::locate::{Coarsen, LocateSettings};
-use crate::preprocess::{Polarity, PreprocessSettings, Toggle};
-use crate::stats::{StatsOptions, StatsSettings};
-use crate::theory::FluxKind;
-use crate::theory::fit::{FitParams, FitSettings, ModelChoice, Scale};
+use crate::link::{LinkParams, LinkSettings};
+use crate::locate::LocateSettings;
+use crate::preprocess::PreprocessSettings;
+use crate::settings::Invalid;
+use crate::stats::{StatsParams, StatsSettings};
+use crate::synth::demo::DemoParams;
+use crate::theory::fit::{FitParams, FitSettings};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -57,49 +59,6 @@ pub struct InputTable {
     pub last: Option<u64>,
 }
 
-/// `[demo]`: render a synthetic experiment instead of reading scans.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DemoTable {
-    /// Number of cycles (stacks) to render.
-    pub cycles: u32,
-    pub seed: u64,
-    /// Small spheres' share of the solid volume.
-    pub phi: f64,
-    /// Contrast-to-noise ratio of the rendered scans.
-    #[serde(default = "default_demo_cnr")]
-    pub cnr: f64,
-    /// RMS diffusive 3D step of a sphere per cycle (mm).
-    #[serde(default = "default_demo_step")]
-    pub rms_step: f64,
-    /// Mixed start instead of layered (large at the bottom).
-    #[serde(default)]
-    pub mixed: bool,
-    /// Solid fraction of the starting packing (default: synth's dense packing). A looser packing leaves
-    /// the spheres room to pass each other, so the driven segregation is not all undone by the overlap
-    /// relaxation of each cycle.
-    pub fraction: Option<f64>,
-    /// Segregation driven in the series: S_r per cycle (0: none, a purely diffusive series).
-    #[serde(default)]
-    pub sr: f64,
-    /// Flux of the driven segregation: "quadratic" or "cubic" (with `kappa`).
-    #[serde(default = "default_demo_flux")]
-    pub flux: String,
-    #[serde(default)]
-    pub kappa: f64,
-}
-
-fn default_demo_flux() -> String {
-    "quadratic".into()
-}
-
-fn default_demo_cnr() -> f64 {
-    10.0
-}
-fn default_demo_step() -> f64 {
-    0.15
-}
-
 /// An axis of the stack files that runs against CONVENTIONS.md and must be mirrored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -128,173 +87,6 @@ pub struct GeometryTable {
     pub diameters: [f64; 2],
 }
 
-/// `[preprocess]`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PreprocessTable {
-    pub polarity: Polarity,
-    pub flatten: Toggle,
-    pub destreak: Toggle,
-    pub auto_threshold: f32,
-}
-
-impl Default for PreprocessTable {
-    fn default() -> Self {
-        let d = PreprocessSettings::default();
-        Self {
-            polarity: d.polarity,
-            flatten: d.flatten,
-            destreak: d.destreak,
-            auto_threshold: d.auto_threshold,
-        }
-    }
-}
-
-/// Block size of the coarse χ² maps: `"auto"` or a whole number.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(untagged)]
-pub enum CoarsenValue {
-    Factor(i64),
-    Word(String),
-}
-
-/// `[locate]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LocateTable {
-    pub edge: Option<f64>,
-    pub coarsen: CoarsenValue,
-    pub max_chi2: f64,
-    pub min_separation: f64,
-    pub margin: f64,
-    pub iterations: i64,
-    pub fit_model: bool,
-    pub fixed_radii: bool,
-    pub residual_rounds: i64,
-}
-
-impl Default for LocateTable {
-    fn default() -> Self {
-        let d = LocateSettings::default();
-        Self {
-            edge: d.edge,
-            coarsen: CoarsenValue::Word("auto".into()),
-            max_chi2: d.max_chi2,
-            min_separation: d.min_separation,
-            margin: d.margin,
-            iterations: d.iterations as i64,
-            fit_model: d.fit_model,
-            fixed_radii: d.fixed_radii,
-            residual_rounds: d.residual_rounds as i64,
-        }
-    }
-}
-
-/// `[link]`: linking between cycles (the `link` stage).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LinkTable {
-    /// Search radius in mm; default 0.6 × each species' diameter.
-    pub search_radius: Option<f64>,
-    /// Cycles a track may go undetected.
-    pub memory: i64,
-    pub predict: bool,
-    pub drift: bool,
-    /// `"assignment"` (optimal) or `"greedy"`.
-    pub method: String,
-    pub ambiguity: f64,
-    pub max_component: i64,
-}
-
-impl Default for LinkTable {
-    /// The library's defaults, so the pipeline file and `rims link` agree.
-    fn default() -> Self {
-        let d = LinkParams::default();
-        Self {
-            search_radius: d.search_radius,
-            memory: d.memory as i64,
-            predict: d.predict,
-            drift: d.drift,
-            method: match d.method {
-                Method::Assignment => "assignment",
-                Method::Greedy => "greedy",
-            }
-            .into(),
-            ambiguity: d.ambiguity,
-            max_component: d.max_component as i64,
-        }
-    }
-}
-
-/// `[profiles]`: volume-fraction profiles.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ProfilesTable {
-    /// Bin height in mm; must divide the box height. Default: the divisor nearest the small diameter.
-    pub bin: Option<f64>,
-    /// `"slab"`, `"gaussian"` or `"lucy"`.
-    pub kernel: String,
-    /// Kernel width in mm (gaussian, lucy).
-    pub width: Option<f64>,
-}
-
-impl Default for ProfilesTable {
-    fn default() -> Self {
-        Self { bin: None, kernel: "slab".into(), width: None }
-    }
-}
-
-/// `[stats]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct StatsTable {
-    pub tolerance: f64,
-    pub final_window: i64,
-    pub phi_bins: i64,
-    pub dz_bins: i64,
-    pub tau_max: Option<i64>,
-    pub bootstrap: i64,
-    pub seed: u64,
-    pub neighbour_radius: Option<f64>,
-}
-
-impl Default for StatsTable {
-    fn default() -> Self {
-        let d = StatsOptions::default();
-        Self {
-            tolerance: d.tolerance,
-            final_window: d.final_window as i64,
-            phi_bins: d.phi_bins as i64,
-            dz_bins: d.dz_bins as i64,
-            tau_max: None,
-            bootstrap: d.bootstrap as i64,
-            seed: d.seed,
-            neighbour_radius: None,
-        }
-    }
-}
-
-/// `[fit]`: the segregation-theory fit of the profiles (the `fit` stage).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct FitTable {
-    /// `"quadratic"`, `"cubic"` or `"auto"` (fit both, choose by the criterion).
-    pub model: String,
-    /// Shear amplitude θ_max in degrees (A = h tan θ_max).
-    pub theta_max: f64,
-    /// Fill height h in mm; default the box height.
-    pub fill_height: Option<f64>,
-    /// Wall layers (mm) left out of the fit at the floor and the top, where the measured φ shows
-    /// the walls' exclusion of the large spheres rather than the composition; default 1.5 d_l.
-    pub wall_margin: Option<f64>,
-}
-
-impl Default for FitTable {
-    fn default() -> Self {
-        Self { model: "auto".into(), theta_max: 30.0, fill_height: None, wall_margin: None }
-    }
-}
-
 /// `[figures]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -313,7 +105,7 @@ impl Default for FiguresTable {
 #[serde(deny_unknown_fields, default)]
 pub struct ChecksTable {
     /// A cycle with fewer located spheres is flagged.
-    pub min_particles: i64,
+    pub min_particles: usize,
     /// A cycle whose contrast-to-noise ratio is lower is flagged.
     pub min_cnr: f64,
 }
@@ -338,20 +130,20 @@ pub struct PipelineFile {
     #[serde(default = "default_memory")]
     pub memory_gb: f64,
     pub input: Option<InputTable>,
-    pub demo: Option<DemoTable>,
+    pub demo: Option<DemoParams>,
     pub geometry: GeometryTable,
     #[serde(default)]
-    pub preprocess: PreprocessTable,
+    pub preprocess: PreprocessSettings,
     #[serde(default)]
-    pub locate: LocateTable,
+    pub locate: LocateSettings,
     #[serde(default)]
-    pub link: LinkTable,
+    pub link: LinkParams,
     #[serde(default)]
-    pub profiles: ProfilesTable,
+    pub profiles: ProfileParams,
     #[serde(default)]
-    pub stats: StatsTable,
+    pub stats: StatsParams,
     #[serde(default)]
-    pub fit: FitTable,
+    pub fit: FitParams,
     #[serde(default)]
     pub figures: FiguresTable,
     #[serde(default)]
@@ -368,19 +160,10 @@ pub enum Source {
     /// An experiment folder (absolute or relative to the working directory) and a cycle range.
     Folder { folder: PathBuf, first: Option<u64>, last: Option<u64> },
     /// A synthetic experiment rendered into the output folder.
-    Demo(DemoTable),
+    Demo(DemoParams),
 }
 
-/// Fit model choice, kept as data until the theory stage consumes it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum FitModel {
-    Quadratic,
-    Cubic,
-    Auto,
-}
-
-/// A validated pipeline: every stage's settings, checked, plus the raw file for keys and reports.
+/// A validated pipeline: every stage's settings, checked, plus the file as written (for the report).
 #[derive(Debug, Clone)]
 pub struct Pipeline {
     /// The pipeline file it came from.
@@ -397,7 +180,6 @@ pub struct Pipeline {
     pub locate: LocateSettings,
     pub profiles: ProfileSettings,
     pub stats: StatsSettings,
-    pub fit_model: FitModel,
     pub link: LinkSettings,
     pub fit: FitSettings,
     pub memory_bytes: f64,
@@ -413,25 +195,12 @@ impl Checker<'_> {
         ConfigError::Invalid { file: self.file.to_path_buf(), key: key.to_string(), problem: problem.into() }
     }
     fn positive(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
-        if v.is_finite() && v > 0.0 { Ok(v) } else { Err(self.bad(key, format!("must be > 0 (got {v})"))) }
+        crate::settings::positive(key, v).map_err(|e| self.invalid("", e))
     }
-    fn fraction(&self, key: &str, v: f64, lo_open: bool, hi_closed: bool) -> Result<f64, ConfigError> {
-        let lo_ok = if lo_open { v > 0.0 } else { v >= 0.0 };
-        let hi_ok = if hi_closed { v <= 1.0 } else { v < 1.0 };
-        if v.is_finite() && lo_ok && hi_ok {
-            Ok(v)
-        } else {
-            let range =
-                format!("{}0, 1{}", if lo_open { "(" } else { "[" }, if hi_closed { "]" } else { ")" });
-            Err(self.bad(key, format!("must be in {range} (got {v})")))
-        }
-    }
-    fn count(&self, key: &str, v: i64, min: i64) -> Result<usize, ConfigError> {
-        if v >= min {
-            Ok(v as usize)
-        } else {
-            Err(self.bad(key, format!("must be a whole number ≥ {min} (got {v})")))
-        }
+    /// A stage's validation error, its key placed in `table`.
+    fn invalid(&self, table: &str, e: Invalid) -> ConfigError {
+        let e = if table.is_empty() { e } else { e.in_table(table) };
+        ConfigError::Invalid { file: self.file.to_path_buf(), key: e.key, problem: e.problem }
     }
 }
 
@@ -478,30 +247,7 @@ impl Pipeline {
                 Source::Folder { folder: join(&i.folder), first: i.first, last: i.last }
             }
             (None, Some(d)) => {
-                if d.cycles < 2 {
-                    return Err(c.bad("demo.cycles", format!("must be ≥ 2 (got {})", d.cycles)));
-                }
-                c.fraction("demo.phi", d.phi, true, false)?;
-                c.positive("demo.cnr", d.cnr)?;
-                c.positive("demo.rms_step", d.rms_step)?;
-                if !(d.sr.is_finite() && d.sr >= 0.0) {
-                    return Err(c.bad("demo.sr", format!("must be ≥ 0 (got {})", d.sr)));
-                }
-                if let Some(f) = d.fraction {
-                    c.fraction("demo.fraction", f, true, false)?;
-                }
-                match d.flux.as_str() {
-                    "quadratic" => {}
-                    "cubic" => {
-                        c.fraction("demo.kappa", d.kappa, false, false)?;
-                    }
-                    other => {
-                        return Err(c.bad(
-                            "demo.flux",
-                            format!("expected \"quadratic\" or \"cubic\" (got {other:?})"),
-                        ));
-                    }
-                }
+                d.validate().map_err(|e| c.invalid("demo", e))?;
                 if raw.geometry.voxel.is_none() {
                     return Err(c.bad("geometry.voxel", "needed for [demo] (the voxel size to render at)"));
                 }
@@ -560,164 +306,16 @@ impl Pipeline {
             return Err(c.bad("geometry.flip", "names an axis twice"));
         }
 
-        let p = &raw.preprocess;
-        c.positive("preprocess.auto_threshold", p.auto_threshold as f64)?;
-        let preprocess = PreprocessSettings {
-            polarity: p.polarity,
-            flatten: p.flatten,
-            destreak: p.destreak,
-            auto_threshold: p.auto_threshold,
-        };
-
-        let l = &raw.locate;
-        let coarsen = match &l.coarsen {
-            CoarsenValue::Word(w) if w == "auto" => Coarsen::Auto,
-            CoarsenValue::Factor(f) => Coarsen::Factor(c.count("locate.coarsen", *f, 1)?),
-            CoarsenValue::Word(w) => {
-                return Err(
-                    c.bad("locate.coarsen", format!("expected \"auto\" or a whole number (got {w:?})"))
-                );
-            }
-        };
-        if let Some(w) = l.edge {
-            c.positive("locate.edge", w)?;
-            if w >= 0.5 * ds {
-                return Err(c.bad("locate.edge", format!("{w} mm must be below half the small diameter")));
-            }
-        }
-        let locate = LocateSettings {
-            diameters: g.diameters,
-            edge: l.edge,
-            coarsen,
-            max_chi2: c.positive("locate.max_chi2", l.max_chi2)?,
-            min_separation: c.fraction("locate.min_separation", l.min_separation, true, false)?,
-            margin: c.fraction("locate.margin", l.margin, true, true)?,
-            iterations: c.count("locate.iterations", l.iterations, 1)?,
-            fit_model: l.fit_model,
-            fixed_radii: l.fixed_radii,
-            radius_prior: LocateSettings::default().radius_prior,
-            residual_rounds: c.count("locate.residual_rounds", l.residual_rounds, 0)?,
-            preprocess,
-        };
-
-        let k = &raw.link;
-        if let Some(r) = k.search_radius {
-            c.positive("link.search_radius", r)?;
-        }
-        c.count("link.memory", k.memory, 0)?;
-        if k.memory > u32::MAX as i64 {
-            return Err(c.bad("link.memory", "too large"));
-        }
-        if !matches!(k.method.as_str(), "assignment" | "greedy") {
-            return Err(
-                c.bad("link.method", format!("expected \"assignment\" or \"greedy\" (got {:?})", k.method))
-            );
-        }
-        c.fraction("link.ambiguity", k.ambiguity, false, false)?;
-        let link = LinkParams {
-            search_radius: k.search_radius,
-            memory: k.memory as u32,
-            predict: k.predict,
-            drift: k.drift,
-            method: if k.method == "greedy" { Method::Greedy } else { Method::Assignment },
-            max_component: c.count("link.max_component", k.max_component, 2)?,
-            ambiguity: k.ambiguity,
-        }
-        .validate()
-        .map_err(|e| c.bad("link", e.to_string()))?;
-
-        let pr = &raw.profiles;
-        // Default: the bin nearest the small diameter that divides the box height equally.
-        let bin = pr.bin.unwrap_or_else(|| box_mm.lz() / (box_mm.lz() / ds).round().max(1.0));
-        c.positive("profiles.bin", bin)?;
-        if bin > box_mm.lz() {
-            return Err(
-                c.bad("profiles.bin", format!("{bin} mm is taller than the box ({} mm)", box_mm.lz()))
-            );
-        }
-        let bins = box_mm.lz() / bin;
-        if (bins - bins.round()).abs() > 1e-6 * bins.max(1.0) {
-            return Err(c.bad(
-                "profiles.bin",
-                format!(
-                    "{bin} mm must divide the box height geometry.box[2] = {} mm into equal bins (the fit needs them)",
-                    box_mm.lz()
-                ),
-            ));
-        }
-        let kernel = match (pr.kernel.as_str(), pr.width) {
-            ("slab", None) => Kernel::Slab,
-            ("slab", Some(_)) => {
-                return Err(c.bad("profiles.width", "only for kernel = \"gaussian\" or \"lucy\""));
-            }
-            ("gaussian" | "lucy", None) => {
-                return Err(c.bad("profiles.width", format!("kernel = {:?} needs a width (mm)", pr.kernel)));
-            }
-            ("gaussian", Some(w)) => Kernel::Gaussian { width: c.positive("profiles.width", w)? },
-            ("lucy", Some(w)) => Kernel::Lucy { width: c.positive("profiles.width", w)? },
-            (other, _) => {
-                return Err(c.bad(
-                    "profiles.kernel",
-                    format!("expected \"slab\", \"gaussian\" or \"lucy\" (got {other:?})"),
-                ));
-            }
-        };
-        let profiles =
-            ProfileSettings::new(box_mm, bin, kernel).map_err(|e| c.bad("profiles", e.to_string()))?;
-
-        let s = &raw.stats;
-        let opts = StatsOptions {
-            tolerance: c.fraction("stats.tolerance", s.tolerance, true, false)?,
-            final_window: c.count("stats.final_window", s.final_window, 1)?,
-            phi_bins: c.count("stats.phi_bins", s.phi_bins, 1)?,
-            dz_bins: c.count("stats.dz_bins", s.dz_bins, 1)?,
-            tau_max: match s.tau_max {
-                Some(t) => Some(c.count("stats.tau_max", t, 1)?.min(u32::MAX as usize) as u32),
-                None => None,
-            },
-            bootstrap: c.count("stats.bootstrap", s.bootstrap, 0)?,
-            seed: s.seed,
-            neighbour_radius: match s.neighbour_radius {
-                Some(r) => Some(c.positive("stats.neighbour_radius", r)?),
-                None => None,
-            },
-        };
-        let stats = StatsSettings::new(profiles, opts).map_err(|e| c.bad("stats", e.to_string()))?;
-
-        let f = &raw.fit;
-        let fit_model = match f.model.as_str() {
-            "quadratic" => FitModel::Quadratic,
-            "cubic" => FitModel::Cubic,
-            "auto" => FitModel::Auto,
-            other => {
-                return Err(c.bad(
-                    "fit.model",
-                    format!("expected \"quadratic\", \"cubic\" or \"auto\" (got {other:?})"),
-                ));
-            }
-        };
-        if !(f.theta_max.is_finite() && f.theta_max > 0.0 && f.theta_max < 90.0) {
-            return Err(c.bad("fit.theta_max", format!("must be in (0, 90) degrees (got {})", f.theta_max)));
-        }
-        if let Some(h) = f.fill_height {
-            c.positive("fit.fill_height", h)?;
-        }
-        let mut fp = FitParams::new(match fit_model {
-            FitModel::Quadratic => ModelChoice::Fixed(FluxKind::Quadratic),
-            FitModel::Cubic => ModelChoice::Fixed(FluxKind::Cubic),
-            FitModel::Auto => ModelChoice::Auto,
-        });
-        fp.scale = Scale::ThetaMaxDeg(f.theta_max);
-        fp.height = f.fill_height;
-        fp.wall_margin = match f.wall_margin {
-            Some(m) if !(m.is_finite() && m >= 0.0) => {
-                return Err(c.bad("fit.wall_margin", format!("must be a finite number ≥ 0 mm (got {m})")));
-            }
-            Some(m) => m,
-            None => 1.5 * raw.geometry.diameters[1],
-        };
-        let fit = fp.validate().map_err(|e| c.bad("fit", e.to_string()))?;
-        let min_particles = c.count("checks.min_particles", raw.checks.min_particles, 0)?;
+        raw.preprocess.validate().map_err(|e| c.invalid("preprocess", e))?;
+        let locate = LocateSettings { diameters: g.diameters, preprocess: raw.preprocess, ..raw.locate };
+        locate.validate().map_err(|e| c.invalid("locate", e))?;
+        let link = raw.link.clone().validate().map_err(|e| c.invalid("link", e))?;
+        let profiles = raw.profiles.resolve(box_mm, ds).map_err(|e| c.invalid("profiles", e))?;
+        let stats = StatsSettings::new(profiles, raw.stats).map_err(|e| match e {
+            crate::stats::StatsError::Invalid(e) => c.invalid("stats", e),
+            other => c.bad("stats", other.to_string()),
+        })?;
+        let fit = raw.fit.clone().for_diameters(g.diameters).validate().map_err(|e| c.invalid("fit", e))?;
         c.positive("checks.min_cnr", raw.checks.min_cnr)?;
 
         Ok(Pipeline {
@@ -731,11 +329,10 @@ impl Pipeline {
             locate,
             profiles,
             stats,
-            fit_model,
             link,
             fit,
             memory_bytes: raw.memory_gb * 1024.0 * 1024.0 * 1024.0,
-            min_particles,
+            min_particles: raw.checks.min_particles,
             raw,
         })
     }
@@ -803,19 +400,39 @@ diameters = [2.0, 4.0]
         assert_eq!(p.out, Path::new("pipes/out"));
         assert_eq!(p.source, Source::Folder { folder: "pipes/scans".into(), first: None, last: None });
         assert_eq!(p.profiles.bin(), 2.0);
-        let e = err("[profiles]\nbin = 3.0\n");
-        assert!(e.starts_with("p.toml: profiles.bin: 3 mm must divide the box height"), "{e}");
+        // The paper's 2 mm bins in a 45 mm box: the nearest equal bins, said in the report.
+        let p = Pipeline::parse(Path::new("p.toml"), &format!("{MIN}[profiles]\nbin = 3.0\n")).unwrap();
+        assert!((p.profiles.bin() - 20.0 / 7.0).abs() < 1e-12);
+        assert_eq!(p.profiles.asked_bin(), Some(3.0));
+        assert!(p.profiles.bin_note().unwrap().contains("7 equal bins of 2.8571 mm"));
+        let e = err("[profiles]\nbin = 30.0\n");
+        assert!(e.starts_with("p.toml: profiles.bin: 30 mm is taller than the box"), "{e}");
     }
 
     #[test]
     fn errors_name_the_key() {
         assert_eq!(err("[locate]\nmax_chi2 = -1.0\n"), "p.toml: locate.max_chi2: must be > 0 (got -1)");
-        assert!(err("[profiles]\nkernel = \"box\"\n").starts_with("p.toml: profiles.kernel: expected"));
+        let e = err("[profiles]\nkernel = \"box\"\n");
+        assert!(e.starts_with("p.toml: line 10, column 10: [profiles]: unknown variant `box`"), "{e}");
+        assert!(err("[link]\nmemory = -1\n").contains("[link]: invalid value: integer `-1`"));
+        assert!(err("[link]\nmethod = \"nearest\"\n").contains("unknown variant `nearest`"));
+        assert!(err("[fit]\nmodel = \"linear\"\n").contains("unknown variant `linear`"));
+        assert_eq!(err("[locate]\ncoarsen = 0\n").lines().count(), 1);
+        assert!(err("[locate]\ncoarsen = 0\n").contains("expected \"auto\" or a whole number ≥ 1 (got 0)"));
+        assert_eq!(err("[link]\nambiguity = 1.0\n"), "p.toml: link.ambiguity: must be in [0, 1) (got 1)");
+        assert_eq!(
+            err("[preprocess]\nauto_threshold = 0.0\n"),
+            "p.toml: preprocess.auto_threshold: must be > 0 (got 0)"
+        );
+        assert_eq!(
+            err("[fit]\ntheta_max = 90.0\n"),
+            "p.toml: fit.theta_max: must be in (0, 90) degrees (got 90)"
+        );
         assert!(err("[stats]\ntolerance = 2.0\n").starts_with("p.toml: stats.tolerance: must be in (0, 1)"));
         assert!(err("[locate]\nwhatever = 1\n").contains("unknown field `whatever`"));
-        assert!(err("[fit]\nwall_margin = -1.0\n").starts_with("p.toml: fit.wall_margin: must be a finite"));
+        assert_eq!(err("[fit]\nwall_margin = -1.0\n"), "p.toml: fit.wall_margin: must be ≥ 0 (got -1)");
         // Default wall margin: 1.5 d_l.
-        assert_eq!(Pipeline::parse(Path::new("p.toml"), MIN).unwrap().fit.params().wall_margin, 6.0);
+        assert_eq!(Pipeline::parse(Path::new("p.toml"), MIN).unwrap().fit.params().wall_margin, Some(6.0));
         assert!(
             err("[locate]\nwhatever = 1\n").starts_with("p.toml: line 10, column 1: [locate]: unknown field")
         );

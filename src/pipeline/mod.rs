@@ -362,7 +362,8 @@ fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, PipelineError> {
     };
     let g = &p.raw.geometry;
     let settings = json(&(&p.voxel.map(|v| v.xyz()), &g.flip, &g.origin, &g.box_mm, &g.diameters));
-    Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.raw.preprocess), &json(&p.raw.locate)]))
+    // The validated settings (diameters and preprocessing are in them, skipped by serde: added here).
+    Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.locate.preprocess), &json(&p.locate)]))
 }
 
 enum Failure {
@@ -736,7 +737,7 @@ pub fn run(
     summary.stages.push(("positions".into(), run));
 
     // Link. Later stages read the tracks back from disk, so a resumed run sees the same bytes.
-    let link_key = key_of(&["link", &pos_key, &json(&p.raw.link)]);
+    let link_key = key_of(&["link", &pos_key, &json(&p.link)]);
     let tracks_path = out.join("tracks.csv");
     let t = Instant::now();
     let (run, link) =
@@ -747,7 +748,7 @@ pub fn run(
     let (tracks, tracks_key) = (&tracks, link_key.clone());
 
     // Profiles.
-    let prof_key = key_of(&["profiles", &pos_key, &json(&p.raw.profiles), &json(&p.raw.geometry.box_mm)]);
+    let prof_key = key_of(&["profiles", &pos_key, &json(&p.profiles)]);
     let prof_path = out.join("profiles.csv");
     let t = Instant::now();
     let (run, ()) = stage(&stages_dir, "profiles", &prof_key, || {
@@ -761,13 +762,7 @@ pub fn run(
     summary.seconds.push(("profiles".into(), t.elapsed().as_secs_f64()));
 
     // Statistics.
-    let stats_key = key_of(&[
-        "stats",
-        &tracks_key,
-        &json(&p.raw.stats),
-        &json(&p.raw.profiles),
-        &json(&p.raw.geometry.box_mm),
-    ]);
+    let stats_key = key_of(&["stats", &tracks_key, &json(&p.stats)]);
     let stats_dir = out.join("stats");
     let t = Instant::now();
     let (run, stats) = stage(&stages_dir, "stats", &stats_key, || {
@@ -795,7 +790,7 @@ pub fn run(
     summary.seconds.push(("stats".into(), t.elapsed().as_secs_f64()));
 
     // Fit.
-    let fit_key = key_of(&["fit", &prof_key, &json(&p.raw.fit)]);
+    let fit_key = key_of(&["fit", &prof_key, &json(&p.fit)]);
     let t = Instant::now();
     let (run, fit) = stage(&stages_dir, "fit", &fit_key, || {
         let table = read_profiles(&prof_path)?;

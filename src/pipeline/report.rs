@@ -212,7 +212,9 @@ pub fn markdown(r: &ReportInput) -> String {
                 s,
                 "Chosen: **{}** flux (fit.model = \"{}\"; the cubic only when its BIC is lower by more than 2). \
                  Heights in ẑ = z/A with A = h tan θ_max = {:.3} mm.\n",
-                best.model, p.raw.fit.model, f.amplitude_mm
+                best.model,
+                json_word(&p.fit.params().model),
+                f.amplitude_mm
             );
             let _ =
                 writeln!(s, "| model | S_r (1/cycle) | D_r (1/cycle) | S_r/D_r | κ | RSS | n | AIC | BIC |");
@@ -241,10 +243,14 @@ pub fn markdown(r: &ReportInput) -> String {
             if let super::config::Source::Demo(d) = &p.source {
                 // The demo's series is driven by the continuum with these coefficients, so the
                 // fit should find them (within the scatter of so few spheres).
-                let series = super::stages::demo_series(p, d);
+                let series = d.series(p.fit.params(), p.locate.diameters);
                 let a = series.amplitude(p.box_mm);
                 let dr = crate::synth::series::continuum_diffusivity(&series) / (a * a);
-                let kappa = if d.flux == "cubic" { format!("{:.3}", d.kappa) } else { "–".into() };
+                let kappa = if d.flux == crate::theory::FluxKind::Cubic {
+                    format!("{:.3}", d.kappa)
+                } else {
+                    "–".into()
+                };
                 let _ = writeln!(
                     s,
                     "| imposed (demo) | {:.5} | {:.3e} | {:.2} | {} | | | | |",
@@ -321,4 +327,9 @@ pub fn write(out: &Path, r: &ReportInput) -> Result<(), PipelineError> {
     write_atomic_bytes(&path, text.as_bytes()).map_err(write_err(&path))?;
     let path = out.join("report.md");
     write_atomic_bytes(&path, markdown(r).as_bytes()).map_err(write_err(&path))
+}
+
+/// A unit enum as its pipeline-file word (`"auto"`).
+fn json_word<T: serde::Serialize>(v: &T) -> String {
+    serde_json::to_value(v).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()
 }

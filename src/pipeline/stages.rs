@@ -3,7 +3,7 @@
 //! small serialisable summary kept for the report (so a cached stage still reports).
 
 use super::cache::{json, key_of};
-use super::config::{DemoTable, Pipeline, Source};
+use super::config::{Pipeline, Source};
 use super::{PipelineError, StageRun, stage, write_err};
 use crate::figures::Heatmap;
 use crate::figures::stats::{
@@ -14,8 +14,7 @@ use crate::io::atomic::write_atomic_bytes;
 use crate::io::stack::write_tiff;
 use crate::io::tables::write_positions;
 use crate::stats::compute as compute_stats;
-use crate::synth::series::{SeriesSettings, make_series};
-use crate::synth::{Effects, PackSettings, SceneSettings};
+use crate::synth::series::make_series;
 use crate::table::{Positions, Profiles};
 use crate::theory::fit::fit_profiles;
 use crate::theory::{Flux, FluxKind, Initial, SolveParams, solve};
@@ -49,15 +48,8 @@ pub fn render_demo(
             stage: "render",
             detail: "geometry.voxel is needed for [demo]".into(),
         })?;
-        let [ds, dl] = p.locate.diameters;
-        let mut packing = PackSettings::new(p.box_mm, ds, dl, d.phi);
-        packing.mixed = d.mixed;
-        if let Some(f) = d.fraction {
-            packing.fraction = f;
-        }
-        let scene =
-            SceneSettings { seed: d.seed, voxel, packing, effects: Effects::realistic().with_cnr(d.cnr) };
-        let series = demo_series(p, d);
+        let scene = d.scene(p.box_mm, p.locate.diameters, voxel);
+        let series = d.series(p.fit.params(), p.locate.diameters);
         let experiment = make_series(&scene, &series, &ProgressBar::hidden())?;
         bar.set_length(d.cycles as u64);
         let mut outputs = Vec::new();
@@ -79,27 +71,13 @@ pub fn render_demo(
     Ok((run, scans))
 }
 
-/// The series settings of the demo's synthetic experiment (also what the report sets beside the fit).
-pub fn demo_series(p: &Pipeline, d: &DemoTable) -> SeriesSettings {
-    let mut series = SeriesSettings::new(d.cycles);
-    series.flux = if d.flux == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
-    series.kappa = d.kappa;
-    series.normalisation = p.fit.params().norm;
-    series.sr = d.sr;
-    // The same A = LZ tan θ_max the fit assumes, so the fit can try to recover S_r.
-    series.theta_max_deg = p.raw.fit.theta_max;
-    series.rms_step = d.rms_step;
-    series.phi_width = p.locate.diameters[0];
-    series
-}
-
 /// The key of the rendered demo experiment: everything that defines the scans.
 pub fn render_key(p: &Pipeline) -> String {
     let demo = match &p.source {
         Source::Demo(d) => json(d),
         Source::Folder { .. } => String::new(),
     };
-    key_of(&["render", super::VERSION, &demo, &json(&p.raw.geometry)])
+    key_of(&["render", super::VERSION, &demo, &json(&p.raw.geometry), &json(p.fit.params())])
 }
 
 /// What linking found.
@@ -179,11 +157,9 @@ pub fn fit(
     bar: &dyn Fn(&str, u64) -> ProgressBar,
 ) -> Result<(Vec<PathBuf>, FitSummary), PipelineError> {
     let params = p.fit.params();
-    let models = if matches!(params.choice, crate::theory::fit::ModelChoice::Auto) { 2 } else { 1 };
-    let b = bar("fit", (params.max_iter * models) as u64);
-    let h = p.raw.fit.fill_height.unwrap_or(p.box_mm.lz());
+    let b = bar("fit", (params.max_iter * params.model.kinds().len()) as u64);
     let mut summary =
-        FitSummary { amplitude_mm: h * p.raw.fit.theta_max.to_radians().tan(), ..FitSummary::default() };
+        FitSummary { amplitude_mm: params.amplitude_for(p.box_mm.lz()), ..FitSummary::default() };
     match fit_profiles(table, &p.fit, &b) {
         Ok(r) => {
             summary.chosen = Some(r.chosen);
@@ -261,7 +237,7 @@ pub fn figures(
         None => Vec::new(),
     };
     let opts = StatsFigureOptions {
-        bed_height: p.raw.fit.fill_height,
+        bed_height: p.fit.params().fill_height,
         amplitude: chosen.map(|_| fit.amplitude_mm),
         models,
     };
@@ -299,7 +275,7 @@ pub fn figures(
 
 fn model_flux(p: &Pipeline, m: &ModelSummary) -> Result<Flux, String> {
     let kind = if m.model == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
-    Flux::new(kind, m.kappa.unwrap_or(0.0), p.fit.params().norm).map_err(|e| e.to_string())
+    Flux::new(kind, m.kappa.unwrap_or(0.0), p.fit.params().normalisation).map_err(|e| e.to_string())
 }
 
 /// The chosen model solved from the measured first profile over the measured cycles, on the same

@@ -2,6 +2,7 @@
 //! laser-sheet stacks ([`render`]), each imaging effect a switchable step. Every accuracy figure of
 //! the later stages is measured against these scenes.
 
+pub mod demo;
 pub mod packing;
 pub mod render;
 pub mod series;

@@ -137,8 +137,10 @@ mod normalisation {
 }
 
 impl SeriesSettings {
-    /// `cycles` cycles of the paper's ±10° trajectory kinematics: quadratic flux, S_r = 0.008,
-    /// RMS step 0.2 mm (0.05 d_s for d_s = 4 mm), no shear offset, the whole box in view.
+    /// `cycles` cycles of quadratic-flux kinematics at the paper's per-cycle displacement fit,
+    /// S_r = 0.008, with θ_max the one default of every command that takes it (the paper's ±30°,
+    /// CONVENTIONS.md), RMS step 0.2 mm (0.05 d_s for d_s = 4 mm), no shear offset, the whole box in
+    /// view.
     pub fn new(cycles: u32) -> Self {
         Self {
             cycles,
@@ -146,7 +148,7 @@ impl SeriesSettings {
             kappa: 0.0,
             normalisation: Normalisation::Amplitude,
             sr: 0.008,
-            theta_max_deg: 10.0,
+            theta_max_deg: crate::theory::fit::PAPER_THETA_MAX_DEG,
             rms_step: 0.2,
             tail_fraction: 0.0,
             tail_scale: default_tail_scale(),

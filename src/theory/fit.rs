@@ -11,92 +11,127 @@
 //!   quadratic.
 //!
 //! Heights: the table's z (any unit, mm for measured profiles) maps to ẑ = z/A with the grain
-//! displacement amplitude A = h·tan θ_max in the same unit ([`Scale`]).
+//! displacement amplitude A = h·tan θ_max in the same unit ([`FitParams::amplitude_for`]).
 
+use crate::settings::{self, Invalid};
 use crate::table::Profiles;
 use crate::theory::flux::{Flux, FluxKind, Normalisation};
 use crate::theory::solve::{Initial, Limiter, Order, SolveError, SolveParams, SolveSettings, solve_observed};
 use indicatif::ProgressBar;
 
-/// How the table's heights map to ẑ = z/A.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Scale {
-    /// A given directly, in the unit of z.
-    Amplitude(f64),
-    /// A = h·tan θ_max, θ_max in degrees, h the fill height (given or the table's top).
-    ThetaMaxDeg(f64),
-}
-
-impl Default for Scale {
-    /// The paper's θ_max = 30°.
-    fn default() -> Self {
-        Scale::ThetaMaxDeg(30.0)
-    }
-}
+/// The paper's shear amplitude θ_max (degrees): the one default of every θ_max in rims.
+pub const PAPER_THETA_MAX_DEG: f64 = 30.0;
 
 /// Which models to fit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ModelChoice {
-    Fixed(FluxKind),
+    Quadratic,
+    Cubic,
     /// Fit both, report the simplest the data support.
+    #[default]
     Auto,
 }
 
-/// Raw settings of a profile fit; [`FitParams::validate`] checks them once.
-#[derive(Debug, Clone, PartialEq)]
+impl ModelChoice {
+    /// The flux families fitted.
+    pub fn kinds(self) -> &'static [FluxKind] {
+        match self {
+            ModelChoice::Quadratic => &[FluxKind::Quadratic],
+            ModelChoice::Cubic => &[FluxKind::Cubic],
+            ModelChoice::Auto => &[FluxKind::Quadratic, FluxKind::Cubic],
+        }
+    }
+}
+
+impl From<FluxKind> for ModelChoice {
+    fn from(k: FluxKind) -> Self {
+        match k {
+            FluxKind::Quadratic => ModelChoice::Quadratic,
+            FluxKind::Cubic => ModelChoice::Cubic,
+        }
+    }
+}
+
+/// Settings of a profile fit (the pipeline's `[fit]` table); [`FitParams::validate`] checks them once.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct FitParams {
-    pub choice: ModelChoice,
-    pub norm: Normalisation,
-    pub scale: Scale,
-    /// Fill height h in the unit of z, for [`Scale::ThetaMaxDeg`]; default: top of the top bin.
-    pub height: Option<f64>,
+    pub model: ModelChoice,
+    /// Shear amplitude θ_max in degrees: heights map to ẑ = z/A with A = h tan θ_max.
+    pub theta_max: f64,
+    /// A given directly (mm, the unit of z) instead of from θ_max.
+    pub amplitude: Option<f64>,
+    /// Fill height h (unit of z) in A = h tan θ_max; default: the top of the top bin.
+    pub fill_height: Option<f64>,
     /// Wall layers (unit of z) left out: bins whose centre lies within this of the floor or the top
     /// are not compared, and the initial profile there takes the nearest bulk bin's value. Sphere
     /// centres cannot reach the walls, so a measured φ there shows exclusion, not composition.
-    pub wall_margin: f64,
+    /// Default: 1.5 × the large diameter where the diameters are known ([`FitParams::for_diameters`]:
+    /// the pipeline, `rims fit --diameters`), else none.
+    pub wall_margin: Option<f64>,
+    /// Normalisation of the cubic's A_κ.
+    pub normalisation: Normalisation,
     /// Solver cells per data bin (≥ 1).
     pub refine: usize,
     pub max_iter: usize,
 }
 
-impl FitParams {
-    pub fn new(choice: ModelChoice) -> Self {
+impl Default for FitParams {
+    fn default() -> Self {
         Self {
-            choice,
-            norm: Normalisation::Amplitude,
-            scale: Scale::default(),
-            height: None,
-            wall_margin: 0.0,
+            model: ModelChoice::Auto,
+            theta_max: PAPER_THETA_MAX_DEG,
+            amplitude: None,
+            fill_height: None,
+            wall_margin: None,
+            normalisation: Normalisation::Amplitude,
             refine: 4,
             max_iter: 60,
         }
     }
+}
 
-    pub fn validate(self) -> Result<FitSettings, FitError> {
-        match self.scale {
-            Scale::Amplitude(a) if !(a.is_finite() && a > 0.0) => return Err(FitError::Amplitude(a)),
-            Scale::ThetaMaxDeg(t) if !(t.is_finite() && t > 0.0 && t < 90.0) => {
-                return Err(FitError::ThetaMax(t));
-            }
-            _ => {}
+/// Wall layers left out by default, in large diameters.
+pub const WALL_MARGIN_DIAMETERS: f64 = 1.5;
+
+impl FitParams {
+    pub fn new(model: ModelChoice) -> Self {
+        Self { model, ..Self::default() }
+    }
+
+    /// The default wall margin for these diameters (mm), unless one was given.
+    pub fn for_diameters(mut self, diameters: [f64; 2]) -> Self {
+        self.wall_margin.get_or_insert(WALL_MARGIN_DIAMETERS * diameters[1]);
+        self
+    }
+
+    /// A (unit of z) for a table whose top bin ends at `top`: the given amplitude, or h tan θ_max.
+    pub fn amplitude_for(&self, top: f64) -> f64 {
+        self.amplitude.unwrap_or_else(|| self.fill_height.unwrap_or(top) * self.theta_max.to_radians().tan())
+    }
+
+    pub fn validate(self) -> Result<FitSettings, Invalid> {
+        settings::fraction("theta_max", self.theta_max / 90.0, true, false).map_err(|_| {
+            Invalid::new("theta_max", format!("must be in (0, 90) degrees (got {})", self.theta_max))
+        })?;
+        if let Some(a) = self.amplitude {
+            settings::positive("amplitude", a)?;
         }
-        if let Some(h) = self.height
-            && !(h.is_finite() && h > 0.0)
-        {
-            return Err(FitError::Height(h));
+        if let Some(h) = self.fill_height {
+            settings::positive("fill_height", h)?;
         }
-        if !(self.wall_margin.is_finite() && self.wall_margin >= 0.0) {
-            return Err(FitError::WallMargin(self.wall_margin));
+        if let Some(m) = self.wall_margin {
+            settings::non_negative("wall_margin", m)?;
         }
-        if self.refine == 0 {
-            return Err(FitError::Refine);
-        }
+        settings::at_least("refine", self.refine, 1)?;
+        settings::at_least("max_iter", self.max_iter, 1)?;
         Ok(FitSettings { p: self })
     }
 }
 
 /// Validated [`FitParams`].
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FitSettings {
     p: FitParams,
 }
@@ -110,14 +145,8 @@ impl FitSettings {
 /// Errors of the fits, naming the frame, height or parameter at fault.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FitError {
-    #[error("amplitude A must be finite and > 0, got {0}")]
-    Amplitude(f64),
-    #[error("theta_max must be in (0, 90) degrees, got {0}")]
-    ThetaMax(f64),
-    #[error("height must be finite and > 0, got {0}")]
-    Height(f64),
-    #[error("wall margin must be finite and ≥ 0, got {0}")]
-    WallMargin(f64),
+    #[error(transparent)]
+    Invalid(#[from] Invalid),
     #[error("profiles: a wall margin of {margin} leaves no bulk bin between z = {bottom} and {top}")]
     NoBulk { margin: f64, bottom: f64, top: f64 },
     #[error("refine (solver cells per bin) must be ≥ 1")]
@@ -225,11 +254,8 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
     }
     let bottom = zs[0] - 0.5 * dz;
     let top = zs[zs.len() - 1] + 0.5 * dz;
-    let a = match s.p.scale {
-        Scale::Amplitude(a) => a,
-        Scale::ThetaMaxDeg(t) => s.p.height.unwrap_or(top) * t.to_radians().tan(),
-    };
-    let m = s.p.wall_margin;
+    let a = s.p.amplitude_for(top);
+    let m = s.p.wall_margin.unwrap_or(0.0);
     let bulk: Vec<bool> = zs.iter().map(|&z| z - bottom >= m && top - z >= m).collect();
     let (Some(first_bulk), Some(last_bulk)) = (bulk.iter().position(|&b| b), bulk.iter().rposition(|&b| b))
     else {
@@ -295,7 +321,7 @@ fn profile_residuals(
     x: &[f64],
     dt: f64,
 ) -> Result<Vec<f64>, FitError> {
-    let (flux, sr, dr) = unpack(kind, s.p.norm, x);
+    let (flux, sr, dr) = unpack(kind, s.p.normalisation, x);
     let mut p = SolveParams::new(flux, sr, dr, d.height_hat, 0.0, d.last as u32);
     p.cells = d.bins * s.p.refine;
     p.initial = Initial::Profile(d.initial.clone());
@@ -445,7 +471,7 @@ fn fit_one(d: &Data, s: &FitSettings, kind: FluxKind, bar: &ProgressBar) -> Resu
     start.truncate(k);
     let bounds = [(-20.0, 3.0), (-30.0, 3.0), (0.0, KAPPA_MAX)];
     let lm = levenberg_marquardt(start, &bounds[..k], s.p.max_iter, dt_of, resid, bar)?;
-    let (flux, sr, dr) = unpack(kind, s.p.norm, &lm.x);
+    let (flux, sr, dr) = unpack(kind, s.p.normalisation, &lm.x);
     let (aic, bic) = criteria(lm.rss, lm.n, k);
     Ok(ModelFit {
         kind,
@@ -468,11 +494,7 @@ pub const BIC_MARGIN: f64 = 2.0;
 /// Fit the chosen model(s) to a profiles table (the first frame is the initial condition).
 pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Result<FitReport, FitError> {
     let d = prepare(table, s)?;
-    let kinds: &[FluxKind] = match s.p.choice {
-        ModelChoice::Fixed(FluxKind::Quadratic) => &[FluxKind::Quadratic],
-        ModelChoice::Fixed(FluxKind::Cubic) => &[FluxKind::Cubic],
-        ModelChoice::Auto => &[FluxKind::Quadratic, FluxKind::Cubic],
-    };
+    let kinds = s.p.model.kinds();
     let fits = kinds.iter().map(|&k| fit_one(&d, s, k, bar)).collect::<Result<Vec<_>, _>>()?;
     Ok(FitReport { chosen: choose(&fits), fits })
 }

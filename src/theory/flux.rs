@@ -7,13 +7,15 @@ use std::str::FromStr;
 
 /// How the cubic's constant A_κ is fixed. Both readings of "the same amplitude as the symmetric flux"
 /// are kept; [`Normalisation::Amplitude`] is the default.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum Normalisation {
     /// max F = 1/4, the quadratic's maximum: A_κ = 27κ² / (4[2s³ − 2κ³ + 3κ² + 3κ − 2]),
     /// s = √(κ² − κ + 1) (A_0 = 1, A_½ = 3√3/4, A_κ → 27/16 as κ → 1).
     #[default]
+    #[serde(rename = "amplitude")]
     Amplitude,
     /// ∫₀¹ F dφ = 1/6, the quadratic's integral: A_κ = 2/(2 − κ).
+    #[serde(rename = "integral")]
     EqualIntegral,
 }
 
@@ -38,8 +40,10 @@ impl FromStr for Normalisation {
 }
 
 /// Which family of flux function (for command lines and model choice).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum FluxKind {
+    #[default]
     Quadratic,
     Cubic,
 }
