@@ -249,7 +249,11 @@ pub struct StatsReport {
     pub neighbours: Vec<NeighbourRow>,
     /// Neighbour radius used for ς (mm).
     pub neighbour_radius: f64,
+    /// Statistics that could not be computed from these data and why (the user should look).
     pub warnings: Vec<String>,
+    /// What the data do not show yet, which is no fault (an exponential approach not reached within
+    /// the frames): reported beside the results.
+    pub notes: Vec<String>,
 }
 
 /// Centre of mass (volume-weighted mean z) of each species in each frame.
@@ -332,7 +336,12 @@ pub fn fit_exponential(t: &[f64], z: &[f64]) -> Option<(f64, f64, f64, f64)> {
     Some((tau, c0, c1, (s / t.len() as f64).sqrt()))
 }
 
-fn segregation_time(com: &[ComRow], opts: &StatsParams, warnings: &mut Vec<String>) -> SegregationTime {
+fn segregation_time(
+    com: &[ComRow],
+    opts: &StatsParams,
+    warnings: &mut Vec<String>,
+    notes: &mut Vec<String>,
+) -> SegregationTime {
     let mut series: [Vec<(u32, f64)>; 2] = [Vec::new(), Vec::new()];
     for r in com {
         series[r.species.index()].push((r.frame, r.z_com));
@@ -353,7 +362,7 @@ fn segregation_time(com: &[ComRow], opts: &StatsParams, warnings: &mut Vec<Strin
             Some((tau, z_inf, amplitude, rms)) => {
                 fits.push(ExpFit { species: s, tau, z_inf, amplitude, rms })
             }
-            None => warnings.push(format!(
+            None => notes.push(format!(
                 "exponential fit of the {s} centre of mass: no exponential approach found in {} frames \
                  (needs at least 3 frames and a change that levels off)",
                 ser.len()
@@ -428,6 +437,7 @@ pub fn conditional_dz(
     phi_bins: usize,
     dz_bins: usize,
     warnings: &mut Vec<String>,
+    notes: &mut Vec<String>,
 ) -> (Vec<PhiBinStat>, Vec<DzHistRow>) {
     let (mut means, mut hist) = (Vec::new(), Vec::new());
     for s in Species::BOTH {
@@ -443,7 +453,7 @@ pub fn conditional_dz(
         pts.sort_by(|a, b| a.0.total_cmp(&b.0));
         let bins = phi_bins.min(pts.len() / 2).max(1);
         if bins < phi_bins {
-            warnings.push(format!(
+            notes.push(format!(
                 "P(dz|phi) for {s} spheres: only {} displacements, so {bins} phi bins instead of {phi_bins}",
                 pts.len()
             ));
@@ -659,7 +669,8 @@ pub fn compute(
     let frame_profs = frame_profiles(positions, &settings.profile, bar)?;
     let profiles = Profiles::new(frame_profs.iter().flat_map(|f| f.rows()).collect());
     let com = centres_of_mass(positions);
-    let segregation = segregation_time(&com, &opts, &mut warnings);
+    let mut notes = Vec::new();
+    let segregation = segregation_time(&com, &opts, &mut warnings, &mut notes);
     let tracked = positions.has_tracks();
     if !tracked {
         warnings.push(
@@ -672,7 +683,8 @@ pub fn compute(
     if tracked && displacements.is_empty() {
         warnings.push("no particle is tracked over two consecutive cycles: no displacements".into());
     }
-    let (mean_dz, dz_given_phi) = conditional_dz(&displacements, opts.phi_bins, opts.dz_bins, &mut warnings);
+    let (mean_dz, dz_given_phi) =
+        conditional_dz(&displacements, opts.phi_bins, opts.dz_bins, &mut warnings, &mut notes);
     let (rmsd, rmsd_fit) =
         if tracked { rmsd(positions, &opts, &mut warnings) } else { (Vec::new(), Vec::new()) };
     let dmax = positions.rows.iter().map(|p| p.diameter).fold(0.0, f64::max);
@@ -690,6 +702,7 @@ pub fn compute(
         neighbours,
         neighbour_radius,
         warnings,
+        notes,
     })
 }
 

@@ -75,7 +75,20 @@ fn ambiguity_is_reported_beyond_the_spacing() {
     let s = series(paper(4, 2.4));
     let l = run(&s.detections, LinkParams { search_radius: Some(6.0), ..Default::default() });
     assert!(l.stats.ambiguous > 0, "{:?}", l.stats);
-    assert!(l.warnings.iter().any(|w| w.contains("near-equal-cost")), "{:?}", l.warnings);
+    // The warning gives the share of links that are uncertain (not of components).
+    let share = l.stats.uncertain_links as f64 / l.stats.links as f64;
+    assert!(share > 0.01, "{:?}", l.stats);
+    let w = l.warnings.iter().find(|w| w.contains("of links") && w.contains("are uncertain"));
+    assert!(
+        w.is_some_and(|w| w.starts_with(&format!("{:.2} % of links", 100.0 * share))),
+        "{:?}",
+        l.warnings
+    );
+    // Steps well below the spacing: a few near-ties at most, counted, and no warning.
+    let calm = series(paper(4, 0.4));
+    let l = run(&calm.detections, LinkParams::default());
+    assert!((l.stats.uncertain_links as f64) < 0.01 * l.stats.links as f64, "{:?}", l.stats);
+    assert!(!l.warnings.iter().any(|w| w.contains("uncertain")), "{:?}", l.warnings);
 }
 
 #[test]

@@ -454,3 +454,26 @@ fn a_mistyped_input_folder_writes_nothing() {
     // The corrected pipeline runs there without --force.
     run_ok(&["run", s(&dir.join("alpha.toml")), "--quiet"]);
 }
+
+#[test]
+fn a_warning_is_shown_once_with_the_cycles_it_concerns() {
+    let dir = tmp("grouped");
+    // Every cycle below the threshold: one warning line naming all of them, not one per cycle; no
+    // cycle-level line for the routine counts (ghosts, duplicates), which go to cycles.csv.
+    let file = experiment(&dir, "strict", "[checks]\nmin_particles = 1000\n");
+    let out = run_ok(&["run", s(&file), "--out", s(&dir.join("strict"))]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> =
+        err.lines().filter(|l| l.contains("warning") && l.contains("spheres located")).collect();
+    let cycles: Vec<String> = (0..CYCLES).map(|c| c.to_string()).collect();
+    let want = format!("{CYCLES} cycles ({}): only", cycles.join(", "));
+    assert_eq!(lines.len(), 1, "{err}");
+    assert!(lines[0].contains(&want) && lines[0].contains("checks.min_particles = 1000"), "{err}");
+    assert!(!err.contains("ghosts") && !err.contains("duplicate"), "{err}");
+    let csv = fs::read_to_string(dir.join("strict/cycles.csv")).unwrap();
+    assert!(csv.starts_with(
+        "cycle,frame,file,status,n_small,n_large,cnr,rms_residual,low_confidence,ghosts,duplicates,warnings\n"
+    ));
+    let report = fs::read_to_string(dir.join("strict/report.md")).unwrap();
+    assert_eq!(report.matches("checks.min_particles = 1000").count(), 1, "{report}");
+}

@@ -151,7 +151,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
         let r = &result.report;
         bar.suspend(|| {
             g.say(format!(
-                "frame {frame}: {} particles{}; {} small + {} large spheres ({} from the residual); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}",
+                "frame {frame}: {} particles{}; {} small + {} large spheres ({} from the residual; {} ghosts and {} duplicates dropped); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}",
                 r.preprocess.polarity.name(),
                 match r.preprocess.polarity_fit {
                     [d, b] if d.is_finite() && b.is_finite() => format!(" (candidates leave {:.0} % of the variance unexplained as dark, {:.0} % as bright)", 100.0 * d, 100.0 * b),
@@ -160,6 +160,8 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                 r.count[0],
                 r.count[1],
                 r.from_residual,
+                r.dropped[0],
+                r.dropped[1],
                 r.fitted_diameters[0],
                 r.fitted_diameters[1],
                 100.0 * r.diameter_spread[0],
@@ -201,6 +203,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
             "flattened": r.preprocess.flattened,
             "destreaked": r.preprocess.destreaked,
             "rms_residual": r.refine.rms_residual,
+            "dropped_ghosts_duplicates": r.dropped,
             "cnr": r.preprocess.cnr,
             "timings_s": r.timings.iter().map(|(n, t)| (n.to_string(), *t)).collect::<std::collections::BTreeMap<_, _>>(),
         }));

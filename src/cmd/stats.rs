@@ -146,6 +146,9 @@ pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
     let report = compute(&table, &settings, &bar)?;
     bar.finish_and_clear();
     let written = write_report(&args.out, &report)?;
+    for n in &report.notes {
+        g.say(n);
+    }
     for w in &report.warnings {
         g.say(format!("rims: warning: {w}"));
     }

@@ -30,6 +30,10 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use std::num::NonZeroUsize;
 
+/// Share of uncertain links above which linking warns: below it, the few near-ties change the
+/// statistics less than the detection noise does, and they are a count in the report.
+const UNCERTAIN_LINKS_WARN: f64 = 0.01;
+
 /// Components up to this many nodes (tracks + detections) get the ambiguity check.
 pub const AMBIGUITY_CHECK_NODES: usize = 64;
 /// Candidates kept per track (the nearest), so a search radius far beyond the spacing cannot make
@@ -157,6 +161,9 @@ pub struct LinkStats {
     pub ambiguous: usize,
     /// Detections in ambiguous components.
     pub ambiguous_detections: usize,
+    /// Chosen links with a near-equal alternative (another set of links without them costs at most
+    /// `ambiguity · R²` more): the links that are uncertain.
+    pub uncertain_links: usize,
     /// Detections with at least one candidate track.
     pub candidate_detections: usize,
     /// Track predictions whose candidate list was cut to the [`MAX_CANDIDATES`] nearest.
@@ -241,14 +248,15 @@ struct StepOut {
     components: usize,
     ambiguous: usize,
     ambiguous_dets: usize,
+    uncertain: usize,
     dets: usize,
     capped: usize,
     oversized: usize,
     largest: usize,
 }
 
-/// One solved component: links, ambiguous?, oversized?, nodes, detections.
-type Solved = (Vec<(usize, usize, f64)>, bool, bool, usize, usize);
+/// One solved component: links, uncertain links, oversized?, nodes, detections.
+type Solved = (Vec<(usize, usize, f64)>, usize, bool, usize, usize);
 
 struct Component {
     tracks: Vec<usize>,
@@ -368,23 +376,26 @@ impl Step<'_> {
                 } else {
                     optimal(c, self.r2, None)
                 };
-                let ambiguous = settings.method == Method::Assignment
-                    && !oversized
-                    && size > 2
-                    && if size > AMBIGUITY_CHECK_NODES {
-                        locally_ambiguous(c, self.r2, margin, &local)
+                let uncertain = if settings.method == Method::Assignment && !oversized && size > 2 {
+                    if size > AMBIGUITY_CHECK_NODES {
+                        locally_uncertain(c, self.r2, margin, &local)
                     } else {
-                        is_ambiguous(c, self.r2, best + margin, &local)
-                    };
+                        uncertain_links(c, self.r2, best + margin, &local)
+                    }
+                } else {
+                    0
+                };
                 let links = local.into_iter().map(|(i, j, w)| (c.tracks[i], c.dets[j], w)).collect();
-                (links, ambiguous, oversized, size, c.dets.len())
+                (links, uncertain, oversized, size, c.dets.len())
             })
             .collect();
         let mut out = StepOut { components: solved.len(), capped, ..Default::default() };
-        for (links, amb, over, size, dets) in solved {
+        for (links, uncertain, over, size, dets) in solved {
             out.links.extend(links);
+            let amb = uncertain > 0;
             out.ambiguous += amb as usize;
             out.ambiguous_dets += if amb { dets } else { 0 };
+            out.uncertain += uncertain;
             out.dets += dets;
             out.oversized += over as usize;
             out.largest = out.largest.max(size);
@@ -398,14 +409,15 @@ fn optimal(c: &Component, r2: f64, forbid: Option<(usize, usize)>) -> (Vec<(usiz
     assign::link_pairs(c.tracks.len(), c.dets.len(), &c.edges, NO_LINK * r2, forbid)
 }
 
-/// Whether forbidding any one chosen link leaves an assignment costing at most `limit`.
-fn is_ambiguous(c: &Component, r2: f64, limit: f64, links: &[(usize, usize, f64)]) -> bool {
-    links.iter().any(|&(i, j, _)| optimal(c, r2, Some((i, j))).1 <= limit)
+/// Chosen links whose forbidding leaves an assignment costing at most `limit`.
+fn uncertain_links(c: &Component, r2: f64, limit: f64, links: &[(usize, usize, f64)]) -> usize {
+    links.iter().filter(|&&(i, j, _)| optimal(c, r2, Some((i, j))).1 <= limit).count()
 }
 
 /// Alternatives to the chosen links that change one or two of them: a track or a detection taking
-/// another free or linked partner, or a link broken; ambiguous when one costs at most `margin` more.
-fn locally_ambiguous(c: &Component, r2: f64, margin: f64, links: &[(usize, usize, f64)]) -> bool {
+/// another free or linked partner, or a link broken; the chosen links that an alternative costing
+/// at most `margin` more would change are uncertain.
+fn locally_uncertain(c: &Component, r2: f64, margin: f64, links: &[(usize, usize, f64)]) -> usize {
     let (n, m) = (c.tracks.len(), c.dets.len());
     let mut det_of = vec![usize::MAX; n];
     let mut track_of = vec![usize::MAX; m];
@@ -418,29 +430,43 @@ fn locally_ambiguous(c: &Component, r2: f64, margin: f64, links: &[(usize, usize
     let edge: std::collections::HashMap<(usize, usize), f64> =
         c.edges.iter().map(|&(i, j, w)| ((i, j), w)).collect();
     let break_cost = 2.0 * NO_LINK * r2;
-    links.iter().any(|&(_, _, w)| break_cost - w <= margin)
-        || c.edges.iter().any(|&(i, j2, w2)| {
-            let (j, i2) = (det_of[i], track_of[j2]);
-            if j == j2 {
-                return false;
-            }
-            // Track i takes detection j2 instead of its own (or instead of starting nothing).
-            let base = if j == usize::MAX { 0.0 } else { cost_of[i] };
-            let delta = match i2 {
-                // j2 was free: i moves and its old detection starts a track, or i had none.
-                usize::MAX => w2 - base - if j == usize::MAX { break_cost } else { 0.0 },
-                // j2 belonged to i2: swap partners if i2 can take j, else i2 ends.
-                _ => {
-                    let lost = cost_of[i2];
-                    match (j != usize::MAX).then(|| edge.get(&(i2, j))).flatten() {
-                        Some(&w) => w2 + w - base - lost,
-                        None if j == usize::MAX => w2 - lost,
-                        None => w2 - base - lost + break_cost,
-                    }
+    // Per track: its link has a near-equal alternative.
+    let mut unsure = vec![false; n];
+    for &(i, _, w) in links {
+        if break_cost - w <= margin {
+            unsure[i] = true;
+        }
+    }
+    for &(i, j2, w2) in &c.edges {
+        let (j, i2) = (det_of[i], track_of[j2]);
+        if j == j2 {
+            continue;
+        }
+        // Track i takes detection j2 instead of its own (or instead of starting nothing).
+        let base = if j == usize::MAX { 0.0 } else { cost_of[i] };
+        let delta = match i2 {
+            // j2 was free: i moves and its old detection starts a track, or i had none.
+            usize::MAX => w2 - base - if j == usize::MAX { break_cost } else { 0.0 },
+            // j2 belonged to i2: swap partners if i2 can take j, else i2 ends.
+            _ => {
+                let lost = cost_of[i2];
+                match (j != usize::MAX).then(|| edge.get(&(i2, j))).flatten() {
+                    Some(&w) => w2 + w - base - lost,
+                    None if j == usize::MAX => w2 - lost,
+                    None => w2 - base - lost + break_cost,
                 }
-            };
-            delta <= margin
-        })
+            }
+        };
+        if delta <= margin {
+            if j != usize::MAX {
+                unsure[i] = true;
+            }
+            if i2 != usize::MAX {
+                unsure[i2] = true;
+            }
+        }
+    }
+    unsure.iter().filter(|&&u| u).count()
 }
 
 fn greedy(n: usize, m: usize, edges: &[(usize, usize, f64)]) -> Vec<(usize, usize, f64)> {
@@ -614,6 +640,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             stats.components += out.components;
             stats.ambiguous += out.ambiguous;
             stats.ambiguous_detections += out.ambiguous_dets;
+            stats.uncertain_links += out.uncertain;
             stats.candidate_detections += out.dets;
             stats.oversized += out.oversized;
             stats.capped_candidates += out.capped;
@@ -670,15 +697,14 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         bar.inc(1);
     }
     stats.tracks = next_id as usize;
-    if stats.components > 0 && stats.ambiguous as f64 > 1e-3 * stats.components as f64 {
+    if stats.links > 0 && stats.uncertain_links as f64 > UNCERTAIN_LINKS_WARN * stats.links as f64 {
         warnings.push(format!(
-            "{:.2} % of assignment components ({} of {}, holding {:.2} % of the linkable detections) had \
-             several near-equal-cost assignments (within {} R²): links there are uncertain; steps per \
-             cycle are large for the spacing (--predict or --drift may help if the motion is steady)",
-            100.0 * stats.ambiguous as f64 / stats.components as f64,
-            stats.ambiguous,
-            stats.components,
-            100.0 * stats.ambiguous_detections as f64 / stats.candidate_detections.max(1) as f64,
+            "{:.2} % of links ({} of {}) are uncertain: another choice within {} R² of the best would \
+             change them; steps per cycle are large for the spacing (--predict or --drift may help if the \
+             motion is steady; otherwise scan more often)",
+            100.0 * stats.uncertain_links as f64 / stats.links as f64,
+            stats.uncertain_links,
+            stats.links,
             s.ambiguity
         ));
     }

@@ -205,7 +205,11 @@ pub struct LocateReport {
     pub refine: RefineReport,
     /// Share of particles whose residual is more than 3× the median (low confidence).
     pub low_confidence: f64,
+    /// What the user should act on (a poor fit, low contrast, species that cannot be told apart).
     pub warnings: Vec<String>,
+    /// Candidates dropped after refinement: [ghosts (no contrast of their own), duplicates or
+    /// outside the volume].
+    pub dropped: [usize; 2],
     /// Spheres kept from the first χ² pass (before the residual search).
     pub first_pass: usize,
     /// Wall time of each stage in seconds.
@@ -437,7 +441,7 @@ impl Locator {
         }
         clock.lap("residual search");
         progress.inc(1);
-        let (warnings, removed) = self.prune(&mut spheres, &model);
+        let (dropped, removed) = self.prune(&mut spheres, &model);
         if !removed.is_empty() {
             // Removing a ghost changes what its neighbours' residuals contain: let them settle.
             let reach = 2.0 * self.radius[1] + 10.0 * model.sigma[0].max(model.sigma[1]);
@@ -452,7 +456,7 @@ impl Locator {
             rep.rms_residual = steps.rms_residual;
         }
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
-        report.warnings.extend(warnings);
+        report.dropped = dropped;
         report.first_pass = first_pass;
         clock.lap("prune");
         report.timings = clock.laps;
@@ -624,7 +628,10 @@ impl Locator {
     /// Drop ghosts (a template that explains no contrast of its own), spheres that refinement pushed
     /// onto another (keeping the better fit) and spheres pushed out of the volume.
     /// Returns the notes and the centres of the spheres dropped.
-    fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model) -> (Vec<String>, Vec<[f64; 3]>) {
+    /// Drop ghosts (no contrast of their own, or far from their species' size), then duplicates and
+    /// spheres outside the volume; returns how many of each (routine counts: the locator doing its
+    /// job) and where they were.
+    fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model) -> ([usize; 2], Vec<[f64; 3]>) {
         let [ex, ey, ez] = self.grid.extent();
         let mut removed = Vec::new();
         // A template that had to shrink or swell far from its species' size to fit is not a sphere of
@@ -659,16 +666,7 @@ impl Locator {
         let mut it = keep.iter();
         retain_noting(spheres, &mut removed, |_| *it.next().unwrap_or(&false));
         let dropped = removed.len() - ghosts;
-        let mut notes = Vec::new();
-        if ghosts > 0 {
-            notes.push(format!(
-                "{ghosts} candidates without contrast of their own (ghosts) dropped after refinement"
-            ));
-        }
-        if dropped > 0 {
-            notes.push(format!("{dropped} duplicate or out-of-volume detections dropped after refinement"));
-        }
-        (notes, removed)
+        ([ghosts, dropped], removed)
     }
 
     fn report(
@@ -749,6 +747,7 @@ impl Locator {
             refine,
             low_confidence,
             warnings,
+            dropped: [0, 0],
             first_pass: 0,
             timings: Vec::new(),
         }

@@ -124,6 +124,9 @@ pub struct CycleRecord {
     pub flattened: bool,
     pub destreaked: bool,
     pub warnings: Vec<String>,
+    /// Candidates dropped after refinement: [ghosts, duplicates or outside the volume].
+    #[serde(default)]
+    pub dropped: [usize; 2],
 }
 
 /// Paths of a cycle's cache files in `dir` (`OUT/cache/locate`).

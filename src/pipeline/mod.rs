@@ -402,6 +402,7 @@ fn locate_one(job: &Job, volume: Volume, locator: &Locator, dir: &Path) -> Resul
         flattened: r.preprocess.flattened,
         destreaked: r.preprocess.destreaked,
         warnings: r.warnings.clone(),
+        dropped: r.dropped,
     };
     cache::store_cycle(dir, record, &result.particles).map_err(|e| Failure::Fatal(e.into()))
 }
@@ -590,6 +591,8 @@ pub struct StatsSummary {
     pub displacements: usize,
     pub files: Vec<String>,
     pub warnings: Vec<String>,
+    #[serde(default)]
+    pub notes: Vec<String>,
 }
 
 /// Run the pipeline `p`. `bar(stage, len)` makes each stage's progress bar.
@@ -783,6 +786,7 @@ pub fn run(
                 .map(|n| n.to_string_lossy().into_owned())
                 .collect(),
             warnings: r.warnings.clone(),
+            notes: r.notes.clone(),
         };
         Ok((files, summary))
     })?;

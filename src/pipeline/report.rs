@@ -25,38 +25,53 @@ pub struct ReportInput<'a> {
     pub figures: &'a Figures,
 }
 
-/// Warnings of a run: bad cycles, cycles with too few spheres or low contrast, locate's and the
-/// statistics' own warnings.
+/// Warnings of a run, each once with the cycles it concerns: bad cycles, cycles with too few
+/// spheres or low contrast, locate's, linking's and the statistics' own warnings. Routine counts
+/// (ghosts and duplicates dropped, near-tie links below the warning share) are in the tables, not
+/// here.
 pub fn warnings(r: &ReportInput) -> Vec<String> {
     let p = r.pipeline;
     let mut out = Vec::new();
     for b in r.bad {
         out.push(format!("cycle {} ({}): skipped: {}", b.cycle, b.path.display(), b.reason));
     }
+    // Per-cycle warnings grouped by kind (the message with its numbers left out), so forty cycles
+    // with the same problem make one line.
+    let mut kinds: Vec<(String, Vec<(u64, String)>)> = Vec::new();
+    let mut add = |cycle: u64, message: String| {
+        let kind: String = message.chars().filter(|c| !c.is_ascii_digit() && *c != '.').collect();
+        match kinds.iter_mut().find(|(k, _)| *k == kind) {
+            Some((_, list)) => list.push((cycle, message)),
+            None => kinds.push((kind, vec![(cycle, message)])),
+        }
+    };
     for c in r.records {
         let n = c.count[0] + c.count[1];
         if n < p.min_particles {
-            out.push(format!(
-                "cycle {} ({}): only {n} spheres located (checks.min_particles = {})",
-                c.cycle, c.file, p.min_particles
-            ));
+            add(c.cycle, format!("only {n} spheres located (checks.min_particles = {})", p.min_particles));
         }
         if (c.cnr as f64) < p.raw.checks.min_cnr {
-            out.push(format!(
-                "cycle {} ({}): low contrast, CNR {:.1} < checks.min_cnr = {}",
-                c.cycle, c.file, c.cnr, p.raw.checks.min_cnr
-            ));
+            add(
+                c.cycle,
+                format!("low contrast, CNR {:.1} < checks.min_cnr = {}", c.cnr, p.raw.checks.min_cnr),
+            );
         }
         for w in &c.warnings {
-            out.push(format!("cycle {} ({}): {w}", c.cycle, c.file));
+            add(c.cycle, w.clone());
         }
     }
-    if r.link.ambiguous > 0 {
-        out.push(format!(
-            "link: {} of {} assignment components ambiguous ({} detections): another set of links costs \
-             at most link.ambiguity = {} R² more",
-            r.link.ambiguous, r.link.components, r.link.ambiguous_detections, p.raw.link.ambiguity
-        ));
+    for (_, list) in kinds {
+        let (first, message) = &list[0];
+        let cycles: Vec<String> = list.iter().map(|(c, _)| c.to_string()).collect();
+        out.push(if list.len() == 1 {
+            format!("cycle {first}: {message}")
+        } else {
+            format!(
+                "{} cycles ({}): {message} (cycle {first}; the others alike)",
+                list.len(),
+                cycles.join(", ")
+            )
+        });
     }
     for w in &r.link.warnings {
         out.push(format!("link: {w}"));
@@ -137,13 +152,13 @@ pub fn markdown(r: &ReportInput) -> String {
     );
     let _ = writeln!(
         s,
-        "| cycle | frame | file | small | large | CNR | RMS residual | fitted d_s, d_l (mm) | d spread s, l | PSF σ_x, σ_y, σ_z (mm) | low-confidence |"
+        "| cycle | frame | file | small | large | CNR | RMS residual | fitted d_s, d_l (mm) | d spread s, l | PSF σ_x, σ_y, σ_z (mm) | low-confidence | ghosts, duplicates dropped |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     for c in r.records {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {:.1} | {:.4} | {:.3}, {:.3} | {:.1} %, {:.1} % | {:.3}, {:.3}, {:.3} | {:.1} % |",
+            "| {} | {} | {} | {} | {} | {:.1} | {:.4} | {:.3}, {:.3} | {:.1} %, {:.1} % | {:.3}, {:.3}, {:.3} | {:.1} % | {}, {} |",
             c.cycle,
             c.cycle - r.first_cycle,
             c.file,
@@ -158,11 +173,13 @@ pub fn markdown(r: &ReportInput) -> String {
             c.fitted_psf[0],
             c.fitted_psf[1],
             c.fitted_psf[2],
-            100.0 * c.low_confidence
+            100.0 * c.low_confidence,
+            c.dropped[0],
+            c.dropped[1]
         );
     }
     for b in r.bad {
-        let _ = writeln!(s, "| {} | – | {} | bad: {} | | | | | | | |", b.cycle, b.path.display(), b.reason);
+        let _ = writeln!(s, "| {} | – | {} | bad: {} | | | | | | | | |", b.cycle, b.path.display(), b.reason);
     }
 
     let _ = writeln!(s, "\n## Tracks\n");
@@ -170,8 +187,20 @@ pub fn markdown(r: &ReportInput) -> String {
     let _ = writeln!(
         s,
         "{} tracks from {} links ({} across gaps); search radius {:.3} mm (small), {:.3} mm (large); \
-         {} assignment components, {} ambiguous, {} linked greedily (oversized). Table: [tracks.csv](tracks.csv).",
-        l.tracks, l.links, l.gap_links, l.radius[0], l.radius[1], l.components, l.ambiguous, l.oversized
+         {} assignment components, {} of them with near-equal alternatives (within link.ambiguity = {} R²), \
+         which leave {} links ({:.2} %) uncertain; {} components linked greedily (oversized). Table: \
+         [tracks.csv](tracks.csv).",
+        l.tracks,
+        l.links,
+        l.gap_links,
+        l.radius[0],
+        l.radius[1],
+        l.components,
+        l.ambiguous,
+        p.link.params().ambiguity,
+        l.uncertain_links,
+        100.0 * l.uncertain_links as f64 / l.links.max(1) as f64,
+        l.oversized
     );
 
     let _ = writeln!(s, "\n## Statistics\n");
@@ -197,6 +226,12 @@ pub fn markdown(r: &ReportInput) -> String {
         let _ = writeln!(s, "- {sp} σ² = D₀τ + w²τ²: D₀ = {d0:.4} mm²/cycle, w² = {w2:.4} mm²/cycle²");
     }
     let _ = writeln!(s, "- {} per-cycle displacements", st.displacements);
+    for n in &st.notes {
+        let _ = writeln!(s, "- {n}");
+    }
+    if let Some(n) = p.profiles.bin_note() {
+        let _ = writeln!(s, "- profiles: {n}");
+    }
     let tables: Vec<String> = st.files.iter().map(|f| format!("[{f}](stats/{f})")).collect();
     let _ = writeln!(s, "- tables: {}; profiles: [profiles.csv](profiles.csv)", tables.join(", "));
 
@@ -286,14 +321,15 @@ pub fn markdown(r: &ReportInput) -> String {
 
 /// `cycles.csv`: one row per cycle, good or bad.
 pub fn cycles_csv(r: &ReportInput) -> String {
-    let mut s =
-        String::from("cycle,frame,file,status,n_small,n_large,cnr,rms_residual,low_confidence,warnings\n");
+    let mut s = String::from(
+        "cycle,frame,file,status,n_small,n_large,cnr,rms_residual,low_confidence,ghosts,duplicates,warnings\n",
+    );
     let mut rows: Vec<(u64, String)> = Vec::new();
     for c in r.records {
         rows.push((
             c.cycle,
             format!(
-                "{},{},{},ok,{},{},{},{},{},{}",
+                "{},{},{},ok,{},{},{},{},{},{},{},{}",
                 c.cycle,
                 c.cycle - r.first_cycle,
                 c.file,
@@ -302,13 +338,15 @@ pub fn cycles_csv(r: &ReportInput) -> String {
                 c.cnr,
                 c.rms_residual,
                 c.low_confidence,
+                c.dropped[0],
+                c.dropped[1],
                 c.warnings.len()
             ),
         ));
     }
     for b in r.bad {
         let name = b.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        rows.push((b.cycle, format!("{},{},{},bad,,,,,,", b.cycle, b.cycle - r.first_cycle, name)));
+        rows.push((b.cycle, format!("{},{},{},bad,,,,,,,,", b.cycle, b.cycle - r.first_cycle, name)));
     }
     rows.sort_by_key(|(c, _)| *c);
     for (_, row) in rows {

@@ -89,6 +89,9 @@ pub struct LinkSummary {
     pub components: usize,
     pub ambiguous: usize,
     pub ambiguous_detections: usize,
+    /// Links with a near-equal alternative.
+    #[serde(default)]
+    pub uncertain_links: usize,
     pub oversized: usize,
     /// Search radius per species (mm).
     pub radius: [f64; 2],
@@ -114,6 +117,7 @@ pub fn link(
         components: s.components,
         ambiguous: s.ambiguous,
         ambiguous_detections: s.ambiguous_detections,
+        uncertain_links: s.uncertain_links,
         oversized: s.oversized,
         radius: s.radius,
         warnings: linked.warnings.clone(),
