@@ -100,23 +100,6 @@ fn describe(f: &ModelFit) -> String {
     )
 }
 
-fn json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
-    let one = |f: &ModelFit| {
-        serde_json::json!({
-            "model": f.kind.as_str(),
-            "sr": f.sr.value, "sr_sigma": f.sr.sigma,
-            "dr": f.dr.value, "dr_sigma": f.dr.sigma,
-            "kappa": f.kappa.map_or(0.0, |k| k.value),
-            "kappa_sigma": f.kappa.map_or(0.0, |k| k.sigma),
-            "rss": f.rss, "n": f.n, "aic": f.aic, "bic": f.bic,
-        })
-    };
-    let mut top = one(best);
-    // A non-finite σ (singular Jacobian) prints as null rather than breaking the JSON.
-    top["candidates"] = serde_json::Value::Array(fits.iter().map(one).collect());
-    top
-}
-
 fn read_times(path: &PathBuf) -> Result<Vec<(f64, f64)>> {
     let mut rdr = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
@@ -205,7 +188,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         (report.best().clone(), report.fits)
     };
     if args.json {
-        super::to_stdout(&json(&best, &fits).to_string());
+        super::to_stdout(&fit::report_json(&best, &fits).to_string());
         return Ok(());
     }
     if !g.quiet {

@@ -10,7 +10,6 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use rims::figures::LineChart;
 use rims::figures::theory::{DisplacementModel, HeightAxis, displacement_charts, solution_heatmap};
-use rims::table::{ProfileRow, Profiles};
 use rims::theory::fit::FitParams;
 use rims::theory::{Flux, FluxKind, Initial, Limiter, Normalisation, Order, SolveParams};
 use std::path::PathBuf;
@@ -210,21 +209,7 @@ pub fn run(args: &SolveArgs, g: &Global) -> Result<()> {
     bar.finish_and_clear();
     let elapsed = started.elapsed();
 
-    let rows = sol
-        .phi
-        .iter()
-        .enumerate()
-        .flat_map(|(t, snap)| {
-            sol.zhat.iter().zip(snap).map(move |(z, &v)| ProfileRow {
-                frame: t as u32,
-                z: z * a,
-                phi: Some(v.clamp(0.0, 1.0)),
-                nu_small: None,
-                nu_large: None,
-            })
-        })
-        .collect();
-    let table = Profiles::new(rows);
+    let table = sol.table(a);
     rims::io::tables::write_profiles(&args.out, &table)?;
     g.say(format!(
         "solved {} flux (A_κ = {:.4}), S_r = {} /cycle, D_r = {} /cycle, S_r/D_r = {:.2}, {} cells of Δẑ = {:.5} \

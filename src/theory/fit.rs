@@ -491,6 +491,25 @@ fn fit_one(d: &Data, s: &FitSettings, kind: FluxKind, bar: &ProgressBar) -> Resu
 /// The rule of [`FitReport::chosen`]: the cubic only with BIC lower by more than this.
 pub const BIC_MARGIN: f64 = 2.0;
 
+/// The JSON object of `rims fit --json` (and of the Python package's `fit`): the chosen model's
+/// `model, sr, sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic` and every model tried
+/// under `candidates`. A non-finite σ (singular Jacobian) prints as null.
+pub fn report_json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
+    let one = |f: &ModelFit| {
+        serde_json::json!({
+            "model": f.kind.as_str(),
+            "sr": f.sr.value, "sr_sigma": f.sr.sigma,
+            "dr": f.dr.value, "dr_sigma": f.dr.sigma,
+            "kappa": f.kappa.map_or(0.0, |k| k.value),
+            "kappa_sigma": f.kappa.map_or(0.0, |k| k.sigma),
+            "rss": f.rss, "n": f.n, "aic": f.aic, "bic": f.bic,
+        })
+    };
+    let mut top = one(best);
+    top["candidates"] = serde_json::Value::Array(fits.iter().map(one).collect());
+    top
+}
+
 /// Fit the chosen model(s) to a profiles table (the first frame is the initial condition).
 pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Result<FitReport, FitError> {
     let d = prepare(table, s)?;

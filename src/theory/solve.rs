@@ -266,6 +266,26 @@ pub struct Solution {
 }
 
 impl Solution {
+    /// The snapshots as a profiles table, heights z = ẑ·A in the unit of `amplitude` (what `rims
+    /// solve` writes).
+    pub fn table(&self, amplitude: f64) -> crate::table::Profiles {
+        let rows = self
+            .phi
+            .iter()
+            .enumerate()
+            .flat_map(|(t, snap)| {
+                self.zhat.iter().zip(snap).map(move |(z, &v)| crate::table::ProfileRow {
+                    frame: t as u32,
+                    z: z * amplitude,
+                    phi: Some(v.clamp(0.0, 1.0)),
+                    nu_small: None,
+                    nu_large: None,
+                })
+            })
+            .collect();
+        crate::table::Profiles::new(rows)
+    }
+
     /// ∫ φ dẑ of snapshot t.
     pub fn mass(&self, t: usize) -> f64 {
         self.phi[t].iter().sum::<f64>() * self.dz
