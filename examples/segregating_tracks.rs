@@ -10,7 +10,7 @@
 
 use rims::fields::{Kernel, ProfileSettings};
 use rims::io::tables::write_positions;
-use rims::link::synthetic::{SegregationDrift, SeriesSpec, evolve, generate};
+use rims::synth::tracks::{SegregationDrift, SeriesSpec, evolve, generate};
 use rims::theory::{Flux, Normalisation};
 use rims::{BoxMm, Particle};
 

@@ -10,8 +10,8 @@ use rims::figures::stats::{
 };
 use rims::figures::theory::DisplacementModel;
 use rims::io::tables::write_positions;
-use rims::link::synthetic::{SegregationDrift, SeriesSpec, evolve, generate};
 use rims::stats::{StatsParams, StatsReport, StatsSettings, compute};
+use rims::synth::tracks::{SegregationDrift, SeriesSpec, evolve, generate};
 use rims::theory::{Flux, Normalisation};
 use rims::{BoxMm, Particle, Positions, Species};
 use std::path::{Path, PathBuf};

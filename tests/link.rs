@@ -4,9 +4,9 @@
 
 use indicatif::ProgressBar;
 use rims::io::tables::{read_positions, write_positions};
-use rims::link::synthetic::{Series, SeriesSpec, generate};
 use rims::link::{LinkError, LinkParams, Linked, Method, link};
 use rims::score::links::{LinkScore, ScoreParams, best_possible, score_links};
+use rims::synth::tracks::{Series, SeriesSpec, generate};
 use rims::{Particle, Positions, Species};
 use std::collections::HashMap;
 use std::path::PathBuf;

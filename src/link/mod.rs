@@ -22,7 +22,6 @@
 //! detections, bridged only when `memory` is large enough, and reported in a warning.
 
 pub mod assign;
-pub mod synthetic;
 
 use crate::table::{Particle, Positions, Species};
 use indicatif::ProgressBar;

@@ -110,7 +110,7 @@ pub enum PipelineError {
     #[error("demo rendering")]
     Synth(#[from] crate::synth::SynthError),
     #[error("demo series")]
-    Series(#[from] crate::link::synthetic::SeriesError),
+    Series(#[from] crate::synth::tracks::SeriesError),
     #[error(transparent)]
     Figure(#[from] crate::figures::FigureError),
 }

@@ -6,6 +6,7 @@ pub mod demo;
 pub mod packing;
 pub mod render;
 pub mod series;
+pub mod tracks;
 
 pub use packing::{PackReport, PackSettings, Packing, RelaxOptions, RelaxStats, pack, relax};
 pub use render::{Effects, Streaks, gaussian_kernel, render, scene_grid};

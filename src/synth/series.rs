@@ -5,7 +5,7 @@
 //! Each cycle every sphere (1) drifts vertically by the per-size displacement of the chosen flux
 //! function at its LOCAL small fraction φ (a Gaussian-kernel profile of the current positions),
 //! Δz_s = −A S_r F/φ, Δz_l = +A S_r F/(1 − φ), A = h tan θ_max with h the box height; (2) takes a
-//! diffusive random step drawn by [`crate::link::synthetic::evolve`] (the position-level generator;
+//! diffusive random step drawn by [`crate::synth::tracks::evolve`] (the position-level generator;
 //! this module adds the physics it lacks: drift from φ and overlap relaxation); (3) is pushed out of
 //! overlaps by [`super::relax`], which also keeps it inside the walls. A bulk shear offset between
 //! cycles is an offset of the recorded positions, x + c · shear · z in cycle c (each scan catching the
@@ -17,7 +17,7 @@
 use super::{RelaxOptions, RelaxStats, SceneSettings, Sphere, SynthError, pack, relax, render, scene_grid};
 use crate::fields::{Kernel, ProfileSettings, frame_profile};
 use crate::geometry::{BoxMm, Grid};
-use crate::link::synthetic::{SeriesSpec, evolve};
+use crate::synth::tracks::{SeriesSpec, evolve};
 use crate::table::{Particle, Positions, Species};
 use crate::theory::flux::{Flux, FluxKind, Normalisation};
 use crate::theory::solve::{Initial, SolveParams, Stepper};
