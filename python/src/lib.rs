@@ -60,7 +60,10 @@ impl Failure {
 
 fn is_os(e: &(dyn std::error::Error + 'static)) -> bool {
     e.is::<std::io::Error>()
-        || matches!(e.downcast_ref::<rims::io::stack::StackError>(), Some(rims::io::stack::StackError::Missing { .. }))
+        || matches!(
+            e.downcast_ref::<rims::io::stack::StackError>(),
+            Some(rims::io::stack::StackError::Missing { .. })
+        )
 }
 
 fn py_err<E: std::error::Error + 'static>(e: E) -> PyErr {
@@ -76,7 +79,10 @@ fn value_err(msg: impl Into<String>) -> PyErr {
 }
 
 /// Run `work` off the GIL on a worker thread, answering Ctrl-C while it runs.
-fn interruptible<T: Send + 'static>(py: Python<'_>, work: impl FnOnce() -> T + Send + 'static) -> PyResult<T> {
+fn interruptible<T: Send + 'static>(
+    py: Python<'_>,
+    work: impl FnOnce() -> T + Send + 'static,
+) -> PyResult<T> {
     let (tx, rx) = channel();
     std::thread::spawn(move || {
         let _ = tx.send(work());
@@ -87,7 +93,9 @@ fn interruptible<T: Send + 'static>(py: Python<'_>, work: impl FnOnce() -> T + S
                 Ok(v) => return Ok(v),
                 Err(RecvTimeoutError::Timeout) => Python::attach(|py| py.check_signals())?,
                 Err(RecvTimeoutError::Disconnected) => {
-                    return Err(PyRuntimeError::new_err("rims: the computation failed unexpectedly (a bug: please report it)"));
+                    return Err(PyRuntimeError::new_err(
+                        "rims: the computation failed unexpectedly (a bug: please report it)",
+                    ));
                 }
             }
         }
@@ -114,7 +122,9 @@ fn settings<T: serde::de::DeserializeOwned>(stage: &str, json: &str) -> PyResult
         let key = serde_json::from_str::<Map<String, Value>>(json).ok().and_then(|m| {
             m.into_iter().find_map(|(k, v)| {
                 let one = Value::Object(Map::from_iter([(k.clone(), v)]));
-                serde_json::from_value::<T>(one).err().map(|e| format!("{k}: {}", strip_position(&e.to_string())))
+                serde_json::from_value::<T>(one)
+                    .err()
+                    .map(|e| format!("{k}: {}", strip_position(&e.to_string())))
             })
         });
         value_err(key.unwrap_or_else(|| format!("{stage}: {}", strip_position(&e.to_string()))))
@@ -139,7 +149,10 @@ fn box_of(b: [f64; 3]) -> PyResult<BoxMm> {
 
 // ------------------------------------------------------------------ tables
 
-fn col<'py, T: numpy::Element>(d: &Bound<'py, PyDict>, name: &str) -> PyResult<Option<PyReadonlyArray1<'py, T>>> {
+fn col<'py, T: numpy::Element>(
+    d: &Bound<'py, PyDict>,
+    name: &str,
+) -> PyResult<Option<PyReadonlyArray1<'py, T>>> {
     match d.get_item(name)? {
         Some(v) => Ok(Some(v.extract().map_err(|_| value_err(format!("column `{name}`: wrong type")))?)),
         None => Ok(None),
@@ -166,12 +179,21 @@ fn positions_of(d: &Bound<'_, PyDict>) -> PyResult<Positions> {
     if lens.iter().any(|&l| l != n) {
         return Err(value_err("columns differ in length"));
     }
-    let (frame, x, y, z, diameter, species) =
-        (frame.as_slice()?, x.as_slice()?, y.as_slice()?, z.as_slice()?, diameter.as_slice()?, species.as_slice()?);
-    let opt_f = |c: &Option<PyReadonlyArray1<f64>>, i: usize| c.as_ref().and_then(|a| a.get(i).copied()).filter(|v| !v.is_nan());
+    let (frame, x, y, z, diameter, species) = (
+        frame.as_slice()?,
+        x.as_slice()?,
+        y.as_slice()?,
+        z.as_slice()?,
+        diameter.as_slice()?,
+        species.as_slice()?,
+    );
+    let opt_f = |c: &Option<PyReadonlyArray1<f64>>, i: usize| {
+        c.as_ref().and_then(|a| a.get(i).copied()).filter(|v| !v.is_nan())
+    };
     let mut rows = Vec::with_capacity(n);
     for i in 0..n {
-        let f = u32::try_from(frame[i]).map_err(|_| value_err(format!("row {}: frame {} is not a cycle number ≥ 0", i + 1, frame[i])))?;
+        let f = u32::try_from(frame[i])
+            .map_err(|_| value_err(format!("row {}: frame {} is not a cycle number ≥ 0", i + 1, frame[i])))?;
         let sp = match species[i] {
             0 => Species::Small,
             1 => Species::Large,
@@ -194,7 +216,10 @@ fn columns_of<'py>(py: Python<'py>, t: &Positions) -> PyResult<Bound<'py, PyDict
     let r = &t.rows;
     d.set_item("frame", PyArray1::from_iter(py, r.iter().map(|p| i64::from(p.frame))))?;
     if r.iter().any(|p| p.particle.is_some()) {
-        d.set_item("particle", PyArray1::from_iter(py, r.iter().map(|p| p.particle.map_or(-1, |v| v as i64))))?;
+        d.set_item(
+            "particle",
+            PyArray1::from_iter(py, r.iter().map(|p| p.particle.map_or(-1, |v| v as i64))),
+        )?;
     }
     d.set_item("x", PyArray1::from_iter(py, r.iter().map(|p| p.x)))?;
     d.set_item("y", PyArray1::from_iter(py, r.iter().map(|p| p.y)))?;
@@ -203,7 +228,10 @@ fn columns_of<'py>(py: Python<'py>, t: &Positions) -> PyResult<Bound<'py, PyDict
     d.set_item("species", PyArray1::from_iter(py, r.iter().map(|p| p.species.index() as i8)))?;
     if r.iter().any(|p| p.residual.is_some() || p.uncertainty.is_some()) {
         d.set_item("residual", PyArray1::from_iter(py, r.iter().map(|p| p.residual.unwrap_or(f64::NAN))))?;
-        d.set_item("uncertainty", PyArray1::from_iter(py, r.iter().map(|p| p.uncertainty.unwrap_or(f64::NAN))))?;
+        d.set_item(
+            "uncertainty",
+            PyArray1::from_iter(py, r.iter().map(|p| p.uncertainty.unwrap_or(f64::NAN))),
+        )?;
     }
     Ok(d)
 }
@@ -217,12 +245,15 @@ fn profiles_of(d: &Bound<'_, PyDict>) -> PyResult<Profiles> {
     if z.len() != n || phi.len() != n {
         return Err(value_err("columns differ in length"));
     }
-    let opt = |c: &Option<PyReadonlyArray1<f64>>, i: usize| c.as_ref().and_then(|a| a.get(i).copied()).filter(|v| !v.is_nan());
+    let opt = |c: &Option<PyReadonlyArray1<f64>>, i: usize| {
+        c.as_ref().and_then(|a| a.get(i).copied()).filter(|v| !v.is_nan())
+    };
     let mut rows = Vec::with_capacity(n);
     for i in 0..n {
         let f = *frame.get(i).unwrap_or(&0);
         rows.push(ProfileRow {
-            frame: u32::try_from(f).map_err(|_| value_err(format!("row {}: frame {f} is not a cycle number ≥ 0", i + 1)))?,
+            frame: u32::try_from(f)
+                .map_err(|_| value_err(format!("row {}: frame {f} is not a cycle number ≥ 0", i + 1)))?,
             z: *z.get(i).unwrap_or(&f64::NAN),
             phi: phi.get(i).copied().filter(|v| !v.is_nan()),
             nu_small: opt(&ns, i),
@@ -250,7 +281,11 @@ fn profile_columns<'py>(py: Python<'py>, t: &Profiles) -> PyResult<Bound<'py, Py
 /// float32 and the voxel size `(dx, dy, dz)` in mm.
 #[pyfunction]
 #[pyo3(signature = (path, voxel=None))]
-fn read_stack<'py>(py: Python<'py>, path: PathBuf, voxel: Option<[f64; 3]>) -> PyResult<(Bound<'py, PyArray3<f32>>, (f64, f64, f64))> {
+fn read_stack<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+    voxel: Option<[f64; 3]>,
+) -> PyResult<(Bound<'py, PyArray3<f32>>, (f64, f64, f64))> {
     let voxel = voxel.map(voxel_of).transpose()?;
     let v = interruptible(py, move || rims::io::stack::read_volume(&path, voxel))?.map_err(py_err)?;
     let [dx, dy, dz] = v.voxel.xyz();
@@ -260,7 +295,13 @@ fn read_stack<'py>(py: Python<'py>, path: PathBuf, voxel: Option<[f64; 3]>) -> P
 /// Write a stack as a multi-page TIFF (8 or 16 bits, the voxel size recorded), atomically.
 #[pyfunction]
 #[pyo3(signature = (path, stack, voxel, bits=16))]
-fn write_stack(py: Python<'_>, path: PathBuf, stack: PyReadonlyArray3<f32>, voxel: [f64; 3], bits: u8) -> PyResult<()> {
+fn write_stack(
+    py: Python<'_>,
+    path: PathBuf,
+    stack: PyReadonlyArray3<f32>,
+    voxel: [f64; 3],
+    bits: u8,
+) -> PyResult<()> {
     let depth = match bits {
         8 => rims::io::stack::BitDepth::Eight,
         16 => rims::io::stack::BitDepth::Sixteen,
@@ -273,7 +314,10 @@ fn write_stack(py: Python<'_>, path: PathBuf, stack: PyReadonlyArray3<f32>, voxe
 /// A numpy stack of any supported dtype as a volume (one conversion to float32, as reading a
 /// TIFF does).
 fn volume_of(stack: &Bound<'_, PyAny>, voxel: VoxelSize) -> PyResult<Volume> {
-    fn conv<'py, T: numpy::Element + Copy>(a: &Bound<'py, PyAny>, f: impl Fn(T) -> f32) -> Option<PyResult<Array3<f32>>> {
+    fn conv<'py, T: numpy::Element + Copy>(
+        a: &Bound<'py, PyAny>,
+        f: impl Fn(T) -> f32,
+    ) -> Option<PyResult<Array3<f32>>> {
         let a = a.extract::<PyReadonlyArray3<T>>().ok()?;
         Some(Ok(a.as_array().mapv(f)))
     }
@@ -281,7 +325,11 @@ fn volume_of(stack: &Bound<'_, PyAny>, voxel: VoxelSize) -> PyResult<Volume> {
         .or_else(|| conv::<u16>(stack, f32::from))
         .or_else(|| conv::<f32>(stack, |v| v))
         .or_else(|| conv::<f64>(stack, |v| v as f32))
-        .unwrap_or_else(|| Err(value_err("stack: expected a 3D array (slices, rows, columns) of uint8, uint16, float32 or float64")))?;
+        .unwrap_or_else(|| {
+            Err(value_err(
+                "stack: expected a 3D array (slices, rows, columns) of uint8, uint16, float32 or float64",
+            ))
+        })?;
     if data.iter().any(|v| !v.is_finite()) {
         return Err(value_err("stack: holds NaN or infinite values"));
     }
@@ -302,7 +350,11 @@ fn settings_for(stage: &str, settings_json: &str) -> PyResult<String> {
         "profile" => serde_json::to_value(settings::<ProfileParams>(stage, settings_json)?),
         "stats" => serde_json::to_value(settings::<StatsParams>(stage, settings_json)?),
         "fit" => serde_json::to_value(settings::<FitParams>(stage, settings_json)?),
-        other => return Err(value_err(format!("unknown stage {other:?} (locate, preprocess, link, profile, stats, fit)"))),
+        other => {
+            return Err(value_err(format!(
+                "unknown stage {other:?} (locate, preprocess, link, profile, stats, fit)"
+            )));
+        }
     };
     v.map(|v| v.to_string()).map_err(py_err)
 }
@@ -343,7 +395,9 @@ fn locate<'py>(
     let voxel = voxel.map(voxel_of).transpose()?;
     let source: Result<PathBuf, Volume> = match stack.extract::<PathBuf>() {
         Ok(p) => Ok(p),
-        Err(_) => Err(volume_of(stack, voxel.ok_or_else(|| value_err("voxel: needed with an array stack"))?)?),
+        Err(_) => {
+            Err(volume_of(stack, voxel.ok_or_else(|| value_err("voxel: needed with an array stack"))?)?)
+        }
     };
     let work = move || -> Result<(Positions, String), Failure> {
         let volume = match source {
@@ -355,20 +409,7 @@ fn locate<'py>(
         let result = loc.locate(volume, &b).map_err(fail)?;
         b.finish_and_clear();
         let r = &result.report;
-        let meta = serde_json::json!({
-            "frame": frame,
-            "polarity": r.preprocess.polarity.name(),
-            "psf_sigma_xyz_mm": r.fitted_psf,
-            "mean_diameters_mm": r.fitted_diameters,
-            "diameter_spread": r.diameter_spread,
-            "light_ratio_across_x": r.light_ratio,
-            "flattened": r.preprocess.flattened,
-            "destreaked": r.preprocess.destreaked,
-            "rms_residual": r.refine.rms_residual,
-            "cnr": r.preprocess.cnr,
-            "dropped_ghosts_duplicates": r.dropped,
-            "warnings": r.warnings,
-        });
+        let meta = result.report.summary_json(frame);
         let rows = result.particles.into_iter().map(|mut p| {
             p.frame = frame;
             p
@@ -383,7 +424,12 @@ fn locate<'py>(
 /// order), the link statistics and the warnings, as JSON.
 #[pyfunction]
 #[pyo3(signature = (table, settings_json="{}", progress=false))]
-fn link<'py>(py: Python<'py>, table: &Bound<'py, PyDict>, settings_json: &str, progress: bool) -> PyResult<(Bound<'py, PyDict>, String)> {
+fn link<'py>(
+    py: Python<'py>,
+    table: &Bound<'py, PyDict>,
+    settings_json: &str,
+    progress: bool,
+) -> PyResult<(Bound<'py, PyDict>, String)> {
     let params: LinkParams = settings("link", settings_json)?;
     let s = params.validate().map_err(py_err)?;
     let positions = positions_of(table)?;
@@ -408,7 +454,12 @@ fn link<'py>(py: Python<'py>, table: &Bound<'py, PyDict>, settings_json: &str, p
 /// the bin used (and the note when the asked bin did not divide the box).
 #[pyfunction]
 #[pyo3(signature = (table, box_mm, settings_json="{}"))]
-fn profile<'py>(py: Python<'py>, table: &Bound<'py, PyDict>, box_mm: [f64; 3], settings_json: &str) -> PyResult<(Bound<'py, PyDict>, String)> {
+fn profile<'py>(
+    py: Python<'py>,
+    table: &Bound<'py, PyDict>,
+    box_mm: [f64; 3],
+    settings_json: &str,
+) -> PyResult<(Bound<'py, PyDict>, String)> {
     let params: ProfileParams = settings("profile", settings_json)?;
     let positions = positions_of(table)?;
     let small = positions.rows.iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min);
@@ -462,7 +513,13 @@ fn stats(
 /// Fit the segregation equation to profiles; returns the JSON object of `rims fit --json`.
 #[pyfunction]
 #[pyo3(signature = (table, settings_json="{}", diameters=None, progress=false))]
-fn fit(py: Python<'_>, table: &Bound<'_, PyDict>, settings_json: &str, diameters: Option<[f64; 2]>, progress: bool) -> PyResult<String> {
+fn fit(
+    py: Python<'_>,
+    table: &Bound<'_, PyDict>,
+    settings_json: &str,
+    diameters: Option<[f64; 2]>,
+    progress: bool,
+) -> PyResult<String> {
     let mut p: FitParams = settings("fit", settings_json)?;
     if let Some(d) = diameters {
         p = p.for_diameters(d);
@@ -504,7 +561,8 @@ fn solve<'py>(
     let f = match kind {
         FluxKind::Quadratic => Flux::quadratic(),
         FluxKind::Cubic => {
-            Flux::new(kind, kappa.ok_or_else(|| value_err("kappa: needed for the cubic flux"))?, norm).map_err(py_err)?
+            Flux::new(kind, kappa.ok_or_else(|| value_err("kappa: needed for the cubic flux"))?, norm)
+                .map_err(py_err)?
         }
     };
     let mut fp = FitParams { fill_height: Some(height), amplitude, ..FitParams::default() };
@@ -543,7 +601,8 @@ fn render<'py>(
         effects = effects.with_cnr(c);
     }
     let scene = SceneSettings { seed, voxel: voxel_of(voxel)?, packing, effects };
-    let made = interruptible(py, move || rims::synth::make_scene(&scene, &ProgressBar::hidden()))?.map_err(py_err)?;
+    let made = interruptible(py, move || rims::synth::make_scene(&scene, &ProgressBar::hidden()))?
+        .map_err(py_err)?;
     let truth = rims::synth::positions(&made.packing.spheres, 0);
     Ok((made.volume.data.into_pyarray(py), columns_of(py, &truth)?))
 }
@@ -551,12 +610,25 @@ fn render<'py>(
 /// Run a pipeline file (the same as `rims run`); returns the run's summary as JSON.
 #[pyfunction]
 #[pyo3(signature = (pipeline, out=None, force=false, progress=false))]
-fn run(py: Python<'_>, pipeline: PathBuf, out: Option<PathBuf>, force: bool, progress: bool) -> PyResult<String> {
+fn run(
+    py: Python<'_>,
+    pipeline: PathBuf,
+    out: Option<PathBuf>,
+    force: bool,
+    progress: bool,
+) -> PyResult<String> {
     let p = rims::pipeline::config::Pipeline::load(&pipeline).map_err(py_err)?;
-    let opts = rims::pipeline::RunOptions { out: out.unwrap_or_else(|| p.out.clone()), force, shard: None, merge: Vec::new() };
+    let opts = rims::pipeline::RunOptions {
+        out: out.unwrap_or_else(|| p.out.clone()),
+        force,
+        shard: None,
+        merge: Vec::new(),
+    };
     let work = move || {
         let bars = |stage: &str, len: u64| bar(progress, len, stage);
-        rims::pipeline::run(&p, &opts, &bars).map_err(fail).and_then(|s| serde_json::to_string(&s).map_err(fail))
+        rims::pipeline::run(&p, &opts, &bars)
+            .map_err(fail)
+            .and_then(|s| serde_json::to_string(&s).map_err(fail))
     };
     interruptible(py, work)?.map_err(Failure::into_py)
 }

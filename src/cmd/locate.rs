@@ -191,22 +191,12 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                 g.say(format!("rims: warning: {}: {w}", path.display()));
             }
         });
-        frames_meta.push(serde_json::json!({
-            "frame": frame,
-            "file": path.display().to_string(),
-            "polarity": r.preprocess.polarity.name(),
-            "unexplained_as_dark_bright": r.preprocess.polarity_fit.map(|v| if v.is_finite() { Some(v) } else { None }),
-            "psf_sigma_xyz_mm": r.fitted_psf,
-            "mean_diameters_mm": r.fitted_diameters,
-            "diameter_spread": r.diameter_spread,
-            "light_ratio_across_x": r.light_ratio,
-            "flattened": r.preprocess.flattened,
-            "destreaked": r.preprocess.destreaked,
-            "rms_residual": r.refine.rms_residual,
-            "dropped_ghosts_duplicates": r.dropped,
-            "cnr": r.preprocess.cnr,
-            "timings_s": r.timings.iter().map(|(n, t)| (n.to_string(), *t)).collect::<std::collections::BTreeMap<_, _>>(),
-        }));
+        let mut meta = r.summary_json(frame as u32);
+        meta["file"] = path.display().to_string().into();
+        meta["timings_s"] = serde_json::json!(
+            r.timings.iter().map(|(n, t)| (n.to_string(), *t)).collect::<std::collections::BTreeMap<_, _>>()
+        );
+        frames_meta.push(meta);
         rows.extend(result.particles.into_iter().map(|mut p| {
             p.frame = frame as u32;
             p

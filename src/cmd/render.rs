@@ -380,7 +380,11 @@ fn run_series(
     let bar = global.bar(u64::from(series.cycles), "render");
     for frame in 0..exp.cycles.len() {
         let volume = exp.render_cycle(frame, scene, &ProgressBar::hidden())?;
-        write_tiff(&out.join(format!("cycle_{frame:04}.tif")), &volume, scene.effects.bits)?;
+        write_tiff(
+            &out.join(rims::io::experiment::cycle_file_name(frame as u64)),
+            &volume,
+            scene.effects.bits,
+        )?;
         bar.inc(1);
     }
     bar.finish_and_clear();

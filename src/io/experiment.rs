@@ -44,6 +44,13 @@ fn is_tiff(path: &Path) -> bool {
     matches!(ext.as_deref(), Some("tif" | "tiff"))
 }
 
+/// The file name of cycle `cycle` in an experiment folder written by rims (`cycle_0007.tif`): the
+/// one name `rims render --cycles` and the pipeline's demo both write, and that [`list_cycles`]
+/// reads back (by its last number).
+pub fn cycle_file_name(cycle: u64) -> String {
+    format!("cycle_{cycle:04}.tif")
+}
+
 /// List an experiment folder's stacks: `.tif`/`.tiff` files and sub-folders (hidden entries and
 /// other files, such as notes or pipeline files, are ignored), ordered by cycle number. Gaps are
 /// returned in `missing`, not raised.

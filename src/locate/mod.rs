@@ -216,6 +216,29 @@ pub struct LocateReport {
     pub timings: Vec<(&'static str, f64)>,
 }
 
+impl LocateReport {
+    /// What the locator measured from one stack, as the JSON object of `positions.csv.json` (one
+    /// per frame; the command line adds the file and the timings) and of the Python package's
+    /// `attrs["rims"]`.
+    pub fn summary_json(&self, frame: u32) -> serde_json::Value {
+        serde_json::json!({
+            "frame": frame,
+            "polarity": self.preprocess.polarity.name(),
+            "unexplained_as_dark_bright": self.preprocess.polarity_fit.map(|v| if v.is_finite() { Some(v) } else { None }),
+            "psf_sigma_xyz_mm": self.fitted_psf,
+            "mean_diameters_mm": self.fitted_diameters,
+            "diameter_spread": self.diameter_spread,
+            "light_ratio_across_x": self.light_ratio,
+            "flattened": self.preprocess.flattened,
+            "destreaked": self.preprocess.destreaked,
+            "rms_residual": self.refine.rms_residual,
+            "dropped_ghosts_duplicates": self.dropped,
+            "cnr": self.preprocess.cnr,
+            "warnings": self.warnings,
+        })
+    }
+}
+
 /// The located spheres of one stack (frame 0; the caller sets frames) and the report.
 #[derive(Debug, Clone)]
 pub struct LocateResult {

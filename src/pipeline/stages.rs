@@ -22,7 +22,7 @@ use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-/// Render the `[demo]` experiment into `OUT/demo/scans/cycle_NNN.tif` (ground truth in
+/// Render the `[demo]` experiment into `OUT/demo/scans/cycle_NNNN.tif` (ground truth in
 /// `OUT/demo/truth.csv`) unless it is already there under the same settings; returns the folder.
 ///
 /// The series is `synth::series`: a layered (or mixed) packing moved each cycle by the segregation
@@ -56,7 +56,7 @@ pub fn render_demo(
         std::fs::create_dir_all(&scans).map_err(write_err(&scans))?;
         for frame in 0..experiment.cycles.len() {
             let volume = experiment.render_cycle(frame, &scene, &ProgressBar::hidden())?;
-            let path = scans.join(format!("cycle_{frame:03}.tif"));
+            let path = scans.join(crate::io::experiment::cycle_file_name(frame as u64));
             write_tiff(&path, &volume, scene.effects.bits)
                 .map_err(|e| PipelineError::Stage { stage: "render", detail: e.to_string() })?;
             outputs.push(path);
