@@ -102,11 +102,81 @@ fn interruptible<T: Send + 'static>(
     })
 }
 
+/// Progress drawn through Python's own `sys.stderr`, one line rewritten with `\r`: what a Jupyter
+/// notebook shows (its stderr is a Python object, not the process's file 2, and it is no terminal,
+/// so indicatif's own stderr target would stay hidden), and what a terminal shows too.
+#[derive(Debug, Default)]
+struct PyStderr {
+    line: std::sync::Mutex<String>,
+}
+
+impl indicatif::TermLike for PyStderr {
+    fn width(&self) -> u16 {
+        100
+    }
+    fn move_cursor_up(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_down(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_right(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn move_cursor_left(&self, _: usize) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn write_line(&self, s: &str) -> std::io::Result<()> {
+        self.write_str(s)
+    }
+    fn write_str(&self, s: &str) -> std::io::Result<()> {
+        if let Ok(mut l) = self.line.lock() {
+            l.push_str(s);
+        }
+        Ok(())
+    }
+    fn clear_line(&self) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn flush(&self) -> std::io::Result<()> {
+        let text = match self.line.lock() {
+            Ok(mut l) => std::mem::take(&mut *l),
+            Err(_) => return Ok(()),
+        };
+        if text.is_empty() {
+            return Ok(());
+        }
+        Python::attach(|py| {
+            if let Ok(err) = py.import("sys").and_then(|sys| sys.getattr("stderr")) {
+                let _ = err.call_method1("write", (format!("\r{}", text.trim_end()),));
+                let _ = err.call_method0("flush");
+            }
+        });
+        Ok(())
+    }
+}
+
+/// End a bar drawn by [`PyStderr`]: the last state stays, the next output starts on a new line.
+fn done(b: &ProgressBar) {
+    if b.is_hidden() {
+        return;
+    }
+    b.finish();
+    Python::attach(|py| {
+        if let Ok(err) = py.import("sys").and_then(|sys| sys.getattr("stderr")) {
+            let _ = err.call_method1("write", ("\n",));
+        }
+    });
+}
+
 fn bar(progress: bool, len: u64, what: &str) -> ProgressBar {
     if !progress {
         return ProgressBar::hidden();
     }
-    let b = ProgressBar::new(len);
+    let b = ProgressBar::with_draw_target(
+        Some(len),
+        indicatif::ProgressDrawTarget::term_like_with_hz(Box::new(PyStderr::default()), 5),
+    );
     if let Ok(style) = ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} {per_sec} eta {eta}") {
         b.set_style(style.progress_chars("=> "));
     }
@@ -407,7 +477,7 @@ fn locate<'py>(
         let loc = Locator::new(volume.grid(), s).map_err(fail)?;
         let b = bar(progress, 5, "locate");
         let result = loc.locate(volume, &b).map_err(fail)?;
-        b.finish_and_clear();
+        done(&b);
         let r = &result.report;
         let meta = result.report.summary_json(frame);
         let rows = result.particles.into_iter().map(|mut p| {
@@ -436,7 +506,7 @@ fn link<'py>(
     let work = move || {
         let b = bar(progress, positions.n_frames().saturating_sub(1) as u64, "link");
         let r = rims::link::link(&positions, &s, &b);
-        b.finish_and_clear();
+        done(&b);
         r.map_err(fail)
     };
     let linked = interruptible(py, work)?.map_err(Failure::into_py)?;
@@ -499,7 +569,7 @@ fn stats(
     let work = move || -> Result<String, Failure> {
         let b = bar(progress, positions.n_frames() as u64, "stats");
         let r = rims::stats::compute(&positions, &s, &b).map_err(fail)?;
-        b.finish_and_clear();
+        done(&b);
         rims::stats::write_report(&folder, &r).map_err(fail)?;
         Ok(serde_json::json!({
             "warnings": r.warnings, "notes": r.notes, "segregation_time": r.segregation.t_s,
@@ -530,7 +600,7 @@ fn fit(
     let work = move || {
         let b = bar(progress, iterations, "fit");
         let r = rims::theory::fit::fit_profiles(&profiles, &s, &b);
-        b.finish_and_clear();
+        done(&b);
         r.map(|r| rims::theory::fit::report_json(r.best(), &r.fits).to_string()).map_err(fail)
     };
     interruptible(py, work)?.map_err(Failure::into_py)

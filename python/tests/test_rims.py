@@ -5,6 +5,7 @@ The CLI binary is `RIMS_BIN`, or `target/release/rims` of the repository (built 
 that `.ci/run` runs first)."""
 
 import json
+import sys
 import os
 import subprocess
 from pathlib import Path
@@ -208,3 +209,31 @@ def test_trackpy_tables_are_linked():
     a = ours.groupby("particle").apply(lambda t: tuple(sorted(t.index))).sort_values().tolist()
     b = theirs.groupby("particle").apply(lambda t: tuple(sorted(t.index))).sort_values().tolist()
     assert a == b
+
+
+def test_progress_goes_to_python_stderr(capsys):
+    rims.locate(STACK, diameters=(2, 4), progress=True)
+    err = capsys.readouterr().err
+    assert "locate" in err and "\r" in err and err.endswith("\n"), repr(err[-200:])
+    rims.locate(STACK, diameters=(2, 4))
+    assert capsys.readouterr().err == ""
+
+
+def test_ctrl_c_interrupts_a_long_call(tmp_path):
+    # A scan that takes seconds to locate, interrupted after half a second: KeyboardInterrupt at once.
+    script = tmp_path / "long.py"
+    script.write_text(
+        "import os, signal, threading, time, rims\n"
+        "stack, truth = rims.render(box=(24, 24, 30), voxel=(0.15, 0.15, 0.15), diameters=(2, 4), phi=0.5, seed=1)\n"
+        "threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT)).start()\n"
+        "t = time.perf_counter()\n"
+        "try:\n"
+        "    rims.locate(stack, voxel=(0.15, 0.15, 0.15), diameters=(2, 4))\n"
+        "    print('finished', time.perf_counter() - t)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('interrupted', time.perf_counter() - t)\n"
+    )
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    word, seconds = r.stdout.split()
+    assert word == "interrupted", r.stdout + r.stderr
+    assert float(seconds) < 1.5, r.stdout

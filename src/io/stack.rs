@@ -738,7 +738,7 @@ fn write_tiff_slices(
 ) -> Result<(), StackError> {
     let (_, nz, nx) = volume.data.dim();
     let description = voxel_description(volume.voxel);
-    let to_io = |e: tiff::TiffError| io::Error::other(e.to_string());
+    let to_io = io::Error::other::<tiff::TiffError>;
     write_atomic(path, |w| {
         let mut enc = TiffEncoder::new(w).map_err(to_io)?;
         let mut page8 = vec![0u8; nx * nz];
@@ -781,7 +781,7 @@ fn write_png_slice(path: &Path, volume: &Volume, depth: BitDepth, j: usize) -> R
             v.iter().flat_map(|x| x.to_be_bytes()).collect()
         }
     };
-    let to_io = |e: png::EncodingError| io::Error::other(e.to_string());
+    let to_io = io::Error::other::<png::EncodingError>;
     write_atomic(path, |w| {
         let mut enc = png::Encoder::new(w, nx as u32, nz as u32);
         enc.set_color(png::ColorType::Grayscale);

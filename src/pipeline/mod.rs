@@ -87,6 +87,8 @@ pub enum PipelineError {
     Read { path: PathBuf, source: std::io::Error },
     #[error("experiment folder")]
     Experiment(#[from] StackError),
+    #[error("render")]
+    Render(#[source] StackError),
     #[error("{}: no cycle in the experiment{}", dir.display(), if *range { " within input.first..input.last" } else { "" })]
     NoCycles { dir: PathBuf, range: bool },
     #[error("{}: bad cycle {cycle} (on_bad_cycle = \"fail\"): {reason}", path.display())]

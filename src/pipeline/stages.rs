@@ -57,8 +57,7 @@ pub fn render_demo(
         for frame in 0..experiment.cycles.len() {
             let volume = experiment.render_cycle(frame, &scene, &ProgressBar::hidden())?;
             let path = scans.join(crate::io::experiment::cycle_file_name(frame as u64));
-            write_tiff(&path, &volume, scene.effects.bits)
-                .map_err(|e| PipelineError::Stage { stage: "render", detail: e.to_string() })?;
+            write_tiff(&path, &volume, scene.effects.bits).map_err(PipelineError::Render)?;
             outputs.push(path);
             bar.inc(1);
         }
