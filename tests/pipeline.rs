@@ -460,7 +460,7 @@ fn a_warning_is_shown_once_with_the_cycles_it_concerns() {
     let dir = tmp("grouped");
     // Every cycle below the threshold: one warning line naming all of them, not one per cycle; no
     // cycle-level line for the routine counts (ghosts, duplicates), which go to cycles.csv.
-    let file = experiment(&dir, "strict", "[checks]\nmin_particles = 1000\n");
+    let file = experiment(&dir, "strict", "[checks]\nmin_particles = 1000\nmin_cnr = 1000.0\n");
     let out = run_ok(&["run", s(&file), "--out", s(&dir.join("strict"))]);
     let err = String::from_utf8_lossy(&out.stderr);
     let lines: Vec<&str> =
@@ -470,6 +470,14 @@ fn a_warning_is_shown_once_with_the_cycles_it_concerns() {
     assert_eq!(lines.len(), 1, "{err}");
     assert!(lines[0].contains(&want) && lines[0].contains("checks.min_particles = 1000"), "{err}");
     assert!(!err.contains("ghosts") && !err.contains("duplicate"), "{err}");
+    // A second kind (low contrast) is its own single line.
+    let low: Vec<&str> =
+        err.lines().filter(|l| l.contains("warning") && l.contains("low contrast")).collect();
+    assert_eq!(low.len(), 1, "{err}");
+    assert!(
+        low[0].contains(&format!("{CYCLES} cycles (")) && low[0].contains("checks.min_cnr = 1000"),
+        "{err}"
+    );
     let csv = fs::read_to_string(dir.join("strict/cycles.csv")).unwrap();
     assert!(csv.starts_with(
         "cycle,frame,file,status,n_small,n_large,cnr,rms_residual,low_confidence,ghosts,duplicates,warnings\n"
