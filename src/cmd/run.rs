@@ -5,7 +5,7 @@ use super::Global;
 use anyhow::Result;
 use rims::pipeline::config::Pipeline;
 use rims::pipeline::shard::Shard;
-use rims::pipeline::{RunOptions, StageRun, run as run_pipeline};
+use rims::pipeline::{RunOptions, Stage, StageRun, run as run_pipeline};
 use std::path::PathBuf;
 
 /// Run a pipeline: render (demo) → locate → link → profiles → statistics → fit → figures → report.
@@ -57,7 +57,7 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
             s.cycles
         ));
     }
-    let secs = |name: &str| s.seconds.iter().find(|(n, _)| n == name).map_or(0.0, |(_, t)| *t);
+    let secs = |stage: Stage| s.seconds.iter().find(|(n, _)| *n == stage).map_or(0.0, |(_, t)| *t);
     let shard = s.shard.as_ref().map(|x| format!(" (shard {x})")).unwrap_or_default();
     g.say(format!(
         "{} cycles{shard}: {} located, {} from the cache, {} merged from shards, {} bad",
@@ -70,9 +70,9 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
     if !s.located.is_empty() {
         g.say(format!(
             "locate: {:.2} s for {} cycles ({:.2} s/cycle), {} at a time (≈ {:.0} MiB each)",
-            secs("locate"),
+            secs(Stage::Locate),
             s.located.len(),
-            secs("locate") / s.located.len() as f64,
+            secs(Stage::Locate) / s.located.len() as f64,
             s.in_flight,
             s.bytes_per_cycle / 1048576.0
         ));
@@ -94,10 +94,10 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
             "{} spheres; report {} ({:.2} s in all)",
             s.particles,
             s.out.join("report.md").display(),
-            secs("total")
+            s.total_seconds
         ));
     } else {
-        g.say(format!("shard done in {:.2} s; caches in {}", secs("total"), s.out.join("cache").display()));
+        g.say(format!("shard done in {:.2} s; caches in {}", s.total_seconds, s.out.join("cache").display()));
     }
     Ok(())
 }

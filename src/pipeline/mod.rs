@@ -31,7 +31,16 @@ pub mod config;
 pub mod report;
 pub mod shard;
 
+mod orient;
+mod output;
+mod scheduler;
 pub mod stages;
+
+pub use orient::orient_and_crop;
+pub use output::{Manifest, manifest};
+use output::{claim_output, sweep_temporaries};
+pub use scheduler::cycles_in_flight;
+use scheduler::{Job, cycle_key, locate_stage};
 
 use crate::fields::{FieldError, profiles as compute_profiles};
 use crate::io::atomic::write_atomic_bytes;
@@ -133,6 +142,55 @@ pub struct RunOptions {
     pub merge: Vec<PathBuf>,
 }
 
+/// The stages of a run, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    Render,
+    Locate,
+    Positions,
+    Link,
+    Profiles,
+    Stats,
+    Fit,
+    Figures,
+    Report,
+}
+
+impl Stage {
+    /// Every stage after locate, in order.
+    pub const AFTER_LOCATE: [Stage; 7] = [
+        Stage::Positions,
+        Stage::Link,
+        Stage::Profiles,
+        Stage::Stats,
+        Stage::Fit,
+        Stage::Figures,
+        Stage::Report,
+    ];
+
+    /// Its name in reports, `run.json` and the stage cache's file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Render => "render",
+            Stage::Locate => "locate",
+            Stage::Positions => "positions",
+            Stage::Link => "link",
+            Stage::Profiles => "profiles",
+            Stage::Stats => "stats",
+            Stage::Fit => "fit",
+            Stage::Figures => "figures",
+            Stage::Report => "report",
+        }
+    }
+}
+
+impl std::fmt::Display for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.name())
+    }
+}
+
 /// What a stage did in this run.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -168,363 +226,11 @@ pub struct RunSummary {
     pub in_flight: usize,
     pub bytes_per_cycle: f64,
     pub particles: usize,
-    pub stages: Vec<(String, StageRun)>,
+    pub stages: Vec<(Stage, StageRun)>,
     pub warnings: Vec<String>,
-    pub seconds: Vec<(String, f64)>,
-}
-
-/// The manifest: who owns an output folder.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Manifest {
-    pub format: String,
-    pub name: String,
-    pub input: String,
-    pub identity: String,
-    pub rims_version: String,
-}
-
-const MANIFEST_FORMAT: &str = "rims pipeline output 1";
-
-/// The manifest of `p`: name and input define the identity (settings may change between runs;
-/// that recomputes stages but is still the same experiment).
-pub fn manifest(p: &Pipeline) -> Manifest {
-    let input = match &p.source {
-        Source::Folder { folder, .. } => {
-            let abs = std::fs::canonicalize(folder).unwrap_or_else(|_| folder.clone());
-            format!("folder {}", abs.display())
-        }
-        Source::Demo(_) => "demo (rendered on the fly)".to_string(),
-    };
-    Manifest {
-        format: MANIFEST_FORMAT.into(),
-        name: p.raw.name.clone(),
-        identity: key_of(&[&p.raw.name, &input]),
-        input,
-        rims_version: VERSION.into(),
-    }
-}
-
-/// Check that `dir` is new, empty, or ours, writing nothing.
-fn check_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), PipelineError> {
-    let path = dir.join("manifest.json");
-    match std::fs::read(&path) {
-        Ok(bytes) => {
-            let found: Option<Manifest> = serde_json::from_slice(&bytes).ok();
-            let same = found.as_ref().is_some_and(|f| f.identity == m.identity);
-            if !same && !force {
-                let found = found
-                    .map_or("unreadable manifest".to_string(), |f| format!("{:?} on {}", f.name, f.input));
-                return Err(PipelineError::Foreign {
-                    dir: dir.to_path_buf(),
-                    found,
-                    expected: format!("{:?} on {}", m.name, m.input),
-                });
-            }
-        }
-        Err(_) => {
-            // Hidden entries are ignored: a concurrent shard's manifest being written is one.
-            let non_empty = std::fs::read_dir(dir)
-                .map(|d| d.flatten().any(|e| !e.file_name().to_string_lossy().starts_with('.')))
-                .unwrap_or(false);
-            if non_empty && !force {
-                return Err(PipelineError::NotOutputFolder { dir: dir.to_path_buf() });
-            }
-        }
-    }
-    Ok(())
-}
-
-/// Claim `dir` for `m`: checked, locked for this run (see [`lock_output`]), checked again under the
-/// lock (another pipeline may have claimed it in between), then the manifest (re)written.
-fn claim_output(dir: &Path, m: &Manifest, force: bool, shared: bool) -> Result<std::fs::File, PipelineError> {
-    check_output(dir, m, force)?;
-    let lock = lock_output(dir, shared)?;
-    check_output(dir, m, force)?;
-    let path = dir.join("manifest.json");
-    let text = serde_json::to_vec_pretty(m).unwrap_or_default();
-    write_atomic_bytes(&path, &text).map_err(write_err(&path))?;
-    Ok(lock)
-}
-
-/// Hold the output folder for this run: an exclusive lock for a whole run, a shared one for a shard
-/// (the shards of one job array write into one folder together, a whole run never beside them).
-/// The lock file says who holds it; the lock goes with the process, however it ends.
-fn lock_output(dir: &Path, shared: bool) -> Result<std::fs::File, PipelineError> {
-    std::fs::create_dir_all(dir).map_err(write_err(dir))?;
-    let path = dir.join(".lock");
-    let file = std::fs::OpenOptions::new()
-        .read(true)
-        .write(true)
-        .create(true)
-        .truncate(false)
-        .open(&path)
-        .map_err(write_err(&path))?;
-    let taken = if shared { file.try_lock_shared() } else { file.try_lock() };
-    match taken {
-        Ok(()) => {
-            let me = format!(
-                "rims run{}, process {}, started {} s after the epoch",
-                if shared { " shard" } else { "" },
-                std::process::id(),
-                std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
-            );
-            // Shards share the file: the last one's note is kept.
-            let _ = file.set_len(0);
-            let _ = std::io::Write::write_all(&mut &file, me.as_bytes());
-            Ok(file)
-        }
-        Err(std::fs::TryLockError::WouldBlock) => {
-            let holder = std::fs::read_to_string(&path).ok().filter(|t| !t.trim().is_empty());
-            Err(PipelineError::Busy {
-                dir: dir.to_path_buf(),
-                holder: holder.unwrap_or_else(|| "unknown process".into()),
-            })
-        }
-        // Some network file systems (NFS without a lock daemon) refuse locks outright: the folder
-        // is then used unprotected, as before locks existed, rather than not at all.
-        Err(std::fs::TryLockError::Error(_)) => Ok(file),
-    }
-}
-
-/// Remove the temporary files (`.NAME.tmp-PID`, see `io::atomic`) a killed run left in the output
-/// folder's own sub-folders. Only for a whole run: shards of a job array may be writing theirs.
-fn sweep_temporaries(out: &Path) {
-    let own = format!(".tmp-{}", std::process::id());
-    for dir in ["", "stats", "figures", "cache/locate", "cache/stages", "demo", "demo/scans"] {
-        let Ok(entries) = std::fs::read_dir(out.join(dir)) else { continue };
-        for e in entries.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if name.starts_with('.') && name.contains(".tmp-") && !name.ends_with(&own) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-    }
-}
-
-/// Mirror the axes the pipeline file names and crop to the box interior.
-pub fn orient_and_crop(volume: Volume, p: &Pipeline) -> Result<Volume, String> {
-    let voxel = volume.voxel;
-    let mut data = volume.data;
-    for axis in &p.flip {
-        let ax = match axis {
-            Axis::Y => 0,
-            Axis::Z => 1,
-            Axis::X => 2,
-        };
-        data.invert_axis(ndarray::Axis(ax));
-    }
-    let (ny, nz, nx) = data.dim();
-    let [x0, y0, z0] = p.origin;
-    let [lx, ly, lz] = p.box_mm.xyz();
-    let span = |o: f64, l: f64, d: f64, n: usize, axis: &str| -> Result<(usize, usize), String> {
-        let a = (o / d).round() as usize;
-        let b = ((o + l) / d).round() as usize;
-        if b > n || b <= a {
-            return Err(format!(
-                "geometry.origin + geometry.box along {axis} ({o} + {l} mm) exceeds the stack ({:.3} mm = {n} voxels of {d} mm)",
-                n as f64 * d
-            ));
-        }
-        Ok((a, b))
-    };
-    let (i0, i1) = span(x0, lx, voxel.dx(), nx, "x")?;
-    let (j0, j1) = span(y0, ly, voxel.dy(), ny, "y")?;
-    let (h0, h1) = span(z0, lz, voxel.dz(), nz, "z")?;
-    // Heights count from the bottom row; rows from the top.
-    let (k0, k1) = (nz - h1, nz - h0);
-    let whole = (i0, i1, j0, j1, k0, k1) == (0, nx, 0, ny, 0, nz);
-    let data = if whole && p.flip.is_empty() {
-        data
-    } else {
-        data.slice(ndarray::s![j0..j1, k0..k1, i0..i1]).as_standard_layout().into_owned()
-    };
-    Ok(Volume::new(data, voxel))
-}
-
-/// One cycle to locate.
-#[derive(Debug, Clone)]
-struct Job {
-    cycle: CyclePath,
-    key: String,
-}
-
-/// The key of one cycle: its input's identity and every setting that affects locate. A rendered
-/// demo stack is identified by the render key instead of its mtime: rendering is deterministic, so
-/// shards that each render their own copy still agree on the keys.
-fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, PipelineError> {
-    let id = match &p.source {
-        Source::Demo(_) => {
-            let name = cycle.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            format!("{name} rendered under {}", stages::render_key(p))
-        }
-        Source::Folder { .. } => json(
-            &cache::identity(cycle)
-                .map_err(|source| PipelineError::Read { path: cycle.path.clone(), source })?,
-        ),
-    };
-    let g = &p.raw.geometry;
-    let settings = json(&(&p.voxel.map(|v| v.xyz()), &g.flip, &g.origin, &g.box_mm, &g.diameters));
-    // The validated settings (diameters and preprocessing are in them, skipped by serde: added here).
-    Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.locate.preprocess), &json(&p.locate)]))
-}
-
-enum Failure {
-    Bad(String),
-    Fatal(PipelineError),
-}
-
-fn read_cycle(job: &Job, p: &Pipeline) -> Result<Volume, Failure> {
-    let volume = read_volume(&job.cycle.path, p.voxel).map_err(|e| Failure::Bad(e.to_string()))?;
-    orient_and_crop(volume, p).map_err(Failure::Bad)
-}
-
-fn locate_one(job: &Job, volume: Volume, locator: &Locator, dir: &Path) -> Result<CycleRecord, Failure> {
-    let result = match locator.locate(volume, &ProgressBar::hidden()) {
-        Ok(r) => r,
-        Err(e @ (LocateError::GridMismatch { .. } | LocateError::Preprocess(_))) => {
-            return Err(Failure::Bad(e.to_string()));
-        }
-        Err(source) => {
-            return Err(Failure::Fatal(PipelineError::Locate { path: job.cycle.path.clone(), source }));
-        }
-    };
-    let r = &result.report;
-    let record = CycleRecord {
-        cycle: job.cycle.cycle,
-        key: job.key.clone(),
-        file: job.cycle.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        csv_hash: String::new(),
-        count: r.count,
-        cnr: r.preprocess.cnr,
-        rms_residual: r.refine.rms_residual,
-        fitted_diameters: r.fitted_diameters,
-        fitted_psf: r.fitted_psf,
-        diameter_spread: r.diameter_spread,
-        low_confidence: r.low_confidence,
-        flattened: r.preprocess.flattened,
-        destreaked: r.preprocess.destreaked,
-        warnings: r.warnings.clone(),
-        dropped: r.dropped,
-    };
-    cache::store_cycle(dir, record, &result.particles).map_err(|e| Failure::Fatal(e.into()))
-}
-
-/// Cycles located at once: as many as the memory budget holds (at least one, at most the threads).
-pub fn cycles_in_flight(budget_bytes: f64, voxels: usize, threads: usize) -> (usize, f64) {
-    let bytes = voxels as f64 * BYTES_PER_VOXEL;
-    let k = (budget_bytes / bytes).floor().clamp(1.0, threads.max(1) as f64) as usize;
-    (k, bytes)
-}
-
-/// What the locate stage did.
-struct Located {
-    records: Vec<CycleRecord>,
-    located: Vec<u64>,
-    reused: Vec<u64>,
-    bad: Vec<BadCycle>,
-    in_flight: usize,
-    bytes_per_cycle: f64,
-}
-
-fn bad_cycle(p: &Pipeline, job: &Job, reason: String) -> Result<BadCycle, PipelineError> {
-    match p.raw.on_bad_cycle {
-        OnBadCycle::Skip => Ok(BadCycle { cycle: job.cycle.cycle, path: job.cycle.path.clone(), reason }),
-        OnBadCycle::Fail => {
-            Err(PipelineError::BadCycle { path: job.cycle.path.clone(), cycle: job.cycle.cycle, reason })
-        }
-    }
-}
-
-/// Locate stage: every job whose cache is missing or stale, `k` cycles at a time, one shared Locator.
-fn locate_stage(p: &Pipeline, jobs: &[Job], dir: &Path, bar: &ProgressBar) -> Result<Located, PipelineError> {
-    let mut records = Vec::new();
-    let mut reused = Vec::new();
-    let mut todo = Vec::new();
-    for job in jobs {
-        match cache::load_record(dir, job.cycle.cycle, &job.key) {
-            Some(r) => {
-                reused.push(r.cycle);
-                records.push(r);
-            }
-            None => todo.push(job),
-        }
-    }
-    bar.set_length(todo.len() as u64);
-    let mut bad = Vec::new();
-    // The first readable cycle (in cycle order, so the choice is deterministic) fixes the grid.
-    let mut first: Option<(usize, Volume)> = None;
-    for (n, job) in todo.iter().enumerate() {
-        match read_cycle(job, p) {
-            Ok(v) => {
-                first = Some((n, v));
-                break;
-            }
-            Err(Failure::Bad(reason)) => {
-                bad.push(bad_cycle(p, job, reason)?);
-                bar.inc(1);
-            }
-            Err(Failure::Fatal(e)) => return Err(e),
-        }
-    }
-    let Some((start, volume)) = first else {
-        return Ok(Located { records, located: Vec::new(), reused, bad, in_flight: 0, bytes_per_cycle: 0.0 });
-    };
-    let locator = Locator::new(volume.grid(), p.locate)
-        .map_err(|source| PipelineError::Locate { path: todo[start].cycle.path.clone(), source })?;
-    let (k, bytes) = cycles_in_flight(p.memory_bytes, volume.len(), rayon::current_num_threads());
-    let rest = &todo[start..];
-    let pending = Mutex::new(Some(volume));
-    let next = AtomicUsize::new(0);
-    let stop = AtomicBool::new(false);
-    let results: Mutex<Vec<(usize, Result<CycleRecord, Failure>)>> = Mutex::new(Vec::new());
-    std::thread::scope(|s| {
-        for _ in 0..k {
-            s.spawn(|| {
-                loop {
-                    if stop.load(Ordering::Relaxed) {
-                        break;
-                    }
-                    let n = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(job) = rest.get(n) else { break };
-                    let pre = if n == 0 {
-                        pending.lock().unwrap_or_else(PoisonError::into_inner).take()
-                    } else {
-                        None
-                    };
-                    let out = match pre.map_or_else(|| read_cycle(job, p), Ok) {
-                        Ok(v) => locate_one(job, v, &locator, dir),
-                        Err(f) => Err(f),
-                    };
-                    let fatal = match &out {
-                        Err(Failure::Fatal(_)) => true,
-                        Err(Failure::Bad(_)) => p.raw.on_bad_cycle == OnBadCycle::Fail,
-                        Ok(_) => false,
-                    };
-                    if fatal {
-                        stop.store(true, Ordering::Relaxed);
-                    }
-                    results.lock().unwrap_or_else(PoisonError::into_inner).push((n, out));
-                    bar.inc(1);
-                }
-            });
-        }
-    });
-    let mut results = results.into_inner().unwrap_or_else(PoisonError::into_inner);
-    results.sort_by_key(|(n, _)| *n);
-    let mut located = Vec::new();
-    for (n, out) in results {
-        match out {
-            Ok(r) => {
-                located.push(r.cycle);
-                records.push(r);
-            }
-            Err(Failure::Bad(reason)) => bad.push(bad_cycle(p, rest[n], reason)?),
-            Err(Failure::Fatal(e)) => return Err(e),
-        }
-    }
-    records.sort_by_key(|r| r.cycle);
-    bad.sort_by_key(|b| b.cycle);
-    Ok(Located { records, located, reused, bad, in_flight: k, bytes_per_cycle: bytes })
+    pub seconds: Vec<(Stage, f64)>,
+    /// Wall time of the whole run.
+    pub total_seconds: f64,
 }
 
 /// The experiment's cycles in order, with the gaps in the numbering as bad cycles.
@@ -558,10 +264,11 @@ fn list_input(p: &Pipeline, folder: &Path) -> Result<(Vec<CyclePath>, Vec<BadCyc
 /// A whole-experiment stage: skip if done under `key`, else forget the old state, compute, mark.
 pub(crate) fn stage<T: Serialize + for<'de> Deserialize<'de>>(
     dir: &Path,
-    name: &str,
+    stage: Stage,
     key: &str,
     compute: impl FnOnce() -> Result<(Vec<PathBuf>, T), PipelineError>,
 ) -> Result<(StageRun, T), PipelineError> {
+    let name = stage.name();
     if cache::stage_done(dir, name, key)
         && let Some(summary) = read_summary(dir, name)
     {
@@ -630,8 +337,8 @@ pub fn run(
             let b = bar("render", 0);
             let (run, folder) = stages::render_demo(p, out, &stages_dir, &b)?;
             b.finish_and_clear();
-            stage_runs.push(("render".to_string(), run));
-            seconds.push(("render".to_string(), t.elapsed().as_secs_f64()));
+            stage_runs.push((Stage::Render, run));
+            seconds.push((Stage::Render, t.elapsed().as_secs_f64()));
             list_input(p, &folder)?
         }
     };
@@ -679,9 +386,9 @@ pub fn run(
     let b = bar("locate", jobs.len() as u64);
     let located = locate_stage(p, &jobs, &loc_dir, &b)?;
     b.finish_and_clear();
-    seconds.push(("locate".to_string(), t.elapsed().as_secs_f64()));
+    seconds.push((Stage::Locate, t.elapsed().as_secs_f64()));
     stage_runs.push((
-        "locate".into(),
+        Stage::Locate,
         if located.located.is_empty() { StageRun::Cached } else { StageRun::Computed },
     ));
     let mut bad = located.bad.clone();
@@ -701,13 +408,14 @@ pub fn run(
         stages: stage_runs,
         warnings: Vec::new(),
         seconds,
+        total_seconds: 0.0,
     };
     if let Some(s) = opts.shard {
         let why = format!("shard {s} locates only; merge with `rims run --merge`");
-        for name in ["positions", "link", "profiles", "stats", "fit", "figures", "report"] {
-            summary.stages.push((name.into(), StageRun::NotRun(why.clone())));
+        for name in Stage::AFTER_LOCATE {
+            summary.stages.push((name, StageRun::NotRun(why.clone())));
         }
-        summary.seconds.push(("total".into(), t0.elapsed().as_secs_f64()));
+        summary.total_seconds = t0.elapsed().as_secs_f64();
         let path = out.join(format!("run-shard-{}-of-{}.json", s.index, s.count));
         write_atomic_bytes(&path, &serde_json::to_vec_pretty(&summary).unwrap_or_default())
             .map_err(write_err(&path))?;
@@ -735,20 +443,20 @@ pub fn run(
     let cycle_keys: Vec<String> = located.records.iter().map(|r| format!("{}:{}", r.cycle, r.key)).collect();
     let pos_key = key_of(&["positions", &first_cycle.to_string(), &cycle_keys.join(",")]);
     let pos_path = out.join("positions.csv");
-    let (run, ()) = stage(&stages_dir, "positions", &pos_key, || {
+    let (run, ()) = stage(&stages_dir, Stage::Positions, &pos_key, || {
         write_positions(&pos_path, &positions)?;
         Ok((vec![pos_path.clone()], ()))
     })?;
-    summary.stages.push(("positions".into(), run));
+    summary.stages.push((Stage::Positions, run));
 
     // Link. Later stages read the tracks back from disk, so a resumed run sees the same bytes.
     let link_key = key_of(&["link", &pos_key, &json(&p.link)]);
     let tracks_path = out.join("tracks.csv");
     let t = Instant::now();
     let (run, link) =
-        stage(&stages_dir, "link", &link_key, || stages::link(p, &positions, &tracks_path, bar))?;
-    summary.stages.push(("link".into(), run));
-    summary.seconds.push(("link".into(), t.elapsed().as_secs_f64()));
+        stage(&stages_dir, Stage::Link, &link_key, || stages::link(p, &positions, &tracks_path, bar))?;
+    summary.stages.push((Stage::Link, run));
+    summary.seconds.push((Stage::Link, t.elapsed().as_secs_f64()));
     let tracks = read_tracks(&tracks_path)?;
     let (tracks, tracks_key) = (&tracks, link_key.clone());
 
@@ -756,21 +464,21 @@ pub fn run(
     let prof_key = key_of(&["profiles", &pos_key, &json(&p.profiles)]);
     let prof_path = out.join("profiles.csv");
     let t = Instant::now();
-    let (run, ()) = stage(&stages_dir, "profiles", &prof_key, || {
+    let (run, ()) = stage(&stages_dir, Stage::Profiles, &prof_key, || {
         let b = bar("profiles", positions.n_frames() as u64);
         let table = compute_profiles(&positions, &p.profiles, &b)?;
         b.finish_and_clear();
         write_profiles(&prof_path, &table)?;
         Ok((vec![prof_path.clone()], ()))
     })?;
-    summary.stages.push(("profiles".into(), run));
-    summary.seconds.push(("profiles".into(), t.elapsed().as_secs_f64()));
+    summary.stages.push((Stage::Profiles, run));
+    summary.seconds.push((Stage::Profiles, t.elapsed().as_secs_f64()));
 
     // Statistics.
     let stats_key = key_of(&["stats", &tracks_key, &json(&p.stats)]);
     let stats_dir = out.join("stats");
     let t = Instant::now();
-    let (run, stats) = stage(&stages_dir, "stats", &stats_key, || {
+    let (run, stats) = stage(&stages_dir, Stage::Stats, &stats_key, || {
         let b = bar("stats", tracks.n_frames() as u64);
         let r = compute_stats(tracks, &p.stats, &b)?;
         b.finish_and_clear();
@@ -792,34 +500,34 @@ pub fn run(
         };
         Ok((files, summary))
     })?;
-    summary.stages.push(("stats".into(), run));
-    summary.seconds.push(("stats".into(), t.elapsed().as_secs_f64()));
+    summary.stages.push((Stage::Stats, run));
+    summary.seconds.push((Stage::Stats, t.elapsed().as_secs_f64()));
 
     // Fit.
     let fit_key = key_of(&["fit", &prof_key, &json(&p.fit)]);
     let t = Instant::now();
-    let (run, fit) = stage(&stages_dir, "fit", &fit_key, || {
+    let (run, fit) = stage(&stages_dir, Stage::Fit, &fit_key, || {
         let table = read_profiles(&prof_path)?;
         stages::fit(p, &table, &out.join("fit.json"), bar)
     })?;
-    summary.stages.push(("fit".into(), run));
-    summary.seconds.push(("fit".into(), t.elapsed().as_secs_f64()));
+    summary.stages.push((Stage::Fit, run));
+    summary.seconds.push((Stage::Fit, t.elapsed().as_secs_f64()));
 
     // Figures.
     let fig_key = key_of(&["figures", &prof_key, &stats_key, &fit_key, &json(&p.raw.figures)]);
     let t = Instant::now();
     let figures = if p.raw.figures.enabled {
-        let (run, figs) = stage(&stages_dir, "figures", &fig_key, || {
+        let (run, figs) = stage(&stages_dir, Stage::Figures, &fig_key, || {
             let table = read_profiles(&prof_path)?;
             stages::figures(p, &table, tracks, &fit, out)
         })?;
-        summary.stages.push(("figures".into(), run));
+        summary.stages.push((Stage::Figures, run));
         figs
     } else {
-        summary.stages.push(("figures".into(), StageRun::NotRun("figures.enabled = false".into())));
+        summary.stages.push((Stage::Figures, StageRun::NotRun("figures.enabled = false".into())));
         stages::Figures::default()
     };
-    summary.seconds.push(("figures".into(), t.elapsed().as_secs_f64()));
+    summary.seconds.push((Stage::Figures, t.elapsed().as_secs_f64()));
 
     // Report (always rewritten; it depends only on cached, deterministic data).
     let rep = report::ReportInput {
@@ -843,8 +551,8 @@ pub fn run(
         ));
     }
     report::write(out, &rep)?;
-    summary.stages.push(("report".into(), StageRun::Computed));
-    summary.seconds.push(("total".into(), t0.elapsed().as_secs_f64()));
+    summary.stages.push((Stage::Report, StageRun::Computed));
+    summary.total_seconds = t0.elapsed().as_secs_f64();
     let path = out.join("run.json");
     write_atomic_bytes(&path, &serde_json::to_vec_pretty(&summary).unwrap_or_default())
         .map_err(write_err(&path))?;

@@ -18,7 +18,7 @@ pub struct ReportInput<'a> {
     pub records: &'a [CycleRecord],
     pub bad: &'a [BadCycle],
     pub first_cycle: u64,
-    pub stages: &'a [(String, StageRun)],
+    pub stages: &'a [(super::Stage, StageRun)],
     pub stats: &'a StatsSummary,
     pub link: &'a LinkSummary,
     pub fit: &'a FitSummary,
@@ -297,7 +297,7 @@ pub fn markdown(r: &ReportInput) -> String {
             }
         }
         (None, None) => {
-            let why = match r.stages.iter().find(|(n, _)| n == "fit") {
+            let why = match r.stages.iter().find(|(n, _)| *n == super::Stage::Fit) {
                 Some((_, StageRun::NotRun(w))) => w.clone(),
                 _ => "no model".into(),
             };

@@ -43,7 +43,7 @@ pub fn render_demo(
     let dir = out.join("demo");
     let scans = dir.join("scans");
     let key = render_key(p);
-    let (run, ()) = stage(stages_dir, "render", &key, || {
+    let (run, ()) = stage(stages_dir, super::Stage::Render, &key, || {
         let voxel = p.voxel.ok_or_else(|| PipelineError::Stage {
             stage: "render",
             detail: "geometry.voxel is needed for [demo]".into(),
@@ -76,7 +76,9 @@ pub fn render_key(p: &Pipeline) -> String {
         Source::Demo(d) => json(d),
         Source::Folder { .. } => String::new(),
     };
-    key_of(&["render", super::VERSION, &demo, &json(&p.raw.geometry), &json(p.fit.params())])
+    // The file names are part of what the stage wrote: a change of naming renders again.
+    let names = crate::io::experiment::cycle_file_name(0);
+    key_of(&["render", super::VERSION, &demo, &json(&p.raw.geometry), &json(p.fit.params()), &names])
 }
 
 /// What linking found.

@@ -1,0 +1,201 @@
+//! The locate scheduler: one job per cycle, keyed by its input and every setting that affects
+//! locate; as many cycles in flight as the memory budget holds, one shared `Locator`; each cycle's
+//! positions and record cached atomically, bad cycles recorded with their reason.
+
+use super::*;
+
+/// One cycle to locate.
+#[derive(Debug, Clone)]
+pub(super) struct Job {
+    pub(super) cycle: CyclePath,
+    pub(super) key: String,
+}
+
+/// The key of one cycle: its input's identity and every setting that affects locate. A rendered
+/// demo stack is identified by the render key instead of its mtime: rendering is deterministic, so
+/// shards that each render their own copy still agree on the keys.
+pub(super) fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, PipelineError> {
+    let id = match &p.source {
+        Source::Demo(_) => {
+            let name = cycle.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            format!("{name} rendered under {}", stages::render_key(p))
+        }
+        Source::Folder { .. } => json(
+            &cache::identity(cycle)
+                .map_err(|source| PipelineError::Read { path: cycle.path.clone(), source })?,
+        ),
+    };
+    let g = &p.raw.geometry;
+    let settings = json(&(&p.voxel.map(|v| v.xyz()), &g.flip, &g.origin, &g.box_mm, &g.diameters));
+    // The validated settings (diameters and preprocessing are in them, skipped by serde: added here).
+    Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.locate.preprocess), &json(&p.locate)]))
+}
+
+pub(super) enum Failure {
+    Bad(String),
+    Fatal(PipelineError),
+}
+
+pub(super) fn read_cycle(job: &Job, p: &Pipeline) -> Result<Volume, Failure> {
+    let volume = read_volume(&job.cycle.path, p.voxel).map_err(|e| Failure::Bad(e.to_string()))?;
+    orient_and_crop(volume, p).map_err(Failure::Bad)
+}
+
+pub(super) fn locate_one(
+    job: &Job,
+    volume: Volume,
+    locator: &Locator,
+    dir: &Path,
+) -> Result<CycleRecord, Failure> {
+    let result = match locator.locate(volume, &ProgressBar::hidden()) {
+        Ok(r) => r,
+        Err(e @ (LocateError::GridMismatch { .. } | LocateError::Preprocess(_))) => {
+            return Err(Failure::Bad(e.to_string()));
+        }
+        Err(source) => {
+            return Err(Failure::Fatal(PipelineError::Locate { path: job.cycle.path.clone(), source }));
+        }
+    };
+    let r = &result.report;
+    let record = CycleRecord {
+        cycle: job.cycle.cycle,
+        key: job.key.clone(),
+        file: job.cycle.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        csv_hash: String::new(),
+        count: r.count,
+        cnr: r.preprocess.cnr,
+        rms_residual: r.refine.rms_residual,
+        fitted_diameters: r.fitted_diameters,
+        fitted_psf: r.fitted_psf,
+        diameter_spread: r.diameter_spread,
+        low_confidence: r.low_confidence,
+        flattened: r.preprocess.flattened,
+        destreaked: r.preprocess.destreaked,
+        warnings: r.warnings.clone(),
+        dropped: r.dropped,
+    };
+    cache::store_cycle(dir, record, &result.particles).map_err(|e| Failure::Fatal(e.into()))
+}
+
+/// Cycles located at once: as many as the memory budget holds (at least one, at most the threads).
+pub fn cycles_in_flight(budget_bytes: f64, voxels: usize, threads: usize) -> (usize, f64) {
+    let bytes = voxels as f64 * BYTES_PER_VOXEL;
+    let k = (budget_bytes / bytes).floor().clamp(1.0, threads.max(1) as f64) as usize;
+    (k, bytes)
+}
+
+/// What the locate stage did.
+pub(super) struct Located {
+    pub(super) records: Vec<CycleRecord>,
+    pub(super) located: Vec<u64>,
+    pub(super) reused: Vec<u64>,
+    pub(super) bad: Vec<BadCycle>,
+    pub(super) in_flight: usize,
+    pub(super) bytes_per_cycle: f64,
+}
+
+pub(super) fn bad_cycle(p: &Pipeline, job: &Job, reason: String) -> Result<BadCycle, PipelineError> {
+    match p.raw.on_bad_cycle {
+        OnBadCycle::Skip => Ok(BadCycle { cycle: job.cycle.cycle, path: job.cycle.path.clone(), reason }),
+        OnBadCycle::Fail => {
+            Err(PipelineError::BadCycle { path: job.cycle.path.clone(), cycle: job.cycle.cycle, reason })
+        }
+    }
+}
+
+/// Locate stage: every job whose cache is missing or stale, `k` cycles at a time, one shared Locator.
+pub(super) fn locate_stage(
+    p: &Pipeline,
+    jobs: &[Job],
+    dir: &Path,
+    bar: &ProgressBar,
+) -> Result<Located, PipelineError> {
+    let mut records = Vec::new();
+    let mut reused = Vec::new();
+    let mut todo = Vec::new();
+    for job in jobs {
+        match cache::load_record(dir, job.cycle.cycle, &job.key) {
+            Some(r) => {
+                reused.push(r.cycle);
+                records.push(r);
+            }
+            None => todo.push(job),
+        }
+    }
+    bar.set_length(todo.len() as u64);
+    let mut bad = Vec::new();
+    // The first readable cycle (in cycle order, so the choice is deterministic) fixes the grid.
+    let mut first: Option<(usize, Volume)> = None;
+    for (n, job) in todo.iter().enumerate() {
+        match read_cycle(job, p) {
+            Ok(v) => {
+                first = Some((n, v));
+                break;
+            }
+            Err(Failure::Bad(reason)) => {
+                bad.push(bad_cycle(p, job, reason)?);
+                bar.inc(1);
+            }
+            Err(Failure::Fatal(e)) => return Err(e),
+        }
+    }
+    let Some((start, volume)) = first else {
+        return Ok(Located { records, located: Vec::new(), reused, bad, in_flight: 0, bytes_per_cycle: 0.0 });
+    };
+    let locator = Locator::new(volume.grid(), p.locate)
+        .map_err(|source| PipelineError::Locate { path: todo[start].cycle.path.clone(), source })?;
+    let (k, bytes) = cycles_in_flight(p.memory_bytes, volume.len(), rayon::current_num_threads());
+    let rest = &todo[start..];
+    let pending = Mutex::new(Some(volume));
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    let results: Mutex<Vec<(usize, Result<CycleRecord, Failure>)>> = Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for _ in 0..k {
+            s.spawn(|| {
+                loop {
+                    if stop.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let n = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(job) = rest.get(n) else { break };
+                    let pre = if n == 0 {
+                        pending.lock().unwrap_or_else(PoisonError::into_inner).take()
+                    } else {
+                        None
+                    };
+                    let out = match pre.map_or_else(|| read_cycle(job, p), Ok) {
+                        Ok(v) => locate_one(job, v, &locator, dir),
+                        Err(f) => Err(f),
+                    };
+                    let fatal = match &out {
+                        Err(Failure::Fatal(_)) => true,
+                        Err(Failure::Bad(_)) => p.raw.on_bad_cycle == OnBadCycle::Fail,
+                        Ok(_) => false,
+                    };
+                    if fatal {
+                        stop.store(true, Ordering::Relaxed);
+                    }
+                    results.lock().unwrap_or_else(PoisonError::into_inner).push((n, out));
+                    bar.inc(1);
+                }
+            });
+        }
+    });
+    let mut results = results.into_inner().unwrap_or_else(PoisonError::into_inner);
+    results.sort_by_key(|(n, _)| *n);
+    let mut located = Vec::new();
+    for (n, out) in results {
+        match out {
+            Ok(r) => {
+                located.push(r.cycle);
+                records.push(r);
+            }
+            Err(Failure::Bad(reason)) => bad.push(bad_cycle(p, rest[n], reason)?),
+            Err(Failure::Fatal(e)) => return Err(e),
+        }
+    }
+    records.sort_by_key(|r| r.cycle);
+    bad.sort_by_key(|b| b.cycle);
+    Ok(Located { records, located, reused, bad, in_flight: k, bytes_per_cycle: bytes })
+}
