@@ -237,3 +237,12 @@ def test_ctrl_c_interrupts_a_long_call(tmp_path):
     word, seconds = r.stdout.split()
     assert word == "interrupted", r.stdout + r.stderr
     assert float(seconds) < 1.5, r.stdout
+
+
+def test_render_writes_the_cli_bytes(tmp_path):
+    run_cli("render", tmp_path / "cli", "--box", "12,12,14", "--voxel", "0.25,0.25,0.25", "--diameters", "2,3.2", "--phi", "0.5", "--seed", "4")
+    stack, truth = rims.render(box=(12, 12, 14), voxel=(0.25, 0.25, 0.25), diameters=(2, 3.2), phi=0.5, seed=4)
+    rims.write_stack(tmp_path / "py.tif", stack, (0.25, 0.25, 0.25), bits=8)
+    rims.write_positions(truth, tmp_path / "truth.csv")
+    assert (tmp_path / "py.tif").read_bytes() == (tmp_path / "cli" / "stack.tif").read_bytes()
+    assert (tmp_path / "truth.csv").read_bytes() == (tmp_path / "cli" / "truth.csv").read_bytes()
