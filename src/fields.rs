@@ -124,6 +124,22 @@ impl ProfileParams {
         }
         Ok(s)
     }
+
+    /// [`Self::resolve`] for a positions table, whose smallest diameter is the default bin.
+    pub fn resolve_for_table(
+        &self,
+        box_mm: BoxMm,
+        table: &Positions,
+    ) -> Result<ProfileSettings, crate::settings::Invalid> {
+        let small = table.rows.iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min);
+        if self.bin.is_none() && !small.is_finite() {
+            return Err(crate::settings::Invalid::new(
+                "bin",
+                "the table has no rows: give a bin height (mm)",
+            ));
+        }
+        self.resolve(box_mm, small)
+    }
 }
 
 /// Validated settings for volume-fraction profiles.

@@ -478,7 +478,6 @@ fn locate<'py>(
         let b = bar(progress, 5, "locate");
         let result = loc.locate(volume, &b).map_err(fail)?;
         done(&b);
-        let r = &result.report;
         let meta = result.report.summary_json(frame);
         let rows = result.particles.into_iter().map(|mut p| {
             p.frame = frame;
@@ -532,11 +531,7 @@ fn profile<'py>(
 ) -> PyResult<(Bound<'py, PyDict>, String)> {
     let params: ProfileParams = settings("profile", settings_json)?;
     let positions = positions_of(table)?;
-    let small = positions.rows.iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min);
-    if params.bin.is_none() && !small.is_finite() {
-        return Err(value_err("the table has no rows: give bin (mm)"));
-    }
-    let s = params.resolve(box_of(box_mm)?, small).map_err(py_err)?;
+    let s = params.resolve_for_table(box_of(box_mm)?, &positions).map_err(py_err)?;
     let note = serde_json::json!({ "bin_mm": s.bin(), "note": s.bin_note() }).to_string();
     let work = move || rims::fields::profiles(&positions, &s, &ProgressBar::hidden()).map_err(fail);
     let p = interruptible(py, work)?.map_err(Failure::into_py)?;
@@ -558,13 +553,12 @@ fn stats(
 ) -> PyResult<String> {
     let pp: ProfileParams = settings("stats", profile_json)?;
     let sp: StatsParams = settings("stats", settings_json)?;
-    sp.validate().map_err(py_err)?;
     let positions = positions_of(table)?;
     if positions.is_empty() {
         return Err(value_err("the table has no rows; nothing to compute"));
     }
-    let small = positions.rows.iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min);
-    let profile = pp.resolve(box_of(box_mm)?, small).map_err(py_err)?;
+    let profile = pp.resolve_for_table(box_of(box_mm)?, &positions).map_err(py_err)?;
+    // Checks the statistics' settings too (the library's one validate).
     let s = StatsSettings::new(profile, sp).map_err(py_err)?;
     let work = move || -> Result<String, Failure> {
         let b = bar(progress, positions.n_frames() as u64, "stats");

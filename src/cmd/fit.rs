@@ -148,7 +148,7 @@ impl FitArgs {
 
 pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
     let params = args.params();
-    let settings = params.clone().validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
+    let settings = params.clone().validate().map_err(super::flag_error)?;
     let (best, fits) = if args.times {
         let data = read_times(&args.table)?;
         if params.amplitude.is_some() || params.fill_height.is_some() {

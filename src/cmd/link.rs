@@ -55,7 +55,7 @@ impl LinkArgs {
 
 pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
     super::writable(&args.out)?;
-    let settings = args.params().validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
+    let settings = args.params().validate().map_err(super::flag_error)?;
     let positions = read_positions(&args.positions)?;
     let bar = g.bar(0, "linking");
     let linked =

@@ -120,7 +120,7 @@ impl LocateArgs {
 pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     super::writable(&args.out)?;
     let settings = args.settings();
-    settings.validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
+    settings.validate().map_err(super::flag_error)?;
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;
     let mut rows = Vec::new();

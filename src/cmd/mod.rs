@@ -16,6 +16,12 @@ pub mod stats;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
+/// A setting the library refused, as the command line says it: the flag and the problem
+/// (`--max-chi2: must be > 0 (got -1)`).
+pub fn flag_error(e: rims::settings::Invalid) -> anyhow::Error {
+    anyhow::anyhow!(e.for_flag())
+}
+
 /// Options shared by every subcommand.
 #[derive(Debug, Clone, Copy)]
 pub struct Global {

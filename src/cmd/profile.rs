@@ -65,11 +65,7 @@ impl FieldArgs {
 
     /// Checked for the box, with the table's smallest diameter as the default bin.
     pub fn settings(&self, table: &Positions) -> anyhow::Result<ProfileSettings> {
-        let small = table.rows.iter().map(|p| p.diameter).fold(f64::INFINITY, f64::min);
-        if self.bin.is_none() && !small.is_finite() {
-            anyhow::bail!("the table has no rows: give --bin DZ (mm)");
-        }
-        self.params().resolve(self.box_mm, small).map_err(|e| anyhow::anyhow!(e.for_flag()))
+        self.params().resolve_for_table(self.box_mm, table).map_err(super::flag_error)
     }
 }
 

@@ -170,7 +170,7 @@ impl ScaleArgs {
 pub fn amplitude(scale: &ScaleArgs, height: f64) -> Result<f64> {
     let mut p = FitParams { fill_height: Some(height), ..FitParams::default() };
     scale.apply(&mut p);
-    let s = p.validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
+    let s = p.validate().map_err(super::flag_error)?;
     Ok(s.params().amplitude_for(height))
 }
 

@@ -114,7 +114,7 @@ pub fn run(args: StatsArgs, g: &Global) -> anyhow::Result<()> {
         anyhow::bail!("{}: table has no rows; nothing to compute", args.tracks.display());
     }
     let opts = args.params();
-    opts.validate().map_err(|e| anyhow::anyhow!(e.for_flag()))?;
+    opts.validate().map_err(super::flag_error)?;
     let profile = args.field.settings(&table).with_context(|| args.tracks.display().to_string())?;
     if let Some(note) = profile.bin_note() {
         g.say(note);

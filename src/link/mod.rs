@@ -49,8 +49,6 @@ const DRIFT_MIN_LINKS: usize = 8;
 /// Errors from settings or input positions. Rows are counted from 1 (data rows, after the header).
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
-    #[error(transparent)]
-    Invalid(#[from] crate::settings::Invalid),
     #[error("the positions table is empty: nothing to link")]
     Empty,
     #[error("row {row}: `{column}` is not a finite number ({value})")]

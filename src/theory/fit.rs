@@ -44,15 +44,6 @@ impl ModelChoice {
     }
 }
 
-impl From<FluxKind> for ModelChoice {
-    fn from(k: FluxKind) -> Self {
-        match k {
-            FluxKind::Quadratic => ModelChoice::Quadratic,
-            FluxKind::Cubic => ModelChoice::Cubic,
-        }
-    }
-}
-
 /// Settings of a profile fit (the pipeline's `[fit]` table); [`FitParams::validate`] checks them once.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -145,8 +136,6 @@ impl FitSettings {
 /// Errors of the fits, naming the frame, height or parameter at fault.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FitError {
-    #[error(transparent)]
-    Invalid(#[from] Invalid),
     #[error("profiles: a wall margin of {margin} leaves no bulk bin between z = {bottom} and {top}")]
     NoBulk { margin: f64, bottom: f64, top: f64 },
     #[error("refine (solver cells per bin) must be ≥ 1")]
