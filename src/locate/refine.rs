@@ -64,19 +64,19 @@ impl Model {
     }
 
     /// The light map's terms at (x, z) in a volume of extent `ext` (mm).
-    #[inline]
+    #[inline(always)]
     fn light_terms(p: [f64; 3], ext: [f64; 3]) -> [f64; NL] {
         Self::light_terms_uw(2.0 * p[0] / ext[0] - 1.0, 2.0 * p[2] / ext[2] - 1.0)
     }
 
     /// The light map's terms at scaled image-plane coordinates u, w ∈ [−1, 1].
-    #[inline]
+    #[inline(always)]
     fn light_terms_uw(u: f64, w: f64) -> [f64; NL] {
         [u, w, u * u, u * w, w * w]
     }
 
     /// The relative light for the map's terms `t`.
-    #[inline]
+    #[inline(always)]
     fn light_at(&self, t: &[f64; NL]) -> f64 {
         1.0 + (0..NL).map(|i| self.light[i] * t[i]).sum::<f64>()
     }
@@ -172,6 +172,54 @@ pub struct Template {
     y_max: f64,
     /// Per table row (|y| = j·h_y): the ρ range where the model is neither liquid nor solid.
     band: Vec<(f64, f64)>,
+    /// Per table row: the ρ beyond which the model is below 10⁻⁴ of the contrast, a neighbour's reach
+    /// at that height (near its poles a blurred sphere is a small disc, not the whole table).
+    outer: Vec<f64>,
+}
+
+/// A disc of radius a blurred in the image plane, D(ρ; a), over ρ_i = i·h and a_k = k·h up to a
+/// largest radius: shared by the two species' tables, which need it for the same widths.
+struct Disc {
+    radius: f64,
+    h: f64,
+    n_rho: usize,
+    n_a: usize,
+    d: Vec<f32>,
+}
+
+impl Disc {
+    /// D = ∫ g(x′ − ρ) erf(√(a² − x′²)/(√2 σ_p)) dx′ by chords, with x′ = a sin φ to tame their ends.
+    fn build(radius: f64, sp: f64, h: f64) -> Self {
+        let r = radius;
+        let n_rho = ((r + REACH * sp + 2.0 * h) / h).ceil() as usize + 2;
+        let n_a = (r / h).ceil() as usize + 2;
+        let d = (0..n_a * n_rho)
+            .into_par_iter()
+            .map(|idx| {
+                let (k, i) = (idx / n_rho, idx % n_rho);
+                let (a, rho) = ((k as f64 * h).min(r), i as f64 * h);
+                if a <= 0.0 || rho - a > TAIL * sp {
+                    return 0.0;
+                }
+                if a - rho > TAIL * sp {
+                    return 1.0;
+                }
+                let sum = chord_integral(a, rho - TAIL * sp, rho + TAIL * sp, 48, |x, c| {
+                    gauss_pdf(x - rho, sp) * libm::erf(c / (std::f64::consts::SQRT_2 * sp))
+                });
+                sum as f32
+            })
+            .collect();
+        Self { radius, h, n_rho, n_a, d }
+    }
+
+    /// D(ρ_i; a), linear in a.
+    fn at(&self, i: usize, a: f64) -> f64 {
+        let f = (a / self.h).clamp(0.0, (self.n_a - 1) as f64);
+        let k = (f as usize).min(self.n_a - 2);
+        let t = f - k as f64;
+        self.d[k * self.n_rho + i] as f64 * (1.0 - t) + self.d[(k + 1) * self.n_rho + i] as f64 * t
+    }
 }
 
 /// A sample of the template at an offset: value and what refinement needs.
@@ -198,13 +246,17 @@ fn chord_integral(a: f64, lo: f64, hi: f64, nodes: usize, f: impl Fn(f64, f64) -
     }
     let (p0, p1) = (lo.clamp(-1.0, 1.0).asin(), hi.clamp(-1.0, 1.0).asin());
     let dp = (p1 - p0) / nodes as f64;
-    (0..nodes)
-        .map(|n| {
-            let p = p0 + (n as f64 + 0.5) * dp;
-            let c = a * p.cos();
-            f(a * p.sin(), c) * c * dp
-        })
-        .sum()
+    // The nodes' sines and cosines by rotation: the tables are rebuilt while the widths are fitted,
+    // and a sin and a cos per node were most of that.
+    let (sd, cd) = dp.sin_cos();
+    let (mut sn, mut cn) = (p0 + 0.5 * dp).sin_cos();
+    let mut sum = 0.0;
+    for _ in 0..nodes {
+        let c = a * cn;
+        sum += f(a * sn, c) * c * dp;
+        (sn, cn) = (sn * cd + cn * sd, cn * cd - sn * sd);
+    }
+    sum
 }
 
 fn gauss_pdf(x: f64, s: f64) -> f64 {
@@ -217,39 +269,19 @@ impl Template {
     /// spacings stay fixed while the widths are fitted, so the objective does not jump between
     /// tables.
     pub fn build(radius: f64, sp: f64, sy: f64, h: [f64; 2]) -> Self {
+        Self::build_with(radius, sp, sy, h, &Disc::build(radius, sp, h[0]))
+    }
+
+    /// As `build`, with the in-plane disc blur `disc` tabulated already (for this radius or larger).
+    fn build_with(radius: f64, sp: f64, sy: f64, h: [f64; 2], disc: &Disc) -> Self {
         let r = radius;
         let [h_rho, h_y] = h;
         let rho_max = r + REACH * sp + 2.0 * h_rho;
         let y_max = r + REACH * sy + 2.0 * h_y;
         let n_rho = (rho_max / h_rho).ceil() as usize + 2;
         let n_y = (y_max / h_y).ceil() as usize + 2;
-        // D(ρ_i; a_k) on a grid of disc radii a_k = k·h_a: the disc blurred in-plane, by chords:
-        // D = ∫ g(x′ − ρ) erf(√(a² − x′²)/(√2 σ_p)) dx′, with x′ = a sin φ to tame the chord ends.
-        let h_a = h_rho;
-        let n_a = (r / h_a).ceil() as usize + 2;
-        let disc: Vec<f32> = (0..n_a * n_rho)
-            .into_par_iter()
-            .map(|idx| {
-                let (k, i) = (idx / n_rho, idx % n_rho);
-                let (a, rho) = ((k as f64 * h_a).min(r), i as f64 * h_rho);
-                if a <= 0.0 || rho - a > TAIL * sp {
-                    return 0.0;
-                }
-                if a - rho > TAIL * sp {
-                    return 1.0;
-                }
-                let sum = chord_integral(a, rho - TAIL * sp, rho + TAIL * sp, 48, |x, c| {
-                    gauss_pdf(x - rho, sp) * libm::erf(c / (std::f64::consts::SQRT_2 * sp))
-                });
-                sum as f32
-            })
-            .collect();
-        let disc_at = |i: usize, a: f64| -> f64 {
-            let f = (a / h_a).clamp(0.0, (n_a - 1) as f64);
-            let k = (f as usize).min(n_a - 2);
-            let t = f - k as f64;
-            disc[k * n_rho + i] as f64 * (1.0 - t) + disc[(k + 1) * n_rho + i] as f64 * t
-        };
+        debug_assert!(disc.n_rho >= n_rho && disc.radius >= r);
+        let disc_at = |i: usize, a: f64| -> f64 { disc.at(i, a.min(r)) };
         // T(ρ_i, y_j) = ∫ g(y′ − y) D(ρ_i; a(y′)) dy′ over the ball's heights, y′ = R sin ψ.
         let value: Vec<f64> = (0..n_y * n_rho)
             .into_par_iter()
@@ -292,7 +324,25 @@ impl Template {
                 }
             })
             .collect();
-        Self { radius, h_rho, h_y, inv_h: [1.0 / h_rho, 1.0 / h_y], n_rho, n_y, t, rho_max, y_max, band }
+        let outer = (0..n_y)
+            .map(|j| {
+                let row = &value[j * n_rho..(j + 1) * n_rho];
+                row.iter().rposition(|&v| v > 1e-4).map_or(-1.0, |b| ((b as f64 + 1.0) * h_rho).min(rho_max))
+            })
+            .collect();
+        Self {
+            radius,
+            h_rho,
+            h_y,
+            inv_h: [1.0 / h_rho, 1.0 / h_y],
+            n_rho,
+            n_y,
+            t,
+            rho_max,
+            y_max,
+            band,
+            outer,
+        }
     }
 
     /// The ρ range of the shell for table heights |y| ∈ [lo, hi] (mm); empty if lo > hi.
@@ -309,8 +359,15 @@ impl Template {
         out
     }
 
+    /// The reach in ρ (see `outer`) for table heights |y| ∈ [lo, hi] (mm); negative if none.
+    fn outer_over(&self, lo: f64, hi: f64) -> f64 {
+        let j0 = ((lo.max(0.0) / self.h_y).floor() as usize).min(self.n_y - 1);
+        let j1 = ((hi.max(0.0) / self.h_y).ceil() as usize + 1).min(self.n_y - 1);
+        self.outer[j0..=j1].iter().fold(-1.0f64, |a, &b| a.max(b))
+    }
+
     /// Bilinear look-up of the first Q tables at (ρ, |y|); None beyond the table (liquid).
-    #[inline]
+    #[inline(always)]
     fn lookup<const Q: usize>(&self, rho: f64, y: f64) -> Option<[f64; Q]> {
         let y = y.abs();
         if rho >= self.rho_max || y >= self.y_max {
@@ -331,7 +388,7 @@ impl Template {
     }
 
     /// The value only, at offset v from the centre of a sphere of radius `radius`.
-    #[inline]
+    #[inline(always)]
     fn value(&self, v: [f64; 3], radius: f64) -> f64 {
         let r = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-12);
         let k = 1.0 - (radius - self.radius) / r;
@@ -341,7 +398,7 @@ impl Template {
 
     /// Value and derivatives at offset v (|v| = r) from the centre of a sphere of radius `radius`:
     /// the table's sphere, moved out radially by the difference of radii.
-    #[inline]
+    #[inline(always)]
     fn sample(&self, v: [f64; 3], r: f64, radius: f64, full: bool) -> Option<(Sample, [f64; 3])> {
         // One division per distance instead of seven (measured: it made no difference to the time).
         let inv_r = 1.0 / r;
@@ -381,11 +438,12 @@ impl Templates {
     }
     fn with_spacing(model: &Model, spacing: [f64; 2]) -> Self {
         let (sp, sy) = (model.sigma[0], model.sigma[1]);
-        let t0 = Template::build(model.radius[0], sp, sy, spacing);
+        let disc = Disc::build(model.radius[0].max(model.radius[1]), sp, spacing[0]);
+        let t0 = Template::build_with(model.radius[0], sp, sy, spacing, &disc);
         let t1 = if (model.radius[1] - model.radius[0]).abs() < 1e-12 {
             t0.clone()
         } else {
-            Template::build(model.radius[1], sp, sy, spacing)
+            Template::build_with(model.radius[1], sp, sy, spacing, &disc)
         };
         Self { species: [t0, t1], built_for: *model, spacing }
     }
@@ -414,7 +472,7 @@ struct RowNeighbour<'a> {
 
 /// Where a sphere's own model moves at a voxel: its value's derivatives with respect to the centre
 /// (x, y, z) and the radius.
-#[inline]
+#[inline(always)]
 fn model_derivatives(smp: &Sample, n: [f64; 3]) -> [f64; 4] {
     // The model moves with the centre (−∇T) and, with the radius, out along the normal.
     let gn = smp.grad[0] * n[0] + smp.grad[1] * n[1] + smp.grad[2] * n[2];
@@ -437,7 +495,7 @@ fn shell_voxels(
     s: &Sphere,
     tpls: &Templates,
     nb: &[Neighbour],
-    sparse: bool,
+    sampling: Sampling,
     full: bool,
     couple: bool,
     mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64, f64, &[(usize, [f64; 4])]),
@@ -453,7 +511,7 @@ fn shell_voxels(
     let (j0, j1) = range(grid.slice_of_y(s.c[1] - y_reach), grid.slice_of_y(s.c[1] + y_reach), ny);
     let (k0, k1) = range(grid.row_of_z(s.c[2] + rho_reach), grid.row_of_z(s.c[2] - rho_reach), nz);
     let mut row_nb: Vec<RowNeighbour> = Vec::with_capacity(nb.len());
-    let mut slice_nb: Vec<usize> = Vec::with_capacity(nb.len());
+    let mut slice_nb: Vec<(usize, f64)> = Vec::with_capacity(nb.len());
     for j in j0..j1 {
         let yv = grid.y_of_slice(j as f64);
         let y = yv - s.c[1];
@@ -463,15 +521,21 @@ fn shell_voxels(
         }
         // The neighbours that reach this slice, once per slice rather than once per row.
         slice_nb.clear();
-        slice_nb.extend((0..nb.len()).filter(|&q| {
+        // Each neighbour's reach in the plane at this slice: near its poles a sphere is a small disc.
+        slice_nb.extend((0..nb.len()).filter_map(|q| {
             let qt = &tpls.species[nb[q].species];
-            (yv - nb[q].c[1]).abs() < qt.y_max + (nb[q].radius - qt.radius).max(0.0)
+            let qgrow = nb[q].radius - qt.radius;
+            let qslack = qgrow.abs() + qt.h_rho.max(qt.h_y);
+            let yq = (yv - nb[q].c[1]).abs();
+            if yq >= qt.y_max + qgrow.max(0.0) {
+                return None;
+            }
+            let outer = qt.outer_over(yq - qslack, yq + qslack);
+            (outer >= 0.0).then_some((q, outer + qslack))
         }));
         let (lo, hi) = ((lo - slack).max(0.0), hi + slack);
         for k in k0..k1 {
-            // Early steps need direction, not precision: a quarter of the voxels (every other row,
-            // a checkerboard along it) do.
-            if sparse && k % 2 == 1 {
+            if sampling != Sampling::Full && k % 2 == 1 {
                 continue;
             }
             let zv = grid.z_of_row(k as f64);
@@ -482,12 +546,10 @@ fn shell_voxels(
             let xo = (hi * hi - z * z).sqrt();
             let xi = if lo > z.abs() { (lo * lo - z * z).sqrt() } else { 0.0 };
             row_nb.clear();
-            for &slot in &slice_nb {
+            for &(slot, reach) in &slice_nb {
                 let q = &nb[slot];
                 let qt = &tpls.species[q.species];
-                let qg = (q.radius - qt.radius).max(0.0);
                 let qz = zv - q.c[2];
-                let reach = qt.rho_max + qg;
                 if qz.abs() < reach {
                     let h = (reach * reach - qz * qz).sqrt();
                     row_nb.push(RowNeighbour {
@@ -505,7 +567,7 @@ fn shell_voxels(
             for (a, b) in [(s.c[0] - xo, s.c[0] - xi), (s.c[0] + xi, s.c[0] + xo)] {
                 let (i0, i1) = range(grid.col_of_x(a), grid.col_of_x(b), nx);
                 for (i, &value) in line.iter().enumerate().take(i1).skip(i0) {
-                    if sparse && (i + j) % 2 == 1 {
+                    if sampling == Sampling::Quarter && (i + j) % 2 == 1 {
                         continue;
                     }
                     let xv = (i as f64 + 0.5) * dx;
@@ -612,7 +674,7 @@ fn accumulate(
     model: &Model,
     tpl: &Templates,
     with_model: bool,
-    sparse: bool,
+    sampling: Sampling,
     couple: bool,
 ) -> (Accum, Vec<Block>) {
     let own = &tpl.species[s.species];
@@ -650,7 +712,7 @@ fn accumulate(
         s,
         tpl,
         nb,
-        sparse,
+        sampling,
         with_model,
         couple,
         |v, r, smp, n, value, others, coupled| {
@@ -745,6 +807,16 @@ const NG: usize = 6 + NL;
 /// Spheres in the sample the model is first measured on.
 const MODEL_SAMPLE: usize = 150;
 
+/// Which voxels of a shell an iteration visits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Sampling {
+    Full,
+    /// Every other row, a checkerboard along it. (Every other slice as well, an eighth, halved the
+    /// spread phase's time but merged a pair of spheres stacked along y on the 1 mm sheet reference
+    /// scan at dy = 2·dx.)
+    Quarter,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Phase {
     /// Model and a sample of spheres.
@@ -753,7 +825,7 @@ enum Phase {
     Spread,
     /// Model and every sphere.
     Joint,
-    /// Every sphere, model held, until converged.
+    /// Every sphere on its whole shell, model held, until converged.
     Settle,
 }
 
@@ -811,6 +883,7 @@ pub fn refine(
     let mut sigma2 = 0.01;
     let mut species_radius = model.radius;
     let mut model_changed = f64::INFINITY;
+    let mut after_sparse = false;
     for it in 0..4 * settings.iterations.max(1) {
         let with_model = matches!(phase, Phase::Sample | Phase::Joint);
         // Once every sphere has been placed with the sample's model, the model's polish is measured on
@@ -818,7 +891,12 @@ pub fn refine(
         // the paper-scale reference scan for ~25 % more time, and on the 1 mm sheet at dy = 2·dx it
         // merged a pair of spheres stacked along y that the sample-only polish keeps apart.)
         let only_sample = phase == Phase::Sample || (sampled && phase == Phase::Joint);
-        let sparse = phase != Phase::Settle;
+        // Early steps need direction, not precision: part of each shell's voxels serves them.
+        let sampling = if phase == Phase::Settle { Sampling::Full } else { Sampling::Quarter };
+        // The first full-shell iteration after the sparse phases: Gauss–Newton steps on the
+        // coupled system shrink ~30× per iteration here (measured), so a sphere whose step is below
+        // ten times the tolerance has a next step well below it and is not fitted again.
+        let polish = phase == Phase::Settle && phase_iterations == 0 && after_sparse;
         let points: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
         let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&points).expect("finite positions");
         let snapshot: &[Sphere] = spheres;
@@ -846,7 +924,7 @@ pub fn refine(
                         })
                         .collect();
                     let (acc, cross) =
-                        accumulate(img, grid, s, &nb, model, &templates, with_model, sparse, couple);
+                        accumulate(img, grid, s, &nb, model, &templates, with_model, sampling, couple);
                     // Most spheres within reach share no shell voxel with this one: keep the others.
                     let coupling: Coupling = idx
                         .into_iter()
@@ -970,6 +1048,9 @@ pub fn refine(
                 let dr = step[3].clamp(-0.05 * mean_r, 0.05 * mean_r);
                 s.radius += dr;
                 moved[n] = (len * scale).max(dr.abs());
+                if polish && moved[n] < 30.0 * settings.tolerance {
+                    moved[n] = 0.0;
+                }
                 active[n] = moved[n] > settings.tolerance;
                 largest = largest.max(moved[n]);
             }
@@ -1002,6 +1083,7 @@ pub fn refine(
                     active.iter_mut().for_each(|a| *a = true);
                     moved.iter_mut().for_each(|m| *m = f64::INFINITY);
                 }
+                after_sparse = true;
                 Some(Phase::Settle)
             }
             Phase::Settle if largest < settings.tolerance || limit => None,
