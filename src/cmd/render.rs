@@ -391,6 +391,9 @@ fn run_series(
     let render_seconds = t.elapsed().as_secs_f64();
     let truth = exp.truth_in_view();
     write_positions(&out.join("truth.csv"), &truth)?;
+    if let Some(profiles) = exp.continuum_profiles() {
+        rims::io::tables::write_profiles(&out.join("continuum.csv"), &profiles)?;
+    }
     let toml = series::series_toml(scene, series, &exp)?;
     let path = out.join("series.toml");
     write_atomic_bytes(&path, toml.as_bytes())
@@ -409,6 +412,23 @@ fn run_series(
         exp.relax.iter().filter(|s| !s.converged).count(),
         exp.relax.len()
     ));
+    if let Some(f) = exp.followed() {
+        global.say(format!(
+            "the spheres followed their continuum: small spheres' mean height {:+.3} mm over the series, \
+             the solution's {:+.3} mm ({:.1} %; continuum.csv holds the solution)",
+            f.spheres_mm,
+            f.solution_mm,
+            100.0 * f.ratio()
+        ));
+        if f.departs() {
+            global.say(format!(
+                "rims: warning: the spheres realised {:.0} % of the drift their continuum imposed, so S_r = {} is \
+                 not this series' truth: loosen the packing (--fraction) or lower --sr",
+                100.0 * f.ratio(),
+                series.sr
+            ));
+        }
+    }
     global.say(format!(
         "truth: {} rows in the field of view ({} × {} × {} mm); time: moving {move_seconds:.2} s, rendering and \
          writing {render_seconds:.2} s",
@@ -418,9 +438,10 @@ fn run_series(
         view.lz()
     ));
     global.say(format!(
-        "wrote {}/{{cycle_0000.tif … cycle_{:04}.tif, truth.csv, series.toml}}",
+        "wrote {}/{{cycle_0000.tif … cycle_{:04}.tif, truth.csv, series.toml{}}}",
         out.display(),
-        exp.cycles.len() - 1
+        exp.cycles.len() - 1,
+        if exp.continuum.is_some() { ", continuum.csv" } else { "" }
     ));
     Ok(())
 }

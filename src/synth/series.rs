@@ -67,6 +67,27 @@ pub struct SeriesSettings {
     pub drive: Drive,
 }
 
+/// The small spheres' mean height change over a series against the continuum solution's
+/// ([`Experiment::followed`]), mm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Followed {
+    pub spheres_mm: f64,
+    pub solution_mm: f64,
+}
+
+impl Followed {
+    /// The share of the solution's descent the spheres realised (1 when they follow it).
+    pub fn ratio(&self) -> f64 {
+        if self.solution_mm.abs() > 1e-12 { self.spheres_mm / self.solution_mm } else { 1.0 }
+    }
+
+    /// More than 10 % off: a series whose spheres did not follow the kinematics it was given (before
+    /// the relaxation kept the drift, the demo's realised 84 %) is not ground truth for a fit.
+    pub fn departs(&self) -> bool {
+        (self.ratio() - 1.0).abs() > 0.1
+    }
+}
+
 /// How each cycle's drift is found.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -109,6 +130,11 @@ impl std::str::FromStr for Drive {
 
 /// Weight of the vertical component of the relaxation pushes under [`Drive::Continuum`].
 const CONTINUUM_VERTICAL_PUSH: f64 = 0.1;
+
+/// Height bands (mm) and rounds of [`relax_keeping_drift`]: three rounds took the lag from 1.7 to
+/// 0.25 mm on the demo, ten no further.
+const RELAX_BAND: f64 = 2.0;
+const RELAX_ROUNDS: usize = 3;
 
 fn default_tail_scale() -> f64 {
     3.0
@@ -277,6 +303,50 @@ impl Experiment {
             })
         });
         Positions::new(rows.collect())
+    }
+
+    /// How far the spheres followed the continuum that drove them: the small spheres' mean height
+    /// change from the first to the last cycle, and the solution's (both in continuum heights ζ).
+    /// `None` without a continuum or with fewer than two cycles. The drift is the truth of a series
+    /// only where the two agree.
+    pub fn followed(&self) -> Option<Followed> {
+        let sol = self.continuum.as_ref()?;
+        let (first, last) = (sol.first()?, sol.last()?);
+        if sol.len() < 2 || self.cycles.len() != sol.len() {
+            return None;
+        }
+        let h = self.box_mm.lz();
+        let cell = h / first.len() as f64;
+        let com = |phi: &[f64]| {
+            let m: f64 = phi.iter().sum();
+            phi.iter().enumerate().map(|(i, p)| (i as f64 + 0.5) * cell * p).sum::<f64>() / m.max(1e-300)
+        };
+        let mean_zeta = |sp: &[Sphere]| {
+            let (sum, n) = sp
+                .iter()
+                .filter(|s| s.species == Species::Small)
+                .fold((0.0, 0usize), |(a, n), s| (a + WallMap::new(h, s.radius).to_zeta(s.center[2]), n + 1));
+            (n > 0).then(|| sum / n as f64)
+        };
+        let spheres = mean_zeta(self.cycles.last()?)? - mean_zeta(&self.cycles[0])?;
+        Some(Followed { spheres_mm: spheres, solution_mm: com(last) - com(first) })
+    }
+
+    /// The driving solution as a profiles table (frame, z = the cell's centre, φ): what a fit of
+    /// the truth should recover.
+    pub fn continuum_profiles(&self) -> Option<crate::table::Profiles> {
+        let sol = self.continuum.as_ref()?;
+        let cell = self.box_mm.lz() / sol.first()?.len() as f64;
+        let rows = sol.iter().enumerate().flat_map(|(f, phi)| {
+            phi.iter().enumerate().map(move |(i, &p)| crate::table::ProfileRow {
+                frame: f as u32,
+                z: (i as f64 + 0.5) * cell,
+                phi: Some(p),
+                nu_small: None,
+                nu_large: None,
+            })
+        });
+        Some(crate::table::Profiles::new(rows.collect()))
     }
 
     /// The truth as the images see it: coordinates of the field of view, centres inside it only.
@@ -616,11 +686,41 @@ fn continuum_cycles(
             s.center[2] = map.to_z(zeta);
         });
         solution.push(stepper.phi().to_vec());
-        relax_stats.push(relax(&mut spheres, bx, &opts));
+        relax_stats.push(relax_keeping_drift(&mut spheres, bx, &opts));
         cycles.push(spheres);
         bar.inc(1);
     }
     Ok((cycles, relax_stats, Some(solution)))
+}
+
+/// Relax overlaps without letting the relaxation carry either species up or down on average.
+/// Each push moves the smaller sphere of a pair further than the larger (radius weights), so in a
+/// mixed layer the pushes undo part of the relative drift: the demo's spheres lagged their own
+/// continuum solution by 1.7 mm after 20 cycles (small spheres' centre of mass) and gave S_r −20 %
+/// when their centre share was fitted. Here the relaxation's mean vertical displacement per species
+/// in bands of `RELAX_BAND` mm is taken out again and the overlaps relaxed once more, for
+/// `RELAX_ROUNDS` rounds; what the pushes leave is local noise around the drift (lag 0.25 mm,
+/// S_r +0.9 % ± 0.6 % on the same series).
+fn relax_keeping_drift(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -> RelaxStats {
+    let h = bx.lz();
+    let bands = ((h / RELAX_BAND).ceil() as usize).max(1);
+    let band_of = |z: f64| ((z.max(0.0) / RELAX_BAND) as usize).min(bands - 1);
+    let start: Vec<f64> = spheres.iter().map(|s| s.center[2]).collect();
+    let mut stats = relax(spheres, bx, opts);
+    for _ in 0..RELAX_ROUNDS {
+        let mut sum = vec![[0.0f64; 2]; bands];
+        let mut count = vec![[0usize; 2]; bands];
+        for (s, &z0) in spheres.iter().zip(&start) {
+            sum[band_of(z0)][s.species.index()] += s.center[2] - z0;
+            count[band_of(z0)][s.species.index()] += 1;
+        }
+        for (s, &z0) in spheres.iter_mut().zip(&start) {
+            let (b, k) = (band_of(z0), s.species.index());
+            s.center[2] -= sum[b][k] / count[b][k].max(1) as f64;
+        }
+        stats = relax(spheres, bx, opts);
+    }
+    stats
 }
 
 /// Between a sphere's continuum height ζ ∈ [0, h] and its centre height z ∈ [r, h − r]. A centre
@@ -830,39 +930,36 @@ mod tests {
     #[test]
     fn continuum_drive_follows_its_solution_and_local_drive_lags() {
         // A mixed bed at ±30°: the continuum drive's small spheres sink as fast as the solution
-        // says; the local drive (dense relaxation along centre lines) realises less of its drift.
+        // says (within 5 %: 13 % short before the relaxation kept the drift); the local drive (dense
+        // relaxation along centre lines) realises less of its drift.
         let mut sc = scene(true);
         sc.packing.box_mm = BoxMm::new(16.0, 16.0, 32.0).unwrap();
         sc.packing.fraction = 0.45;
         let series =
             SeriesSettings { sr: 0.05, theta_max_deg: 30.0, rms_step: 0.6, ..SeriesSettings::new(8) };
         let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
-        let sol = exp.continuum.as_ref().expect("the continuum drive keeps its solution");
-        assert_eq!(sol.len(), 8);
-        let cell = 32.0 / sol[0].len() as f64;
-        // Centre of mass of the small spheres' share in the solution vs in the spheres, first → last.
-        let com = |phi: &[f64]| {
-            let m: f64 = phi.iter().sum();
-            phi.iter().enumerate().map(|(i, p)| (i as f64 + 0.5) * cell * p).sum::<f64>() / m
-        };
-        let small_z = |sp: &[Sphere]| {
-            let v: Vec<f64> =
-                sp.iter().filter(|s| s.species == Species::Small).map(|s| s.center[2]).collect();
-            v.iter().sum::<f64>() / v.len() as f64
-        };
-        let theory = com(&sol[7]) - com(&sol[0]);
-        let spheres = small_z(&exp.cycles[7]) - small_z(&exp.cycles[0]);
+        assert_eq!(exp.continuum.as_ref().expect("the continuum drive keeps its solution").len(), 8);
+        let f = exp.followed().expect("a continuum series");
+        let (theory, spheres) = (f.solution_mm, f.spheres_mm);
         assert!(theory < -0.5, "the solution should sink the small spheres: {theory} mm");
         assert!(
-            (spheres - theory).abs() < 0.25 * theory.abs(),
+            !f.departs() && (f.ratio() - 1.0).abs() < 0.05,
             "spheres {spheres} mm vs solution {theory} mm"
         );
         let local =
             make_series(&sc, &SeriesSettings { drive: Drive::Local, ..series }, &ProgressBar::hidden())
                 .unwrap();
         assert!(local.continuum.is_none());
+        // Centre heights: the continuum drive's descent in ζ maps onto the small centres' range
+        // (32 − 2 mm of 32).
+        let small_z = |sp: &[Sphere]| {
+            let v: Vec<f64> =
+                sp.iter().filter(|s| s.species == Species::Small).map(|s| s.center[2]).collect();
+            v.iter().sum::<f64>() / v.len() as f64
+        };
         let lagged = small_z(&local.cycles[7]) - small_z(&local.cycles[0]);
-        assert!(lagged > spheres, "local drive {lagged} mm vs continuum drive {spheres} mm");
+        let driven = spheres * 30.0 / 32.0;
+        assert!(lagged > driven, "local drive {lagged} mm vs continuum drive {driven} mm");
     }
 
     #[test]
