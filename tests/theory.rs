@@ -328,6 +328,44 @@ fn fit_recovers_cubic_parameters_and_chooses_cubic() {
 }
 
 #[test]
+fn cubic_fit_nests_the_quadratic_and_quadratic_data_choose_the_quadratic() {
+    // The cubic at κ = 0 is the quadratic: its RSS can never be above the quadratic's (it was, by
+    // optimiser noise, and then the choice followed the noise), and on quadratic data the cubic is
+    // not chosen. Data from a finer grid than the fit's (800 cells), counting-like noise, 2 seeds.
+    let (sr, dr) = (0.016, 0.016 / 20.9);
+    let (h, a) = (87.0, 87.0 * 30f64.to_radians().tan());
+    let mut p = SolveParams::new(Flux::quadratic(), sr, dr, h / a, 0.5, 250);
+    p.cells = 800;
+    let sol = solve(&p.validate().unwrap(), &ProgressBar::hidden());
+    let bins = fit::bin_solution(&sol, 29);
+    for seed in 0..2u64 {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(100 + seed);
+        let mut rows = Vec::new();
+        for (t, prof) in bins.iter().enumerate().step_by(10) {
+            for (i, v) in prof.iter().enumerate() {
+                // Binomial-like: σ² ∝ φ(1 − φ) over ~60 spheres per bin.
+                let sd = (v * (1.0 - v) / 60.0).max(0.0).sqrt();
+                let xi: f64 = (0..12).map(|_| rng.random::<f64>()).sum::<f64>() - 6.0;
+                rows.push(rims::ProfileRow {
+                    frame: t as u32,
+                    z: (i as f64 + 0.5) * 3.0,
+                    phi: Some(if t == 0 { *v } else { (v + sd * xi).clamp(0.0, 1.0) }),
+                    nu_small: None,
+                    nu_large: None,
+                });
+            }
+        }
+        let data = rims::Profiles::new(rows);
+        let report = fit::fit_profiles(&data, &settings(ModelChoice::Auto), &ProgressBar::hidden()).unwrap();
+        let q = report.fits.iter().find(|f| f.kind == FluxKind::Quadratic).unwrap();
+        let c = report.fits.iter().find(|f| f.kind == FluxKind::Cubic).unwrap();
+        assert!(c.rss <= q.rss * (1.0 + 1e-9), "seed {seed}: cubic RSS {} above the quadratic's {}", c.rss, q.rss);
+        assert_eq!(report.best().kind, FluxKind::Quadratic, "seed {seed}: {report:?}");
+        assert!((q.sr.value / sr - 1.0).abs() < 0.1, "seed {seed}: S_r {:?}", q.sr);
+    }
+}
+
+#[test]
 fn fit_chooses_quadratic_for_symmetric_data() {
     let (sr, dr) = (0.016, 0.016 / 20.9);
     let data = noisy_profiles(Flux::quadratic(), sr, dr, 0.03, 2);

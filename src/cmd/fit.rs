@@ -195,10 +195,14 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         for f in &fits {
             let mark = if f.kind == best.kind { "*" } else { " " };
             super::to_stdout(&format!("{mark} {}", describe(f)));
+            for (name, why) in f.undetermined() {
+                super::to_stdout(&format!("    {name} undetermined: {why}"));
+            }
         }
         if fits.len() > 1 {
             super::to_stdout(&format!(
-                "chosen: {} (the cubic only when its BIC is lower by more than {BIC_MARGIN}; ΔBIC = {:.1})",
+                "chosen: {} (the cubic only when κ is more than 2σ from 0 and its BIC is lower by more than \
+                 {BIC_MARGIN}; ΔBIC = {:.1})",
                 best.kind.as_str(),
                 fits[1].bic - fits[0].bic
             ));

@@ -245,7 +245,7 @@ pub fn markdown(r: &ReportInput) -> String {
             let best = &f.fits[c];
             let _ = writeln!(
                 s,
-                "Chosen: **{}** flux (fit.model = \"{}\"; the cubic only when its BIC is lower by more than 2). \
+                "Chosen: **{}** flux (fit.model = \"{}\"; the cubic only when κ is more than 2σ from 0 and its BIC is lower by more than 2). \
                  Heights in ẑ = z/A with A = h tan θ_max = {:.3} mm.\n",
                 best.model,
                 json_word(&p.fit.params().model),
@@ -274,6 +274,11 @@ pub fn markdown(r: &ReportInput) -> String {
                     m.aic,
                     m.bic
                 );
+            }
+            for m in &f.fits {
+                for (name, why) in &m.undetermined {
+                    let _ = writeln!(s, "\n{} fit: {name} is undetermined ({why}).", m.model);
+                }
             }
             if let super::config::Source::Demo(d) = &p.source {
                 // The demo's series is driven by the continuum with these coefficients, so the

@@ -141,6 +141,9 @@ pub struct ModelSummary {
     pub aic: f64,
     pub bic: f64,
     pub iterations: usize,
+    /// Parameters the data do not determine, each with the reason (`ModelFit::undetermined`).
+    #[serde(default)]
+    pub undetermined: Vec<(String, String)>,
 }
 
 /// The fit of the profiles: every model tried and the chosen one, or why there is none.
@@ -184,6 +187,11 @@ pub fn fit(
                     aic: f.aic,
                     bic: f.bic,
                     iterations: f.iterations,
+                    undetermined: f
+                        .undetermined()
+                        .into_iter()
+                        .map(|(name, why)| (name.to_string(), why.to_string()))
+                        .collect(),
                 })
                 .collect();
         }

@@ -192,6 +192,32 @@ pub struct ModelFit {
     pub iterations: usize,
 }
 
+impl ModelFit {
+    /// κ more than two standard errors from 0 (false for the quadratic, or an undetermined κ).
+    pub fn kappa_resolved(&self) -> bool {
+        self.kappa.is_some_and(|k| k.sigma.is_finite() && k.value > 2.0 * k.sigma)
+    }
+
+    /// Parameters the data do not determine (a standard error as large as the value, or as the
+    /// whole range of κ), with the reason, for the report to print instead of a number.
+    pub fn undetermined(&self) -> Vec<(&'static str, &'static str)> {
+        let mut out = Vec::new();
+        let loose = |e: &Estimate| !e.sigma.is_finite() || e.sigma > e.value.abs();
+        if loose(&self.sr) {
+            out.push(("S_r", "its standard error exceeds its value: too few cycles or no mixed zone to follow"));
+        }
+        if loose(&self.dr) {
+            out.push(("D_r", "its standard error exceeds its value: the profiles do not resolve the interface's width"));
+        }
+        if let Some(k) = self.kappa
+            && (!k.sigma.is_finite() || k.sigma > 0.5)
+        {
+            out.push(("κ", "its standard error spans the range [0, 1): the profiles cannot tell the flux's asymmetry"));
+        }
+        out
+    }
+}
+
 /// All fitted models and the chosen one.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FitReport {
@@ -431,7 +457,15 @@ fn sigma(cov: &[Vec<f64>], i: usize) -> f64 {
     if v.is_finite() && v >= 0.0 { v.sqrt() } else { f64::INFINITY }
 }
 
-fn fit_one(d: &Data, s: &FitSettings, kind: FluxKind, bar: &ProgressBar) -> Result<ModelFit, FitError> {
+/// Fit one model. `nested`: the quadratic's optimum, from which the cubic also starts (at κ = 0 the
+/// cubic is the quadratic), so the cubic's RSS is never above the quadratic's.
+fn fit_one(
+    d: &Data,
+    s: &FitSettings,
+    kind: FluxKind,
+    nested: Option<&ModelFit>,
+    bar: &ProgressBar,
+) -> Result<ModelFit, FitError> {
     let k = match kind {
         FluxKind::Quadratic => 2,
         FluxKind::Cubic => 3,
@@ -440,7 +474,9 @@ fn fit_one(d: &Data, s: &FitSettings, kind: FluxKind, bar: &ProgressBar) -> Resu
         return Err(FitError::TooFewPoints { what: "profiles", n: d.obs.len(), k });
     }
     let dz = d.height_hat / (d.bins * s.p.refine) as f64;
-    let speed_bound = if kind == FluxKind::Cubic { 27.0 / 16.0 } else { 1.0 };
+    // One time-step rule for both models (the cubic's larger speed bound), so that at κ = 0 the two
+    // solve the same discrete equations and their RSS agree.
+    let speed_bound = 27.0 / 16.0;
     let dt_of = |x: &[f64]| fixed_dt(speed_bound, x[0].exp(), dz);
     let resid = |x: &[f64], dt: f64| profile_residuals(d, s, kind, x, dt);
     // Coarse start: a grid in S_r and S_r/D_r (κ = ½), the best one seeds Levenberg–Marquardt.
@@ -459,7 +495,14 @@ fn fit_one(d: &Data, s: &FitSettings, kind: FluxKind, bar: &ProgressBar) -> Resu
     }
     start.truncate(k);
     let bounds = [(-20.0, 3.0), (-30.0, 3.0), (0.0, KAPPA_MAX)];
-    let lm = levenberg_marquardt(start, &bounds[..k], s.p.max_iter, dt_of, resid, bar)?;
+    let mut lm = levenberg_marquardt(start, &bounds[..k], s.p.max_iter, &dt_of, &resid, bar)?;
+    if let (FluxKind::Cubic, Some(q)) = (kind, nested) {
+        let from_q = vec![q.sr.value.ln(), q.dr.value.ln(), 0.0];
+        let alt = levenberg_marquardt(from_q, &bounds[..k], s.p.max_iter, &dt_of, &resid, bar)?;
+        if alt.rss < lm.rss {
+            lm = alt;
+        }
+    }
     let (flux, sr, dr) = unpack(kind, s.p.normalisation, &lm.x);
     let (aic, bic) = criteria(lm.rss, lm.n, k);
     Ok(ModelFit {
@@ -481,8 +524,9 @@ fn fit_one(d: &Data, s: &FitSettings, kind: FluxKind, bar: &ProgressBar) -> Resu
 pub const BIC_MARGIN: f64 = 2.0;
 
 /// The JSON object of `rims fit --json` (and of the Python package's `fit`): the chosen model's
-/// `model, sr, sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic` and every model tried
-/// under `candidates`. A non-finite σ (singular Jacobian) prints as null.
+/// `model, sr, sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic, undetermined` (the
+/// parameters the data do not determine, each with the reason) and every model tried under
+/// `candidates`. A non-finite σ (singular Jacobian) prints as null.
 pub fn report_json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
     let one = |f: &ModelFit| {
         serde_json::json!({
@@ -492,6 +536,7 @@ pub fn report_json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
             "kappa": f.kappa.map_or(0.0, |k| k.value),
             "kappa_sigma": f.kappa.map_or(0.0, |k| k.sigma),
             "rss": f.rss, "n": f.n, "aic": f.aic, "bic": f.bic,
+            "undetermined": f.undetermined().iter().map(|(name, why)| serde_json::json!({"parameter": name, "why": why})).collect::<Vec<_>>(),
         })
     };
     let mut top = one(best);
@@ -502,8 +547,13 @@ pub fn report_json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
 /// Fit the chosen model(s) to a profiles table (the first frame is the initial condition).
 pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Result<FitReport, FitError> {
     let d = prepare(table, s)?;
+    // `kinds` lists the quadratic first: the cubic starts from its optimum too.
     let kinds = s.p.model.kinds();
-    let fits = kinds.iter().map(|&k| fit_one(&d, s, k, bar)).collect::<Result<Vec<_>, _>>()?;
+    let mut fits: Vec<ModelFit> = Vec::with_capacity(kinds.len());
+    for &k in kinds {
+        let nested = fits.iter().find(|f| f.kind == FluxKind::Quadratic).cloned();
+        fits.push(fit_one(&d, s, k, nested.as_ref(), bar)?);
+    }
     Ok(FitReport { chosen: choose(&fits), fits })
 }
 
@@ -511,7 +561,9 @@ fn choose(fits: &[ModelFit]) -> usize {
     let q = fits.iter().position(|f| f.kind == FluxKind::Quadratic);
     let c = fits.iter().position(|f| f.kind == FluxKind::Cubic);
     match (q, c) {
-        (Some(q), Some(c)) if fits[c].bic < fits[q].bic - BIC_MARGIN => c,
+        // The cubic only where κ is told apart from 0 (the quadratic is the cubic at κ = 0) and the
+        // criterion prefers it.
+        (Some(q), Some(c)) if fits[c].bic < fits[q].bic - BIC_MARGIN && fits[c].kappa_resolved() => c,
         (Some(q), _) => q,
         _ => 0,
     }
