@@ -9,10 +9,9 @@ use rims::io::experiment::list_cycles;
 use rims::io::tables::read_positions;
 use rims::link::{LinkParams, Linked, link};
 use rims::locate::{LocateSettings, Locator};
+use rims::score::drift::{mean_drift, zone_drift};
 use rims::score::links::{LinkScore, ScoreParams, best_possible, score_links};
-use rims::synth::series::{
-    Experiment, SeriesSettings, drop_detections, make_series, mean_drift, parse_series_toml, zone_drift,
-};
+use rims::synth::series::{Experiment, SeriesSettings, drop_detections, make_series, parse_series_toml};
 use rims::synth::{Effects, PackSettings, SceneSettings};
 use rims::theory::flux::FluxKind;
 use rims::{Particle, Positions};
@@ -97,8 +96,9 @@ fn large_steps_end_to_end_stay_near_the_best_possible() {
         eprintln!("RMS {rms} mm: best possible {best:?}\nend to end {s:?}\nwarnings {:?}", l.warnings);
         assert!(!hard || best.fraction < 0.95, "some links should be ambiguous: {best:?}");
         // Beyond the spacing the located positions' errors tip ambiguous assignments: measured 2.5
-        // points below the best possible at RMS 0.5 d_s (1 mm) with the continuum drive.
-        let slack = if hard { 0.03 } else { 0.005 };
+        // points below the best possible at RMS 0.5 d_s (1 mm) with the continuum drive. At 0.2 d_s the
+        // gap is a few links of ~800 (5 since the relaxation keeps the drift, 0.6 points).
+        let slack = if hard { 0.03 } else { 0.01 };
         assert!(
             s.correct_fraction >= best.fraction - slack,
             "RMS {rms} mm: end to end {} vs best possible {}",

@@ -359,7 +359,12 @@ fn cubic_fit_nests_the_quadratic_and_quadratic_data_choose_the_quadratic() {
         let report = fit::fit_profiles(&data, &settings(ModelChoice::Auto), &ProgressBar::hidden()).unwrap();
         let q = report.fits.iter().find(|f| f.kind == FluxKind::Quadratic).unwrap();
         let c = report.fits.iter().find(|f| f.kind == FluxKind::Cubic).unwrap();
-        assert!(c.rss <= q.rss * (1.0 + 1e-9), "seed {seed}: cubic RSS {} above the quadratic's {}", c.rss, q.rss);
+        assert!(
+            c.rss <= q.rss * (1.0 + 1e-9),
+            "seed {seed}: cubic RSS {} above the quadratic's {}",
+            c.rss,
+            q.rss
+        );
         assert_eq!(report.best().kind, FluxKind::Quadratic, "seed {seed}: {report:?}");
         assert!((q.sr.value / sr - 1.0).abs() < 0.1, "seed {seed}: S_r {:?}", q.sr);
     }
@@ -466,8 +471,10 @@ fn wall_margin_ignores_wall_bins() {
     };
     let spoiled = fit_with(0.0);
     let clean = fit_with(dz);
+    // The data come from a 29-cell solve, the fit solves at 116 cells with its own time step: the two
+    // discretisations differ by ~1 % in S_r (−1.0 % since both fluxes share the cubic's step rule).
     assert!(
-        (clean.sr.value / 0.02 - 1.0).abs() < 0.01 && (clean.dr.value / 0.001 - 1.0).abs() < 0.02,
+        (clean.sr.value / 0.02 - 1.0).abs() < 0.015 && (clean.dr.value / 0.001 - 1.0).abs() < 0.02,
         "{clean:?}"
     );
     assert!((spoiled.dr.value / 0.001 - 1.0).abs() > 0.05, "spoiling the wall bins should show: {spoiled:?}");

@@ -240,3 +240,50 @@ fn seed_spread_of_the_truth_level_fit() {
         report(&r)
     );
 }
+
+/// Coverage of the fitted error bars over seeds of synthetic truth (the spheres' true positions,
+/// slab profiles in 1 mm bins, a 6 mm wall margin, every 4th of 61 cycles): the 2σ intervals of S_r
+/// and D_r must contain the imposed values in 90–98 % of the seeds. `E2E_SEEDS` (default 20),
+/// `E2E_RATIO` (S_r/D_r, default 10). Prints one line per seed and the coverage.
+#[test]
+#[ignore]
+fn error_bars_cover_the_imposed_values() {
+    let seeds = env("E2E_SEEDS", 20.0) as u64;
+    let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
+    let (mut in_sr, mut in_dr) = (0, 0);
+    for seed in 1..=seeds {
+        let mut sc = scene();
+        sc.seed = 100 + seed;
+        let bx = sc.packing.box_mm;
+        let a = bx.lz() * 30f64.to_radians().tan();
+        let series = SeriesSettings {
+            flux: FluxKind::Quadratic,
+            sr,
+            theta_max_deg: 30.0,
+            rms_step: (6.0 * dr * a * a).sqrt(),
+            ..SeriesSettings::new(61)
+        };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let table = profiles(&every(&exp.truth(), 4), bx, 1.0);
+        let r = fit_margin(&table, bx.lz(), 6.0);
+        let q = &r.fits[0];
+        let (s_ok, d_ok) =
+            ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);
+        in_sr += usize::from(s_ok);
+        in_dr += usize::from(d_ok);
+        eprintln!(
+            "seed {seed}: S_r {:.5} ± {:.5} ({:+.1} %, {}) D_r {:.6} ± {:.6} ({:+.1} %, {})",
+            q.sr.value,
+            q.sr.sigma,
+            100.0 * rel(q.sr.value, sr),
+            if s_ok { "in" } else { "out" },
+            q.dr.value,
+            q.dr.sigma,
+            100.0 * rel(q.dr.value, dr),
+            if d_ok { "in" } else { "out" }
+        );
+    }
+    let (cs, cd) = (in_sr as f64 / seeds as f64, in_dr as f64 / seeds as f64);
+    eprintln!("2σ coverage over {seeds} seeds: S_r {:.0} %, D_r {:.0} %", 100.0 * cs, 100.0 * cd);
+    assert!((0.9..=0.98).contains(&cs) && (0.9..=0.98).contains(&cd), "coverage S_r {cs}, D_r {cd}");
+}

@@ -404,7 +404,7 @@ fn run_series(
         "spheres: {} small (d = {} mm), {} large (d = {} mm); solid fraction {:.3}; A = {:.3} mm",
         r.n_small, scene.packing.d_small, r.n_large, scene.packing.d_large, r.fraction, exp.amplitude
     ));
-    let [ds, dl] = series::mean_drift(&exp.truth());
+    let [ds, dl] = rims::score::drift::mean_drift(&exp.truth());
     global.say(format!(
         "mean vertical drift per cycle: small {ds:+.4} mm, large {dl:+.4} mm; worst overlap after relaxing \
          {:.4} mm ({} of {} cycles not converged)",

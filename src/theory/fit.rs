@@ -204,15 +204,24 @@ impl ModelFit {
         let mut out = Vec::new();
         let loose = |e: &Estimate| !e.sigma.is_finite() || e.sigma > e.value.abs();
         if loose(&self.sr) {
-            out.push(("S_r", "its standard error exceeds its value: too few cycles or no mixed zone to follow"));
+            out.push((
+                "S_r",
+                "its standard error exceeds its value: too few cycles or no mixed zone to follow",
+            ));
         }
         if loose(&self.dr) {
-            out.push(("D_r", "its standard error exceeds its value: the profiles do not resolve the interface's width"));
+            out.push((
+                "D_r",
+                "its standard error exceeds its value: the profiles do not resolve the interface's width",
+            ));
         }
         if let Some(k) = self.kappa
             && (!k.sigma.is_finite() || k.sigma > 0.5)
         {
-            out.push(("κ", "its standard error spans the range [0, 1): the profiles cannot tell the flux's asymmetry"));
+            out.push((
+                "κ",
+                "its standard error spans the range [0, 1): the profiles cannot tell the flux's asymmetry",
+            ));
         }
         out
     }
@@ -354,6 +363,9 @@ struct LmResult {
     n: usize,
     cov: Vec<Vec<f64>>,
     iterations: usize,
+    /// Jacobian columns and residuals at the optimum, for other error models.
+    cols: Vec<Vec<f64>>,
+    r: Vec<f64>,
 }
 
 /// Levenberg–Marquardt with a forward-difference Jacobian. `resid(x, dt)`; `dt_of(x)` fixes the
@@ -443,7 +455,59 @@ fn levenberg_marquardt(
     let cov = crate::linalg::inverse(&jtj)
         .map(|inv| inv.iter().map(|row| row.iter().map(|v| v * s2).collect()).collect())
         .unwrap_or_else(|| vec![vec![f64::INFINITY; k]; k]);
-    Ok(LmResult { x, rss, n, cov, iterations })
+    Ok(LmResult { x, rss, n, cov, iterations, cols, r })
+}
+
+/// Covariance of the parameters that allows for residuals correlated along z within a profile and
+/// along t within a bin (the same spheres sit in a bin cycle after cycle; a misfit of the model runs
+/// over neighbouring bins): the sandwich A⁻¹ M A⁻¹ with A = JᵀJ and M the sum of g_i g_jᵀ
+/// (g_i = J_i r_i) over pairs of observations up to L frames and L bins apart, with product-Bartlett
+/// weights (positive semi-definite), L = ⌈n^⅓⌉ of the frames and bins. With independent residuals it
+/// is the usual σ̂²A⁻¹.
+fn correlated_cov(obs: &[(usize, usize, f64)], cols: &[Vec<f64>], r: &[f64]) -> Option<Vec<Vec<f64>>> {
+    let k = cols.len();
+    let mut times: Vec<usize> = obs.iter().map(|o| o.0).collect();
+    times.sort_unstable();
+    times.dedup();
+    let bins = obs.iter().map(|o| o.1).max()? + 1;
+    let frames = times.len();
+    let mut grid: Vec<Option<Vec<f64>>> = vec![None; frames * bins];
+    for (i, &(t, b, _)) in obs.iter().enumerate() {
+        let f = times.binary_search(&t).ok()?;
+        grid[f * bins + b] = Some((0..k).map(|a| cols[a][i] * r[i]).collect());
+    }
+    let lag = |n: usize| (n as f64).cbrt().ceil() as isize;
+    let (lt, lb) = (lag(frames), lag(bins));
+    let mut meat = vec![vec![0.0; k]; k];
+    for f in 0..frames as isize {
+        for b in 0..bins as isize {
+            let Some(gi) = &grid[(f * bins as isize + b) as usize] else { continue };
+            for df in -lt..=lt {
+                for db in -lb..=lb {
+                    let (g, c) = (f + df, b + db);
+                    if g < 0 || c < 0 || g >= frames as isize || c >= bins as isize {
+                        continue;
+                    }
+                    let Some(gj) = &grid[(g * bins as isize + c) as usize] else { continue };
+                    let w =
+                        (1.0 - df.abs() as f64 / (lt + 1) as f64) * (1.0 - db.abs() as f64 / (lb + 1) as f64);
+                    for a in 0..k {
+                        for bb in 0..k {
+                            meat[a][bb] += w * gi[a] * gj[bb];
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let jtj: Vec<Vec<f64>> = (0..k)
+        .map(|a| (0..k).map(|b| cols[a].iter().zip(&cols[b]).map(|(p, q)| p * q).sum()).collect())
+        .collect();
+    let inv = crate::linalg::inverse(&jtj)?;
+    let mul = |x: &[Vec<f64>], y: &[Vec<f64>]| -> Vec<Vec<f64>> {
+        (0..k).map(|a| (0..k).map(|b| (0..k).map(|c| x[a][c] * y[c][b]).sum()).collect()).collect()
+    };
+    Some(mul(&mul(&inv, &meat), &inv))
 }
 
 fn criteria(rss: f64, n: usize, k: usize) -> (f64, f64) {
@@ -502,6 +566,11 @@ fn fit_one(
         if alt.rss < lm.rss {
             lm = alt;
         }
+    }
+    // Over 20 seeds of synthetic truth the independent-residual σ was half the seed-to-seed scatter
+    // (S_r 0.46 % against 0.93 %, D_r 1.9 % against 3.5 %); the correlated one 0.64 % and 3.2 %.
+    if let Some(cov) = correlated_cov(&d.obs, &lm.cols, &lm.r) {
+        lm.cov = cov;
     }
     let (flux, sr, dr) = unpack(kind, s.p.normalisation, &lm.x);
     let (aic, bic) = criteria(lm.rss, lm.n, k);
