@@ -598,3 +598,37 @@ fn a_solve_too_large_to_hold_is_refused_before_any_work() {
     p.cells = MAX_CELLS;
     assert!(p.validate().is_ok());
 }
+
+#[test]
+fn parameters_the_data_cannot_determine_are_named() {
+    // Two frames of a layered bed that has not moved: no S_r, D_r or κ can be read from them, and
+    // the fit says so instead of printing numbers with error bars larger than themselves.
+    let rows = (0..2u32)
+        .flat_map(|f| {
+            (0..30).map(move |i| {
+                let z = i as f64 + 0.5;
+                let jitter = if f == 1 { 0.01 * ((i * 7) % 3) as f64 - 0.01 } else { 0.0 };
+                let phi = if z > 15.0 { 1.0 } else { 0.0 } + jitter;
+                rims::ProfileRow {
+                    frame: f,
+                    z,
+                    phi: Some(phi.clamp(0.0, 1.0)),
+                    nu_small: None,
+                    nu_large: None,
+                }
+            })
+        })
+        .collect();
+    let table = rims::Profiles::new(rows);
+    let mut p = FitParams::new(ModelChoice::Auto);
+    p.amplitude = Some(17.3);
+    let report = fit::fit_profiles(&table, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap();
+    let names = |f: &fit::ModelFit| f.undetermined().into_iter().map(|u| u.parameter).collect::<Vec<_>>();
+    assert_eq!(report.best().kind, FluxKind::Quadratic, "{report:?}");
+    assert!(names(&report.fits[0]).contains(&"S_r".to_string()), "{report:?}");
+    assert!(names(&report.fits[1]).contains(&"κ".to_string()), "{report:?}");
+    // Well-determined data name nothing.
+    let data = noisy_profiles(Flux::quadratic(), 0.016, 0.016 / 20.9, 0.03, 2);
+    let good = fit::fit_profiles(&data, &settings(ModelChoice::Quadratic), &ProgressBar::hidden()).unwrap();
+    assert!(good.fits[0].undetermined().is_empty(), "{good:?}");
+}

@@ -277,7 +277,7 @@ def solve(flux: str, sr: float, dr: float, phi: float, height: float, cycles: in
 
 def fit(profiles: pd.DataFrame, flux: str = "auto", diameters: Optional[Sequence[float]] = None, progress: bool = False, **settings: Any) -> Dict[str, Any]:
     """Fit S_r, D_r (and κ) to a profiles table: the dict of ``rims fit --json`` (``model, sr,
-    sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic, candidates``). ``flux``:
+    sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic, undetermined, candidates``). ``flux``:
     "quadratic", "cubic" or "auto"; ``diameters`` gives the default wall margin 1.5 d_l;
     ``settings``: ``theta_max``, ``amplitude``, ``fill_height``, ``wall_margin``, …"""
     settings["model"] = flux

@@ -195,8 +195,8 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         for f in &fits {
             let mark = if f.kind == best.kind { "*" } else { " " };
             super::to_stdout(&format!("{mark} {}", describe(f)));
-            for (name, why) in f.undetermined() {
-                super::to_stdout(&format!("    {name} undetermined: {why}"));
+            for u in f.undetermined() {
+                super::to_stdout(&format!("    {} undetermined: {}", u.parameter, u.why));
             }
         }
         if fits.len() > 1 {

@@ -276,8 +276,8 @@ pub fn markdown(r: &ReportInput) -> String {
                 );
             }
             for m in &f.fits {
-                for (name, why) in &m.undetermined {
-                    let _ = writeln!(s, "\n{} fit: {name} is undetermined ({why}).", m.model);
+                for u in &m.undetermined {
+                    let _ = writeln!(s, "\n{} fit: {} is undetermined ({}).", m.model, u.parameter, u.why);
                 }
             }
             if let super::config::Source::Demo(d) = &p.source {

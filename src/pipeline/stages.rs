@@ -143,7 +143,7 @@ pub struct ModelSummary {
     pub iterations: usize,
     /// Parameters the data do not determine, each with the reason (`ModelFit::undetermined`).
     #[serde(default)]
-    pub undetermined: Vec<(String, String)>,
+    pub undetermined: Vec<crate::theory::fit::Undetermined>,
 }
 
 /// The fit of the profiles: every model tried and the chosen one, or why there is none.
@@ -187,11 +187,7 @@ pub fn fit(
                     aic: f.aic,
                     bic: f.bic,
                     iterations: f.iterations,
-                    undetermined: f
-                        .undetermined()
-                        .into_iter()
-                        .map(|(name, why)| (name.to_string(), why.to_string()))
-                        .collect(),
+                    undetermined: f.undetermined(),
                 })
                 .collect();
         }

@@ -192,6 +192,20 @@ pub struct ModelFit {
     pub iterations: usize,
 }
 
+/// A fitted parameter the data do not determine, and why: one record for the CLI's JSON, the
+/// pipeline's `fit.json` and the report.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Undetermined {
+    pub parameter: String,
+    pub why: String,
+}
+
+impl Undetermined {
+    fn new(parameter: &str, why: &str) -> Self {
+        Self { parameter: parameter.into(), why: why.into() }
+    }
+}
+
 impl ModelFit {
     /// κ more than two standard errors from 0 (false for the quadratic, or an undetermined κ).
     pub fn kappa_resolved(&self) -> bool {
@@ -200,17 +214,17 @@ impl ModelFit {
 
     /// Parameters the data do not determine (a standard error as large as the value, or as the
     /// whole range of κ), with the reason, for the report to print instead of a number.
-    pub fn undetermined(&self) -> Vec<(&'static str, &'static str)> {
+    pub fn undetermined(&self) -> Vec<Undetermined> {
         let mut out = Vec::new();
         let loose = |e: &Estimate| !e.sigma.is_finite() || e.sigma > e.value.abs();
         if loose(&self.sr) {
-            out.push((
+            out.push(Undetermined::new(
                 "S_r",
                 "its standard error exceeds its value: too few cycles or no mixed zone to follow",
             ));
         }
         if loose(&self.dr) {
-            out.push((
+            out.push(Undetermined::new(
                 "D_r",
                 "its standard error exceeds its value: the profiles do not resolve the interface's width",
             ));
@@ -218,7 +232,7 @@ impl ModelFit {
         if let Some(k) = self.kappa
             && (!k.sigma.is_finite() || k.sigma > 0.5)
         {
-            out.push((
+            out.push(Undetermined::new(
                 "κ",
                 "its standard error spans the range [0, 1): the profiles cannot tell the flux's asymmetry",
             ));
@@ -605,7 +619,7 @@ pub fn report_json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
             "kappa": f.kappa.map_or(0.0, |k| k.value),
             "kappa_sigma": f.kappa.map_or(0.0, |k| k.sigma),
             "rss": f.rss, "n": f.n, "aic": f.aic, "bic": f.bic,
-            "undetermined": f.undetermined().iter().map(|(name, why)| serde_json::json!({"parameter": name, "why": why})).collect::<Vec<_>>(),
+            "undetermined": f.undetermined(),
         })
     };
     let mut top = one(best);
