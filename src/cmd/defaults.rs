@@ -181,7 +181,7 @@ fn fit_flags_and_keys_share_the_library_defaults() {
         |a| a.params(),
         &[("model", "--flux"), ("max_iter", "not on the command line: the solver's iteration cap")],
     );
-    let io = ["json", "diameters", "times", "ratio", "unit"];
+    let io = ["json", "diameters", "times", "ratio", "unit", "mean-dz"];
     all_flags_reached::<FitArgs>("fit", &reached, &io);
     // The pipeline knows the diameters, so its default wall margin is 1.5 d_l; `rims fit` gets the
     // same with --diameters.

@@ -76,6 +76,10 @@ pub struct FitArgs {
     /// S_r/D_r held fixed for --times.
     #[arg(long, default_value_t = 25.0)]
     pub ratio: f64,
+    /// `rims stats`'s `mean_dz_phi.csv`: S_r also from the displacement statistics (the chosen model's
+    /// flux held), printed beside the profile fit, with a warning when the two disagree.
+    #[arg(long, value_name = "TABLE", conflicts_with = "times")]
+    pub mean_dz: Option<PathBuf>,
 }
 
 fn pm(e: &Estimate) -> String {
@@ -149,7 +153,7 @@ impl FitArgs {
 pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
     let params = args.params();
     let settings = params.clone().validate().map_err(super::flag_error)?;
-    let (best, fits) = if args.times {
+    let (best, fits, amplitude) = if args.times {
         let data = read_times(&args.table)?;
         if params.amplitude.is_some() || params.fill_height.is_some() {
             bail!(
@@ -174,7 +178,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
             [q, c] if c.bic < q.bic - BIC_MARGIN => 1,
             _ => 0,
         };
-        (fits[chosen].clone(), fits)
+        (fits[chosen].clone(), fits, None)
     } else {
         let table = rims::io::tables::read_profiles(&args.table)?;
         let iterations = (params.max_iter * params.model.kinds().len()) as u64;
@@ -185,11 +189,35 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         if params.wall_margin.is_none() && !args.json {
             g.say("no wall layers left out: give --diameters DS,DL (1.5 d_l) or --wall-margin Z to leave out the floor and top layers that sphere centres cannot reach");
         }
-        (report.best().clone(), report.fits)
+        (report.best().clone(), report.fits, Some(report.amplitude))
+    };
+    let drift = match (&args.mean_dz, amplitude) {
+        (Some(path), Some(a)) => {
+            let bins = rims::io::tables::read_mean_dz(path)?;
+            Some(fit::drift_estimate(&bins, best.flux, a).with_context(|| {
+                format!("{}: fewer than two φ bins with a standard error", path.display())
+            })?)
+        }
+        _ => None,
     };
     if args.json {
-        super::to_stdout(&fit::report_json(&best, &fits).to_string());
+        let mut out = fit::report_json(&best, &fits);
+        if let Some(d) = &drift {
+            out["drift"] = serde_json::to_value(d)?;
+        }
+        super::to_stdout(&out.to_string());
         return Ok(());
+    }
+    if let Some(d) = &drift
+        && fit::estimates_disagree(&best.sr, d)
+    {
+        g.say(format!(
+            "rims: warning: S_r from the profiles ({}) and from the displacement statistics ({:.5} ± {:.2e}) \
+             disagree beyond their errors: check the wall margin, the flux and θ_max before publishing either",
+            pm(&best.sr),
+            d.sr,
+            d.sr_sigma
+        ));
     }
     if !g.quiet {
         for f in &fits {
@@ -205,6 +233,16 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
                  {BIC_MARGIN}; ΔBIC = {:.1})",
                 best.kind.as_str(),
                 fits[1].bic - fits[0].bic
+            ));
+        }
+        if let Some(d) = &drift {
+            super::to_stdout(&format!(
+                "from ⟨Δz⟩(φ) ({} flux held): S_r = {:.5} ± {:.2e} /cycle over {} φ bins (χ²/dof {:.2})",
+                best.kind.as_str(),
+                d.sr,
+                d.sr_sigma,
+                d.bins,
+                d.chi2_red
             ));
         }
     }

@@ -315,6 +315,31 @@ pub fn read_profiles(path: &Path) -> Result<Profiles, TableError> {
     Ok(Profiles::new(rows))
 }
 
+/// Read `rims stats`'s `mean_dz_phi.csv` back as `(species, φ̄, ⟨Δz⟩, its standard error)` per bin
+/// (the input of [`crate::theory::fit::drift_estimate`]).
+pub fn read_mean_dz(path: &Path) -> Result<Vec<(Species, f64, f64, Option<f64>)>, TableError> {
+    let (mut rdr, h) = reader(path)?;
+    let c_sp = h.need(path, "species")?;
+    let c_phi = h.need(path, "phi_mean")?;
+    let c_dz = h.need(path, "dz_mean")?;
+    let c_sem = h.find("dz_sem");
+    let mut out = Vec::new();
+    for rec in rdr.records() {
+        let rec = rec.map_err(|source| TableError::Read { path: path.to_path_buf(), source })?;
+        let cell = Cell { path, line: rec.position().map_or(0, |p| p.line()) };
+        let text = rec.get(c_sp).unwrap_or("");
+        let species: Species =
+            text.parse().map_err(|_| cell.bad("species", text, "not a species (small or large)"))?;
+        out.push((
+            species,
+            cell.float(&rec, c_phi, "phi_mean")?,
+            cell.float(&rec, c_dz, "dz_mean")?,
+            cell.opt_float(&rec, c_sem, "dz_sem")?,
+        ));
+    }
+    Ok(out)
+}
+
 /// Write a profiles table atomically.
 pub fn write_profiles(path: &Path, table: &Profiles) -> Result<(), TableError> {
     write_atomic(path, |w| {

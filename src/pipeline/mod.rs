@@ -504,11 +504,15 @@ pub fn run(
     summary.seconds.push((Stage::Stats, t.elapsed().as_secs_f64()));
 
     // Fit.
-    let fit_key = key_of(&["fit", &prof_key, &json(&p.fit)]);
+    let fit_key = key_of(&["fit", &prof_key, &stats_key, &json(&p.fit)]);
     let t = Instant::now();
     let (run, fit) = stage(&stages_dir, Stage::Fit, &fit_key, || {
         let table = read_profiles(&prof_path)?;
-        stages::fit(p, &table, &out.join("fit.json"), bar)
+        // The displacement statistics give S_r a second way (absent when stats wrote no table).
+        let mean_dz_path = stats_dir.join("mean_dz_phi.csv");
+        let mean_dz =
+            if mean_dz_path.exists() { Some(crate::io::tables::read_mean_dz(&mean_dz_path)?) } else { None };
+        stages::fit(p, &table, mean_dz.as_deref(), &out.join("fit.json"), bar)
     })?;
     summary.stages.push((Stage::Fit, run));
     summary.seconds.push((Stage::Fit, t.elapsed().as_secs_f64()));

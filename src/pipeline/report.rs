@@ -82,6 +82,19 @@ pub fn warnings(r: &ReportInput) -> Vec<String> {
     if let Some(e) = &r.fit.error {
         out.push(format!("fit: {e}"));
     }
+    if let (Some(c), Some(d)) = (r.fit.chosen, &r.fit.drift)
+        && let Some(m) = r.fit.fits.get(c)
+    {
+        let profile = crate::theory::fit::Estimate { value: m.sr, sigma: m.sr_sigma };
+        if crate::theory::fit::estimates_disagree(&profile, d) {
+            out.push(format!(
+                "fit: S_r from the profiles ({:.5} ± {:.1e}) and from the displacement statistics ({:.5} ± {:.1e}) \
+                 disagree beyond their errors: the kinematics are not the model's (check the wall margin, the \
+                 flux, θ_max) or the error bars are too narrow; publish neither without finding out why",
+                m.sr, m.sr_sigma, d.sr, d.sr_sigma
+            ));
+        }
+    }
     for w in &r.figures.skipped {
         out.push(format!("figures: {w}"));
     }
@@ -279,6 +292,13 @@ pub fn markdown(r: &ReportInput) -> String {
                 for u in &m.undetermined {
                     let _ = writeln!(s, "\n{} fit: {} is undetermined ({}).", m.model, u.parameter, u.why);
                 }
+            }
+            if let Some(d) = &f.drift {
+                let _ = writeln!(
+                    s,
+                    "| from ⟨Δz⟩(φ) (stats, {} flux held) | {:.5} ± {:.1e} | | | | χ²/dof {:.2} | {} bins | | |",
+                    best.model, d.sr, d.sr_sigma, d.chi2_red, d.bins
+                );
             }
             if let super::config::Source::Demo(d) = &p.source {
                 // The demo's series is driven by the continuum with these coefficients, so the

@@ -154,6 +154,10 @@ pub struct FitSummary {
     /// Shear amplitude A = h tan θ_max (mm) used for ẑ = z/A.
     pub amplitude_mm: f64,
     pub error: Option<String>,
+    /// S_r from the displacement statistics (⟨Δz⟩(φ) of `rims stats`) with the chosen model's flux:
+    /// a second estimate beside the profile fit's.
+    #[serde(default)]
+    pub drift: Option<crate::theory::fit::DriftEstimate>,
 }
 
 /// Fit the segregation equation to the profiles into `OUT/fit.json`. A fit that cannot be made
@@ -161,6 +165,7 @@ pub struct FitSummary {
 pub fn fit(
     p: &Pipeline,
     table: &Profiles,
+    mean_dz: Option<&[(crate::table::Species, f64, f64, Option<f64>)]>,
     path: &Path,
     bar: &dyn Fn(&str, u64) -> ProgressBar,
 ) -> Result<(Vec<PathBuf>, FitSummary), PipelineError> {
@@ -171,6 +176,9 @@ pub fn fit(
     match fit_profiles(table, &p.fit, &b) {
         Ok(r) => {
             summary.chosen = Some(r.chosen);
+            if let Some(bins) = mean_dz {
+                summary.drift = crate::theory::fit::drift_estimate(bins, r.best().flux, r.amplitude);
+            }
             summary.fits = r
                 .fits
                 .iter()

@@ -246,6 +246,8 @@ impl ModelFit {
 pub struct FitReport {
     pub fits: Vec<ModelFit>,
     pub chosen: usize,
+    /// The displacement amplitude A (unit of z) the fit worked with.
+    pub amplitude: f64,
 }
 
 impl FitReport {
@@ -265,6 +267,8 @@ struct Data {
     bins: usize,
     /// Domain height in ẑ.
     height_hat: f64,
+    /// A, in the unit of z.
+    amplitude: f64,
     initial: Vec<f64>,
     /// (cycles after the first frame, bin, φ).
     obs: Vec<(usize, usize, f64)>,
@@ -326,7 +330,7 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
     let (low, high) = (initial[first_bulk], initial[last_bulk]);
     initial[..first_bulk].fill(low);
     initial[last_bulk + 1..].fill(high);
-    Ok(Data { bins: zs.len(), height_hat: (top - bottom) / a, initial, obs, last })
+    Ok(Data { bins: zs.len(), height_hat: (top - bottom) / a, amplitude: a, initial, obs, last })
 }
 
 /// Model parameters x = [ln S_r, ln D_r, κ] (κ only for the cubic) → flux and coefficients.
@@ -637,7 +641,7 @@ pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Res
         let nested = fits.iter().find(|f| f.kind == FluxKind::Quadratic).cloned();
         fits.push(fit_one(&d, s, k, nested.as_ref(), bar)?);
     }
-    Ok(FitReport { chosen: choose(&fits), fits })
+    Ok(FitReport { chosen: choose(&fits), fits, amplitude: d.amplitude })
 }
 
 fn choose(fits: &[ModelFit]) -> usize {
@@ -650,6 +654,66 @@ fn choose(fits: &[ModelFit]) -> usize {
         (Some(q), _) => q,
         _ => 0,
     }
+}
+
+// ------------------------------------------------------------ a second estimator
+
+/// S_r read from the displacement statistics instead of the profiles: the mean per-cycle Δz of each
+/// species in bins of local φ (`rims stats`'s `mean_dz_phi.csv`) against the kinematics
+/// Δz_s = −A S_r F(φ)/φ, Δz_l = +A S_r F(φ)/(1 − φ) of a given flux (κ held). The model is linear
+/// in S_r, so this is a weighted least-squares line through the origin, weights 1/sem²; its error
+/// is scaled up by √χ²_red when the bins scatter more than their standard errors say.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DriftEstimate {
+    pub sr: f64,
+    pub sr_sigma: f64,
+    /// χ² per degree of freedom of the line (1 when the bins scatter as their errors say).
+    pub chi2_red: f64,
+    /// φ bins used.
+    pub bins: usize,
+}
+
+/// [`DriftEstimate`] from `(species, φ̄, ⟨Δz⟩ mm per cycle, its standard error)` per bin; bins without
+/// an error or with φ̄ at 0 or 1 (no mixing) are left out. `None` with fewer than two bins.
+pub fn drift_estimate(
+    bins: &[(crate::table::Species, f64, f64, Option<f64>)],
+    flux: Flux,
+    amplitude: f64,
+) -> Option<DriftEstimate> {
+    let (mut sgm, mut sgg, mut smm, mut n) = (0.0, 0.0, 0.0, 0usize);
+    let mut used = Vec::new();
+    for &(species, phi, m, sem) in bins {
+        let Some(e) = sem.filter(|e| e.is_finite() && *e > 0.0) else { continue };
+        if !(phi > 0.0 && phi < 1.0) || !m.is_finite() {
+            continue;
+        }
+        let g = amplitude
+            * match species {
+                crate::table::Species::Small => flux.dz_small(1.0, phi),
+                crate::table::Species::Large => flux.dz_large(1.0, phi),
+            };
+        let w = 1.0 / (e * e);
+        sgm += w * g * m;
+        sgg += w * g * g;
+        smm += w * m * m;
+        n += 1;
+        used.push((g, m, w));
+    }
+    if n < 2 || sgg <= 0.0 {
+        return None;
+    }
+    let sr = sgm / sgg;
+    let chi2 = (smm - 2.0 * sr * sgm + sr * sr * sgg).max(0.0);
+    let chi2_red = chi2 / (n - 1) as f64;
+    let sr_sigma = (chi2_red.max(1.0) / sgg).sqrt();
+    Some(DriftEstimate { sr, sr_sigma, chi2_red, bins: n })
+}
+
+/// Whether the profile fit's S_r and the displacement statistics' disagree beyond their errors
+/// (more than 2σ of the difference).
+pub fn estimates_disagree(profile: &Estimate, drift: &DriftEstimate) -> bool {
+    let s = (profile.sigma.powi(2) + drift.sr_sigma.powi(2)).sqrt();
+    (profile.value - drift.sr).abs() > 2.0 * s
 }
 
 // ------------------------------------------------------------ segregation times
@@ -835,6 +899,32 @@ pub fn fit_segregation_times(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn drift_estimate_recovers_the_rate_and_flags_disagreement() {
+        use crate::table::Species;
+        // Bins on the quadratic law at S_r = 0.05, A = 20 mm, with ±1 sem of alternating sign.
+        let (sr, a, sem) = (0.05, 20.0, 0.01);
+        let f = Flux::Quadratic;
+        let bins: Vec<_> = (1..10)
+            .flat_map(|i| {
+                let phi = i as f64 / 10.0;
+                let e = if i % 2 == 0 { sem } else { -sem };
+                [
+                    (Species::Small, phi, a * f.dz_small(sr, phi) + e, Some(sem)),
+                    (Species::Large, phi, a * f.dz_large(sr, phi) - e, Some(sem)),
+                ]
+            })
+            .chain([(Species::Small, 1.0, 5.0, Some(sem)), (Species::Large, 0.3, 9.0, None)])
+            .collect();
+        let d = drift_estimate(&bins, f, a).unwrap();
+        assert_eq!(d.bins, 18, "φ = 1 and a bin without an error are left out");
+        assert!((d.sr - sr).abs() < 3.0 * d.sr_sigma && d.sr_sigma < 0.01 * sr, "{d:?}");
+        assert!((d.chi2_red - 1.0).abs() < 0.2, "{d:?}");
+        assert!(!estimates_disagree(&Estimate { value: sr, sigma: 0.001 }, &d));
+        assert!(estimates_disagree(&Estimate { value: 0.8 * sr, sigma: 0.001 }, &d));
+        assert!(drift_estimate(&bins[..1], f, a).is_none());
+    }
 
     #[test]
     fn bic_prefers_fewer_parameters_at_equal_fit() {
