@@ -212,3 +212,16 @@ fn a_box_that_misses_the_positions_is_warned_about() {
     assert!(!err.contains("warning"), "{err}");
     let _ = std::fs::remove_file(&out);
 }
+
+#[test]
+fn an_os_error_is_printed_once() {
+    // The library's errors carry their source in their own message; the one-line error must not
+    // repeat it ("…: No such file or directory (os error 2): No such file or directory (os error 2)").
+    let missing = dir("missing").join("none.csv");
+    let (ok, err) =
+        rims(&["profile", missing.to_str().unwrap(), "--box", "1,1,1", "--out", "/dev/null", "--quiet"]);
+    assert!(!ok);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert_eq!(err.matches("os error 2").count(), 1, "{err}");
+    assert!(err.contains("none.csv"), "{err}");
+}

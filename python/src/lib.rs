@@ -28,7 +28,7 @@ use std::path::PathBuf;
 use std::sync::mpsc::{RecvTimeoutError, channel};
 use std::time::Duration;
 
-/// A library error as Python sees it: the command line's `{:#}` message (the error and its causes
+/// A library error as Python sees it: the command line's one-line message (the error and its causes, each once,
 /// joined by `: `), and whether it is the operating system's (`OSError`: a cause is an I/O error or
 /// the file is missing) or the input's (`ValueError`).
 struct Failure {
