@@ -275,14 +275,30 @@ def solve(flux: str, sr: float, dr: float, phi: float, height: float, cycles: in
     return _frame(_rims.solve(flux, float(sr), float(dr), float(phi), float(height), int(cycles), kappa, theta_max, amplitude, normalisation, int(cells)))
 
 
-def fit(profiles: pd.DataFrame, flux: str = "auto", diameters: Optional[Sequence[float]] = None, progress: bool = False, **settings: Any) -> Dict[str, Any]:
+def fit(profiles: pd.DataFrame, flux: str = "auto", diameters: Optional[Sequence[float]] = None, progress: bool = False, mean_dz: Optional[pd.DataFrame] = None, **settings: Any) -> Dict[str, Any]:
     """Fit S_r, D_r (and κ) to a profiles table: the dict of ``rims fit --json`` (``model, sr,
     sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic, undetermined, candidates``). ``flux``:
     "quadratic", "cubic" or "auto"; ``diameters`` gives the default wall margin 1.5 d_l;
-    ``settings``: ``theta_max``, ``amplitude``, ``fill_height``, ``wall_margin``, …"""
+    ``mean_dz``: the ``mean_dz_phi`` table of :func:`stats` (as ``--mean-dz``), for a second estimate
+    of S_r from the displacement statistics under ``drift``; ``settings``: ``theta_max``,
+    ``amplitude``, ``fill_height``, ``wall_margin``, …"""
     settings["model"] = flux
     d = None if diameters is None else _pair(diameters, "diameters")
-    return json.loads(_rims.fit(_profile_columns(profiles), _kwargs(settings), d, bool(progress)))
+    bins = None
+    if mean_dz is not None:
+        for c in ("species", "phi_mean", "dz_mean", "dz_sem"):
+            if c not in mean_dz:
+                raise ValueError(f"mean_dz: missing column `{c}`")
+        sp = mean_dz["species"].astype(str)
+        if not sp.isin(["small", "large"]).all():
+            raise ValueError("mean_dz: species must be small or large")
+        bins = {
+            "species": (sp == "large").to_numpy(dtype=np.int8),
+            "phi_mean": mean_dz["phi_mean"].to_numpy(dtype=np.float64),
+            "dz_mean": mean_dz["dz_mean"].to_numpy(dtype=np.float64),
+            "dz_sem": pd.to_numeric(mean_dz["dz_sem"], errors="coerce").to_numpy(dtype=np.float64),
+        }
+    return json.loads(_rims.fit(_profile_columns(profiles), _kwargs(settings), d, bool(progress), bins))
 
 
 def run(pipeline: PathLike, out: Optional[PathLike] = None, force: bool = False, progress: bool = False) -> Dict[str, Any]:

@@ -306,6 +306,28 @@ fn columns_of<'py>(py: Python<'py>, t: &Positions) -> PyResult<Bound<'py, PyDict
     Ok(d)
 }
 
+/// `rims stats`'s ⟨Δz⟩(φ) table from columns: `species` (int8: 0 small, 1 large), `phi_mean`,
+/// `dz_mean`, `dz_sem` (float64, NaN for none).
+fn mean_dz_of(d: &Bound<'_, PyDict>) -> PyResult<Vec<(Species, f64, f64, Option<f64>)>> {
+    let species = need::<i8>(d, "species")?;
+    let (phi, dz, sem) = (need::<f64>(d, "phi_mean")?, need::<f64>(d, "dz_mean")?, need::<f64>(d, "dz_sem")?);
+    let n = species.len();
+    if phi.len() != n || dz.len() != n || sem.len() != n {
+        return Err(value_err("columns differ in length"));
+    }
+    let (species, phi, dz, sem) = (species.as_slice()?, phi.as_slice()?, dz.as_slice()?, sem.as_slice()?);
+    (0..n)
+        .map(|i| {
+            let sp = match species[i] {
+                0 => Species::Small,
+                1 => Species::Large,
+                s => return Err(value_err(format!("row {}: species code {s} (0 small, 1 large)", i + 1))),
+            };
+            Ok((sp, phi[i], dz[i], Some(sem[i]).filter(|v| !v.is_nan())))
+        })
+        .collect()
+}
+
 fn profiles_of(d: &Bound<'_, PyDict>) -> PyResult<Profiles> {
     let frame = need::<i64>(d, "frame")?;
     let z = need::<f64>(d, "z")?;
@@ -576,13 +598,14 @@ fn stats(
 
 /// Fit the segregation equation to profiles; returns the JSON object of `rims fit --json`.
 #[pyfunction]
-#[pyo3(signature = (table, settings_json="{}", diameters=None, progress=false))]
+#[pyo3(signature = (table, settings_json="{}", diameters=None, progress=false, mean_dz=None))]
 fn fit(
     py: Python<'_>,
     table: &Bound<'_, PyDict>,
     settings_json: &str,
     diameters: Option<[f64; 2]>,
     progress: bool,
+    mean_dz: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<String> {
     let mut p: FitParams = settings("fit", settings_json)?;
     if let Some(d) = diameters {
@@ -591,11 +614,18 @@ fn fit(
     let iterations = (p.max_iter * p.model.kinds().len()) as u64;
     let s = p.validate().map_err(py_err)?;
     let profiles = profiles_of(table)?;
+    let bins = mean_dz.map(mean_dz_of).transpose()?;
     let work = move || {
         let b = bar(progress, iterations, "fit");
         let r = rims::theory::fit::fit_profiles(&profiles, &s, &b);
         done(&b);
-        r.map(|r| rims::theory::fit::report_json(r.best(), &r.fits).to_string()).map_err(fail)
+        r.map(|r| {
+            let drift = bins
+                .as_ref()
+                .and_then(|bins| rims::theory::fit::drift_estimate(bins, r.best().flux, r.amplitude));
+            rims::theory::fit::report_json(r.best(), &r.fits, drift.as_ref()).to_string()
+        })
+        .map_err(fail)
     };
     interruptible(py, work)?.map_err(Failure::into_py)
 }

@@ -123,6 +123,24 @@ def test_link_profile_fit_and_solve_match_the_cli(tmp_path):
     assert rims.fit(rims.read_profiles(tmp_path / "cli_sol.csv"), flux="auto") == json.loads(r.stdout)
 
 
+def test_fit_with_the_displacement_statistics_matches_the_cli(tmp_path):
+    # The second estimate of S_r (from stats' mean Δz per φ bin) as `rims fit --mean-dz`.
+    pos = tmp_path / "tracks.csv"
+    rims.write_positions(rims.link(walks(frames=8)), pos)
+    run_cli("stats", pos, "--box", "40,40,40", "--bootstrap", "20", "--no-figures", "--out", tmp_path / "st")
+    run_cli("profile", pos, "--box", "40,40,40", "--bin", "4", "--out", tmp_path / "prof.csv")
+    r = subprocess.run([cli(), "fit", tmp_path / "prof.csv", "--json", "--mean-dz", tmp_path / "st" / "mean_dz_phi.csv"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    want = json.loads(r.stdout)
+    s = rims.stats(rims.read_positions(pos), box=(40, 40, 40), bootstrap=20)
+    got = rims.fit(rims.read_profiles(tmp_path / "prof.csv"), mean_dz=pd.read_csv(tmp_path / "st" / "mean_dz_phi.csv"))
+    assert got == want
+    assert set(want["drift"]) == {"sr", "sr_sigma", "chi2_red", "bins", "disagrees"}
+    assert len(s["mean_dz_phi"]) == len(pd.read_csv(tmp_path / "st" / "mean_dz_phi.csv"))
+    with pytest.raises(ValueError, match="mean_dz: missing column `dz_sem`"):
+        rims.fit(rims.read_profiles(tmp_path / "prof.csv"), mean_dz=s["mean_dz_phi"].drop(columns=["dz_sem"]))
+
+
 def test_stats_are_the_cli_tables(tmp_path):
     pos = tmp_path / "tracks.csv"
     rims.write_positions(rims.link(walks(frames=8)), pos)

@@ -201,11 +201,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         _ => None,
     };
     if args.json {
-        let mut out = fit::report_json(&best, &fits);
-        if let Some(d) = &drift {
-            out["drift"] = serde_json::to_value(d)?;
-        }
-        super::to_stdout(&out.to_string());
+        super::to_stdout(&fit::report_json(&best, &fits, drift.as_ref()).to_string());
         return Ok(());
     }
     if let Some(d) = &drift

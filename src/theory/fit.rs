@@ -612,9 +612,10 @@ pub const BIC_MARGIN: f64 = 2.0;
 
 /// The JSON object of `rims fit --json` (and of the Python package's `fit`): the chosen model's
 /// `model, sr, sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic, undetermined` (the
-/// parameters the data do not determine, each with the reason) and every model tried under
-/// `candidates`. A non-finite σ (singular Jacobian) prints as null.
-pub fn report_json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
+/// parameters the data do not determine, each with the reason), every model tried under
+/// `candidates`, and with the displacement statistics' estimate `drift` (`sr, sr_sigma, chi2_red,
+/// bins, disagrees`). A non-finite σ (singular Jacobian) prints as null.
+pub fn report_json(best: &ModelFit, fits: &[ModelFit], drift: Option<&DriftEstimate>) -> serde_json::Value {
     let one = |f: &ModelFit| {
         serde_json::json!({
             "model": f.kind.as_str(),
@@ -628,6 +629,12 @@ pub fn report_json(best: &ModelFit, fits: &[ModelFit]) -> serde_json::Value {
     };
     let mut top = one(best);
     top["candidates"] = serde_json::Value::Array(fits.iter().map(one).collect());
+    if let Some(d) = drift {
+        top["drift"] = serde_json::json!({
+            "sr": d.sr, "sr_sigma": d.sr_sigma, "chi2_red": d.chi2_red, "bins": d.bins,
+            "disagrees": estimates_disagree(&best.sr, d),
+        });
+    }
     top
 }
 
