@@ -174,10 +174,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
             );
         }
         bar.finish_and_clear();
-        let chosen = match fits.as_slice() {
-            [q, c] if c.bic < q.bic - BIC_MARGIN => 1,
-            _ => 0,
-        };
+        let chosen = fit::choose(&fits);
         (fits[chosen].clone(), fits, None)
     } else {
         let table = rims::io::tables::read_profiles(&args.table)?;

@@ -651,7 +651,9 @@ pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Res
     Ok(FitReport { chosen: choose(&fits), fits, amplitude: d.amplitude })
 }
 
-fn choose(fits: &[ModelFit]) -> usize {
+/// The model [`FitReport::chosen`] takes among `fits` (profiles or segregation times alike): the
+/// cubic only where κ is resolved and the BIC prefers it by more than [`BIC_MARGIN`].
+pub fn choose(fits: &[ModelFit]) -> usize {
     let q = fits.iter().position(|f| f.kind == FluxKind::Quadratic);
     let c = fits.iter().position(|f| f.kind == FluxKind::Cubic);
     match (q, c) {
