@@ -233,6 +233,15 @@ fn need<'py, T: numpy::Element>(d: &Bound<'py, PyDict>, name: &str) -> PyResult<
     col(d, name)?.ok_or_else(|| value_err(format!("missing column `{name}`")))
 }
 
+/// The species of table row `i` (0-based) from its int8 code: 0 small, 1 large.
+fn species_of_code(code: i8, i: usize) -> PyResult<Species> {
+    match code {
+        0 => Ok(Species::Small),
+        1 => Ok(Species::Large),
+        s => Err(value_err(format!("row {}: species code {s} (0 small, 1 large)", i + 1))),
+    }
+}
+
 /// A positions table from columns: `frame` (int64), `x, y, z, diameter` (float64, mm), `species`
 /// (int8: 0 small, 1 large), optional `particle` (int64, −1 for none), `residual`, `uncertainty`
 /// (float64, NaN for none).
@@ -264,11 +273,7 @@ fn positions_of(d: &Bound<'_, PyDict>) -> PyResult<Positions> {
     for i in 0..n {
         let f = u32::try_from(frame[i])
             .map_err(|_| value_err(format!("row {}: frame {} is not a cycle number ≥ 0", i + 1, frame[i])))?;
-        let sp = match species[i] {
-            0 => Species::Small,
-            1 => Species::Large,
-            s => return Err(value_err(format!("row {}: species code {s} (0 small, 1 large)", i + 1))),
-        };
+        let sp = species_of_code(species[i], i)?;
         let mut p = Particle::new(f, [x[i], y[i], z[i]], diameter[i], sp);
         p.particle = match particle.as_ref().and_then(|a| a.get(i).copied()) {
             Some(id) if id >= 0 => Some(id as u64),
@@ -317,14 +322,7 @@ fn mean_dz_of(d: &Bound<'_, PyDict>) -> PyResult<Vec<(Species, f64, f64, Option<
     }
     let (species, phi, dz, sem) = (species.as_slice()?, phi.as_slice()?, dz.as_slice()?, sem.as_slice()?);
     (0..n)
-        .map(|i| {
-            let sp = match species[i] {
-                0 => Species::Small,
-                1 => Species::Large,
-                s => return Err(value_err(format!("row {}: species code {s} (0 small, 1 large)", i + 1))),
-            };
-            Ok((sp, phi[i], dz[i], Some(sem[i]).filter(|v| !v.is_nan())))
-        })
+        .map(|i| Ok((species_of_code(species[i], i)?, phi[i], dz[i], Some(sem[i]).filter(|v| !v.is_nan()))))
         .collect()
 }
 

@@ -201,16 +201,8 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         super::to_stdout(&fit::report_json(&best, &fits, drift.as_ref()).to_string());
         return Ok(());
     }
-    if let Some(d) = &drift
-        && fit::estimates_disagree(&best.sr, d)
-    {
-        g.say(format!(
-            "rims: warning: S_r from the profiles ({}) and from the displacement statistics ({:.5} ± {:.2e}) \
-             disagree beyond their errors: check the wall margin, the flux and θ_max before publishing either",
-            pm(&best.sr),
-            d.sr,
-            d.sr_sigma
-        ));
+    if let Some(w) = drift.as_ref().and_then(|d| fit::disagreement(&best.sr, d)) {
+        g.say(format!("rims: warning: {w}"));
     }
     if !g.quiet {
         for f in &fits {

@@ -197,11 +197,7 @@ pub fn dz_map(r: &StatsReport, species: Species, opts: &StatsFigureOptions) -> R
             let pts = (0..=100)
                 .map(|k| {
                     let phi = edges[0] + (edges[edges.len() - 1] - edges[0]) * k as f64 / 100.0;
-                    let d = match species {
-                        Species::Small => m.flux.dz_small(m.sr, phi),
-                        Species::Large => m.flux.dz_large(m.sr, phi),
-                    };
-                    [phi, a * d]
+                    [phi, a * m.flux.dz(species, m.sr, phi)]
                 })
                 .collect();
             let mut s = Series::line(&format!("theory: {}, S_r = {}", m.flux.label(), m.sr), pts, 6 - i % 2);

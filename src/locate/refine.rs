@@ -347,10 +347,8 @@ impl Template {
 
     /// The ρ range of the shell for table heights |y| ∈ [lo, hi] (mm); empty if lo > hi.
     fn band_over(&self, lo: f64, hi: f64) -> (f64, f64) {
-        let j0 = ((lo.max(0.0) / self.h_y).floor() as usize).min(self.n_y - 1);
-        let j1 = ((hi.max(0.0) / self.h_y).ceil() as usize + 1).min(self.n_y - 1);
         let mut out = (f64::INFINITY, -1.0f64);
-        for &(a, b) in &self.band[j0..=j1] {
+        for &(a, b) in &self.band[self.rows_over(lo, hi)] {
             if b >= a {
                 out.0 = out.0.min(a);
                 out.1 = out.1.max(b);
@@ -361,9 +359,14 @@ impl Template {
 
     /// The reach in ρ (see `outer`) for table heights |y| ∈ [lo, hi] (mm); negative if none.
     fn outer_over(&self, lo: f64, hi: f64) -> f64 {
+        self.outer[self.rows_over(lo, hi)].iter().fold(-1.0f64, |a, &b| a.max(b))
+    }
+
+    /// The table rows covering heights |y| ∈ [lo, hi] (mm), one row of margin above.
+    fn rows_over(&self, lo: f64, hi: f64) -> std::ops::RangeInclusive<usize> {
         let j0 = ((lo.max(0.0) / self.h_y).floor() as usize).min(self.n_y - 1);
         let j1 = ((hi.max(0.0) / self.h_y).ceil() as usize + 1).min(self.n_y - 1);
-        self.outer[j0..=j1].iter().fold(-1.0f64, |a, &b| a.max(b))
+        j0..=j1
     }
 
     /// Bilinear look-up of the first Q tables at (ρ, |y|); None beyond the table (liquid).
@@ -535,7 +538,7 @@ fn shell_voxels(
         }));
         let (lo, hi) = ((lo - slack).max(0.0), hi + slack);
         for k in k0..k1 {
-            if sampling != Sampling::Full && k % 2 == 1 {
+            if sampling == Sampling::Quarter && k % 2 == 1 {
                 continue;
             }
             let zv = grid.z_of_row(k as f64);
@@ -883,7 +886,6 @@ pub fn refine(
     let mut sigma2 = 0.01;
     let mut species_radius = model.radius;
     let mut model_changed = f64::INFINITY;
-    let mut after_sparse = false;
     for it in 0..4 * settings.iterations.max(1) {
         let with_model = matches!(phase, Phase::Sample | Phase::Joint);
         // Once every sphere has been placed with the sample's model, the model's polish is measured on
@@ -893,10 +895,11 @@ pub fn refine(
         let only_sample = phase == Phase::Sample || (sampled && phase == Phase::Joint);
         // Early steps need direction, not precision: part of each shell's voxels serves them.
         let sampling = if phase == Phase::Settle { Sampling::Full } else { Sampling::Quarter };
-        // The first full-shell iteration after the sparse phases: Gauss–Newton steps on the
-        // coupled system shrink ~30× per iteration here (measured), so a sphere whose step is below
-        // ten times the tolerance has a next step well below it and is not fitted again.
-        let polish = phase == Phase::Settle && phase_iterations == 0 && after_sparse;
+        // The first full-shell iteration after the sparse phases (which run when the model is
+        // fitted): Gauss–Newton steps on the coupled system shrink ~30× per iteration here
+        // (measured), so a sphere whose step is below 30× the tolerance has a next step near it and
+        // is not fitted again.
+        let polish = phase == Phase::Settle && phase_iterations == 0 && settings.fit_model;
         let points: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
         let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&points).expect("finite positions");
         let snapshot: &[Sphere] = spheres;
@@ -1083,7 +1086,6 @@ pub fn refine(
                     active.iter_mut().for_each(|a| *a = true);
                     moved.iter_mut().for_each(|m| *m = f64::INFINITY);
                 }
-                after_sparse = true;
                 Some(Phase::Settle)
             }
             Phase::Settle if largest < settings.tolerance || limit => None,

@@ -86,13 +86,8 @@ pub fn warnings(r: &ReportInput) -> Vec<String> {
         && let Some(m) = r.fit.fits.get(c)
     {
         let profile = crate::theory::fit::Estimate { value: m.sr, sigma: m.sr_sigma };
-        if crate::theory::fit::estimates_disagree(&profile, d) {
-            out.push(format!(
-                "fit: S_r from the profiles ({:.5} ± {:.1e}) and from the displacement statistics ({:.5} ± {:.1e}) \
-                 disagree beyond their errors: the kinematics are not the model's (check the wall margin, the \
-                 flux, θ_max) or the error bars are too narrow; publish neither without finding out why",
-                m.sr, m.sr_sigma, d.sr, d.sr_sigma
-            ));
+        if let Some(w) = crate::theory::fit::disagreement(&profile, d) {
+            out.push(format!("fit: {w}"));
         }
     }
     for w in &r.figures.skipped {

@@ -74,11 +74,7 @@ pub fn zone_drift(
             }
             let s = p.species.index();
             sum[s] += z1 - p.z;
-            imposed[s] += amplitude
-                * match p.species {
-                    Species::Small => flux.dz_small(series.sr, phi),
-                    Species::Large => flux.dz_large(series.sr, phi),
-                };
+            imposed[s] += amplitude * flux.dz(p.species, series.sr, phi);
             steps[s] += 1;
         }
     }

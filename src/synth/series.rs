@@ -491,11 +491,7 @@ fn local_cycles(
             .map(|s| {
                 profile.phi_at(s.center[2]).map_or(0.0, |phi| {
                     let phi = phi.clamp(0.0, 1.0);
-                    amplitude
-                        * match s.species {
-                            Species::Small => flux.dz_small(series.sr, phi),
-                            Species::Large => flux.dz_large(series.sr, phi),
-                        }
+                    amplitude * flux.dz(s.species, series.sr, phi)
                 })
             })
             .collect();
@@ -575,10 +571,7 @@ fn continuum_cycles(
             let i = (u.floor() as usize).min(cells - 2);
             let t = u - i as f64;
             let phi_here = (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0);
-            a * match sp {
-                Species::Small => flux.dz_small(sr, phi_here),
-                Species::Large => flux.dz_large(sr, phi_here),
-            }
+            a * flux.dz(sp, sr, phi_here)
         };
         let seed = scene.seed ^ (0x5EED_C0DE_0000 + u64::from(c));
         let lateral = [bx.lx(), bx.ly()];
@@ -626,17 +619,19 @@ fn relax_keeping_drift(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -
     let bands = ((h / RELAX_BAND).ceil() as usize).max(1);
     let band_of = |z: f64| ((z.max(0.0) / RELAX_BAND) as usize).min(bands - 1);
     let start: Vec<f64> = spheres.iter().map(|s| s.center[2]).collect();
+    // Each sphere's (band, species) group, by its height before the relaxation.
+    let group: Vec<usize> =
+        spheres.iter().zip(&start).map(|(s, &z0)| 2 * band_of(z0) + s.species.index()).collect();
+    let mut count = vec![0usize; 2 * bands];
+    group.iter().for_each(|&g| count[g] += 1);
     let mut stats = relax(spheres, bx, opts);
     for _ in 0..RELAX_ROUNDS {
-        let mut sum = vec![[0.0f64; 2]; bands];
-        let mut count = vec![[0usize; 2]; bands];
-        for (s, &z0) in spheres.iter().zip(&start) {
-            sum[band_of(z0)][s.species.index()] += s.center[2] - z0;
-            count[band_of(z0)][s.species.index()] += 1;
+        let mut sum = vec![0.0f64; 2 * bands];
+        for ((s, &z0), &g) in spheres.iter().zip(&start).zip(&group) {
+            sum[g] += s.center[2] - z0;
         }
-        for (s, &z0) in spheres.iter_mut().zip(&start) {
-            let (b, k) = (band_of(z0), s.species.index());
-            s.center[2] -= sum[b][k] / count[b][k].max(1) as f64;
+        for (s, &g) in spheres.iter_mut().zip(&group) {
+            s.center[2] -= sum[g] / count[g] as f64;
         }
         stats = relax(spheres, bx, opts);
     }

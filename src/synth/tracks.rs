@@ -337,10 +337,7 @@ fn evolve_with(
                 let field = frame_profile(frame - 1, &now, &g.profile);
                 let sigma_d = g.diffusion;
                 for (k, p) in now.iter().enumerate() {
-                    let drift = field.phi_at(p.z).map_or(0.0, |phi| match p.species {
-                        Species::Small => g.flux.dz_small(g.sr, phi),
-                        Species::Large => g.flux.dz_large(g.sr, phi),
-                    });
+                    let drift = field.phi_at(p.z).map_or(0.0, |phi| g.flux.dz(p.species, g.sr, phi));
                     let xi: f64 = StandardNormal.sample(rng);
                     offset[k][2] += g.amplitude * drift + sigma_d * xi;
                 }

@@ -381,9 +381,10 @@ struct LmResult {
     n: usize,
     cov: Vec<Vec<f64>>,
     iterations: usize,
-    /// Jacobian columns and residuals at the optimum, for other error models.
+    /// Jacobian columns, residuals and (JᵀJ)⁻¹ at the optimum, for other error models.
     cols: Vec<Vec<f64>>,
     r: Vec<f64>,
+    jtj_inv: Option<Vec<Vec<f64>>>,
 }
 
 /// Levenberg–Marquardt with a forward-difference Jacobian. `resid(x, dt)`; `dt_of(x)` fixes the
@@ -470,10 +471,12 @@ fn levenberg_marquardt(
     let cols = jac_at(&x, dt, &r)?;
     let (jtj, _) = normal(&cols, &r);
     let s2 = rss / (n - k) as f64;
-    let cov = crate::linalg::inverse(&jtj)
+    let jtj_inv = crate::linalg::inverse(&jtj);
+    let cov = jtj_inv
+        .as_ref()
         .map(|inv| inv.iter().map(|row| row.iter().map(|v| v * s2).collect()).collect())
         .unwrap_or_else(|| vec![vec![f64::INFINITY; k]; k]);
-    Ok(LmResult { x, rss, n, cov, iterations, cols, r })
+    Ok(LmResult { x, rss, n, cov, iterations, cols, r, jtj_inv })
 }
 
 /// Covariance of the parameters that allows for residuals correlated along z within a profile and
@@ -482,7 +485,12 @@ fn levenberg_marquardt(
 /// (g_i = J_i r_i) over pairs of observations up to L frames and L bins apart, with product-Bartlett
 /// weights (positive semi-definite), L = ⌈n^⅓⌉ of the frames and bins. With independent residuals it
 /// is the usual σ̂²A⁻¹.
-fn correlated_cov(obs: &[(usize, usize, f64)], cols: &[Vec<f64>], r: &[f64]) -> Option<Vec<Vec<f64>>> {
+fn correlated_cov(
+    obs: &[(usize, usize, f64)],
+    cols: &[Vec<f64>],
+    r: &[f64],
+    inv: &[Vec<f64>],
+) -> Option<Vec<Vec<f64>>> {
     let k = cols.len();
     let mut times: Vec<usize> = obs.iter().map(|o| o.0).collect();
     times.sort_unstable();
@@ -518,14 +526,10 @@ fn correlated_cov(obs: &[(usize, usize, f64)], cols: &[Vec<f64>], r: &[f64]) -> 
             }
         }
     }
-    let jtj: Vec<Vec<f64>> = (0..k)
-        .map(|a| (0..k).map(|b| cols[a].iter().zip(&cols[b]).map(|(p, q)| p * q).sum()).collect())
-        .collect();
-    let inv = crate::linalg::inverse(&jtj)?;
     let mul = |x: &[Vec<f64>], y: &[Vec<f64>]| -> Vec<Vec<f64>> {
         (0..k).map(|a| (0..k).map(|b| (0..k).map(|c| x[a][c] * y[c][b]).sum()).collect()).collect()
     };
-    Some(mul(&mul(&inv, &meat), &inv))
+    Some(mul(&mul(inv, &meat), inv))
 }
 
 fn criteria(rss: f64, n: usize, k: usize) -> (f64, f64) {
@@ -587,7 +591,7 @@ fn fit_one(
     }
     // Over 20 seeds of synthetic truth the independent-residual σ was half the seed-to-seed scatter
     // (S_r 0.46 % against 0.93 %, D_r 1.9 % against 3.5 %); the correlated one 0.64 % and 3.2 %.
-    if let Some(cov) = correlated_cov(&d.obs, &lm.cols, &lm.r) {
+    if let Some(cov) = lm.jtj_inv.as_deref().and_then(|inv| correlated_cov(&d.obs, &lm.cols, &lm.r, inv)) {
         lm.cov = cov;
     }
     let (flux, sr, dr) = unpack(kind, s.p.normalisation, &lm.x);
@@ -645,8 +649,8 @@ pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Res
     let kinds = s.p.model.kinds();
     let mut fits: Vec<ModelFit> = Vec::with_capacity(kinds.len());
     for &k in kinds {
-        let nested = fits.iter().find(|f| f.kind == FluxKind::Quadratic).cloned();
-        fits.push(fit_one(&d, s, k, nested.as_ref(), bar)?);
+        let fit = fit_one(&d, s, k, fits.iter().find(|f| f.kind == FluxKind::Quadratic), bar)?;
+        fits.push(fit);
     }
     Ok(FitReport { chosen: choose(&fits), fits, amplitude: d.amplitude })
 }
@@ -690,23 +694,17 @@ pub fn drift_estimate(
     amplitude: f64,
 ) -> Option<DriftEstimate> {
     let (mut sgm, mut sgg, mut smm, mut n) = (0.0, 0.0, 0.0, 0usize);
-    let mut used = Vec::new();
     for &(species, phi, m, sem) in bins {
         let Some(e) = sem.filter(|e| e.is_finite() && *e > 0.0) else { continue };
         if !(phi > 0.0 && phi < 1.0) || !m.is_finite() {
             continue;
         }
-        let g = amplitude
-            * match species {
-                crate::table::Species::Small => flux.dz_small(1.0, phi),
-                crate::table::Species::Large => flux.dz_large(1.0, phi),
-            };
+        let g = amplitude * flux.dz(species, 1.0, phi);
         let w = 1.0 / (e * e);
         sgm += w * g * m;
         sgg += w * g * g;
         smm += w * m * m;
         n += 1;
-        used.push((g, m, w));
     }
     if n < 2 || sgg <= 0.0 {
         return None;
@@ -723,6 +721,18 @@ pub fn drift_estimate(
 pub fn estimates_disagree(profile: &Estimate, drift: &DriftEstimate) -> bool {
     let s = (profile.sigma.powi(2) + drift.sr_sigma.powi(2)).sqrt();
     (profile.value - drift.sr).abs() > 2.0 * s
+}
+
+/// The warning the CLI and the pipeline report give when [`estimates_disagree`]; `None` otherwise.
+pub fn disagreement(profile: &Estimate, drift: &DriftEstimate) -> Option<String> {
+    estimates_disagree(profile, drift).then(|| {
+        format!(
+            "S_r from the profiles ({:.5} ± {:.1e}) and from the displacement statistics ({:.5} ± {:.1e}) \
+             disagree beyond their errors: the kinematics are not the model's (check the wall margin, the \
+             flux, θ_max) or the error bars are too narrow; publish neither without finding out why",
+            profile.value, profile.sigma, drift.sr, drift.sr_sigma
+        )
+    })
 }
 
 // ------------------------------------------------------------ segregation times

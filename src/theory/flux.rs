@@ -208,6 +208,15 @@ impl Flux {
         }
     }
 
+    /// Per-cycle vertical displacement of a sphere of `species` ([`Self::dz_small`] or
+    /// [`Self::dz_large`]).
+    pub fn dz(&self, species: crate::table::Species, sr: f64, phi: f64) -> f64 {
+        match species {
+            crate::table::Species::Small => self.dz_small(sr, phi),
+            crate::table::Species::Large => self.dz_large(sr, phi),
+        }
+    }
+
     /// Short label for legends and reports.
     pub fn label(&self) -> String {
         match self {
