@@ -225,3 +225,84 @@ fn an_os_error_is_printed_once() {
     assert_eq!(err.matches("os error 2").count(), 1, "{err}");
     assert!(err.contains("none.csv"), "{err}");
 }
+
+#[cfg(unix)]
+#[test]
+fn an_output_through_a_link_keeps_the_link_and_a_fifo_is_refused_before_the_work() {
+    let d = dir("links");
+    let truth = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/layered_default/truth.csv");
+    std::fs::create_dir_all(d.join("results")).unwrap();
+    let link = d.join("profile.csv");
+    let _ = std::fs::remove_file(&link);
+    std::os::unix::fs::symlink("results/profile.csv", &link).unwrap();
+    let (ok, err) = rims(&["profile", truth, "--box", "16,16,20", "--out", link.to_str().unwrap(), "--quiet"]);
+    assert!(ok, "{err}");
+    assert!(std::fs::symlink_metadata(&link).unwrap().file_type().is_symlink(), "the link was replaced");
+    assert!(std::fs::read_to_string(d.join("results/profile.csv")).unwrap().starts_with("frame,z,phi"));
+
+    let fifo = d.join("fifo.csv");
+    let _ = std::fs::remove_file(&fifo);
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let stack = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/layered_default/stack.tif");
+    let (ok, err) = rims(&["locate", stack, "--diameters", "2,4", "--out", fifo.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(err.starts_with("rims: error: ") && err.contains("fifo.csv") && err.contains("not a regular file"), "{err}");
+    assert!(!err.contains("frame 0"), "refused only after the work: {err}");
+    assert!(!std::fs::symlink_metadata(&fifo).unwrap().is_file(), "the FIFO was replaced");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[cfg(unix)]
+#[test]
+fn an_interrupt_leaves_no_temporaries_and_says_so() {
+    let d = dir("interrupt");
+    let scene = d.join("scene");
+    // Big enough to still be rendering half a second in.
+    let child = Command::new(env!("CARGO_BIN_EXE_rims"))
+        .args(["render"])
+        .arg(&scene)
+        .args(["--box", "40,40,40", "--voxel", "0.2,0.2,0.2", "--diameters", "3,6", "--phi", "0.5", "--quiet"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(700));
+    assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    if out.status.success() {
+        eprintln!("the render finished before the interrupt; nothing to check");
+        return;
+    }
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(err.contains("rims: interrupted"), "{err}");
+    let leftovers: Vec<_> = walk(&d).into_iter().filter(|p| p.to_string_lossy().contains(".tmp-")).collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+fn walk(dir: &std::path::Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        }
+        out.push(p);
+    }
+    out
+}
+
+#[test]
+fn the_memory_budget_and_the_channel_are_flags() {
+    let stack = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/layered_default/stack.tif");
+    let (ok, err) = rims(&["inspect", stack, "--memory-gb", "0.0001"]);
+    assert!(!ok);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("stack.tif") && err.contains("memory budget of 0.00 GiB") && err.contains("--memory-gb"), "{err}");
+    let (ok, err) = rims(&["inspect", stack, "--memory-gb", "-1"]);
+    assert!(!ok && err.contains("--memory-gb: must be > 0"), "{err}");
+    let (ok, err) = rims(&["inspect", stack, "--channel", "2"]);
+    assert!(!ok && err.contains("--channel 2 asked for, but the stack has 1 channel(s)"), "{err}");
+    let (ok, err) = rims(&["inspect", stack, "--channel", "1", "--quiet"]);
+    assert!(ok, "{err}");
+}

@@ -438,3 +438,106 @@ fn a_header_claiming_more_than_the_file_holds_is_refused_before_allocating() {
         "{msg}"
     );
 }
+
+/// A multi-page 8-bit TIFF whose every page carries `description` and (when given) ImageJ's
+/// X/YResolution in pixels per unit; page `p` is filled with grey level `p`.
+fn described_tiff(path: &Path, pages: usize, w: u32, h: u32, description: &str, res: Option<(u32, u32)>) {
+    use tiff::encoder::Rational;
+    use tiff::tags::{ResolutionUnit, Tag};
+    let mut enc = TiffEncoder::new(fs::File::create(path).unwrap()).unwrap();
+    for p in 0..pages {
+        let mut img = enc.new_image::<colortype::Gray8>(w, h).unwrap();
+        if p == 0 {
+            img.encoder().write_tag(Tag::ImageDescription, description).unwrap();
+        }
+        if let Some((x, y)) = res {
+            img.resolution(ResolutionUnit::None, Rational { n: x, d: 1 });
+            img.y_resolution(Rational { n: y, d: 1 });
+        }
+        img.write_data(&vec![p as u8; (w * h) as usize]).unwrap();
+    }
+}
+
+#[test]
+fn imagej_hyperstacks_give_their_voxel_size_and_one_channel_at_a_time() {
+    use rims::io::stack::{ReadOptions, read_stack_with};
+    let dir = scratch("imagej");
+    // Two channels × 3 slices, as Fiji saves them (channel fastest); 5 and 4 pixels per mm, i.e.
+    // 0.2 mm pixels in x, 0.25 mm in z, slices 0.3 mm apart.
+    let two = dir.join("two.tif");
+    let desc = "ImageJ=1.54f\nimages=6\nchannels=2\nslices=3\nhyperstack=true\nmode=composite\nunit=mm\nspacing=0.3\nloop=false\n";
+    described_tiff(&two, 6, 5, 4, desc, Some((5, 4)));
+    let msg = expect_err(&two);
+    assert!(msg.contains("two.tif") && msg.contains("2 channels") && msg.contains("--channel"), "{msg}");
+    let opts = ReadOptions { channel: Some(2), ..ReadOptions::default() };
+    let s = read_stack_with(&two, &opts).unwrap();
+    assert_eq!(s.data.dim(), (3, 4, 5));
+    let firsts: Vec<f32> = (0..3).map(|j| s.data[[j, 0, 0]]).collect();
+    assert_eq!(firsts, [1.0, 3.0, 5.0], "channel 2 is pages 2, 4, 6");
+    assert_eq!((s.channel, s.voxel_from), (Some((2, 2)), Some("ImageJ")));
+    let v = s.voxel.unwrap().xyz();
+    assert!((v[0] - 0.2).abs() < 1e-12 && (v[1] - 0.3).abs() < 1e-12 && (v[2] - 0.25).abs() < 1e-12, "{v:?}");
+    let bad = ReadOptions { channel: Some(3), ..ReadOptions::default() };
+    let msg = read_stack_with(&two, &bad).unwrap_err().to_string();
+    assert!(msg.contains("--channel 3") && msg.contains("2 channel"), "{msg}");
+
+    // Micrometres (10 pixels per µm), one channel: read as it is, the voxel converted to mm.
+    let um = dir.join("um.tif");
+    described_tiff(&um, 2, 3, 3, "ImageJ=1.54f\nimages=2\nslices=2\nunit=micron\nspacing=500\n", Some((10, 10)));
+    let s = read_stack(&um).unwrap();
+    let v = s.voxel.unwrap().xyz();
+    assert!((v[0] - 1e-4).abs() < 1e-15 && (v[1] - 0.5).abs() < 1e-12 && (v[2] - 1e-4).abs() < 1e-15, "{v:?}");
+    // An explicit --voxel still wins.
+    let given = VoxelSize::new(1.0, 1.0, 1.0).unwrap();
+    assert_eq!(read_volume(&um, Some(given)).unwrap().voxel, given);
+
+    // Time frames are separate scans: refused with what to do.
+    let frames = dir.join("frames.tif");
+    described_tiff(&frames, 4, 3, 3, "ImageJ=1.54f\nimages=4\nslices=2\nframes=2\n", None);
+    let msg = expect_err(&frames);
+    assert!(msg.contains("2 time frames") && msg.contains("one scan per file"), "{msg}");
+    // Pages that disagree with the dimensions: refused, not guessed.
+    let short = dir.join("short.tif");
+    described_tiff(&short, 5, 3, 3, "ImageJ=1.54f\nimages=6\nchannels=2\nslices=3\n", None);
+    let opts = ReadOptions { channel: Some(1), ..ReadOptions::default() };
+    let msg = read_stack_with(&short, &opts).unwrap_err().to_string();
+    assert!(msg.contains("6 pages") && msg.contains("has 5"), "{msg}");
+}
+
+#[test]
+fn ome_tiff_gives_its_physical_sizes_and_dimension_order() {
+    use rims::io::stack::{ReadOptions, read_stack_with};
+    let dir = scratch("ome");
+    let path = dir.join("scan.ome.tif");
+    // Z-major pages (XYZCT): pages 0–2 are channel 1, 3–5 channel 2. Sizes in µm (OME's default)
+    // and one in mm.
+    let xml = r#"<?xml version="1.0" encoding="UTF-8"?><OME xmlns="http://www.openmicroscopy.org/Schemas/OME/2016-06"><Image ID="Image:0"><Pixels ID="Pixels:0" DimensionOrder="XYZCT" Type="uint8" SizeX="4" SizeY="3" SizeZ="3" SizeC="2" SizeT="1" PhysicalSizeX="200" PhysicalSizeY="250.0" PhysicalSizeZ="0.4" PhysicalSizeZUnit="mm"><TiffData/></Pixels></Image></OME>"#;
+    described_tiff(&path, 6, 4, 3, xml, None);
+    let msg = expect_err(&path);
+    assert!(msg.contains("OME hyperstack with 2 channels"), "{msg}");
+    let s = read_stack_with(&path, &ReadOptions { channel: Some(2), ..ReadOptions::default() }).unwrap();
+    let firsts: Vec<f32> = (0..3).map(|j| s.data[[j, 0, 0]]).collect();
+    assert_eq!(firsts, [3.0, 4.0, 5.0]);
+    let v = s.voxel.unwrap().xyz();
+    assert!((v[0] - 0.2).abs() < 1e-12 && (v[1] - 0.4).abs() < 1e-12 && (v[2] - 0.25).abs() < 1e-12, "{v:?}");
+    assert_eq!(s.voxel_from, Some("OME"));
+}
+
+#[test]
+fn a_stack_bigger_than_the_memory_budget_is_refused_naming_the_flag() {
+    use rims::io::stack::{ReadOptions, read_stack_with};
+    let dir = scratch("budget");
+    let v = random_volume((20, 30, 40), BitDepth::Eight, aniso(), 3);
+    let tif = dir.join("s.tif");
+    write_tiff(&tif, &v, BitDepth::Eight).unwrap();
+    write_slices(&dir.join("slices"), &v, BitDepth::Sixteen, SliceFormat::Png).unwrap();
+    // 24 000 voxels × 4 B = 96 000 B; a 64 kB budget holds neither form, 1 MB both.
+    let small = ReadOptions { memory_gb: 64e3 / (1u64 << 30) as f64, ..ReadOptions::default() };
+    for path in [tif.clone(), dir.join("slices")] {
+        let msg = read_stack_with(&path, &small).unwrap_err().to_string();
+        assert!(msg.contains("memory budget") && msg.contains("--memory-gb"), "{msg}");
+    }
+    let enough = ReadOptions { memory_gb: 1e6 / (1u64 << 30) as f64, ..ReadOptions::default() };
+    assert_eq!(read_stack_with(&tif, &enough).unwrap().data, v.data);
+    assert!(ReadOptions { memory_gb: 0.0, channel: None }.validate().is_err());
+}

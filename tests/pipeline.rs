@@ -485,3 +485,40 @@ fn a_warning_is_shown_once_with_the_cycles_it_concerns() {
     let report = fs::read_to_string(dir.join("strict/report.md")).unwrap();
     assert_eq!(report.matches("checks.min_particles = 1000").count(), 1, "{report}");
 }
+
+#[test]
+fn a_moved_project_is_the_same_experiment_and_another_experiment_of_the_same_name_is_not() {
+    let dir = tmp("moved");
+    let a = experiment(&dir, "alpha", "");
+    let out = dir.join("out");
+    run_ok(&["run", s(&a), "--quiet"]);
+    let before = results(&out);
+    // Move the project (scans and pipeline file); the output folder stays where it was.
+    let moved = tmp("moved-elsewhere");
+    fs::rename(dir.join("scans"), moved.join("scans")).unwrap();
+    fs::rename(&a, moved.join("alpha.toml")).unwrap();
+    run_ok(&["run", s(&moved.join("alpha.toml")), "--out", s(&out), "--quiet"]);
+    assert!(located(&out).is_empty(), "the moved scans were located again: {:?}", located(&out));
+    // Every result but those that name where the input is (the report, the pipeline's copy, the
+    // manifest's description) is byte-identical.
+    let names_the_place = |f: &str| matches!(f, "report.md" | "pipeline.toml" | "manifest.json");
+    let keep = |r: Vec<(String, Vec<u8>)>| -> Vec<(String, Vec<u8>)> {
+        r.into_iter().filter(|(f, _)| !names_the_place(f)).collect()
+    };
+    let (after, before) = (keep(results(&out)), keep(before));
+    let differ: Vec<&String> =
+        after.iter().zip(&before).filter(|(a, b)| a != b).map(|(a, _)| &a.0).collect();
+    assert!(after.len() == before.len() && differ.is_empty(), "results changed: {differ:?}");
+    // A different experiment under the same name (other scans) is refused.
+    let other = tmp("moved-other");
+    let b = experiment(&other, "alpha", "");
+    write_cycle(&other.join("scans/cycle_000.tif"), 7);
+    let res = rims(&["run", s(&b), "--out", s(&out), "--quiet"]);
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("output folder of another pipeline"), "{err}");
+    // A narrower cycle range of the same experiment is still the same experiment.
+    let text = fs::read_to_string(moved.join("alpha.toml")).unwrap().replace("[input]\n", "[input]\nfirst = 1\n");
+    fs::write(moved.join("alpha.toml"), text).unwrap();
+    run_ok(&["run", s(&moved.join("alpha.toml")), "--out", s(&out), "--quiet"]);
+}

@@ -150,13 +150,23 @@ def defaults(stage: str, **settings: Any) -> Dict[str, Any]:
     return json.loads(_rims.settings_for(stage, _kwargs(settings)))
 
 
-def read_stack(path: PathLike, voxel: Optional[Sequence[float]] = None) -> Tuple[np.ndarray, Tuple[float, float, float]]:
+def read_stack(
+    path: PathLike,
+    voxel: Optional[Sequence[float]] = None,
+    channel: Optional[int] = None,
+    memory_gb: Optional[float] = None,
+) -> Tuple[np.ndarray, Tuple[float, float, float]]:
     """Read a stack (multi-page TIFF or folder of slices).
 
     Returns the intensities as float32 ``(slices, rows, columns)`` and the voxel size ``(dx, dy,
-    dz)`` in mm (``voxel`` overrides the size recorded in the TIFF).
+    dz)`` in mm (``voxel`` overrides the size recorded by rims, ImageJ/Fiji or an OME-TIFF writer).
+    ``channel`` (from 1) picks one channel of a multi-channel hyperstack, which is refused without
+    it; a stack whose grey levels would need more than ``memory_gb`` GiB (default: three quarters of
+    the machine's memory) is refused before anything is allocated.
     """
-    return _rims.read_stack(os.fspath(path), None if voxel is None else _triple(voxel, "voxel"))
+    return _rims.read_stack(
+        os.fspath(path), None if voxel is None else _triple(voxel, "voxel"), channel, memory_gb
+    )
 
 
 def write_stack(path: PathLike, stack: np.ndarray, voxel: Sequence[float], bits: int = 16) -> None:

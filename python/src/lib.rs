@@ -368,16 +368,24 @@ fn profile_columns<'py>(py: Python<'py>, t: &Profiles) -> PyResult<Bound<'py, Py
 // ------------------------------------------------------------------ stacks
 
 /// Read a stack (multi-page TIFF or folder of slices): intensities `(slices, rows, columns)` as
-/// float32 and the voxel size `(dx, dy, dz)` in mm.
+/// float32 and the voxel size `(dx, dy, dz)` in mm (given, or from rims, ImageJ or OME metadata).
+/// `channel` (from 1) picks one channel of a multi-channel hyperstack; `memory_gb` bounds the
+/// memory the grey levels may take.
 #[pyfunction]
-#[pyo3(signature = (path, voxel=None))]
+#[pyo3(signature = (path, voxel=None, channel=None, memory_gb=None))]
 fn read_stack<'py>(
     py: Python<'py>,
     path: PathBuf,
     voxel: Option<[f64; 3]>,
+    channel: Option<usize>,
+    memory_gb: Option<f64>,
 ) -> PyResult<(Bound<'py, PyArray3<f32>>, (f64, f64, f64))> {
     let voxel = voxel.map(voxel_of).transpose()?;
-    let v = interruptible(py, move || rims::io::stack::read_volume(&path, voxel))?.map_err(py_err)?;
+    let d = rims::io::stack::ReadOptions::default();
+    let opts = rims::io::stack::ReadOptions { memory_gb: memory_gb.unwrap_or(d.memory_gb), channel };
+    opts.validate().map_err(|e| value_err(e.to_string()))?;
+    let v = interruptible(py, move || rims::io::stack::read_volume_with(&path, voxel, &opts))?
+        .map_err(py_err)?;
     let [dx, dy, dz] = v.voxel.xyz();
     Ok((v.data.into_pyarray(py), (dx, dy, dz)))
 }

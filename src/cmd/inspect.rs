@@ -3,7 +3,7 @@
 
 use super::Global;
 use anyhow::Result;
-use rims::io::stack::read_stack;
+use rims::io::stack::read_stack_with;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -12,12 +12,16 @@ pub struct InspectArgs {
     /// Stacks (multi-page TIFF files or folders of slices).
     #[arg(required = true)]
     stacks: Vec<PathBuf>,
+    /// The channel (from 1) of a multi-channel ImageJ or OME-TIFF stack.
+    #[arg(long, value_name = "N")]
+    channel: Option<usize>,
 }
 
 pub fn run(args: InspectArgs, g: &Global) -> Result<()> {
+    let opts = g.read_options(args.channel)?;
     for path in &args.stacks {
         let start = Instant::now();
-        let s = read_stack(path)?;
+        let s = read_stack_with(path, &opts)?;
         let secs = start.elapsed().as_secs_f64();
         let (ny, nz, nx) = s.data.dim();
         let (mut lo, mut hi, mut sum) = (f32::INFINITY, f32::NEG_INFINITY, 0.0f64);
@@ -26,11 +30,16 @@ pub fn run(args: InspectArgs, g: &Global) -> Result<()> {
             hi = hi.max(v);
             sum += v as f64;
         }
-        let voxel = s.voxel.map(|v| v.to_string()).unwrap_or_else(|| "not recorded".into());
+        let voxel = match (s.voxel, s.voxel_from) {
+            (Some(v), Some(from)) if from != "rims" => format!("{v} (from the {from} metadata)"),
+            (Some(v), _) => v.to_string(),
+            (None, _) => "not recorded".into(),
+        };
+        let channel = s.channel.map(|(c, n)| format!(", channel {c} of {n}")).unwrap_or_default();
         let mvox = (nx * ny * nz) as f64 / 1e6;
         if !g.quiet {
             super::to_stdout(&format!(
-                "{}: {nx} × {ny} × {nz} voxels (x × y × z, {mvox:.1} M), {}-bit, voxel {voxel}, grey {lo}–{hi} (mean {:.1}), read in {secs:.3} s ({:.0} M voxels/s)",
+                "{}: {nx} × {ny} × {nz} voxels (x × y × z, {mvox:.1} M), {}-bit{channel}, voxel {voxel}, grey {lo}–{hi} (mean {:.1}), read in {secs:.3} s ({:.0} M voxels/s)",
                 path.display(),
                 s.depth.bits(),
                 sum / (nx * ny * nz).max(1) as f64,

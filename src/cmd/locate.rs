@@ -3,7 +3,7 @@
 use super::Global;
 use anyhow::{Context, Result, bail};
 use rims::geometry::{VoxelSize, parse_pair};
-use rims::io::stack::read_volume;
+use rims::io::stack::read_volume_with;
 use rims::io::tables::write_positions;
 use rims::locate::{Coarsen, LocateSettings, Locator};
 use rims::preprocess::{Polarity, PreprocessSettings, Toggle};
@@ -25,9 +25,13 @@ pub struct LocateArgs {
     /// Stacks (multi-page TIFF files or folders of slices), one frame each, in the order given.
     #[arg(required = true)]
     stacks: Vec<PathBuf>,
-    /// Voxel size DX,DY,DZ in mm (default: the size recorded in the TIFF by `rims render`).
+    /// Voxel size DX,DY,DZ in mm (default: the size recorded in the file by `rims render`, ImageJ/Fiji
+    /// or an OME-TIFF writer).
     #[arg(long, allow_hyphen_values = true)]
     voxel: Option<VoxelSize>,
+    /// The channel (from 1) of multi-channel ImageJ or OME-TIFF stacks.
+    #[arg(long, value_name = "N")]
+    channel: Option<usize>,
     /// Small and large sphere diameters DS,DL in mm (equal for one size).
     #[arg(long, value_parser = parse_diameters, allow_hyphen_values = true)]
     diameters: [f64; 2],
@@ -121,13 +125,14 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     super::writable(&args.out)?;
     let settings = args.settings();
     settings.validate().map_err(super::flag_error)?;
+    let read = g.read_options(args.channel)?;
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;
     let mut rows = Vec::new();
     let mut frames_meta = Vec::new();
     let start = Instant::now();
     for (frame, path) in args.stacks.iter().enumerate() {
-        let volume = read_volume(path, args.voxel)?;
+        let volume = read_volume_with(path, args.voxel, &read)?;
         let loc = match &locator {
             Some(l) => l,
             None => locator.insert(Locator::new(volume.grid(), settings)?),

@@ -26,9 +26,20 @@ pub fn flag_error(e: rims::settings::Invalid) -> anyhow::Error {
 #[derive(Debug, Clone, Copy)]
 pub struct Global {
     pub quiet: bool,
+    /// `--memory-gb`: the budget for reading one stack.
+    pub memory_gb: Option<f64>,
 }
 
 impl Global {
+    /// How stacks are read: the library's defaults, the budget from `--memory-gb` and the
+    /// command's `--channel`, validated.
+    pub fn read_options(&self, channel: Option<usize>) -> anyhow::Result<rims::io::stack::ReadOptions> {
+        let d = rims::io::stack::ReadOptions::default();
+        let opts = rims::io::stack::ReadOptions { memory_gb: self.memory_gb.unwrap_or(d.memory_gb), channel };
+        opts.validate().map_err(flag_error)?;
+        Ok(opts)
+    }
+
     /// A progress bar for a stage of `len` steps, hidden with `--quiet`.
     pub fn bar(&self, len: u64, what: &str) -> ProgressBar {
         if self.quiet {

@@ -31,7 +31,8 @@ pub struct RunArgs {
 }
 
 pub fn run(args: RunArgs, g: &Global) -> Result<()> {
-    let pipeline = Pipeline::load(&args.pipeline)?;
+    let mut pipeline = Pipeline::load(&args.pipeline)?;
+    pipeline.read = g.read_options(pipeline.read.channel)?;
     let opts = RunOptions {
         out: args.out.clone().unwrap_or_else(|| pipeline.out.clone()),
         force: args.force,

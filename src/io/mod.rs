@@ -4,6 +4,7 @@
 
 pub mod atomic;
 pub mod experiment;
+pub mod metadata;
 pub mod stack;
 pub mod tables;
 

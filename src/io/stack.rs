@@ -3,10 +3,14 @@
 //!
 //! rims records the voxel size in each page's ImageDescription (TIFF) or `Description` tEXt chunk
 //! (PNG) as `rims voxel_mm=DX,DY,DZ`, so a stack written by `rims render` carries its own geometry.
-//! Grey levels are read as they are stored (0–255 or 0–65535), as `f32`.
+//! Stacks saved by ImageJ/Fiji or as OME-TIFF bring their voxel size and dimensions too
+//! ([`crate::io::metadata`]): a multi-channel file is read one chosen channel at a time, never as
+//! interleaved slices. Grey levels are read as they are stored (0–255 or 0–65535), as `f32`, within
+//! a memory budget checked before anything is allocated ([`ReadOptions`]).
 
 use crate::geometry::VoxelSize;
 use crate::io::atomic::write_atomic;
+use crate::io::metadata::{Hyperstack, parse_imagej, parse_ome};
 use crate::volume::Volume;
 use ndarray::Array3;
 use rayon::prelude::*;
@@ -104,7 +108,7 @@ pub enum StackError {
     #[error("{}: a slice file must hold one page, found more", path.display())]
     MultiPageSlice { path: PathBuf },
     #[error(
-        "{}: no voxel size in the file metadata (no `rims voxel_mm=` description): pass --voxel DX,DY,DZ",
+        "{}: no voxel size in the file metadata (no rims, ImageJ or OME calibration): pass --voxel DX,DY,DZ",
         path.display()
     )]
     NoVoxelSize { path: PathBuf },
@@ -115,6 +119,39 @@ pub enum StackError {
     MissingCycle { dir: PathBuf, missing: u64, first: u64, last: u64, next: PathBuf },
     #[error("{}: no cycle number in the name (an experiment's stacks need one, e.g. cycle_003.tif)", path.display())]
     NoCycleNumber { path: PathBuf },
+    #[error(
+        "{}: the stack needs at least {:.2} GiB as 32-bit grey levels, more than the memory budget of {:.2} GiB: \
+         raise it with --memory-gb GIB, or crop the stack",
+        path.display(), *needed as f64 / GIB, *budget as f64 / GIB
+    )]
+    OverBudget { path: PathBuf, needed: u64, budget: u64 },
+    #[error(
+        "{}: {software} hyperstack with {channels} channels: choose one with --channel N (1 to {channels})",
+        path.display()
+    )]
+    MultiChannel { path: PathBuf, software: &'static str, channels: usize },
+    #[error("{}: --channel {channel} asked for, but the stack has {channels} channel(s)", path.display())]
+    NoSuchChannel { path: PathBuf, channel: usize, channels: usize },
+    #[error(
+        "{}: {software} hyperstack with {frames} time frames: rims reads one scan per file; save each \
+         frame as its own stack (e.g. cycle_001.tif, cycle_002.tif, …)",
+        path.display()
+    )]
+    MultiFrame { path: PathBuf, software: &'static str, frames: usize },
+    #[error(
+        "{}: {software} hyperstack says {expected} pages ({channels} channels × {slices} slices × {frames} frames), \
+         the file has {found}",
+        path.display()
+    )]
+    PageCount {
+        path: PathBuf,
+        software: &'static str,
+        expected: usize,
+        found: usize,
+        channels: usize,
+        slices: usize,
+        frames: usize,
+    },
     #[error("{} and {}: both are cycle {cycle}", first.display(), second.display())]
     DuplicateCycle { first: PathBuf, second: PathBuf, cycle: u64 },
     #[error("{}: experiment folder holds no stacks (TIFF files or folders of slices)", path.display())]
@@ -125,6 +162,8 @@ fn page_note(page: Option<usize>) -> String {
     page.map(|p| format!(" (page {})", p + 1)).unwrap_or_default()
 }
 
+const GIB: f64 = 1024.0 * 1024.0 * 1024.0;
+
 /// A stack as read: raw grey levels indexed `(slice j, row k, column i)`, the stored bit depth and
 /// the voxel size if the file recorded one.
 #[derive(Debug, Clone, PartialEq)]
@@ -132,6 +171,65 @@ pub struct Stack {
     pub data: Array3<f32>,
     pub depth: BitDepth,
     pub voxel: Option<VoxelSize>,
+    /// Which metadata gave the voxel size: "rims", "ImageJ" or "OME".
+    pub voxel_from: Option<&'static str>,
+    /// The channel read (1-based) and how many the file holds, for multi-channel hyperstacks.
+    pub channel: Option<(usize, usize)>,
+}
+
+/// How a stack is read: the memory it may take and, for multi-channel files, which channel.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReadOptions {
+    /// Most memory (GiB) the grey levels of one stack may take; checked against the declared size
+    /// before anything is allocated.
+    pub memory_gb: f64,
+    /// The channel (1-based) of a multi-channel ImageJ or OME stack.
+    pub channel: Option<usize>,
+}
+
+impl Default for ReadOptions {
+    /// Budget: three quarters of this machine's memory (16 GiB where it cannot be read), so a
+    /// stack that cannot fit is refused with a message instead of ending in an out-of-memory abort.
+    fn default() -> Self {
+        let total = physical_memory().map_or(16.0, |b| b as f64 / GIB);
+        Self { memory_gb: total * 0.75, channel: None }
+    }
+}
+
+impl ReadOptions {
+    /// The budget in bytes.
+    pub fn memory_budget(&self) -> u64 {
+        (self.memory_gb * GIB) as u64
+    }
+
+    pub fn validate(&self) -> Result<(), crate::settings::Invalid> {
+        crate::settings::positive("memory_gb", self.memory_gb)?;
+        if let Some(c) = self.channel {
+            crate::settings::at_least("channel", c, 1)?;
+        }
+        Ok(())
+    }
+}
+
+/// Total physical memory (bytes), from /proc/meminfo on Linux.
+fn physical_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+fn check_budget(path: &Path, voxels: u128, opts: &ReadOptions) -> Result<(), StackError> {
+    let needed = voxels.saturating_mul(4);
+    if needed > u128::from(opts.memory_budget()) {
+        return Err(StackError::OverBudget {
+            path: path.to_path_buf(),
+            needed: u64::try_from(needed).unwrap_or(u64::MAX),
+            budget: opts.memory_budget(),
+        });
+    }
+    Ok(())
 }
 
 /// The ImageDescription text that records a voxel size.
@@ -381,17 +479,45 @@ fn check_page_data(
     Ok(())
 }
 
-fn tiff_description(dec: &mut Decoder<BufReader<File>>) -> Option<VoxelSize> {
-    let text = dec.get_tag_ascii_string(Tag::ImageDescription).ok()?;
-    parse_voxel_description(&text)
+/// What a TIFF's first ImageDescription says: rims's own voxel size, or an ImageJ/OME hyperstack
+/// with (perhaps) its calibration.
+#[derive(Default)]
+struct Described {
+    voxel: Option<VoxelSize>,
+    voxel_from: Option<&'static str>,
+    hyper: Option<Hyperstack>,
 }
 
-fn open_tiff(path: &Path) -> Result<Decoder<BufReader<File>>, StackError> {
+fn rational(dec: &mut Decoder<BufReader<File>>, tag: Tag) -> Option<f64> {
+    match dec.get_tag_u32_vec(tag).ok()?.as_slice() {
+        [n, d] if *d > 0 => Some(f64::from(*n) / f64::from(*d)),
+        _ => None,
+    }
+}
+
+fn tiff_described(dec: &mut Decoder<BufReader<File>>) -> Described {
+    let Ok(text) = dec.get_tag_ascii_string(Tag::ImageDescription) else {
+        return Described::default();
+    };
+    if let Some(v) = parse_voxel_description(&text) {
+        return Described { voxel: Some(v), voxel_from: Some("rims"), hyper: None };
+    }
+    let resolution = rational(dec, Tag::XResolution).zip(rational(dec, Tag::YResolution));
+    let hyper = parse_imagej(&text, resolution).or_else(|| parse_ome(&text));
+    let voxel = hyper.as_ref().and_then(Hyperstack::voxel);
+    Described { voxel, voxel_from: voxel.and(hyper.as_ref().map(|h| h.source)), hyper }
+}
+
+fn open_tiff(path: &Path, opts: &ReadOptions) -> Result<Decoder<BufReader<File>>, StackError> {
     let file = File::open(path).map_err(|e| open_error(path, e))?;
-    // Big stacks exceed the default 256 MiB decoding limit; memory use is bounded by our own
-    // allocation of the volume instead.
+    // A page may be as big as the budget (the default 256 MiB would refuse big scans); a tag's
+    // values (strip offsets, descriptions) far less, so a header cannot make the decoder allocate
+    // gigabytes for them either.
+    let mut limits = Limits::default();
+    limits.decoding_buffer_size = usize::try_from(opts.memory_budget()).unwrap_or(usize::MAX);
+    limits.ifd_value_size = 64 << 20;
     Decoder::new(BufReader::with_capacity(1 << 20, file))
-        .map(|d| d.with_limits(Limits::unlimited()))
+        .map(|d| d.with_limits(limits))
         .map_err(|e| tiff_error(path, None, e))
 }
 
@@ -459,17 +585,44 @@ fn check_same(
     Ok(())
 }
 
-/// Read a multi-page TIFF: one page per slice, in file order.
-fn read_multipage_tiff(path: &Path) -> Result<Stack, StackError> {
-    let mut dec = open_tiff(path)?;
+/// The channel to read from a file described by `hyper` (0-based), checked against what was asked.
+fn chosen_channel(path: &Path, hyper: Option<&Hyperstack>, opts: &ReadOptions) -> Result<usize, StackError> {
+    let channels = hyper.map_or(1, |h| h.channels);
+    if let Some(h) = hyper.filter(|h| h.frames > 1) {
+        return Err(StackError::MultiFrame { path: path.to_path_buf(), software: h.source, frames: h.frames });
+    }
+    match opts.channel {
+        None if channels > 1 => Err(StackError::MultiChannel {
+            path: path.to_path_buf(),
+            software: hyper.map_or("TIFF", |h| h.source),
+            channels,
+        }),
+        None => Ok(0),
+        Some(c) if c >= 1 && c <= channels => Ok(c - 1),
+        Some(c) => Err(StackError::NoSuchChannel { path: path.to_path_buf(), channel: c, channels }),
+    }
+}
+
+/// Read a multi-page TIFF: one page per slice, in file order (of one channel, for a multi-channel
+/// hyperstack).
+fn read_multipage_tiff(path: &Path, opts: &ReadOptions) -> Result<Stack, StackError> {
+    let mut dec = open_tiff(path, opts)?;
     let first = tiff_page_info(&mut dec, path, Some(0))?;
-    let voxel = tiff_description(&mut dec);
+    let described = tiff_described(&mut dec);
+    let hyper = described.hyper.as_ref();
+    let channel = chosen_channel(path, hyper, opts)?;
     let page_len = first.width as usize * first.height as usize;
-    // The page count is only known at the end; the file size bounds it, which spares the copies
-    // of a growing buffer.
-    let file_len = std::fs::metadata(path).map(|m| m.len() as usize).unwrap_or(0);
-    let bytes_per_page = (page_len * usize::from(first.depth.bits() / 8)).max(1);
-    let mut data: Vec<f32> = Vec::with_capacity((file_len / bytes_per_page).max(1) * page_len);
+    // The page count is only known at the end; the metadata or the file size (exact for
+    // uncompressed pages) bounds it, which checks the budget before anything is allocated and
+    // spares the copies of a growing buffer.
+    let file_len = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let bytes_per_page = (page_len as u64 * u64::from(first.depth.bits() / 8)).max(1);
+    let pages = match hyper {
+        Some(h) => h.slices,
+        None => usize::try_from(file_len / bytes_per_page).unwrap_or(usize::MAX).max(1),
+    };
+    check_budget(path, pages as u128 * page_len as u128, opts)?;
+    let mut data: Vec<f32> = Vec::with_capacity(pages * page_len);
     let mut buf = DecodingResult::U8(Vec::new());
     let mut page = 0usize;
     loop {
@@ -477,23 +630,47 @@ fn read_multipage_tiff(path: &Path) -> Result<Stack, StackError> {
             let info = tiff_page_info(&mut dec, path, Some(page))?;
             check_same(path, Some(page), info, path, first)?;
         }
-        let start = data.len();
-        data.resize(start + page_len, 0.0);
-        decode_tiff_page(&mut dec, path, Some(page), &mut buf, &mut data[start..])?;
+        if hyper.is_none_or(|h| h.channel_of(page) == channel) {
+            // Compressed pages can hold more than the file size suggests: check as they come.
+            check_budget(path, (data.len() + page_len) as u128, opts)?;
+            let start = data.len();
+            data.resize(start + page_len, 0.0);
+            decode_tiff_page(&mut dec, path, Some(page), &mut buf, &mut data[start..])?;
+        }
         if !dec.more_images() {
             break;
         }
         page += 1;
         dec.next_image().map_err(|e| tiff_error(path, Some(page), e))?;
     }
-    let shape = (page + 1, first.height as usize, first.width as usize);
+    if let Some(h) = hyper {
+        let expected = h.channels * h.slices * h.frames;
+        if page + 1 != expected {
+            return Err(StackError::PageCount {
+                path: path.to_path_buf(),
+                software: h.source,
+                expected,
+                found: page + 1,
+                channels: h.channels,
+                slices: h.slices,
+                frames: h.frames,
+            });
+        }
+    }
+    let shape = (data.len() / page_len.max(1), first.height as usize, first.width as usize);
     let data = Array3::from_shape_vec(shape, data).map_err(|e| StackError::Corrupt {
         path: path.to_path_buf(),
         format: "TIFF",
         page: None,
         detail: e.to_string(),
     })?;
-    Ok(Stack { data, depth: first.depth, voxel })
+    Ok(Stack {
+        data,
+        depth: first.depth,
+        voxel: described.voxel,
+        voxel_from: described.voxel_from,
+        channel: hyper.filter(|h| h.channels > 1).map(|h| (channel + 1, h.channels)),
+    })
 }
 
 fn png_error(path: &Path, e: image::ImageError) -> StackError {
@@ -575,16 +752,19 @@ fn decode_png(path: &Path, out: &mut [f32]) -> Result<(), StackError> {
 }
 
 /// Size, depth and voxel size of one slice file, checked to be a single greyscale page.
-fn slice_info(path: &Path) -> Result<(Format, SliceInfo, Option<VoxelSize>), StackError> {
+type VoxelFrom = Option<(VoxelSize, &'static str)>;
+
+fn slice_info(path: &Path, opts: &ReadOptions) -> Result<(Format, SliceInfo, VoxelFrom), StackError> {
     match sniff(path)? {
-        Format::Png => png_info(path).map(|(i, v)| (Format::Png, i, v)),
+        Format::Png => png_info(path).map(|(i, v)| (Format::Png, i, v.map(|v| (v, "rims")))),
         Format::Tiff => {
-            let mut dec = open_tiff(path)?;
+            let mut dec = open_tiff(path, opts)?;
             let info = tiff_page_info(&mut dec, path, None)?;
             if dec.more_images() {
                 return Err(StackError::MultiPageSlice { path: path.to_path_buf() });
             }
-            Ok((Format::Tiff, info, tiff_description(&mut dec)))
+            let d = tiff_described(&mut dec);
+            Ok((Format::Tiff, info, d.voxel.zip(d.voxel_from)))
         }
     }
 }
@@ -594,6 +774,7 @@ fn read_slice_into(
     path: &Path,
     reference: &Path,
     first: SliceInfo,
+    opts: &ReadOptions,
     buf: &mut DecodingResult,
     out: &mut [f32],
 ) -> Result<(), StackError> {
@@ -604,7 +785,7 @@ fn read_slice_into(
             decode_png(path, out)
         }
         Format::Tiff => {
-            let mut dec = open_tiff(path)?;
+            let mut dec = open_tiff(path, opts)?;
             let info = tiff_page_info(&mut dec, path, None)?;
             check_same(path, None, info, reference, first)?;
             if dec.more_images() {
@@ -648,17 +829,19 @@ pub fn slice_files(dir: &Path) -> Result<Vec<PathBuf>, StackError> {
 
 /// Read a folder of single-slice images, in parallel (one slice per task, one decode buffer per
 /// worker thread).
-fn read_slice_folder(dir: &Path) -> Result<Stack, StackError> {
+fn read_slice_folder(dir: &Path, opts: &ReadOptions) -> Result<Stack, StackError> {
     let files = slice_files(dir)?;
-    let (_, first, voxel) = slice_info(&files[0])?;
+    chosen_channel(dir, None, opts)?;
+    let (_, first, voxel) = slice_info(&files[0], opts)?;
     let page_len = first.width as usize * first.height as usize;
+    check_budget(dir, page_len as u128 * files.len() as u128, opts)?;
     let mut data = vec![0.0f32; page_len * files.len()];
     let results: Vec<Result<(), StackError>> = data
         .par_chunks_mut(page_len.max(1))
         .zip(files.par_iter())
         .map_init(
             || DecodingResult::U8(Vec::new()),
-            |buf, (out, path)| read_slice_into(path, &files[0], first, buf, out),
+            |buf, (out, path)| read_slice_into(path, &files[0], first, opts, buf, out),
         )
         .collect();
     // Report the first bad slice in file order, whichever thread found it.
@@ -670,7 +853,7 @@ fn read_slice_folder(dir: &Path) -> Result<Stack, StackError> {
         page: None,
         detail: e.to_string(),
     })?;
-    Ok(Stack { data, depth: first.depth, voxel })
+    Ok(Stack { data, depth: first.depth, voxel: voxel.map(|v| v.0), voxel_from: voxel.map(|v| v.1), channel: None })
 }
 
 fn first_format_name(path: &Path) -> &'static str {
@@ -680,15 +863,23 @@ fn first_format_name(path: &Path) -> &'static str {
 /// Read a stack: a multi-page TIFF (pages are slices along y) or a folder of single-slice TIFF/PNG
 /// images in natural file-name order. A single PNG or single-page TIFF is a one-slice stack.
 pub fn read_stack(path: &Path) -> Result<Stack, StackError> {
+    read_stack_with(path, &ReadOptions::default())
+}
+
+/// [`read_stack`] within a memory budget and, for a multi-channel file, of one channel.
+pub fn read_stack_with(path: &Path, opts: &ReadOptions) -> Result<Stack, StackError> {
     let meta = std::fs::metadata(path).map_err(|e| open_error(path, e))?;
     if meta.is_dir() {
-        return read_slice_folder(path);
+        return read_slice_folder(path, opts);
     }
     match sniff(path)? {
-        Format::Tiff => read_multipage_tiff(path),
+        Format::Tiff => read_multipage_tiff(path, opts),
         Format::Png => {
+            chosen_channel(path, None, opts)?;
             let (info, voxel) = png_info(path)?;
-            let mut data = vec![0.0f32; info.width as usize * info.height as usize];
+            let len = info.width as usize * info.height as usize;
+            check_budget(path, len as u128, opts)?;
+            let mut data = vec![0.0f32; len];
             decode_png(path, &mut data)?;
             let data = Array3::from_shape_vec((1, info.height as usize, info.width as usize), data).map_err(
                 |e| StackError::Corrupt {
@@ -698,7 +889,7 @@ pub fn read_stack(path: &Path) -> Result<Stack, StackError> {
                     detail: e.to_string(),
                 },
             )?;
-            Ok(Stack { data, depth: info.depth, voxel })
+            Ok(Stack { data, depth: info.depth, voxel, voxel_from: voxel.map(|_| "rims"), channel: None })
         }
     }
 }
@@ -706,7 +897,12 @@ pub fn read_stack(path: &Path) -> Result<Stack, StackError> {
 /// Read a stack as a [`Volume`]. The voxel size is `voxel` if given, else the one recorded in the
 /// file; with neither it is an error asking for `--voxel`.
 pub fn read_volume(path: &Path, voxel: Option<VoxelSize>) -> Result<Volume, StackError> {
-    let stack = read_stack(path)?;
+    read_volume_with(path, voxel, &ReadOptions::default())
+}
+
+/// [`read_volume`] with [`ReadOptions`].
+pub fn read_volume_with(path: &Path, voxel: Option<VoxelSize>, opts: &ReadOptions) -> Result<Volume, StackError> {
+    let stack = read_stack_with(path, opts)?;
     let voxel = voxel.or(stack.voxel).ok_or_else(|| StackError::NoVoxelSize { path: path.to_path_buf() })?;
     Ok(Volume::new(stack.data, voxel))
 }

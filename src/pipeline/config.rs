@@ -5,6 +5,7 @@
 
 use crate::fields::{ProfileParams, ProfileSettings};
 use crate::geometry::{BoxMm, VoxelSize};
+use crate::io::stack::ReadOptions;
 use crate::link::{LinkParams, LinkSettings};
 use crate::locate::LocateSettings;
 use crate::preprocess::PreprocessSettings;
@@ -57,6 +58,8 @@ pub struct InputTable {
     /// Only cycles `first ≤ cycle ≤ last` (by the number in the name).
     pub first: Option<u64>,
     pub last: Option<u64>,
+    /// The channel (from 1) of multi-channel ImageJ or OME-TIFF stacks.
+    pub channel: Option<usize>,
 }
 
 /// An axis of the stack files that runs against CONVENTIONS.md and must be mirrored.
@@ -183,6 +186,9 @@ pub struct Pipeline {
     pub link: LinkSettings,
     pub fit: FitSettings,
     pub memory_bytes: f64,
+    /// How each cycle's stack is read (channel; the budget is the machine's unless the command line
+    /// gives one).
+    pub read: ReadOptions,
     pub min_particles: usize,
 }
 
@@ -264,6 +270,8 @@ impl Pipeline {
         }
         let out = join(&raw.out);
         c.positive("memory_gb", raw.memory_gb)?;
+        let read = ReadOptions { channel: raw.input.as_ref().and_then(|i| i.channel), ..ReadOptions::default() };
+        read.validate().map_err(|e| c.invalid("input", e))?;
 
         let g = &raw.geometry;
         let voxel = match g.voxel {
@@ -332,6 +340,7 @@ impl Pipeline {
             link,
             fit,
             memory_bytes: raw.memory_gb * 1024.0 * 1024.0 * 1024.0,
+            read,
             min_particles: raw.checks.min_particles,
             raw,
         })
@@ -436,5 +445,9 @@ diameters = [2.0, 4.0]
         assert!(
             err("[locate]\nwhatever = 1\n").starts_with("p.toml: line 10, column 1: [locate]: unknown field")
         );
+        let with_channel = |c: &str| MIN.replace("folder = \"scans\"", &format!("folder = \"scans\"\nchannel = {c}"));
+        let e = Pipeline::parse(Path::new("p.toml"), &with_channel("0")).unwrap_err().to_string();
+        assert_eq!(e, "p.toml: input.channel: must be ≥ 1 (got 0)");
+        assert_eq!(Pipeline::parse(Path::new("p.toml"), &with_channel("2")).unwrap().read.channel, Some(2));
     }
 }

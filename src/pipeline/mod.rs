@@ -45,7 +45,7 @@ use scheduler::{Job, cycle_key, locate_stage};
 use crate::fields::{FieldError, profiles as compute_profiles};
 use crate::io::atomic::write_atomic_bytes;
 use crate::io::experiment::{CyclePath, scan_cycles};
-use crate::io::stack::{StackError, read_volume};
+use crate::io::stack::{StackError, read_volume_with};
 use crate::io::tables::{TableError, read_profiles, read_tracks, write_positions, write_profiles};
 use crate::locate::{LocateError, Locator};
 use crate::stats::{StatsError, compute as compute_stats, write_report as write_stats};
@@ -312,14 +312,19 @@ pub fn run(
 ) -> Result<RunSummary, PipelineError> {
     let t0 = Instant::now();
     let out = opts.out.as_path();
-    let m = manifest(p);
     // A mistyped input folder is reported before anything is written: the output folder is not
     // claimed for a run that cannot start. (A demo's folder exists only once it is rendered.)
     let listed = match &p.source {
         Source::Folder { folder, .. } => Some(list_input(p, folder)?),
         Source::Demo(_) => None,
     };
-    let _lock = claim_output(out, &m, opts.force, opts.shard.is_some())?;
+    // The experiment is identified by all its cycles, whatever range this run takes of them.
+    let all_cycles = match &p.source {
+        Source::Folder { folder, .. } => Some(scan_cycles(folder)?.cycles),
+        Source::Demo(_) => None,
+    };
+    let m = manifest(p, all_cycles.as_deref())?;
+    let _lock = claim_output(out, &m, all_cycles.as_deref(), opts.force, opts.shard.is_some())?;
     if opts.shard.is_none() {
         sweep_temporaries(out);
     }
@@ -366,7 +371,7 @@ pub fn run(
         let theirs: Option<Manifest> =
             std::fs::read(dir.join("manifest.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
         match theirs {
-            Some(t) if t.identity == m.identity => {}
+            Some(t) if output::same_experiment(&t, &m, all_cycles.as_deref()) => {}
             t => {
                 return Err(PipelineError::Foreign {
                     dir: dir.clone(),

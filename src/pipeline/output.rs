@@ -2,6 +2,7 @@
 //! again, manifest written) and the sweep of temporaries a killed run left.
 
 use super::*;
+use cache::hash_bytes;
 
 /// The manifest: who owns an output folder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -11,36 +12,106 @@ pub struct Manifest {
     pub input: String,
     pub identity: String,
     pub rims_version: String,
+    /// What the experiment's first cycle holds (absent for a demo and in manifests from before).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_cycle: Option<Fingerprint>,
+    /// The identity an older rims gave the same run (from the input folder's absolute path), so an
+    /// output folder it made is still recognised.
+    #[serde(skip)]
+    pub path_identity: Option<String>,
+}
+
+/// A cycle's stack by what it holds, not where it lies: its number, the file's name and size and
+/// a hash of its first 64 KiB (for a folder of slices, of its first slice).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Fingerprint {
+    pub cycle: u64,
+    pub file: String,
+    pub bytes: u64,
+    pub head: String,
+}
+
+const HEAD_BYTES: u64 = 64 << 10;
+
+/// The fingerprint of one cycle's stack.
+pub fn fingerprint(c: &CyclePath) -> std::io::Result<Fingerprint> {
+    use std::io::Read;
+    let file = match c.kind {
+        crate::io::experiment::CycleKind::File => c.path.clone(),
+        crate::io::experiment::CycleKind::Folder => crate::io::stack::slice_files(&c.path)
+            .map_err(std::io::Error::other)?
+            .into_iter()
+            .next()
+            .ok_or_else(|| std::io::Error::other("no slices"))?,
+    };
+    let mut head = Vec::new();
+    let f = std::fs::File::open(&file)?;
+    let bytes = f.metadata()?.len();
+    f.take(HEAD_BYTES).read_to_end(&mut head)?;
+    Ok(Fingerprint {
+        cycle: c.cycle,
+        file: c.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        bytes,
+        head: hash_bytes(&head),
+    })
 }
 
 pub(super) const MANIFEST_FORMAT: &str = "rims pipeline output 1";
 
-/// The manifest of `p`: name and input define the identity (settings may change between runs;
-/// that recomputes stages but is still the same experiment).
-pub fn manifest(p: &Pipeline) -> Manifest {
-    let input = match &p.source {
-        Source::Folder { folder, .. } => {
+/// The manifest of `p` on all the cycles of its input folder (none for a demo): the name and what the
+/// first cycle holds define the identity, so a moved or renamed project folder is still the same
+/// experiment, and a different experiment under the same name is not. Settings may change between
+/// runs; that recomputes stages but is still the same experiment.
+pub fn manifest(p: &Pipeline, cycles: Option<&[CyclePath]>) -> Result<Manifest, PipelineError> {
+    let (input, first, path_identity) = match (&p.source, cycles.and_then(|c| c.first())) {
+        (Source::Folder { folder, .. }, Some(c)) => {
             let abs = std::fs::canonicalize(folder).unwrap_or_else(|_| folder.clone());
-            format!("folder {}", abs.display())
+            let old = key_of(&[&p.raw.name, &format!("folder {}", abs.display())]);
+            let fp = fingerprint(c).map_err(|source| PipelineError::Read { path: c.path.clone(), source })?;
+            (format!("folder {}", folder.display()), Some(fp), Some(old))
         }
-        Source::Demo(_) => "demo (rendered on the fly)".to_string(),
+        _ => ("demo (rendered on the fly)".to_string(), None, None),
     };
-    Manifest {
+    let content = first.as_ref().map_or_else(|| input.clone(), json);
+    Ok(Manifest {
         format: MANIFEST_FORMAT.into(),
         name: p.raw.name.clone(),
-        identity: key_of(&[&p.raw.name, &input]),
+        identity: key_of(&[&p.raw.name, &content]),
         input,
         rims_version: VERSION.into(),
+        first_cycle: first,
+        path_identity,
+    })
+}
+
+/// Whether a manifest found in a folder is the run `m` on `cycles`: the same identity, the same
+/// name with the found first cycle still among ours and holding the same (a changed cycle range),
+/// or an older rims's path identity.
+pub(super) fn same_experiment(found: &Manifest, m: &Manifest, cycles: Option<&[CyclePath]>) -> bool {
+    if found.identity == m.identity || m.path_identity.as_ref() == Some(&found.identity) {
+        return true;
     }
+    let (Some(theirs), Some(cycles)) = (&found.first_cycle, cycles) else { return false };
+    found.name == m.name
+        && cycles
+            .iter()
+            .find(|c| c.cycle == theirs.cycle)
+            .and_then(|c| fingerprint(c).ok())
+            .is_some_and(|ours| &ours == theirs)
 }
 
 /// Check that `dir` is new, empty, or ours, writing nothing.
-pub(super) fn check_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), PipelineError> {
+pub(super) fn check_output(
+    dir: &Path,
+    m: &Manifest,
+    cycles: Option<&[CyclePath]>,
+    force: bool,
+) -> Result<(), PipelineError> {
     let path = dir.join("manifest.json");
     match std::fs::read(&path) {
         Ok(bytes) => {
             let found: Option<Manifest> = serde_json::from_slice(&bytes).ok();
-            let same = found.as_ref().is_some_and(|f| f.identity == m.identity);
+            let same = found.as_ref().is_some_and(|f| same_experiment(f, m, cycles));
             if !same && !force {
                 let found = found
                     .map_or("unreadable manifest".to_string(), |f| format!("{:?} on {}", f.name, f.input));
@@ -69,12 +140,13 @@ pub(super) fn check_output(dir: &Path, m: &Manifest, force: bool) -> Result<(), 
 pub(super) fn claim_output(
     dir: &Path,
     m: &Manifest,
+    cycles: Option<&[CyclePath]>,
     force: bool,
     shared: bool,
 ) -> Result<std::fs::File, PipelineError> {
-    check_output(dir, m, force)?;
+    check_output(dir, m, cycles, force)?;
     let lock = lock_output(dir, shared)?;
-    check_output(dir, m, force)?;
+    check_output(dir, m, cycles, force)?;
     let path = dir.join("manifest.json");
     let text = serde_json::to_vec_pretty(m).unwrap_or_default();
     write_atomic_bytes(&path, &text).map_err(write_err(&path))?;

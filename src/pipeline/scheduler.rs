@@ -26,7 +26,11 @@ pub(super) fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, Pipel
         ),
     };
     let g = &p.raw.geometry;
-    let settings = json(&(&p.voxel.map(|v| v.xyz()), &g.flip, &g.origin, &g.box_mm, &g.diameters));
+    let mut settings = json(&(&p.voxel.map(|v| v.xyz()), &g.flip, &g.origin, &g.box_mm, &g.diameters));
+    // Only when set, so the keys of every cache made before channels existed still hold.
+    if let Some(c) = p.read.channel {
+        settings.push_str(&format!(" channel {c}"));
+    }
     // The validated settings (diameters and preprocessing are in them, skipped by serde: added here).
     Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.locate.preprocess), &json(&p.locate)]))
 }
@@ -37,7 +41,7 @@ pub(super) enum Failure {
 }
 
 pub(super) fn read_cycle(job: &Job, p: &Pipeline) -> Result<Volume, Failure> {
-    let volume = read_volume(&job.cycle.path, p.voxel).map_err(|e| Failure::Bad(e.to_string()))?;
+    let volume = read_volume_with(&job.cycle.path, p.voxel, &p.read).map_err(|e| Failure::Bad(e.to_string()))?;
     orient_and_crop(volume, p).map_err(Failure::Bad)
 }
 
