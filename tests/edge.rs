@@ -235,7 +235,8 @@ fn an_output_through_a_link_keeps_the_link_and_a_fifo_is_refused_before_the_work
     let link = d.join("profile.csv");
     let _ = std::fs::remove_file(&link);
     std::os::unix::fs::symlink("results/profile.csv", &link).unwrap();
-    let (ok, err) = rims(&["profile", truth, "--box", "16,16,20", "--out", link.to_str().unwrap(), "--quiet"]);
+    let (ok, err) =
+        rims(&["profile", truth, "--box", "16,16,20", "--out", link.to_str().unwrap(), "--quiet"]);
     assert!(ok, "{err}");
     assert!(std::fs::symlink_metadata(&link).unwrap().file_type().is_symlink(), "the link was replaced");
     assert!(std::fs::read_to_string(d.join("results/profile.csv")).unwrap().starts_with("frame,z,phi"));
@@ -246,7 +247,10 @@ fn an_output_through_a_link_keeps_the_link_and_a_fifo_is_refused_before_the_work
     let stack = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/layered_default/stack.tif");
     let (ok, err) = rims(&["locate", stack, "--diameters", "2,4", "--out", fifo.to_str().unwrap()]);
     assert!(!ok);
-    assert!(err.starts_with("rims: error: ") && err.contains("fifo.csv") && err.contains("not a regular file"), "{err}");
+    assert!(
+        err.starts_with("rims: error: ") && err.contains("fifo.csv") && err.contains("not a regular file"),
+        "{err}"
+    );
     assert!(!err.contains("frame 0"), "refused only after the work: {err}");
     assert!(!std::fs::symlink_metadata(&fifo).unwrap().is_file(), "the FIFO was replaced");
     std::fs::remove_dir_all(&d).unwrap();
@@ -261,7 +265,17 @@ fn an_interrupt_leaves_no_temporaries_and_says_so() {
     let child = Command::new(env!("CARGO_BIN_EXE_rims"))
         .args(["render"])
         .arg(&scene)
-        .args(["--box", "40,40,40", "--voxel", "0.2,0.2,0.2", "--diameters", "3,6", "--phi", "0.5", "--quiet"])
+        .args([
+            "--box",
+            "40,40,40",
+            "--voxel",
+            "0.2,0.2,0.2",
+            "--diameters",
+            "3,6",
+            "--phi",
+            "0.5",
+            "--quiet",
+        ])
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -298,7 +312,10 @@ fn the_memory_budget_and_the_channel_are_flags() {
     let (ok, err) = rims(&["inspect", stack, "--memory-gb", "0.0001"]);
     assert!(!ok);
     assert_eq!(err.lines().count(), 1, "{err}");
-    assert!(err.contains("stack.tif") && err.contains("memory budget of 0.00 GiB") && err.contains("--memory-gb"), "{err}");
+    assert!(
+        err.contains("stack.tif") && err.contains("memory budget of 0.00 GiB") && err.contains("--memory-gb"),
+        "{err}"
+    );
     let (ok, err) = rims(&["inspect", stack, "--memory-gb", "-1"]);
     assert!(!ok && err.contains("--memory-gb: must be > 0"), "{err}");
     let (ok, err) = rims(&["inspect", stack, "--channel", "2"]);

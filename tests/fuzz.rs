@@ -104,7 +104,8 @@ fn mutated_tiff_headers_end_in_an_error_or_a_stack_never_a_panic() {
 
 const POSITIONS: &str = "frame,x,y,z,diameter,species,chi2,low_confidence\n0,1.5,2.5,3.5,4,small,0.1,0\n0,9.5,2.5,3.5,8,large,0.2,0\n1,1.6,2.4,3.5,4,small,0.1,1\n";
 const TRACKS: &str = "frame,particle,x,y,z,diameter,species\n0,0,1.5,2.5,3.5,4,small\n0,1,9.5,2.5,3.5,8,large\n1,0,1.6,2.4,3.5,4,small\n";
-const PROFILES: &str = "frame,z,phi,nu_small,nu_large\n0,0.5,0.6,0.3,0.7\n0,1.5,0.58,0.31,0.69\n1,0.5,0.6,0.32,0.68\n";
+const PROFILES: &str =
+    "frame,z,phi,nu_small,nu_large\n0,0.5,0.6,0.3,0.7\n0,1.5,0.58,0.31,0.69\n1,0.5,0.6,0.32,0.68\n";
 const MEAN_DZ: &str = "species,phi_lo,phi_hi,phi_mean,n,dz_mean,dz_sem\nsmall,0,0.3,0.2,40,-1.05,0.007\nlarge,0,0.3,0.2,30,0.5,0.008\n";
 
 #[test]
@@ -118,11 +119,14 @@ fn mutated_tables_end_in_an_error_or_a_table_never_a_panic() {
         ("mean_dz", MEAN_DZ, &|p| read_mean_dz(p).map(drop).map_err(|e| e.to_string())),
     ];
     for (seed, (name, base, read)) in readers.into_iter().enumerate() {
-        assert!(read(&{
-            fs::write(&path, base).unwrap();
-            path.clone()
-        })
-        .is_ok(), "the {name} base table must read");
+        assert!(
+            read(&{
+                fs::write(&path, base).unwrap();
+                path.clone()
+            })
+            .is_ok(),
+            "the {name} base table must read"
+        );
         mutate_all(base.as_bytes(), base.len(), seed as u64 + 10, |bytes, what| {
             survives(&path, bytes, &format!("{name}: {what}"), &|p| {
                 if let Err(m) = read(p) {
@@ -142,8 +146,16 @@ fn a_crafted_header_under_an_address_space_limit_is_one_error_line() {
     let dir = scratch("bomb");
     let mut b = b"II*\0".to_vec();
     b.extend_from_slice(&8u32.to_le_bytes());
-    let entries: [(u16, u16, u32); 8] =
-        [(256, 4, 100_000), (257, 4, 100_000), (258, 3, 8), (259, 3, 8), (262, 3, 1), (273, 4, 8), (278, 4, 100_000), (279, 4, 60)];
+    let entries: [(u16, u16, u32); 8] = [
+        (256, 4, 100_000),
+        (257, 4, 100_000),
+        (258, 3, 8),
+        (259, 3, 8),
+        (262, 3, 1),
+        (273, 4, 8),
+        (278, 4, 100_000),
+        (279, 4, 60),
+    ];
     b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
     for (tag, kind, value) in entries {
         b.extend_from_slice(&tag.to_le_bytes());
@@ -160,7 +172,8 @@ fn a_crafted_header_under_an_address_space_limit_is_one_error_line() {
     b.resize(186, 0);
     let bomb = dir.join("bomb.tif");
     fs::write(&bomb, &b).unwrap();
-    let script = format!("ulimit -v 1048576 && exec '{}' inspect '{}'", env!("CARGO_BIN_EXE_rims"), bomb.display());
+    let script =
+        format!("ulimit -v 1048576 && exec '{}' inspect '{}'", env!("CARGO_BIN_EXE_rims"), bomb.display());
     let out = std::process::Command::new("sh").arg("-c").arg(&script).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");

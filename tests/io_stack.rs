@@ -483,10 +483,20 @@ fn imagej_hyperstacks_give_their_voxel_size_and_one_channel_at_a_time() {
 
     // Micrometres (10 pixels per µm), one channel: read as it is, the voxel converted to mm.
     let um = dir.join("um.tif");
-    described_tiff(&um, 2, 3, 3, "ImageJ=1.54f\nimages=2\nslices=2\nunit=micron\nspacing=500\n", Some((10, 10)));
+    described_tiff(
+        &um,
+        2,
+        3,
+        3,
+        "ImageJ=1.54f\nimages=2\nslices=2\nunit=micron\nspacing=500\n",
+        Some((10, 10)),
+    );
     let s = read_stack(&um).unwrap();
     let v = s.voxel.unwrap().xyz();
-    assert!((v[0] - 1e-4).abs() < 1e-15 && (v[1] - 0.5).abs() < 1e-12 && (v[2] - 1e-4).abs() < 1e-15, "{v:?}");
+    assert!(
+        (v[0] - 1e-4).abs() < 1e-15 && (v[1] - 0.5).abs() < 1e-12 && (v[2] - 1e-4).abs() < 1e-15,
+        "{v:?}"
+    );
     // An explicit --voxel still wins.
     let given = VoxelSize::new(1.0, 1.0, 1.0).unwrap();
     assert_eq!(read_volume(&um, Some(given)).unwrap().voxel, given);

@@ -506,8 +506,7 @@ fn a_moved_project_is_the_same_experiment_and_another_experiment_of_the_same_nam
         r.into_iter().filter(|(f, _)| !names_the_place(f)).collect()
     };
     let (after, before) = (keep(results(&out)), keep(before));
-    let differ: Vec<&String> =
-        after.iter().zip(&before).filter(|(a, b)| a != b).map(|(a, _)| &a.0).collect();
+    let differ: Vec<&String> = after.iter().zip(&before).filter(|(a, b)| a != b).map(|(a, _)| &a.0).collect();
     assert!(after.len() == before.len() && differ.is_empty(), "results changed: {differ:?}");
     // A different experiment under the same name (other scans) is refused.
     let other = tmp("moved-other");
@@ -518,7 +517,8 @@ fn a_moved_project_is_the_same_experiment_and_another_experiment_of_the_same_nam
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(err.contains("output folder of another pipeline"), "{err}");
     // A narrower cycle range of the same experiment is still the same experiment.
-    let text = fs::read_to_string(moved.join("alpha.toml")).unwrap().replace("[input]\n", "[input]\nfirst = 1\n");
+    let text =
+        fs::read_to_string(moved.join("alpha.toml")).unwrap().replace("[input]\n", "[input]\nfirst = 1\n");
     fs::write(moved.join("alpha.toml"), text).unwrap();
     run_ok(&["run", s(&moved.join("alpha.toml")), "--out", s(&out), "--quiet"]);
 }

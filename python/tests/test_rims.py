@@ -264,3 +264,16 @@ def test_render_writes_the_cli_bytes(tmp_path):
     rims.write_positions(truth, tmp_path / "truth.csv")
     assert (tmp_path / "py.tif").read_bytes() == (tmp_path / "cli" / "stack.tif").read_bytes()
     assert (tmp_path / "truth.csv").read_bytes() == (tmp_path / "cli" / "truth.csv").read_bytes()
+
+
+def test_read_stack_budget_and_channel_give_the_cli_message():
+    r = run_cli("inspect", STACK, "--memory-gb", "0.0001", ok=False)
+    with pytest.raises(ValueError, match="--memory-gb") as e:
+        rims.read_stack(STACK, memory_gb=0.0001)
+    assert str(e.value) in r.stderr
+    with pytest.raises(ValueError, match=r"--channel 2 asked for, but the stack has 1 channel\(s\)"):
+        rims.read_stack(STACK, channel=2)
+    with pytest.raises(ValueError, match=r"memory_gb: must be > 0 \(got 0\)"):
+        rims.read_stack(STACK, memory_gb=0)
+    data, voxel = rims.read_stack(STACK, channel=1)
+    assert data.ndim == 3 and len(voxel) == 3

@@ -73,7 +73,9 @@ pub fn resolve_target(path: &Path) -> io::Result<PathBuf> {
                 ));
             }
             // Missing, or under a path that is not a folder: the folder check says which.
-            Err(e) if matches!(e.kind(), io::ErrorKind::NotFound | io::ErrorKind::NotADirectory) => return Ok(p),
+            Err(e) if matches!(e.kind(), io::ErrorKind::NotFound | io::ErrorKind::NotADirectory) => {
+                return Ok(p);
+            }
             Err(e) => return Err(e),
         }
     }

@@ -589,7 +589,11 @@ fn check_same(
 fn chosen_channel(path: &Path, hyper: Option<&Hyperstack>, opts: &ReadOptions) -> Result<usize, StackError> {
     let channels = hyper.map_or(1, |h| h.channels);
     if let Some(h) = hyper.filter(|h| h.frames > 1) {
-        return Err(StackError::MultiFrame { path: path.to_path_buf(), software: h.source, frames: h.frames });
+        return Err(StackError::MultiFrame {
+            path: path.to_path_buf(),
+            software: h.source,
+            frames: h.frames,
+        });
     }
     match opts.channel {
         None if channels > 1 => Err(StackError::MultiChannel {
@@ -853,7 +857,13 @@ fn read_slice_folder(dir: &Path, opts: &ReadOptions) -> Result<Stack, StackError
         page: None,
         detail: e.to_string(),
     })?;
-    Ok(Stack { data, depth: first.depth, voxel: voxel.map(|v| v.0), voxel_from: voxel.map(|v| v.1), channel: None })
+    Ok(Stack {
+        data,
+        depth: first.depth,
+        voxel: voxel.map(|v| v.0),
+        voxel_from: voxel.map(|v| v.1),
+        channel: None,
+    })
 }
 
 fn first_format_name(path: &Path) -> &'static str {
@@ -901,7 +911,11 @@ pub fn read_volume(path: &Path, voxel: Option<VoxelSize>) -> Result<Volume, Stac
 }
 
 /// [`read_volume`] with [`ReadOptions`].
-pub fn read_volume_with(path: &Path, voxel: Option<VoxelSize>, opts: &ReadOptions) -> Result<Volume, StackError> {
+pub fn read_volume_with(
+    path: &Path,
+    voxel: Option<VoxelSize>,
+    opts: &ReadOptions,
+) -> Result<Volume, StackError> {
     let stack = read_stack_with(path, opts)?;
     let voxel = voxel.or(stack.voxel).ok_or_else(|| StackError::NoVoxelSize { path: path.to_path_buf() })?;
     Ok(Volume::new(stack.data, voxel))

@@ -270,7 +270,8 @@ impl Pipeline {
         }
         let out = join(&raw.out);
         c.positive("memory_gb", raw.memory_gb)?;
-        let read = ReadOptions { channel: raw.input.as_ref().and_then(|i| i.channel), ..ReadOptions::default() };
+        let read =
+            ReadOptions { channel: raw.input.as_ref().and_then(|i| i.channel), ..ReadOptions::default() };
         read.validate().map_err(|e| c.invalid("input", e))?;
 
         let g = &raw.geometry;
@@ -445,7 +446,8 @@ diameters = [2.0, 4.0]
         assert!(
             err("[locate]\nwhatever = 1\n").starts_with("p.toml: line 10, column 1: [locate]: unknown field")
         );
-        let with_channel = |c: &str| MIN.replace("folder = \"scans\"", &format!("folder = \"scans\"\nchannel = {c}"));
+        let with_channel =
+            |c: &str| MIN.replace("folder = \"scans\"", &format!("folder = \"scans\"\nchannel = {c}"));
         let e = Pipeline::parse(Path::new("p.toml"), &with_channel("0")).unwrap_err().to_string();
         assert_eq!(e, "p.toml: input.channel: must be ≥ 1 (got 0)");
         assert_eq!(Pipeline::parse(Path::new("p.toml"), &with_channel("2")).unwrap().read.channel, Some(2));

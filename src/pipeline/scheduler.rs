@@ -41,7 +41,8 @@ pub(super) enum Failure {
 }
 
 pub(super) fn read_cycle(job: &Job, p: &Pipeline) -> Result<Volume, Failure> {
-    let volume = read_volume_with(&job.cycle.path, p.voxel, &p.read).map_err(|e| Failure::Bad(e.to_string()))?;
+    let volume =
+        read_volume_with(&job.cycle.path, p.voxel, &p.read).map_err(|e| Failure::Bad(e.to_string()))?;
     orient_and_crop(volume, p).map_err(Failure::Bad)
 }
 
