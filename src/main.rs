@@ -16,10 +16,6 @@ struct Cli {
     /// No progress bars or summaries (errors are still printed).
     #[arg(long, short, global = true)]
     quiet: bool,
-    /// Memory budget (GiB) for reading one stack: a bigger stack is refused before anything is
-    /// allocated [default: ¾ of this machine's memory].
-    #[arg(long, global = true, value_name = "GIB", allow_negative_numbers = true)]
-    memory_gb: Option<f64>,
     #[command(subcommand)]
     command: Command,
 }
@@ -77,7 +73,7 @@ fn main() -> ExitCode {
         cmd::to_stderr("rims: interrupted: outputs not yet finished were removed; run again to redo them");
         rims::io::atomic::remove_in_flight_and_exit(130);
     });
-    let global = cmd::Global { quiet: cli.quiet, memory_gb: cli.memory_gb };
+    let global = cmd::Global { quiet: cli.quiet };
     let result: anyhow::Result<()> = match cli.command {
         Command::Locate(a) => cmd::locate::run(a, &global),
         Command::Score(a) => cmd::score::run(a, &global),

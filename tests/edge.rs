@@ -313,7 +313,7 @@ fn the_memory_budget_and_the_channel_are_flags() {
     assert!(!ok);
     assert_eq!(err.lines().count(), 1, "{err}");
     assert!(
-        err.contains("stack.tif") && err.contains("memory budget of 0.00 GiB") && err.contains("--memory-gb"),
+        err.contains("stack.tif") && err.contains("memory budget of 0.10 MiB") && err.contains("--memory-gb"),
         "{err}"
     );
     let (ok, err) = rims(&["inspect", stack, "--memory-gb", "-1"]);

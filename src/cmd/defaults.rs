@@ -126,7 +126,11 @@ fn locate_flags_and_keys_share_the_library_defaults() {
         |a| a.settings().preprocess,
         &[("polarity", "--bright / --dark")],
     ));
-    all_flags_reached::<LocateArgs>("locate", &reached, &["out", "voxel", "channel", "diameters", "timings"]);
+    all_flags_reached::<LocateArgs>(
+        "locate",
+        &reached,
+        &["out", "voxel", "channel", "memory-gb", "diameters", "timings"],
+    );
     let a = parse::<LocateArgs>(&[&base[..], &["--bright", "--no-model-fit", "--coarsen", "2"]].concat());
     let s = a.settings();
     assert_eq!(s.preprocess.polarity, rims::preprocess::Polarity::Bright);

@@ -12,13 +12,12 @@ pub struct InspectArgs {
     /// Stacks (multi-page TIFF files or folders of slices).
     #[arg(required = true)]
     stacks: Vec<PathBuf>,
-    /// The channel (from 1) of a multi-channel ImageJ or OME-TIFF stack.
-    #[arg(long, value_name = "N")]
-    channel: Option<usize>,
+    #[command(flatten)]
+    read: super::ReadArgs,
 }
 
 pub fn run(args: InspectArgs, g: &Global) -> Result<()> {
-    let opts = g.read_options(args.channel)?;
+    let opts = args.read.options()?;
     for path in &args.stacks {
         let start = Instant::now();
         let s = read_stack_with(path, &opts)?;

@@ -29,9 +29,8 @@ pub struct LocateArgs {
     /// or an OME-TIFF writer).
     #[arg(long, allow_hyphen_values = true)]
     voxel: Option<VoxelSize>,
-    /// The channel (from 1) of multi-channel ImageJ or OME-TIFF stacks.
-    #[arg(long, value_name = "N")]
-    channel: Option<usize>,
+    #[command(flatten)]
+    read: super::ReadArgs,
     /// Small and large sphere diameters DS,DL in mm (equal for one size).
     #[arg(long, value_parser = parse_diameters, allow_hyphen_values = true)]
     diameters: [f64; 2],
@@ -125,7 +124,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     super::writable(&args.out)?;
     let settings = args.settings();
     settings.validate().map_err(super::flag_error)?;
-    let read = g.read_options(args.channel)?;
+    let read = args.read.options()?;
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;
     let mut rows = Vec::new();

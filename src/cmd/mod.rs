@@ -26,20 +26,34 @@ pub fn flag_error(e: rims::settings::Invalid) -> anyhow::Error {
 #[derive(Debug, Clone, Copy)]
 pub struct Global {
     pub quiet: bool,
-    /// `--memory-gb`: the budget for reading one stack.
+}
+
+/// The flags of the commands that read stacks.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ReadArgs {
+    /// The channel (from 1) of multi-channel ImageJ or OME-TIFF stacks.
+    #[arg(long, value_name = "N")]
+    pub channel: Option<usize>,
+    /// Memory budget (GiB) for reading one stack: a bigger one is refused before anything is
+    /// allocated [default: ¾ of this machine's memory].
+    #[arg(long, value_name = "GIB", allow_negative_numbers = true)]
     pub memory_gb: Option<f64>,
 }
 
-impl Global {
-    /// How stacks are read: the library's defaults, the budget from `--memory-gb` and the
-    /// command's `--channel`, validated.
-    pub fn read_options(&self, channel: Option<usize>) -> anyhow::Result<rims::io::stack::ReadOptions> {
+impl ReadArgs {
+    /// The library's read options from the flags (its defaults where a flag is absent), validated.
+    pub fn options(&self) -> anyhow::Result<rims::io::stack::ReadOptions> {
         let d = rims::io::stack::ReadOptions::default();
-        let opts = rims::io::stack::ReadOptions { memory_gb: self.memory_gb.unwrap_or(d.memory_gb), channel };
+        let opts = rims::io::stack::ReadOptions {
+            memory_gb: self.memory_gb.unwrap_or(d.memory_gb),
+            channel: self.channel.or(d.channel),
+        };
         opts.validate().map_err(flag_error)?;
         Ok(opts)
     }
+}
 
+impl Global {
     /// A progress bar for a stage of `len` steps, hidden with `--quiet`.
     pub fn bar(&self, len: u64, what: &str) -> ProgressBar {
         if self.quiet {

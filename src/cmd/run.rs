@@ -28,11 +28,17 @@ pub struct RunArgs {
     /// (with no folder: the shards wrote into --out itself).
     #[arg(long, value_name = "SHARD_OUT", num_args = 0..)]
     pub merge: Option<Vec<PathBuf>>,
+    /// Memory budget (GiB) for reading one cycle's stack: a bigger one is refused before anything
+    /// is allocated [default: ¾ of this machine's memory]. (memory_gb in the pipeline file bounds
+    /// the cycles located at once.)
+    #[arg(long, value_name = "GIB", allow_negative_numbers = true)]
+    pub memory_gb: Option<f64>,
 }
 
 pub fn run(args: RunArgs, g: &Global) -> Result<()> {
     let mut pipeline = Pipeline::load(&args.pipeline)?;
-    pipeline.read = g.read_options(pipeline.read.channel)?;
+    pipeline.read =
+        super::ReadArgs { channel: pipeline.read.channel, memory_gb: args.memory_gb }.options()?;
     let opts = RunOptions {
         out: args.out.clone().unwrap_or_else(|| pipeline.out.clone()),
         force: args.force,

@@ -120,9 +120,9 @@ pub enum StackError {
     #[error("{}: no cycle number in the name (an experiment's stacks need one, e.g. cycle_003.tif)", path.display())]
     NoCycleNumber { path: PathBuf },
     #[error(
-        "{}: the stack needs at least {:.2} GiB as 32-bit grey levels, more than the memory budget of {:.2} GiB: \
+        "{}: the stack needs at least {} as 32-bit grey levels, more than the memory budget of {}: \
          raise it with --memory-gb GIB, or crop the stack",
-        path.display(), *needed as f64 / GIB, *budget as f64 / GIB
+        path.display(), size(*needed), size(*budget)
     )]
     OverBudget { path: PathBuf, needed: u64, budget: u64 },
     #[error(
@@ -163,6 +163,12 @@ fn page_note(page: Option<usize>) -> String {
 }
 
 const GIB: f64 = 1024.0 * 1024.0 * 1024.0;
+
+/// A size in GiB, or MiB below a tenth of one.
+fn size(bytes: u64) -> String {
+    let gib = bytes as f64 / GIB;
+    if gib >= 0.1 { format!("{gib:.2} GiB") } else { format!("{:.2} MiB", gib * 1024.0) }
+}
 
 /// A stack as read: raw grey levels indexed `(slice j, row k, column i)`, the stored bit depth and
 /// the voxel size if the file recorded one.
