@@ -110,22 +110,34 @@ fn oversized_components_fall_back_to_greedy_and_say_so() {
 fn shear_offset_is_removed() {
     // Offset of 0.04 mm per mm of height per cycle: ~1.5 d_s at the top of the packing.
     let s = series(SeriesSpec { shear: 0.04, drift: [0.3, -0.2, 0.0], ..paper(6, 0.2) });
-    let plain = score(&run(&s.detections, LinkParams::default()).tracks, &s.truth);
+    let fixed = LinkParams { learn: false, ..Default::default() };
+    let plain = score(&run(&s.detections, fixed.clone()).tracks, &s.truth);
     assert!(plain.correct_fraction < 0.9, "without drift removal this must fail: {plain:?}");
-    let l = run(&s.detections, LinkParams { drift: true, ..Default::default() });
+    let forced = run(&s.detections, LinkParams { drift: Some(true), ..fixed });
+    assert!(score(&forced.tracks, &s.truth).correct_fraction >= 0.999, "{:?}", forced.warnings);
+    // At defaults the drift is seen in the pilot links and removed.
+    let l = run(&s.detections, LinkParams::default());
+    assert!(l.stats.learned.as_ref().unwrap().drift && l.stats.drift_removed);
     let sc = score(&l.tracks, &s.truth);
     assert!(sc.correct_fraction >= 0.999, "{sc:?} {:?}", l.warnings);
-    for (_, d) in &l.stats.drift {
-        assert!((d.shear[0] - 0.04).abs() < 2e-3 && (d.offset[0] - 0.3).abs() < 0.05, "{d:?}");
-        assert!((d.offset[1] + 0.2).abs() < 0.05 && d.shear[2].abs() < 2e-3, "{d:?}");
+    let none = run(&s.detections, LinkParams { drift: Some(false), ..Default::default() });
+    assert!(!none.stats.drift_removed);
+    // Per species: the large spheres are few (~100 here), so their fit is looser (measured:
+    // shear 0.0424, offset y −0.237 in the worst pair).
+    for (_, per) in &l.stats.drift {
+        for (d, (shear, offset)) in per.iter().zip([(2e-3, 0.05), (5e-3, 0.08)]) {
+            assert!((d.shear[0] - 0.04).abs() < shear && (d.offset[0] - 0.3).abs() < offset, "{d:?}");
+            assert!((d.offset[1] + 0.2).abs() < offset && d.shear[2].abs() < shear, "{d:?}");
+        }
     }
 }
 
 #[test]
 fn gaps_are_closed_with_memory() {
     let s = series(SeriesSpec { miss_rate: 0.05, ..paper(10, 0.2) });
-    let none = score(&run(&s.detections, LinkParams { memory: 0, ..Default::default() }).tracks, &s.truth);
-    let l = run(&s.detections, LinkParams { memory: 3, ..Default::default() });
+    let none =
+        score(&run(&s.detections, LinkParams { memory: Some(0), ..Default::default() }).tracks, &s.truth);
+    let l = run(&s.detections, LinkParams { memory: Some(3), ..Default::default() });
     let sc = score(&l.tracks, &s.truth);
     assert!(l.stats.gap_links > 100, "{:?}", l.stats);
     assert!(sc.correct_fraction >= 0.999 && sc.false_fraction < 1e-3, "{sc:?}");
@@ -217,7 +229,7 @@ fn bad_input_is_named() {
     assert_eq!(l.tracks.rows[0].particle, l.tracks.rows[1].particle);
     let l0 = link(
         &Positions { rows: vec![p(0, 0.0), p(3, 0.1)] },
-        &LinkParams { memory: 1, ..Default::default() }.validate().unwrap(),
+        &LinkParams { memory: Some(1), ..Default::default() }.validate().unwrap(),
         &bar,
     )
     .unwrap();
@@ -345,7 +357,7 @@ fn bench_1000_cycles() {
     eprintln!("generated {} detections in {:.2} s", s.detections.len(), t0.elapsed().as_secs_f64());
     for (name, params) in [
         ("default", LinkParams::default()),
-        ("drift+predict", LinkParams { drift: true, predict: true, ..Default::default() }),
+        ("drift+predict", LinkParams { drift: Some(true), predict: true, ..Default::default() }),
     ] {
         let t0 = std::time::Instant::now();
         let l = run(&s.detections, params);
@@ -372,4 +384,37 @@ fn bench_1000_cycles() {
         l.stats.largest_component,
         l.stats.components
     );
+}
+
+/// The issue's case: dense 4/8 mm packing, 8 cycles, Gaussian steps of 0.8 mm per axis (RMS
+/// 0.35 d_s in 3D), true positions. Defaults learn the model and come within 0.2 points of the
+/// optimal assignment of the true positions; the fixed old defaults do not.
+#[test]
+fn learned_defaults_come_within_a_fifth_of_a_point_of_the_best_possible() {
+    let s = series(SeriesSpec { frames: 8, rms_step: 0.8 * 3f64.sqrt(), seed: 21, ..Default::default() });
+    let best = best_possible(&s.truth).unwrap();
+    let learned = run(&s.detections, LinkParams::default());
+    let fixed = run(&s.detections, LinkParams { learn: false, ..Default::default() });
+    let (sl, sf) = (score(&learned.tracks, &s.truth), score(&fixed.tracks, &s.truth));
+    let l = learned.stats.learned.as_ref().unwrap();
+    eprintln!(
+        "best {:.4}, learned {:.4}, fixed {:.4}; learned {:?}, memory {}, drift {}; expected wrong {:.1} of {} links, \
+         actually wrong {:.0}",
+        best.fraction,
+        sl.correct_fraction,
+        sf.correct_fraction,
+        l.species,
+        l.memory,
+        l.drift,
+        learned.stats.expected_wrong,
+        learned.stats.links,
+        (1.0 - sl.correct_fraction) * sl.reference_links as f64
+    );
+    assert!(sl.correct_fraction >= best.fraction - 0.002, "learned {sl:?} vs best {best:?}");
+    assert!(sl.correct_fraction > sf.correct_fraction, "learned {sl:?} vs fixed {sf:?}");
+    // The widths are the generator's 0.8 mm per axis; nothing goes missing, so no gap closing.
+    for m in l.species.iter().flatten() {
+        assert!(m.sigma.iter().all(|s| (s - 0.8).abs() < 0.06), "{m:?}");
+    }
+    assert_eq!((l.memory, l.drift), (0, false));
 }

@@ -126,12 +126,18 @@ fn shear_offset_and_field_of_view_end_to_end() {
     let truth = exp.truth_in_view();
     assert!(truth.len() < exp.truth().len());
     let det = locate_all(&exp, &sc);
-    let params = LinkParams { drift: true, ..LinkParams::default() };
+    let params = LinkParams { drift: Some(true), ..LinkParams::default() };
     let l = link(&det, &params.validate().unwrap(), &ProgressBar::hidden()).unwrap();
     let s = score(&l.tracks, &truth);
-    let plain = score(&link_default(&det).tracks, &truth);
-    eprintln!("shear + view: {s:?}\nwithout drift removal: {plain:?}");
-    assert!(s.correct_fraction >= 0.99, "{s:?}");
+    let fixed = LinkParams { learn: false, ..LinkParams::default() };
+    let plain =
+        score(&link(&det, &fixed.validate().unwrap(), &ProgressBar::hidden()).unwrap().tracks, &truth);
+    // At defaults the shear is seen in the pilot links and removed.
+    let learned = link_default(&det);
+    assert!(learned.stats.drift_removed, "{:?}", learned.stats.learned);
+    let ls = score(&learned.tracks, &truth);
+    eprintln!("shear + view: {s:?}\nlearned: {ls:?}\nwithout drift removal: {plain:?}");
+    assert!(s.correct_fraction >= 0.99 && ls.correct_fraction >= 0.99, "{s:?} {ls:?}");
     assert!((s.missed_truth as f64) < 0.15 * truth.len() as f64, "{s:?}");
     assert!(s.correct_fraction > plain.correct_fraction, "drift removal should help: {plain:?}");
 }

@@ -223,7 +223,10 @@ def link(df: pd.DataFrame, progress: bool = False, diameter: Optional[float] = N
     """Link positions into tracks: a copy of ``df`` with a ``particle`` column (rows in the input's
     order). Works on trackpy's own tables too (give ``diameter`` in the table's length unit, or
     ``search_radius``). ``settings``: ``search_radius``, ``memory``, ``predict``, ``drift``,
-    ``method``, … (``rims.defaults("link")``). ``attrs["rims"]`` holds the link statistics."""
+    ``method``, ``learn``, ``coverage``, … (``rims.defaults("link")``). By default the motion model
+    (per-axis step widths, search radius, drift, gap closing) is measured from the data first; a
+    value given overrides it. ``attrs["rims"]`` holds the link statistics, the learned model
+    (``learned``) and the expected wrong links (overall and per pair of cycles, ``pairs``)."""
     if diameter is None and "diameter" not in df and "search_radius" in settings:
         # The diameter only sets the default radius, and a radius is given.
         diameter = float(settings["search_radius"]) / 0.6

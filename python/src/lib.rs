@@ -543,6 +543,9 @@ fn link<'py>(
         "components": st.components, "ambiguous_components": st.ambiguous,
         "uncertain_links": st.uncertain_links, "oversized": st.oversized,
         "search_radius_mm": st.radius, "warnings": linked.warnings,
+        "memory": st.memory, "drift_removed": st.drift_removed, "learned": st.learned,
+        "expected_wrong": st.expected_wrong.is_finite().then_some(st.expected_wrong),
+        "pairs": st.pairs,
     });
     Ok((columns_of(py, &linked.tracks)?, report.to_string()))
 }

@@ -45,7 +45,7 @@ def located_cli(tmp_path_factory):
 def test_import_and_library_defaults():
     assert rims.__version__
     d = rims.defaults("link")
-    assert d["memory"] == 2 and d["method"] == "assignment" and d["search_radius"] is None
+    assert d["memory"] is None and d["learn"] is True and d["method"] == "assignment" and d["search_radius"] is None
     assert rims.defaults("fit")["theta_max"] == 30.0
     assert rims.defaults("locate", max_chi2=0.5)["max_chi2"] == 0.5
     with pytest.raises(ValueError, match="unknown field `nope`"):

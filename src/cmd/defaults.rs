@@ -144,8 +144,13 @@ fn locate_flags_and_keys_share_the_library_defaults() {
 #[test]
 fn link_flags_and_keys_share_the_library_defaults() {
     let base = ["p.csv", "--out", "t.csv"];
-    let reached =
-        walk::<LinkArgs, _>("link", &base, &LinkParams::default(), |a| a.params(), &[("method", "--greedy")]);
+    let reached = walk::<LinkArgs, _>(
+        "link",
+        &base,
+        &LinkParams::default(),
+        |a| a.params(),
+        &[("method", "--greedy"), ("drift", "--drift / --no-drift"), ("learn", "--no-learn")],
+    );
     all_flags_reached::<LinkArgs>("link", &reached, &["out"]);
     assert_eq!(
         parse::<LinkArgs>(&[&base[..], &["--greedy"]].concat()).params().method,

@@ -14,18 +14,31 @@ pub struct LinkArgs {
     /// Tracks table to write (the positions columns plus `particle`).
     #[arg(long)]
     pub out: PathBuf,
-    /// Search radius in mm (both species) [default: 0.6 × each species' median diameter].
+    /// Search radius in mm (both species) [default: learned, covering the measured steps with
+    /// probability --coverage; 0.6 × each species' median diameter with --no-learn].
     #[arg(long, value_name = "MM", allow_negative_numbers = true)]
     pub search_radius: Option<f64>,
-    /// Cycles a particle may go undetected and still continue its track.
-    #[arg(long, default_value_t = LinkParams::default().memory, value_name = "N")]
-    pub memory: u32,
+    /// Cycles a particle may go undetected and still continue its track [default: learned, 0 when
+    /// no detection goes missing; 2 with --no-learn].
+    #[arg(long, value_name = "N")]
+    pub memory: Option<u32>,
     /// Predict each track's position from its previous displacement (steady motion).
     #[arg(long)]
     pub predict: bool,
-    /// Fit and remove a global drift and a height-linear shear offset per pair of cycles.
-    #[arg(long)]
+    /// Fit and remove a global drift and a height-linear shear offset per pair of cycles [default:
+    /// learned, on when the data show drift or shear].
+    #[arg(long, conflicts_with = "no_drift")]
     pub drift: bool,
+    /// Never remove a drift.
+    #[arg(long)]
+    pub no_drift: bool,
+    /// Do not measure the motion model first: fixed defaults (0.6 d radius, memory 2, no drift,
+    /// Euclidean costs).
+    #[arg(long)]
+    pub no_learn: bool,
+    /// Probability that the learned search radius covers a step.
+    #[arg(long, default_value_t = LinkParams::default().coverage, allow_negative_numbers = true)]
+    pub coverage: f64,
     /// Greedy nearest-neighbour linking instead of optimal assignment (a baseline).
     #[arg(long)]
     pub greedy: bool,
@@ -43,9 +56,17 @@ impl LinkArgs {
         let d = LinkParams::default();
         LinkParams {
             search_radius: self.search_radius,
-            memory: self.memory,
+            memory: self.memory.or(d.memory),
             predict: d.predict || self.predict,
-            drift: d.drift || self.drift,
+            drift: if self.drift {
+                Some(true)
+            } else if self.no_drift {
+                Some(false)
+            } else {
+                d.drift
+            },
+            learn: d.learn && !self.no_learn,
+            coverage: self.coverage,
             method: if self.greedy { rims::link::Method::Greedy } else { d.method },
             max_component: self.max_component,
             ambiguity: self.ambiguity,
@@ -73,6 +94,58 @@ pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
         s.radius[0],
         s.radius[1]
     ));
+    if let Some(l) = &s.learned {
+        for (sp, m) in l.species.iter().enumerate() {
+            if let Some(m) = m {
+                g.say(format!(
+                    "learned ({} spheres, {} pilot steps): RMS step per axis ({:.3}, {:.3}, {:.3}) mm, median step \
+                     ({:.3}, {:.3}, {:.3}) mm, search radius {:.3} mm covering {:.2} % of steps ({:.3} % beyond the \
+                     Gaussian radius)",
+                    rims::Species::BOTH[sp].as_str(),
+                    m.steps,
+                    m.sigma[0],
+                    m.sigma[1],
+                    m.sigma[2],
+                    m.mean_step[0],
+                    m.mean_step[1],
+                    m.mean_step[2],
+                    m.radius,
+                    100.0 * l.coverage,
+                    100.0 * m.tail_share
+                ));
+            }
+        }
+        g.say(format!(
+            "learned: {} re-found after a missed cycle ({:.3} % of detections) → memory {} cycle(s){}; drift {}",
+            if l.gap_share > 0.0 { "detections" } else { "no detection" },
+            100.0 * l.gap_share,
+            l.memory,
+            if s.memory != l.memory { format!(" (--memory {} given)", s.memory) } else { String::new() },
+            match (l.drift, s.drift_removed) {
+                (true, true) => "seen and removed",
+                (false, false) => "not seen",
+                (true, false) => "seen, kept (--no-drift)",
+                (false, true) => "not seen, removed (--drift)",
+            }
+        ));
+    }
+    if s.expected_wrong.is_finite() {
+        let worst = s.pairs.iter().max_by(|a, b| {
+            (a.expected_wrong / a.links.max(1) as f64).total_cmp(&(b.expected_wrong / b.links.max(1) as f64))
+        });
+        g.say(format!(
+            "link quality: {} uncertain links ({:.2} %), expected wrong links {:.1} ({:.3} %){}",
+            s.uncertain_links,
+            100.0 * s.uncertain_links as f64 / s.links.max(1) as f64,
+            s.expected_wrong,
+            100.0 * s.expected_wrong / s.links.max(1) as f64,
+            worst.map_or(String::new(), |w| format!(
+                "; worst pair of cycles: frame {} ({:.3} % expected wrong)",
+                w.frame,
+                100.0 * w.expected_wrong / w.links.max(1) as f64
+            ))
+        ));
+    }
     g.say(format!(
         "{} assignment components, largest {} tracks + detections, {} ambiguous ({:.2} %)",
         s.components,
@@ -82,14 +155,19 @@ pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
     ));
     if !s.drift.is_empty() {
         let n = s.drift.len() as f64;
-        let mean = |f: &dyn Fn(&rims::link::Drift) -> f64| s.drift.iter().map(|(_, d)| f(d)).sum::<f64>() / n;
-        g.say(format!(
-            "drift removed: mean offset per cycle ({:.4}, {:.4}, {:.4}) mm at z = 0, shear dx/dz {:.5} mm/mm per cycle",
-            mean(&|d| d.offset[0]),
-            mean(&|d| d.offset[1]),
-            mean(&|d| d.offset[2]),
-            mean(&|d| d.shear[0])
-        ));
+        for (sp, species) in rims::Species::BOTH.iter().enumerate() {
+            let mean = |f: &dyn Fn(&rims::link::Drift) -> f64| {
+                s.drift.iter().map(|(_, d)| f(&d[sp])).sum::<f64>() / n
+            };
+            g.say(format!(
+                "drift removed ({} spheres): mean offset per cycle ({:.4}, {:.4}, {:.4}) mm at z = 0, shear dx/dz {:.5} mm/mm per cycle",
+                species.as_str(),
+                mean(&|d| d.offset[0]),
+                mean(&|d| d.offset[1]),
+                mean(&|d| d.offset[2]),
+                mean(&|d| d.shear[0])
+            ));
+        }
     }
     for w in &linked.warnings {
         g.say(format!("rims: warning: {w}"));

@@ -5,8 +5,8 @@
 //! connected components of the candidate graph; each component solved as a linear assignment problem
 //! with an explicit no-link cost (TrackMate / Jaqaman et al. 2008 augmented matrix, stored sparsely,
 //! see [`assign`]); components solved in parallel. Optional: a predictor from each track's previous
-//! displacement, gap closing over `memory` cycles, and removal of a global drift and height-linear
-//! shear offset (fitted to the links, iterated).
+//! displacement, gap closing over `memory` cycles, and removal of a drift and height-linear shear
+//! offset per species (fitted to the links, iterated; the species drift apart as they segregate).
 //!
 //! Costs. A track last seen `Δt` cycles ago with predicted position p and a detection y cost
 //! |y − p|²/Δt (the diffusive log-likelihood); they are candidates when that cost is ≤ R². Ending a
@@ -18,10 +18,22 @@
 //! re-solving, for components up to [`AMBIGUITY_CHECK_NODES`] nodes; in larger ones only the
 //! alternatives that change one or two links are priced, which can miss longer exchange cycles).
 //!
+//! Learning. By default the motion model is measured from the data first ([`learn`]): per-axis
+//! step widths (costs become the Mahalanobis distance of the step, the negative log-likelihood of a
+//! Gaussian step), a search radius covering the steps with probability `coverage`, drift removal
+//! when there is drift, and gap closing only when detections go missing. Every learned value is in
+//! [`LinkStats::learned`]; a value the user gives overrides it.
+//!
+//! Link quality: per pair of cycles, the chosen links with a near-equal alternative and the
+//! expected number of wrong links, Σ 1 / (1 + exp(Δ)) over the chosen links, Δ the rise of the
+//! negative log-likelihood when the link is forbidden and the component re-solved (in the learned
+//! model's units).
+//!
 //! Frame numbers with no rows (a gap in `frame`) are not an error: they are cycles without
 //! detections, bridged only when `memory` is large enough, and reported in a warning.
 
 pub mod assign;
+pub mod learn;
 
 use crate::table::{Particle, Positions, Species};
 use indicatif::ProgressBar;
@@ -76,15 +88,22 @@ pub enum Method {
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LinkParams {
-    /// Search radius R in mm, both species. `None`: 0.6 × each species' median diameter.
+    /// Search radius R in mm, both species. `None`: learned (covering the measured steps with
+    /// probability `coverage`), or 0.6 × each species' median diameter without learning.
     pub search_radius: Option<f64>,
-    /// Cycles a track may go undetected and still be continued.
-    pub memory: u32,
+    /// Cycles a track may go undetected and still be continued. `None`: learned (0 when no
+    /// detection goes missing), or 2 without learning.
+    pub memory: Option<u32>,
     /// Predict each track's position from its previous displacements (drift removed; exponential
     /// average with weight ½ on the latest).
     pub predict: bool,
     /// Fit and remove a global drift plus shear offset (affine in height) per pair of cycles.
-    pub drift: bool,
+    /// `None`: learned (on when the pilot links show drift or shear), off without learning.
+    pub drift: Option<bool>,
+    /// Measure the motion model from the data before linking ([`learn`]).
+    pub learn: bool,
+    /// Probability that the learned search radius covers a step.
+    pub coverage: f64,
     pub method: Method,
     /// Components with more nodes than this are linked greedily (and reported). In a dense 3D
     /// packing a search radius near the spacing joins a whole species into one component (4,975
@@ -98,9 +117,11 @@ impl Default for LinkParams {
     fn default() -> Self {
         Self {
             search_radius: None,
-            memory: 2,
+            memory: None,
             predict: false,
-            drift: false,
+            drift: None,
+            learn: true,
+            coverage: 0.9999,
             method: Method::Assignment,
             max_component: 50_000,
             ambiguity: 0.1,
@@ -109,12 +130,16 @@ impl Default for LinkParams {
 }
 
 impl LinkParams {
+    /// Gap-closing memory without learning, and when the data cannot tell.
+    pub const DEFAULT_MEMORY: u32 = 2;
+
     pub fn validate(self) -> Result<LinkSettings, crate::settings::Invalid> {
         use crate::settings;
         if let Some(r) = self.search_radius {
             settings::positive("search_radius", r)?;
         }
         settings::fraction("ambiguity", self.ambiguity, false, false)?;
+        settings::fraction("coverage", self.coverage, true, false)?;
         settings::at_least("max_component", self.max_component, 2)?;
         Ok(LinkSettings(self))
     }
@@ -170,8 +195,28 @@ pub struct LinkStats {
     pub largest_component: usize,
     /// Search radius used for [small, large], mm.
     pub radius: [f64; 2],
-    /// Drift model fitted per pair of cycles (keyed by the later frame), when drift removal is on.
-    pub drift: Vec<(u32, Drift)>,
+    /// Drift model [small, large] fitted per pair of cycles (keyed by the later frame), when drift
+    /// removal is on.
+    pub drift: Vec<(u32, [Drift; 2])>,
+    /// Gap-closing memory used (given or learned).
+    pub memory: u32,
+    /// Drift removal used (given or learned).
+    pub drift_removed: bool,
+    /// The motion model learned from the data (None with `learn = false`).
+    pub learned: Option<learn::Learned>,
+    /// Expected number of wrong links, from the cost gaps (NaN without a learned model).
+    pub expected_wrong: f64,
+    /// Per pair of cycles (keyed by the later frame): links, uncertain links, expected wrong links.
+    pub pairs: Vec<PairQuality>,
+}
+
+/// Link quality of one pair of cycles.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct PairQuality {
+    pub frame: u32,
+    pub links: usize,
+    pub uncertain: usize,
+    pub expected_wrong: f64,
 }
 
 /// Tracks (the input rows with `particle` set, same order), warnings for the user, and counters.
@@ -236,12 +281,21 @@ struct Step<'a> {
     dt: Vec<u32>,
     dets: &'a [[f64; 3]],
     r2: f64,
+    /// Per-axis weights of the squared step (1, 1, 1: Euclidean).
+    w: [f64; 3],
+}
+
+impl Step<'_> {
+    fn cost(&self, a: [f64; 3], b: [f64; 3]) -> f64 {
+        (0..3).map(|c| self.w[c] * (a[c] - b[c]).powi(2)).sum()
+    }
 }
 
 /// Result of one species' step: `(track, detection, cost)` links and component counters.
 #[derive(Default)]
 struct StepOut {
     links: Vec<(usize, usize, f64)>,
+    expected_wrong: f64,
     components: usize,
     ambiguous: usize,
     ambiguous_dets: usize,
@@ -252,8 +306,8 @@ struct StepOut {
     largest: usize,
 }
 
-/// One solved component: links, uncertain links, oversized?, nodes, detections.
-type Solved = (Vec<(usize, usize, f64)>, usize, bool, usize, usize);
+/// One solved component: links, uncertain links, expected wrong links, oversized?, nodes, detections.
+type Solved = (Vec<(usize, usize, f64)>, usize, f64, bool, usize, usize);
 
 struct Component {
     tracks: Vec<usize>,
@@ -280,6 +334,8 @@ impl Step<'_> {
             Ok(t) => t,
             Err(_) => return self.candidates_brute(),
         };
+        // The sphere holding the weighted ellipsoid, then the weighted cost.
+        let wmin = self.w.iter().copied().fold(f64::INFINITY, f64::min).max(1e-12);
         self.pred
             .par_iter()
             .zip(&self.dt)
@@ -289,10 +345,14 @@ impl Step<'_> {
                 let found = tree
                     .query(p)
                     .nearest_n::<SquaredEuclidean<f64>>(MAX_CANDIDATES)
-                    .within(self.r2 * dt)
+                    .within(self.r2 * dt / wmin)
                     .unsorted()
                     .execute();
-                found.into_iter().map(|hit| (hit.item as usize, hit.distance / dt)).collect()
+                found
+                    .into_iter()
+                    .map(|hit| (hit.item as usize, self.cost(*p, self.dets[hit.item as usize]) / dt))
+                    .filter(|&(_, c)| c <= self.r2)
+                    .collect()
             })
             .collect()
     }
@@ -305,7 +365,7 @@ impl Step<'_> {
             .map(|(p, &dt)| {
                 let dt = dt as f64;
                 (0..self.dets.len())
-                    .map(|j| (j, d2(*p, self.dets[j]) / dt))
+                    .map(|j| (j, self.cost(*p, self.dets[j]) / dt))
                     .filter(|&(_, c)| c <= self.r2)
                     .take(MAX_CANDIDATES.get())
                     .collect()
@@ -357,7 +417,10 @@ impl Step<'_> {
         comps
     }
 
-    fn run(&self, settings: &LinkParams) -> StepOut {
+    /// Solve the step; `nll` converts a cost gap into the rise of the negative log-likelihood
+    /// (1 / 2σ² of the learned model), for the expected wrong links; `quality: false` skips the
+    /// ambiguity and wrong-link estimates (the pilot links of [`learn`]).
+    fn run(&self, settings: &LinkParams, nll: Option<f64>, quality: bool) -> StepOut {
         let cand = self.candidates();
         let capped = cand.iter().filter(|c| c.len() >= MAX_CANDIDATES.get()).count();
         let comps = self.components(&cand);
@@ -373,22 +436,26 @@ impl Step<'_> {
                 } else {
                     optimal(c, self.r2, None)
                 };
-                let uncertain = if settings.method == Method::Assignment && !oversized && size > 2 {
+                // Per chosen link, how much dearer the best set of links without it is.
+                let gaps = if quality && settings.method == Method::Assignment && !oversized && size > 2 {
                     if size > AMBIGUITY_CHECK_NODES {
-                        locally_uncertain(c, self.r2, margin, &local)
+                        locally_uncertain(c, self.r2, &local)
                     } else {
-                        uncertain_links(c, self.r2, best + margin, &local)
+                        link_gaps(c, self.r2, best, &local)
                     }
                 } else {
-                    0
+                    Vec::new()
                 };
+                let uncertain = gaps.iter().filter(|&&g| g <= margin).count();
+                let wrong = nll.map_or(0.0, |k| gaps.iter().map(|&g| 1.0 / (1.0 + (k * g).exp())).sum());
                 let links = local.into_iter().map(|(i, j, w)| (c.tracks[i], c.dets[j], w)).collect();
-                (links, uncertain, oversized, size, c.dets.len())
+                (links, uncertain, wrong, oversized, size, c.dets.len())
             })
             .collect();
         let mut out = StepOut { components: solved.len(), capped, ..Default::default() };
-        for (links, uncertain, over, size, dets) in solved {
+        for (links, uncertain, wrong, over, size, dets) in solved {
             out.links.extend(links);
+            out.expected_wrong += wrong;
             let amb = uncertain > 0;
             out.ambiguous += amb as usize;
             out.ambiguous_dets += if amb { dets } else { 0 };
@@ -406,15 +473,15 @@ fn optimal(c: &Component, r2: f64, forbid: Option<(usize, usize)>) -> (Vec<(usiz
     assign::link_pairs(c.tracks.len(), c.dets.len(), &c.edges, NO_LINK * r2, forbid)
 }
 
-/// Chosen links whose forbidding leaves an assignment costing at most `limit`.
-fn uncertain_links(c: &Component, r2: f64, limit: f64, links: &[(usize, usize, f64)]) -> usize {
-    links.iter().filter(|&&(i, j, _)| optimal(c, r2, Some((i, j))).1 <= limit).count()
+/// Per chosen link, the extra cost of the best assignment without it.
+fn link_gaps(c: &Component, r2: f64, best: f64, links: &[(usize, usize, f64)]) -> Vec<f64> {
+    links.iter().map(|&(i, j, _)| (optimal(c, r2, Some((i, j))).1 - best).max(0.0)).collect()
 }
 
 /// Alternatives to the chosen links that change one or two of them: a track or a detection taking
-/// another free or linked partner, or a link broken; the chosen links that an alternative costing
-/// at most `margin` more would change are uncertain.
-fn locally_uncertain(c: &Component, r2: f64, margin: f64, links: &[(usize, usize, f64)]) -> usize {
+/// another free or linked partner, or a link broken; per chosen link, the extra cost of the
+/// cheapest such alternative that changes it.
+fn locally_uncertain(c: &Component, r2: f64, links: &[(usize, usize, f64)]) -> Vec<f64> {
     let (n, m) = (c.tracks.len(), c.dets.len());
     let mut det_of = vec![usize::MAX; n];
     let mut track_of = vec![usize::MAX; m];
@@ -427,12 +494,10 @@ fn locally_uncertain(c: &Component, r2: f64, margin: f64, links: &[(usize, usize
     let edge: std::collections::HashMap<(usize, usize), f64> =
         c.edges.iter().map(|&(i, j, w)| ((i, j), w)).collect();
     let break_cost = 2.0 * NO_LINK * r2;
-    // Per track: its link has a near-equal alternative.
-    let mut unsure = vec![false; n];
+    // Per track: the cheapest alternative that changes its link.
+    let mut gap = vec![f64::INFINITY; n];
     for &(i, _, w) in links {
-        if break_cost - w <= margin {
-            unsure[i] = true;
-        }
+        gap[i] = gap[i].min(break_cost - w);
     }
     for &(i, j2, w2) in &c.edges {
         let (j, i2) = (det_of[i], track_of[j2]);
@@ -454,16 +519,15 @@ fn locally_uncertain(c: &Component, r2: f64, margin: f64, links: &[(usize, usize
                 }
             }
         };
-        if delta <= margin {
-            if j != usize::MAX {
-                unsure[i] = true;
-            }
-            if i2 != usize::MAX {
-                unsure[i2] = true;
-            }
+        let delta = delta.max(0.0);
+        if j != usize::MAX {
+            gap[i] = gap[i].min(delta);
+        }
+        if i2 != usize::MAX {
+            gap[i2] = gap[i2].min(delta);
         }
     }
-    unsure.iter().filter(|&&u| u).count()
+    links.iter().map(|&(i, _, _)| gap[i]).collect()
 }
 
 fn greedy(n: usize, m: usize, edges: &[(usize, usize, f64)]) -> Vec<(usize, usize, f64)> {
@@ -520,13 +584,21 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
     check_input(positions)?;
     let s = settings.params();
     let mut warnings = Vec::new();
-    let radius: [f64; 2] = Species::BOTH.map(|sp| {
-        s.search_radius.unwrap_or_else(|| {
-            let d = positions.rows.iter().filter(|p| p.species == sp).map(|p| p.diameter).collect();
-            0.6 * median(d).unwrap_or(1.0)
-        })
-    });
     let frames: Vec<(u32, &[Particle])> = positions.frames().collect();
+    let diameter: [f64; 2] = Species::BOTH.map(|sp| {
+        let d = positions.rows.iter().filter(|p| p.species == sp).map(|p| p.diameter).collect();
+        median(d).unwrap_or(1.0)
+    });
+    let learned = s.learn.then(|| learn::learn(&frames, diameter, s.coverage));
+    let model = |sp: usize| learned.as_ref().and_then(|l| l.species[sp]);
+    let use_drift = s.drift.unwrap_or(learned.as_ref().is_some_and(|l| l.drift));
+    let radius: [f64; 2] = std::array::from_fn(|sp| {
+        let learned = model(sp).map(|m| if use_drift { m.radius } else { m.radius_with_drift });
+        s.search_radius.or(learned).unwrap_or(0.6 * diameter[sp])
+    });
+    let weights: [[f64; 3]; 2] = std::array::from_fn(|sp| model(sp).map_or([1.0; 3], |m| m.weights()));
+    let nll: [Option<f64>; 2] = std::array::from_fn(|sp| model(sp).map(|m| 0.5 / m.sigma_ref().powi(2)));
+    let memory = s.memory.unwrap_or(learned.as_ref().map_or(LinkParams::DEFAULT_MEMORY, |l| l.memory));
     let missing: u64 = frames.windows(2).map(|w| (w[1].0 - w[0].0 - 1) as u64).sum();
     if missing > 0 {
         let gaps: Vec<String> = frames
@@ -545,15 +617,28 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             "{missing} frame number(s) have no rows (e.g. {}): treated as cycles without detections; tracks \
              continue across them only within --memory {} cycle(s)",
             gaps.join(", "),
-            s.memory
+            memory
         ));
     }
     bar.set_length(frames.len() as u64);
     let mut rows = positions.rows.clone();
-    let mut stats = LinkStats { frames: frames.len(), radius, ..Default::default() };
+    let mut stats = LinkStats {
+        frames: frames.len(),
+        radius,
+        memory,
+        drift_removed: use_drift,
+        expected_wrong: if learned.is_some() { 0.0 } else { f64::NAN },
+        ..Default::default()
+    };
     let mut active: [Vec<Track>; 2] = [Vec::new(), Vec::new()];
     let mut next_id: u64 = 0;
-    let mut drift = Drift::default();
+    // Start from the pilot's drift (of the species with more steps), so a learned radius narrower
+    // than the drift itself still finds the first links.
+    // Converged when the drift moves less than a twentieth of the learned step width.
+    let drift_tol: [f64; 2] =
+        std::array::from_fn(|sp| model(sp).map_or(DRIFT_TOL_MM, |m| DRIFT_TOL_MM.max(0.05 * m.sigma_ref())));
+    let seed = |sp: usize| model(sp).map(|m| m.drift_model).filter(|_| use_drift).unwrap_or_default();
+    let mut drift: [Drift; 2] = [seed(0), seed(1)];
     let mut not_converged = 0usize;
     let mut no_fit = 0usize;
     let mut row0 = 0usize;
@@ -568,7 +653,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         row0 += chunk.len();
         // Tracks unseen for more than `memory` cycles (e.g. across missing frame numbers) end here.
         for tracks in active.iter_mut() {
-            tracks.retain(|t| frame - t.last_frame <= s.memory + 1);
+            tracks.retain(|t| frame - t.last_frame <= memory + 1);
         }
         let cycles = if f_idx == 0 { 1.0 } else { (frame - frames[f_idx - 1].0) as f64 };
         let base: [Vec<[f64; 3]>; 2] = std::array::from_fn(|sp| {
@@ -580,57 +665,69 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
                 })
                 .collect()
         });
-        let mut outs: [StepOut; 2] = [StepOut::default(), StepOut::default()];
-        let rounds = if s.drift && f_idx > 0 { DRIFT_ROUNDS } else { 1 };
-        let mut fitted = false;
-        for round in 0..rounds {
-            for sp in 0..2 {
-                let step = Step {
-                    pred: base[sp]
-                        .iter()
-                        .map(|b| {
-                            let d = drift.at(b[2]);
-                            std::array::from_fn(|c| b[c] + if s.drift { d[c] * cycles } else { 0.0 })
-                        })
-                        .collect(),
-                    dt: active[sp].iter().map(|t| frame - t.last_frame).collect(),
-                    dets: &dets[sp],
-                    r2: radius[sp] * radius[sp],
-                };
-                outs[sp] = step.run(s);
-            }
-            if !s.drift || f_idx == 0 {
-                break;
-            }
-            // Fit to links of tracks seen in the previous cycle: their displacement is one step.
-            let prev_frame = frames[f_idx - 1].0;
-            let samples: Vec<(f64, [f64; 3])> = (0..2)
-                .flat_map(|sp| {
-                    let (base, act, d) = (&base[sp], &active[sp], &dets[sp]);
-                    outs[sp].links.iter().filter(move |l| act[l.0].last_frame == prev_frame).map(
-                        move |&(i, j, _)| {
-                            (base[i][2], std::array::from_fn(|c| (d[j][c] - base[i][c]) / cycles))
-                        },
-                    )
+        // Per species (they drift apart when they segregate): iterate links ↔ drift without the
+        // quality estimates, then solve once more with them.
+        let prev_frame = if f_idx > 0 { Some(frames[f_idx - 1].0) } else { None };
+        let rounds = if use_drift && f_idx > 0 { DRIFT_ROUNDS } else { 0 };
+        let step_of = |sp: usize, drift: &Drift| Step {
+            pred: base[sp]
+                .iter()
+                .map(|b| {
+                    let d = drift.at(b[2]);
+                    std::array::from_fn(|c| b[c] + if use_drift { d[c] * cycles } else { 0.0 })
                 })
-                .collect();
-            let Some(fit) = fit_drift(&samples) else {
-                no_fit += 1;
-                break;
-            };
-            fitted = true;
-            let (zlo, zhi) = samples.iter().fold((f64::MAX, f64::MIN), |(a, b), s| (a.min(s.0), b.max(s.0)));
-            let change = d2(fit.at(zlo), drift.at(zlo)).sqrt().max(d2(fit.at(zhi), drift.at(zhi)).sqrt());
-            drift = fit;
-            if change < DRIFT_TOL_MM {
-                break;
-            }
-            if round + 1 == rounds {
-                not_converged += 1;
+                .collect(),
+            dt: active[sp].iter().map(|t| frame - t.last_frame).collect(),
+            dets: &dets[sp],
+            r2: radius[sp] * radius[sp],
+            w: weights[sp],
+        };
+        let mut fitted = [false; 2];
+        for sp in 0..2 {
+            for round in 0..rounds {
+                let out = step_of(sp, &drift[sp]).run(s, None, false);
+                // Fit to links of tracks seen in the previous cycle: their displacement is one step.
+                let (b, act, d) = (&base[sp], &active[sp], &dets[sp]);
+                let samples: Vec<(f64, [f64; 3])> = out
+                    .links
+                    .iter()
+                    .filter(|l| Some(act[l.0].last_frame) == prev_frame)
+                    .map(|&(i, j, _)| (b[i][2], std::array::from_fn(|c| (d[j][c] - b[i][c]) / cycles)))
+                    .collect();
+                let Some(fit) = fit_drift(&samples) else { break };
+                fitted[sp] = true;
+                let (zlo, zhi) =
+                    samples.iter().fold((f64::MAX, f64::MIN), |(a, b), s| (a.min(s.0), b.max(s.0)));
+                let old = drift[sp];
+                let change = d2(fit.at(zlo), old.at(zlo)).sqrt().max(d2(fit.at(zhi), old.at(zhi)).sqrt());
+                drift[sp] = fit;
+                if change < drift_tol[sp] {
+                    break;
+                }
+                if round + 1 == rounds {
+                    not_converged += 1;
+                }
             }
         }
-        if fitted {
+        if rounds > 0 {
+            // A species with too few links to fit (an intruder) moves with the other one.
+            match fitted {
+                [true, true] => {}
+                [true, false] if !dets[1].is_empty() => drift[1] = drift[0],
+                [false, true] if !dets[0].is_empty() => drift[0] = drift[1],
+                [false, false] => no_fit += 1,
+                _ => {}
+            }
             stats.drift.push((frame, drift));
+        }
+        let outs: [StepOut; 2] = std::array::from_fn(|sp| step_of(sp, &drift[sp]).run(s, nll[sp], true));
+        if f_idx > 0 {
+            stats.pairs.push(PairQuality {
+                frame,
+                links: outs.iter().map(|o| o.links.len()).sum(),
+                uncertain: outs.iter().map(|o| o.uncertain).sum(),
+                expected_wrong: outs.iter().map(|o| o.expected_wrong).sum(),
+            });
         }
         for sp in 0..2 {
             let out = &outs[sp];
@@ -638,6 +735,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             stats.ambiguous += out.ambiguous;
             stats.ambiguous_detections += out.ambiguous_dets;
             stats.uncertain_links += out.uncertain;
+            stats.expected_wrong += out.expected_wrong;
             stats.candidate_detections += out.dets;
             stats.oversized += out.oversized;
             stats.capped_candidates += out.capped;
@@ -657,9 +755,9 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
                     let age = (frame - t.last_frame) as f64;
                     stats.links += 1;
                     stats.gap_links += (age > 1.0) as usize;
-                    let d = drift.at(t.pos[2]);
+                    let d = drift[sp].at(t.pos[2]);
                     let drifted: [f64; 3] =
-                        std::array::from_fn(|c| t.pos[c] + if s.drift { d[c] * cycles } else { 0.0 });
+                        std::array::from_fn(|c| t.pos[c] + if use_drift { d[c] * cycles } else { 0.0 });
                     // Average with the previous estimate: a single noisy step would double the
                     // prediction error of a random walk.
                     let w = if t.has_vel { 0.5 } else { 1.0 };
@@ -680,9 +778,9 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             for (i, mut t) in active[sp].drain(..).enumerate() {
                 if linked[i] {
                     kept.push(t);
-                } else if frame - t.last_frame <= s.memory {
-                    if s.drift {
-                        let d = drift.at(t.pos[2]);
+                } else if frame - t.last_frame <= memory {
+                    if use_drift {
+                        let d = drift[sp].at(t.pos[2]);
                         t.pos = std::array::from_fn(|c| t.pos[c] + d[c] * cycles);
                     }
                     kept.push(t);
@@ -694,15 +792,33 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         bar.inc(1);
     }
     stats.tracks = next_id as usize;
+    if let Some(l) = &learned {
+        for (sp, m) in l.species.iter().enumerate() {
+            if let Some(m) = m.filter(|m| m.capped && s.search_radius.is_none()) {
+                warnings.push(format!(
+                    "{} spheres: the measured steps (RMS {:.3} mm per axis) call for a search radius beyond 2 \
+                     diameters; capped at {:.2} mm: steps this large cannot be linked reliably (scan more often)",
+                    Species::BOTH[sp].as_str(),
+                    m.sigma_ref(),
+                    m.radius
+                ));
+            }
+        }
+    }
+    stats.learned = learned;
     if stats.links > 0 && stats.uncertain_links as f64 > UNCERTAIN_LINKS_WARN * stats.links as f64 {
         warnings.push(format!(
             "{:.2} % of links ({} of {}) are uncertain: another choice within {} R² of the best would \
-             change them; steps per cycle are large for the spacing (--predict or --drift may help if the \
-             motion is steady; otherwise scan more often)",
+             change them; steps per cycle are large for the spacing ({})",
             100.0 * stats.uncertain_links as f64 / stats.links as f64,
             stats.uncertain_links,
             stats.links,
-            s.ambiguity
+            s.ambiguity,
+            if use_drift {
+                "--predict may help if each sphere's motion is steady; otherwise scan more often"
+            } else {
+                "--predict or --drift may help if the motion is steady; otherwise scan more often"
+            }
         ));
     }
     if stats.oversized > 0 {
@@ -712,7 +828,9 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             stats.oversized, s.max_component, stats.largest_component
         ));
     }
-    if stats.capped_candidates > 0 {
+    // A learned radius is wide on purpose (heavy-tailed steps); the cut to the nearest candidates is
+    // then a count in the report, not something the user can act on.
+    if stats.capped_candidates > 0 && s.search_radius.is_some() {
         warnings.push(format!(
             "{} track prediction(s) had more than {MAX_CANDIDATES} detections within the search radius; only \
              the nearest {MAX_CANDIDATES} were considered: the radius is far beyond the spacing",

@@ -210,6 +210,57 @@ pub fn markdown(r: &ReportInput) -> String {
         100.0 * l.uncertain_links as f64 / l.links.max(1) as f64,
         l.oversized
     );
+    if let Some(m) = &l.learned {
+        let _ = writeln!(
+            s,
+            "\nMotion model measured from {} pilot pairs of cycles (link.learn; any value set in [link] overrides it):\n",
+            m.pairs
+        );
+        let _ = writeln!(
+            s,
+            "| species | pilot steps | RMS step x, y, z (mm/cycle) | median step x, y, z (mm) | search radius (mm) | beyond the Gaussian radius |"
+        );
+        let _ = writeln!(s, "|---|---|---|---|---|---|");
+        for (sp, sm) in m.species.iter().enumerate() {
+            if let Some(sm) = sm {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {:.3}, {:.3}, {:.3} | {:.3}, {:.3}, {:.3} | {:.3}{} | {:.3} % |",
+                    crate::table::Species::BOTH[sp].as_str(),
+                    sm.steps,
+                    sm.sigma[0],
+                    sm.sigma[1],
+                    sm.sigma[2],
+                    sm.mean_step[0],
+                    sm.mean_step[1],
+                    sm.mean_step[2],
+                    sm.radius,
+                    if sm.capped { " (capped at 2 d)" } else { "" },
+                    100.0 * sm.tail_share
+                );
+            }
+        }
+        let _ = writeln!(
+            s,
+            "\nRadius covering {:.2} % of steps; {:.3} % of detections found again after a missed cycle → memory {} \
+             (used: {}); drift {} (removed: {}).",
+            100.0 * m.coverage,
+            100.0 * m.gap_share,
+            m.memory,
+            l.memory,
+            if m.drift { "seen" } else { "not seen" },
+            if l.drift_removed { "yes" } else { "no" }
+        );
+    }
+    if let Some(w) = l.expected_wrong {
+        let _ = writeln!(
+            s,
+            "\nExpected wrong links (from each link's cost gap to its best alternative under the learned model): \
+             {w:.1} of {} ({:.3} %).",
+            l.links,
+            100.0 * w / l.links.max(1) as f64
+        );
+    }
 
     let _ = writeln!(s, "\n## Statistics\n");
     let st = r.stats;

@@ -97,6 +97,16 @@ pub struct LinkSummary {
     /// Search radius per species (mm).
     pub radius: [f64; 2],
     pub warnings: Vec<String>,
+    /// The motion model learned from the data, gap-closing memory and drift removal used, and the
+    /// expected number of wrong links (absent without learning).
+    #[serde(default)]
+    pub learned: Option<crate::link::learn::Learned>,
+    #[serde(default)]
+    pub memory: u32,
+    #[serde(default)]
+    pub drift_removed: bool,
+    #[serde(default)]
+    pub expected_wrong: Option<f64>,
 }
 
 /// Link the positions into `OUT/tracks.csv`.
@@ -122,6 +132,10 @@ pub fn link(
         oversized: s.oversized,
         radius: s.radius,
         warnings: linked.warnings.clone(),
+        learned: s.learned.clone(),
+        memory: s.memory,
+        drift_removed: s.drift_removed,
+        expected_wrong: s.expected_wrong.is_finite().then_some(s.expected_wrong),
     };
     Ok((vec![path.to_path_buf()], summary))
 }

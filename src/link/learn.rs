@@ -1,0 +1,297 @@
+//! The motion model learned from the data before linking: per species, the step widths per axis,
+//! whether there is a drift or shear worth removing, a search radius that covers the measured steps
+//! to a stated probability, and whether detections go missing (gap closing is only switched on
+//! then: with nothing missing it can only add wrong links).
+//!
+//! Pilot links: a few triplets of consecutive cycles, spread over the experiment, each pair linked
+//! on its own by the same optimal assignment as the real pass, starting from 0.8 d (d the species'
+//! median diameter) and widened while the measured steps reach the pilot's radius. Widths are
+//! robust (1.4826 × MAD of the displacements after the drift fit, which trims wrong links), so the
+//! few wrong pilot links do not inflate them; the radius is the larger of the Gaussian radius at the
+//! coverage probability and 1.2 × the pilot steps' empirical quantile at it (heavy tails).
+
+use super::{Drift, Step, fit_drift, median};
+use crate::table::{Particle, Species};
+
+/// Triplets of consecutive cycles linked in the pilot.
+const PILOT_TRIPLETS: usize = 8;
+/// Widening rounds of the pilot radius.
+const PILOT_ROUNDS: usize = 3;
+/// Fewest pilot steps per species to learn from; below it the defaults stay.
+const MIN_STEPS: usize = 30;
+/// Largest search radius, in median diameters: beyond it linking is guesswork anyway.
+const MAX_RADIUS_D: f64 = 2.0;
+/// Share of detections found again two cycles later, beyond which gaps are closed (when the
+/// detection counts differ between cycles).
+const GAP_SHARE_ON: f64 = 1e-3;
+/// Smallest search radius, in median diameters: the widths of near-deterministic motion (all
+/// spheres stepping alike) are the localisation noise, and so small a radius would lose every
+/// link the drift estimate is a little off for; at 0.3 d no neighbour is ever within reach.
+const MIN_RADIUS_D: f64 = 0.3;
+
+/// What was learned for one species.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct SpeciesModel {
+    /// Pilot steps the model was measured from.
+    pub steps: usize,
+    /// RMS step per axis (x, y, z), mm per cycle, drift removed.
+    pub sigma: [f64; 3],
+    /// Median displacement per cycle (x, y, z), mm.
+    pub mean_step: [f64; 3],
+    /// Search radius (mm, weighted by the per-axis widths: an ellipsoid of these semi-axes ×
+    /// sigma / sigma_ref).
+    pub radius: f64,
+    /// Share of pilot steps beyond the Gaussian radius (expected: 1 − coverage).
+    pub tail_share: f64,
+    /// The radius hit the cap of 2 median diameters.
+    pub capped: bool,
+    /// The search radius (mm) the steps call for when the drift is not removed.
+    pub radius_with_drift: f64,
+    /// The drift model fitted to the pilot steps.
+    #[serde(skip)]
+    pub drift_model: Drift,
+}
+
+/// The model learned from the data (reported in full; each value a user gives overrides it).
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Learned {
+    pub species: [Option<SpeciesModel>; 2],
+    /// Drift or shear large enough to remove (the median step or its change with height beyond
+    /// five standard errors and a tenth of the step width).
+    pub drift: bool,
+    /// Detections found again two or three cycles after their track's pilot link broke, per
+    /// detection: the miss rate, roughly.
+    pub gap_share: f64,
+    /// Cycles a track may go undetected: 0 when nothing goes missing.
+    pub memory: u32,
+    /// The probability the search radius covers a step (the coverage asked for).
+    pub coverage: f64,
+    /// Pilot pairs of cycles linked.
+    pub pairs: usize,
+}
+
+impl SpeciesModel {
+    /// Per-axis weights of the squared step, normalised to the RMS width (so an isotropic model
+    /// has weights 1 and costs in mm²).
+    pub fn weights(&self) -> [f64; 3] {
+        let s2 = self.sigma.iter().map(|s| s * s).sum::<f64>() / 3.0;
+        self.sigma.map(|s| s2 / (s * s).max(1e-12 * s2.max(1e-30)))
+    }
+
+    /// The RMS of the per-axis widths.
+    pub fn sigma_ref(&self) -> f64 {
+        (self.sigma.iter().map(|s| s * s).sum::<f64>() / 3.0).sqrt()
+    }
+}
+
+/// Quantile of χ² with 3 degrees of freedom at probability `p` (bisection on the closed-form CDF).
+pub fn chi2_3_quantile(p: f64) -> f64 {
+    let cdf = |x: f64| {
+        let s = (x / 2.0).sqrt();
+        libm::erf(s) - (2.0 * x / std::f64::consts::PI).sqrt() * (-x / 2.0).exp()
+    };
+    let (mut lo, mut hi) = (0.0, 200.0);
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if cdf(mid) < p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+fn quantile(mut v: Vec<f64>, p: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    let k = ((v.len() - 1) as f64 * p).round() as usize;
+    v[k.min(v.len() - 1)]
+}
+
+/// One species' detections per frame index (consecutive entries of `frames`).
+type PerFrame = Vec<Vec<[f64; 3]>>;
+
+/// The pilot triplets: start indices into `frames` of three frames numbered f, f+1, f+2 (or pairs,
+/// when no triplet exists), spread evenly.
+fn pilot_starts(numbers: &[u32]) -> (Vec<usize>, bool) {
+    let triplets: Vec<usize> =
+        (0..numbers.len().saturating_sub(2)).filter(|&i| numbers[i + 2] == numbers[i] + 2).collect();
+    let (pool, triplet) = if triplets.is_empty() {
+        ((0..numbers.len().saturating_sub(1)).filter(|&i| numbers[i + 1] == numbers[i] + 1).collect(), false)
+    } else {
+        (triplets, true)
+    };
+    if pool.len() <= PILOT_TRIPLETS {
+        return (pool, triplet);
+    }
+    let picked = (0..PILOT_TRIPLETS).map(|k| pool[k * (pool.len() - 1) / (PILOT_TRIPLETS - 1)]).collect();
+    (picked, triplet)
+}
+
+/// Links of one pair of cycles (index into `a`, index into `b`), isotropic-weighted by `w`.
+fn pair_links(a: &[[f64; 3]], b: &[[f64; 3]], r2: f64, w: [f64; 3]) -> Vec<(usize, usize)> {
+    let step = Step { pred: a.to_vec(), dt: vec![1; a.len()], dets: b, r2, w };
+    let params = super::LinkParams::default();
+    step.run(&params, None, false).links.into_iter().map(|(i, j, _)| (i, j)).collect()
+}
+
+/// Learn the motion model from `frames` (frame number, rows), for the species' median diameters
+/// `diameter`, covering steps with probability `coverage`.
+pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -> Learned {
+    let numbers: Vec<u32> = frames.iter().map(|f| f.0).collect();
+    let (starts, triplets) = pilot_starts(&numbers);
+    // Whole cycles without detections (gaps in the frame numbers) are misses too.
+    let numbering_gaps = numbers.windows(2).any(|w| w[1] > w[0] + 1);
+    let mut learned = Learned { coverage, memory: super::LinkParams::DEFAULT_MEMORY, ..Default::default() };
+    if starts.is_empty() {
+        return learned;
+    }
+    let per: [PerFrame; 2] = Species::BOTH.map(|sp| {
+        frames
+            .iter()
+            .map(|(_, rows)| rows.iter().filter(|p| p.species == sp).map(|p| p.xyz()).collect())
+            .collect()
+    });
+    let gauss = chi2_3_quantile(coverage).sqrt();
+    let mut gap_found = 0usize;
+    let mut gap_dets = 0usize;
+    let mut drift_votes = 0usize;
+    for sp in 0..2 {
+        let d = diameter[sp];
+        let mut model: Option<SpeciesModel> = None;
+        let mut radius = 0.8 * d;
+        let mut w = [1.0; 3];
+        let mut last_links: Vec<Vec<(usize, usize)>> = Vec::new();
+        for _ in 0..PILOT_ROUNDS {
+            let r2 = radius * radius;
+            // Each start: the pair (i, i+1), and (i+1, i+2) for a triplet.
+            let mut samples: Vec<(f64, [f64; 3])> = Vec::new();
+            last_links.clear();
+            for &i in &starts {
+                for k in 0..(if triplets { 2 } else { 1 }) {
+                    let (a, b) = (&per[sp][i + k], &per[sp][i + k + 1]);
+                    let links = pair_links(a, b, r2, w);
+                    samples.extend(
+                        links.iter().map(|&(x, y)| (a[x][2], std::array::from_fn(|c| b[y][c] - a[x][c]))),
+                    );
+                    last_links.push(links);
+                }
+            }
+            if samples.len() < MIN_STEPS {
+                break;
+            }
+            let drift = fit_drift(&samples).unwrap_or_default();
+            let res: Vec<[f64; 3]> = samples
+                .iter()
+                .map(|(z, dv)| {
+                    let at = drift.at(*z);
+                    std::array::from_fn(|c| dv[c] - at[c])
+                })
+                .collect();
+            let sigma: [f64; 3] = std::array::from_fn(|c| {
+                let v: Vec<f64> = res.iter().map(|r| r[c]).collect();
+                let m = median(v.clone()).unwrap_or(0.0);
+                (1.4826 * median(v.iter().map(|x| (x - m).abs()).collect()).unwrap_or(0.0)).max(1e-3 * d)
+            });
+            let mean_step: [f64; 3] =
+                std::array::from_fn(|c| median(samples.iter().map(|s| s.1[c]).collect()).unwrap_or(0.0));
+            let mut m = SpeciesModel { steps: samples.len(), sigma, mean_step, ..Default::default() };
+            let wt = m.weights();
+            let lengths: Vec<f64> =
+                res.iter().map(|r| (0..3).map(|c| wt[c] * r[c] * r[c]).sum::<f64>().sqrt()).collect();
+            let sref = m.sigma_ref();
+            let g = gauss * sref;
+            m.tail_share = lengths.iter().filter(|&&l| l > g).count() as f64 / lengths.len() as f64;
+            let empirical = 1.2 * quantile(lengths, coverage);
+            let mut want = g.max(empirical).max(MIN_RADIUS_D * d);
+            if want > MAX_RADIUS_D * d {
+                want = MAX_RADIUS_D * d;
+                m.capped = true;
+            }
+            m.radius = want;
+            m.drift_model = drift;
+            let raw: Vec<f64> = samples
+                .iter()
+                .map(|(_, dv)| (0..3).map(|c| wt[c] * dv[c] * dv[c]).sum::<f64>().sqrt())
+                .collect();
+            m.radius_with_drift = (1.2 * quantile(raw, coverage)).max(want).min(MAX_RADIUS_D * d);
+            // Significant drift: the median step, or its change over the height, beyond five
+            // standard errors and a tenth of the width.
+            let n = samples.len() as f64;
+            let (zlo, zhi) = samples.iter().fold((f64::MAX, f64::MIN), |(a, b), s| (a.min(s.0), b.max(s.0)));
+            let moved = (0..3).any(|c| {
+                let se = 1.2533 * sigma[c] / n.sqrt();
+                let off = (drift.at(0.5 * (zlo + zhi))[c]).abs();
+                let shear = (drift.shear[c] * (zhi - zlo)).abs();
+                (off > 5.0 * se && off > 0.1 * sigma[c]) || (shear > 10.0 * se && shear > 0.2 * sigma[c])
+            });
+            drift_votes += moved as usize;
+            // The pilot links without drift removal: their radius must reach the drifted steps.
+            let grow = m.radius_with_drift > 1.05 * radius;
+            model = Some(m);
+            w = m.weights();
+            radius = m.radius_with_drift;
+            if !grow {
+                break;
+            }
+        }
+        // Gaps: a detection whose pilot link to the next cycle broke, found again (unlinked) two
+        // cycles on within the radius — a missed detection.
+        if let (Some(m), true) = (model, triplets) {
+            let r2 = 2.0 * m.radius * m.radius;
+            let wt = m.weights();
+            for (t, &i) in starts.iter().enumerate() {
+                let (first, second) = (&last_links[2 * t], &last_links[2 * t + 1]);
+                let (a, c) = (&per[sp][i], &per[sp][i + 2]);
+                let mut linked_a = vec![false; a.len()];
+                first.iter().for_each(|&(x, _)| linked_a[x] = true);
+                let mut linked_c = vec![false; c.len()];
+                second.iter().for_each(|&(_, y)| linked_c[y] = true);
+                let free_c: Vec<usize> = (0..c.len()).filter(|&y| !linked_c[y]).collect();
+                let mut used = vec![false; free_c.len()];
+                for x in (0..a.len()).filter(|&x| !linked_a[x]) {
+                    let near = free_c.iter().enumerate().find(|&(k, &y)| {
+                        !used[k] && (0..3).map(|q| wt[q] * (c[y][q] - a[x][q]).powi(2)).sum::<f64>() <= r2
+                    });
+                    if let Some((k, _)) = near {
+                        used[k] = true;
+                        gap_found += 1;
+                    }
+                }
+                gap_dets += a.len();
+            }
+        }
+        learned.species[sp] = model;
+    }
+    learned.pairs = starts.len() * if triplets { 2 } else { 1 };
+    learned.drift = drift_votes > 0;
+    learned.gap_share = if gap_dets == 0 { 0.0 } else { gap_found as f64 / gap_dets as f64 };
+    // With the same number of detections of each species in every cycle nothing is missing: the
+    // "re-found" detections are then steps beyond the radius, which gap closing cannot mend.
+    let counts_vary = (0..2).any(|sp| per[sp].windows(2).any(|w| w[0].len() != w[1].len()));
+    learned.memory = if !triplets || numbering_gaps {
+        // No triplets to see gaps in, or whole cycles missing: keep the default.
+        super::LinkParams::DEFAULT_MEMORY
+    } else if counts_vary && learned.gap_share > GAP_SHARE_ON {
+        super::LinkParams::DEFAULT_MEMORY
+    } else {
+        0
+    };
+    learned
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chi2_quantiles() {
+        // Tables: χ²₃ at 0.95 = 7.815, 0.99 = 11.345, 0.9999 = 21.108.
+        for (p, q) in [(0.95, 7.815), (0.99, 11.345), (0.9999, 21.108)] {
+            assert!((chi2_3_quantile(p) - q).abs() < 2e-3, "{p}: {}", chi2_3_quantile(p));
+        }
+    }
+}
