@@ -122,12 +122,24 @@ fn shear_offset_is_removed() {
     assert!(sc.correct_fraction >= 0.999, "{sc:?} {:?}", l.warnings);
     let none = run(&s.detections, LinkParams { drift: Some(false), ..Default::default() });
     assert!(!none.stats.drift_removed);
-    // Per species: the large spheres are few (~100 here), so their fit is looser (measured:
-    // shear 0.0424, offset y −0.237 in the worst pair).
+    // Per species (one shear, an offset each), judged at the species' own mean height (an offset at
+    // z = 0 is an extrapolation for spheres that live higher up). The large spheres are few (~100
+    // here) and caged (pulled back toward their start by the generator), so theirs is looser:
+    // measured 0.028 mm from the imposed drift at their height in the first pair, shear 0.0407.
+    let zc: Vec<f64> = Species::BOTH
+        .iter()
+        .map(|&sp| {
+            let z: Vec<f64> =
+                s.truth.rows.iter().filter(|p| p.species == sp && p.frame == 0).map(|p| p.z).collect();
+            z.iter().sum::<f64>() / z.len() as f64
+        })
+        .collect();
     for (_, per) in &l.stats.drift {
-        for (d, (shear, offset)) in per.iter().zip([(2e-3, 0.05), (5e-3, 0.08)]) {
-            assert!((d.shear[0] - 0.04).abs() < shear && (d.offset[0] - 0.3).abs() < offset, "{d:?}");
-            assert!((d.offset[1] + 0.2).abs() < offset && d.shear[2].abs() < shear, "{d:?}");
+        for (sp, (d, tol)) in per.iter().zip([0.02, 0.08]).enumerate() {
+            let at = d.at(zc[sp]);
+            assert!((d.shear[0] - 0.04).abs() < 2e-3 && d.shear[2].abs() < 2e-3, "{d:?}");
+            let off = [at[0] - (0.3 + 0.04 * zc[sp]), at[1] + 0.2];
+            assert!(off[0].abs() < tol && off[1].abs() < tol, "{sp}: {off:?} {d:?}");
         }
     }
 }

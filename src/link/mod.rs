@@ -548,33 +548,54 @@ fn greedy(n: usize, m: usize, edges: &[(usize, usize, f64)]) -> Vec<(usize, usiz
 /// Least-squares fit of per-cycle displacement = offset + shear·z, trimmed of outliers (wrong
 /// links) by a median/MAD cut over three rounds.
 fn fit_drift(samples: &[(f64, [f64; 3])]) -> Option<Drift> {
-    if samples.len() < DRIFT_MIN_LINKS {
+    fit_drifts([samples, &[]]).map(|d| d[0])
+}
+
+/// The same for two groups (the species) of `(z, displacement)` samples: an offset per group and
+/// one shear for both (the flow that shears the packing carries both species; segregation moves
+/// them apart). A group without samples gets the other's offset.
+fn fit_drifts(groups: [&[(f64, [f64; 3])]; 2]) -> Option<[Drift; 2]> {
+    if groups[0].len() + groups[1].len() < DRIFT_MIN_LINKS {
         return None;
     }
-    let mut keep: Vec<bool> = vec![true; samples.len()];
-    let mut drift = Drift::default();
+    let mut keep: [Vec<bool>; 2] = groups.map(|g| vec![true; g.len()]);
+    let mut drift = [Drift::default(); 2];
     for _ in 0..4 {
-        let sel: Vec<&(f64, [f64; 3])> =
-            samples.iter().zip(&keep).filter(|(_, k)| **k).map(|(s, _)| s).collect();
-        if sel.len() < DRIFT_MIN_LINKS {
+        let sel: [Vec<&(f64, [f64; 3])>; 2] = std::array::from_fn(|g| {
+            groups[g].iter().zip(&keep[g]).filter(|(_, k)| **k).map(|(s, _)| s).collect()
+        });
+        let n = sel[0].len() + sel[1].len();
+        if n < DRIFT_MIN_LINKS {
             break;
         }
-        let nf = sel.len() as f64;
-        let zm = sel.iter().map(|s| s.0).sum::<f64>() / nf;
-        let szz: f64 = sel.iter().map(|s| (s.0 - zm).powi(2)).sum();
+        let mean = |g: usize, f: &dyn Fn(&(f64, [f64; 3])) -> f64| {
+            sel[g].iter().map(|s| f(s)).sum::<f64>() / sel[g].len().max(1) as f64
+        };
+        let zm = [mean(0, &|s| s.0), mean(1, &|s| s.0)];
+        let szz: f64 = (0..2).map(|g| sel[g].iter().map(|s| (s.0 - zm[g]).powi(2)).sum::<f64>()).sum();
         for c in 0..3 {
-            let dm = sel.iter().map(|s| s.1[c]).sum::<f64>() / nf;
-            let szd: f64 = sel.iter().map(|s| (s.0 - zm) * (s.1[c] - dm)).sum();
+            let dm = [mean(0, &|s| s.1[c]), mean(1, &|s| s.1[c])];
+            let szd: f64 =
+                (0..2).map(|g| sel[g].iter().map(|s| (s.0 - zm[g]) * (s.1[c] - dm[g])).sum::<f64>()).sum();
             // Too little height spread to see a shear: fit a translation only.
-            let b = if szz > 1e-6 * nf { szd / szz } else { 0.0 };
-            drift.shear[c] = b;
-            drift.offset[c] = dm - b * zm;
+            let b = if szz > 1e-6 * n as f64 { szd / szz } else { 0.0 };
+            for g in 0..2 {
+                drift[g].shear[c] = b;
+                drift[g].offset[c] = dm[g] - b * zm[g];
+            }
         }
-        let res: Vec<f64> = samples.iter().map(|s| d2(s.1, drift.at(s.0)).sqrt()).collect();
-        let med = median(res.clone())?;
-        let mad = median(res.iter().map(|r| (r - med).abs()).collect())?;
+        if sel[1].is_empty() {
+            drift[1] = drift[0];
+        } else if sel[0].is_empty() {
+            drift[0] = drift[1];
+        }
+        let res: [Vec<f64>; 2] =
+            std::array::from_fn(|g| groups[g].iter().map(|s| d2(s.1, drift[g].at(s.0)).sqrt()).collect());
+        let all: Vec<f64> = res.iter().flatten().copied().collect();
+        let med = median(all.clone())?;
+        let mad = median(all.iter().map(|r| (r - med).abs()).collect())?;
         let cut = med + 3.0 * 1.4826 * mad + 1e-9;
-        keep = res.iter().map(|&r| r <= cut).collect();
+        keep = res.map(|r| r.iter().map(|&r| r <= cut).collect());
     }
     Some(drift)
 }
@@ -682,42 +703,42 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             r2: radius[sp] * radius[sp],
             w: weights[sp],
         };
-        let mut fitted = [false; 2];
-        for sp in 0..2 {
-            for round in 0..rounds {
+        let mut fitted = false;
+        for round in 0..rounds {
+            // Fit to links of tracks seen in the previous cycle: their displacement is one step.
+            let samples: [Vec<(f64, [f64; 3])>; 2] = std::array::from_fn(|sp| {
                 let out = step_of(sp, &drift[sp]).run(s, None, false);
-                // Fit to links of tracks seen in the previous cycle: their displacement is one step.
                 let (b, act, d) = (&base[sp], &active[sp], &dets[sp]);
-                let samples: Vec<(f64, [f64; 3])> = out
-                    .links
+                out.links
                     .iter()
                     .filter(|l| Some(act[l.0].last_frame) == prev_frame)
                     .map(|&(i, j, _)| (b[i][2], std::array::from_fn(|c| (d[j][c] - b[i][c]) / cycles)))
-                    .collect();
-                let Some(fit) = fit_drift(&samples) else { break };
-                fitted[sp] = true;
-                let (zlo, zhi) =
-                    samples.iter().fold((f64::MAX, f64::MIN), |(a, b), s| (a.min(s.0), b.max(s.0)));
-                let old = drift[sp];
-                let change = d2(fit.at(zlo), old.at(zlo)).sqrt().max(d2(fit.at(zhi), old.at(zhi)).sqrt());
-                drift[sp] = fit;
-                if change < drift_tol[sp] {
-                    break;
-                }
-                if round + 1 == rounds {
-                    not_converged += 1;
-                }
+                    .collect()
+            });
+            let Some(fit) = fit_drifts([&samples[0], &samples[1]]) else {
+                no_fit += 1;
+                break;
+            };
+            fitted = true;
+            let change = (0..2)
+                .filter(|&sp| !samples[sp].is_empty())
+                .map(|sp| {
+                    let (zlo, zhi) =
+                        samples[sp].iter().fold((f64::MAX, f64::MIN), |(a, b), s| (a.min(s.0), b.max(s.0)));
+                    let (new, old) = (fit[sp], drift[sp]);
+                    (d2(new.at(zlo), old.at(zlo)).sqrt().max(d2(new.at(zhi), old.at(zhi)).sqrt()))
+                        / drift_tol[sp]
+                })
+                .fold(0.0, f64::max);
+            drift = fit;
+            if change < 1.0 {
+                break;
+            }
+            if round + 1 == rounds {
+                not_converged += 1;
             }
         }
-        if rounds > 0 {
-            // A species with too few links to fit (an intruder) moves with the other one.
-            match fitted {
-                [true, true] => {}
-                [true, false] if !dets[1].is_empty() => drift[1] = drift[0],
-                [false, true] if !dets[0].is_empty() => drift[0] = drift[1],
-                [false, false] => no_fit += 1,
-                _ => {}
-            }
+        if fitted {
             stats.drift.push((frame, drift));
         }
         let outs: [StepOut; 2] = std::array::from_fn(|sp| step_of(sp, &drift[sp]).run(s, nll[sp], true));
