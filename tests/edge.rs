@@ -322,4 +322,25 @@ fn the_memory_budget_and_the_channel_are_flags() {
     assert!(!ok && err.contains("--channel 2 asked for, but the stack has 1 channel(s)"), "{err}");
     let (ok, err) = rims(&["inspect", stack, "--channel", "1", "--quiet"]);
     assert!(ok, "{err}");
+    // 640,000 voxels: 2.4 MiB of grey levels fit 4 MiB, locate's 10 B/voxel (6.1 MiB; the estimate
+    // from the file size, headers included, says 6.26) do not.
+    let budget = format!("{}", 4.0 / 1024.0);
+    let (ok, err) = rims(&["inspect", stack, "--memory-gb", &budget, "--quiet"]);
+    assert!(ok, "{err}");
+    let out = dir("budget").join("p.csv");
+    let (ok, err) = rims(&[
+        "locate",
+        stack,
+        "--diameters",
+        "2,4",
+        "--memory-gb",
+        &budget,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("to read and locate") && err.contains("more than the memory budget of 4.00 MiB"),
+        "{err}"
+    );
+    assert!(!out.exists());
 }

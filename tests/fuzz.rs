@@ -80,7 +80,7 @@ fn small_stack(dir: &Path, depth: BitDepth) -> Vec<u8> {
 fn mutated_tiff_headers_end_in_an_error_or_a_stack_never_a_panic() {
     let dir = scratch("tiff");
     // A small budget: whatever a header claims, nothing bigger may be allocated.
-    let opts = ReadOptions { memory_gb: 0.25, channel: None };
+    let opts = ReadOptions { memory_gb: 0.25, ..ReadOptions::default() };
     let path = dir.join("m.tif");
     let (ok, err) = (std::cell::Cell::new(0usize), std::cell::Cell::new(0usize));
     for (seed, depth) in [(1, BitDepth::Eight), (2, BitDepth::Sixteen)] {

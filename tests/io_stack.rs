@@ -549,5 +549,5 @@ fn a_stack_bigger_than_the_memory_budget_is_refused_naming_the_flag() {
     }
     let enough = ReadOptions { memory_gb: 1e6 / (1u64 << 30) as f64, ..ReadOptions::default() };
     assert_eq!(read_stack_with(&tif, &enough).unwrap().data, v.data);
-    assert!(ReadOptions { memory_gb: 0.0, channel: None }.validate().is_err());
+    assert!(ReadOptions { memory_gb: 0.0, ..ReadOptions::default() }.validate().is_err());
 }

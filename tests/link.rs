@@ -430,3 +430,63 @@ fn learned_defaults_come_within_a_fifth_of_a_point_of_the_best_possible() {
     }
     assert_eq!((l.memory, l.drift), (0, false));
 }
+
+/// Issue 12's sweep (scripts/link_learned_sweep.sh): RMS step / small-sphere spacing from 0.05 to
+/// 0.6 on dense 4/8 mm series of 1,500 spheres (free random walks, 6 cycles): rims at its learned
+/// defaults, at the fixed old defaults (`learn = false`), tuned (`learn = false`, R = 3 × the RMS 3D
+/// step but at least 2.4 mm, memory 0), and the optimal assignment of the true positions.
+/// With `RIMS_LINK_SERIES_DIR`, each series' truth and detections are written there for the
+/// trackpy comparison.
+#[test]
+#[ignore]
+fn learned_sweep() {
+    use std::io::Write;
+    let dir = std::env::var("RIMS_LINK_SERIES_DIR").ok().map(PathBuf::from);
+    let mut rows = Vec::new();
+    // Spacing of the small spheres in this packing, measured once (~4.3 mm).
+    let spacing = series(SeriesSpec { frames: 2, rms_step: 0.1, seed: 5, ..Default::default() }).spacing[0];
+    for ratio in [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6] {
+        let rms = ratio * spacing;
+        let s = series(SeriesSpec { frames: 6, rms_step: rms, seed: 5, ..Default::default() });
+        let best = best_possible(&s.truth).unwrap().fraction;
+        let t0 = std::time::Instant::now();
+        let learned = run(&s.detections, LinkParams::default());
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let fixed = run(&s.detections, LinkParams { learn: false, ..Default::default() });
+        let tuned_r = (3.0 * rms).max(2.4);
+        let tuned = run(
+            &s.detections,
+            LinkParams { learn: false, search_radius: Some(tuned_r), memory: Some(0), ..Default::default() },
+        );
+        let c = |l: &Linked| score(&l.tracks, &s.truth).correct_fraction;
+        let line = format!(
+            "{ratio},{:.4},{rms:.4},{best:.5},{:.5},{:.5},{:.5},{tuned_r:.3},{:.3},{:.1},{:.1}",
+            s.spacing[0],
+            c(&learned),
+            c(&fixed),
+            c(&tuned),
+            learned.stats.radius[0],
+            learned.stats.expected_wrong,
+            ms
+        );
+        eprintln!("{line}");
+        rows.push(line);
+        if let Some(d) = &dir {
+            let d = d.join(format!("step_{ratio}"));
+            std::fs::create_dir_all(&d).unwrap();
+            write_positions(&d.join("truth.csv"), &s.truth).unwrap();
+            write_positions(&d.join("detections.csv"), &s.detections).unwrap();
+        }
+    }
+    let path = std::env::var("RIMS_LINK_SWEEP").unwrap_or_else(|_| "target/link_learned_sweep.csv".into());
+    rims::io::write_atomic(std::path::Path::new(&path), |w| {
+        writeln!(
+            w,
+            "step_over_spacing,spacing_mm,rms_step_mm,best_possible,rims_learned,rims_fixed_defaults,rims_tuned,\
+             tuned_radius_mm,learned_radius_small_mm,learned_expected_wrong,learned_ms"
+        )?;
+        rows.iter().try_for_each(|r| writeln!(w, "{r}"))
+    })
+    .unwrap();
+    eprintln!("wrote {path}");
+}

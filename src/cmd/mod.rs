@@ -47,6 +47,7 @@ impl ReadArgs {
         let opts = rims::io::stack::ReadOptions {
             memory_gb: self.memory_gb.unwrap_or(d.memory_gb),
             channel: self.channel.or(d.channel),
+            ..d
         };
         opts.validate().map_err(flag_error)?;
         Ok(opts)

@@ -120,11 +120,11 @@ pub enum StackError {
     #[error("{}: no cycle number in the name (an experiment's stacks need one, e.g. cycle_003.tif)", path.display())]
     NoCycleNumber { path: PathBuf },
     #[error(
-        "{}: the stack needs at least {} as 32-bit grey levels, more than the memory budget of {}: \
+        "{}: the stack needs at least {} ({} B per voxel{}), more than the memory budget of {}: \
          raise it with --memory-gb GIB, or crop the stack",
-        path.display(), size(*needed), size(*budget)
+        path.display(), size(*needed), bytes_per_voxel, if *bytes_per_voxel > 4.0 { " to read and locate" } else { " as 32-bit grey levels" }, size(*budget)
     )]
-    OverBudget { path: PathBuf, needed: u64, budget: u64 },
+    OverBudget { path: PathBuf, needed: u64, budget: u64, bytes_per_voxel: f64 },
     #[error(
         "{}: {software} hyperstack with {channels} channels: choose one with --channel N (1 to {channels})",
         path.display()
@@ -192,14 +192,22 @@ pub struct ReadOptions {
     pub memory_gb: f64,
     /// The channel (1-based) of a multi-channel ImageJ or OME stack.
     pub channel: Option<usize>,
+    /// Working memory per voxel the budget must hold: 4 (the grey levels as f32) to read; the
+    /// caller that locates sets [`LOCATE_BYTES_PER_VOXEL`].
+    pub bytes_per_voxel: f64,
 }
+
+/// Peak working memory of locate per voxel, the volume included: measured 5.6–6.0 B/voxel on the
+/// 20.5 M-voxel paper-scale scans and 8.4 on the dy = 2·dx one (README, speed of the exact model),
+/// rounded up.
+pub const LOCATE_BYTES_PER_VOXEL: f64 = 10.0;
 
 impl Default for ReadOptions {
     /// Budget: three quarters of this machine's memory (16 GiB where it cannot be read), so a
     /// stack that cannot fit is refused with a message instead of ending in an out-of-memory abort.
     fn default() -> Self {
         let total = physical_memory().map_or(16.0, |b| b as f64 / GIB);
-        Self { memory_gb: total * 0.75, channel: None }
+        Self { memory_gb: total * 0.75, channel: None, bytes_per_voxel: 4.0 }
     }
 }
 
@@ -211,6 +219,7 @@ impl ReadOptions {
 
     pub fn validate(&self) -> Result<(), crate::settings::Invalid> {
         crate::settings::positive("memory_gb", self.memory_gb)?;
+        crate::settings::positive("bytes_per_voxel", self.bytes_per_voxel)?;
         if let Some(c) = self.channel {
             crate::settings::at_least("channel", c, 1)?;
         }
@@ -227,12 +236,13 @@ fn physical_memory() -> Option<u64> {
 }
 
 fn check_budget(path: &Path, voxels: u128, opts: &ReadOptions) -> Result<(), StackError> {
-    let needed = voxels.saturating_mul(4);
+    let needed = (voxels as f64 * opts.bytes_per_voxel.max(4.0)) as u128;
     if needed > u128::from(opts.memory_budget()) {
         return Err(StackError::OverBudget {
             path: path.to_path_buf(),
             needed: u64::try_from(needed).unwrap_or(u64::MAX),
             budget: opts.memory_budget(),
+            bytes_per_voxel: opts.bytes_per_voxel.max(4.0),
         });
     }
     Ok(())
