@@ -192,7 +192,13 @@ fn resume_recomputes_only_the_missing_cycle_and_gives_identical_outputs() {
     let report = String::from_utf8(first.iter().find(|f| f.0 == "report.md").unwrap().1.clone()).unwrap();
     assert!(report.contains("| 2 | 2 | cycle_002.tif | 24 | 4 |"), "{report}");
     assert!(report.contains("## Fitted model"));
-    for fig in ["figures/phi_map.png", "figures/com.png", "figures/mean_dz_phi.png", "figures/rmsd.png"] {
+    for fig in [
+        "figures/phi_map.png",
+        "figures/com.png",
+        "figures/mean_dz_phi.png",
+        "figures/rmsd.png",
+        "figures/link_steps.png",
+    ] {
         assert!(report.contains(&format!("]({fig})")), "{fig} not in the report");
         assert!(fs::read(out.join(fig)).unwrap().starts_with(b"\x89PNG"));
     }

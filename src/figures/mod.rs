@@ -6,6 +6,7 @@
 //! plotters' ab_glyph backend, so figures render the same on a machine without any fonts.
 //! [`theory`] builds the segregation-theory figures on these primitives.
 
+pub mod link;
 pub mod stats;
 pub mod theory;
 

@@ -528,7 +528,7 @@ pub fn run(
     let figures = if p.raw.figures.enabled {
         let (run, figs) = stage(&stages_dir, Stage::Figures, &fig_key, || {
             let table = read_profiles(&prof_path)?;
-            stages::figures(p, &table, tracks, &fit, out)
+            stages::figures(p, &table, tracks, &fit, link.learned.as_ref(), out)
         })?;
         summary.stages.push((Stage::Figures, run));
         figs

@@ -245,13 +245,14 @@ fn keep(
 
 /// The figures: the statistics figures of `figures::stats` (φ(z/h, t), centres of mass, P(Δz | φ)
 /// per species, ⟨Δz⟩(φ) in units of A with the fitted model's curves, σ(τ)), and the fitted model's
-/// φ(z, t) solved from the measured first profile. The statistics are recomputed from the tracks
+/// φ(z, t) solved from the measured first profile, and the linked steps against the learned step model. The statistics are recomputed from the tracks
 /// (deterministic, and cheap next to locate) rather than kept from the stats stage.
 pub fn figures(
     p: &Pipeline,
     profiles: &Profiles,
     tracks: &Positions,
     fit: &FitSummary,
+    learned: Option<&crate::link::learn::Learned>,
     out: &Path,
 ) -> Result<(Vec<PathBuf>, Figures), PipelineError> {
     let dir = out.join("figures");
@@ -288,6 +289,17 @@ pub fn figures(
     }
     for sk in written.skipped {
         figs.skipped.push(format!("{}: {}", sk.figure, sk.reason));
+    }
+    if let Some(l) = learned {
+        match crate::figures::link::step_chart(tracks, l) {
+            Ok(chart) => keep(
+                &mut figs,
+                "link_steps.png",
+                "linked steps per cycle against the step model the linker learned (log scale: the tail the search radius covers)",
+                chart.write(&dir.join("link_steps.png")),
+            )?,
+            Err(why) => figs.skipped.push(format!("link_steps.png: {why}")),
+        }
     }
     if let Some(m) = chosen {
         match fitted_heatmap(p, profiles, fit, m) {
