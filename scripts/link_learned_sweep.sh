@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Issue 12's sweep: rims learned / fixed / tuned vs trackpy vs the optimal assignment, against the
-# step size (tests/link.rs `learned_sweep`, then scripts/link_learned_sweep.py). About 2 min here.
+# step size (tests/link.rs `learned_sweep`, then scripts/link_learned_sweep.py), then end to end
+# (tests/series.rs `learned_linking_end_to_end`). About 2 min here.
 #   scripts/link_learned_sweep.sh [OUT_DIR]     (default target/link_learned)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -14,3 +15,6 @@ RIMS_LINK_SWEEP="$out/sweep.csv" RIMS_LINK_SERIES_DIR="$out/series" \
     "$out/trackpy.csv"
 column -s, -t < "$out/sweep.csv"
 column -s, -t < "$out/trackpy.csv"
+# The same comparison end to end (rendered and located series), printed as CSV.
+cargo test --release --locked --quiet --test series -- --ignored --exact learned_linking_end_to_end --nocapture 2>&1 \
+    | grep -E '^(rms_step|[0-9])'

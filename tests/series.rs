@@ -280,3 +280,43 @@ fn paper_series_from_disk() {
         zone.measured[0], zone.steps[0], zone.imposed[0], zone.measured[1], zone.steps[1], zone.imposed[1]
     );
 }
+
+/// Issue 12's sweep end to end (scripts/link_learned_sweep.sh runs it too): rendered and located
+/// 2/4 mm series (6 cycles, 18 mm tall), RMS 3D step from 0.1 to 0.6 d_s: rims at its learned
+/// defaults, at the fixed old defaults and tuned (R = 3 × the RMS step, ≥ 1.2 mm, memory 0), against
+/// the optimal assignment of the true positions in view. Prints a CSV table.
+#[test]
+#[ignore]
+fn learned_linking_end_to_end() {
+    let sc = scene(18.0, false, 6);
+    eprintln!(
+        "rms_step_ds,best_possible,rims_learned,rims_fixed_defaults,rims_tuned,learned_radius_small_mm,memory,drift"
+    );
+    for ratio in [0.1, 0.2, 0.3, 0.35, 0.4, 0.5, 0.6] {
+        let rms = ratio * 2.0;
+        let series = SeriesSettings { rms_step: rms, phi_width: 2.0, ..SeriesSettings::new(6) };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let truth = exp.truth_in_view();
+        let best = best_possible(&truth).unwrap().fraction;
+        let det = locate_all(&exp, &sc);
+        let run = |p: LinkParams| link(&det, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap();
+        let learned = run(LinkParams::default());
+        let fixed = run(LinkParams { learn: false, ..LinkParams::default() });
+        let tuned = run(LinkParams {
+            learn: false,
+            search_radius: Some((3.0 * rms).max(1.2)),
+            memory: Some(0),
+            ..LinkParams::default()
+        });
+        let c = |l: &Linked| score(&l.tracks, &truth).correct_fraction;
+        eprintln!(
+            "{ratio},{best:.5},{:.5},{:.5},{:.5},{:.3},{},{}",
+            c(&learned),
+            c(&fixed),
+            c(&tuned),
+            learned.stats.radius[0],
+            learned.stats.memory,
+            learned.stats.drift_removed
+        );
+    }
+}
