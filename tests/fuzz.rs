@@ -14,6 +14,9 @@ use std::fs;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 
+mod common;
+use common::claimed_tiff;
+
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rims-fuzz-{}-{name}", std::process::id()));
     let _ = fs::remove_dir_all(&dir);
@@ -144,31 +147,7 @@ fn mutated_tables_end_in_an_error_or_a_table_never_a_panic() {
 #[test]
 fn a_crafted_header_under_an_address_space_limit_is_one_error_line() {
     let dir = scratch("bomb");
-    let mut b = b"II*\0".to_vec();
-    b.extend_from_slice(&8u32.to_le_bytes());
-    let entries: [(u16, u16, u32); 8] = [
-        (256, 4, 100_000),
-        (257, 4, 100_000),
-        (258, 3, 8),
-        (259, 3, 8),
-        (262, 3, 1),
-        (273, 4, 8),
-        (278, 4, 100_000),
-        (279, 4, 60),
-    ];
-    b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
-    for (tag, kind, value) in entries {
-        b.extend_from_slice(&tag.to_le_bytes());
-        b.extend_from_slice(&kind.to_le_bytes());
-        b.extend_from_slice(&1u32.to_le_bytes());
-        if kind == 3 {
-            b.extend_from_slice(&(value as u16).to_le_bytes());
-            b.extend_from_slice(&[0, 0]);
-        } else {
-            b.extend_from_slice(&value.to_le_bytes());
-        }
-    }
-    b.extend_from_slice(&0u32.to_le_bytes());
+    let mut b = claimed_tiff(100_000, 100_000, 8, 8, 60);
     b.resize(186, 0);
     let bomb = dir.join("bomb.tif");
     fs::write(&bomb, &b).unwrap();

@@ -2,6 +2,38 @@
 
 pub mod refrender;
 
+/// A little-endian TIFF of one 8-bit page whose header claims `width` × `height` pixels in one strip
+/// of `count` bytes starting at `offset`, with `compression`: the file itself is only its header.
+#[allow(dead_code)] // not every test binary uses every helper
+pub fn claimed_tiff(width: u32, height: u32, compression: u16, offset: u32, count: u32) -> Vec<u8> {
+    let entries: [(u16, u16, u32); 8] = [
+        (256, 4, width),  // ImageWidth
+        (257, 4, height), // ImageLength
+        (258, 3, 8),      // BitsPerSample
+        (259, 3, compression as u32),
+        (262, 3, 1),      // BlackIsZero
+        (273, 4, offset), // StripOffsets
+        (278, 4, height), // RowsPerStrip
+        (279, 4, count),  // StripByteCounts
+    ];
+    let mut b = b"II*\0".to_vec();
+    b.extend_from_slice(&8u32.to_le_bytes());
+    b.extend_from_slice(&(entries.len() as u16).to_le_bytes());
+    for (tag, kind, value) in entries {
+        b.extend_from_slice(&tag.to_le_bytes());
+        b.extend_from_slice(&kind.to_le_bytes());
+        b.extend_from_slice(&1u32.to_le_bytes());
+        if kind == 3 {
+            b.extend_from_slice(&(value as u16).to_le_bytes());
+            b.extend_from_slice(&[0, 0]);
+        } else {
+            b.extend_from_slice(&value.to_le_bytes());
+        }
+    }
+    b.extend_from_slice(&0u32.to_le_bytes());
+    b
+}
+
 /// The textbook scheme that fails: centred face flux f((φ_i + φ_{i+1})/2) of the quadratic flux,
 /// explicit, with backward-Euler diffusion and zero-flux ends. It oscillates above cell Péclet ≈ 2 and
 /// leaves [0, 1], which the tests and sweeps hold against `rims::theory::solve`.
