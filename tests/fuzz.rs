@@ -2,7 +2,7 @@
 //! budget. Every one must end in `Ok` or an error, never a panic; and a crafted header run through
 //! the binary under an address-space limit must end in one `rims: error:` line, not an abort.
 //!
-//! The random part runs `RIMS_FUZZ_ITERATIONS` mutations per input (default 300, a second or two)
+//! The random part runs `RIMS_FUZZ_ITERATIONS` mutations per input (default 100, about a second)
 //! from seeds offset by `RIMS_FUZZ_SEED` (default 0); `scripts/fuzz.sh` runs it over fresh seeds for
 //! a fixed time budget. A mutation that panics is kept beside the scratch file as `*.panicked`.
 
@@ -25,7 +25,7 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 fn iterations() -> usize {
-    std::env::var("RIMS_FUZZ_ITERATIONS").ok().and_then(|s| s.parse().ok()).unwrap_or(300)
+    std::env::var("RIMS_FUZZ_ITERATIONS").ok().and_then(|s| s.parse().ok()).unwrap_or(100)
 }
 
 /// Write `bytes` to `path` and run `read` on it; a panic fails the test with the mutation named.

@@ -516,8 +516,13 @@ fn a_moved_project_is_the_same_experiment_and_another_experiment_of_the_same_nam
     assert!(after.len() == before.len() && differ.is_empty(), "results changed: {differ:?}");
     // A different experiment under the same name (other scans) is refused.
     let other = tmp("moved-other");
-    let b = experiment(&other, "alpha", "");
+    fs::create_dir_all(other.join("scans")).unwrap();
+    for c in 1..CYCLES {
+        let name = format!("scans/cycle_{c:03}.tif");
+        fs::copy(moved.join(&name), other.join(&name)).unwrap();
+    }
     write_cycle(&other.join("scans/cycle_000.tif"), 7);
+    let b = pipeline_file(&other, "alpha", "");
     let res = rims(&["run", s(&b), "--out", s(&out), "--quiet"]);
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);

@@ -45,6 +45,9 @@ pub struct SpeciesModel {
     pub tail_share: f64,
     /// The radius hit the cap of 2 median diameters.
     pub capped: bool,
+    /// A drift or shear worth removing was seen in this species' steps.
+    #[serde(default)]
+    pub drift_seen: bool,
     /// The search radius (mm) the steps call for when the drift is not removed.
     pub radius_with_drift: f64,
     /// The drift model fitted to the pilot steps.
@@ -158,7 +161,6 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
     let gauss = chi2_3_quantile(coverage).sqrt();
     let mut gap_found = 0usize;
     let mut gap_dets = 0usize;
-    let mut drift_votes = 0usize;
     for sp in 0..2 {
         let d = diameter[sp];
         let mut model: Option<SpeciesModel> = None;
@@ -228,7 +230,7 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
                 let shear = (drift.shear[c] * (zhi - zlo)).abs();
                 (off > 5.0 * se && off > 0.1 * sigma[c]) || (shear > 10.0 * se && shear > 0.2 * sigma[c])
             });
-            drift_votes += moved as usize;
+            m.drift_seen = moved;
             // The pilot links without drift removal: their radius must reach the drifted steps.
             let grow = m.radius_with_drift > 1.05 * radius;
             model = Some(m);
@@ -267,7 +269,8 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
         learned.species[sp] = model;
     }
     learned.pairs = starts.len() * if triplets { 2 } else { 1 };
-    learned.drift = drift_votes > 0;
+    // Judged on each species' final pilot round (earlier rounds may have cut the steps short).
+    learned.drift = learned.species.iter().flatten().any(|m| m.drift_seen);
     learned.gap_share = if gap_dets == 0 { 0.0 } else { gap_found as f64 / gap_dets as f64 };
     // With the same number of detections of each species in every cycle nothing is missing: the
     // "re-found" detections are then steps beyond the radius, which gap closing cannot mend.

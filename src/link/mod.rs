@@ -211,7 +211,7 @@ pub struct LinkStats {
 }
 
 /// Link quality of one pair of cycles.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PairQuality {
     pub frame: u32,
     pub links: usize,

@@ -260,6 +260,34 @@ pub fn markdown(r: &ReportInput) -> String {
             l.links,
             100.0 * w / l.links.max(1) as f64
         );
+        // The pairs of cycles to look at first.
+        let share = |q: &crate::link::PairQuality| q.expected_wrong / q.links.max(1) as f64;
+        let mut worst: Vec<&crate::link::PairQuality> = l.pairs.iter().collect();
+        worst.sort_by(|a, b| share(b).total_cmp(&share(a)));
+        if !worst.is_empty() {
+            let _ = writeln!(
+                s,
+                "\n| pair of cycles (later frame) | links | uncertain | expected wrong |\n|---|---|---|---|"
+            );
+            for q in worst.iter().take(5) {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} ({:.2} %) | {:.1} ({:.3} %) |",
+                    q.frame,
+                    q.links,
+                    q.uncertain,
+                    100.0 * q.uncertain as f64 / q.links.max(1) as f64,
+                    q.expected_wrong,
+                    100.0 * share(q)
+                );
+            }
+            let _ = writeln!(
+                s,
+                "\n(the {} worst of {} pairs by expected wrong share)",
+                worst.len().min(5),
+                worst.len()
+            );
+        }
     }
 
     let _ = writeln!(s, "\n## Statistics\n");

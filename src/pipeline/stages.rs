@@ -107,6 +107,9 @@ pub struct LinkSummary {
     pub drift_removed: bool,
     #[serde(default)]
     pub expected_wrong: Option<f64>,
+    /// Per pair of cycles: links, uncertain links, expected wrong links.
+    #[serde(default)]
+    pub pairs: Vec<crate::link::PairQuality>,
 }
 
 /// Link the positions into `OUT/tracks.csv`.
@@ -136,6 +139,7 @@ pub fn link(
         memory: s.memory,
         drift_removed: s.drift_removed,
         expected_wrong: s.expected_wrong.is_finite().then_some(s.expected_wrong),
+        pairs: s.pairs.clone(),
     };
     Ok((vec![path.to_path_buf()], summary))
 }
