@@ -5,7 +5,8 @@
 //! replace it with a regular file; a character device (`/dev/null`) is written to directly, as
 //! there is nothing there a crash could leave half-written. Temporaries in flight are registered so an interrupt
 //! ([`remove_in_flight_and_exit`], called by the binary's Ctrl-C handler) leaves none behind, and the ones a
-//! killed process left beside a file are swept the next time that file is written.
+//! killed process left beside a file (untouched for ten minutes) are swept the next time that file
+//! is written.
 
 use std::fs::{self, File};
 use std::io::{self, BufWriter, Write};
@@ -98,7 +99,11 @@ fn pid_alive(pid: u32) -> Option<bool> {
     proc.is_dir().then(|| proc.join(pid.to_string()).exists())
 }
 
-/// Remove the temporaries of `path` that processes no longer running left behind.
+/// Age beyond which a temporary of a process that is not running here counts as left behind.
+const STALE_AFTER: std::time::Duration = std::time::Duration::from_secs(600);
+
+/// Remove the temporaries of `path` that processes no longer running left behind (and not touched
+/// for [`STALE_AFTER`]).
 fn sweep_stale(path: &Path) {
     let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else { return };
     let prefix = format!(".{}.tmp-", name.to_string_lossy());
@@ -107,7 +112,11 @@ fn sweep_stale(path: &Path) {
     for e in entries.flatten() {
         let entry = e.file_name().to_string_lossy().into_owned();
         let Some(pid) = entry.strip_prefix(&prefix).and_then(|p| p.parse::<u32>().ok()) else { continue };
-        if pid != std::process::id() && pid_alive(pid) == Some(false) {
+        // Only old ones: the folder may be shared with other machines (Slurm shards), whose
+        // processes this one cannot see, and a file being written is modified as it grows.
+        let old = e.metadata().and_then(|m| m.modified()).ok().and_then(|t| t.elapsed().ok());
+        if pid != std::process::id() && pid_alive(pid) == Some(false) && old.is_some_and(|a| a > STALE_AFTER)
+        {
             let _ = fs::remove_file(e.path());
         }
     }
@@ -243,14 +252,20 @@ mod tests {
         let dead = dir.join(".out.csv.tmp-4294967295");
         let alive = dir.join(".out.csv.tmp-1");
         let other = dir.join(".other.csv.tmp-4294967295");
-        for p in [&dead, &alive, &other] {
+        let fresh = dir.join(".out.csv.tmp-4294967294");
+        let hour_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+        for p in [&dead, &alive, &other, &fresh] {
             fs::write(p, b"half").unwrap();
+            if p != &fresh {
+                fs::File::options().write(true).open(p).unwrap().set_modified(hour_ago).unwrap();
+            }
         }
         write_atomic_bytes(&path, b"done").unwrap();
         if pid_alive(1).is_some() {
             assert!(!dead.exists());
         }
-        assert!(alive.exists() && other.exists());
+        // A fresh one may belong to a process on another machine sharing the folder.
+        assert!(alive.exists() && other.exists() && fresh.exists());
         fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -83,8 +83,14 @@ pub fn parse_imagej(text: &str, resolution: Option<(f64, f64)>) -> Option<Hypers
     let slices = count(get("slices"));
     let frames = count(get("frames"));
     let unit = get("unit").map(str::to_string);
-    // ImageJ writes `spacing` only when it is not 1 (in the unit).
-    let spacing = get("spacing").map_or(Some(1.0), |s| s.parse::<f64>().ok());
+    // ImageJ writes `spacing` for stacks only (and then only when it is not 1 unit): a single
+    // page without it says nothing about the slice spacing.
+    let images = count(get("images"));
+    let spacing = match get("spacing") {
+        Some(s) => s.parse::<f64>().ok(),
+        None if images > 1 || slices > 1 => Some(1.0),
+        None => None,
+    };
     let voxel_mm = (|| {
         let per = mm_per(unit.as_deref()?)?;
         let (xres, yres) = resolution?;
@@ -175,10 +181,12 @@ mod tests {
         assert_eq!((h.channel_of(0), h.channel_of(1), h.channel_of(2)), (0, 1, 0));
         // No unit: no calibration.
         assert_eq!(parse_imagej("ImageJ=1.5\nimages=3\n", Some((1.0, 1.0))).unwrap().voxel_mm, None);
-        // Spacing omitted means 1 unit.
-        let h = parse_imagej("ImageJ=1.5\nunit=mm\n", Some((5.0, 5.0))).unwrap();
+        // Spacing omitted in a stack means 1 unit.
+        let h = parse_imagej("ImageJ=1.5\nimages=4\nslices=4\nunit=mm\n", Some((5.0, 5.0))).unwrap();
         assert_eq!(h.voxel_mm, Some([0.2, 1.0, 0.2]));
         assert_eq!(parse_imagej("rims voxel_mm=1,1,1", None), None);
+        // A single page (a slice saved on its own) has no slice spacing.
+        assert_eq!(parse_imagej("ImageJ=1.5\nunit=mm\n", Some((5.0, 5.0))).unwrap().voxel_mm, None);
     }
 
     #[test]

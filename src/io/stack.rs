@@ -203,7 +203,8 @@ pub struct ReadOptions {
 pub const LOCATE_BYTES_PER_VOXEL: f64 = 10.0;
 
 impl Default for ReadOptions {
-    /// Budget: three quarters of this machine's memory (16 GiB where it cannot be read), so a
+    /// Budget: three quarters of this machine's memory, or of the cgroup's limit (16 GiB where
+    /// neither can be read), so a
     /// stack that cannot fit is refused with a message instead of ending in an out-of-memory abort.
     fn default() -> Self {
         let total = physical_memory().map_or(16.0, |b| b as f64 / GIB);
@@ -227,12 +228,17 @@ impl ReadOptions {
     }
 }
 
-/// Total physical memory (bytes), from /proc/meminfo on Linux.
+/// Memory this process may use (bytes): the machine's (/proc/meminfo on Linux), or less when a
+/// cgroup (a Slurm job's `--mem`, a container) limits it.
 fn physical_memory() -> Option<u64> {
     let text = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
     let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
+    let cgroup = ["/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"]
+        .iter()
+        .filter_map(|f| std::fs::read_to_string(f).ok()?.trim().parse::<u64>().ok())
+        .min();
+    Some(cgroup.map_or(kib * 1024, |c| c.min(kib * 1024)))
 }
 
 fn check_budget(path: &Path, voxels: u128, opts: &ReadOptions) -> Result<(), StackError> {
@@ -531,6 +537,8 @@ fn open_tiff(path: &Path, opts: &ReadOptions) -> Result<Decoder<BufReader<File>>
     // gigabytes for them either.
     let mut limits = Limits::default();
     limits.decoding_buffer_size = usize::try_from(opts.memory_budget()).unwrap_or(usize::MAX);
+    // One strip per page (ImageJ's way) needs an intermediate buffer of the page's size.
+    limits.intermediate_buffer_size = limits.decoding_buffer_size;
     limits.ifd_value_size = 64 << 20;
     Decoder::new(BufReader::with_capacity(1 << 20, file))
         .map(|d| d.with_limits(limits))
@@ -664,7 +672,7 @@ fn read_multipage_tiff(path: &Path, opts: &ReadOptions) -> Result<Stack, StackEr
         dec.next_image().map_err(|e| tiff_error(path, Some(page), e))?;
     }
     if let Some(h) = hyper {
-        let expected = h.channels * h.slices * h.frames;
+        let expected = h.channels.saturating_mul(h.slices).saturating_mul(h.frames);
         if page + 1 != expected {
             return Err(StackError::PageCount {
                 path: path.to_path_buf(),

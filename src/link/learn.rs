@@ -59,8 +59,8 @@ pub struct SpeciesModel {
 #[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Learned {
     pub species: [Option<SpeciesModel>; 2],
-    /// Drift or shear large enough to remove (the median step or its change with height beyond
-    /// five standard errors and a tenth of the step width).
+    /// Drift or shear large enough to remove (the median step beyond five standard errors and a
+    /// tenth of the step width, or its change over the height beyond ten and a fifth).
     pub drift: bool,
     /// Detections found again two or three cycles after their track's pilot link broke, per
     /// detection: the miss rate, roughly.

@@ -584,9 +584,12 @@ fn fit_drifts(groups: [&[(f64, [f64; 3])]; 2]) -> Option<[Drift; 2]> {
                 drift[g].offset[c] = dm[g] - b * zm[g];
             }
         }
-        if sel[1].is_empty() {
+        // A group with too few links for an offset of its own (an intruder, a few wrong links)
+        // moves with the other.
+        let few = |g: usize| sel[g].len() < DRIFT_MIN_LINKS;
+        if few(1) && !few(0) {
             drift[1] = drift[0];
-        } else if sel[0].is_empty() {
+        } else if few(0) && !few(1) {
             drift[0] = drift[1];
         }
         let res: [Vec<f64>; 2] =
@@ -648,13 +651,20 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         radius,
         memory,
         drift_removed: use_drift,
-        expected_wrong: if learned.is_some() { 0.0 } else { f64::NAN },
+        // Unknown unless every species present has a learned model.
+        expected_wrong: if learned.is_some()
+            && (0..2).all(|sp| model(sp).is_some() || positions.rows.iter().all(|p| p.species.index() != sp))
+        {
+            0.0
+        } else {
+            f64::NAN
+        },
         ..Default::default()
     };
     let mut active: [Vec<Track>; 2] = [Vec::new(), Vec::new()];
     let mut next_id: u64 = 0;
-    // Start from the pilot's drift (of the species with more steps), so a learned radius narrower
-    // than the drift itself still finds the first links.
+    // Start from each species' pilot drift, so a learned radius narrower than the drift itself
+    // still finds the first links.
     // Converged when the drift moves less than a twentieth of the learned step width.
     let drift_tol: [f64; 2] =
         std::array::from_fn(|sp| model(sp).map_or(DRIFT_TOL_MM, |m| DRIFT_TOL_MM.max(0.05 * m.sigma_ref())));

@@ -22,7 +22,8 @@ pub struct Manifest {
 }
 
 /// A cycle's stack by what it holds, not where it lies: its number, the file's name and size and
-/// a hash of its first 64 KiB (for a folder of slices, of its first slice).
+/// a hash of 16 blocks of 4 KiB spread through it (for a folder of slices, through its first
+/// slice) — the head alone is often the background of the first slice in every scan.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Fingerprint {
     pub cycle: u64,
@@ -31,11 +32,12 @@ pub struct Fingerprint {
     pub head: String,
 }
 
-const HEAD_BYTES: u64 = 64 << 10;
+const BLOCKS: u64 = 16;
+const BLOCK_BYTES: u64 = 4 << 10;
 
 /// The fingerprint of one cycle's stack.
 pub fn fingerprint(c: &CyclePath) -> std::io::Result<Fingerprint> {
-    use std::io::Read;
+    use std::io::{Read, Seek, SeekFrom};
     let file = match c.kind {
         crate::io::experiment::CycleKind::File => c.path.clone(),
         crate::io::experiment::CycleKind::Folder => crate::io::stack::slice_files(&c.path)
@@ -44,31 +46,35 @@ pub fn fingerprint(c: &CyclePath) -> std::io::Result<Fingerprint> {
             .next()
             .ok_or_else(|| std::io::Error::other("no slices"))?,
     };
-    let mut head = Vec::new();
-    let f = std::fs::File::open(&file)?;
+    let mut f = std::fs::File::open(&file)?;
     let bytes = f.metadata()?.len();
-    f.take(HEAD_BYTES).read_to_end(&mut head)?;
+    let mut sample = Vec::new();
+    for k in 0..BLOCKS {
+        f.seek(SeekFrom::Start(bytes.saturating_sub(BLOCK_BYTES) * k / (BLOCKS - 1)))?;
+        (&mut f).take(BLOCK_BYTES).read_to_end(&mut sample)?;
+    }
     Ok(Fingerprint {
         cycle: c.cycle,
         file: c.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
         bytes,
-        head: hash_bytes(&head),
+        head: hash_bytes(&sample),
     })
 }
 
 pub(super) const MANIFEST_FORMAT: &str = "rims pipeline output 1";
 
 /// The manifest of `p` on all the cycles of its input folder (none for a demo): the name and what the
-/// first cycle holds define the identity, so a moved or renamed project folder is still the same
+/// first readable cycle holds define the identity, so a moved or renamed project folder is still the same
 /// experiment, and a different experiment under the same name is not. Settings may change between
 /// runs; that recomputes stages but is still the same experiment.
 pub fn manifest(p: &Pipeline, cycles: Option<&[CyclePath]>) -> Result<Manifest, PipelineError> {
-    let (input, first, path_identity) = match (&p.source, cycles.and_then(|c| c.first())) {
-        (Source::Folder { folder, .. }, Some(c)) => {
+    let (input, first, path_identity) = match (&p.source, cycles.filter(|c| !c.is_empty())) {
+        (Source::Folder { folder, .. }, Some(cycles)) => {
             let abs = std::fs::canonicalize(folder).unwrap_or_else(|_| folder.clone());
             let old = key_of(&[&p.raw.name, &format!("folder {}", abs.display())]);
-            let fp = fingerprint(c).map_err(|source| PipelineError::Read { path: c.path.clone(), source })?;
-            (format!("folder {}", folder.display()), Some(fp), Some(old))
+            // The first cycle that can be read (a bad one is the locate stage's to report).
+            let fp = cycles.iter().find_map(|c| fingerprint(c).ok());
+            (format!("folder {}", folder.display()), fp, Some(old))
         }
         _ => ("demo (rendered on the fly)".to_string(), None, None),
     };
