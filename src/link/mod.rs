@@ -329,13 +329,16 @@ impl Step<'_> {
         if self.dets.is_empty() {
             return vec![Vec::new(); self.pred.len()];
         }
+        // The tree holds coordinates scaled by √w, so its squared distance is the weighted cost
+        // and the nearest candidates are the cheapest ones (with w = 1 the coordinates as they are).
+        let sw = self.w.map(f64::sqrt);
+        let scale = |p: &[f64; 3]| -> [f64; 3] { std::array::from_fn(|c| p[c] * sw[c]) };
+        let scaled: Vec<[f64; 3]> = self.dets.iter().map(scale).collect();
         // ImmutableKdTree: built once per cycle; unlike `add` it accepts repeated coordinates.
-        let tree: ImmutableKdTree<f64, 3> = match ImmutableKdTree::new_from_slice(self.dets) {
+        let tree: ImmutableKdTree<f64, 3> = match ImmutableKdTree::new_from_slice(&scaled) {
             Ok(t) => t,
             Err(_) => return self.candidates_brute(),
         };
-        // The sphere holding the weighted ellipsoid, then the weighted cost.
-        let wmin = self.w.iter().copied().fold(f64::INFINITY, f64::min).max(1e-12);
         self.pred
             .par_iter()
             .zip(&self.dt)
@@ -343,9 +346,9 @@ impl Step<'_> {
             .map(|(p, &dt)| {
                 let dt = dt as f64;
                 let found = tree
-                    .query(p)
+                    .query(&scale(p))
                     .nearest_n::<SquaredEuclidean<f64>>(MAX_CANDIDATES)
-                    .within(self.r2 * dt / wmin)
+                    .within(self.r2 * dt)
                     .unsorted()
                     .execute();
                 found
