@@ -533,3 +533,15 @@ fn a_moved_project_is_the_same_experiment_and_another_experiment_of_the_same_nam
     fs::write(moved.join("alpha.toml"), text).unwrap();
     run_ok(&["run", s(&moved.join("alpha.toml")), "--out", s(&out), "--quiet"]);
 }
+
+#[test]
+fn a_run_budgets_for_locating_each_cycle_not_just_reading_it() {
+    let dir = tmp("budget");
+    let a = experiment(&dir, "alpha", "on_bad_cycle = \"fail\"");
+    // 64 × 48 × 64 voxels: 0.75 MiB of grey levels fit 1.2 MiB, locate's 10 B/voxel (1.9 MiB) do not.
+    let budget = format!("{}", 1.2 / 1024.0);
+    let res = rims(&["run", s(&a), "--quiet", "--memory-gb", &budget]);
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("to read and locate") && err.contains("--memory-gb"), "{err}");
+}

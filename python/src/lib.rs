@@ -381,9 +381,7 @@ fn read_stack<'py>(
     memory_gb: Option<f64>,
 ) -> PyResult<(Bound<'py, PyArray3<f32>>, (f64, f64, f64))> {
     let voxel = voxel.map(voxel_of).transpose()?;
-    let d = rims::io::stack::ReadOptions::default();
-    let opts = rims::io::stack::ReadOptions { memory_gb: memory_gb.unwrap_or(d.memory_gb), channel, ..d };
-    opts.validate().map_err(|e| value_err(e.to_string()))?;
+    let opts = rims::io::stack::ReadOptions::new(memory_gb, channel).map_err(|e| value_err(e.to_string()))?;
     let v = interruptible(py, move || rims::io::stack::read_volume_with(&path, voxel, &opts))?
         .map_err(py_err)?;
     let [dx, dy, dz] = v.voxel.xyz();

@@ -124,10 +124,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     super::writable(&args.out)?;
     let settings = args.settings();
     settings.validate().map_err(super::flag_error)?;
-    let read = rims::io::stack::ReadOptions {
-        bytes_per_voxel: rims::io::stack::LOCATE_BYTES_PER_VOXEL,
-        ..args.read.options()?
-    };
+    let read = args.read.options()?.for_locate();
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;
     let mut rows = Vec::new();

@@ -43,14 +43,7 @@ pub struct ReadArgs {
 impl ReadArgs {
     /// The library's read options from the flags (its defaults where a flag is absent), validated.
     pub fn options(&self) -> anyhow::Result<rims::io::stack::ReadOptions> {
-        let d = rims::io::stack::ReadOptions::default();
-        let opts = rims::io::stack::ReadOptions {
-            memory_gb: self.memory_gb.unwrap_or(d.memory_gb),
-            channel: self.channel.or(d.channel),
-            ..d
-        };
-        opts.validate().map_err(flag_error)?;
-        Ok(opts)
+        rims::io::stack::ReadOptions::new(self.memory_gb, self.channel).map_err(flag_error)
     }
 }
 

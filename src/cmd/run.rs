@@ -37,8 +37,9 @@ pub struct RunArgs {
 
 pub fn run(args: RunArgs, g: &Global) -> Result<()> {
     let mut pipeline = Pipeline::load(&args.pipeline)?;
+    // Each cycle is read to be located: the budget holds locate's working memory.
     pipeline.read =
-        super::ReadArgs { channel: pipeline.read.channel, memory_gb: args.memory_gb }.options()?;
+        super::ReadArgs { channel: pipeline.read.channel, memory_gb: args.memory_gb }.options()?.for_locate();
     let opts = RunOptions {
         out: args.out.clone().unwrap_or_else(|| pipeline.out.clone()),
         force: args.force,

@@ -93,6 +93,11 @@ fn is_char_device(_: &fs::Metadata) -> bool {
     false
 }
 
+/// `path` (resolved) is a character device, written to directly rather than replaced.
+fn is_device(path: &Path) -> bool {
+    fs::metadata(path).is_ok_and(|m| is_char_device(&m))
+}
+
 /// Whether process `pid` is running, where the system can tell (Linux's /proc).
 fn pid_alive(pid: u32) -> Option<bool> {
     let proc = Path::new("/proc");
@@ -129,7 +134,7 @@ where
     F: FnOnce(&mut BufWriter<File>) -> io::Result<()>,
 {
     let path = resolve_target(path)?;
-    if fs::metadata(&path).is_ok_and(|m| is_char_device(&m)) {
+    if is_device(&path) {
         let mut w = BufWriter::new(fs::OpenOptions::new().write(true).open(&path)?);
         fill(&mut w)?;
         return w.flush();
@@ -162,7 +167,7 @@ where
 /// is left behind.
 pub fn check_writable(path: &Path) -> io::Result<()> {
     let path = resolve_target(path)?;
-    if fs::metadata(&path).is_ok_and(|m| is_char_device(&m)) {
+    if is_device(&path) {
         return fs::OpenOptions::new().write(true).open(&path).map(drop);
     }
     check_folder_writable(path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new(".")))

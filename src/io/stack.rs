@@ -162,7 +162,8 @@ fn page_note(page: Option<usize>) -> String {
     page.map(|p| format!(" (page {})", p + 1)).unwrap_or_default()
 }
 
-const GIB: f64 = 1024.0 * 1024.0 * 1024.0;
+/// Bytes in a GiB (memory budgets are given in GiB).
+pub const GIB: f64 = 1024.0 * 1024.0 * 1024.0;
 
 /// A size in GiB, or MiB below a tenth of one.
 fn size(bytes: u64) -> String {
@@ -213,6 +214,20 @@ impl Default for ReadOptions {
 }
 
 impl ReadOptions {
+    /// The defaults with the budget (GiB) and channel a caller was given, validated.
+    pub fn new(memory_gb: Option<f64>, channel: Option<usize>) -> Result<Self, crate::settings::Invalid> {
+        let d = Self::default();
+        let opts = Self { memory_gb: memory_gb.unwrap_or(d.memory_gb), channel: channel.or(d.channel), ..d };
+        opts.validate()?;
+        Ok(opts)
+    }
+
+    /// The same options for a caller that locates what it reads: the budget must hold locate's
+    /// working memory, not just the grey levels.
+    pub fn for_locate(self) -> Self {
+        Self { bytes_per_voxel: LOCATE_BYTES_PER_VOXEL, ..self }
+    }
+
     /// The budget in bytes.
     pub fn memory_budget(&self) -> u64 {
         (self.memory_gb * GIB) as u64

@@ -77,7 +77,7 @@ impl SpeciesModel {
     /// Per-axis weights of the squared step, normalised to the RMS width (so an isotropic model
     /// has weights 1 and costs in mm²).
     pub fn weights(&self) -> [f64; 3] {
-        let s2 = self.sigma.iter().map(|s| s * s).sum::<f64>() / 3.0;
+        let s2 = self.sigma_ref().powi(2);
         self.sigma.map(|s| s2 / (s * s).max(1e-12 * s2.max(1e-30)))
     }
 

@@ -351,11 +351,7 @@ impl Step<'_> {
                     .within(self.r2 * dt)
                     .unsorted()
                     .execute();
-                found
-                    .into_iter()
-                    .map(|hit| (hit.item as usize, self.cost(*p, self.dets[hit.item as usize]) / dt))
-                    .filter(|&(_, c)| c <= self.r2)
-                    .collect()
+                found.into_iter().map(|hit| (hit.item as usize, hit.distance / dt)).collect()
             })
             .collect()
     }
@@ -666,11 +662,11 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
     };
     let mut active: [Vec<Track>; 2] = [Vec::new(), Vec::new()];
     let mut next_id: u64 = 0;
-    // Start from each species' pilot drift, so a learned radius narrower than the drift itself
-    // still finds the first links.
     // Converged when the drift moves less than a twentieth of the learned step width.
     let drift_tol: [f64; 2] =
         std::array::from_fn(|sp| model(sp).map_or(DRIFT_TOL_MM, |m| DRIFT_TOL_MM.max(0.05 * m.sigma_ref())));
+    // Start from each species' pilot drift, so a learned radius narrower than the drift itself
+    // still finds the first links.
     let seed = |sp: usize| model(sp).map(|m| m.drift_model).filter(|_| use_drift).unwrap_or_default();
     let mut drift: [Drift; 2] = [seed(0), seed(1)];
     let mut not_converged = 0usize;

@@ -340,7 +340,7 @@ impl Pipeline {
             stats,
             link,
             fit,
-            memory_bytes: raw.memory_gb * 1024.0 * 1024.0 * 1024.0,
+            memory_bytes: raw.memory_gb * crate::io::stack::GIB,
             read,
             min_particles: raw.checks.min_particles,
             raw,

@@ -555,7 +555,7 @@ pub fn run(
     if located.bytes_per_cycle > p.memory_bytes {
         summary.warnings.push(format!(
             "one cycle needs about {:.2} GiB, more than memory_gb = {}: cycles were located one at a time",
-            located.bytes_per_cycle / 1073741824.0,
+            located.bytes_per_cycle / crate::io::stack::GIB,
             p.raw.memory_gb
         ));
     }
@@ -576,7 +576,7 @@ mod tests {
 
     #[test]
     fn memory_budget_bounds_the_cycles_in_flight() {
-        let gib = 1024.0 * 1024.0 * 1024.0;
+        let gib = crate::io::stack::GIB;
         // 10 M voxels ≈ 0.84 GiB each: a 4 GiB budget holds 4, capped by the threads.
         assert_eq!(cycles_in_flight(4.0 * gib, 10_000_000, 8).0, 4);
         assert_eq!(cycles_in_flight(4.0 * gib, 10_000_000, 2).0, 2);
