@@ -12,7 +12,7 @@ OUT=${OUT:-out/independent}
 mkdir -p "$OUT"
 cargo build --release --quiet --example refscan
 cargo build --release --quiet
-RIMS=target/release/rims
+RIMS=${RIMS:-target/release/rims}
 REF=target/release/examples/refscan
 echo "| case | F1 small / large | RMSE 3D small / large (voxel) | worst |bias| (voxel) | diameter RMSE (mm) | fitted PSF σ x, y, z (mm) | time (s) | peak (MB) |"
 echo "|---|---|---|---|---|---|---|---|"

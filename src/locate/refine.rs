@@ -143,6 +143,31 @@ pub struct RefineSettings {
 /// Below this the model counts as liquid, above 1 − this as solid particle: the shell is between.
 const EDGE_EPS: f64 = 5e-3;
 
+/// The same bound for the position-only iterations. A centre's information is the edge's slope
+/// squared, and between 0.05 and 0.95 of a Gaussian edge lies 98 % of it in 64 % of the voxels. The
+/// widths are fitted on the whole edge: cut at 0.05 their fit came out 10 % narrow on the
+/// reference scan without a sheet. (Measured on the independent reference scans: centre RMSE equal
+/// or lower in every case, whole-process locate 30–45 % faster.)
+const CENTRE_EPS: f64 = 0.05;
+
+/// Which part of a sphere's edge its fit looks at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Shell {
+    /// Where the model is between EDGE_EPS and 1 − EDGE_EPS: the widths are fitted here.
+    Model = 0,
+    /// Between CENTRE_EPS and 1 − CENTRE_EPS, where nearly all the information on the centre is.
+    Centre = 1,
+}
+
+impl Shell {
+    fn eps(self) -> f64 {
+        match self {
+            Shell::Model => EDGE_EPS,
+            Shell::Centre => CENTRE_EPS,
+        }
+    }
+}
+
 /// Gaussian tails are cut at this many standard deviations.
 const TAIL: f64 = 5.0;
 
@@ -170,8 +195,9 @@ pub struct Template {
     t: Vec<[f32; 5]>,
     rho_max: f64,
     y_max: f64,
-    /// Per table row (|y| = j·h_y): the ρ range where the model is neither liquid nor solid.
-    band: Vec<(f64, f64)>,
+    /// Per `Shell` and table row (|y| = j·h_y): the ρ range where the model is neither liquid nor
+    /// solid.
+    band: [Vec<(f64, f64)>; 2],
     /// Per table row: the ρ beyond which the model is below 10⁻⁴ of the contrast, a neighbour's reach
     /// at that height (near its poles a blurred sphere is a small disc, not the whole table).
     outer: Vec<f64>,
@@ -313,17 +339,20 @@ impl Template {
                 [v as f32, dr as f32, dy as f32, drr as f32, dyy as f32]
             })
             .collect();
-        let band = (0..n_y)
-            .map(|j| {
-                let row = &value[j * n_rho..(j + 1) * n_rho];
-                let inner = row.iter().position(|&v| v < 1.0 - EDGE_EPS);
-                let outer = row.iter().rposition(|&v| v > EDGE_EPS);
-                match (inner, outer) {
-                    (Some(a), Some(b)) => ((a as f64 - 1.0).max(0.0) * h_rho, (b as f64 + 1.0) * h_rho),
-                    _ => (0.0, -1.0),
-                }
-            })
-            .collect();
+        let band = [Shell::Model, Shell::Centre].map(|shell| {
+            let eps = shell.eps();
+            (0..n_y)
+                .map(|j| {
+                    let row = &value[j * n_rho..(j + 1) * n_rho];
+                    let inner = row.iter().position(|&v| v < 1.0 - eps);
+                    let outer = row.iter().rposition(|&v| v > eps);
+                    match (inner, outer) {
+                        (Some(a), Some(b)) => ((a as f64 - 1.0).max(0.0) * h_rho, (b as f64 + 1.0) * h_rho),
+                        _ => (0.0, -1.0),
+                    }
+                })
+                .collect()
+        });
         let outer = (0..n_y)
             .map(|j| {
                 let row = &value[j * n_rho..(j + 1) * n_rho];
@@ -346,9 +375,9 @@ impl Template {
     }
 
     /// The ρ range of the shell for table heights |y| ∈ [lo, hi] (mm); empty if lo > hi.
-    fn band_over(&self, lo: f64, hi: f64) -> (f64, f64) {
+    fn band_over(&self, shell: Shell, lo: f64, hi: f64) -> (f64, f64) {
         let mut out = (f64::INFINITY, -1.0f64);
-        for &(a, b) in &self.band[self.rows_over(lo, hi)] {
+        for &(a, b) in &self.band[shell as usize][self.rows_over(lo, hi)] {
             if b >= a {
                 out.0 = out.0.min(a);
                 out.1 = out.1.max(b);
@@ -501,9 +530,11 @@ fn shell_voxels(
     sampling: Sampling,
     full: bool,
     couple: bool,
+    shell: Shell,
     mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64, f64, &[(usize, [f64; 4])]),
 ) {
     let mut coupled: Vec<(usize, [f64; 4])> = Vec::with_capacity(8);
+    let eps = shell.eps();
     let tpl = &tpls.species[s.species];
     let (ny, nz, nx) = img.dim();
     let grow = s.radius - tpl.radius;
@@ -518,7 +549,7 @@ fn shell_voxels(
     for j in j0..j1 {
         let yv = grid.y_of_slice(j as f64);
         let y = yv - s.c[1];
-        let (lo, hi) = tpl.band_over(y.abs() - slack, y.abs() + slack);
+        let (lo, hi) = tpl.band_over(shell, y.abs() - slack, y.abs() + slack);
         if hi < 0.0 {
             continue;
         }
@@ -568,17 +599,22 @@ fn shell_voxels(
             let line = img.slice(ndarray::s![j, k, ..]);
             let line = line.as_slice().expect("rows are contiguous");
             for (a, b) in [(s.c[0] - xo, s.c[0] - xi), (s.c[0] + xi, s.c[0] + xo)] {
-                let (i0, i1) = range(grid.col_of_x(a), grid.col_of_x(b), nx);
-                for (i, &value) in line.iter().enumerate().take(i1).skip(i0) {
-                    if sampling == Sampling::Quarter && (i + j) % 2 == 1 {
-                        continue;
-                    }
+                let (mut i0, i1) = range(grid.col_of_x(a), grid.col_of_x(b), nx);
+                let stride = if sampling == Sampling::Quarter {
+                    // The checkerboard along the row: columns with i + j even.
+                    i0 += (i0 + j) % 2;
+                    2
+                } else {
+                    1
+                };
+                for i in (i0..i1).step_by(stride) {
+                    let value = line[i];
                     let xv = (i as f64 + 0.5) * dx;
                     let x = xv - s.c[0];
                     let r = (x * x + y * y + z * z).sqrt().max(1e-9);
                     if let Some((smp, n)) = tpl.sample([x, y, z], r, s.radius, full)
-                        && smp.value > EDGE_EPS
-                        && smp.value < 1.0 - EDGE_EPS
+                        && smp.value > eps
+                        && smp.value < 1.0 - eps
                     {
                         let mut others = 0.0;
                         coupled.clear();
@@ -592,7 +628,7 @@ fn shell_voxels(
                                 let rq = (vq[0] * vq[0] + vq[1] * vq[1] + vq[2] * vq[2]).sqrt().max(1e-9);
                                 if let Some((sq, nq)) = q.tpl.sample(vq, rq, q.radius, false) {
                                     others += sq.value;
-                                    if sq.value > EDGE_EPS && sq.value < 1.0 - EDGE_EPS {
+                                    if sq.value > eps && sq.value < 1.0 - eps {
                                         coupled.push((q.slot, model_derivatives(&sq, nq)));
                                     }
                                 }
@@ -718,6 +754,7 @@ fn accumulate(
         sampling,
         with_model,
         couple,
+        if with_model { Shell::Model } else { Shell::Centre },
         |v, r, smp, n, value, others, coupled| {
             let weight = if near_border { border_weight(v, r) } else { 1.0 };
             if weight == 0.0 {
