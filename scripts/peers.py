@@ -6,7 +6,10 @@
   dtpeak   : the threshold + Euclidean distance transform + peak recipe (integer positions; the size
              from the distance-transform value at the peak).
 
-Usage: peers.py METHOD STACK.tif --voxel DX,DY,DZ --diameters DS,DL --out positions.csv
+Usage: peers.py METHOD STACK.tif --voxel DX,DY,DZ --diameters DS,DL --out positions.csv [--bin B]
+
+--bin B averages B × B × B blocks first (the way trackpy users make a scan this size affordable);
+rows are dropped at the top of each slice so z is still measured from the bottom.
 """
 import argparse
 import sys
@@ -17,6 +20,12 @@ import tifffile
 
 def load(path):
     return tifffile.imread(path).astype(np.float32)  # pages = slices along y: (y, z-row, x)
+
+
+def binned(img, b):
+    ny, nz, nx = (n // b * b for n in img.shape)
+    img = img[:ny, img.shape[1] - nz :, :nx]
+    return img.reshape(ny // b, b, nz // b, b, nx // b, b).mean(axis=(1, 3, 5), dtype=np.float32)
 
 
 def to_mm(idx, shape, voxel):
@@ -109,10 +118,13 @@ def main():
     ap.add_argument("--voxel", required=True)
     ap.add_argument("--diameters", required=True)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--bin", type=int, default=1)
     a = ap.parse_args()
-    voxel = tuple(float(v) for v in a.voxel.split(","))
+    voxel = tuple(float(v) * a.bin for v in a.voxel.split(","))
     diameters = tuple(float(v) for v in a.diameters.split(","))
     img = load(a.stack)
+    if a.bin > 1:
+        img = binned(img, a.bin)
     rows = (trackpy_locate if a.method == "trackpy" else dtpeak_locate)(img, voxel, diameters)
     with open(a.out, "w") as f:
         f.write("frame,x,y,z,diameter,species\n")
