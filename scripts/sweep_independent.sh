@@ -12,7 +12,7 @@ OUT=${OUT:-out/sweep-independent}
 mkdir -p "$OUT" docs/sweeps
 cargo build --release --quiet --example refscan
 cargo build --release --quiet
-RIMS=target/release/rims
+RIMS=${RIMS:-target/release/rims}
 REF=target/release/examples/refscan
 CSV=docs/sweeps/independent.csv
 echo "sweep,value,f1_small,f1_large,rmse3d_small_vox,rmse3d_large_vox,worst_bias_vox,diameter_rmse_mm,psf_x,psf_y,psf_z,seconds" >"$CSV"

@@ -252,8 +252,10 @@ fn read_rows(path: &Path) -> Result<(Positions, Vec<u64>), TableError> {
     Ok((Positions { rows }, lines))
 }
 
+/// An optional quality figure; unknown or non-finite is an empty cell, which the reader takes back
+/// as unknown (it refuses "inf").
 fn fmt_opt(v: Option<f64>) -> String {
-    v.map(|v| format!("{v:.6}")).unwrap_or_default()
+    v.filter(|v| v.is_finite()).map(|v| format!("{v:.6}")).unwrap_or_default()
 }
 
 /// Write a positions or tracks table atomically. The `particle` column is written when any row has
@@ -383,6 +385,19 @@ mod tests {
         write_positions(&path, &t).unwrap();
         let back = read_positions(&path).unwrap();
         assert_eq!(back, t);
+    }
+
+    #[test]
+    fn unknown_quality_is_written_as_an_empty_cell_and_read_back() {
+        // A sphere at the border with no voxel to compare has no residual; "inf" would be refused.
+        let mut a = Particle::new(0, [1.0, 2.0, 3.0], 4.0, Species::Small);
+        a.residual = Some(f64::INFINITY);
+        a.uncertainty = Some(0.02);
+        let path = tmp("inf.csv");
+        write_positions(&path, &Positions::new(vec![a])).unwrap();
+        let back = read_positions(&path).unwrap();
+        assert_eq!(back.rows[0].residual, None);
+        assert_eq!(back.rows[0].uncertainty, Some(0.02));
     }
 
     #[test]

@@ -488,8 +488,10 @@ impl Locator {
             .map(|s| {
                 let species = if s.species == 0 { Species::Small } else { Species::Large };
                 let mut p = Particle::new(0, s.c, 2.0 * s.radius, species);
-                p.residual = Some(s.residual);
-                p.uncertainty = Some(s.sigma);
+                // A sphere at the volume's border may have no voxel left to compare (all within the
+                // blur of a face): its figures are unknown, an empty cell, not "inf".
+                p.residual = s.residual.is_finite().then_some(s.residual);
+                p.uncertainty = s.sigma.is_finite().then_some(s.sigma);
                 p
             })
             .collect();
