@@ -445,7 +445,8 @@ impl Locator {
         // A template that swelled to cover two spheres merged by the blur (touching along the sheet)
         // is taken out before the residual search, which then finds the two.
         if self.settings.residual_rounds > 0 {
-            spheres.retain(|s| radius_departure(s, &model) < MAX_RADIUS_DEPARTURE / 2.0);
+            let limit = swelling_limits(&spheres, &model);
+            spheres.retain(|s| radius_departure(s, &model) < limit[s.species]);
         }
         for _ in 0..self.settings.residual_rounds {
             let residual = self.coarse_residual(&coarse_img, &spheres, &model);
@@ -808,6 +809,32 @@ fn radius_departure(s: &Sphere, model: &Model) -> f64 {
     (s.radius / model.radius[s.species] - 1.0).abs()
 }
 
+/// Per species, the relative departure from the mean radius beyond which a sphere has swollen to
+/// cover two (touching along a thick sheet, they look like one elongated blob): 4 robust standard
+/// deviations of the species' own radii, at least 5 % and at most half the pruning limit. (A fixed
+/// 15 % let spheres swollen by 8–13 % stand on the dy = 2·dx reference scans with a 1 mm sheet, each
+/// covering one and a half of a chain of three; the spread there is 1.3 %.)
+fn swelling_limits(spheres: &[Sphere], model: &Model) -> [f64; 2] {
+    [0, 1].map(|species| {
+        let mut rel: Vec<f64> = spheres
+            .iter()
+            .filter(|s| s.species == species)
+            .map(|s| s.radius / model.radius[species] - 1.0)
+            .collect();
+        if rel.len() < 20 {
+            return MAX_RADIUS_DEPARTURE / 2.0;
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let m = median(&mut rel);
+        let mut dev: Vec<f64> = rel.iter().map(|r| (r - m).abs()).collect();
+        let spread = 1.4826 * median(&mut dev);
+        (4.0 * spread).clamp(0.05, MAX_RADIUS_DEPARTURE / 2.0)
+    })
+}
+
 /// `retain` that notes the centres of the spheres it drops.
 fn retain_noting(
     spheres: &mut Vec<Sphere>,
@@ -865,6 +892,35 @@ impl SpatialHash {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn swelling_limit_follows_each_species_spread() {
+        use super::{MAX_RADIUS_DEPARTURE, swelling_limits};
+        use crate::locate::refine::{Model, Sphere};
+        let model = Model::new([2.0, 4.0], [0.1, 0.3], true);
+        let sphere = |species: usize, radius: f64| Sphere {
+            c: [0.0; 3],
+            radius,
+            species,
+            residual: 0.0,
+            sigma: 0.0,
+            voxels: 0,
+            contrast: 1.0,
+            settled: true,
+        };
+        // Small spheres within ±1 % (robust sd ~0.9 %) and one swollen by 10 %; large within ±3 %.
+        let mut spheres: Vec<Sphere> =
+            (0..200).map(|n| sphere(0, 2.0 * (1.0 + 0.01 * ((n % 21) as f64 / 10.0 - 1.0)))).collect();
+        spheres.push(sphere(0, 2.2));
+        spheres.extend((0..200).map(|n| sphere(1, 4.0 * (1.0 + 0.03 * ((n % 21) as f64 / 10.0 - 1.0)))));
+        let [small, large] = swelling_limits(&spheres, &model);
+        assert!((0.05..0.06).contains(&small), "tight species: the 5 % floor, got {small}");
+        assert!(small < 0.1, "the sphere swollen by 10 % is taken out");
+        // Uniform over ±3 %: robust sd 1.4826 × 1.5 % = 2.2 %, so the limit is 8.9 %.
+        assert!((0.085..0.095).contains(&large), "±3 % spread: 4 robust sd, got {large}");
+        // Too few spheres to measure a spread: the fixed limit.
+        assert_eq!(swelling_limits(&spheres[..5], &model)[0], MAX_RADIUS_DEPARTURE / 2.0);
+    }
+
     use super::*;
     use crate::geometry::VoxelSize;
     use rand::{RngExt, SeedableRng};
