@@ -64,6 +64,9 @@ ref "sheet off" 0.2,0.2,0.2 psf=0.14,0.14,0.14
 ref "sheet off, no blur, no noise" 0.2,0.2,0.2 psf=0,0,0 noise=0
 ref "3 % diameter spread" 0.2,0.2,0.2 spread=0.03
 ref "dy = 2 dx, 1 mm sheet, noise 12 %" 0.2,0.4,0.2 psf=0.14,1.0,0.14 noise=0.12
+# The same settings drawn again: the fragile case (chains touching along the thick sheet) by seed.
+ref "dy = 2 dx, 1 mm sheet, noise 12 %, seed 2" 0.2,0.4,0.2 psf=0.14,1.0,0.14 noise=0.12 seed=2
+ref "dy = 2 dx, 1 mm sheet, noise 12 %, seed 3" 0.2,0.4,0.2 psf=0.14,1.0,0.14 noise=0.12 seed=3
 ref "exact partial volume, blur 0.8 voxel, noise 5 %" 0.2,0.2,0.2 edge=pv:4 psf=0.16,0.16,0.16 noise=0.05 falloff=0 streaks=0
 own="$OUT/own renderer (rims render, default effects)"
 [ -f "$own/stack.tif" ] || $RIMS render "$own" --box 51,37,87 --voxel 0.2,0.2,0.2 --diameters 4,8 --phi 0.5 --seed 1 --quiet
