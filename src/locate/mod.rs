@@ -907,7 +907,7 @@ mod tests {
             contrast: 1.0,
             settled: true,
         };
-        // Small spheres within ±1 % (robust sd ~0.9 %) and one swollen by 10 %; large within ±3 %.
+        // Small spheres within ±1 % (robust sd 0.7 %) and one swollen by 10 %; large within ±3 %.
         let mut spheres: Vec<Sphere> =
             (0..200).map(|n| sphere(0, 2.0 * (1.0 + 0.01 * ((n % 21) as f64 / 10.0 - 1.0)))).collect();
         spheres.push(sphere(0, 2.2));
