@@ -1,4 +1,15 @@
-//! Small dense linear algebra (systems of a few unknowns: Gauss–Newton steps, fit covariances).
+//! Small numerics shared by the stages: dense linear algebra (systems of a few unknowns: Gauss–Newton
+//! steps, fit covariances) and order statistics.
+
+/// The q-quantile of the finite values, the nearest rank (0 if none).
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
 
 /// Solve the k×k system A x = b (Gaussian elimination with partial pivoting); None if singular.
 pub fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Option<Vec<f64>> {

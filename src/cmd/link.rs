@@ -130,9 +130,7 @@ pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
         ));
     }
     if s.expected_wrong.is_finite() {
-        let worst = s.pairs.iter().max_by(|a, b| {
-            (a.expected_wrong / a.links.max(1) as f64).total_cmp(&(b.expected_wrong / b.links.max(1) as f64))
-        });
+        let worst = s.pairs.iter().max_by(|a, b| a.wrong_share().total_cmp(&b.wrong_share()));
         g.say(format!(
             "link quality: {} uncertain links ({:.2} %), expected wrong links {:.1} ({:.3} %){}",
             s.uncertain_links,
@@ -142,7 +140,7 @@ pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
             worst.map_or(String::new(), |w| format!(
                 "; worst pair of cycles: frame {} ({:.3} % expected wrong)",
                 w.frame,
-                100.0 * w.expected_wrong / w.links.max(1) as f64
+                100.0 * w.wrong_share()
             ))
         ));
     }

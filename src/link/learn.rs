@@ -11,6 +11,7 @@
 //! coverage probability and 1.2 × the pilot steps' empirical quantile at it (heavy tails).
 
 use super::{Drift, Step, fit_drift, median};
+use crate::linalg::quantile;
 use crate::table::{Particle, Species};
 
 /// Triplets of consecutive cycles linked in the pilot.
@@ -103,15 +104,6 @@ pub fn chi2_3_quantile(p: f64) -> f64 {
         }
     }
     0.5 * (lo + hi)
-}
-
-fn quantile(mut v: Vec<f64>, p: f64) -> f64 {
-    if v.is_empty() {
-        return 0.0;
-    }
-    v.sort_by(f64::total_cmp);
-    let k = ((v.len() - 1) as f64 * p).round() as usize;
-    v[k.min(v.len() - 1)]
 }
 
 /// One species' detections per frame index (consecutive entries of `frames`).
@@ -207,7 +199,7 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
             let sref = m.sigma_ref();
             let g = gauss * sref;
             m.tail_share = lengths.iter().filter(|&&l| l > g).count() as f64 / lengths.len() as f64;
-            let empirical = 1.2 * quantile(lengths, coverage);
+            let empirical = 1.2 * quantile(&lengths, coverage);
             let mut want = g.max(empirical).max(MIN_RADIUS_D * d);
             if want > MAX_RADIUS_D * d {
                 want = MAX_RADIUS_D * d;
@@ -219,7 +211,7 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
                 .iter()
                 .map(|(_, dv)| (0..3).map(|c| wt[c] * dv[c] * dv[c]).sum::<f64>().sqrt())
                 .collect();
-            m.radius_with_drift = (1.2 * quantile(raw, coverage)).max(want).min(MAX_RADIUS_D * d);
+            m.radius_with_drift = (1.2 * quantile(&raw, coverage)).max(want).min(MAX_RADIUS_D * d);
             // Significant drift: the median step, or its change over the height, beyond five
             // standard errors and a tenth of the width.
             let n = samples.len() as f64;

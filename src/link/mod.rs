@@ -219,6 +219,13 @@ pub struct PairQuality {
     pub expected_wrong: f64,
 }
 
+impl PairQuality {
+    /// The expected share of its links that are wrong.
+    pub fn wrong_share(&self) -> f64 {
+        self.expected_wrong / self.links.max(1) as f64
+    }
+}
+
 /// Tracks (the input rows with `particle` set, same order), warnings for the user, and counters.
 #[derive(Debug, Clone)]
 pub struct Linked {

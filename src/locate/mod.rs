@@ -18,6 +18,7 @@ pub mod fft;
 pub mod refine;
 
 use crate::geometry::Grid;
+use crate::linalg::quantile;
 use crate::preprocess::{Polarity, PreprocessError, PreprocessReport, PreprocessSettings, preprocess};
 use crate::settings::{self, Invalid};
 use crate::table::{Particle, Species};
@@ -816,7 +817,7 @@ fn radius_departure(s: &Sphere, model: &Model) -> f64 {
 /// covering one and a half of a chain of three; the spread there is 1.3 %.)
 fn swelling_limits(spheres: &[Sphere], model: &Model) -> [f64; 2] {
     [0, 1].map(|species| {
-        let mut rel: Vec<f64> = spheres
+        let rel: Vec<f64> = spheres
             .iter()
             .filter(|s| s.species == species)
             .map(|s| s.radius / model.radius[species] - 1.0)
@@ -824,13 +825,9 @@ fn swelling_limits(spheres: &[Sphere], model: &Model) -> [f64; 2] {
         if rel.len() < 20 {
             return MAX_RADIUS_DEPARTURE / 2.0;
         }
-        let median = |v: &mut Vec<f64>| {
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2]
-        };
-        let m = median(&mut rel);
-        let mut dev: Vec<f64> = rel.iter().map(|r| (r - m).abs()).collect();
-        let spread = 1.4826 * median(&mut dev);
+        let m = quantile(&rel, 0.5);
+        let dev: Vec<f64> = rel.iter().map(|r| (r - m).abs()).collect();
+        let spread = 1.4826 * quantile(&dev, 0.5);
         (4.0 * spread).clamp(0.05, MAX_RADIUS_DEPARTURE / 2.0)
     })
 }

@@ -1113,7 +1113,7 @@ pub fn refine(
             }
             // A few candidates that are not spheres (ghosts, about to be pruned) wander for longer:
             // the bulk decides.
-            Phase::Spread if quantile(&moved, 0.95) < 20.0 * settings.tolerance || limit => {
+            Phase::Spread if crate::linalg::quantile(&moved, 0.95) < 20.0 * settings.tolerance || limit => {
                 Some(Phase::Joint)
             }
             // After the sample's fit the joint steps only polish the model.
@@ -1306,16 +1306,6 @@ fn coupled_steps(
         }
     }
     (0..n).map(|a| live(a).then_some(x[a]).filter(|v| v.iter().all(|c| c.is_finite()))).collect()
-}
-
-/// The q-quantile of the finite values (0 if none).
-fn quantile(values: &[f64], q: f64) -> f64 {
-    let mut v: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
-    if v.is_empty() {
-        return 0.0;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
 /// Centres closer than this fraction of the sum of radii are one sphere found twice, not two that touch.

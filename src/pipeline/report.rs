@@ -261,9 +261,8 @@ pub fn markdown(r: &ReportInput) -> String {
             100.0 * w / l.links.max(1) as f64
         );
         // The pairs of cycles to look at first.
-        let share = |q: &crate::link::PairQuality| q.expected_wrong / q.links.max(1) as f64;
         let mut worst: Vec<&crate::link::PairQuality> = l.pairs.iter().collect();
-        worst.sort_by(|a, b| share(b).total_cmp(&share(a)));
+        worst.sort_by(|a, b| b.wrong_share().total_cmp(&a.wrong_share()));
         if !worst.is_empty() {
             let _ = writeln!(
                 s,
@@ -278,7 +277,7 @@ pub fn markdown(r: &ReportInput) -> String {
                     q.uncertain,
                     100.0 * q.uncertain as f64 / q.links.max(1) as f64,
                     q.expected_wrong,
-                    100.0 * share(q)
+                    100.0 * q.wrong_share()
                 );
             }
             let _ = writeln!(
