@@ -159,10 +159,14 @@ pub fn solve(problem: &Problem) -> Option<Solution> {
 }
 
 /// Optimal links between `n` tracks and `m` detections given candidate `(track, det, cost)` edges,
-/// with ending a track and starting one each costing `no_link` (Jaqaman et al. 2008 / TrackMate
-/// augmented matrix). Rows: tracks, then one "start" dummy per detection; columns: detections, then
-/// one "end" dummy per track; the start × end block is the transpose of the candidate structure at
-/// cost 0, so every set of k links completes to a full assignment. `forbid` drops one edge (used to
+/// with ending a track and starting one each costing `no_link` (Jaqaman et al. 2008 / TrackMate).
+/// Their augmented matrix (tracks and one "start" row per detection against detections and one
+/// "end" column per track, the start × end block at cost 0) is solved here in an equivalent,
+/// smaller form: rows are the tracks only, each with its candidates and a private "end" column
+/// at 2 · `no_link`. A set of L links costs Σ c + 2 no_link (n − L) here and Σ c + no_link (n + m −
+/// 2L) there, the same up to the constant no_link (m − n), which is added back to the total. The
+/// augmented form's zero-cost block is degenerate: its searches wandered through whole dense
+/// components (~250 ms for 3,500 nodes), this form's take a few. `forbid` drops one edge (used to
 /// price the second-best alternative). Returns the links with their costs, and the total cost.
 pub fn link_pairs(
     n: usize,
@@ -172,21 +176,16 @@ pub fn link_pairs(
     forbid: Option<(usize, usize)>,
 ) -> (Vec<(usize, usize, f64)>, f64) {
     let mut by_track: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
-    let mut by_det: Vec<Vec<usize>> = vec![Vec::new(); m];
     for &(i, j, w) in edges {
-        by_det[j].push(i);
         if forbid != Some((i, j)) {
             by_track[i].push((j, w));
         }
     }
-    let mut p = Problem::new(n + m);
+    let mut p = Problem::new(m + n);
     for (i, list) in by_track.iter().enumerate() {
-        p.push_row(list.iter().copied().chain(std::iter::once((m + i, no_link))));
+        p.push_row(list.iter().copied().chain(std::iter::once((m + i, 2.0 * no_link))));
     }
-    for (j, list) in by_det.iter().enumerate() {
-        p.push_row(std::iter::once((j, no_link)).chain(list.iter().map(|&i| (m + i, 0.0))));
-    }
-    // The diagonal no-link blocks alone are a full assignment, so this cannot fail.
+    // Every track's own end column alone is a full assignment, so this cannot fail.
     let Some(sol) = solve(&p) else { return (Vec::new(), f64::INFINITY) };
     let links = (0..n)
         .filter(|&i| sol.row_to_col[i] < m)
@@ -195,7 +194,7 @@ pub fn link_pairs(
             (i, j, by_track[i].iter().find(|e| e.0 == j).map_or(0.0, |e| e.1))
         })
         .collect();
-    (links, sol.cost)
+    (links, sol.cost + no_link * (m as f64 - n as f64))
 }
 
 #[cfg(test)]
@@ -257,6 +256,54 @@ mod tests {
             }
         }
         assert!(feasible > 100, "{feasible}");
+    }
+
+    #[test]
+    fn link_pairs_matches_brute_force_over_partial_matchings() {
+        // Every track links to a free candidate or ends; each end and each detection left over
+        // costs `no_link` (the augmented matrix's objective, which the smaller form must reproduce,
+        // total included, also with more detections than tracks and the reverse).
+        fn rec(
+            i: usize,
+            n: usize,
+            m: usize,
+            e: &[(usize, usize, f64)],
+            used: &mut [bool],
+            acc: f64,
+            l: usize,
+            nl: f64,
+        ) -> f64 {
+            if i == n {
+                return acc + nl * ((n - l) + (m - l)) as f64;
+            }
+            let mut best = rec(i + 1, n, m, e, used, acc, l, nl);
+            for &(t, j, w) in e.iter().filter(|x| x.0 == i) {
+                if !used[j] {
+                    used[j] = true;
+                    best = best.min(rec(t + 1, n, m, e, used, acc + w, l + 1, nl));
+                    used[j] = false;
+                }
+            }
+            best
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..300 {
+            let (n, m) = (rng.random_range(1..6usize), rng.random_range(1..6usize));
+            let no_link = rng.random_range(1..6u32) as f64 * 0.5;
+            let mut edges = Vec::new();
+            for i in 0..n {
+                for j in 0..m {
+                    if rng.random::<f64>() < 0.5 {
+                        edges.push((i, j, rng.random_range(0..8u32) as f64 * 0.5));
+                    }
+                }
+            }
+            let want = rec(0, n, m, &edges, &mut vec![false; m], 0.0, 0, no_link);
+            let (links, cost) = link_pairs(n, m, &edges, no_link, None);
+            let linked: f64 = links.iter().map(|l| l.2).sum();
+            let got = linked + no_link * ((n - links.len()) + (m - links.len())) as f64;
+            assert!((cost - want).abs() < 1e-9 && (got - want).abs() < 1e-9, "{cost} {got} vs {want}");
+        }
     }
 
     #[test]
