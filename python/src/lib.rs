@@ -535,17 +535,8 @@ fn link<'py>(
         r.map_err(fail)
     };
     let linked = interruptible(py, work)?.map_err(Failure::into_py)?;
-    let st = &linked.stats;
-    let report = serde_json::json!({
-        "frames": st.frames, "tracks": st.tracks, "links": st.links, "gap_links": st.gap_links,
-        "components": st.components, "ambiguous_components": st.ambiguous,
-        "uncertain_links": st.uncertain_links, "oversized": st.oversized,
-        "search_radius_mm": st.radius, "warnings": linked.warnings,
-        "memory": st.memory, "drift_removed": st.drift_removed, "learned": st.learned,
-        "expected_wrong": st.expected_wrong.is_finite().then_some(st.expected_wrong),
-        "pairs": st.pairs,
-    });
-    Ok((columns_of(py, &linked.tracks)?, report.to_string()))
+    let report = serde_json::to_string(&linked.report()).unwrap_or_default();
+    Ok((columns_of(py, &linked.tracks)?, report))
 }
 
 /// φ(z) profiles per frame in the box `(LX, LY, LZ)` mm; returns the profile columns and, as JSON,

@@ -234,6 +234,64 @@ pub struct Linked {
     pub stats: LinkStats,
 }
 
+/// What one linking run found, as written out: one record for the pipeline's run records and
+/// report, and the Python package's `link` (`attrs["rims"]`).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct LinkReport {
+    pub frames: usize,
+    pub tracks: usize,
+    pub links: usize,
+    /// Links that bridge at least one cycle without a detection.
+    pub gap_links: usize,
+    pub components: usize,
+    /// Components with near-equal alternatives (`ambiguous` in earlier records).
+    #[serde(alias = "ambiguous")]
+    pub ambiguous_components: usize,
+    pub ambiguous_detections: usize,
+    /// Links with a near-equal alternative.
+    pub uncertain_links: usize,
+    pub oversized: usize,
+    /// Search radius per species [small, large] (`radius` in earlier records).
+    #[serde(alias = "radius")]
+    pub search_radius_mm: [f64; 2],
+    /// Gap-closing memory used (given or learned), cycles.
+    pub memory: u32,
+    /// Drift removal used (given or learned).
+    pub drift_removed: bool,
+    /// The motion model learned from the data (absent without learning).
+    pub learned: Option<learn::Learned>,
+    /// Expected number of wrong links, from the cost gaps (absent without a learned model).
+    pub expected_wrong: Option<f64>,
+    /// Per pair of cycles: links, uncertain links, expected wrong links.
+    pub pairs: Vec<PairQuality>,
+    pub warnings: Vec<String>,
+}
+
+impl Linked {
+    pub fn report(&self) -> LinkReport {
+        let s = &self.stats;
+        LinkReport {
+            frames: s.frames,
+            tracks: s.tracks,
+            links: s.links,
+            gap_links: s.gap_links,
+            components: s.components,
+            ambiguous_components: s.ambiguous,
+            ambiguous_detections: s.ambiguous_detections,
+            uncertain_links: s.uncertain_links,
+            oversized: s.oversized,
+            search_radius_mm: s.radius,
+            memory: s.memory,
+            drift_removed: s.drift_removed,
+            learned: s.learned.clone(),
+            expected_wrong: s.expected_wrong.is_finite().then_some(s.expected_wrong),
+            pairs: s.pairs.clone(),
+            warnings: self.warnings.clone(),
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Track {
     id: u64,

@@ -85,8 +85,7 @@ pub fn warnings(r: &ReportInput) -> Vec<String> {
     if let (Some(c), Some(d)) = (r.fit.chosen, &r.fit.drift)
         && let Some(m) = r.fit.fits.get(c)
     {
-        let profile = crate::theory::fit::Estimate { value: m.sr, sigma: m.sr_sigma };
-        if let Some(w) = crate::theory::fit::disagreement(&profile, d) {
+        if let Some(w) = crate::theory::fit::disagreement(&m.sr_estimate(), &d.estimate) {
             out.push(format!("fit: {w}"));
         }
     }
@@ -201,10 +200,10 @@ pub fn markdown(r: &ReportInput) -> String {
         l.tracks,
         l.links,
         l.gap_links,
-        l.radius[0],
-        l.radius[1],
+        l.search_radius_mm[0],
+        l.search_radius_mm[1],
         l.components,
-        l.ambiguous,
+        l.ambiguous_components,
         p.link.params().ambiguity,
         l.uncertain_links,
         100.0 * l.uncertain_links as f64 / l.links.max(1) as f64,
@@ -370,7 +369,7 @@ pub fn markdown(r: &ReportInput) -> String {
                 let _ = writeln!(
                     s,
                     "| from ⟨Δz⟩(φ) (stats, {} flux held) | {:.5} ± {:.1e} | | | | χ²/dof {:.2} | {} bins | | |",
-                    best.model, d.sr, d.sr_sigma, d.chi2_red, d.bins
+                    best.model, d.estimate.sr, d.estimate.sr_sigma, d.estimate.chi2_red, d.estimate.bins
                 );
             }
             if let super::config::Source::Demo(d) = &p.source {

@@ -16,8 +16,8 @@ use crate::io::tables::write_positions;
 use crate::stats::compute as compute_stats;
 use crate::synth::series::make_series;
 use crate::table::{Positions, Profiles};
-use crate::theory::fit::fit_profiles;
-use crate::theory::{Flux, FluxKind, Initial, SolveParams, solve};
+use crate::theory::fit::{DriftRecord, ModelRecord, fit_profiles};
+use crate::theory::{Flux, Initial, SolveParams, solve};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -81,36 +81,8 @@ pub fn render_key(p: &Pipeline) -> String {
     key_of(&["render", super::VERSION, &demo, &json(&p.raw.geometry), &json(p.fit.params()), &names])
 }
 
-/// What linking found.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct LinkSummary {
-    pub tracks: usize,
-    pub links: usize,
-    pub gap_links: usize,
-    pub components: usize,
-    pub ambiguous: usize,
-    pub ambiguous_detections: usize,
-    /// Links with a near-equal alternative.
-    #[serde(default)]
-    pub uncertain_links: usize,
-    pub oversized: usize,
-    /// Search radius per species (mm).
-    pub radius: [f64; 2],
-    pub warnings: Vec<String>,
-    /// The motion model learned from the data, gap-closing memory and drift removal used, and the
-    /// expected number of wrong links (absent without learning).
-    #[serde(default)]
-    pub learned: Option<crate::link::learn::Learned>,
-    #[serde(default)]
-    pub memory: u32,
-    #[serde(default)]
-    pub drift_removed: bool,
-    #[serde(default)]
-    pub expected_wrong: Option<f64>,
-    /// Per pair of cycles: links, uncertain links, expected wrong links.
-    #[serde(default)]
-    pub pairs: Vec<crate::link::PairQuality>,
-}
+/// What linking found: the library's one link record.
+pub type LinkSummary = crate::link::LinkReport;
 
 /// Link the positions into `OUT/tracks.csv`.
 pub fn link(
@@ -123,51 +95,14 @@ pub fn link(
     let linked = crate::link::link(positions, &p.link, &b)?;
     b.finish_and_clear();
     write_positions(path, &linked.tracks)?;
-    let s = &linked.stats;
-    let summary = LinkSummary {
-        tracks: s.tracks,
-        links: s.links,
-        gap_links: s.gap_links,
-        components: s.components,
-        ambiguous: s.ambiguous,
-        ambiguous_detections: s.ambiguous_detections,
-        uncertain_links: s.uncertain_links,
-        oversized: s.oversized,
-        radius: s.radius,
-        warnings: linked.warnings.clone(),
-        learned: s.learned.clone(),
-        memory: s.memory,
-        drift_removed: s.drift_removed,
-        expected_wrong: s.expected_wrong.is_finite().then_some(s.expected_wrong),
-        pairs: s.pairs.clone(),
-    };
+    let summary = linked.report();
     Ok((vec![path.to_path_buf()], summary))
-}
-
-/// One fitted model.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ModelSummary {
-    pub model: String,
-    pub sr: f64,
-    pub sr_sigma: f64,
-    pub dr: f64,
-    pub dr_sigma: f64,
-    pub kappa: Option<f64>,
-    pub kappa_sigma: Option<f64>,
-    pub rss: f64,
-    pub n: usize,
-    pub aic: f64,
-    pub bic: f64,
-    pub iterations: usize,
-    /// Parameters the data do not determine, each with the reason (`ModelFit::undetermined`).
-    #[serde(default)]
-    pub undetermined: Vec<crate::theory::fit::Undetermined>,
 }
 
 /// The fit of the profiles: every model tried and the chosen one, or why there is none.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct FitSummary {
-    pub fits: Vec<ModelSummary>,
+    pub fits: Vec<ModelRecord>,
     pub chosen: Option<usize>,
     /// Shear amplitude A = h tan θ_max (mm) used for ẑ = z/A.
     pub amplitude_mm: f64,
@@ -175,7 +110,7 @@ pub struct FitSummary {
     /// S_r from the displacement statistics (⟨Δz⟩(φ) of `rims stats`) with the chosen model's flux:
     /// a second estimate beside the profile fit's.
     #[serde(default)]
-    pub drift: Option<crate::theory::fit::DriftEstimate>,
+    pub drift: Option<DriftRecord>,
 }
 
 /// Fit the segregation equation to the profiles into `OUT/fit.json`. A fit that cannot be made
@@ -195,27 +130,10 @@ pub fn fit(
         Ok(r) => {
             summary.chosen = Some(r.chosen);
             if let Some(bins) = mean_dz {
-                summary.drift = crate::theory::fit::drift_estimate(bins, r.best().flux, r.amplitude);
+                summary.drift = crate::theory::fit::drift_estimate(bins, r.best().flux, r.amplitude)
+                    .map(|d| DriftRecord::new(&r.best().sr, d));
             }
-            summary.fits = r
-                .fits
-                .iter()
-                .map(|f| ModelSummary {
-                    model: f.kind.as_str().to_string(),
-                    sr: f.sr.value,
-                    sr_sigma: f.sr.sigma,
-                    dr: f.dr.value,
-                    dr_sigma: f.dr.sigma,
-                    kappa: f.kappa.map(|k| k.value),
-                    kappa_sigma: f.kappa.map(|k| k.sigma),
-                    rss: f.rss,
-                    n: f.n,
-                    aic: f.aic,
-                    bic: f.bic,
-                    iterations: f.iterations,
-                    undetermined: f.undetermined(),
-                })
-                .collect();
+            summary.fits = r.fits.iter().map(ModelRecord::from).collect();
         }
         Err(e) => summary.error = Some(e.to_string()),
     }
@@ -320,9 +238,8 @@ pub fn figures(
     Ok((outputs, figs))
 }
 
-fn model_flux(p: &Pipeline, m: &ModelSummary) -> Result<Flux, String> {
-    let kind = if m.model == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
-    Flux::new(kind, m.kappa.unwrap_or(0.0), p.fit.params().normalisation).map_err(|e| e.to_string())
+fn model_flux(p: &Pipeline, m: &ModelRecord) -> Result<Flux, String> {
+    Flux::new(m.model, m.kappa.unwrap_or(0.0), p.fit.params().normalisation).map_err(|e| e.to_string())
 }
 
 /// The chosen model solved from the measured first profile over the measured cycles, on the same
@@ -331,7 +248,7 @@ fn fitted_heatmap(
     p: &Pipeline,
     profiles: &Profiles,
     fit: &FitSummary,
-    m: &ModelSummary,
+    m: &ModelRecord,
 ) -> Result<Heatmap, String> {
     let mut frames = profiles.frames();
     let (first, rows) = frames.next().ok_or("no profiles")?;

@@ -614,32 +614,91 @@ fn fit_one(
 /// The rule of [`FitReport::chosen`]: the cubic only with BIC lower by more than this.
 pub const BIC_MARGIN: f64 = 2.0;
 
-/// The JSON object of `rims fit --json` (and of the Python package's `fit`): the chosen model's
-/// `model, sr, sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic, undetermined` (the
-/// parameters the data do not determine, each with the reason), every model tried under
-/// `candidates`, and with the displacement statistics' estimate `drift` (`sr, sr_sigma, chi2_red,
-/// bins, disagrees`). A non-finite σ (singular Jacobian) prints as null.
-pub fn report_json(best: &ModelFit, fits: &[ModelFit], drift: Option<&DriftEstimate>) -> serde_json::Value {
-    let one = |f: &ModelFit| {
-        serde_json::json!({
-            "model": f.kind.as_str(),
-            "sr": f.sr.value, "sr_sigma": f.sr.sigma,
-            "dr": f.dr.value, "dr_sigma": f.dr.sigma,
-            "kappa": f.kappa.map_or(0.0, |k| k.value),
-            "kappa_sigma": f.kappa.map_or(0.0, |k| k.sigma),
-            "rss": f.rss, "n": f.n, "aic": f.aic, "bic": f.bic,
-            "undetermined": f.undetermined(),
-        })
-    };
-    let mut top = one(best);
-    top["candidates"] = serde_json::Value::Array(fits.iter().map(one).collect());
-    if let Some(d) = drift {
-        top["drift"] = serde_json::json!({
-            "sr": d.sr, "sr_sigma": d.sr_sigma, "chi2_red": d.chi2_red, "bins": d.bins,
-            "disagrees": estimates_disagree(&best.sr, d),
-        });
+/// One fitted model as written out: the one record of `rims fit --json` (the chosen model's fields
+/// at the top level, every model under `candidates`), the Python package's `fit` and the pipeline's
+/// `fit.json` (`fits`). `kappa` is null for the quadratic (it has no κ); a non-finite σ (singular
+/// Jacobian) prints as null.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ModelRecord {
+    pub model: FluxKind,
+    pub sr: f64,
+    pub sr_sigma: f64,
+    pub dr: f64,
+    pub dr_sigma: f64,
+    pub kappa: Option<f64>,
+    pub kappa_sigma: Option<f64>,
+    pub rss: f64,
+    pub n: usize,
+    pub aic: f64,
+    pub bic: f64,
+    pub iterations: usize,
+    /// Parameters the data do not determine, each with the reason ([`ModelFit::undetermined`]).
+    #[serde(default)]
+    pub undetermined: Vec<Undetermined>,
+}
+
+impl From<&ModelFit> for ModelRecord {
+    fn from(f: &ModelFit) -> Self {
+        Self {
+            model: f.kind,
+            sr: f.sr.value,
+            sr_sigma: f.sr.sigma,
+            dr: f.dr.value,
+            dr_sigma: f.dr.sigma,
+            kappa: f.kappa.map(|k| k.value),
+            kappa_sigma: f.kappa.map(|k| k.sigma),
+            rss: f.rss,
+            n: f.n,
+            aic: f.aic,
+            bic: f.bic,
+            iterations: f.iterations,
+            undetermined: f.undetermined(),
+        }
     }
-    top
+}
+
+impl ModelRecord {
+    pub fn sr_estimate(&self) -> Estimate {
+        Estimate { value: self.sr, sigma: self.sr_sigma }
+    }
+}
+
+/// The displacement statistics' S_r ([`DriftEstimate`]) as written out, with whether it disagrees
+/// with the profile fit's beyond their errors ([`estimates_disagree`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DriftRecord {
+    #[serde(flatten)]
+    pub estimate: DriftEstimate,
+    #[serde(default)]
+    pub disagrees: bool,
+}
+
+impl DriftRecord {
+    pub fn new(profile: &Estimate, estimate: DriftEstimate) -> Self {
+        Self { estimate, disagrees: estimates_disagree(profile, &estimate) }
+    }
+}
+
+/// The JSON object of `rims fit --json` (and of the Python package's `fit`): the chosen model's
+/// [`ModelRecord`] fields, every model tried under `candidates`, and with the displacement
+/// statistics' estimate `drift` (`sr, sr_sigma, chi2_red, bins, disagrees`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FitRecord {
+    #[serde(flatten)]
+    pub chosen: ModelRecord,
+    pub candidates: Vec<ModelRecord>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub drift: Option<DriftRecord>,
+}
+
+/// [`FitRecord`] of a fit as JSON.
+pub fn report_json(best: &ModelFit, fits: &[ModelFit], drift: Option<&DriftEstimate>) -> serde_json::Value {
+    let record = FitRecord {
+        chosen: best.into(),
+        candidates: fits.iter().map(ModelRecord::from).collect(),
+        drift: drift.map(|d| DriftRecord::new(&best.sr, *d)),
+    };
+    serde_json::to_value(record).unwrap_or_default()
 }
 
 /// Fit the chosen model(s) to a profiles table (the first frame is the initial condition).
