@@ -229,3 +229,42 @@ fn fit_flags_and_keys_share_the_library_defaults() {
     ]);
     assert_eq!(solve.scale.theta_max, FitParams::default().theta_max);
 }
+
+#[test]
+fn render_series_flags_and_keys_share_the_library_defaults() {
+    // The series' settings depend on the scene only through d_s (the local-φ kernel's width).
+    let render = parse::<super::render::Args>(&[
+        "o",
+        "--box",
+        "40,40,48",
+        "--voxel",
+        "0.5,0.5,0.5",
+        "--diameters",
+        "3,6",
+        "--phi",
+        "0.5",
+    ]);
+    let scene = render.settings().unwrap();
+    let base = ["--cycles", "3"];
+    let d = rims::synth::series::SeriesSettings::for_diameter(3, 3.0);
+    let reached = walk::<super::render::SeriesArgs, _>(
+        "render",
+        &base,
+        &d,
+        |a| a.settings(&scene).unwrap().unwrap(),
+        &[
+            ("cycles", "--cycles is the series itself (the base of every case here)"),
+            ("theta_max_deg", "--theta-max"),
+            ("fov_margin", "--fov-margin (no key when the whole box is in view: checked below)"),
+        ],
+    );
+    all_flags_reached::<super::render::SeriesArgs>("render", &reached, &["diffusion"]);
+    // --diffusion D is --rms-step √(6D).
+    let a = parse::<super::render::SeriesArgs>(&["--cycles", "3", "--diffusion", "0.06"]);
+    assert!((a.settings(&scene).unwrap().unwrap().rms_step - 0.6).abs() < 1e-12);
+    let a = parse::<super::render::SeriesArgs>(&["--cycles", "3", "--fov-margin", "2"]);
+    assert_eq!(
+        a.settings(&scene).unwrap().unwrap(),
+        rims::synth::series::SeriesSettings { fov_margin: Some(2.0), ..d }
+    );
+}

@@ -114,13 +114,13 @@ pub struct SeriesArgs {
     #[arg(long, value_name = "N")]
     pub cycles: Option<u32>,
     /// Flux function of the drift: quadratic or cubic.
-    #[arg(long, default_value = "quadratic", requires = "cycles")]
+    #[arg(long, default_value_t = SeriesSettings::new(1).flux, requires = "cycles")]
     pub flux: FluxKind,
     /// κ of the cubic flux, in [0, 1).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "cycles")]
+    #[arg(long, default_value_t = SeriesSettings::new(1).kappa, allow_negative_numbers = true, requires = "cycles")]
     pub kappa: f64,
     /// Normalisation of the cubic's A_κ: amplitude or integral.
-    #[arg(long, default_value = "amplitude", requires = "cycles")]
+    #[arg(long, default_value_t = SeriesSettings::new(1).normalisation, requires = "cycles")]
     pub normalisation: Normalisation,
     /// Segregation rate S_r per cycle (ẑ = z/A units); 0 = no drift.
     #[arg(long, default_value_t = SeriesSettings::new(1).sr, allow_negative_numbers = true, requires = "cycles")]
@@ -141,13 +141,13 @@ pub struct SeriesArgs {
     #[arg(long, value_name = "MM2", allow_negative_numbers = true, requires = "cycles")]
     pub diffusion: Option<f64>,
     /// Share of steps drawn --tail-scale times wider (heavy tails).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "cycles")]
+    #[arg(long, default_value_t = SeriesSettings::new(1).tail_fraction, allow_negative_numbers = true, requires = "cycles")]
     pub tail_fraction: f64,
     /// Width of the tail steps, in RMS steps.
-    #[arg(long, default_value_t = 3.0, allow_negative_numbers = true, requires = "cycles")]
+    #[arg(long, default_value_t = SeriesSettings::new(1).tail_scale, allow_negative_numbers = true, requires = "cycles")]
     pub tail_scale: f64,
     /// Bulk shear offset of the recorded positions per cycle: Δx = SHEAR · z (not felt by the walls).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "cycles")]
+    #[arg(long, default_value_t = SeriesSettings::new(1).shear, allow_negative_numbers = true, requires = "cycles")]
     pub shear: f64,
     /// Gaussian kernel width σ of the local-φ profile, mm (default d_s).
     #[arg(long, value_name = "MM", allow_negative_numbers = true, requires = "cycles")]
@@ -160,13 +160,14 @@ pub struct SeriesArgs {
     pub relax_sweeps: usize,
     /// Where the drift comes from: continuum (the solution of the segregation equation, so the
     /// series follows the theory) or local (the spheres' own φ; dense packings damp it).
-    #[arg(long, default_value = "continuum", requires = "cycles")]
+    #[arg(long, default_value_t = SeriesSettings::new(1).drive, requires = "cycles")]
     pub drive: Drive,
 }
 
 impl SeriesArgs {
-    fn settings(&self, scene: &SceneSettings) -> Result<Option<SeriesSettings>> {
+    pub(super) fn settings(&self, scene: &SceneSettings) -> Result<Option<SeriesSettings>> {
         let Some(cycles) = self.cycles else { return Ok(None) };
+        let default = SeriesSettings::for_diameter(cycles, scene.packing.d_small);
         let rms_step = match (self.rms_step, self.diffusion) {
             (Some(r), _) => r,
             (None, Some(d)) => {
@@ -175,7 +176,7 @@ impl SeriesArgs {
                 }
                 (6.0 * d).sqrt()
             }
-            (None, None) => SeriesSettings::new(cycles).rms_step,
+            (None, None) => default.rms_step,
         };
         let s = SeriesSettings {
             cycles,
@@ -188,7 +189,7 @@ impl SeriesArgs {
             tail_fraction: self.tail_fraction,
             tail_scale: self.tail_scale,
             shear: self.shear,
-            phi_width: self.phi_width.unwrap_or(scene.packing.d_small),
+            phi_width: self.phi_width.unwrap_or(default.phi_width),
             fov_margin: self.fov_margin,
             relax_sweeps: self.relax_sweeps,
             drive: self.drive,
@@ -247,7 +248,7 @@ impl Args {
         Ok(e)
     }
 
-    fn settings(&self) -> Result<SceneSettings> {
+    pub(super) fn settings(&self) -> Result<SceneSettings> {
         if let Some(path) = &self.scene {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("{}: cannot read scene", path.display()))?;

@@ -83,14 +83,13 @@ impl DemoParams {
     /// The motion between cycles: the same A = LZ tan θ_max and normalisation as the fit assumes, so
     /// the fit can try to recover S_r.
     pub fn series(&self, fit: &FitParams, diameters: [f64; 2]) -> SeriesSettings {
-        let mut series = SeriesSettings::new(self.cycles);
+        let mut series = SeriesSettings::for_diameter(self.cycles, diameters[0]);
         series.flux = self.flux;
         series.kappa = self.kappa;
         series.normalisation = fit.normalisation;
         series.sr = self.sr;
         series.theta_max_deg = fit.theta_max;
         series.rms_step = self.rms_step;
-        series.phi_width = diameters[0];
         series
     }
 }

@@ -117,6 +117,12 @@ impl Drive {
     }
 }
 
+impl std::fmt::Display for Drive {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 impl std::str::FromStr for Drive {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -179,11 +185,18 @@ impl SeriesSettings {
             tail_fraction: 0.0,
             tail_scale: default_tail_scale(),
             shear: 0.0,
+            // One small diameter of the paper's 4 mm spheres; [`Self::for_diameter`] for others.
             phi_width: 4.0,
             fov_margin: None,
             relax_sweeps: 2000,
             drive: Drive::Continuum,
         }
+    }
+
+    /// The defaults for small spheres `d_small` mm across: the local-φ kernel one small diameter
+    /// wide (what `rims render --cycles` and the demo use).
+    pub fn for_diameter(cycles: u32, d_small: f64) -> Self {
+        Self { phi_width: d_small, ..Self::new(cycles) }
     }
 
     /// The flux function these settings ask for.

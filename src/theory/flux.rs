@@ -28,6 +28,12 @@ impl Normalisation {
     }
 }
 
+impl fmt::Display for Normalisation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 impl FromStr for Normalisation {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
