@@ -4,17 +4,20 @@
 //! (bootstrap over particles), and the per-cycle RMSD ς of each particle and of its neighbours.
 //!
 //! Every statistic is a plain table (a `Vec` of row structs) so figures and scripts can use it;
-//! [`write_report`] writes one CSV per statistic. A statistic without enough data is left empty and
-//! a line in [`StatsReport::warnings`] says why; the others are still computed.
+//! [`write_report`] writes one CSV per statistic, a row struct's fields its columns in order. A
+//! statistic without enough data is left empty and a line in [`StatsReport::warnings`] says why;
+//! the others are still computed.
 
 use crate::fields::{FieldError, FrameProfile, ProfileSettings, frame_profiles};
 use crate::io::atomic::write_atomic;
+use crate::io::csvfmt::{display, opt_display, write_table};
 use crate::io::tables::{TableError, write_profiles};
 use crate::settings::{self, Invalid};
 use crate::table::{Particle, Positions, Profiles, Species};
 use indicatif::ProgressBar;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rand::{RngExt, SeedableRng};
+use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
 use std::io;
 use std::path::{Path, PathBuf};
@@ -105,13 +108,14 @@ impl StatsSettings {
     }
 }
 
-/// Volume-weighted mean height of one species in one frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Volume-weighted mean height of one species in one frame: a row of `com.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct ComRow {
     pub frame: u32,
     pub species: Species,
     pub n: usize,
     /// mm.
+    #[serde(serialize_with = "display")]
     pub z_com: f64,
 }
 
@@ -141,21 +145,28 @@ pub struct SegregationTime {
     pub fits: Vec<ExpFit>,
 }
 
-/// One particle's displacement over one cycle (frame → frame + 1).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// One particle's displacement over one cycle (frame → frame + 1): a row of `displacements.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct Displacement {
     pub particle: u64,
     /// Start frame.
     pub frame: u32,
     pub species: Species,
     /// Start position (mm).
+    #[serde(serialize_with = "display")]
     pub x: f64,
+    #[serde(serialize_with = "display")]
     pub y: f64,
+    #[serde(serialize_with = "display")]
     pub z: f64,
     /// Local φ at the start height in the start frame.
+    #[serde(serialize_with = "opt_display")]
     pub phi: Option<f64>,
+    #[serde(serialize_with = "display")]
     pub dx: f64,
+    #[serde(serialize_with = "display")]
     pub dy: f64,
+    #[serde(serialize_with = "display")]
     pub dz: f64,
 }
 
@@ -165,72 +176,98 @@ impl Displacement {
     }
 }
 
-/// ⟨Δz⟩ in one equal-count φ bin.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// ⟨Δz⟩ in one equal-count φ bin: a row of `mean_dz_phi.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct PhiBinStat {
     pub species: Species,
+    #[serde(serialize_with = "display")]
     pub phi_lo: f64,
+    #[serde(serialize_with = "display")]
     pub phi_hi: f64,
+    #[serde(serialize_with = "display")]
     pub phi_mean: f64,
     pub n: usize,
     /// mm per cycle.
+    #[serde(serialize_with = "display")]
     pub dz_mean: f64,
     /// Standard error of `dz_mean` (None with a single sample).
+    #[serde(serialize_with = "opt_display")]
     pub dz_sem: Option<f64>,
 }
 
-/// One cell of the P(Δz | φ) histogram: density normalised within each φ bin (1/mm).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// One cell of the P(Δz | φ) histogram, density normalised within each φ bin (1/mm): a row of
+/// `dz_given_phi.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct DzHistRow {
     pub species: Species,
+    #[serde(serialize_with = "display")]
     pub phi_lo: f64,
+    #[serde(serialize_with = "display")]
     pub phi_hi: f64,
+    #[serde(serialize_with = "display")]
     pub dz_lo: f64,
+    #[serde(serialize_with = "display")]
     pub dz_hi: f64,
     pub count: usize,
+    #[serde(serialize_with = "display")]
     pub density: f64,
 }
 
-/// σ(τ) = √⟨Δr²⟩ of one species at lag τ, with a bootstrap 95 % interval.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// σ(τ) = √⟨Δr²⟩ of one species at lag τ, with a bootstrap 95 % interval: a row of `rmsd.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct RmsdRow {
     pub species: Species,
     pub tau: u32,
     /// Number of displacement pairs.
     pub n: usize,
     /// mm.
+    #[serde(serialize_with = "display")]
     pub sigma: f64,
+    #[serde(serialize_with = "display")]
     pub sigma_lo: f64,
+    #[serde(serialize_with = "display")]
     pub sigma_hi: f64,
 }
 
-/// Least-squares fit σ² = D₀τ + w²τ² with bootstrap 95 % intervals.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Least-squares fit σ² = D₀τ + w²τ² with bootstrap 95 % intervals: a row of `rmsd_fit.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct RmsdFit {
     pub species: Species,
     /// mm² per cycle.
+    #[serde(serialize_with = "display")]
     pub d0: f64,
+    #[serde(serialize_with = "display")]
     pub d0_lo: f64,
+    #[serde(serialize_with = "display")]
     pub d0_hi: f64,
     /// mm² per cycle².
+    #[serde(serialize_with = "display")]
     pub w2: f64,
+    #[serde(serialize_with = "display")]
     pub w2_lo: f64,
+    #[serde(serialize_with = "display")]
     pub w2_hi: f64,
     /// Drift speed w = √w² (mm per cycle); None when the fitted w² < 0.
+    #[serde(serialize_with = "opt_display")]
     pub w: Option<f64>,
 }
 
-/// Per-cycle RMSD of a particle (its displacement magnitude) and of its neighbours.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Per-cycle RMSD of a particle (its displacement magnitude) and of its neighbours: a row of
+/// `neighbour_rmsd.csv`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct NeighbourRow {
     pub frame: u32,
     pub particle: u64,
     pub species: Species,
+    #[serde(serialize_with = "display")]
     pub z: f64,
+    #[serde(serialize_with = "opt_display")]
     pub phi: Option<f64>,
     /// |Δr| over the cycle (mm).
+    #[serde(serialize_with = "display")]
     pub varsigma: f64,
     /// √(mean |Δr_j|²) over neighbours within the radius at the start (mm); None without any.
+    #[serde(serialize_with = "opt_display")]
     pub varsigma_neighbours: Option<f64>,
     pub n_neighbours: usize,
 }
@@ -706,25 +743,54 @@ pub fn compute(
     })
 }
 
-fn opt(v: Option<f64>) -> String {
-    v.map(|x| x.to_string()).unwrap_or_default()
+/// One line of `segregation_time.csv`: a quantity, the species it belongs to (if one), its value
+/// (empty when unknown) and unit.
+#[derive(Default, Serialize)]
+struct SegregationRow {
+    quantity: String,
+    species: Option<Species>,
+    #[serde(serialize_with = "opt_display")]
+    value: Option<f64>,
+    unit: &'static str,
 }
 
-fn write_csv(
-    path: &Path,
-    header: &[&str],
-    rows: impl Iterator<Item = Vec<String>>,
-) -> Result<(), StatsError> {
-    write_atomic(path, |w| {
-        let mut csv = csv::Writer::from_writer(w);
-        csv.write_record(header)?;
-        for r in rows {
-            csv.write_record(&r)?;
+impl SegregationTime {
+    fn rows(&self) -> Vec<SegregationRow> {
+        let row = |quantity: &str, species, value, unit| SegregationRow {
+            quantity: quantity.to_string(),
+            species,
+            value,
+            unit,
+        };
+        let mut rows = vec![
+            row("tolerance", None, Some(self.tolerance), "fraction of the total centre-of-mass change"),
+            // A whole number of cycles, which f64's Display writes without a decimal point.
+            row("t_s", None, self.t_s.map(f64::from), "cycles"),
+        ];
+        for s in Species::BOTH {
+            rows.push(row("final_com", Some(s), self.final_com[s.index()], "mm"));
         }
-        csv.flush()?;
-        Ok(())
-    })
-    .map_err(|source| StatsError::Write { path: path.to_path_buf(), source })
+        for f in &self.fits {
+            for (name, v, unit) in [
+                ("exp_tau", f.tau, "cycles"),
+                ("exp_z_inf", f.z_inf, "mm"),
+                ("exp_amplitude", f.amplitude, "mm"),
+                ("exp_rms", f.rms, "mm"),
+            ] {
+                rows.push(row(name, Some(f.species), Some(v), unit));
+            }
+        }
+        rows
+    }
+}
+
+/// Write one table atomically, its columns the fields of `R`.
+fn write_csv<R: Serialize + Default>(
+    path: &Path,
+    rows: impl IntoIterator<Item = R>,
+) -> Result<(), StatsError> {
+    write_atomic(path, |w| write_table(w, R::default(), rows))
+        .map_err(|source| StatsError::Write { path: path.to_path_buf(), source })
 }
 
 /// Write one CSV per statistic into `dir` (atomically); returns the paths written.
@@ -736,137 +802,13 @@ pub fn write_report(dir: &Path, r: &StatsReport) -> Result<Vec<PathBuf>, StatsEr
         p
     };
     write_profiles(&file("profiles.csv"), &r.profiles)?;
-    write_csv(
-        &file("com.csv"),
-        &["frame", "species", "n", "z_com"],
-        r.com
-            .iter()
-            .map(|c| vec![c.frame.to_string(), c.species.to_string(), c.n.to_string(), c.z_com.to_string()]),
-    )?;
-    let seg = &r.segregation;
-    let mut seg_rows = vec![vec![
-        "tolerance".to_string(),
-        String::new(),
-        seg.tolerance.to_string(),
-        "fraction of the total centre-of-mass change".to_string(),
-    ]];
-    seg_rows.push(vec![
-        "t_s".into(),
-        String::new(),
-        seg.t_s.map(|t| t.to_string()).unwrap_or_default(),
-        "cycles".into(),
-    ]);
-    for s in Species::BOTH {
-        seg_rows.push(vec!["final_com".into(), s.to_string(), opt(seg.final_com[s.index()]), "mm".into()]);
-    }
-    for f in &seg.fits {
-        for (name, v, unit) in [
-            ("tau", f.tau, "cycles"),
-            ("z_inf", f.z_inf, "mm"),
-            ("amplitude", f.amplitude, "mm"),
-            ("rms", f.rms, "mm"),
-        ] {
-            seg_rows.push(vec![format!("exp_{name}"), f.species.to_string(), v.to_string(), unit.into()]);
-        }
-    }
-    write_csv(
-        &file("segregation_time.csv"),
-        &["quantity", "species", "value", "unit"],
-        seg_rows.into_iter(),
-    )?;
-    write_csv(
-        &file("displacements.csv"),
-        &["particle", "frame", "species", "x", "y", "z", "phi", "dx", "dy", "dz"],
-        r.displacements.iter().map(|d| {
-            vec![
-                d.particle.to_string(),
-                d.frame.to_string(),
-                d.species.to_string(),
-                d.x.to_string(),
-                d.y.to_string(),
-                d.z.to_string(),
-                opt(d.phi),
-                d.dx.to_string(),
-                d.dy.to_string(),
-                d.dz.to_string(),
-            ]
-        }),
-    )?;
-    write_csv(
-        &file("mean_dz_phi.csv"),
-        &["species", "phi_lo", "phi_hi", "phi_mean", "n", "dz_mean", "dz_sem"],
-        r.mean_dz.iter().map(|b| {
-            vec![
-                b.species.to_string(),
-                b.phi_lo.to_string(),
-                b.phi_hi.to_string(),
-                b.phi_mean.to_string(),
-                b.n.to_string(),
-                b.dz_mean.to_string(),
-                opt(b.dz_sem),
-            ]
-        }),
-    )?;
-    write_csv(
-        &file("dz_given_phi.csv"),
-        &["species", "phi_lo", "phi_hi", "dz_lo", "dz_hi", "count", "density"],
-        r.dz_given_phi.iter().map(|h| {
-            vec![
-                h.species.to_string(),
-                h.phi_lo.to_string(),
-                h.phi_hi.to_string(),
-                h.dz_lo.to_string(),
-                h.dz_hi.to_string(),
-                h.count.to_string(),
-                h.density.to_string(),
-            ]
-        }),
-    )?;
-    write_csv(
-        &file("rmsd.csv"),
-        &["species", "tau", "n", "sigma", "sigma_lo", "sigma_hi"],
-        r.rmsd.iter().map(|s| {
-            vec![
-                s.species.to_string(),
-                s.tau.to_string(),
-                s.n.to_string(),
-                s.sigma.to_string(),
-                s.sigma_lo.to_string(),
-                s.sigma_hi.to_string(),
-            ]
-        }),
-    )?;
-    write_csv(
-        &file("rmsd_fit.csv"),
-        &["species", "d0", "d0_lo", "d0_hi", "w2", "w2_lo", "w2_hi", "w"],
-        r.rmsd_fit.iter().map(|f| {
-            vec![
-                f.species.to_string(),
-                f.d0.to_string(),
-                f.d0_lo.to_string(),
-                f.d0_hi.to_string(),
-                f.w2.to_string(),
-                f.w2_lo.to_string(),
-                f.w2_hi.to_string(),
-                opt(f.w),
-            ]
-        }),
-    )?;
-    write_csv(
-        &file("neighbour_rmsd.csv"),
-        &["frame", "particle", "species", "z", "phi", "varsigma", "varsigma_neighbours", "n_neighbours"],
-        r.neighbours.iter().map(|n| {
-            vec![
-                n.frame.to_string(),
-                n.particle.to_string(),
-                n.species.to_string(),
-                n.z.to_string(),
-                opt(n.phi),
-                n.varsigma.to_string(),
-                opt(n.varsigma_neighbours),
-                n.n_neighbours.to_string(),
-            ]
-        }),
-    )?;
+    write_csv(&file("com.csv"), r.com.iter().copied())?;
+    write_csv(&file("segregation_time.csv"), r.segregation.rows())?;
+    write_csv(&file("displacements.csv"), r.displacements.iter().copied())?;
+    write_csv(&file("mean_dz_phi.csv"), r.mean_dz.iter().copied())?;
+    write_csv(&file("dz_given_phi.csv"), r.dz_given_phi.iter().copied())?;
+    write_csv(&file("rmsd.csv"), r.rmsd.iter().copied())?;
+    write_csv(&file("rmsd_fit.csv"), r.rmsd_fit.iter().copied())?;
+    write_csv(&file("neighbour_rmsd.csv"), r.neighbours.iter().copied())?;
     Ok(paths)
 }

@@ -1,16 +1,19 @@
 //! The plain tables that flow between stages: positions (and tracks) and volume-fraction profiles.
 //!
 //! Rows are kept sorted by `frame`, so one cycle is a contiguous slice (`Positions::frames`).
-//! Reading and writing them as CSV lives in `io::tables`.
+//! Reading and writing them as CSV lives in `io::tables` (a profile row's fields are its columns).
 
+use crate::io::csvfmt::{fixed6, opt_fixed6};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
-/// Which of the two sphere sizes a particle is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+/// Which of the two sphere sizes a particle is. `Default` (small) only so that table rows can
+/// derive it: an empty table's header comes from a default row (`io::csvfmt::write_table`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Species {
+    #[default]
     Small,
     Large,
 }
@@ -127,17 +130,22 @@ impl Positions {
     }
 }
 
-/// One row of a volume-fraction profile: one height bin in one cycle.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// One row of a volume-fraction profile: one height bin in one cycle. Its fields, in order, are
+/// the columns of a profiles table (`io::tables::write_profiles`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct ProfileRow {
     pub frame: u32,
     /// Bin-centre height (mm, or the unit of H for `rims solve`).
+    #[serde(serialize_with = "fixed6")]
     pub z: f64,
     /// Small-particle share of the solids, ν_s/(ν_s + ν_l); `None` where there are no solids.
+    #[serde(serialize_with = "opt_fixed6")]
     pub phi: Option<f64>,
     /// Volume fraction of small spheres in the bin (`None` when not known, e.g. from the solver).
+    #[serde(serialize_with = "opt_fixed6")]
     pub nu_small: Option<f64>,
     /// Volume fraction of large spheres in the bin.
+    #[serde(serialize_with = "opt_fixed6")]
     pub nu_large: Option<f64>,
 }
 

@@ -1,11 +1,14 @@
-//! CSV tables (CONVENTIONS.md): positions/tracks `frame,x,y,z,diameter,species[,particle]
+//! CSV tables (CONVENTIONS.md): positions/tracks `frame[,particle],x,y,z,diameter,species
 //! [,residual,uncertainty]` and profiles `frame,z,phi,nu_small,nu_large`.
 //!
-//! Readers name the file, the line and the column of anything wrong; writers are atomic.
+//! Readers name the file, the line and the column of anything wrong; writers are atomic, their
+//! columns the fields of one row type each (`io::csvfmt`).
 
 use crate::io::atomic::write_atomic;
+use crate::io::csvfmt::{Group, fixed6, opt_fixed6, write_table};
 use crate::table::{Particle, Positions, ProfileRow, Profiles, Species};
-use std::io::{self, Write};
+use serde::Serialize;
+use std::io;
 use std::path::{Path, PathBuf};
 
 /// Errors reading or writing a CSV table.
@@ -252,10 +255,50 @@ fn read_rows(path: &Path) -> Result<(Positions, Vec<u64>), TableError> {
     Ok((Positions { rows }, lines))
 }
 
-/// An optional quality figure; unknown or non-finite is an empty cell, which the reader takes back
-/// as unknown (it refuses "inf").
-fn fmt_opt(v: Option<f64>) -> String {
-    v.filter(|v| v.is_finite()).map(|v| format!("{v:.6}")).unwrap_or_default()
+// A positions row in four groups, csv flattening the tuple into one record: the optional columns
+// are `Group`s a table has or lacks as a whole, so one row type covers all four shapes and the
+// header follows from the same fields.
+type PositionRow = (Frame, Group<Track>, Sphere, Group<Quality>);
+
+#[derive(Serialize)]
+struct Frame {
+    frame: u32,
+}
+
+/// Empty for a row without a track id in a table where some rows have one.
+#[derive(Serialize)]
+struct Track {
+    particle: Option<u64>,
+}
+
+#[derive(Serialize)]
+struct Sphere {
+    #[serde(serialize_with = "fixed6")]
+    x: f64,
+    #[serde(serialize_with = "fixed6")]
+    y: f64,
+    #[serde(serialize_with = "fixed6")]
+    z: f64,
+    #[serde(serialize_with = "fixed6")]
+    diameter: f64,
+    species: Species,
+}
+
+#[derive(Serialize)]
+struct Quality {
+    #[serde(serialize_with = "opt_fixed6")]
+    residual: Option<f64>,
+    #[serde(serialize_with = "opt_fixed6")]
+    uncertainty: Option<f64>,
+}
+
+fn position_row(p: &Particle, with_particle: bool, with_quality: bool) -> PositionRow {
+    (
+        Frame { frame: p.frame },
+        Group(with_particle.then_some(Track { particle: p.particle })),
+        Sphere { x: p.x, y: p.y, z: p.z, diameter: p.diameter, species: p.species },
+        Group(with_quality.then_some(Quality { residual: p.residual, uncertainty: p.uncertainty })),
+    )
 }
 
 /// Write a positions or tracks table atomically. The `particle` column is written when any row has
@@ -263,33 +306,10 @@ fn fmt_opt(v: Option<f64>) -> String {
 pub fn write_positions(path: &Path, table: &Positions) -> Result<(), TableError> {
     let with_particle = table.rows.iter().any(|p| p.particle.is_some());
     let with_quality = table.rows.iter().any(|p| p.residual.is_some() || p.uncertainty.is_some());
-    write_atomic(path, |w| {
-        let mut header = String::from("frame,");
-        if with_particle {
-            header.push_str("particle,");
-        }
-        header.push_str("x,y,z,diameter,species");
-        if with_quality {
-            header.push_str(",residual,uncertainty");
-        }
-        writeln!(w, "{header}")?;
-        for p in &table.rows {
-            write!(w, "{},", p.frame)?;
-            if with_particle {
-                match p.particle {
-                    Some(id) => write!(w, "{id},")?,
-                    None => write!(w, ",")?,
-                }
-            }
-            write!(w, "{:.6},{:.6},{:.6},{:.6},{}", p.x, p.y, p.z, p.diameter, p.species)?;
-            if with_quality {
-                write!(w, ",{},{}", fmt_opt(p.residual), fmt_opt(p.uncertainty))?;
-            }
-            writeln!(w)?;
-        }
-        Ok(())
-    })
-    .map_err(|source| TableError::Write { path: path.to_path_buf(), source })
+    let columns = position_row(&Particle::new(0, [0.0; 3], 0.0, Species::Small), with_particle, with_quality);
+    let rows = table.rows.iter().map(|p| position_row(p, with_particle, with_quality));
+    write_atomic(path, |w| write_table(w, columns, rows))
+        .map_err(|source| TableError::Write { path: path.to_path_buf(), source })
 }
 
 /// Read a profiles table `frame,z,phi,nu_small,nu_large` (`nu_*` and `phi` may be empty).
@@ -342,24 +362,10 @@ pub fn read_mean_dz(path: &Path) -> Result<Vec<(Species, f64, f64, Option<f64>)>
     Ok(out)
 }
 
-/// Write a profiles table atomically.
+/// Write a profiles table atomically (its columns are [`ProfileRow`]'s fields).
 pub fn write_profiles(path: &Path, table: &Profiles) -> Result<(), TableError> {
-    write_atomic(path, |w| {
-        writeln!(w, "frame,z,phi,nu_small,nu_large")?;
-        for r in &table.rows {
-            writeln!(
-                w,
-                "{},{:.6},{},{},{}",
-                r.frame,
-                r.z,
-                fmt_opt(r.phi),
-                fmt_opt(r.nu_small),
-                fmt_opt(r.nu_large)
-            )?;
-        }
-        Ok(())
-    })
-    .map_err(|source| TableError::Write { path: path.to_path_buf(), source })
+    write_atomic(path, |w| write_table(w, &ProfileRow::default(), &table.rows))
+        .map_err(|source| TableError::Write { path: path.to_path_buf(), source })
 }
 
 #[cfg(test)]
@@ -398,6 +404,39 @@ mod tests {
         let back = read_positions(&path).unwrap();
         assert_eq!(back.rows[0].residual, None);
         assert_eq!(back.rows[0].uncertainty, Some(0.02));
+    }
+
+    #[test]
+    fn written_bytes_keep_the_format() {
+        // The bytes are a contract with users' scripts (CONVENTIONS.md): header, fixed decimals,
+        // empty cells, optional columns present for all rows or none, and an empty table's header.
+        let path = tmp("format.csv");
+        write_positions(&path, &Positions::default()).unwrap();
+        assert_eq!(fs::read_to_string(&path).unwrap(), "frame,x,y,z,diameter,species\n");
+        let mut a = Particle::new(0, [1.0, 2.0, 3.0], 4.0, Species::Small);
+        a.particle = Some(3);
+        a.residual = Some(0.01);
+        let b = Particle::new(1, [5.5, 6.25, 7.125], 8.0, Species::Large);
+        write_positions(&path, &Positions::new(vec![a, b])).unwrap();
+        assert_eq!(
+            fs::read_to_string(&path).unwrap(),
+            "frame,particle,x,y,z,diameter,species,residual,uncertainty\n\
+             0,3,1.000000,2.000000,3.000000,4.000000,small,0.010000,\n\
+             1,,5.500000,6.250000,7.125000,8.000000,large,,\n"
+        );
+        write_positions(&path, &Positions::new(vec![b])).unwrap();
+        assert_eq!(
+            fs::read_to_string(&path).unwrap(),
+            "frame,x,y,z,diameter,species\n1,5.500000,6.250000,7.125000,8.000000,large\n"
+        );
+        write_profiles(&path, &Profiles::default()).unwrap();
+        assert_eq!(fs::read_to_string(&path).unwrap(), "frame,z,phi,nu_small,nu_large\n");
+        let row = ProfileRow { frame: 2, z: 1.5, phi: Some(0.25), nu_small: None, nu_large: Some(f64::NAN) };
+        write_profiles(&path, &Profiles::new(vec![row])).unwrap();
+        assert_eq!(
+            fs::read_to_string(&path).unwrap(),
+            "frame,z,phi,nu_small,nu_large\n2,1.500000,0.250000,,\n"
+        );
     }
 
     #[test]

@@ -7,7 +7,9 @@ use super::cache::CycleRecord;
 use super::config::Pipeline;
 use super::stages::{Figures, FitSummary, LinkSummary};
 use super::{BadCycle, Manifest, PipelineError, StageRun, StatsSummary, VERSION, write_err};
-use crate::io::atomic::write_atomic_bytes;
+use crate::io::atomic::{write_atomic, write_atomic_bytes};
+use crate::io::csvfmt::{opt_display, write_table};
+use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::Path;
 
@@ -417,47 +419,62 @@ pub fn markdown(r: &ReportInput) -> String {
     s
 }
 
-/// `cycles.csv`: one row per cycle, good or bad.
-pub fn cycles_csv(r: &ReportInput) -> String {
-    let mut s = String::from(
-        "cycle,frame,file,status,n_small,n_large,cnr,rms_residual,low_confidence,ghosts,duplicates,warnings\n",
-    );
-    let mut rows: Vec<(u64, String)> = Vec::new();
-    for c in r.records {
-        rows.push((
-            c.cycle,
-            format!(
-                "{},{},{},ok,{},{},{},{},{},{},{},{}",
-                c.cycle,
-                c.cycle - r.first_cycle,
-                c.file,
-                c.count[0],
-                c.count[1],
-                c.cnr,
-                c.rms_residual,
-                c.low_confidence,
-                c.dropped[0],
-                c.dropped[1],
-                c.warnings.len()
-            ),
-        ));
-    }
-    for b in r.bad {
-        let name = b.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        rows.push((b.cycle, format!("{},{},{},bad,,,,,,,,", b.cycle, b.cycle - r.first_cycle, name)));
-    }
-    rows.sort_by_key(|(c, _)| *c);
-    for (_, row) in rows {
-        s.push_str(&row);
-        s.push('\n');
-    }
-    s
+/// One line of `cycles.csv`; a bad cycle has only its number, frame, file and status.
+#[derive(Default, Serialize)]
+struct CycleRow {
+    cycle: u64,
+    frame: u64,
+    /// Quoted by csv should a name hold a comma or a quote, which would otherwise shift the row.
+    file: String,
+    status: &'static str,
+    n_small: Option<usize>,
+    n_large: Option<usize>,
+    #[serde(serialize_with = "opt_display")]
+    cnr: Option<f32>,
+    #[serde(serialize_with = "opt_display")]
+    rms_residual: Option<f64>,
+    #[serde(serialize_with = "opt_display")]
+    low_confidence: Option<f64>,
+    ghosts: Option<usize>,
+    duplicates: Option<usize>,
+    warnings: Option<usize>,
+}
+
+/// The rows of `cycles.csv`: one per cycle, good or bad, in cycle order.
+fn cycle_rows(r: &ReportInput) -> Vec<CycleRow> {
+    let mut rows: Vec<CycleRow> = r
+        .records
+        .iter()
+        .map(|c| CycleRow {
+            cycle: c.cycle,
+            frame: c.cycle - r.first_cycle,
+            file: c.file.clone(),
+            status: "ok",
+            n_small: Some(c.count[0]),
+            n_large: Some(c.count[1]),
+            cnr: Some(c.cnr),
+            rms_residual: Some(c.rms_residual),
+            low_confidence: Some(c.low_confidence),
+            ghosts: Some(c.dropped[0]),
+            duplicates: Some(c.dropped[1]),
+            warnings: Some(c.warnings.len()),
+        })
+        .collect();
+    rows.extend(r.bad.iter().map(|b| CycleRow {
+        cycle: b.cycle,
+        frame: b.cycle - r.first_cycle,
+        file: b.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        status: "bad",
+        ..CycleRow::default()
+    }));
+    rows.sort_by_key(|row| row.cycle);
+    rows
 }
 
 /// Write `report.md`, `cycles.csv` and a copy of the pipeline file into `out`.
 pub fn write(out: &Path, r: &ReportInput) -> Result<(), PipelineError> {
     let path = out.join("cycles.csv");
-    write_atomic_bytes(&path, cycles_csv(r).as_bytes()).map_err(write_err(&path))?;
+    write_atomic(&path, |w| write_table(w, CycleRow::default(), cycle_rows(r))).map_err(write_err(&path))?;
     let path = out.join("pipeline.toml");
     let text = toml::to_string(&r.pipeline.raw).unwrap_or_default();
     write_atomic_bytes(&path, text.as_bytes()).map_err(write_err(&path))?;
