@@ -293,6 +293,49 @@ pub struct StatsReport {
     pub notes: Vec<String>,
 }
 
+/// What the statistics found, in brief, beside their tables: one record for the pipeline's run
+/// records and report and the Python package's `stats` (`["summary"]`).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct StatsSummary {
+    /// Segregation time, cycles (None: not reached).
+    pub t_s: Option<u32>,
+    pub tolerance: f64,
+    /// Final centre of mass per species [small, large], mm.
+    pub final_com: [Option<f64>; 2],
+    /// (species, τ cycles, z∞ mm) of the exponential fits of the centres of mass.
+    pub com_fits: Vec<(String, f64, f64)>,
+    /// (species, D₀ mm²/cycle, w² mm²/cycle²) of the σ(τ) fits.
+    pub rmsd_fits: Vec<(String, f64, f64)>,
+    /// Per-cycle displacements measured.
+    pub displacements: usize,
+    /// The tables written (file names).
+    pub files: Vec<String>,
+    pub warnings: Vec<String>,
+    pub notes: Vec<String>,
+}
+
+impl StatsReport {
+    /// The summary of these statistics, with the tables written to `files`.
+    pub fn summary(&self, files: &[PathBuf]) -> StatsSummary {
+        StatsSummary {
+            t_s: self.segregation.t_s,
+            tolerance: self.segregation.tolerance,
+            final_com: self.segregation.final_com,
+            com_fits: self.segregation.fits.iter().map(|f| (f.species.to_string(), f.tau, f.z_inf)).collect(),
+            rmsd_fits: self.rmsd_fit.iter().map(|f| (f.species.to_string(), f.d0, f.w2)).collect(),
+            displacements: self.displacements.len(),
+            files: files
+                .iter()
+                .filter_map(|f| f.file_name())
+                .map(|n| n.to_string_lossy().into_owned())
+                .collect(),
+            warnings: self.warnings.clone(),
+            notes: self.notes.clone(),
+        }
+    }
+}
+
 /// Centre of mass (volume-weighted mean z) of each species in each frame.
 pub fn centres_of_mass(positions: &Positions) -> Vec<ComRow> {
     let mut out = Vec::new();

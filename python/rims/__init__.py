@@ -264,7 +264,8 @@ def stats(tracks: pd.DataFrame, box: Sequence[float], bin: Optional[float] = Non
     """Every statistic of a tracks table, as ``rims stats`` computes them: a dict of DataFrames named
     after the CLI's CSVs (``com``, ``segregation_time``, ``displacements``, ``mean_dz_phi``,
     ``dz_given_phi``, ``rmsd``, ``rmsd_fit``, ``neighbour_rmsd``, ``profiles``) plus ``warnings``
-    and ``notes``. ``settings``: ``tolerance``, ``phi_bins``, ``bootstrap``, … (``rims.defaults("stats")``)."""
+    and ``notes``, and ``summary`` (the pipeline's record of the stage: ``t_s``, ``final_com``, the
+    fits, the profile bin ``bin_mm``, …). ``settings``: ``tolerance``, ``phi_bins``, ``bootstrap``, … (``rims.defaults("stats")``)."""
     prof: Dict[str, Any] = {"kernel": kernel}
     if bin is not None:
         prof["bin"] = bin
@@ -279,6 +280,7 @@ def stats(tracks: pd.DataFrame, box: Sequence[float], bin: Optional[float] = Non
                 out[name[:-4]] = pd.read_csv(path) if os.path.getsize(path) > 0 else pd.DataFrame()
     out["warnings"] = report["warnings"]
     out["notes"] = report["notes"]
+    out["summary"] = report
     return out
 
 

@@ -584,12 +584,12 @@ fn stats(
         let b = bar(progress, positions.n_frames() as u64, "stats");
         let r = rims::stats::compute(&positions, &s, &b).map_err(fail)?;
         done(&b);
-        rims::stats::write_report(&folder, &r).map_err(fail)?;
-        Ok(serde_json::json!({
-            "warnings": r.warnings, "notes": r.notes, "segregation_time": r.segregation.t_s,
-            "bin_mm": s.profile().bin(), "bin_note": s.profile().bin_note(),
-        })
-        .to_string())
+        let files = rims::stats::write_report(&folder, &r).map_err(fail)?;
+        // The pipeline's record, and the bin the profiles used.
+        let mut summary = serde_json::to_value(r.summary(&files)).unwrap_or_default();
+        summary["bin_mm"] = s.profile().bin().into();
+        summary["bin_note"] = s.profile().bin_note().into();
+        Ok(summary.to_string())
     };
     interruptible(py, work)?.map_err(Failure::into_py)
 }

@@ -287,22 +287,8 @@ fn read_summary<T: for<'de> Deserialize<'de>>(dir: &Path, name: &str) -> Option<
     serde_json::from_slice(&std::fs::read(dir.join(format!("{name}.summary.json"))).ok()?).ok()
 }
 
-/// What the statistics stage found, kept for the report.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct StatsSummary {
-    pub t_s: Option<u32>,
-    pub tolerance: f64,
-    pub final_com: [Option<f64>; 2],
-    /// (species, τ cycles, z∞ mm) of the exponential fits of the centres of mass.
-    pub com_fits: Vec<(String, f64, f64)>,
-    /// (species, D₀ mm²/cycle, w² mm²/cycle²) of the σ(τ) fits.
-    pub rmsd_fits: Vec<(String, f64, f64)>,
-    pub displacements: usize,
-    pub files: Vec<String>,
-    pub warnings: Vec<String>,
-    #[serde(default)]
-    pub notes: Vec<String>,
-}
+/// What the statistics stage found, kept for the report: the library's one record.
+pub use crate::stats::StatsSummary;
 
 /// Run the pipeline `p`. `bar(stage, len)` makes each stage's progress bar.
 pub fn run(
@@ -488,21 +474,7 @@ pub fn run(
         let r = compute_stats(tracks, &p.stats, &b)?;
         b.finish_and_clear();
         let files = write_stats(&stats_dir, &r)?;
-        let summary = StatsSummary {
-            t_s: r.segregation.t_s,
-            tolerance: r.segregation.tolerance,
-            final_com: r.segregation.final_com,
-            com_fits: r.segregation.fits.iter().map(|f| (f.species.to_string(), f.tau, f.z_inf)).collect(),
-            rmsd_fits: r.rmsd_fit.iter().map(|f| (f.species.to_string(), f.d0, f.w2)).collect(),
-            displacements: r.displacements.len(),
-            files: files
-                .iter()
-                .filter_map(|f| f.file_name())
-                .map(|n| n.to_string_lossy().into_owned())
-                .collect(),
-            warnings: r.warnings.clone(),
-            notes: r.notes.clone(),
-        };
+        let summary = r.summary(&files);
         Ok((files, summary))
     })?;
     summary.stages.push((Stage::Stats, run));
