@@ -213,6 +213,10 @@ fn truncated_and_corrupt_png_slices() {
     fs::write(&paths[1], &sig_junk).unwrap();
     let msg = expect_err(&folder);
     assert!(msg.contains("slice_0001.png") && msg.contains("corrupt PNG"), "{msg}");
+    // The decoder's own error is kept as the source, and is what the message ends with.
+    let e = read_stack(&folder).unwrap_err();
+    let source = std::error::Error::source(&e).expect("the decoder's error");
+    assert!(msg.ends_with(&source.to_string()), "{msg}");
     fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -346,6 +346,13 @@ fn a_corrupt_cycle_is_skipped_or_fatal_as_the_pipeline_says() {
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(err.contains("cycle_001.tif") && err.contains("on_bad_cycle = \"fail\""), "{err}");
+    // The library's error keeps the stack's error as its source.
+    let p = rims::pipeline::config::Pipeline::load(&fail).unwrap();
+    let opts = rims::pipeline::RunOptions { out: p.out.clone(), force: true, shard: None, merge: Vec::new() };
+    let e = rims::pipeline::run(&p, &opts, &|_, _| indicatif::ProgressBar::hidden()).unwrap_err();
+    let source = std::error::Error::source(&e).expect("a source");
+    assert!(source.is::<rims::pipeline::CycleError>() && e.to_string().ends_with(&source.to_string()), "{e}");
+    assert!(std::error::Error::source(source).is_some_and(|s| s.is::<rims::io::stack::StackError>()));
 }
 
 #[test]

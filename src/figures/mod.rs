@@ -26,8 +26,8 @@ const FAMILY: &str = "sans-serif";
 pub enum FigureError {
     #[error("figure `{title}`: {problem}")]
     Data { title: String, problem: String },
-    #[error("figure `{title}`: drawing failed: {message}")]
-    Draw { title: String, message: String },
+    #[error("figure `{title}`: drawing failed: {source}")]
+    Draw { title: String, source: Box<dyn std::error::Error + Send + Sync> },
     #[error("figure `{title}`: PNG encoding failed: {source}")]
     Encode { title: String, source: image::ImageError },
     #[error("{}: cannot write figure: {source}", path.display())]
@@ -56,8 +56,9 @@ fn tick(v: &f64) -> String {
     if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.').to_string() } else { s }
 }
 
-fn draw_err(title: &str) -> impl Fn(String) -> FigureError + '_ {
-    move |message| FigureError::Draw { title: title.to_string(), message }
+/// Plotters' errors are generic over the drawing backend: boxed.
+fn draw_err<E: std::error::Error + Send + Sync + 'static>(title: &str) -> impl Fn(E) -> FigureError + '_ {
+    move |e| FigureError::Draw { title: title.to_string(), source: Box::new(e) }
 }
 
 /// Render with `draw` into an RGB buffer of `size` pixels and encode it as PNG.
@@ -77,9 +78,9 @@ fn render_png(
     let mut buf = vec![255u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| draw_err(title)(e.to_string()))?;
+        root.fill(&WHITE).map_err(draw_err(title))?;
         draw(&root)?;
-        root.present().map_err(|e| draw_err(title)(e.to_string()))?;
+        root.present().map_err(draw_err(title))?;
     }
     let mut png = Vec::new();
     image::ImageEncoder::write_image(
@@ -253,7 +254,7 @@ impl Heatmap {
             .y_label_area_size(64)
             .right_y_label_area_size(if self.y_secondary.is_some() { 64 } else { 0 })
             .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(|x| e(x.to_string()))?
+            .map_err(&e)?
             .set_secondary_coord(x0..x1, {
                 let f = self.y_secondary.as_ref().map_or(1.0, |s| s.0);
                 (y0 * f)..(y1 * f)
@@ -268,7 +269,7 @@ impl Heatmap {
             .label_style((FAMILY, 15))
             .axis_desc_style((FAMILY, 18))
             .draw()
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(&e)?;
         if let Some((_, label)) = &self.y_secondary {
             chart
                 .configure_secondary_axes()
@@ -277,7 +278,7 @@ impl Heatmap {
                 .label_style((FAMILY, 15))
                 .axis_desc_style((FAMILY, 18))
                 .draw()
-                .map_err(|x| e(x.to_string()))?;
+                .map_err(&e)?;
         }
         let (lo, hi) = self.range;
         let grey = RGBColor(200, 200, 200);
@@ -287,7 +288,7 @@ impl Heatmap {
                 Rectangle::new([(xe[0], y - hy), (xe[1], y + hy)], colour.filled())
             })
         });
-        chart.draw_series(cells).map_err(|x| e(x.to_string()))?;
+        chart.draw_series(cells).map_err(&e)?;
         let mut labelled = false;
         for s in &self.overlay {
             let usable = |p: &[f64; 2]| p[0].is_finite() && p[1].is_finite();
@@ -301,7 +302,7 @@ impl Heatmap {
                 .border_style(RGBColor(160, 160, 160))
                 .label_font((FAMILY, 15))
                 .draw()
-                .map_err(|x| e(x.to_string()))?;
+                .map_err(&e)?;
         }
         // Colour bar.
         let mut cb = ChartBuilder::on(&bar)
@@ -311,7 +312,7 @@ impl Heatmap {
             .margin_right(12)
             .y_label_area_size(70)
             .build_cartesian_2d(0.0..1.0, lo..hi)
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(&e)?;
         cb.configure_mesh()
             .disable_mesh()
             .disable_x_axis()
@@ -320,14 +321,14 @@ impl Heatmap {
             .label_style((FAMILY, 15))
             .axis_desc_style((FAMILY, 17))
             .draw()
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(&e)?;
         let n = 200;
         cb.draw_series((0..n).map(|i| {
             let a = lo + (hi - lo) * i as f64 / n as f64;
             let b = lo + (hi - lo) * (i + 1) as f64 / n as f64;
             Rectangle::new([(0.0, a), (1.0, b)], viridis((i as f64 + 0.5) / n as f64).filled())
         }))
-        .map_err(|x| e(x.to_string()))?;
+        .map_err(&e)?;
         Ok(())
     }
 }
@@ -540,7 +541,7 @@ impl LineChart {
             .x_label_area_size(50)
             .y_label_area_size(72)
             .build_cartesian_2d(xr, yr)
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(&e)?;
         chart
             .configure_mesh()
             .light_line_style(RGBColor(235, 235, 235))
@@ -556,7 +557,7 @@ impl LineChart {
             .label_style((FAMILY, 15))
             .axis_desc_style((FAMILY, 18))
             .draw()
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(&e)?;
         let mut labelled = false;
         for s in &self.series {
             labelled |= draw_one_series(&mut chart, s, &|p| self.usable(p), self.log_y, &e)?;
@@ -584,13 +585,10 @@ impl LineChart {
                         plotters::style::text_anchor::VPos::Bottom,
                     ),
                 );
-                chart
-                    .draw_series(std::iter::once(Text::new(sl.label.clone(), at, style)))
-                    .map_err(|x| e(x.to_string()))?;
+                chart.draw_series(std::iter::once(Text::new(sl.label.clone(), at, style))).map_err(&e)?;
             }
-            let anno = chart
-                .draw_series(DashedLineSeries::new(line, 4, 4, grey.stroke_width(1)))
-                .map_err(|x| e(x.to_string()))?;
+            let anno =
+                chart.draw_series(DashedLineSeries::new(line, 4, 4, grey.stroke_width(1))).map_err(&e)?;
             if !sl.label.is_empty() {
                 labelled = true;
                 anno.label(&sl.label).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], grey));
@@ -604,7 +602,7 @@ impl LineChart {
                 .border_style(RGBColor(160, 160, 160))
                 .label_font((FAMILY, 15))
                 .draw()
-                .map_err(|x| e(x.to_string()))?;
+                .map_err(&e)?;
         }
         Ok(())
     }
@@ -617,7 +615,7 @@ fn draw_one_series<'a, 'b: 'a, XC, YC>(
     s: &Series,
     usable: &dyn Fn(&[f64; 2]) -> bool,
     log_y: bool,
-    e: &dyn Fn(String) -> FigureError,
+    e: &dyn Fn(DrawingAreaErrorKind<<BitMapBackend<'b> as DrawingBackend>::ErrorType>) -> FigureError,
 ) -> Result<bool, FigureError>
 where
     XC: Ranged<ValueType = f64>,
@@ -640,13 +638,13 @@ where
         let stroke = c.stroke_width(1);
         chart
             .draw_series(ends.iter().map(|&(x, lo, hi)| PathElement::new(vec![(x, lo), (x, hi)], stroke)))
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(&e)?;
         let caps = ends.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)]);
         chart
             .draw_series(
                 caps.map(|at| EmptyElement::at(at) + PathElement::new(vec![(-4, 0), (4, 0)], stroke)),
             )
-            .map_err(|x| e(x.to_string()))?;
+            .map_err(&e)?;
     }
     let style = c.stroke_width(2);
     let anno: &mut plotters::chart::SeriesAnno<'a, BitMapBackend<'b>> = match s.mark {
@@ -654,11 +652,11 @@ where
         Mark::Dashed => chart.draw_series(DashedLineSeries::new(pts.clone(), 10, 6, style)),
         Mark::Points => chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled()))),
         Mark::LinePoints => {
-            chart.draw_series(LineSeries::new(pts.clone(), style)).map_err(|x| e(x.to_string()))?;
+            chart.draw_series(LineSeries::new(pts.clone(), style)).map_err(&e)?;
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
         }
     }
-    .map_err(|x| e(x.to_string()))?;
+    .map_err(&e)?;
     if !s.label.is_empty() {
         let mark = s.mark;
         anno.label(&s.label).legend(move |(x, y)| -> DynElement<BitMapBackend, (i32, i32)> {

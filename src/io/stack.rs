@@ -82,6 +82,23 @@ pub enum StackError {
     Truncated { path: PathBuf, format: &'static str, page: Option<usize>, detail: String },
     #[error("{}{}: corrupt {format} file: {detail}", path.display(), page_note(*page))]
     Corrupt { path: PathBuf, format: &'static str, page: Option<usize>, detail: String },
+    /// [`StackError::Corrupt`] with the decoder's own error (TIFF, PNG, or pixels that do not fill
+    /// the stack's shape).
+    #[error("{}{}: corrupt {format} file: {source}", path.display(), page_note(*page))]
+    Undecodable {
+        path: PathBuf,
+        format: &'static str,
+        page: Option<usize>,
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// [`StackError::Truncated`] as the decoder reported it.
+    #[error("{}{}: truncated {format} file: {source}", path.display(), page_note(*page))]
+    EndsEarly {
+        path: PathBuf,
+        format: &'static str,
+        page: Option<usize>,
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error(
         "{}{}: slice is {}×{} pixels but the first slice ({}) is {}×{}: all slices of a stack must have the same size",
         path.display(), page_note(*page), found.0, found.1, reference.display(), expected.0, expected.1
@@ -105,6 +122,12 @@ pub enum StackError {
         path.display(), page_note(*page)
     )]
     UnsupportedDepth { path: PathBuf, page: Option<usize>, detail: String },
+    /// [`StackError::UnsupportedDepth`] as the TIFF decoder reported it.
+    #[error(
+        "{}{}: unsupported bit depth ({source}): only 8- or 16-bit unsigned greyscale is supported",
+        path.display(), page_note(*page)
+    )]
+    UnsupportedTiff { path: PathBuf, page: Option<usize>, source: tiff::TiffUnsupportedError },
     #[error("{}: a slice file must hold one page, found more", path.display())]
     MultiPageSlice { path: PathBuf },
     #[error(
@@ -399,10 +422,8 @@ fn tiff_error(path: &Path, page: Option<usize>, e: tiff::TiffError) -> StackErro
             }
         }
         tiff::TiffError::IoError(source) => StackError::Read { path, source },
-        tiff::TiffError::UnsupportedError(u) => {
-            StackError::UnsupportedDepth { path, page, detail: u.to_string() }
-        }
-        other => StackError::Corrupt { path, format: "TIFF", page, detail: other.to_string() },
+        tiff::TiffError::UnsupportedError(source) => StackError::UnsupportedTiff { path, page, source },
+        other => StackError::Undecodable { path, format: "TIFF", page, source: Box::new(other) },
     }
 }
 
@@ -701,11 +722,11 @@ fn read_multipage_tiff(path: &Path, opts: &ReadOptions) -> Result<Stack, StackEr
         }
     }
     let shape = (data.len() / page_len.max(1), first.height as usize, first.width as usize);
-    let data = Array3::from_shape_vec(shape, data).map_err(|e| StackError::Corrupt {
+    let data = Array3::from_shape_vec(shape, data).map_err(|e| StackError::Undecodable {
         path: path.to_path_buf(),
         format: "TIFF",
         page: None,
-        detail: e.to_string(),
+        source: Box::new(e),
     })?;
     Ok(Stack {
         data,
@@ -724,23 +745,23 @@ fn png_error(path: &Path, e: image::ImageError) -> StackError {
             StackError::Truncated { path, format: "PNG", page: None, detail: "the file ends early".into() }
         }
         image::ImageError::IoError(source) => StackError::Read { path, source },
-        _ if text.contains("EOF") || text.contains("end of") || text.contains("truncated") => {
-            StackError::Truncated { path, format: "PNG", page: None, detail: text }
+        e if text.contains("EOF") || text.contains("end of") || text.contains("truncated") => {
+            StackError::EndsEarly { path, format: "PNG", page: None, source: Box::new(e) }
         }
-        _ => StackError::Corrupt { path, format: "PNG", page: None, detail: text },
+        e => StackError::Undecodable { path, format: "PNG", page: None, source: Box::new(e) },
     }
 }
 
 fn png_info(path: &Path) -> Result<(SliceInfo, Option<VoxelSize>), StackError> {
     let file = File::open(path).map_err(|e| open_error(path, e))?;
     let reader = png::Decoder::new(BufReader::new(file)).read_info().map_err(|e| {
-        let text = e.to_string();
+        let path = path.to_path_buf();
         match e {
-            png::DecodingError::IoError(source) if source.kind() == io::ErrorKind::UnexpectedEof => {
-                StackError::Truncated { path: path.to_path_buf(), format: "PNG", page: None, detail: text }
+            png::DecodingError::IoError(ref source) if source.kind() == io::ErrorKind::UnexpectedEof => {
+                StackError::EndsEarly { path, format: "PNG", page: None, source: Box::new(e) }
             }
-            png::DecodingError::IoError(source) => StackError::Read { path: path.to_path_buf(), source },
-            _ => StackError::Corrupt { path: path.to_path_buf(), format: "PNG", page: None, detail: text },
+            png::DecodingError::IoError(source) => StackError::Read { path, source },
+            e => StackError::Undecodable { path, format: "PNG", page: None, source: Box::new(e) },
         }
     })?;
     let info = reader.info();
@@ -890,11 +911,11 @@ fn read_slice_folder(dir: &Path, opts: &ReadOptions) -> Result<Stack, StackError
     // Report the first bad slice in file order, whichever thread found it.
     results.into_iter().collect::<Result<Vec<()>, _>>()?;
     let shape = (files.len(), first.height as usize, first.width as usize);
-    let data = Array3::from_shape_vec(shape, data).map_err(|e| StackError::Corrupt {
+    let data = Array3::from_shape_vec(shape, data).map_err(|e| StackError::Undecodable {
         path: dir.to_path_buf(),
         format: first_format_name(&files[0]),
         page: None,
-        detail: e.to_string(),
+        source: Box::new(e),
     })?;
     Ok(Stack {
         data,
@@ -931,11 +952,11 @@ pub fn read_stack_with(path: &Path, opts: &ReadOptions) -> Result<Stack, StackEr
             let mut data = vec![0.0f32; len];
             decode_png(path, &mut data)?;
             let data = Array3::from_shape_vec((1, info.height as usize, info.width as usize), data).map_err(
-                |e| StackError::Corrupt {
+                |e| StackError::Undecodable {
                     path: path.to_path_buf(),
                     format: "PNG",
                     page: None,
-                    detail: e.to_string(),
+                    source: Box::new(e),
                 },
             )?;
             Ok(Stack { data, depth: info.depth, voxel, voxel_from: voxel.map(|_| "rims"), channel: None })

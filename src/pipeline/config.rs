@@ -4,13 +4,13 @@
 //! (`pipelines/x.toml: locate.max_chi2: must be > 0`).
 
 use crate::fields::{ProfileParams, ProfileSettings};
-use crate::geometry::{BoxMm, VoxelSize};
+use crate::geometry::{BoxMm, GeometryError, VoxelSize};
 use crate::io::stack::ReadOptions;
 use crate::link::{LinkParams, LinkSettings};
 use crate::locate::LocateSettings;
 use crate::preprocess::PreprocessSettings;
 use crate::settings::Invalid;
-use crate::stats::{StatsParams, StatsSettings};
+use crate::stats::{StatsError, StatsParams, StatsSettings};
 use crate::synth::demo::DemoParams;
 use crate::theory::fit::{FitParams, FitSettings};
 use serde::{Deserialize, Serialize};
@@ -25,6 +25,10 @@ pub enum ConfigError {
     Parse { file: PathBuf, line: usize, column: usize, message: String },
     #[error("{}: {key}: {problem}", file.display())]
     Invalid { file: PathBuf, key: String, problem: String },
+    #[error("{}: {key}: {source}", file.display())]
+    Geometry { file: PathBuf, key: &'static str, source: GeometryError },
+    #[error("{}: stats: {source}", file.display())]
+    Stats { file: PathBuf, source: StatsError },
 }
 
 /// What to do with a cycle whose stack is missing, unreadable or unusable.
@@ -200,6 +204,9 @@ impl Checker<'_> {
     fn bad(&self, key: &str, problem: impl Into<String>) -> ConfigError {
         ConfigError::Invalid { file: self.file.to_path_buf(), key: key.to_string(), problem: problem.into() }
     }
+    fn geometry(&self, key: &'static str) -> impl FnOnce(GeometryError) -> ConfigError + '_ {
+        move |source| ConfigError::Geometry { file: self.file.to_path_buf(), key, source }
+    }
     fn positive(&self, key: &str, v: f64) -> Result<f64, ConfigError> {
         crate::settings::positive(key, v).map_err(|e| self.invalid("", e))
     }
@@ -282,7 +289,7 @@ impl Pipeline {
                 {
                     c.positive(k, v)?;
                 }
-                Some(VoxelSize::new(dx, dy, dz).map_err(|e| c.bad("geometry.voxel", e.to_string()))?)
+                Some(VoxelSize::new(dx, dy, dz).map_err(c.geometry("geometry.voxel"))?)
             }
             None => None,
         };
@@ -294,8 +301,7 @@ impl Pipeline {
                 return Err(c.bad(&format!("geometry.origin[{n}]"), format!("must be ≥ 0 mm (got {v})")));
             }
         }
-        let box_mm = BoxMm::new(g.box_mm[0], g.box_mm[1], g.box_mm[2])
-            .map_err(|e| c.bad("geometry.box", e.to_string()))?;
+        let box_mm = BoxMm::new(g.box_mm[0], g.box_mm[1], g.box_mm[2]).map_err(c.geometry("geometry.box"))?;
         let [ds, dl] = g.diameters;
         c.positive("geometry.diameters[0]", ds)?;
         c.positive("geometry.diameters[1]", dl)?;
@@ -321,8 +327,8 @@ impl Pipeline {
         let link = raw.link.clone().validate().map_err(|e| c.invalid("link", e))?;
         let profiles = raw.profiles.resolve(box_mm, ds).map_err(|e| c.invalid("profiles", e))?;
         let stats = StatsSettings::new(profiles, raw.stats).map_err(|e| match e {
-            crate::stats::StatsError::Invalid(e) => c.invalid("stats", e),
-            other => c.bad("stats", other.to_string()),
+            StatsError::Invalid(e) => c.invalid("stats", e),
+            source => ConfigError::Stats { file: file.to_path_buf(), source },
         })?;
         let fit = raw.fit.clone().for_diameters(g.diameters).validate().map_err(|e| c.invalid("fit", e))?;
         c.positive("checks.min_cnr", raw.checks.min_cnr)?;

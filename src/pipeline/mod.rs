@@ -100,8 +100,8 @@ pub enum PipelineError {
     Render(#[source] StackError),
     #[error("{}: no cycle in the experiment{}", dir.display(), if *range { " within input.first..input.last" } else { "" })]
     NoCycles { dir: PathBuf, range: bool },
-    #[error("{}: bad cycle {cycle} (on_bad_cycle = \"fail\"): {reason}", path.display())]
-    BadCycle { path: PathBuf, cycle: u64, reason: String },
+    #[error("{}: bad cycle {cycle} (on_bad_cycle = \"fail\"): {source}", path.display())]
+    BadCycle { path: PathBuf, cycle: u64, source: CycleError },
     #[error("no cycle could be located: {count} bad cycles, the first {}: {reason}", path.display())]
     AllBad { count: usize, path: PathBuf, reason: String },
     #[error("{}: locate settings do not suit the stacks", path.display())]
@@ -124,6 +124,22 @@ pub enum PipelineError {
     Series(#[from] crate::synth::tracks::SeriesError),
     #[error(transparent)]
     Figure(#[from] crate::figures::FigureError),
+}
+
+/// Why one cycle cannot be used; its text is the cycle's `reason` in the run's records. Not
+/// `transparent`: the stack's error stays in the chain, where the Python bindings look for an I/O
+/// cause.
+#[derive(Debug, thiserror::Error)]
+pub enum CycleError {
+    #[error("no stack for cycle {0} (a gap in the numbering)")]
+    Gap(u64),
+    #[error("{0}")]
+    Read(#[from] StackError),
+    /// The crop (`geometry.origin`, `geometry.box`) does not fit the stack.
+    #[error("{0}")]
+    Crop(String),
+    #[error("{0}")]
+    Locate(#[from] LocateError),
 }
 
 pub(crate) fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError + '_ {
@@ -255,7 +271,7 @@ fn list_input(p: &Pipeline, folder: &Path) -> Result<(Vec<CyclePath>, Vec<BadCyc
         .map(|cycle| BadCycle {
             cycle,
             path: folder.to_path_buf(),
-            reason: format!("no stack for cycle {cycle} (a gap in the numbering)"),
+            reason: CycleError::Gap(cycle).to_string(),
         })
         .collect();
     Ok((cycles, gaps))
@@ -360,7 +376,7 @@ pub fn run(
         return Err(PipelineError::BadCycle {
             path: g.path.clone(),
             cycle: g.cycle,
-            reason: g.reason.clone(),
+            source: CycleError::Gap(g.cycle),
         });
     }
 

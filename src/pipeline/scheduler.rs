@@ -36,14 +36,13 @@ pub(super) fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, Pipel
 }
 
 pub(super) enum Failure {
-    Bad(String),
+    Bad(CycleError),
     Fatal(PipelineError),
 }
 
 pub(super) fn read_cycle(job: &Job, p: &Pipeline) -> Result<Volume, Failure> {
-    let volume =
-        read_volume_with(&job.cycle.path, p.voxel, &p.read).map_err(|e| Failure::Bad(e.to_string()))?;
-    orient_and_crop(volume, p).map_err(Failure::Bad)
+    let volume = read_volume_with(&job.cycle.path, p.voxel, &p.read).map_err(|e| Failure::Bad(e.into()))?;
+    orient_and_crop(volume, p).map_err(|e| Failure::Bad(CycleError::Crop(e)))
 }
 
 pub(super) fn locate_one(
@@ -55,7 +54,7 @@ pub(super) fn locate_one(
     let result = match locator.locate(volume, &ProgressBar::hidden()) {
         Ok(r) => r,
         Err(e @ (LocateError::GridMismatch { .. } | LocateError::Preprocess(_))) => {
-            return Err(Failure::Bad(e.to_string()));
+            return Err(Failure::Bad(e.into()));
         }
         Err(source) => {
             return Err(Failure::Fatal(PipelineError::Locate { path: job.cycle.path.clone(), source }));
@@ -99,12 +98,11 @@ pub(super) struct Located {
     pub(super) bytes_per_cycle: f64,
 }
 
-pub(super) fn bad_cycle(p: &Pipeline, job: &Job, reason: String) -> Result<BadCycle, PipelineError> {
+pub(super) fn bad_cycle(p: &Pipeline, job: &Job, source: CycleError) -> Result<BadCycle, PipelineError> {
+    let (cycle, path) = (job.cycle.cycle, job.cycle.path.clone());
     match p.raw.on_bad_cycle {
-        OnBadCycle::Skip => Ok(BadCycle { cycle: job.cycle.cycle, path: job.cycle.path.clone(), reason }),
-        OnBadCycle::Fail => {
-            Err(PipelineError::BadCycle { path: job.cycle.path.clone(), cycle: job.cycle.cycle, reason })
-        }
+        OnBadCycle::Skip => Ok(BadCycle { cycle, path, reason: source.to_string() }),
+        OnBadCycle::Fail => Err(PipelineError::BadCycle { path, cycle, source }),
     }
 }
 

@@ -69,8 +69,16 @@ pub fn merge_cycles(from: &Path, into: &Path, cycles: &[(u64, String)]) -> std::
     Ok(copied)
 }
 
-fn with_path(e: std::io::Error, p: &Path) -> std::io::Error {
-    std::io::Error::new(e.kind(), format!("{}: {e}", p.display()))
+/// An I/O error naming its file, its kind and cause kept.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {source}", path.display())]
+struct AtPath {
+    path: PathBuf,
+    source: std::io::Error,
+}
+
+fn with_path(source: std::io::Error, p: &Path) -> std::io::Error {
+    std::io::Error::new(source.kind(), AtPath { path: p.to_path_buf(), source })
 }
 
 /// The locate cache folder of an output folder.

@@ -17,7 +17,7 @@ use crate::stats::compute as compute_stats;
 use crate::synth::series::make_series;
 use crate::table::{Positions, Profiles};
 use crate::theory::fit::fit_profiles;
-use crate::theory::{Flux, FluxKind, Initial, SolveParams, solve};
+use crate::theory::{Flux, FluxError, FluxKind, Initial, SolveParams, solve};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -320,9 +320,9 @@ pub fn figures(
     Ok((outputs, figs))
 }
 
-fn model_flux(p: &Pipeline, m: &ModelSummary) -> Result<Flux, String> {
+fn model_flux(p: &Pipeline, m: &ModelSummary) -> Result<Flux, FluxError> {
     let kind = if m.model == "cubic" { FluxKind::Cubic } else { FluxKind::Quadratic };
-    Flux::new(kind, m.kappa.unwrap_or(0.0), p.fit.params().normalisation).map_err(|e| e.to_string())
+    Flux::new(kind, m.kappa.unwrap_or(0.0), p.fit.params().normalisation)
 }
 
 /// The chosen model solved from the measured first profile over the measured cycles, on the same
@@ -332,7 +332,7 @@ fn fitted_heatmap(
     profiles: &Profiles,
     fit: &FitSummary,
     m: &ModelSummary,
-) -> Result<Heatmap, String> {
+) -> Result<Heatmap, Box<dyn std::error::Error + Send + Sync>> {
     let mut frames = profiles.frames();
     let (first, rows) = frames.next().ok_or("no profiles")?;
     let last = profiles.frames().last().map_or(first, |(f, _)| f);
@@ -343,7 +343,7 @@ fn fitted_heatmap(
     let mut sp = SolveParams::new(flux, m.sr, m.dr, height_hat, 0.0, last - first);
     sp.cells = initial.len() * 4;
     sp.initial = Initial::Profile(initial);
-    let settings = sp.validate().map_err(|e| e.to_string())?;
+    let settings = sp.validate()?;
     let sol = solve(&settings, &ProgressBar::hidden());
     let title = format!(
         "{}: fitted {} model, S_r = {}, S_r/D_r = {}",

@@ -51,11 +51,7 @@ pub fn zone_drift(
     let flux = series.flux_function()?;
     let amplitude = series.amplitude(bx);
     let ps = ProfileSettings::new(bx, 0.25 * series.phi_width, Kernel::Gaussian { width: series.phi_width })
-        .map_err(|e| SynthError::Invalid {
-            name: "phi_width",
-            value: series.phi_width.to_string(),
-            why: e.to_string(),
-        })?;
+        .map_err(|source| SynthError::Profile { name: "phi_width", value: series.phi_width, source })?;
     let frames: Vec<(u32, &[Particle])> = truth.frames().collect();
     let (mut sum, mut imposed, mut steps) = ([0.0; 2], [0.0; 2], [0usize; 2]);
     for w in frames.windows(2) {

@@ -48,9 +48,29 @@ pub enum SynthError {
          solid fraction {fraction:.3}; lower the fraction or enlarge the box"
     )]
     Overlap { worst: f64, tol: f64, fraction: f64 },
+    /// A flux the series settings ask for that cannot be made.
+    #[error("kappa = {kappa}: {source}")]
+    Flux { kappa: f64, source: crate::theory::FluxError },
+    /// Profile settings (the φ kernel of width `value`) that cannot be made.
+    #[error("{name} = {value}: {source}")]
+    Profile { name: &'static str, value: f64, source: crate::fields::FieldError },
+    #[error("series step: {source}")]
+    Step { source: tracks::SeriesError },
+    #[error("series solver: {source}")]
+    Solver { source: crate::theory::SolveError },
     #[error("scene file: {0}")]
     SceneFile(String),
+    #[error("scene file: {0}")]
+    SceneToml(#[from] TomlError),
+    #[error("scene file: cannot write the {what} as TOML: {source}")]
+    WriteToml { what: &'static str, source: toml::ser::Error },
 }
+
+/// A TOML parse error on one line, as every error is printed: toml's own text is a multi-line
+/// excerpt of the file. Not its source, so that the chain does not print it again in full.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}", .0.to_string().trim().replace('\n', " "))]
+pub struct TomlError(pub toml::de::Error);
 
 /// Everything that defines a scene, so it can be made again exactly (`OUT/scene.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -141,7 +161,7 @@ pub fn scene_toml(settings: &SceneSettings, report: &PackReport) -> Result<Strin
     struct Report<'a> {
         report: &'a PackReport,
     }
-    let text = |e: toml::ser::Error| SynthError::SceneFile(format!("cannot write the settings as TOML: {e}"));
+    let text = |source| SynthError::WriteToml { what: "settings", source };
     let head = toml::to_string(settings).map_err(text)?;
     let tail = toml::to_string(&Report { report }).map_err(text)?;
     Ok(format!("# rims synthetic scene: re-render with `rims render OUT --scene scene.toml`\n{head}\n{tail}"))
@@ -149,7 +169,7 @@ pub fn scene_toml(settings: &SceneSettings, report: &PackReport) -> Result<Strin
 
 /// Read the settings back from the text of a `scene.toml` (its `[report]` table is skipped).
 pub fn parse_scene_toml(text: &str) -> Result<SceneSettings, SynthError> {
-    let bad = |e: toml::de::Error| SynthError::SceneFile(e.to_string().trim().replace('\n', " "));
+    let bad = |e| SynthError::SceneToml(TomlError(e));
     let mut table: toml::Table = toml::from_str(text).map_err(bad)?;
     table.remove("report");
     let settings: SceneSettings = table.try_into().map_err(bad)?;

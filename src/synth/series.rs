@@ -14,7 +14,9 @@
 //! (spheres leave and enter) is rendered as a sub-box; detection misses are rows dropped from
 //! located positions ([`drop_detections`]), the truth keeps them.
 
-use super::{RelaxOptions, RelaxStats, SceneSettings, Sphere, SynthError, pack, relax, render, scene_grid};
+use super::{
+    RelaxOptions, RelaxStats, SceneSettings, Sphere, SynthError, TomlError, pack, relax, render, scene_grid,
+};
 use crate::fields::{Kernel, ProfileSettings, frame_profile};
 use crate::geometry::{BoxMm, Grid};
 use crate::synth::tracks::{SeriesSpec, evolve};
@@ -188,11 +190,8 @@ impl SeriesSettings {
 
     /// The flux function these settings ask for.
     pub fn flux_function(&self) -> Result<Flux, SynthError> {
-        Flux::new(self.flux, self.kappa, self.normalisation).map_err(|e| SynthError::Invalid {
-            name: "kappa",
-            value: self.kappa.to_string(),
-            why: e.to_string(),
-        })
+        Flux::new(self.flux, self.kappa, self.normalisation)
+            .map_err(|source| SynthError::Flux { kappa: self.kappa, source })
     }
 
     /// Displacement amplitude A = LZ · tan θ_max (mm) in the box `bx`.
@@ -389,7 +388,7 @@ impl Experiment {
 
 /// Read the `[series]` table of a `series.toml` back.
 pub fn parse_series_toml(text: &str) -> Result<SeriesSettings, SynthError> {
-    let bad = |e: toml::de::Error| SynthError::SceneFile(e.to_string().trim().replace('\n', " "));
+    let bad = |e| SynthError::SceneToml(TomlError(e));
     let mut table: toml::Table = toml::from_str(text).map_err(bad)?;
     let series = table
         .remove("series")
@@ -455,11 +454,7 @@ fn local_cycles(
     let bx = scene.packing.box_mm;
     let profile_settings =
         ProfileSettings::new(bx, 0.25 * series.phi_width, Kernel::Gaussian { width: series.phi_width })
-            .map_err(|e| SynthError::Invalid {
-                name: "phi_width",
-                value: series.phi_width.to_string(),
-                why: e.to_string(),
-            })?;
+            .map_err(|source| SynthError::Profile { name: "phi_width", value: series.phi_width, source })?;
     let opts =
         RelaxOptions::isotropic(scene.packing.overlap_tol * scene.packing.d_small, series.relax_sweeps);
     let step = SeriesSpec {
@@ -480,11 +475,7 @@ fn local_cycles(
         let profile = frame_profile(c - 1, &particles, &profile_settings);
         // Random step from the position-level generator: its frame 1.
         let spec = SeriesSpec { seed: scene.seed ^ (0xA5A5_0000_0000 + u64::from(c)), ..step.clone() };
-        let moved = evolve(&particles, &spec).map_err(|e| SynthError::Invalid {
-            name: "series step",
-            value: String::new(),
-            why: e.to_string(),
-        })?;
+        let moved = evolve(&particles, &spec).map_err(|source| SynthError::Step { source })?;
         // Drift from the local φ of the positions before the step; no solids there: no drift.
         let mut dz: Vec<f64> = spheres
             .iter()
@@ -523,7 +514,6 @@ fn continuum_cycles(
 ) -> Result<Cycles, SynthError> {
     let bx = scene.packing.box_mm;
     let h = bx.lz();
-    let invalid = |name: &'static str, e: String| SynthError::Invalid { name, value: String::new(), why: e };
     // Cells a quarter of a small diameter high resolve the packing's initial interface.
     let cells = ((h / (0.25 * scene.packing.d_small)).ceil() as usize).clamp(50, 4000);
     let mean_phi = scene.packing.phi.unwrap_or(0.5);
@@ -541,7 +531,7 @@ fn continuum_cycles(
     // spheres' profiles showed no trend beyond their seed-to-seed scatter between 1/200 and 1/5 of
     // a cycle).
     p.max_dt = Some(0.05);
-    let settings = p.validate().map_err(|e| invalid("series solver", e.to_string()))?;
+    let settings = p.validate().map_err(|source| SynthError::Solver { source })?;
     let mut stepper = Stepper::new(&settings);
     let dt = stepper.dt();
     let substeps = (1.0 / dt).round() as usize;
@@ -779,8 +769,8 @@ pub fn series_toml(
         relax_unconverged_cycles: exp.relax.iter().filter(|r| !r.converged).count(),
     };
     let file = File { scene, series, derived, report: &exp.pack };
-    let text = toml::to_string(&file)
-        .map_err(|e| SynthError::SceneFile(format!("cannot write the series settings as TOML: {e}")))?;
+    let text =
+        toml::to_string(&file).map_err(|source| SynthError::WriteToml { what: "series settings", source })?;
     Ok(format!("# rims synthetic series: `rims render OUT --cycles N` with these parameters\n{text}"))
 }
 

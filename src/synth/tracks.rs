@@ -21,7 +21,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SeriesError {
     #[error("series parameter `{name}`: {problem} (got {value})")]
     Bad { name: &'static str, value: f64, problem: &'static str },
