@@ -136,6 +136,10 @@ impl std::str::FromStr for Drive {
     }
 }
 
+/// Largest substeps × cells of one cycle's continuum snapshots under [`Drive::Continuum`]
+/// (8 bytes each: 256 MiB).
+const MAX_SUBSTEP_CELLS: usize = 32 << 20;
+
 /// Weight of the vertical component of the relaxation pushes under [`Drive::Continuum`].
 const CONTINUUM_VERTICAL_PUSH: f64 = 0.1;
 
@@ -252,6 +256,32 @@ impl SeriesSettings {
             return bad("shear", self.shear, "must be a finite number");
         }
         let bx = scene.packing.box_mm;
+        // A series whose spheres would cross the box within a cycle has no packing that can follow
+        // it (and its continuum would need millions of substeps per cycle): say so, not render
+        // other kinematics (or run out of memory).
+        let drift = self.sr * self.amplitude(bx);
+        if drift > bx.lz() {
+            return bad(
+                "S_r",
+                self.sr,
+                &format!(
+                    "moves the spheres up to S_r · A = {drift:.4} mm per cycle (A = LZ tan θ_max = {:.3} mm), more \
+                     than the box height {} mm: no packing can follow; lower S_r or θ_max",
+                    self.amplitude(bx),
+                    bx.lz()
+                ),
+            );
+        }
+        if self.rms_step > bx.lz() {
+            return bad(
+                "rms_step",
+                self.rms_step,
+                &format!(
+                    "a diffusive step larger than the box height {} mm cannot be followed by a packing",
+                    bx.lz()
+                ),
+            );
+        }
         if !(self.phi_width.is_finite() && self.phi_width > 0.0 && self.phi_width < bx.lz()) {
             return bad(
                 "phi_width",
@@ -548,6 +578,18 @@ fn continuum_cycles(
     let mut stepper = Stepper::new(&settings);
     let dt = stepper.dt();
     let substeps = (1.0 / dt).round() as usize;
+    // Each cycle keeps the continuum at every substep (`snaps`); the checks in `validate` keep
+    // this small for any series a packing can follow, this catches what they do not foresee.
+    if substeps.saturating_mul(cells) > MAX_SUBSTEP_CELLS {
+        return Err(SynthError::Invalid {
+            name: "S_r, rms_step",
+            value: String::new(),
+            why: format!(
+                "the continuum drive needs {substeps} substeps per cycle (time step {dt:.2e} cycle) of {cells} \
+                 cells: the drift or the steps are too fast for the spheres to follow; lower --sr or --rms-step"
+            ),
+        });
+    }
     let opts = RelaxOptions {
         vertical: CONTINUUM_VERTICAL_PUSH,
         ..RelaxOptions::isotropic(scene.packing.overlap_tol * scene.packing.d_small, series.relax_sweeps)
@@ -927,6 +969,9 @@ mod tests {
             (SeriesSettings { theta_max_deg: 90.0, ..SeriesSettings::new(2) }, "theta_max"),
             (SeriesSettings { rms_step: f64::NAN, ..SeriesSettings::new(2) }, "rms_step"),
             (SeriesSettings { fov_margin: Some(5.0), ..SeriesSettings::new(2) }, "fov_margin"),
+            // Faster than any packing can follow (this once ran out of memory in the continuum).
+            (SeriesSettings { sr: 1e9, ..SeriesSettings::new(2) }, "no packing can follow"),
+            (SeriesSettings { rms_step: 1e6, ..SeriesSettings::new(2) }, "rms_step"),
         ];
         for (s, name) in cases {
             let e = s.validate(&sc).unwrap_err().to_string();
