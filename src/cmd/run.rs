@@ -76,11 +76,14 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
         s.bad.len()
     ));
     if !s.located.is_empty() {
+        let t = secs(Stage::Locate);
         g.say(format!(
-            "locate: {:.2} s for {} cycles ({:.2} s/cycle), {} at a time (≈ {:.0} MiB each)",
-            secs(Stage::Locate),
+            "locate: {:.2} s for {} cycles ({:.2} s/cycle, {:.2} M voxels/s, {} thread(s)), {} at a time (≈ {:.0} MiB each)",
+            t,
             s.located.len(),
-            secs(Stage::Locate) / s.located.len() as f64,
+            t / s.located.len() as f64,
+            (s.located.len() * s.voxels_per_cycle) as f64 / t.max(1e-9) / 1e6,
+            rayon::current_num_threads(),
             s.in_flight,
             s.bytes_per_cycle / 1048576.0
         ));

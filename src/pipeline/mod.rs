@@ -241,6 +241,8 @@ pub struct RunSummary {
     /// Cycles located at the same time, and the memory estimate per cycle (bytes).
     pub in_flight: usize,
     pub bytes_per_cycle: f64,
+    /// Voxels of one cycle, for the locate rate (0 when nothing was located).
+    pub voxels_per_cycle: usize,
     pub particles: usize,
     pub stages: Vec<(Stage, StageRun)>,
     pub warnings: Vec<String>,
@@ -411,6 +413,7 @@ pub fn run(
         bad: bad.clone(),
         in_flight: located.in_flight,
         bytes_per_cycle: located.bytes_per_cycle,
+        voxels_per_cycle: located.voxels_per_cycle,
         particles: 0,
         stages: stage_runs,
         warnings: Vec::new(),

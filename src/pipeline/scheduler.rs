@@ -96,6 +96,8 @@ pub(super) struct Located {
     pub(super) bad: Vec<BadCycle>,
     pub(super) in_flight: usize,
     pub(super) bytes_per_cycle: f64,
+    /// Voxels of one cycle (0 when none was read).
+    pub(super) voxels_per_cycle: usize,
 }
 
 pub(super) fn bad_cycle(p: &Pipeline, job: &Job, source: CycleError) -> Result<BadCycle, PipelineError> {
@@ -143,11 +145,23 @@ pub(super) fn locate_stage(
         }
     }
     let Some((start, volume)) = first else {
-        return Ok(Located { records, located: Vec::new(), reused, bad, in_flight: 0, bytes_per_cycle: 0.0 });
+        return Ok(Located {
+            records,
+            located: Vec::new(),
+            reused,
+            bad,
+            in_flight: 0,
+            bytes_per_cycle: 0.0,
+            voxels_per_cycle: 0,
+        });
     };
     let locator = Locator::new(volume.grid(), p.locate)
         .map_err(|source| PipelineError::Locate { path: todo[start].cycle.path.clone(), source })?;
-    let (k, bytes) = cycles_in_flight(p.memory_bytes, volume.len(), rayon::current_num_threads());
+    let voxels = volume.len();
+    let (k, bytes) = cycles_in_flight(p.memory_bytes, voxels, rayon::current_num_threads());
+    // The measured rate on the bar (its ETA follows from the cycles per second).
+    let started = std::time::Instant::now();
+    let done = AtomicUsize::new(0);
     let rest = &todo[start..];
     let pending = Mutex::new(Some(volume));
     let next = AtomicUsize::new(0);
@@ -180,6 +194,9 @@ pub(super) fn locate_stage(
                         stop.store(true, Ordering::Relaxed);
                     }
                     results.lock().unwrap_or_else(PoisonError::into_inner).push((n, out));
+                    let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+                    let rate = (d * voxels) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                    bar.set_message(format!("locate {:.2} M voxels/s", rate / 1e6));
                     bar.inc(1);
                 }
             });
@@ -200,5 +217,13 @@ pub(super) fn locate_stage(
     }
     records.sort_by_key(|r| r.cycle);
     bad.sort_by_key(|b| b.cycle);
-    Ok(Located { records, located, reused, bad, in_flight: k, bytes_per_cycle: bytes })
+    Ok(Located {
+        records,
+        located,
+        reused,
+        bad,
+        in_flight: k,
+        bytes_per_cycle: bytes,
+        voxels_per_cycle: voxels,
+    })
 }
