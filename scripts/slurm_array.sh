@@ -11,7 +11,8 @@
 # Every shard writes into the same OUT on the shared file system (cache/locate/cycle_*.{csv,json},
 # atomic writes, disjoint cycles), so the merge job reads them where they are. With node-local
 # scratch instead, give each shard its own --out and merge with `rims run P --out OUT --merge S0 S1 …`.
-# A failed or killed shard is simply resubmitted: it redoes only the cycles it had not finished.
+# A failed or killed shard is simply resubmitted (sbatch --array=I with the same exports, see
+# scripts/slurm_e2e.sh): it redoes only the cycles it had not finished; then submit the merge again.
 set -euo pipefail
 
 RIMS=${RIMS:-rims}
@@ -55,7 +56,9 @@ array=$(sbatch --parsable ${RIMS_SBATCH:-} --job-name=rims-locate --array=0-$((n
     --export=ALL,RIMS_SHARD_OF="$n",RIMS_PIPELINE="$pipeline",RIMS_OUT="$out",RIMS="$RIMS" \
     "$0")
 # shellcheck disable=SC2086
-merge=$(sbatch --parsable ${RIMS_SBATCH:-} --job-name=rims-merge --dependency=afterok:"$array" \
+# afterany, not afterok: after a failed shard the merge job still runs, and says which cycles no
+# shard located (writing no result) instead of waiting forever on a dependency never satisfied.
+merge=$(sbatch --parsable ${RIMS_SBATCH:-} --job-name=rims-merge --dependency=afterany:"$array" \
     --output="$logs/merge.log" \
     --wrap="\"$RIMS\" run \"$pipeline\" --out \"$out\" --merge --quiet")
 echo "submitted locate array $array ($n shards) and merge job $merge; results in $out"

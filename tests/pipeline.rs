@@ -289,6 +289,28 @@ fn shards_merged_equal_a_single_run() {
 }
 
 #[test]
+fn a_merge_without_a_shard_names_the_missing_cycles_and_writes_no_result() {
+    // Shards 0 and 2 of 3 wrote into one folder; shard 1 failed (never ran). The merge job must not
+    // locate shard 1's cycles itself nor publish results without them.
+    let dir = tmp("merge_missing");
+    let file = experiment(&dir, "mm", "");
+    let out = dir.join("out");
+    for i in [0, 2] {
+        run_ok(&["run", s(&file), "--out", s(&out), "--shard", &format!("{i}/3"), "--quiet"]);
+    }
+    let res = rims(&["run", s(&file), "--out", s(&out), "--merge", "--quiet"]);
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    let want: Vec<String> = (0..CYCLES).filter(|c| c % 3 == 1).map(|c| c.to_string()).collect();
+    assert!(err.contains(&format!("were located by no shard ({})", want.join(", "))), "{err}");
+    assert!(!out.join("positions.csv").exists() && !out.join("report.md").exists());
+    // Once the shard has run, the same merge completes and locates nothing.
+    run_ok(&["run", s(&file), "--out", s(&out), "--shard", "1/3", "--quiet"]);
+    run_ok(&["run", s(&file), "--out", s(&out), "--merge", "--quiet"]);
+    assert!(out.join("report.md").exists());
+}
+
+#[test]
 fn foreign_or_unknown_output_folders_are_refused_unless_forced() {
     let dir = tmp("foreign");
     let a = experiment(&dir, "alpha", "");
@@ -348,7 +370,13 @@ fn a_corrupt_cycle_is_skipped_or_fatal_as_the_pipeline_says() {
     assert!(err.contains("cycle_001.tif") && err.contains("on_bad_cycle = \"fail\""), "{err}");
     // The library's error keeps the stack's error as its source.
     let p = rims::pipeline::config::Pipeline::load(&fail).unwrap();
-    let opts = rims::pipeline::RunOptions { out: p.out.clone(), force: true, shard: None, merge: Vec::new() };
+    let opts = rims::pipeline::RunOptions {
+        out: p.out.clone(),
+        force: true,
+        shard: None,
+        merge: Vec::new(),
+        merge_only: false,
+    };
     let e = rims::pipeline::run(&p, &opts, &|_, _| indicatif::ProgressBar::hidden()).unwrap_err();
     let source = std::error::Error::source(&e).expect("a source");
     assert!(source.is::<rims::pipeline::CycleError>() && e.to_string().ends_with(&source.to_string()), "{e}");

@@ -715,6 +715,7 @@ fn run(
         force,
         shard: None,
         merge: Vec::new(),
+        merge_only: false,
     };
     let work = move || {
         let bars = |stage: &str, len: u64| bar(progress, len, stage);

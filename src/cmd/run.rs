@@ -25,7 +25,8 @@ pub struct RunArgs {
     #[arg(long, value_name = "I/N", conflicts_with = "merge")]
     pub shard: Option<Shard>,
     /// Merge the locate caches of these shard output folders into --out, then run every stage
-    /// (with no folder: the shards wrote into --out itself).
+    /// (with no folder: the shards wrote into --out itself). Locates nothing: a cycle no shard
+    /// located is an error naming it.
     #[arg(long, value_name = "SHARD_OUT", num_args = 0..)]
     pub merge: Option<Vec<PathBuf>>,
     /// Memory budget (GiB) for reading one cycle's stack: a bigger one is refused before anything
@@ -44,6 +45,7 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
         out: args.out.clone().unwrap_or_else(|| pipeline.out.clone()),
         force: args.force,
         shard: args.shard,
+        merge_only: args.merge.is_some(),
         merge: args.merge.unwrap_or_default(),
     };
     let bar = |stage: &str, len: u64| g.bar(len, stage);

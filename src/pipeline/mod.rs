@@ -104,6 +104,12 @@ pub enum PipelineError {
     BadCycle { path: PathBuf, cycle: u64, source: CycleError },
     #[error("no cycle could be located: {count} bad cycles, the first {}: {reason}", path.display())]
     AllBad { count: usize, path: PathBuf, reason: String },
+    #[error(
+        "{}: {count} cycle(s) were located by no shard ({cycles}): resubmit the shard(s) that failed (cycle c \
+         belongs to shard c mod N), then merge again, or run without --merge to locate them here",
+        out.display()
+    )]
+    NotMerged { out: PathBuf, count: usize, cycles: String },
     #[error("{}: locate settings do not suit the stacks", path.display())]
     Locate { path: PathBuf, source: LocateError },
     #[error("{stage}: {detail}")]
@@ -156,6 +162,10 @@ pub struct RunOptions {
     pub shard: Option<Shard>,
     /// Output folders of shard runs whose locate caches are merged in first.
     pub merge: Vec<PathBuf>,
+    /// Merging shards (`--merge`): locate nothing; a cycle no shard located is an error naming it,
+    /// not a cycle this run would locate (a merge job after a failed shard would otherwise quietly
+    /// redo the shard's work, or publish without it).
+    pub merge_only: bool,
 }
 
 /// The stages of a run, in order.
@@ -279,6 +289,28 @@ fn list_input(p: &Pipeline, folder: &Path) -> Result<(Vec<CyclePath>, Vec<BadCyc
     Ok((cycles, gaps))
 }
 
+/// The cycles the shard runs writing into `out` or into `merge` found bad (`run-shard-I-of-N.json`).
+fn shard_bad_cycles(out: &Path, merge: &[PathBuf]) -> std::collections::HashSet<u64> {
+    let mut bad = std::collections::HashSet::new();
+    for dir in std::iter::once(out).chain(merge.iter().map(PathBuf::as_path)) {
+        let Ok(entries) = std::fs::read_dir(dir) else { continue };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if !(name.starts_with("run-shard-") && name.ends_with(".json")) {
+                continue;
+            }
+            let Ok(text) = std::fs::read(e.path()) else { continue };
+            let Ok(v) = serde_json::from_slice::<serde_json::Value>(&text) else { continue };
+            for b in v["bad"].as_array().into_iter().flatten() {
+                if let Some(c) = b["cycle"].as_u64() {
+                    bad.insert(c);
+                }
+            }
+        }
+    }
+    bad
+}
+
 /// A whole-experiment stage: skip if done under `key`, else forget the old state, compute, mark.
 pub(crate) fn stage<T: Serialize + for<'de> Deserialize<'de>>(
     dir: &Path,
@@ -389,6 +421,28 @@ pub fn run(
         merged.extend(copied);
     }
     merged.sort_unstable();
+
+    if opts.merge_only {
+        // A cycle a shard found bad (and did not cache) is accounted for: this run reports it again.
+        let shard_bad = shard_bad_cycles(out, &opts.merge);
+        let missing: Vec<u64> = jobs
+            .iter()
+            .filter(|j| !shard_bad.contains(&j.cycle.cycle))
+            .filter(|j| cache::load_record(&loc_dir, j.cycle.cycle, &j.key).is_none())
+            .map(|j| j.cycle.cycle)
+            .collect();
+        if !missing.is_empty() {
+            let mut cycles: Vec<String> = missing.iter().take(20).map(u64::to_string).collect();
+            if missing.len() > 20 {
+                cycles.push("…".into());
+            }
+            return Err(PipelineError::NotMerged {
+                out: out.to_path_buf(),
+                count: missing.len(),
+                cycles: cycles.join(", "),
+            });
+        }
+    }
 
     // Locate.
     let t = Instant::now();
