@@ -199,17 +199,7 @@ fn fit_flags_and_keys_share_the_library_defaults() {
     assert_eq!(p.fit.params(), &cli);
     assert_eq!(cli.wall_margin, Some(12.0));
     // θ_max: one default for every command that takes it.
-    let render = parse::<super::render::Args>(&[
-        "o",
-        "--box",
-        "40,40,48",
-        "--voxel",
-        "0.5,0.5,0.5",
-        "--diameters",
-        "4,8",
-        "--phi",
-        "0.5",
-    ]);
+    let render = render_args("4,8");
     assert_eq!(render.series.theta_max, FitParams::default().theta_max);
     let solve = parse::<super::solve::SolveArgs>(&[
         "--flux",
@@ -230,20 +220,15 @@ fn fit_flags_and_keys_share_the_library_defaults() {
     assert_eq!(solve.scale.theta_max, FitParams::default().theta_max);
 }
 
+/// `rims render` of a 40 × 40 × 48 mm scene of spheres `diameters` across.
+fn render_args(diameters: &str) -> super::render::Args {
+    parse(&["o", "--box", "40,40,48", "--voxel", "0.5,0.5,0.5", "--diameters", diameters, "--phi", "0.5"])
+}
+
 #[test]
 fn render_series_flags_and_keys_share_the_library_defaults() {
     // The series' settings depend on the scene only through d_s (the local-φ kernel's width).
-    let render = parse::<super::render::Args>(&[
-        "o",
-        "--box",
-        "40,40,48",
-        "--voxel",
-        "0.5,0.5,0.5",
-        "--diameters",
-        "3,6",
-        "--phi",
-        "0.5",
-    ]);
+    let render = render_args("3,6");
     let scene = render.settings().unwrap();
     let base = ["--cycles", "3"];
     let d = rims::synth::series::SeriesSettings::for_diameter(3, 3.0);
