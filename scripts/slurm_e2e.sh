@@ -70,7 +70,13 @@ step "OK: merged result equals the single run byte for byte"
 
 # 2. Shard 0 cancelled once it has located a cycle: the merge job (afterany) names what is missing.
 read -r array merge < <(submit "$work/cancel")
-while [[ ! -e "$work/cancel/cache/locate/cycle_000000.json" ]]; do sleep 0.2; done
+# (Shard 0 has 6 cycles of ~1.5 s each: cancelled after its first, it cannot have finished.)
+for _ in $(seq 1 600); do
+    [[ -e "$work/cancel/cache/locate/cycle_000000.json" ]] && break
+    squeue -h -j "${array}_0" 2>/dev/null | grep -q . || { echo "FAIL: shard 0 ended before its first cycle" >&2; exit 1; }
+    sleep 0.2
+done
+[[ -e "$work/cancel/cache/locate/cycle_000000.json" ]] || { echo "FAIL: shard 0 located nothing in 120 s" >&2; exit 1; }
 scancel "${array}_0"
 step "cancelled shard 0 of array $array after its first cycle"
 echo "  array: $(wait_job "$array")"

@@ -3,7 +3,7 @@
 # run scripts/slurm_array.sh on the real engine instead of a stand-in.
 #
 #   scripts/slurm_local.sh up      # install (apt-get, as root) if missing, configure, start, wait for the node
-#   scripts/slurm_local.sh down    # stop the daemons (configuration and state stay in $SLURM_LOCAL)
+#   scripts/slurm_local.sh down    # stop slurmd and slurmctld (munged stays; configuration and state stay in $SLURM_LOCAL)
 #   scripts/slurm_local.sh status  # sinfo
 #
 # Everything lives under $SLURM_LOCAL (default /tmp/rims-slurm): slurm.conf, state, logs. The node

@@ -296,7 +296,6 @@ pub struct StatsReport {
 /// What the statistics found, in brief, beside their tables: one record for the pipeline's run
 /// records and report and the Python package's `stats` (`["summary"]`).
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
 pub struct StatsSummary {
     /// Segregation time, cycles (None: not reached).
     pub t_s: Option<u32>,
@@ -312,6 +311,7 @@ pub struct StatsSummary {
     /// The tables written (file names).
     pub files: Vec<String>,
     pub warnings: Vec<String>,
+    #[serde(default)]
     pub notes: Vec<String>,
 }
 

@@ -287,3 +287,51 @@ fn error_bars_cover_the_imposed_values() {
     eprintln!("2σ coverage over {seeds} seeds: S_r {:.0} %, D_r {:.0} %", 100.0 * cs, 100.0 * cd);
     assert!((0.9..=0.98).contains(&cs) && (0.9..=0.98).contains(&cd), "coverage S_r {cs}, D_r {cd}");
 }
+
+/// The recovery of S_r, D_r and κ at truth level over a grid of Péclet number S_r/D_r and κ (the
+/// issue's table): the spheres' true positions of `scene()` (40 mm box, ~3,900 spheres, 2/4 mm),
+/// every 4th of 61 cycles, S_r = 0.03 (`E2E_SR`), θ_max = 30°, slab profiles in 1 mm bins, a 6 mm
+/// wall margin, `fit.model = auto`. Prints one CSV row per case (`E2E_SEEDS` seeds, default 2);
+/// asserts nothing: it is the measurement (README, "Recovery over Péclet and κ").
+#[test]
+#[ignore]
+fn pe_kappa_recovery_grid() {
+    let seeds = env("E2E_SEEDS", 2.0) as u64;
+    let sr = env("E2E_SR", 0.03);
+    println!(
+        "pe,kappa,seed,followed,chosen,sr_ratio,sr_sigma_rel,dr_ratio,dr_sigma_rel,kappa_fit,kappa_sigma"
+    );
+    for pe in [5.0, 10.0, 30.0, 100.0, 200.0] {
+        for kappa in [0.0, 0.5, 0.89] {
+            for seed in 1..=seeds {
+                let mut sc = scene();
+                sc.seed = 200 + seed;
+                let bx = sc.packing.box_mm;
+                let a = bx.lz() * 30f64.to_radians().tan();
+                let dr = sr / pe;
+                let series = SeriesSettings {
+                    flux: if kappa > 0.0 { FluxKind::Cubic } else { FluxKind::Quadratic },
+                    kappa,
+                    sr,
+                    theta_max_deg: 30.0,
+                    rms_step: (6.0 * dr * a * a).sqrt(),
+                    ..SeriesSettings::for_diameter(61, sc.packing.d_small)
+                };
+                let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+                let followed = exp.followed().map_or(f64::NAN, |f| f.ratio());
+                let table = profiles(&every(&exp.truth(), 4), bx, 1.0);
+                let r = fit_margin(&table, bx.lz(), 6.0);
+                let b = r.best();
+                let (k, ks) = b.kappa.map_or((f64::NAN, f64::NAN), |k| (k.value, k.sigma));
+                println!(
+                    "{pe},{kappa},{seed},{followed:.3},{:?},{:.3},{:.3},{:.3},{:.3},{k:.3},{ks:.3}",
+                    b.kind,
+                    b.sr.value / sr,
+                    b.sr.sigma / b.sr.value,
+                    b.dr.value / dr,
+                    b.dr.sigma / b.dr.value,
+                );
+            }
+        }
+    }
+}

@@ -237,8 +237,9 @@ pub struct Linked {
 /// What one linking run found, as written out: one record for the pipeline's run records and
 /// report, and the Python package's `link` (`attrs["rims"]`).
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
 pub struct LinkReport {
+    /// (`default`: the keys added after the first records were written.)
+    #[serde(default)]
     pub frames: usize,
     pub tracks: usize,
     pub links: usize,
@@ -250,20 +251,26 @@ pub struct LinkReport {
     pub ambiguous_components: usize,
     pub ambiguous_detections: usize,
     /// Links with a near-equal alternative.
+    #[serde(default)]
     pub uncertain_links: usize,
     pub oversized: usize,
     /// Search radius per species [small, large] (`radius` in earlier records).
     #[serde(alias = "radius")]
     pub search_radius_mm: [f64; 2],
     /// Gap-closing memory used (given or learned), cycles.
+    #[serde(default)]
     pub memory: u32,
     /// Drift removal used (given or learned).
+    #[serde(default)]
     pub drift_removed: bool,
     /// The motion model learned from the data (absent without learning).
+    #[serde(default)]
     pub learned: Option<learn::Learned>,
     /// Expected number of wrong links, from the cost gaps (absent without a learned model).
+    #[serde(default)]
     pub expected_wrong: Option<f64>,
     /// Per pair of cycles: links, uncertain links, expected wrong links.
+    #[serde(default)]
     pub pairs: Vec<PairQuality>,
     pub warnings: Vec<String>,
 }

@@ -289,9 +289,11 @@ fn list_input(p: &Pipeline, folder: &Path) -> Result<(Vec<CyclePath>, Vec<BadCyc
     Ok((cycles, gaps))
 }
 
-/// The cycles the shard runs writing into `out` or into `merge` found bad (`run-shard-I-of-N.json`).
-fn shard_bad_cycles(out: &Path, merge: &[PathBuf]) -> std::collections::HashSet<u64> {
-    let mut bad = std::collections::HashSet::new();
+/// The cycles the shard runs writing into `out` or into `merge` found bad (`run-shard-I-of-N.json`),
+/// as they recorded them. A record left by an earlier array with another shard count is read too:
+/// a cycle it found bad and the new array never reached would count as bad, not as missing.
+fn shard_bad_cycles(out: &Path, merge: &[PathBuf]) -> std::collections::HashMap<u64, BadCycle> {
+    let mut bad = std::collections::HashMap::new();
     for dir in std::iter::once(out).chain(merge.iter().map(PathBuf::as_path)) {
         let Ok(entries) = std::fs::read_dir(dir) else { continue };
         for e in entries.flatten() {
@@ -302,8 +304,8 @@ fn shard_bad_cycles(out: &Path, merge: &[PathBuf]) -> std::collections::HashSet<
             let Ok(text) = std::fs::read(e.path()) else { continue };
             let Ok(v) = serde_json::from_slice::<serde_json::Value>(&text) else { continue };
             for b in v["bad"].as_array().into_iter().flatten() {
-                if let Some(c) = b["cycle"].as_u64() {
-                    bad.insert(c);
+                if let Ok(b) = serde_json::from_value::<BadCycle>(b.clone()) {
+                    bad.insert(b.cycle, b);
                 }
             }
         }
@@ -422,15 +424,17 @@ pub fn run(
     }
     merged.sort_unstable();
 
+    // A merge locates nothing: a cycle a shard found bad (and did not cache) is reported as the
+    // shard found it, any other cycle without a cache entry is an error naming it.
+    let mut shard_bad = Vec::new();
     if opts.merge_only {
-        // A cycle a shard found bad (and did not cache) is accounted for: this run reports it again.
-        let shard_bad = shard_bad_cycles(out, &opts.merge);
-        let missing: Vec<u64> = jobs
-            .iter()
-            .filter(|j| !shard_bad.contains(&j.cycle.cycle))
-            .filter(|j| cache::load_record(&loc_dir, j.cycle.cycle, &j.key).is_none())
-            .map(|j| j.cycle.cycle)
-            .collect();
+        let found_bad = shard_bad_cycles(out, &opts.merge);
+        let cached = |j: &Job| cache::load_record(&loc_dir, j.cycle.cycle, &j.key).is_some();
+        let (keep, bad_now): (Vec<Job>, Vec<Job>) =
+            jobs.into_iter().partition(|j| cached(j) || !found_bad.contains_key(&j.cycle.cycle));
+        jobs = keep;
+        shard_bad = bad_now.iter().filter_map(|j| found_bad.get(&j.cycle.cycle).cloned()).collect();
+        let missing: Vec<u64> = jobs.iter().filter(|j| !cached(j)).map(|j| j.cycle.cycle).collect();
         if !missing.is_empty() {
             let mut cycles: Vec<String> = missing.iter().take(20).map(u64::to_string).collect();
             if missing.len() > 20 {
@@ -455,6 +459,7 @@ pub fn run(
         if located.located.is_empty() { StageRun::Cached } else { StageRun::Computed },
     ));
     let mut bad = located.bad.clone();
+    bad.append(&mut shard_bad);
     bad.append(&mut gaps);
     bad.sort_by_key(|b| b.cycle);
     let mut summary = RunSummary {

@@ -159,7 +159,8 @@ pub(super) fn locate_stage(
         .map_err(|source| PipelineError::Locate { path: todo[start].cycle.path.clone(), source })?;
     let voxels = volume.len();
     let (k, bytes) = cycles_in_flight(p.memory_bytes, voxels, rayon::current_num_threads());
-    // The measured rate on the bar (its ETA follows from the cycles per second).
+    // The measured rate on the bar (its ETA follows from the cycles per second), from the cycles
+    // located (a bad cycle's voxels are no work done).
     let started = std::time::Instant::now();
     let done = AtomicUsize::new(0);
     let rest = &todo[start..];
@@ -193,10 +194,12 @@ pub(super) fn locate_stage(
                     if fatal {
                         stop.store(true, Ordering::Relaxed);
                     }
+                    if out.is_ok() {
+                        let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+                        let rate = (d * voxels) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                        bar.set_message(format!("locate {:.2} Mvox/s", rate / 1e6));
+                    }
                     results.lock().unwrap_or_else(PoisonError::into_inner).push((n, out));
-                    let d = done.fetch_add(1, Ordering::Relaxed) + 1;
-                    let rate = (d * voxels) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                    bar.set_message(format!("locate {:.2} M voxels/s", rate / 1e6));
                     bar.inc(1);
                 }
             });

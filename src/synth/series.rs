@@ -121,7 +121,7 @@ impl Drive {
 
 impl std::fmt::Display for Drive {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
+        f.pad(self.as_str())
     }
 }
 
@@ -586,7 +586,8 @@ fn continuum_cycles(
             value: String::new(),
             why: format!(
                 "the continuum drive needs {substeps} substeps per cycle (time step {dt:.2e} cycle) of {cells} \
-                 cells: the drift or the steps are too fast for the spheres to follow; lower --sr or --rms-step"
+                 cells: the drift or the steps are too fast for the spheres to follow; lower S_r (--sr, [demo] sr) or \
+                 the RMS step (--rms-step, [demo] rms_step)"
             ),
         });
     }
