@@ -617,37 +617,25 @@ pub const BIC_MARGIN: f64 = 2.0;
 /// One fitted model as written out: the one record of `rims fit --json` (the chosen model's fields
 /// at the top level, every model under `candidates`), the Python package's `fit` and the pipeline's
 /// `fit.json` (`fits`). `kappa` is null for the quadratic (it has no κ); a non-finite σ (singular
-/// Jacobian) prints as null.
+/// Jacobian) prints as null, and such a record does not read back: the pipeline then fits again
+/// (cheap, and the same report; read back as NaN it would print NaN where the first run said inf).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ModelRecord {
     pub model: FluxKind,
-    #[serde(deserialize_with = "nan_if_null")]
     pub sr: f64,
-    #[serde(deserialize_with = "nan_if_null")]
     pub sr_sigma: f64,
-    #[serde(deserialize_with = "nan_if_null")]
     pub dr: f64,
-    #[serde(deserialize_with = "nan_if_null")]
     pub dr_sigma: f64,
     pub kappa: Option<f64>,
     pub kappa_sigma: Option<f64>,
-    #[serde(deserialize_with = "nan_if_null")]
     pub rss: f64,
     pub n: usize,
-    #[serde(deserialize_with = "nan_if_null")]
     pub aic: f64,
-    #[serde(deserialize_with = "nan_if_null")]
     pub bic: f64,
     pub iterations: usize,
     /// Parameters the data do not determine, each with the reason ([`ModelFit::undetermined`]).
     #[serde(default)]
     pub undetermined: Vec<Undetermined>,
-}
-
-/// serde_json writes a non-finite number as null: read it back as NaN, so that a record holding
-/// one (a singular Jacobian's σ) is still a record and not a reason to recompute.
-fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
-    Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 impl From<&ModelFit> for ModelRecord {
@@ -750,12 +738,9 @@ pub fn choose(fits: &[ModelFit]) -> usize {
 /// is scaled up by √χ²_red when the bins scatter more than their standard errors say.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DriftEstimate {
-    #[serde(deserialize_with = "nan_if_null")]
     pub sr: f64,
-    #[serde(deserialize_with = "nan_if_null")]
     pub sr_sigma: f64,
     /// χ² per degree of freedom of the line (1 when the bins scatter as their errors say).
-    #[serde(deserialize_with = "nan_if_null")]
     pub chi2_red: f64,
     /// φ bins used.
     pub bins: usize,
@@ -993,29 +978,6 @@ pub fn fit_segregation_times(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_record_with_a_non_finite_sigma_reads_back() {
-        let r = ModelRecord {
-            model: FluxKind::Quadratic,
-            sr: 0.05,
-            sr_sigma: f64::NAN,
-            dr: 0.005,
-            dr_sigma: f64::INFINITY,
-            kappa: None,
-            kappa_sigma: None,
-            rss: 1.0,
-            n: 10,
-            aic: -3.0,
-            bic: -2.0,
-            iterations: 4,
-            undetermined: Vec::new(),
-        };
-        let text = serde_json::to_string(&r).unwrap();
-        assert!(text.contains("\"sr_sigma\":null"), "{text}");
-        let back: ModelRecord = serde_json::from_str(&text).unwrap();
-        assert!(back.sr_sigma.is_nan() && back.dr_sigma.is_nan() && back.sr == 0.05);
-    }
 
     #[test]
     fn drift_estimate_recovers_the_rate_and_flags_disagreement() {
