@@ -150,6 +150,10 @@ def test_stats_are_the_cli_tables(tmp_path):
         cli_table = pd.read_csv(tmp_path / "cli" / f"{name}.csv")
         pd.testing.assert_frame_equal(s[name], cli_table)
     assert isinstance(s["warnings"], list) and isinstance(s["notes"], list)
+    # The pipeline's record of the stage, with the profile bin used.
+    summary = s["summary"]
+    assert summary["displacements"] == len(s["displacements"]) and summary["bin_mm"] > 0
+    assert "com.csv" in summary["files"] and summary["warnings"] == s["warnings"]
 
 
 def test_render_locates_to_its_truth():
