@@ -790,7 +790,7 @@ pub fn compute(
 /// (empty when unknown) and unit.
 #[derive(Default, Serialize)]
 struct SegregationRow {
-    quantity: String,
+    quantity: &'static str,
     species: Option<Species>,
     #[serde(serialize_with = "opt_display")]
     value: Option<f64>,
@@ -799,12 +799,7 @@ struct SegregationRow {
 
 impl SegregationTime {
     fn rows(&self) -> Vec<SegregationRow> {
-        let row = |quantity: &str, species, value, unit| SegregationRow {
-            quantity: quantity.to_string(),
-            species,
-            value,
-            unit,
-        };
+        let row = |quantity, species, value, unit| SegregationRow { quantity, species, value, unit };
         let mut rows = vec![
             row("tolerance", None, Some(self.tolerance), "fraction of the total centre-of-mass change"),
             // A whole number of cycles, which f64's Display writes without a decimal point.

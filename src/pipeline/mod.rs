@@ -289,30 +289,6 @@ fn list_input(p: &Pipeline, folder: &Path) -> Result<(Vec<CyclePath>, Vec<BadCyc
     Ok((cycles, gaps))
 }
 
-/// The cycles the shard runs writing into `out` or into `merge` found bad (`run-shard-I-of-N.json`),
-/// as they recorded them. A record left by an earlier array with another shard count is read too:
-/// a cycle it found bad and the new array never reached would count as bad, not as missing.
-fn shard_bad_cycles(out: &Path, merge: &[PathBuf]) -> std::collections::HashMap<u64, BadCycle> {
-    let mut bad = std::collections::HashMap::new();
-    for dir in std::iter::once(out).chain(merge.iter().map(PathBuf::as_path)) {
-        let Ok(entries) = std::fs::read_dir(dir) else { continue };
-        for e in entries.flatten() {
-            let name = e.file_name().to_string_lossy().into_owned();
-            if !(name.starts_with("run-shard-") && name.ends_with(".json")) {
-                continue;
-            }
-            let Ok(text) = std::fs::read(e.path()) else { continue };
-            let Ok(v) = serde_json::from_slice::<serde_json::Value>(&text) else { continue };
-            for b in v["bad"].as_array().into_iter().flatten() {
-                if let Ok(b) = serde_json::from_value::<BadCycle>(b.clone()) {
-                    bad.insert(b.cycle, b);
-                }
-            }
-        }
-    }
-    bad
-}
-
 /// A whole-experiment stage: skip if done under `key`, else forget the old state, compute, mark.
 pub(crate) fn stage<T: Serialize + for<'de> Deserialize<'de>>(
     dir: &Path,
@@ -425,33 +401,22 @@ pub fn run(
     merged.sort_unstable();
 
     // A merge locates nothing: a cycle a shard found bad (and did not cache) is reported as the
-    // shard found it, any other cycle without a cache entry is an error naming it.
+    // shard found it; any other cycle without a cache entry is an error naming it (`locate_stage`).
     let mut shard_bad = Vec::new();
     if opts.merge_only {
-        let found_bad = shard_bad_cycles(out, &opts.merge);
-        let cached = |j: &Job| cache::load_record(&loc_dir, j.cycle.cycle, &j.key).is_some();
-        let (keep, bad_now): (Vec<Job>, Vec<Job>) =
-            jobs.into_iter().partition(|j| cached(j) || !found_bad.contains_key(&j.cycle.cycle));
+        let found_bad = shard::bad_cycles(out, &opts.merge);
+        let (keep, bad_now): (Vec<Job>, Vec<Job>) = jobs.into_iter().partition(|j| {
+            !found_bad.contains_key(&j.cycle.cycle)
+                || cache::load_record(&loc_dir, j.cycle.cycle, &j.key).is_some()
+        });
         jobs = keep;
         shard_bad = bad_now.iter().filter_map(|j| found_bad.get(&j.cycle.cycle).cloned()).collect();
-        let missing: Vec<u64> = jobs.iter().filter(|j| !cached(j)).map(|j| j.cycle.cycle).collect();
-        if !missing.is_empty() {
-            let mut cycles: Vec<String> = missing.iter().take(20).map(u64::to_string).collect();
-            if missing.len() > 20 {
-                cycles.push("…".into());
-            }
-            return Err(PipelineError::NotMerged {
-                out: out.to_path_buf(),
-                count: missing.len(),
-                cycles: cycles.join(", "),
-            });
-        }
     }
 
     // Locate.
     let t = Instant::now();
     let b = bar("locate", jobs.len() as u64);
-    let located = locate_stage(p, &jobs, &loc_dir, &b)?;
+    let located = locate_stage(p, &jobs, &loc_dir, opts.merge_only.then_some(out), &b)?;
     b.finish_and_clear();
     seconds.push((Stage::Locate, t.elapsed().as_secs_f64()));
     stage_runs.push((

@@ -108,11 +108,14 @@ pub(super) fn bad_cycle(p: &Pipeline, job: &Job, source: CycleError) -> Result<B
     }
 }
 
-/// Locate stage: every job whose cache is missing or stale, `k` cycles at a time, one shared Locator.
+/// Locate stage: every job whose cache in `dir` is missing or stale, `k` cycles at a time, one shared
+/// Locator. `merging_into`: a merge into that output folder, which locates nothing — a job without a
+/// cache entry is then an error naming the cycles.
 pub(super) fn locate_stage(
     p: &Pipeline,
     jobs: &[Job],
     dir: &Path,
+    merging_into: Option<&Path>,
     bar: &ProgressBar,
 ) -> Result<Located, PipelineError> {
     let mut records = Vec::new();
@@ -126,6 +129,17 @@ pub(super) fn locate_stage(
             }
             None => todo.push(job),
         }
+    }
+    if let (Some(out), false) = (merging_into, todo.is_empty()) {
+        let mut cycles: Vec<String> = todo.iter().take(20).map(|j| j.cycle.cycle.to_string()).collect();
+        if todo.len() > 20 {
+            cycles.push("…".into());
+        }
+        return Err(PipelineError::NotMerged {
+            out: out.to_path_buf(),
+            count: todo.len(),
+            cycles: cycles.join(", "),
+        });
     }
     bar.set_length(todo.len() as u64);
     let mut bad = Vec::new();

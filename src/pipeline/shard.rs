@@ -86,6 +86,31 @@ pub fn locate_cache(out: &Path) -> PathBuf {
     out.join("cache").join("locate")
 }
 
+/// The cycles the shard runs writing into `out` or into `merge` found bad (`run-shard-I-of-N.json`),
+/// as they recorded them. A record left by an earlier array with another shard count is read too:
+/// a cycle it found bad and the new array never reached would count as bad, not as missing.
+pub(super) fn bad_cycles(out: &Path, merge: &[PathBuf]) -> std::collections::HashMap<u64, super::BadCycle> {
+    let mut bad = std::collections::HashMap::new();
+    for dir in std::iter::once(out).chain(merge.iter().map(PathBuf::as_path)) {
+        let Ok(entries) = std::fs::read_dir(dir) else { continue };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if !(name.starts_with("run-shard-") && name.ends_with(".json")) {
+                continue;
+            }
+            // Only the bad cycles of the shard's `RunSummary`.
+            #[derive(serde::Deserialize)]
+            struct ShardRun {
+                bad: Vec<super::BadCycle>,
+            }
+            let Ok(text) = std::fs::read(e.path()) else { continue };
+            let Ok(run) = serde_json::from_slice::<ShardRun>(&text) else { continue };
+            bad.extend(run.bad.into_iter().map(|b| (b.cycle, b)));
+        }
+    }
+    bad
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -61,7 +61,7 @@ pub enum SynthError {
     #[error("scene file: {0}")]
     SceneFile(String),
     #[error("scene file: {0}")]
-    SceneToml(#[from] TomlError),
+    SceneToml(TomlError),
     #[error("scene file: cannot write the {what} as TOML: {source}")]
     WriteToml { what: &'static str, source: toml::ser::Error },
 }
@@ -71,6 +71,12 @@ pub enum SynthError {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{}", .0.to_string().trim().replace('\n', " "))]
 pub struct TomlError(pub toml::de::Error);
+
+impl From<toml::de::Error> for SynthError {
+    fn from(e: toml::de::Error) -> Self {
+        SynthError::SceneToml(TomlError(e))
+    }
+}
 
 /// Everything that defines a scene, so it can be made again exactly (`OUT/scene.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -169,10 +175,9 @@ pub fn scene_toml(settings: &SceneSettings, report: &PackReport) -> Result<Strin
 
 /// Read the settings back from the text of a `scene.toml` (its `[report]` table is skipped).
 pub fn parse_scene_toml(text: &str) -> Result<SceneSettings, SynthError> {
-    let bad = |e| SynthError::SceneToml(TomlError(e));
-    let mut table: toml::Table = toml::from_str(text).map_err(bad)?;
+    let mut table: toml::Table = toml::from_str(text)?;
     table.remove("report");
-    let settings: SceneSettings = table.try_into().map_err(bad)?;
+    let settings: SceneSettings = table.try_into()?;
     settings.validate()?;
     Ok(settings)
 }

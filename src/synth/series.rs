@@ -14,9 +14,7 @@
 //! (spheres leave and enter) is rendered as a sub-box; detection misses are rows dropped from
 //! located positions ([`drop_detections`]), the truth keeps them.
 
-use super::{
-    RelaxOptions, RelaxStats, SceneSettings, Sphere, SynthError, TomlError, pack, relax, render, scene_grid,
-};
+use super::{RelaxOptions, RelaxStats, SceneSettings, Sphere, SynthError, pack, relax, render, scene_grid};
 use crate::fields::{Kernel, ProfileSettings, frame_profile};
 use crate::geometry::{BoxMm, Grid};
 use crate::synth::tracks::{SeriesSpec, evolve};
@@ -431,12 +429,11 @@ impl Experiment {
 
 /// Read the `[series]` table of a `series.toml` back.
 pub fn parse_series_toml(text: &str) -> Result<SeriesSettings, SynthError> {
-    let bad = |e| SynthError::SceneToml(TomlError(e));
-    let mut table: toml::Table = toml::from_str(text).map_err(bad)?;
+    let mut table: toml::Table = toml::from_str(text)?;
     let series = table
         .remove("series")
         .ok_or_else(|| SynthError::SceneFile("series file has no [series] table".into()))?;
-    series.try_into().map_err(bad)
+    Ok(series.try_into()?)
 }
 
 /// Detections with a share `rate` of rows dropped at random (reproducible from `seed`): detection
