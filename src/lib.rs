@@ -5,6 +5,7 @@
 //! `preprocess` → `locate` → [`table::Positions`] → `link` → tracks → `fields` → `stats`, with
 //! `theory` (segregation equation) and `synth` (synthetic scenes with ground truth) beside them.
 
+pub mod campaign;
 pub mod fields;
 pub mod figures;
 pub mod geometry;

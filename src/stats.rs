@@ -214,7 +214,7 @@ pub struct DzHistRow {
 }
 
 /// σ(τ) = √⟨Δr²⟩ of one species at lag τ, with a bootstrap 95 % interval: a row of `rmsd.csv`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, serde::Deserialize)]
 pub struct RmsdRow {
     pub species: Species,
     pub tau: u32,
@@ -230,7 +230,7 @@ pub struct RmsdRow {
 }
 
 /// Least-squares fit σ² = D₀τ + w²τ² with bootstrap 95 % intervals: a row of `rmsd_fit.csv`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, serde::Deserialize)]
 pub struct RmsdFit {
     pub species: Species,
     /// mm² per cycle.
@@ -573,7 +573,8 @@ pub fn conditional_dz(
 }
 
 /// Percentile (0–100) of a sorted sample by linear interpolation.
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+/// The `q`-th percentile (0–100) of sorted values, interpolated linearly.
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     let pos = q / 100.0 * (sorted.len() - 1) as f64;
     let (i, t) = (pos.floor() as usize, pos.fract());
     if i + 1 >= sorted.len() { sorted[sorted.len() - 1] } else { sorted[i] + t * (sorted[i + 1] - sorted[i]) }
@@ -583,6 +584,14 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 pub fn fit_rmsd(tau: &[f64], sigma2: &[f64]) -> Option<(f64, f64)> {
     let t2: Vec<f64> = tau.iter().map(|t| t * t).collect();
     lsq2(tau, &t2, sigma2)
+}
+
+/// σ(τ) per species and its fit σ² = D₀τ + w²τ² with bootstrap intervals, alone (as
+/// [`compute`] finds them), with the warnings it raised.
+pub fn rmsd_with_fit(positions: &Positions, opts: &StatsParams) -> (Vec<RmsdRow>, Vec<RmsdFit>, Vec<String>) {
+    let mut warnings = Vec::new();
+    let (rows, fits) = rmsd(positions, opts, &mut warnings);
+    (rows, fits, warnings)
 }
 
 /// σ(τ) per species, its fit and bootstrap intervals.

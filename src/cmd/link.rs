@@ -115,6 +115,15 @@ pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
                 ));
             }
         }
+        for (sp, r) in l.sparse_radius.iter().enumerate() {
+            if let (Some(r), None) = (r, l.species[sp]) {
+                g.say(format!(
+                    "learned ({}): too few spheres to learn a step model; search radius {r:.3} mm, half their \
+                     smallest spacing (at most 2 d)",
+                    rims::Species::BOTH[sp].as_str()
+                ));
+            }
+        }
         g.say(format!(
             "learned: {} re-found after a missed cycle ({:.3} % of detections) → memory {} cycle(s){}; drift {}",
             if l.gap_share > 0.0 { "detections" } else { "no detection" },

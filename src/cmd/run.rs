@@ -3,6 +3,7 @@
 
 use super::Global;
 use anyhow::Result;
+use rims::campaign::{Campaign, CampaignOptions};
 use rims::pipeline::config::Pipeline;
 use rims::pipeline::shard::Shard;
 use rims::pipeline::{RunOptions, Stage, StageRun, run as run_pipeline};
@@ -37,7 +38,12 @@ pub struct RunArgs {
 }
 
 pub fn run(args: RunArgs, g: &Global) -> Result<()> {
-    let mut pipeline = Pipeline::load(&args.pipeline)?;
+    let text = std::fs::read_to_string(&args.pipeline)
+        .map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", args.pipeline.display()))?;
+    if rims::campaign::config::is_campaign(&text) {
+        return run_campaign(args, &text, g);
+    }
+    let mut pipeline = Pipeline::parse(&args.pipeline, &text)?;
     // Each cycle is read to be located: the budget holds locate's working memory.
     pipeline.read =
         super::ReadArgs { channel: pipeline.read.channel, memory_gb: args.memory_gb }.options()?.for_locate();
@@ -111,6 +117,82 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
         ));
     } else {
         g.say(format!("shard done in {:.2} s; caches in {}", s.total_seconds, s.out.join("cache").display()));
+    }
+    Ok(())
+}
+
+/// A campaign file (`[[experiment]]` tables): every experiment's pipeline, then the
+/// cross-experiment stage.
+fn run_campaign(args: RunArgs, text: &str, g: &Global) -> Result<()> {
+    let mut campaign = Campaign::parse(&args.pipeline, text)?;
+    if args.merge.as_ref().is_some_and(|m| !m.is_empty()) {
+        anyhow::bail!(
+            "{}: a campaign's shards write into one output folder: give --merge without folders",
+            args.pipeline.display()
+        );
+    }
+    let read = super::ReadArgs { channel: None, memory_gb: args.memory_gb }.options()?.for_locate();
+    for e in &mut campaign.experiments {
+        e.pipeline.read = rims::io::stack::ReadOptions { channel: e.pipeline.read.channel, ..read };
+    }
+    let opts = CampaignOptions {
+        out: args.out.clone().unwrap_or_else(|| campaign.out.clone()),
+        force: args.force,
+        shard: args.shard,
+        merge_only: args.merge.is_some(),
+    };
+    let bar = |stage: &str, len: u64| g.bar(len, stage);
+    let say = |line: String| g.say(line);
+    let s = rims::campaign::run(&campaign, &opts, &bar, &say)?;
+    for (name, r) in &s.runs {
+        let computed = r.stages.iter().filter(|(_, st)| *st == StageRun::Computed).count();
+        g.say(format!(
+            "  {name}: {} cycles ({} located, {} from the cache), {} of {} stages computed, {} spheres, {:.2} s",
+            r.cycles,
+            r.located.len(),
+            r.reused.len(),
+            computed,
+            r.stages.len(),
+            r.particles,
+            r.total_seconds
+        ));
+        for b in &r.bad {
+            super::to_stderr(&format!(
+                "rims: warning: {name}: {}: cycle {} skipped: {}",
+                b.path.display(),
+                b.cycle,
+                b.reason
+            ));
+        }
+        for w in r.warnings.iter().filter(|w| !w.contains("skipped:")) {
+            g.say(format!("rims: warning: {name}: {w}"));
+        }
+    }
+    match &s.cross {
+        Some(c) => {
+            for t in &c.times {
+                let value = match (t.t_s, t.sigma) {
+                    (Some(v), Some(e)) => format!("{v:.2} ± {e:.2} cycles"),
+                    (Some(v), None) => format!("{v:.2} cycles (no error)"),
+                    (None, _) => "not reached".into(),
+                };
+                g.say(format!("  t_s({}, Φ = {:.3}) = {value}", t.label, t.phi));
+            }
+            for n in &c.notes {
+                g.say(format!("rims: note: {n}"));
+            }
+            g.say(format!(
+                "{} experiments; campaign report {} ({:.2} s in all)",
+                campaign.experiments.len(),
+                s.out.join("report.md").display(),
+                s.total_seconds
+            ));
+        }
+        None => g.say(format!(
+            "shard done: {} experiment(s) in {:.2} s; run again with --merge for the cross-experiment stage",
+            s.runs.len(),
+            s.total_seconds
+        )),
     }
     Ok(())
 }

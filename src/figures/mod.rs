@@ -6,6 +6,7 @@
 //! plotters' ab_glyph backend, so figures render the same on a machine without any fonts.
 //! [`theory`] builds the segregation-theory figures on these primitives.
 
+pub mod campaign;
 pub mod link;
 pub mod stats;
 pub mod theory;
@@ -231,6 +232,31 @@ impl Heatmap {
     /// Write as a PNG file, atomically.
     pub fn write(&self, path: &Path) -> Result<(), FigureError> {
         write_png(path, &self.to_png()?)
+    }
+
+    /// Several maps in a grid of `cols` columns, one PNG of `size` pixels, written atomically; each
+    /// map keeps its own colour range (give them the same one to compare them).
+    pub fn write_panels(
+        path: &Path,
+        maps: &[Heatmap],
+        cols: usize,
+        size: (u32, u32),
+    ) -> Result<(), FigureError> {
+        let title = maps.iter().map(|m| m.title.as_str()).collect::<Vec<_>>().join(" | ");
+        if maps.is_empty() || cols == 0 {
+            return Err(FigureError::Data { title, problem: "no panels".into() });
+        }
+        for m in maps {
+            m.check()?;
+        }
+        let rows = maps.len().div_ceil(cols);
+        let png = render_png(&title, size, |root| {
+            for (area, m) in root.split_evenly((rows, cols)).iter().zip(maps) {
+                m.draw(area)?;
+            }
+            Ok(())
+        })?;
+        write_png(path, &png)
     }
 
     fn draw(&self, root: &DrawingArea<BitMapBackend, Shift>) -> Result<(), FigureError> {
@@ -524,6 +550,31 @@ impl LineChart {
 
     pub fn write(&self, path: &Path) -> Result<(), FigureError> {
         write_png(path, &self.to_png()?)
+    }
+
+    /// Several charts in a grid of `cols` columns, one PNG of `size` pixels, written atomically.
+    pub fn write_grid(
+        path: &Path,
+        charts: &[LineChart],
+        cols: usize,
+        size: (u32, u32),
+    ) -> Result<(), FigureError> {
+        let title = charts.iter().map(|c| c.title.as_str()).collect::<Vec<_>>().join(" | ");
+        if charts.is_empty() || cols == 0 {
+            return Err(FigureError::Data { title, problem: "no panels".into() });
+        }
+        for c in charts {
+            c.range(0)?;
+            c.range(1)?;
+        }
+        let rows = charts.len().div_ceil(cols);
+        let png = render_png(&title, size, |root| {
+            for (area, c) in root.split_evenly((rows, cols)).iter().zip(charts) {
+                c.draw_on(area)?;
+            }
+            Ok(())
+        })?;
+        write_png(path, &png)
     }
 
     fn draw<X, Y>(&self, root: &DrawingArea<BitMapBackend, Shift>, xr: X, yr: Y) -> Result<(), FigureError>

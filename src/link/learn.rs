@@ -72,6 +72,25 @@ pub struct Learned {
     pub coverage: f64,
     /// Pilot pairs of cycles linked.
     pub pairs: usize,
+    /// Per species too sparse to learn from (a lone intruder, a few strays): the search radius its
+    /// spacing allows — half the smallest distance between two of its spheres in any cycle, at most
+    /// 2 median diameters — since no two of them can then reach the same sphere.
+    #[serde(default)]
+    pub sparse_radius: [Option<f64>; 2],
+}
+
+/// Half the smallest distance between two detections of one cycle, over all cycles (infinite when
+/// no cycle holds two).
+fn half_spacing(frames: &[Vec<[f64; 3]>]) -> f64 {
+    let mut least = f64::INFINITY;
+    for f in frames {
+        for (i, a) in f.iter().enumerate() {
+            for b in &f[i + 1..] {
+                least = least.min((0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f64>().sqrt());
+            }
+        }
+    }
+    0.5 * least
 }
 
 impl SpeciesModel {
@@ -257,6 +276,14 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
                 }
                 gap_dets += a.len();
             }
+        }
+        // Too few steps to learn from: a species this sparse (its spheres far apart) can take a wide
+        // radius without ambiguity. (Its detections are few, so the pairwise search is cheap.)
+        let sparse =
+            per[sp].iter().all(|f| f.len() <= 2 * MIN_STEPS) && per[sp].iter().any(|f| !f.is_empty());
+        if model.is_none() && sparse {
+            let r = half_spacing(&per[sp]).min(MAX_RADIUS_D * d);
+            learned.sparse_radius[sp] = (r > 0.6 * d).then_some(r);
         }
         learned.species[sp] = model;
     }

@@ -686,10 +686,12 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
     });
     let learned = s.learn.then(|| learn::learn(&frames, diameter, s.coverage));
     let model = |sp: usize| learned.as_ref().and_then(|l| l.species[sp]);
+    let learned_all = learned.as_ref();
     let use_drift = s.drift.unwrap_or(learned.as_ref().is_some_and(|l| l.drift));
     let radius: [f64; 2] = std::array::from_fn(|sp| {
         let learned = model(sp).map(|m| if use_drift { m.radius } else { m.radius_with_drift });
-        s.search_radius.or(learned).unwrap_or(0.6 * diameter[sp])
+        let sparse = learned_all.and_then(|l| l.sparse_radius[sp]);
+        s.search_radius.or(learned).or(sparse).unwrap_or(0.6 * diameter[sp])
     });
     let weights: [[f64; 3]; 2] = std::array::from_fn(|sp| model(sp).map_or([1.0; 3], |m| m.weights()));
     let nll: [Option<f64>; 2] = std::array::from_fn(|sp| model(sp).map(|m| 0.5 / m.sigma_ref().powi(2)));

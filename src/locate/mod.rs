@@ -822,7 +822,7 @@ fn swelling_limits(spheres: &[Sphere], model: &Model) -> [f64; 2] {
             .filter(|s| s.species == species)
             .map(|s| s.radius / model.radius[species] - 1.0)
             .collect();
-        if rel.len() < 20 {
+        if rel.len() < refine::MIN_SPECIES_MEAN {
             return MAX_RADIUS_DEPARTURE / 2.0;
         }
         let m = quantile(&rel, 0.5);

@@ -1319,8 +1319,14 @@ fn mean_radii(spheres: &[Sphere], previous: [f64; 2]) -> [f64; 2] {
         sum[s.species] += s.radius;
         n[s.species] += 1;
     }
-    [0, 1].map(|k| if n[k] > 0 { sum[k] / n[k] as f64 } else { previous[k] })
+    [0, 1].map(|k| if n[k] >= MIN_SPECIES_MEAN { sum[k] / n[k] as f64 } else { previous[k] })
 }
+
+/// A species with fewer spheres keeps its given mean radius: so few cannot measure it, and the
+/// candidates still being judged (ghosts in the gaps of the other species' packing) would pull it.
+/// (A single small intruder among large spheres: its ghosts dragged the mean to 0.75 of the true
+/// radius, and the intruder itself was then dropped as too far from its species' size.)
+pub const MIN_SPECIES_MEAN: usize = 20;
 
 #[allow(clippy::needless_range_loop)] // index form mirrors the algebra
 /// The joint Gauss–Newton step of the shared parameters [amp, offset, R_small, R_large, σ_p², σ_y²]
@@ -1366,9 +1372,10 @@ fn model_step(
             }
         }
     }
-    // Radii belong to the particles when they fit their own; a species with no particles keeps its.
+    // Radii belong to the particles when they fit their own; a species with too few particles to
+    // measure its mean keeps it.
     for sp in 0..2 {
-        if count[sp] == 0 || settings.radius_prior.is_some() {
+        if count[sp] < MIN_SPECIES_MEAN || settings.radius_prior.is_some() {
             let idx = 2 + sp;
             for p in 0..NG {
                 h[idx][p] = 0.0;

@@ -241,6 +241,16 @@ pub fn markdown(r: &ReportInput) -> String {
                 );
             }
         }
+        for (sp, r) in m.sparse_radius.iter().enumerate() {
+            if let (Some(r), None) = (r, m.species[sp]) {
+                let _ = writeln!(
+                    s,
+                    "| {} | too few to learn from | | | {:.3} (half their smallest spacing, at most 2 d) | |",
+                    crate::table::Species::BOTH[sp].as_str(),
+                    r
+                );
+            }
+        }
         let _ = writeln!(
             s,
             "\nRadius covering {:.2} % of steps; {:.3} % of detections found again after a missed cycle → memory {} \

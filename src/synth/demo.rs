@@ -33,6 +33,13 @@ pub struct DemoParams {
     /// Flux of the driven segregation (`kappa` for the cubic).
     pub flux: FluxKind,
     pub kappa: f64,
+    /// Exact number of small spheres instead of `phi` (1: a single small intruder among large ones,
+    /// the Φ = 0⁺ experiment); the large spheres fill the box.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub n_small: Option<usize>,
+    /// Exact number of large spheres instead of `phi` (1: the Φ = 100⁻ experiment).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub n_large: Option<usize>,
 }
 
 impl Default for DemoParams {
@@ -48,6 +55,8 @@ impl Default for DemoParams {
             sr: 0.0,
             flux: FluxKind::Quadratic,
             kappa: 0.0,
+            n_small: None,
+            n_large: None,
         }
     }
 }
@@ -67,6 +76,18 @@ impl DemoParams {
         if self.flux == FluxKind::Cubic {
             settings::fraction("kappa", self.kappa, false, false)?;
         }
+        if self.n_small.is_some() && self.n_large.is_some() {
+            return Err(Invalid::new(
+                "n_small",
+                "give n_small or n_large (the other species fills the box), not both",
+            ));
+        }
+        if self.n_small == Some(0) || self.n_large == Some(0) {
+            return Err(Invalid::new(
+                "n_small",
+                "a count must be ≥ 1 (for one species only, set phi to 0 or 1)",
+            ));
+        }
         Ok(())
     }
 
@@ -74,6 +95,11 @@ impl DemoParams {
     pub fn scene(&self, box_mm: BoxMm, diameters: [f64; 2], voxel: VoxelSize) -> SceneSettings {
         let mut packing = PackSettings::new(box_mm, diameters[0], diameters[1], self.phi);
         packing.mixed = self.mixed;
+        if self.n_small.is_some() || self.n_large.is_some() {
+            packing.phi = None;
+            packing.n_small = self.n_small;
+            packing.n_large = self.n_large;
+        }
         if let Some(f) = self.fraction {
             packing.fraction = f;
         }
