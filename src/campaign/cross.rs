@@ -269,6 +269,9 @@ pub struct TimeRow {
     pub predicted: Option<f64>,
 }
 
+/// Most cycles per displacement when an intruder's diffusivity is measured.
+const INTRUDER_LAG: usize = 4;
+
 /// The intruder species of an experiment: at most `max` spheres of it in every frame.
 fn intruder(tracks: &Positions, max: usize) -> Option<Species> {
     let mut most = [0usize; 2];
@@ -334,12 +337,17 @@ pub fn measure_time(tracks_table: &Positions, c: &CrossParams) -> TimeRow {
     if let Some(ts) = t_s {
         if intruder.is_some() {
             // One sphere: its arrival time scatters as the first passage of a drifting random walk,
-            // variance 2 D L / v³ with its own vertical diffusivity and speed.
+            // variance 2 D L / v³ with its own vertical diffusivity and speed. D is read from
+            // displacements over LAG cycles, not single cycles: a packing pushes a sphere partly back
+            // after each step (successive steps anti-correlate), and the arrival feels the
+            // long-time diffusivity (single-cycle steps gave σ twice the spread over seeds).
             row.error = "first_passage".into();
             let z = &curves[0];
-            let steps: Vec<f64> = (0..n - 1)
-                .filter(|&k| t[k + 1] <= ts.ceil())
-                .filter_map(|k| Some(z[k + 1]? - z[k]?))
+            let moving = (0..n).take_while(|&k| t[k] <= ts.ceil()).count();
+            let lag = (moving / 4).clamp(1, INTRUDER_LAG);
+            let steps: Vec<f64> = (0..moving.saturating_sub(lag))
+                .step_by(lag)
+                .filter_map(|k| Some(z[k + lag]? - z[k]?))
                 .collect();
             let (start, end) = (z.iter().flatten().next(), z[n - c.final_window..].iter().flatten().last());
             if let (Some(&s), Some(&e)) = (start, end)
@@ -347,7 +355,9 @@ pub fn measure_time(tracks_table: &Positions, c: &CrossParams) -> TimeRow {
                 && ts > 0.0
             {
                 let m = steps.iter().sum::<f64>() / steps.len() as f64;
-                let var = steps.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (steps.len() - 1) as f64;
+                let var = steps.iter().map(|v| (v - m).powi(2)).sum::<f64>()
+                    / (steps.len() - 1) as f64
+                    / lag as f64;
                 let l = (s - e).abs();
                 let v = l / ts;
                 let sigma = (var * l / v.powi(3)).sqrt();
