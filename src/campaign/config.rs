@@ -19,7 +19,8 @@ pub struct CrossParams {
     pub tolerance: f64,
     /// Last frames averaged for a final centre of mass.
     pub final_window: usize,
-    /// Bootstrap resamples over tracks for the error bars of t_s.
+    /// Resamples of the wild bootstrap (the spheres' random motion flipped in sign) for the error
+    /// bars of t_s.
     pub bootstrap: usize,
     pub seed: u64,
     /// S_r/D_r held in the fit of t_s(Φ) (the times alone hardly separate S_r from D_r); default:

@@ -260,7 +260,7 @@ pub struct TimeRow {
     pub lo: Option<f64>,
     #[serde(serialize_with = "crate::io::csvfmt::opt_display")]
     pub hi: Option<f64>,
-    /// How the error was found: `bootstrap` over tracks, or `first_passage` of a single intruder.
+    /// How the error was found: `bootstrap` (wild, of the spheres' random motion), or `first_passage` of a single intruder.
     pub error: String,
     /// Species whose centres of mass define t_s (`both`, `small`, `large`).
     pub species: String,
@@ -369,13 +369,15 @@ pub fn measure_time(tracks_table: &Positions, c: &CrossParams) -> TimeRow {
             row.error = "bootstrap".into();
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(c.seed);
             let mut reps = Vec::with_capacity(c.bootstrap);
+            let noise: Vec<Vec<Vec<f64>>> = groups.iter().map(|g| noise_paths(g, n)).collect();
             for _ in 0..c.bootstrap {
                 let curves: Vec<Vec<Option<f64>>> = groups
                     .iter()
-                    .map(|g| {
-                        let pick: Vec<&Track> =
-                            (0..g.len()).map(|_| g[rng.random_range(0..g.len())]).collect();
-                        com(&pick, n)
+                    .zip(&noise)
+                    .map(|(g, paths)| {
+                        let signs: Vec<f64> =
+                            (0..g.len()).map(|_| if rng.random_bool(0.5) { 1.0 } else { -1.0 }).collect();
+                        wild_com(g, paths, &signs, n)
                     })
                     .collect();
                 if let Some(v) = segregation_time(&curves, &t, c.tolerance, c.final_window) {
@@ -394,6 +396,62 @@ pub fn measure_time(tracks_table: &Positions, c: &CrossParams) -> TimeRow {
         }
     }
     row
+}
+
+/// Each track's accumulated random motion: its per-cycle Δz less the mean Δz of the tracks of its
+/// species starting within the same height bin (two diameters) of the same cycle, summed from its
+/// first cycle — the part of its path a new realisation would draw afresh. Indexed like its points.
+fn noise_paths(g: &[&Track], n: usize) -> Vec<Vec<f64>> {
+    let width =
+        2.0 * g.iter().flat_map(|t| t.points.first()).map(|p| p.2.cbrt()).fold(0.0, f64::max).max(1e-6);
+    // Per cycle k and height bin: (sum of Δz, count) of steps k → k + 1.
+    let mut bins: Vec<BTreeMap<i64, (f64, usize)>> = vec![BTreeMap::new(); n];
+    let steps = |t: &Track| -> Vec<Option<(usize, i64, f64)>> {
+        t.points
+            .windows(2)
+            .map(|w| {
+                (w[1].0 == w[0].0 + 1).then(|| (w[0].0, (w[0].1 / width).floor() as i64, w[1].1 - w[0].1))
+            })
+            .collect()
+    };
+    for t in g {
+        for (k, b, dz) in steps(t).into_iter().flatten() {
+            let e = bins[k].entry(b).or_insert((0.0, 0));
+            e.0 += dz;
+            e.1 += 1;
+        }
+    }
+    g.iter()
+        .map(|t| {
+            let mut acc = 0.0;
+            let mut path = vec![0.0];
+            for st in steps(t) {
+                if let Some((k, b, dz)) = st {
+                    let (sum, count) = bins[k][&b];
+                    // A bin of one step has no mean apart from it: no noise seen there.
+                    if count > 1 {
+                        acc += dz - sum / count as f64;
+                    }
+                }
+                path.push(acc);
+            }
+            path
+        })
+        .collect()
+}
+
+/// Centres of mass with each track's random motion replaced by ± itself (a wild bootstrap).
+fn wild_com(g: &[&Track], paths: &[Vec<f64>], signs: &[f64], n: usize) -> Vec<Option<f64>> {
+    let mut sum = vec![(0.0, 0.0); n];
+    for ((t, path), s) in g.iter().zip(paths).zip(signs) {
+        for (&(k, z, w), noise) in t.points.iter().zip(path) {
+            // The sign flips the noise about the deterministic path: z − N + s·N.
+            let z = z - noise + s * noise;
+            sum[k].0 += w * z;
+            sum[k].1 += w;
+        }
+    }
+    sum.into_iter().map(|(zw, w)| (w > 0.0).then(|| zw / w)).collect()
 }
 
 fn imposed_flux(im: &Imposed) -> Flux {

@@ -24,8 +24,11 @@ pub fn markdown(c: &Campaign, data: &[ExperimentData], r: &CrossReport) -> Strin
     for d in data {
         let frames = d.tracks.n_frames();
         let first = d.tracks.frames().next().map_or(0, |(_, rows)| rows.len());
-        let sr = d.fit.best().map_or("–".into(), |f| {
-            format!("{} ± {} ({})", opt(f.sr, 4), opt(f.sr_sigma, 4), f.model.as_str())
+        let sr = d.fit.best().map_or("–".into(), |f| match (f.sr, f.sr_sigma) {
+            (Some(v), Some(e)) if e.is_finite() && e < v.abs() => {
+                format!("{v:.4} ± {e:.4} ({})", f.model.as_str())
+            }
+            _ => format!("undetermined ({})", f.model.as_str()),
         });
         let rel = experiment_dir(std::path::Path::new("."), &d.name).join("report.md");
         let _ = writeln!(
@@ -46,8 +49,8 @@ pub fn markdown(c: &Campaign, data: &[ExperimentData], r: &CrossReport) -> Strin
         s,
         "t_s: the last time a centre of mass is farther than {} of its total travel from its final value \
          (mean of the last {} cycles), interpolated between cycles — the definition of the theory's t_s(Φ). \
-         An intruder experiment uses the intruder's own height. Errors: bootstrap over tracks \
-         ({} resamples), or for a single intruder the first-passage scatter 2DL/v³ of its own walk.\n",
+         An intruder experiment uses the intruder's own height. Errors: a wild bootstrap of the spheres' \
+         random motion ({} resamples), or for a single intruder the first-passage scatter 2DL/v³ of its own walk.\n",
         c.cross.tolerance, c.cross.final_window, c.cross.bootstrap
     );
     let _ = writeln!(
@@ -142,8 +145,9 @@ pub fn markdown(c: &Campaign, data: &[ExperimentData], r: &CrossReport) -> Strin
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
     for v in &r.velocities {
-        let interval = match (v.w_lo, v.w_hi) {
-            (Some(lo), Some(hi)) => format!("{lo:.3}–{hi:.3}"),
+        let interval = match (v.w, v.w_lo, v.w_hi) {
+            (None, _, _) => "no drift (fitted w² < 0)".into(),
+            (Some(_), Some(lo), Some(hi)) => format!("{lo:.3}–{hi:.3}"),
             _ => "–".into(),
         };
         let ratio = match (v.w, v.w_truth) {
