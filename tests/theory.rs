@@ -6,7 +6,7 @@ mod common;
 
 use common::naive_centred;
 use indicatif::ProgressBar;
-use rims::theory::fit::{self, FitParams, FitSettings, ModelChoice, TimesFitParams};
+use rims::theory::fit::{self, Covariance, FitParams, FitSettings, ModelChoice, NoiseModel, TimesFitParams};
 use rims::theory::{Flux, FluxKind, Initial, Limiter, Normalisation, Order, SolveParams, solve};
 
 fn cubic(k: f64) -> Flux {
@@ -368,6 +368,57 @@ fn cubic_fit_nests_the_quadratic_and_quadratic_data_choose_the_quadratic() {
         assert_eq!(report.best().kind, FluxKind::Quadratic, "seed {seed}: {report:?}");
         assert!((q.sr.value / sr - 1.0).abs() < 0.1, "seed {seed}: S_r {:?}", q.sr);
     }
+}
+
+#[test]
+fn counting_noise_weights_the_fit_where_the_table_has_solid_fractions() {
+    // Counting noise of bounded φ, Var φ = φ(1 − φ)/N with N from the bin's solids: bins alternate
+    // between ν = 0.6 and 0.15 (4× the variance), φ(1 − φ) spans 0 to ¼ across the interface. The
+    // weighted fit must say so in its record, find S_r, and be the tighter of the two (the
+    // unweighted fit counts the noisy bins as much as the quiet ones).
+    let (sr, dr) = (0.016, 0.016 / 20.9);
+    let (h, a) = (87.0, 87.0 * 30f64.to_radians().tan());
+    let mut p = SolveParams::new(Flux::quadratic(), sr, dr, h / a, 0.5, 250);
+    p.cells = 29 * 4;
+    let sol = solve(&p.validate().unwrap(), &ProgressBar::hidden());
+    let bins = fit::bin_solution(&sol, 29);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut rows = Vec::new();
+    for (t, prof) in bins.iter().enumerate().step_by(10) {
+        for (i, v) in prof.iter().enumerate() {
+            let nu = if i % 2 == 0 { 0.6 } else { 0.15 };
+            let sd = (v * (1.0 - v) / (200.0 * nu)).max(0.0).sqrt();
+            let xi: f64 = (0..12).map(|_| rng.random::<f64>()).sum::<f64>() - 6.0;
+            rows.push(rims::ProfileRow {
+                frame: t as u32,
+                z: (i as f64 + 0.5) * 3.0,
+                phi: Some(if t == 0 { *v } else { (v + sd * xi).clamp(0.0, 1.0) }),
+                nu_small: Some(0.5 * nu),
+                nu_large: Some(0.5 * nu),
+            });
+        }
+    }
+    let data = rims::Profiles::new(rows);
+    let fit_with = |noise: NoiseModel, data: &rims::Profiles| {
+        let mut s = FitParams::new(ModelChoice::Quadratic);
+        s.amplitude = Some(a);
+        s.noise = noise;
+        fit::fit_profiles(data, &s.validate().unwrap(), &ProgressBar::hidden()).unwrap().fits[0].clone()
+    };
+    let w = fit_with(NoiseModel::Counts, &data);
+    let u = fit_with(NoiseModel::Constant, &data);
+    assert_eq!(w.errors.noise, NoiseModel::Counts);
+    assert_eq!(w.errors.covariance, Covariance::Sandwich);
+    assert_eq!(u.errors.noise, NoiseModel::Constant);
+    assert!((w.sr.value / sr - 1.0).abs() < 0.05 && (w.sr.value - sr).abs() < 3.0 * w.sr.sigma, "{:?}", w.sr);
+    assert!(w.sr.sigma < u.sr.sigma, "weighted σ {:?} not below unweighted {:?}", w.sr, u.sr);
+    // Without ν columns the counts are unknown: the fit is unweighted and its record says so.
+    let bare = rims::Profiles::new(
+        data.rows.iter().map(|r| rims::ProfileRow { nu_small: None, nu_large: None, ..*r }).collect(),
+    );
+    let b = fit_with(NoiseModel::Counts, &bare);
+    assert_eq!(b.errors.noise, NoiseModel::Constant);
+    assert_eq!((b.sr, b.dr), (u.sr, u.dr));
 }
 
 #[test]

@@ -10,7 +10,7 @@ use rims::synth::series::{Experiment, SeriesSettings, make_series};
 use rims::synth::{Effects, PackSettings, SceneSettings};
 use rims::table::{Particle, Positions, Profiles};
 use rims::theory::FluxKind;
-use rims::theory::fit::{FitParams, FitReport, ModelChoice, fit_profiles};
+use rims::theory::fit::{FitParams, FitReport, ModelChoice, NoiseModel, fit_profiles};
 
 fn env(name: &str, default: f64) -> f64 {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
@@ -116,8 +116,18 @@ fn locate_every(exp: &Experiment, sc: &SceneSettings, k: usize) -> Positions {
     Positions::new(rows)
 }
 
+/// The noise model of the fits: `E2E_NOISE=constant` for ordinary least squares, else counts.
+fn noise() -> NoiseModel {
+    match std::env::var("E2E_NOISE").as_deref() {
+        Ok("constant") => NoiseModel::Constant,
+        _ => NoiseModel::Counts,
+    }
+}
+
 fn fit_margin(table: &Profiles, h: f64, margin: f64) -> FitReport {
-    let mut p = FitParams::new(ModelChoice::Auto);
+    let mut p =
+        FitParams::new(ModelChoice::Auto).for_diameters([env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0)]);
+    p.noise = noise();
     p.wall_margin = Some(margin);
     p.theta_max = 30.0;
     p.fill_height = Some(h);
@@ -244,13 +254,18 @@ fn seed_spread_of_the_truth_level_fit() {
 /// Coverage of the fitted error bars over seeds of synthetic truth (the spheres' true positions,
 /// slab profiles in 1 mm bins, a 6 mm wall margin, every 4th of 61 cycles): the 2σ intervals of S_r
 /// and D_r must contain the imposed values in 90–98 % of the seeds. `E2E_SEEDS` (default 20),
-/// `E2E_RATIO` (S_r/D_r, default 10). Prints one line per seed and the coverage.
+/// `E2E_RATIO` (S_r/D_r, default 10), `E2E_NOISE` (`constant` for unweighted fits). Prints one line
+/// per seed and the coverage, also of the same spheres' profiles at their continuum heights ζ
+/// ([`sphere_profiles`]), where the series' continuum is defined: the slab profiles at the centres'
+/// heights z carry the centres' range map, which alone puts S_r about 3 % high
+/// ([`bias_decomposition`]); the assertion is on those, what a user measures.
 #[test]
 #[ignore]
 fn error_bars_cover_the_imposed_values() {
     let seeds = env("E2E_SEEDS", 20.0) as u64;
     let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
-    let (mut in_sr, mut in_dr) = (0, 0);
+    // [slab profiles at z, the same at ζ] × [S_r, D_r]: seeds whose 2σ interval holds the truth.
+    let mut inside = [[0usize; 2]; 2];
     for seed in 1..=seeds {
         let mut sc = scene();
         sc.seed = 100 + seed;
@@ -264,27 +279,38 @@ fn error_bars_cover_the_imposed_values() {
             ..SeriesSettings::new(61)
         };
         let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
-        let table = profiles(&every(&exp.truth(), 4), bx, 1.0);
-        let r = fit_margin(&table, bx.lz(), 6.0);
-        let q = &r.fits[0];
-        let (s_ok, d_ok) =
-            ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);
-        in_sr += usize::from(s_ok);
-        in_dr += usize::from(d_ok);
+        let tables = [profiles(&every(&exp.truth(), 4), bx, 1.0), sphere_profiles(&exp, 4, 1.0, true, true)];
+        for (which, (table, count)) in tables.iter().zip(&mut inside).enumerate() {
+            let r = fit_margin(table, bx.lz(), 6.0);
+            let q = &r.fits[0];
+            let (s_ok, d_ok) =
+                ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);
+            count[0] += usize::from(s_ok);
+            count[1] += usize::from(d_ok);
+            eprintln!(
+                "seed {seed} {}: S_r {:.5} ± {:.5} ({:+.1} %, {}) D_r {:.6} ± {:.6} ({:+.1} %, {})",
+                ["z", "ζ"][which],
+                q.sr.value,
+                q.sr.sigma,
+                100.0 * rel(q.sr.value, sr),
+                if s_ok { "in" } else { "out" },
+                q.dr.value,
+                q.dr.sigma,
+                100.0 * rel(q.dr.value, dr),
+                if d_ok { "in" } else { "out" }
+            );
+        }
+    }
+    let cover = |n: usize| n as f64 / seeds as f64;
+    for (which, c) in inside.iter().enumerate() {
         eprintln!(
-            "seed {seed}: S_r {:.5} ± {:.5} ({:+.1} %, {}) D_r {:.6} ± {:.6} ({:+.1} %, {})",
-            q.sr.value,
-            q.sr.sigma,
-            100.0 * rel(q.sr.value, sr),
-            if s_ok { "in" } else { "out" },
-            q.dr.value,
-            q.dr.sigma,
-            100.0 * rel(q.dr.value, dr),
-            if d_ok { "in" } else { "out" }
+            "2σ coverage over {seeds} seeds, profiles at {}: S_r {:.0} %, D_r {:.0} %",
+            ["z (slab)", "ζ (continuum heights)"][which],
+            100.0 * cover(c[0]),
+            100.0 * cover(c[1])
         );
     }
-    let (cs, cd) = (in_sr as f64 / seeds as f64, in_dr as f64 / seeds as f64);
-    eprintln!("2σ coverage over {seeds} seeds: S_r {:.0} %, D_r {:.0} %", 100.0 * cs, 100.0 * cd);
+    let (cs, cd) = (cover(inside[0][0]), cover(inside[0][1]));
     assert!((0.9..=0.98).contains(&cs) && (0.9..=0.98).contains(&cd), "coverage S_r {cs}, D_r {cd}");
 }
 
@@ -333,5 +359,225 @@ fn pe_kappa_recovery_grid() {
                 );
             }
         }
+    }
+}
+
+/// φ(z, t) of every `k`-th cycle from the spheres themselves, without the slab code: each sphere's
+/// volume at its centre (`slab` false) or spread over its height (`slab` true), at its centre height
+/// z or at its continuum height ζ (`zeta`: the series' map of the centres' range [r, h − r] onto
+/// [0, h]). Bins of `bin` mm; ν in volume fractions of the box's slabs.
+fn sphere_profiles(exp: &Experiment, k: usize, bin: f64, zeta: bool, slab: bool) -> Profiles {
+    let (h, lx, ly) = (exp.box_mm.lz(), exp.box_mm.lx(), exp.box_mm.ly());
+    let nb = (h / bin).round() as usize;
+    let mut rows = Vec::new();
+    for (f, spheres) in exp.cycles.iter().enumerate().step_by(k) {
+        let mut nu = [vec![0.0; nb], vec![0.0; nb]];
+        for s in spheres {
+            let r = s.radius;
+            let u = if zeta { (s.center[2] - r) * h / (h - 2.0 * r) } else { s.center[2] };
+            let sp = usize::from(s.species == rims::table::Species::Large);
+            if slab {
+                let cum = |z: f64| {
+                    let t = (z - u).clamp(-r, r);
+                    std::f64::consts::PI * (r * r * t - t * t * t / 3.0)
+                };
+                let lo = ((u - r) / bin).floor().max(0.0) as usize;
+                let hi = (((u + r) / bin).ceil() as usize).min(nb);
+                for b in lo..hi {
+                    nu[sp][b] += cum((b + 1) as f64 * bin) - cum(b as f64 * bin);
+                }
+            } else {
+                let b = ((u / bin) as usize).min(nb - 1);
+                nu[sp][b] += 4.0 / 3.0 * std::f64::consts::PI * r * r * r;
+            }
+        }
+        let vol = lx * ly * bin;
+        // Bins no centre reaches (the walls, for centres at z) take the nearest bin's φ: the first
+        // frame must have no gaps, and the wall margin leaves them out of the fit.
+        let phi: Vec<Option<f64>> =
+            (0..nb).map(|b| (nu[0][b] + nu[1][b] > 0.0).then(|| nu[0][b] / (nu[0][b] + nu[1][b]))).collect();
+        let near = |b: usize| {
+            (0..nb).filter(|&j| phi[j].is_some()).min_by_key(|&j| j.abs_diff(b)).and_then(|j| phi[j])
+        };
+        for b in 0..nb {
+            let (s, l) = (nu[0][b] / vol, nu[1][b] / vol);
+            rows.push(rims::table::ProfileRow {
+                frame: f as u32,
+                z: (b as f64 + 0.5) * bin,
+                phi: near(b),
+                nu_small: Some(s),
+                nu_large: Some(l),
+            });
+        }
+    }
+    Profiles::new(rows)
+}
+
+/// Where the truth-level S_r bias comes from: the same series fitted from (a) the continuum that
+/// drove it, (b) sphere volumes at their continuum heights ζ (the particles' following and noise
+/// only), (c) at their centre heights z (adds the centres' range map), (d) spread over their height
+/// in ζ (adds finite size, no range map), (e) the slab profiles of `fields` (both: what the test of
+/// the error bars fits). Quadratic, S_r = 0.05, S_r/D_r = 10, the 40 mm box, every 4th of 61
+/// cycles, 1 mm bins, 6 mm wall margin; `E2E_SEEDS` seeds (default 8). Prints mean and sd of the
+/// relative errors per method; asserts nothing.
+#[test]
+#[ignore]
+fn bias_decomposition() {
+    let seeds = env("E2E_SEEDS", 8.0) as u64;
+    let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
+    let names = ["continuum", "centres ζ", "centres z", "slab ζ", "slab z (fields)"];
+    let mut errs = vec![Vec::new(); names.len()];
+    let mut slabs: Vec<Profiles> = Vec::new();
+    for seed in 1..=seeds {
+        let mut sc = scene();
+        sc.seed = 100 + seed;
+        let bx = sc.packing.box_mm;
+        let a = bx.lz() * 30f64.to_radians().tan();
+        let series = SeriesSettings {
+            flux: FluxKind::Quadratic,
+            sr,
+            theta_max_deg: 30.0,
+            rms_step: (6.0 * dr * a * a).sqrt(),
+            ..SeriesSettings::new(61)
+        };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let cont = exp.continuum_profiles().unwrap();
+        let cells = cont.frames().next().unwrap().1.len();
+        let per = cells / bx.lz().round() as usize;
+        let cont = Profiles::new(
+            cont.frames()
+                .filter(|(f, _)| f % 4 == 0)
+                .flat_map(|(f, rows)| {
+                    rows.chunks(per)
+                        .enumerate()
+                        .map(move |(b, c)| rims::table::ProfileRow {
+                            frame: f,
+                            z: b as f64 + 0.5,
+                            phi: Some(c.iter().map(|r| r.phi.unwrap()).sum::<f64>() / c.len() as f64),
+                            nu_small: None,
+                            nu_large: None,
+                        })
+                        .collect::<Vec<_>>()
+                })
+                .collect(),
+        );
+        let tables = [
+            cont,
+            sphere_profiles(&exp, 4, 1.0, true, false),
+            sphere_profiles(&exp, 4, 1.0, false, false),
+            sphere_profiles(&exp, 4, 1.0, true, true),
+            profiles(&every(&exp.truth(), 4), bx, 1.0),
+        ];
+        slabs.push(tables[4].clone());
+        let mut line = format!("seed {seed}:");
+        for (i, t) in tables.iter().enumerate() {
+            let mut p = FitParams::new(ModelChoice::Quadratic).for_diameters([2.0, 4.0]);
+            p.noise = noise();
+            p.wall_margin = Some(6.0);
+            p.theta_max = 30.0;
+            p.fill_height = Some(bx.lz());
+            let r = fit_profiles(t, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap();
+            let q = &r.fits[0];
+            errs[i].push((
+                rel(q.sr.value, sr),
+                rel(q.dr.value, dr),
+                q.sr.sigma / q.sr.value,
+                q.dr.sigma / q.dr.value,
+            ));
+            line += &format!(
+                " | {}: S_r {:+.2} % D_r {:+.2} %",
+                names[i],
+                100.0 * rel(q.sr.value, sr),
+                100.0 * rel(q.dr.value, dr)
+            );
+        }
+        eprintln!("{line}");
+    }
+    let stats = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        let sd = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0).max(1.0)).sqrt();
+        (m, sd)
+    };
+    noise_over_seeds(&slabs);
+    for (name, e) in names.iter().zip(&errs) {
+        let (ms, ss) = stats(&e.iter().map(|x| x.0).collect::<Vec<_>>());
+        let (md, sd) = stats(&e.iter().map(|x| x.1).collect::<Vec<_>>());
+        let (mss, _) = stats(&e.iter().map(|x| x.2).collect::<Vec<_>>());
+        let (msd, _) = stats(&e.iter().map(|x| x.3).collect::<Vec<_>>());
+        eprintln!(
+            "{name:>16}: S_r {:+.2} % ± {:.2} % (sd; mean σ {:.2} %), D_r {:+.2} % ± {:.2} % (sd; mean σ {:.2} %)",
+            100.0 * ms,
+            100.0 * ss,
+            100.0 * mss,
+            100.0 * md,
+            100.0 * sd,
+            100.0 * msd
+        );
+    }
+}
+
+/// The noise of the slab profiles over seeds, against the counting model: per (frame, bin) the
+/// seeds' variance of φ about their mean, by classes of the mean φ̄, over φ̄(1 − φ̄)·v(φ̄)/ν̄ (2 and
+/// 4 mm spheres in 1 mm bins); and the correlation of the deviations at lags in frames and bins.
+fn noise_over_seeds(tables: &[Profiles]) {
+    let n = tables.len() as f64;
+    let rows: Vec<Vec<(f64, f64)>> = tables
+        .iter()
+        .map(|t| {
+            t.rows
+                .iter()
+                .map(|r| (r.phi.unwrap_or(f64::NAN), r.nu_small.unwrap_or(0.0) + r.nu_large.unwrap_or(0.0)))
+                .collect()
+        })
+        .collect();
+    let m = rows[0].len();
+    let nb = tables[0].frames().next().unwrap().1.len();
+    let mean: Vec<(f64, f64)> = (0..m)
+        .map(|i| (rows.iter().map(|r| r[i].0).sum::<f64>() / n, rows.iter().map(|r| r[i].1).sum::<f64>() / n))
+        .collect();
+    let vl = 0.8 * std::f64::consts::PI * 4.0 / (0.8 * std::f64::consts::PI * 1.0);
+    let mut classes = vec![(0.0, 0.0, 0usize); 10];
+    for i in nb..m {
+        let b = i % nb;
+        if b < 6 || b >= nb - 6 {
+            continue;
+        }
+        let (p, nu) = mean[i];
+        let var = rows.iter().map(|r| (r[i].0 - p).powi(2)).sum::<f64>() / (n - 1.0);
+        let model = (p * (1.0 - p)).max(0.0475) * ((1.0 - p) + p * vl) / nu;
+        let c = ((p * 10.0) as usize).min(9);
+        classes[c].0 += var;
+        classes[c].1 += model;
+        classes[c].2 += 1;
+    }
+    for (c, (v, md, k)) in classes.iter().enumerate() {
+        if *k > 0 {
+            eprintln!(
+                "φ̄ in [{:.1}, {:.1}): {k} cells, sd φ {:.4}, var / model {:.2e}",
+                c as f64 / 10.0,
+                (c + 1) as f64 / 10.0,
+                (v / *k as f64).sqrt(),
+                v / md
+            );
+        }
+    }
+    // Correlations of the deviations (bulk bins, later frames) at lags in frames and bins.
+    let dev = |s: usize, i: usize| rows[s][i].0 - mean[i].0;
+    let frames = m / nb;
+    for (lf, lb) in
+        [(0, 1), (0, 2), (0, 3), (0, 4), (0, 6), (1, 0), (2, 0), (3, 0), (5, 0), (8, 0), (1, 1), (2, 2)]
+    {
+        let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+        for s in 0..rows.len() {
+            for f in 1..frames - lf {
+                for b in 6..nb - 6 - lb {
+                    let (x, y) = (dev(s, f * nb + b), dev(s, (f + lf) * nb + b + lb));
+                    sxy += x * y;
+                    sxx += x * x;
+                    syy += y * y;
+                }
+            }
+        }
+        eprintln!("corr at lag {lf} frames, {lb} bins: {:.2}", sxy / (sxx * syy).sqrt());
     }
 }

@@ -9,7 +9,9 @@ use crate::cmd::Global;
 use crate::cmd::solve::{NormArg, ScaleArgs};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
-use rims::theory::fit::{self, BIC_MARGIN, Estimate, FitParams, ModelChoice, ModelFit, TimesFitParams};
+use rims::theory::fit::{
+    self, BIC_MARGIN, Estimate, FitParams, ModelChoice, ModelFit, NoiseModel, TimesFitParams,
+};
 use std::path::PathBuf;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -25,6 +27,34 @@ impl From<FitFlux> for ModelChoice {
             FitFlux::Quadratic => ModelChoice::Quadratic,
             FitFlux::Cubic => ModelChoice::Cubic,
             FitFlux::Auto => ModelChoice::Auto,
+        }
+    }
+}
+
+/// The per-bin noise of φ the profile fit weights by.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum NoiseArg {
+    /// Counting noise of bounded φ, ∝ φ(1 − φ)/N from the table's ν columns (weighted least
+    /// squares; unweighted where the table has none).
+    Counts,
+    /// One variance for every bin (ordinary least squares).
+    Constant,
+}
+
+impl From<NoiseModel> for NoiseArg {
+    fn from(n: NoiseModel) -> Self {
+        match n {
+            NoiseModel::Counts => NoiseArg::Counts,
+            NoiseModel::Constant => NoiseArg::Constant,
+        }
+    }
+}
+
+impl From<NoiseArg> for NoiseModel {
+    fn from(n: NoiseArg) -> Self {
+        match n {
+            NoiseArg::Counts => NoiseModel::Counts,
+            NoiseArg::Constant => NoiseModel::Constant,
         }
     }
 }
@@ -64,7 +94,11 @@ pub struct FitArgs {
     /// --diameters, else none].
     #[arg(long, value_name = "Z", allow_negative_numbers = true)]
     pub wall_margin: Option<f64>,
-    /// Small and large diameters DS,DL (mm), for the default wall margin.
+    /// Noise model of φ per bin.
+    #[arg(long, value_enum, default_value_t = FitParams::default().noise.into())]
+    pub noise: NoiseArg,
+    /// Small and large diameters DS,DL (mm), for the default wall margin and the counting noise's
+    /// sphere volumes.
     #[arg(long, value_parser = crate::cmd::locate::parse_diameters, allow_hyphen_values = true)]
     pub diameters: Option<[f64; 2]>,
     /// Solver cells per data bin.
@@ -140,6 +174,7 @@ impl FitArgs {
             normalisation: self.normalisation.into(),
             wall_margin: self.wall_margin,
             refine: self.refine,
+            noise: self.noise.into(),
             ..FitParams::default()
         };
         self.scale.apply(&mut p);
@@ -220,6 +255,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
                 fits[1].bic - fits[0].bic
             ));
         }
+        super::to_stdout(&format!("errors (1σ): {}", best.errors.describe()));
         if let Some(d) = &drift {
             super::to_stdout(&format!(
                 "from ⟨Δz⟩(φ) ({} flux held): S_r = {:.5} ± {:.2e} /cycle over {} φ bins (χ²/dof {:.2})",

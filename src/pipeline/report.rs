@@ -394,6 +394,9 @@ pub fn markdown(r: &ReportInput) -> String {
                     kappa
                 );
             }
+            if let Some(e) = &best.error_model {
+                let _ = writeln!(s, "\nErrors are 1σ: {}.", e.describe());
+            }
         }
         (None, None) => {
             let why = match r.stages.iter().find(|(n, _)| *n == super::Stage::Fit) {

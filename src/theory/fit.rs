@@ -3,7 +3,9 @@
 //! * [`fit_profiles`]: S_r, D_r (and κ for the cubic) from a measured φ(z, t) table. The first
 //!   frame is the initial condition; the solver is run from it and its bin averages are compared
 //!   with every later measured value. Levenberg–Marquardt on ln S_r, ln D_r, κ with a forward-
-//!   difference Jacobian; 1σ uncertainties from σ̂²(JᵀJ)⁻¹ at the optimum (σ̂² = RSS/(n − k)).
+//!   difference Jacobian. Residuals are weighted by the counting noise of bounded φ where the table
+//!   carries the solid fractions ([`NoiseModel`]); 1σ uncertainties from a sandwich estimator that
+//!   allows for residuals correlated along z and t ([`ErrorModel`] says which model a fit used).
 //! * [`fit_segregation_times`]: S_r (and κ) from segregation times t̂_s(Φ) at a fixed S_r/D_r, as
 //!   the paper fitted its Fig. 2b.
 //! * Model choice: both fluxes side by side with AIC and BIC; the cubic is reported only when its
@@ -66,7 +68,69 @@ pub struct FitParams {
     /// Solver cells per data bin (≥ 1).
     pub refine: usize,
     pub max_iter: usize,
+    /// The per-bin noise of φ the fit weights by ([`NoiseModel`]).
+    pub noise: NoiseModel,
+    /// Small and large diameters (mm), for the counting noise's effective sphere volumes; set with
+    /// the wall margin by [`FitParams::for_diameters`] (not a key of the `[fit]` table: the
+    /// pipeline takes them from its geometry). Without them both sizes count alike.
+    #[serde(skip_deserializing)]
+    pub diameters: Option<[f64; 2]>,
 }
+
+/// The noise model of the profile fit: how the variance of a measured φ varies from bin to bin.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NoiseModel {
+    /// Counting noise of bounded φ: Var φ ∝ φ(1 − φ)·v(φ)/ν, with ν = ν_s + ν_l the bin's solid
+    /// fraction from the table and v(φ) = (1 − φ)v_s + φ·v_l the spheres' effective volumes, φ(1 − φ)
+    /// floored at [`PHI_FLOOR`]; evaluated on a first, unweighted fit's model and used as the
+    /// weights of a weighted least-squares fit. A table without ν columns is fitted unweighted.
+    #[default]
+    Counts,
+    /// One variance for every bin: ordinary least squares.
+    Constant,
+}
+
+/// The error model a fit used, as its record says: the weights and the covariance estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ErrorModel {
+    /// [`NoiseModel::Counts`] only where the table carried ν; otherwise constant.
+    pub noise: NoiseModel,
+    pub covariance: Covariance,
+}
+
+impl ErrorModel {
+    /// One sentence for the CLI and the report.
+    pub fn describe(&self) -> String {
+        let noise = match self.noise {
+            NoiseModel::Counts => {
+                "weighted least squares, Var φ ∝ φ(1 − φ)/N from the sphere counts (RSS of the weighted residuals)"
+            }
+            NoiseModel::Constant => "unweighted least squares (one variance for every bin)",
+        };
+        let cov = match self.covariance {
+            Covariance::Independent => "σ for independent residuals",
+            Covariance::Sandwich => {
+                "σ from a sandwich estimator allowing for residuals correlated along z and t"
+            }
+        };
+        format!("{noise}; {cov}")
+    }
+}
+
+/// How the parameters' covariance was estimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Covariance {
+    /// σ̂²(JᵀJ)⁻¹: independent residuals (segregation times; a singular sandwich).
+    Independent,
+    /// Sandwich allowing for residuals correlated along z and t ([`correlated_cov`]).
+    Sandwich,
+}
+
+/// φ(1 − φ) in the counting noise is floored at its value at this φ: bins at φ = 0 or 1 (a pure
+/// layer, where the model's φ may be 10⁻⁶) would otherwise carry unbounded weight.
+pub const PHI_FLOOR: f64 = 0.05;
 
 impl Default for FitParams {
     fn default() -> Self {
@@ -79,6 +143,8 @@ impl Default for FitParams {
             normalisation: Normalisation::Amplitude,
             refine: 4,
             max_iter: 60,
+            noise: NoiseModel::Counts,
+            diameters: None,
         }
     }
 }
@@ -94,6 +160,7 @@ impl FitParams {
     /// The default wall margin for these diameters (mm), unless one was given.
     pub fn for_diameters(mut self, diameters: [f64; 2]) -> Self {
         self.wall_margin.get_or_insert(WALL_MARGIN_DIAMETERS * diameters[1]);
+        self.diameters.get_or_insert(diameters);
         self
     }
 
@@ -190,6 +257,7 @@ pub struct ModelFit {
     pub aic: f64,
     pub bic: f64,
     pub iterations: usize,
+    pub errors: ErrorModel,
 }
 
 /// A fitted parameter the data do not determine, and why: one record for the CLI's JSON, the
@@ -272,6 +340,10 @@ struct Data {
     initial: Vec<f64>,
     /// (cycles after the first frame, bin, φ).
     obs: Vec<(usize, usize, f64)>,
+    /// The solid fraction ν_s + ν_l of each observation's bin, where every one is in the table.
+    solids: Option<Vec<f64>>,
+    /// Bin height, unit of z.
+    dz: f64,
     last: usize,
 }
 
@@ -305,6 +377,7 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
     };
     let mut initial = Vec::with_capacity(zs.len());
     let mut obs = Vec::new();
+    let mut solids = Vec::new();
     let mut last = 0;
     for &(frame, rows) in &frames {
         if rows.len() != zs.len() || rows.iter().zip(&zs).any(|(r, z)| (r.z - z).abs() > 1e-3 * dz) {
@@ -320,6 +393,7 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
                 Some(v) => {
                     let t = (frame - first) as usize;
                     obs.push((t, bin, v));
+                    solids.push(r.nu_small.zip(r.nu_large).map(|(a, b)| a + b).filter(|n| *n > 0.0));
                     last = last.max(t);
                 }
                 None if frame == first => return Err(FitError::Gap { frame, z: r.z }),
@@ -330,7 +404,8 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
     let (low, high) = (initial[first_bulk], initial[last_bulk]);
     initial[..first_bulk].fill(low);
     initial[last_bulk + 1..].fill(high);
-    Ok(Data { bins: zs.len(), height_hat: (top - bottom) / a, amplitude: a, initial, obs, last })
+    let solids = solids.into_iter().collect::<Option<Vec<f64>>>();
+    Ok(Data { bins: zs.len(), height_hat: (top - bottom) / a, amplitude: a, initial, obs, solids, dz, last })
 }
 
 /// Model parameters x = [ln S_r, ln D_r, κ] (κ only for the cubic) → flux and coefficients.
@@ -543,13 +618,37 @@ fn sigma(cov: &[Vec<f64>], i: usize) -> f64 {
     if v.is_finite() && v >= 0.0 { v.sqrt() } else { f64::INFINITY }
 }
 
-/// Fit one model. `nested`: the quadratic's optimum, from which the cubic also starts (at κ = 0 the
-/// cubic is the quadratic), so the cubic's RSS is never above the quadratic's.
+/// The solver's time step of a profile fit at x. One rule for both models (the cubic's larger
+/// speed bound), so that at κ = 0 the two solve the same discrete equations and their RSS agree.
+fn profile_dt(d: &Data, s: &FitSettings, x: &[f64]) -> f64 {
+    fixed_dt(27.0 / 16.0, x[0].exp(), d.height_hat / (d.bins * s.p.refine) as f64)
+}
+
+/// x = [ln S_r, ln D_r, (κ)] of a fitted model.
+fn params_of(f: &ModelFit) -> Vec<f64> {
+    let mut x = vec![f.sr.value.ln(), f.dr.value.ln()];
+    if let Some(k) = f.kappa {
+        x.push(k.value);
+    }
+    x
+}
+
+/// How a fit starts: from the coarse grid, or from a given point (a fit of the same model with
+/// other weights).
+enum Start<'a> {
+    Grid { nested: Option<&'a ModelFit> },
+    At(Vec<f64>),
+}
+
+/// Fit one model with weights `w` (√ of 1/variance per observation, or none). From the grid,
+/// `nested` is the quadratic's optimum, from which the cubic also starts (at κ = 0 the cubic is
+/// the quadratic), so the cubic's RSS is never above the quadratic's.
 fn fit_one(
     d: &Data,
     s: &FitSettings,
     kind: FluxKind,
-    nested: Option<&ModelFit>,
+    start: Start,
+    w: Option<&[f64]>,
     bar: &ProgressBar,
 ) -> Result<ModelFit, FitError> {
     let k = match kind {
@@ -559,43 +658,57 @@ fn fit_one(
     if d.obs.len() <= k {
         return Err(FitError::TooFewPoints { what: "profiles", n: d.obs.len(), k });
     }
-    let dz = d.height_hat / (d.bins * s.p.refine) as f64;
-    // One time-step rule for both models (the cubic's larger speed bound), so that at κ = 0 the two
-    // solve the same discrete equations and their RSS agree.
-    let speed_bound = 27.0 / 16.0;
-    let dt_of = |x: &[f64]| fixed_dt(speed_bound, x[0].exp(), dz);
-    let resid = |x: &[f64], dt: f64| profile_residuals(d, s, kind, x, dt);
-    // Coarse start: a grid in S_r and S_r/D_r (κ = ½), the best one seeds Levenberg–Marquardt.
-    let mut start = vec![(0.01f64).ln(), (0.01f64 / 25.0).ln(), 0.5];
-    let mut best = f64::INFINITY;
-    for sr in [0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2] {
-        for ratio in [5.0, 20.0, 80.0] {
-            let x = vec![f64::ln(sr), f64::ln(sr / ratio), 0.5];
-            let r = resid(&x[..k], dt_of(&x))?;
-            let rss: f64 = r.iter().map(|v| v * v).sum();
-            if rss < best {
-                best = rss;
-                start = x;
-            }
+    let dt_of = |x: &[f64]| profile_dt(d, s, x);
+    let resid = |x: &[f64], dt: f64| {
+        let mut r = profile_residuals(d, s, kind, x, dt)?;
+        if let Some(w) = w {
+            r.iter_mut().zip(w).for_each(|(r, w)| *r *= w);
         }
-    }
-    start.truncate(k);
+        Ok(r)
+    };
     let bounds = [(-20.0, 3.0), (-30.0, 3.0), (0.0, KAPPA_MAX)];
-    let mut lm = levenberg_marquardt(start, &bounds[..k], s.p.max_iter, &dt_of, &resid, bar)?;
-    if let (FluxKind::Cubic, Some(q)) = (kind, nested) {
-        let from_q = vec![q.sr.value.ln(), q.dr.value.ln(), 0.0];
-        let alt = levenberg_marquardt(from_q, &bounds[..k], s.p.max_iter, &dt_of, &resid, bar)?;
-        if alt.rss < lm.rss {
-            lm = alt;
+    let mut lm = match start {
+        Start::At(x) => levenberg_marquardt(x, &bounds[..k], s.p.max_iter, &dt_of, &resid, bar)?,
+        Start::Grid { nested } => {
+            // Coarse start: a grid in S_r and S_r/D_r (κ = ½), the best one seeds Levenberg–Marquardt.
+            let mut start = vec![(0.01f64).ln(), (0.01f64 / 25.0).ln(), 0.5];
+            let mut best = f64::INFINITY;
+            for sr in [0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2] {
+                for ratio in [5.0, 20.0, 80.0] {
+                    let x = vec![f64::ln(sr), f64::ln(sr / ratio), 0.5];
+                    let r = resid(&x[..k], dt_of(&x))?;
+                    let rss: f64 = r.iter().map(|v| v * v).sum();
+                    if rss < best {
+                        best = rss;
+                        start = x;
+                    }
+                }
+            }
+            start.truncate(k);
+            let mut lm = levenberg_marquardt(start, &bounds[..k], s.p.max_iter, &dt_of, &resid, bar)?;
+            if let (FluxKind::Cubic, Some(q)) = (kind, nested) {
+                let from_q = vec![q.sr.value.ln(), q.dr.value.ln(), 0.0];
+                let alt = levenberg_marquardt(from_q, &bounds[..k], s.p.max_iter, &dt_of, &resid, bar)?;
+                if alt.rss < lm.rss {
+                    lm = alt;
+                }
+            }
+            lm
         }
-    }
-    // Over 20 seeds of synthetic truth the independent-residual σ was half the seed-to-seed scatter
-    // (S_r 0.46 % against 0.93 %, D_r 1.9 % against 3.5 %); the correlated one 0.64 % and 3.2 %.
+    };
+    // Over 20 seeds of synthetic truth (weighted fits) the independent-residual σ was under half the
+    // seed-to-seed scatter (S_r 0.34 % against 0.79 %, D_r 1.6 % against 3.1 %), this one 0.57 % and
+    // 3.0 %. Wider windows did not close S_r's gap: 6 frames 0.56 %, 8 bins 0.59 %, every frame
+    // (clusters of whole bin histories) 0.45–0.48 % — what is missing is not residual correlation
+    // the window cuts off (measured: 0.67, 0.19, −0.08 at 1, 2, 3 bins; 0.15, 0.04 at 1, 2 frames).
+    let mut covariance = Covariance::Independent;
     if let Some(cov) = lm.jtj_inv.as_deref().and_then(|inv| correlated_cov(&d.obs, &lm.cols, &lm.r, inv)) {
         lm.cov = cov;
+        covariance = Covariance::Sandwich;
     }
     let (flux, sr, dr) = unpack(kind, s.p.normalisation, &lm.x);
     let (aic, bic) = criteria(lm.rss, lm.n, k);
+    let noise = if w.is_some() { NoiseModel::Counts } else { NoiseModel::Constant };
     Ok(ModelFit {
         kind,
         flux,
@@ -608,7 +721,52 @@ fn fit_one(
         aic,
         bic,
         iterations: lm.iterations,
+        errors: ErrorModel { noise, covariance },
     })
+}
+
+/// A sphere's effective volume in the counting noise of a bin `dz` high: the mean of its volume
+/// inside the bin, weighted by that volume, over a uniformly placed centre (E[c²]/E[c]): the
+/// sphere's volume for bins taller than it, ≈ 0.8 π r² dz for thinner ones.
+fn effective_volume(r: f64, dz: f64) -> f64 {
+    let inside = |u: f64| {
+        let cum = |z: f64| {
+            let t = (z - u).clamp(-r, r);
+            std::f64::consts::PI * (r * r * t - t * t * t / 3.0)
+        };
+        cum(0.5 * dz) - cum(-0.5 * dz)
+    };
+    let (half, n) = (r + 0.5 * dz, 400);
+    let h = 2.0 * half / n as f64;
+    let (mut c1, mut c2) = (0.0, 0.0);
+    for i in 0..n {
+        let c = inside(-half + (i as f64 + 0.5) * h);
+        c1 += c;
+        c2 += c * c;
+    }
+    c2 / c1
+}
+
+/// √(1/Var φ) per observation under the counting noise ([`NoiseModel::Counts`]), at the model's φ
+/// `model` (normalised to a mean weight of 1); `None` when the table has no solid fractions.
+fn count_weights(d: &Data, s: &FitSettings, model: &[f64]) -> Option<Vec<f64>> {
+    let solids = d.solids.as_ref()?;
+    // Only the two sizes' ratio matters: the scale of the variance is estimated from the residuals.
+    let (vs, vl) = match s.p.diameters {
+        Some([ds, dl]) => (1.0, effective_volume(0.5 * dl, d.dz) / effective_volume(0.5 * ds, d.dz)),
+        None => (1.0, 1.0),
+    };
+    let floor = PHI_FLOOR * (1.0 - PHI_FLOOR);
+    let var: Vec<f64> = model
+        .iter()
+        .zip(solids)
+        .map(|(&m, &nu)| {
+            let m = m.clamp(0.0, 1.0);
+            (m * (1.0 - m)).max(floor) * ((1.0 - m) * vs + m * vl) / nu
+        })
+        .collect();
+    let mean_w = var.iter().map(|v| 1.0 / v).sum::<f64>() / var.len() as f64;
+    Some(var.iter().map(|v| (1.0 / (v * mean_w)).sqrt()).collect())
 }
 
 /// The rule of [`FitReport::chosen`]: the cubic only with BIC lower by more than this.
@@ -636,6 +794,9 @@ pub struct ModelRecord {
     /// Parameters the data do not determine, each with the reason ([`ModelFit::undetermined`]).
     #[serde(default)]
     pub undetermined: Vec<Undetermined>,
+    /// The noise model and covariance estimator behind the σ (absent in records of older fits).
+    #[serde(default)]
+    pub error_model: Option<ErrorModel>,
 }
 
 impl From<&ModelFit> for ModelRecord {
@@ -654,6 +815,7 @@ impl From<&ModelFit> for ModelRecord {
             bic: f.bic,
             iterations: f.iterations,
             undetermined: f.undetermined(),
+            error_model: Some(f.errors),
         }
     }
 }
@@ -707,9 +869,28 @@ pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Res
     let d = prepare(table, s)?;
     // `kinds` lists the quadratic first: the cubic starts from its optimum too.
     let kinds = s.p.model.kinds();
+    // The counting noise's weights come from the model's φ, not the data's (a bin that happens to
+    // read φ = 0 would take the floor's weight): an unweighted fit first, its model then weighs
+    // every model's fit alike, so their RSS, AIC and BIC compare.
+    let mut first = None;
+    let weights = match (s.p.noise, &d.solids) {
+        (NoiseModel::Counts, Some(_)) => {
+            let f = fit_one(&d, s, kinds[0], Start::Grid { nested: None }, None, bar)?;
+            let x = params_of(&f);
+            let r = profile_residuals(&d, s, f.kind, &x, profile_dt(&d, s, &x))?;
+            let model: Vec<f64> = r.iter().zip(&d.obs).map(|(r, o)| r + o.2).collect();
+            first = Some(f);
+            count_weights(&d, s, &model)
+        }
+        _ => None,
+    };
     let mut fits: Vec<ModelFit> = Vec::with_capacity(kinds.len());
     for &k in kinds {
-        let fit = fit_one(&d, s, k, fits.iter().find(|f| f.kind == FluxKind::Quadratic), bar)?;
+        let start = match &first {
+            Some(f) if f.kind == k => Start::At(params_of(f)),
+            _ => Start::Grid { nested: fits.iter().find(|f| f.kind == FluxKind::Quadratic) },
+        };
+        let fit = fit_one(&d, s, k, start, weights.as_deref(), bar)?;
         fits.push(fit);
     }
     Ok(FitReport { chosen: choose(&fits), fits, amplitude: d.amplitude })
@@ -972,6 +1153,7 @@ pub fn fit_segregation_times(
         aic,
         bic,
         iterations: lm.iterations,
+        errors: ErrorModel { noise: NoiseModel::Constant, covariance: Covariance::Independent },
     })
 }
 
@@ -1003,6 +1185,15 @@ mod tests {
         assert!(!estimates_disagree(&Estimate { value: sr, sigma: 0.001 }, &d));
         assert!(estimates_disagree(&Estimate { value: 0.8 * sr, sigma: 0.001 }, &d));
         assert!(drift_estimate(&bins[..1], f, a).is_none());
+    }
+
+    #[test]
+    fn effective_volume_is_the_sphere_in_tall_bins_and_a_disc_in_thin_ones() {
+        let r: f64 = 2.0;
+        let v = 4.0 / 3.0 * std::f64::consts::PI * r.powi(3);
+        assert!((effective_volume(r, 1000.0) / v - 1.0).abs() < 0.01);
+        let thin = 0.01;
+        assert!((effective_volume(r, thin) / (0.8 * std::f64::consts::PI * r * r * thin) - 1.0).abs() < 0.01);
     }
 
     #[test]
