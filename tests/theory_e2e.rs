@@ -425,7 +425,7 @@ fn sphere_profiles(exp: &Experiment, k: usize, bin: f64, zeta: bool, slab: bool)
 fn bias_decomposition() {
     let seeds = env("E2E_SEEDS", 8.0) as u64;
     let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
-    let names = ["continuum", "centres ζ", "centres z", "slab ζ", "slab z (fields)"];
+    let names = ["continuum", "centres ζ", "centres z", "slab ζ", "slab z (fields)", "continuum, start ζ"];
     let mut errs = vec![Vec::new(); names.len()];
     let mut slabs: Vec<Profiles> = Vec::new();
     for seed in 1..=seeds {
@@ -461,12 +461,24 @@ fn bias_decomposition() {
                 })
                 .collect(),
         );
+        // The continuum's later frames from the spheres' first frame (at ζ): the start alone.
+        let centres0 = sphere_profiles(&exp, 4, 1.0, true, false);
+        let start_zeta = Profiles::new(
+            centres0
+                .rows
+                .iter()
+                .filter(|r| r.frame == 0)
+                .chain(cont.rows.iter().filter(|r| r.frame > 0))
+                .map(|r| rims::table::ProfileRow { nu_small: None, nu_large: None, ..*r })
+                .collect(),
+        );
         let tables = [
             cont,
             sphere_profiles(&exp, 4, 1.0, true, false),
             sphere_profiles(&exp, 4, 1.0, false, false),
             sphere_profiles(&exp, 4, 1.0, true, true),
             profiles(&every(&exp.truth(), 4), bx, 1.0),
+            start_zeta,
         ];
         slabs.push(tables[4].clone());
         let mut line = format!("seed {seed}:");

@@ -188,7 +188,11 @@ fn fit_flags_and_keys_share_the_library_defaults() {
         &["profiles.csv"],
         &FitParams::default(),
         |a| a.params(),
-        &[("model", "--flux"), ("max_iter", "not on the command line: the solver's iteration cap")],
+        &[
+            ("model", "--flux"),
+            ("max_iter", "not on the command line: the solver's iteration cap"),
+            ("diameters", "--diameters DS,DL, which also sets the default wall margin"),
+        ],
     );
     let io = ["json", "diameters", "times", "ratio", "unit", "mean-dz"];
     all_flags_reached::<FitArgs>("fit", &reached, &io);
