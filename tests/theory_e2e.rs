@@ -593,3 +593,92 @@ fn noise_over_seeds(tables: &[Profiles]) {
         eprintln!("corr at lag {lf} frames, {lb} bins: {:.2}", sxy / (sxx * syy).sqrt());
     }
 }
+
+/// The error bars where the noise is what the fit assumes: one series' continuum (1 mm bins, every
+/// 4th of 61 cycles, as the coverage test) plus counting noise at the level the spheres show
+/// (Var φ = 10⁻³ φ(1 − φ)v(φ)/ν over `bias_decomposition`'s seeds, the floor's φ(1 − φ) ≥ 0.0475,
+/// 2/4 mm spheres, ν = 0.45), correlated over neighbouring bins (0.5 at one bin), `E2E_SEEDS` draws
+/// (default 20). Prints the coverage; asserts nothing (the measurement of the estimator alone).
+#[test]
+#[ignore]
+fn error_bars_on_the_continuum_with_counting_noise() {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let draws = env("E2E_SEEDS", 20.0) as u64;
+    let (sr, dr) = (0.05, 0.005);
+    let mut sc = scene();
+    sc.seed = 101;
+    let bx = sc.packing.box_mm;
+    let a = bx.lz() * 30f64.to_radians().tan();
+    let series = SeriesSettings {
+        flux: FluxKind::Quadratic,
+        sr,
+        theta_max_deg: 30.0,
+        rms_step: (6.0 * dr * a * a).sqrt(),
+        ..SeriesSettings::new(61)
+    };
+    let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+    let cont = exp.continuum_profiles().unwrap();
+    let cells = cont.frames().next().unwrap().1.len();
+    let per = cells / bx.lz().round() as usize;
+    let frames: Vec<(u32, Vec<f64>)> = cont
+        .frames()
+        .filter(|(f, _)| f % 4 == 0)
+        .map(|(f, rows)| {
+            (
+                f,
+                rows.chunks(per)
+                    .map(|c| c.iter().map(|r| r.phi.unwrap()).sum::<f64>() / per as f64)
+                    .collect(),
+            )
+        })
+        .collect();
+    // v_l/v_s of 2 and 4 mm spheres in 1 mm bins (≈ 0.8 π r² Δz each): 4.
+    let vl = 4.0;
+    let (mut in_sr, mut in_dr) = (0, 0);
+    let (mut e_sr, mut e_dr, mut s_sr, mut s_dr) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for draw in 0..draws {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + draw);
+        let mut rows = Vec::new();
+        for (f, phi) in &frames {
+            let e: Vec<f64> = (0..=phi.len()).map(|_| StandardNormal.sample(&mut rng)).collect();
+            for (b, &p) in phi.iter().enumerate() {
+                let sd = (1e-3 * (p * (1.0 - p)).max(0.0475) * ((1.0 - p) + p * vl) / 0.45).sqrt();
+                let noise = if *f == 0 { 0.0 } else { sd * (e[b] + e[b + 1]) / 2f64.sqrt() };
+                rows.push(rims::table::ProfileRow {
+                    frame: *f,
+                    z: b as f64 + 0.5,
+                    phi: Some((p + noise).clamp(0.0, 1.0)),
+                    nu_small: Some(0.45 * p),
+                    nu_large: Some(0.45 * (1.0 - p)),
+                });
+            }
+        }
+        let r = fit_margin(&Profiles::new(rows), bx.lz(), 6.0);
+        let q = &r.fits[0];
+        let (s_ok, d_ok) =
+            ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);
+        in_sr += usize::from(s_ok);
+        in_dr += usize::from(d_ok);
+        e_sr.push(rel(q.sr.value, sr));
+        e_dr.push(rel(q.dr.value, dr));
+        s_sr.push(q.sr.sigma / sr);
+        s_dr.push(q.dr.sigma / dr);
+    }
+    let ms = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0)).sqrt())
+    };
+    let ((a1, b1), (a2, b2)) = (ms(&e_sr), ms(&e_dr));
+    eprintln!(
+        "{draws} draws: S_r {:+.2} % ± {:.2} % (sd), mean σ {:.2} %, coverage {:.0} %; D_r {:+.2} % ± {:.2} %, mean σ {:.2} %, coverage {:.0} %",
+        100.0 * a1,
+        100.0 * b1,
+        100.0 * ms(&s_sr).0,
+        100.0 * in_sr as f64 / draws as f64,
+        100.0 * a2,
+        100.0 * b2,
+        100.0 * ms(&s_dr).0,
+        100.0 * in_dr as f64 / draws as f64
+    );
+}
