@@ -193,6 +193,7 @@ fn segregation_time_errors_match_the_spread_over_seeds() {
         ..DemoParams::default()
     };
     let cases = [
+        ("Φ = 25 %", DemoParams { phi: 0.25, cycles: 48, ..base.clone() }),
         ("Φ = 50 %", DemoParams { phi: 0.5, cycles: 56, ..base.clone() }),
         ("Φ = 0⁺", DemoParams { n_small: Some(1), cycles: 28, ..base.clone() }),
     ];
@@ -200,11 +201,39 @@ fn segregation_time_errors_match_the_spread_over_seeds() {
     for (name, d) in cases {
         let mut ts = Vec::new();
         let mut sig = Vec::new();
+        // The t_s the imposed kinematics predict at this Φ (as the campaign's table gives it).
+        let series = d.series(&fit, [2.0, 4.0]);
+        let a = series.amplitude(bx);
+        let dr = rims::synth::series::continuum_diffusivity(&series) / (a * a);
+        let flux = rims::theory::Flux::cubic(0.6, fit.normalisation).unwrap();
+        let mut tp = rims::theory::fit::TimesFitParams::new(FluxKind::Cubic, d.sr / dr, bx.lz() / a);
+        tp.tol = cross.tolerance;
+        let mut predicted = None;
         for seed in 1..=seeds {
             let d = DemoParams { seed, ..d.clone() };
             let scene = d.scene(bx, [2.0, 4.0], voxel);
             let exp = make_series(&scene, &d.series(&fit, [2.0, 4.0]), &ProgressBar::hidden()).unwrap();
-            let row = measure_time(&exp.truth(), &cross);
+            let truth = exp.truth();
+            let row = measure_time(&truth, &cross);
+            if predicted.is_none() {
+                let first: Vec<_> = truth.frames().next().map(|(_, r)| r.to_vec()).unwrap_or_default();
+                let vol = |small: bool| -> f64 {
+                    first
+                        .iter()
+                        .filter(|p| (p.species == rims::Species::Small) == small)
+                        .map(|p| p.diameter.powi(3))
+                        .sum()
+                };
+                let phi = vol(true) / (vol(true) + vol(false));
+                predicted = rims::theory::fit::segregation_times(
+                    &[phi],
+                    &flux,
+                    d.sr,
+                    &tp.clone().validate().unwrap(),
+                )
+                .ok()
+                .map(|v| v[0]);
+            }
             if let (Some(t), Some(s)) = (row.t_s, row.sigma) {
                 ts.push(t);
                 sig.push(s);
@@ -216,9 +245,11 @@ fn segregation_time_errors_match_the_spread_over_seeds() {
         let rms_sigma = (sig.iter().map(|s| s * s).sum::<f64>() / n).sqrt();
         let covered = ts.iter().zip(&sig).filter(|(t, s)| (*t - mean).abs() <= 2.0 * *s).count();
         println!(
-            "{name}: {} of {seeds} seeds settled; t_s mean {mean:.2} cycles, sd over seeds {sd:.2}, RMS reported σ \
-             {rms_sigma:.2} (ratio {:.2}); 2σ covers the seeds' mean in {covered} of {}",
+            "{name}: {} of {seeds} seeds settled; t_s mean {mean:.2} cycles (the imposed kinematics predict {:.2}), \
+             sd over seeds {sd:.2}, RMS reported σ {rms_sigma:.2} (ratio {:.2}); 2σ covers the seeds' mean in \
+             {covered} of {}",
             ts.len(),
+            predicted.unwrap_or(f64::NAN),
             rms_sigma / sd,
             ts.len()
         );
