@@ -74,6 +74,23 @@ fn report(r: &FitReport) -> String {
 
 /// The scene of the end-to-end fits: 80 × 80 × 40 mm, d 2 / 4 mm, Φ 0.5 layered (large below),
 /// solid fraction 0.45, 0.3 mm voxels (d_s = 6.7 voxels), the default imaging effects.
+/// The coverage seeds' experiment: the quadratic series of `scene()` (seed 100 + `seed`), 61
+/// cycles at S_r = `sr`, D_r = `dr`, θ_max 30°; with its box.
+fn quadratic_series(seed: u64, sr: f64, dr: f64) -> (Experiment, BoxMm) {
+    let mut sc = scene();
+    sc.seed = 100 + seed;
+    let bx = sc.packing.box_mm;
+    let a = bx.lz() * 30f64.to_radians().tan();
+    let series = SeriesSettings {
+        flux: FluxKind::Quadratic,
+        sr,
+        theta_max_deg: 30.0,
+        rms_step: (6.0 * dr * a * a).sqrt(),
+        ..SeriesSettings::new(61)
+    };
+    (make_series(&sc, &series, &ProgressBar::hidden()).unwrap(), bx)
+}
+
 fn fit_scene(seed: u64) -> SceneSettings {
     SceneSettings {
         seed,
@@ -267,18 +284,7 @@ fn error_bars_cover_the_imposed_values() {
     // [slab profiles at z, the same at ζ] × [S_r, D_r]: seeds whose 2σ interval holds the truth.
     let mut inside = [[0usize; 2]; 2];
     for seed in 1..=seeds {
-        let mut sc = scene();
-        sc.seed = 100 + seed;
-        let bx = sc.packing.box_mm;
-        let a = bx.lz() * 30f64.to_radians().tan();
-        let series = SeriesSettings {
-            flux: FluxKind::Quadratic,
-            sr,
-            theta_max_deg: 30.0,
-            rms_step: (6.0 * dr * a * a).sqrt(),
-            ..SeriesSettings::new(61)
-        };
-        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let (exp, bx) = quadratic_series(seed, sr, dr);
         let tables = [profiles(&every(&exp.truth(), 4), bx, 1.0), sphere_profiles(&exp, 4, 1.0, true, true)];
         for (which, (table, count)) in tables.iter().zip(&mut inside).enumerate() {
             let r = fit_margin(table, bx.lz(), 6.0);
@@ -429,18 +435,7 @@ fn bias_decomposition() {
     let mut errs = vec![Vec::new(); names.len()];
     let mut slabs: Vec<Profiles> = Vec::new();
     for seed in 1..=seeds {
-        let mut sc = scene();
-        sc.seed = 100 + seed;
-        let bx = sc.packing.box_mm;
-        let a = bx.lz() * 30f64.to_radians().tan();
-        let series = SeriesSettings {
-            flux: FluxKind::Quadratic,
-            sr,
-            theta_max_deg: 30.0,
-            rms_step: (6.0 * dr * a * a).sqrt(),
-            ..SeriesSettings::new(61)
-        };
-        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        let (exp, bx) = quadratic_series(seed, sr, dr);
         let cont = exp.continuum_profiles().unwrap();
         let cells = cont.frames().next().unwrap().1.len();
         let per = cells / bx.lz().round() as usize;

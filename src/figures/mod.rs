@@ -95,6 +95,32 @@ fn render_png(
     Ok(png)
 }
 
+/// Panels in a grid of `cols` columns, one PNG of `size` pixels: every panel checked before any is
+/// drawn, each then drawn into its own cell.
+fn grid_png<T>(
+    items: &[T],
+    cols: usize,
+    size: (u32, u32),
+    title: impl Fn(&T) -> &str,
+    check: impl Fn(&T) -> Result<(), FigureError>,
+    draw: impl Fn(&T, &DrawingArea<BitMapBackend, Shift>) -> Result<(), FigureError>,
+) -> Result<Vec<u8>, FigureError> {
+    let joined = items.iter().map(&title).collect::<Vec<_>>().join(" | ");
+    if items.is_empty() || cols == 0 {
+        return Err(FigureError::Data { title: joined, problem: "no panels".into() });
+    }
+    for item in items {
+        check(item)?;
+    }
+    let rows = items.len().div_ceil(cols);
+    render_png(&joined, size, |root| {
+        for (area, item) in root.split_evenly((rows, cols)).iter().zip(items) {
+            draw(item, area)?;
+        }
+        Ok(())
+    })
+}
+
 fn write_png(path: &Path, png: &[u8]) -> Result<(), FigureError> {
     write_atomic_bytes(path, png).map_err(|source| FigureError::Write { path: path.to_path_buf(), source })
 }
@@ -242,20 +268,7 @@ impl Heatmap {
         cols: usize,
         size: (u32, u32),
     ) -> Result<(), FigureError> {
-        let title = maps.iter().map(|m| m.title.as_str()).collect::<Vec<_>>().join(" | ");
-        if maps.is_empty() || cols == 0 {
-            return Err(FigureError::Data { title, problem: "no panels".into() });
-        }
-        for m in maps {
-            m.check()?;
-        }
-        let rows = maps.len().div_ceil(cols);
-        let png = render_png(&title, size, |root| {
-            for (area, m) in root.split_evenly((rows, cols)).iter().zip(maps) {
-                m.draw(area)?;
-            }
-            Ok(())
-        })?;
+        let png = grid_png(maps, cols, size, |m| &m.title, Heatmap::check, |m, area| m.draw(area))?;
         write_png(path, &png)
     }
 
@@ -527,20 +540,14 @@ impl LineChart {
 
     /// Several charts side by side in one PNG of `size` pixels.
     pub fn panels_png(charts: &[LineChart], size: (u32, u32)) -> Result<Vec<u8>, FigureError> {
-        let title = charts.iter().map(|c| c.title.as_str()).collect::<Vec<_>>().join(" | ");
-        if charts.is_empty() {
-            return Err(FigureError::Data { title, problem: "no panels".into() });
-        }
-        for c in charts {
-            c.range(0)?;
-            c.range(1)?;
-        }
-        render_png(&title, size, |root| {
-            for (area, c) in root.split_evenly((1, charts.len())).iter().zip(charts) {
-                c.draw_on(area)?;
-            }
-            Ok(())
-        })
+        grid_png(
+            charts,
+            charts.len().max(1),
+            size,
+            |c| &c.title,
+            LineChart::check_ranges,
+            |c, area| c.draw_on(area),
+        )
     }
 
     /// Write several charts side by side as one PNG, atomically.
@@ -559,22 +566,15 @@ impl LineChart {
         cols: usize,
         size: (u32, u32),
     ) -> Result<(), FigureError> {
-        let title = charts.iter().map(|c| c.title.as_str()).collect::<Vec<_>>().join(" | ");
-        if charts.is_empty() || cols == 0 {
-            return Err(FigureError::Data { title, problem: "no panels".into() });
-        }
-        for c in charts {
-            c.range(0)?;
-            c.range(1)?;
-        }
-        let rows = charts.len().div_ceil(cols);
-        let png = render_png(&title, size, |root| {
-            for (area, c) in root.split_evenly((rows, cols)).iter().zip(charts) {
-                c.draw_on(area)?;
-            }
-            Ok(())
-        })?;
+        let png =
+            grid_png(charts, cols, size, |c| &c.title, LineChart::check_ranges, |c, area| c.draw_on(area))?;
         write_png(path, &png)
+    }
+
+    fn check_ranges(&self) -> Result<(), FigureError> {
+        self.range(0)?;
+        self.range(1)?;
+        Ok(())
     }
 
     fn draw<X, Y>(&self, root: &DrawingArea<BitMapBackend, Shift>, xr: X, yr: Y) -> Result<(), FigureError>
