@@ -12,7 +12,8 @@ use std::path::PathBuf;
 /// Run a pipeline: render (demo) → locate → link → profiles → statistics → fit → figures → report.
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
-    /// Pipeline file (see pipelines/demo.toml and pipelines/shearbox.toml).
+    /// Pipeline file (see pipelines/demo.toml and pipelines/shearbox.toml), or a campaign file of
+    /// several experiments (`[[experiment]]` tables; see pipelines/demo_campaign.toml).
     pub pipeline: PathBuf,
     /// Output folder [default: the `out` the pipeline file names, relative to it].
     #[arg(long)]
@@ -22,12 +23,14 @@ pub struct RunArgs {
     #[arg(long)]
     pub force: bool,
     /// Locate only shard I of N (0 ≤ I < N): the cycles whose number is I modulo N. For job arrays;
-    /// combine afterwards with --merge.
+    /// combine afterwards with --merge. For a campaign: run the experiments whose index is I modulo N,
+    /// whole.
     #[arg(long, value_name = "I/N", conflicts_with = "merge")]
     pub shard: Option<Shard>,
     /// Merge the locate caches of these shard output folders into --out, then run every stage
     /// (with no folder: the shards wrote into --out itself). Locates nothing: a cycle no shard
-    /// located is an error naming it.
+    /// located is an error naming it. For a campaign: no folders; runs only the cross-experiment
+    /// stage, refusing while an experiment is unfinished.
     #[arg(long, value_name = "SHARD_OUT", num_args = 0..)]
     pub merge: Option<Vec<PathBuf>>,
     /// Memory budget (GiB) for reading one cycle's stack: a bigger one is refused before anything
