@@ -239,11 +239,16 @@ impl Disc {
         Self { radius, h, n_rho, n_a, d }
     }
 
-    /// D(ρ_i; a), linear in a.
-    fn at(&self, i: usize, a: f64) -> f64 {
+    /// Where radius a falls in the table: the row below it and the fraction towards the next.
+    fn node(&self, a: f64) -> (usize, f64) {
         let f = (a / self.h).clamp(0.0, (self.n_a - 1) as f64);
         let k = (f as usize).min(self.n_a - 2);
-        let t = f - k as f64;
+        (k, f - k as f64)
+    }
+
+    /// D(ρ_i; a) for a at `node` (k, t), linear in a.
+    #[inline(always)]
+    fn at_node(&self, i: usize, k: usize, t: f64) -> f64 {
         self.d[k * self.n_rho + i] as f64 * (1.0 - t) + self.d[(k + 1) * self.n_rho + i] as f64 * t
     }
 }
@@ -266,9 +271,16 @@ struct Sample {
 /// ∫ f(x, √(a² − x²)) dx over [lo, hi] ∩ [−a, a], by the midpoint rule in φ with x = a sin φ, which
 /// makes the square root at the chord's ends smooth.
 fn chord_integral(a: f64, lo: f64, hi: f64, nodes: usize, f: impl Fn(f64, f64) -> f64) -> f64 {
+    let mut sum = 0.0;
+    chord_nodes(a, lo, hi, nodes, |x, c, dp| sum += f(x, c) * c * dp);
+    sum
+}
+
+/// The nodes of `chord_integral`: visit(x, √(a² − x²), dφ) at each, in order.
+fn chord_nodes(a: f64, lo: f64, hi: f64, nodes: usize, mut visit: impl FnMut(f64, f64, f64)) {
     let (lo, hi) = (lo.max(-a) / a, hi.min(a) / a);
     if lo >= hi {
-        return 0.0;
+        return;
     }
     let (p0, p1) = (lo.clamp(-1.0, 1.0).asin(), hi.clamp(-1.0, 1.0).asin());
     let dp = (p1 - p0) / nodes as f64;
@@ -276,13 +288,10 @@ fn chord_integral(a: f64, lo: f64, hi: f64, nodes: usize, f: impl Fn(f64, f64) -
     // and a sin and a cos per node were most of that.
     let (sd, cd) = dp.sin_cos();
     let (mut sn, mut cn) = (p0 + 0.5 * dp).sin_cos();
-    let mut sum = 0.0;
     for _ in 0..nodes {
-        let c = a * cn;
-        sum += f(a * sn, c) * c * dp;
+        visit(a * sn, a * cn, dp);
         (sn, cn) = (sn * cd + cn * sd, cn * cd - sn * sd);
     }
-    sum
 }
 
 fn gauss_pdf(x: f64, s: f64) -> f64 {
@@ -307,20 +316,30 @@ impl Template {
         let n_rho = (rho_max / h_rho).ceil() as usize + 2;
         let n_y = (y_max / h_y).ceil() as usize + 2;
         debug_assert!(disc.n_rho >= n_rho && disc.radius >= r);
-        let disc_at = |i: usize, a: f64| -> f64 { disc.at(i, a.min(r)) };
-        // T(ρ_i, y_j) = ∫ g(y′ − y) D(ρ_i; a(y′)) dy′ over the ball's heights, y′ = R sin ψ.
-        let value: Vec<f64> = (0..n_y * n_rho)
+        // T(ρ_i, y_j) = ∫ g(y′ − y) D(ρ_i; a(y′)) dy′ over the ball's heights, y′ = R sin ψ. A row's
+        // nodes, their weights and where they fall in the disc table do not depend on ρ: they are
+        // found once per row, not once per entry (the exponentials and the nodes' rotation were
+        // most of a rebuild, and the tables are rebuilt at every step of the widths).
+        let value: Vec<f64> = (0..n_y)
             .into_par_iter()
-            .map(|idx| {
-                let (j, i) = (idx / n_rho, idx % n_rho);
-                let (y, rho) = (j as f64 * h_y, i as f64 * h_rho);
-                if rho > r + TAIL * sp + h_rho {
-                    return 0.0;
-                }
-                chord_integral(r, y - TAIL * sy, y + TAIL * sy, 64, |yp, a| {
-                    gauss_pdf(yp - y, sy) * disc_at(i, a)
+            .flat_map_iter(|j| {
+                let y = j as f64 * h_y;
+                let mut nodes: Vec<(f64, usize, f64, f64, f64)> = Vec::with_capacity(64);
+                chord_nodes(r, y - TAIL * sy, y + TAIL * sy, 64, |yp, a, dp| {
+                    let (k, t) = disc.node(a.min(r));
+                    nodes.push((gauss_pdf(yp - y, sy), k, t, a, dp));
+                });
+                (0..n_rho).map(move |i| {
+                    let rho = i as f64 * h_rho;
+                    if rho > r + TAIL * sp + h_rho {
+                        return 0.0;
+                    }
+                    let mut sum = 0.0;
+                    for &(g, k, t, a, dp) in &nodes {
+                        sum += g * disc.at_node(i, k, t) * a * dp;
+                    }
+                    sum.min(1.0)
                 })
-                .min(1.0)
             })
             .collect();
         // Derivatives by central differences; the table is even in ρ and y about 0.
