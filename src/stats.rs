@@ -572,8 +572,7 @@ pub fn conditional_dz(
     (means, hist)
 }
 
-/// Percentile (0–100) of a sorted sample by linear interpolation.
-/// The `q`-th percentile (0–100) of sorted values, interpolated linearly.
+/// The `q`-th percentile (0–100) of sorted, non-empty values, interpolated linearly.
 pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     let pos = q / 100.0 * (sorted.len() - 1) as f64;
     let (i, t) = (pos.floor() as usize, pos.fract());

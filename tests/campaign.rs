@@ -107,7 +107,10 @@ fn shards_then_merge_then_resume_without_recomputing_a_finished_experiment() {
     assert!(!c.out.join("campaign.json").exists(), "nothing written before every experiment is done");
     run(&c, &shard(1)).unwrap();
     let m = run(&c, &merge).unwrap();
-    assert!(m.runs.is_empty(), "a merge runs no experiment");
+    assert!(
+        m.runs.iter().all(|(_, r)| r.located.is_empty() && r.reused.len() == r.cycles),
+        "a merge locates nothing"
+    );
     let cross = m.cross.expect("cross-experiment stage");
     assert_eq!(cross.times.len(), 2);
     // The single large sphere is the intruder: its own height defines t_s.

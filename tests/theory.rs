@@ -444,7 +444,7 @@ fn fit_segregation_times_recovers_sr_and_kappa() {
     // The times rise with Φ for the asymmetric model (the paper's Fig. 2b).
     assert!(truth[0] < truth[1] && truth[1] < truth[2], "{truth:?}");
     let measured: Vec<(f64, f64)> = phis.iter().zip(&truth).map(|(p, t)| (*p, t * 1.02)).collect();
-    let r = fit::fit_segregation_times(&measured, &ts, &ProgressBar::hidden()).unwrap();
+    let r = fit::fit_segregation_times(&measured, None, &ts, &ProgressBar::hidden()).unwrap();
     eprintln!("times {truth:?} -> {r:#?}");
     assert!((r.sr.value / (sr / 1.02) - 1.0).abs() < 0.1, "{r:?}");
     assert!((r.kappa.unwrap().value - k).abs() < 0.1, "{r:?}");

@@ -49,7 +49,7 @@ impl Default for CrossParams {
 
 impl CrossParams {
     pub fn validate(&self) -> Result<(), Invalid> {
-        settings::fraction("tolerance", self.tolerance, false, false)?;
+        settings::fraction("tolerance", self.tolerance, true, false)?;
         if self.final_window == 0 {
             return Err(Invalid::new("final_window", "must be ≥ 1"));
         }

@@ -345,20 +345,25 @@ pub fn measure_time(tracks_table: &Positions, c: &CrossParams) -> TimeRow {
             let z = &curves[0];
             let moving = (0..n).take_while(|&k| t[k] <= ts.ceil()).count();
             let lag = (moving / 4).clamp(1, INTRUDER_LAG);
-            let steps: Vec<f64> = (0..moving.saturating_sub(lag))
+            // Displacements over `lag` frames, per cycle of their own span (frames may skip cycles).
+            let steps: Vec<(f64, f64)> = (0..moving.saturating_sub(lag))
                 .step_by(lag)
-                .filter_map(|k| Some(z[k + lag]? - z[k]?))
+                .filter_map(|k| Some((z[k + lag]? - z[k]?, t[k + lag] - t[k])))
                 .collect();
-            let (start, end) = (z.iter().flatten().next(), z[n - c.final_window..].iter().flatten().last());
-            if let (Some(&s), Some(&e)) = (start, end)
+            let start = z.iter().flatten().next();
+            let tail: Vec<f64> = z[n - c.final_window..].iter().flatten().copied().collect();
+            if let (Some(&s), false) = (start, tail.is_empty())
                 && steps.len() >= 3
                 && ts > 0.0
             {
-                let m = steps.iter().sum::<f64>() / steps.len() as f64;
-                let var = steps.iter().map(|v| (v - m).powi(2)).sum::<f64>()
-                    / (steps.len() - 1) as f64
-                    / lag as f64;
-                let l = (s - e).abs();
+                let end = tail.iter().sum::<f64>() / tail.len() as f64;
+                let span: f64 = steps.iter().map(|x| x.1).sum();
+                let v_all = steps.iter().map(|x| x.0).sum::<f64>() / span;
+                // Variance per cycle of the displacements about the mean drift.
+                let var = steps.iter().map(|&(dz, dt)| (dz - v_all * dt).powi(2)).sum::<f64>()
+                    / (span * (steps.len() - 1) as f64 / steps.len() as f64);
+                // The walk has to reach the band's edge, (1 − tol) of the travel, at t_s.
+                let l = (1.0 - c.tolerance) * (s - end).abs();
                 let v = l / ts;
                 let sigma = (var * l / v.powi(3)).sqrt();
                 row.sigma = Some(sigma);
@@ -586,11 +591,17 @@ pub struct TimesFit {
     pub curve: Vec<(f64, f64)>,
     /// Why there is no fit.
     pub error: Option<String>,
+    /// Experiments left out of the fit: no t_s, no error, or Φ not inside (0, 1).
+    pub left_out: usize,
 }
 
 /// Φ values at which theory curves are drawn.
 pub fn phi_grid() -> Vec<f64> {
-    (1..50).map(|i| i as f64 / 50.0).collect()
+    // Out to the intruders' Φ at both ends.
+    let mut g = vec![0.001, 0.005];
+    g.extend((1..50).map(|i| i as f64 / 50.0));
+    g.extend([0.995, 0.999]);
+    g
 }
 
 pub fn times_fit(data: &[ExperimentData], rows: &[TimeRow], c: &CrossParams) -> TimesFit {
@@ -621,22 +632,31 @@ pub fn times_fit(data: &[ExperimentData], rows: &[TimeRow], c: &CrossParams) -> 
                 return out;
             }
             rs.sort_by(f64::total_cmp);
-            (rs[rs.len() / 2], format!("median of {} experiments' profile fits", rs.len()))
+            let m = rs.len() / 2;
+            let median = if rs.len() % 2 == 0 { 0.5 * (rs[m - 1] + rs[m]) } else { rs[m] };
+            (median, format!("median of {} experiments' profile fits", rs.len()))
         }
     };
     out.ratio = ratio;
     out.ratio_from = from;
-    let points: Vec<(f64, f64)> = rows
+    // Weighted by each time's error: a single intruder's arrival scatters far more than a mixture's.
+    let (points, sigma): (Vec<(f64, f64)>, Vec<f64>) = rows
         .iter()
-        .filter_map(|r| Some((r.phi, r.t_s?)))
-        .filter(|&(p, t)| p > 0.0 && p < 1.0 && t > 0.0)
-        .collect();
+        .filter_map(|r| Some(((r.phi, r.t_s?), r.sigma?)))
+        .filter(|&((p, t), e)| p > 0.0 && p < 1.0 && t > 0.0 && e > 0.0 && e.is_finite())
+        .unzip();
+    let skipped = rows.len() - points.len();
+    if skipped > 0 {
+        out.left_out = skipped;
+    }
     let mut fits: Vec<ModelFit> = Vec::new();
     let mut last_err = None;
     for &kind in c.model.kinds() {
         let mut p = TimesFitParams::new(kind, ratio, h);
         p.tol = c.tolerance;
-        let result = p.validate().and_then(|s| fit_segregation_times(&points, &s, &ProgressBar::hidden()));
+        let result = p
+            .validate()
+            .and_then(|s| fit_segregation_times(&points, Some(&sigma), &s, &ProgressBar::hidden()));
         match result {
             Ok(f) => fits.push(f),
             Err(e) => last_err = Some(e.to_string()),

@@ -111,7 +111,7 @@ pub struct CrossReport {
 #[derive(Debug, Clone)]
 pub struct CampaignSummary {
     pub out: PathBuf,
-    /// Each experiment run here, with its summary.
+    /// Each experiment run here (for a merge: checked and brought up to date), with its summary.
     pub runs: Vec<(String, RunSummary)>,
     /// The cross-experiment results (None for a shard run).
     pub cross: Option<CrossReport>,
@@ -133,42 +133,41 @@ pub fn run(
 ) -> Result<CampaignSummary, CampaignError> {
     let t0 = Instant::now();
     let mut runs = Vec::new();
-    if !opts.merge_only {
-        let n = c.experiments.len();
-        for (i, e) in c.experiments.iter().enumerate() {
-            if opts.shard.is_some_and(|s| !s.owns(i as u64)) {
-                continue;
-            }
-            say(format!("experiment {}/{n}: {}", i + 1, e.name));
-            let ro = RunOptions {
-                out: experiment_dir(&opts.out, &e.name),
-                force: opts.force,
-                shard: None,
-                merge: Vec::new(),
-                merge_only: false,
-            };
-            let s = crate::pipeline::run(&e.pipeline, &ro, bar)
-                .map_err(|source| CampaignError::Experiment { name: e.name.clone(), source })?;
-            runs.push((e.name.clone(), s));
-        }
-    }
-    let cross = if opts.shard.is_some() {
-        None
-    } else {
+    if opts.merge_only {
+        // An experiment no shard started is named with every other one missing, before any work.
         let unfinished: Vec<String> = c
             .experiments
             .iter()
-            .filter(|e| {
-                let dir = experiment_dir(&opts.out, &e.name);
-                !dir.join("report.md").is_file() || cross::NEEDED.iter().any(|f| !dir.join(f).is_file())
-            })
+            .filter(|e| !experiment_dir(&opts.out, &e.name).join("run.json").is_file())
             .map(|e| e.name.clone())
             .collect();
         if !unfinished.is_empty() {
             return Err(CampaignError::Unfinished { names: unfinished });
         }
-        Some(cross_stage(c, &opts.out)?)
-    };
+    }
+    let n = c.experiments.len();
+    for (i, e) in c.experiments.iter().enumerate() {
+        if opts.shard.is_some_and(|s| !s.owns(i as u64)) {
+            continue;
+        }
+        if !opts.merge_only {
+            say(format!("experiment {}/{n}: {}", i + 1, e.name));
+        }
+        // A merge runs each experiment as a pipeline merge: nothing is located (a cycle no shard
+        // located is an error naming it), and every later stage whose inputs or settings changed
+        // since the shard ran is computed again — the results read next are the campaign file's.
+        let ro = RunOptions {
+            out: experiment_dir(&opts.out, &e.name),
+            force: opts.force,
+            shard: None,
+            merge: Vec::new(),
+            merge_only: opts.merge_only,
+        };
+        let s = crate::pipeline::run(&e.pipeline, &ro, bar)
+            .map_err(|source| CampaignError::Experiment { name: e.name.clone(), source })?;
+        runs.push((e.name.clone(), s));
+    }
+    let cross = if opts.shard.is_some() { None } else { Some(cross_stage(c, &opts.out)?) };
     Ok(CampaignSummary { out: opts.out.clone(), runs, cross, total_seconds: t0.elapsed().as_secs_f64() })
 }
 

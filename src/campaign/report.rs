@@ -55,7 +55,7 @@ pub fn markdown(c: &Campaign, data: &[ExperimentData], r: &CrossReport) -> Strin
     );
     let _ = writeln!(
         s,
-        "| experiment | Φ | t_s (cycles) | 1σ | 95 % interval | error from | species | imposed kinematics predict |"
+        "| experiment | Φ | t_s (cycles) | 1σ (cycles) | 95 % interval (cycles) | error from | species | imposed kinematics predict (cycles) |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
     for t in &r.times {
@@ -99,7 +99,15 @@ pub fn markdown(c: &Campaign, data: &[ExperimentData], r: &CrossReport) -> Strin
                 "\nTheory fitted to t_s(Φ) (S_r/D_r held at {:.1}, from {}; h/A = {:.3}):\n",
                 tf.ratio, tf.ratio_from, tf.height_hat
             );
-            let _ = writeln!(s, "| model | S_r | κ | RSS (cycles²) | BIC | chosen |");
+            if tf.left_out > 0 {
+                let _ = writeln!(
+                    s,
+                    "{} experiment(s) left out (no t_s or no error, or Φ not inside (0, 1)).\n",
+                    tf.left_out
+                );
+            }
+            let _ = writeln!(s, "Each time weighted by its error; χ² in units of those errors.\n");
+            let _ = writeln!(s, "| model | S_r (per cycle) | κ | χ² | BIC | chosen |");
             let _ = writeln!(s, "|---|---|---|---|---|---|");
             for (j, f) in tf.fits.iter().enumerate() {
                 let kappa = match (f.kappa, f.kappa_sigma) {
@@ -141,7 +149,7 @@ pub fn markdown(c: &Campaign, data: &[ExperimentData], r: &CrossReport) -> Strin
     );
     let _ = writeln!(
         s,
-        "| experiment | Φ | species | tracks | w (mm/cycle) | 95 % interval | D₀ (mm²/cycle) | w, true trajectories | measured/true |"
+        "| experiment | Φ | species | tracks | w (mm/cycle) | 95 % interval (mm/cycle) | D₀ (mm²/cycle) | w, true trajectories (mm/cycle) | measured/true |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
     for v in &r.velocities {

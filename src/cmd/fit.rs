@@ -204,7 +204,7 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
             p.norm = params.normalisation;
             let s = p.validate()?;
             fits.push(
-                fit::fit_segregation_times(&data, &s, &bar)
+                fit::fit_segregation_times(&data, None, &s, &bar)
                     .with_context(|| args.table.display().to_string())?,
             );
         }

@@ -19,8 +19,8 @@ fn times_chart(r: &CrossReport) -> Option<LineChart> {
         LineChart::new("segregation time t_s(Φ)", "global small fraction Φ", "segregation time t_s (cycles)");
     c.legend = LegendPosition::UpperLeft;
     c.x_range = Some((0.0, 1.0));
-    let pts: Vec<(f64, f64, f64)> =
-        r.times.iter().filter_map(|t| Some((t.phi, t.t_s?, t.sigma.unwrap_or(0.0)))).collect();
+    // A time without an error is not drawn as an exact one.
+    let pts: Vec<(f64, f64, f64)> = r.times.iter().filter_map(|t| Some((t.phi, t.t_s?, t.sigma?))).collect();
     if pts.is_empty() {
         return None;
     }

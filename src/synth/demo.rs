@@ -33,8 +33,8 @@ pub struct DemoParams {
     /// Flux of the driven segregation (`kappa` for the cubic).
     pub flux: FluxKind,
     pub kappa: f64,
-    /// Exact number of small spheres instead of `phi` (1: a single small intruder among large ones,
-    /// the Φ = 0⁺ experiment); the large spheres fill the box.
+    /// Exact number of small spheres instead of `phi` (which is then not used; 1: a single small
+    /// intruder among large ones, the Φ = 0⁺ experiment); the large spheres fill the box.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub n_small: Option<usize>,
     /// Exact number of large spheres instead of `phi` (1: the Φ = 100⁻ experiment).
@@ -82,11 +82,13 @@ impl DemoParams {
                 "give n_small or n_large (the other species fills the box), not both",
             ));
         }
-        if self.n_small == Some(0) || self.n_large == Some(0) {
-            return Err(Invalid::new(
-                "n_small",
-                "a count must be ≥ 1 (for one species only, set phi to 0 or 1)",
-            ));
+        for (key, n) in [("n_small", self.n_small), ("n_large", self.n_large)] {
+            if n == Some(0) {
+                return Err(Invalid::new(
+                    key,
+                    "a count must be ≥ 1 (for one species only, set phi to 0 or 1)",
+                ));
+            }
         }
         Ok(())
     }

@@ -1095,12 +1095,22 @@ pub fn segregation_times(
     phis.iter().map(|&phi| segregation_time(phi, flux, sr, &s.p, None)).collect()
 }
 
-/// Fit S_r (and κ for the cubic) to measured (Φ, t̂_s) pairs at the fixed S_r/D_r.
+/// Fit S_r (and κ for the cubic) to measured (Φ, t̂_s) pairs at the fixed S_r/D_r; with `errors`
+/// (each time's 1σ, cycles) each residual is weighted by its error.
 pub fn fit_segregation_times(
     data: &[(f64, f64)],
+    errors: Option<&[f64]>,
     s: &TimesFitSettings,
     bar: &ProgressBar,
 ) -> Result<ModelFit, FitError> {
+    if let Some(e) = errors
+        && (e.len() != data.len() || e.iter().any(|v| !(v.is_finite() && *v > 0.0)))
+    {
+        return Err(FitError::TimesSetting {
+            name: "sigma",
+            value: e.iter().copied().fold(f64::NAN, f64::min),
+        });
+    }
     for &(phi, t) in data {
         if !(phi > 0.0 && phi < 1.0) {
             return Err(FitError::TimesPhi(phi));
@@ -1125,7 +1135,13 @@ pub fn fit_segregation_times(
     let dt_of = |x: &[f64]| fixed_dt(27.0 / 16.0, x[0].exp(), dz);
     let resid = |x: &[f64], dt: f64| -> Result<Vec<f64>, FitError> {
         let flux = flux_of(x);
-        data.iter().map(|&(phi, t)| Ok(segregation_time(phi, &flux, x[0].exp(), p, Some(dt))? - t)).collect()
+        data.iter()
+            .enumerate()
+            .map(|(i, &(phi, t))| {
+                let w = errors.map_or(1.0, |e| e[i]);
+                Ok((segregation_time(phi, &flux, x[0].exp(), p, Some(dt))? - t) / w)
+            })
+            .collect()
     };
     // Start: S_r from the inviscid quadratic t̃_c at the middle point, κ = ½.
     let (phi_m, t_m) = data[data.len() / 2];
