@@ -53,7 +53,7 @@ demo = { phi = 0.5 }
 
 [[experiment]]
 name = "intruder"
-demo = { n_large = 1 }
+demo = { n_small = 1 }
 "#;
 
 fn write_campaign(dir: &Path, text: &str) -> PathBuf {
@@ -113,8 +113,15 @@ fn shards_then_merge_then_resume_without_recomputing_a_finished_experiment() {
     );
     let cross = m.cross.expect("cross-experiment stage");
     assert_eq!(cross.times.len(), 2);
-    // The single large sphere is the intruder: its own height defines t_s.
-    assert_eq!(cross.times[1].species, "large");
+    // The single small sphere is the intruder: its own height defines t_s. It is found in every
+    // cycle (a species this small keeps its given radius, which its ghosts in the large spheres'
+    // gaps would drag down) and linked into one track (a species too sparse to learn a step model
+    // links within half its spacing).
+    assert_eq!(cross.times[1].species, "small");
+    let tracks = rims::io::tables::read_tracks(&c.out.join("experiments/intruder/tracks.csv")).unwrap();
+    let lone: Vec<_> = tracks.rows.iter().filter(|p| p.species == rims::Species::Small).collect();
+    assert_eq!(lone.len(), tracks.n_frames(), "the intruder in every cycle");
+    assert!(lone.iter().all(|p| p.particle == lone[0].particle), "one track");
     assert!(cross.times[0].phi > 0.4 && cross.times[0].phi < 0.6, "Φ measured {}", cross.times[0].phi);
     for f in ["segregation_times.csv", "velocities.csv", "rmsd.csv", "campaign.json", "report.md"] {
         assert!(c.out.join(f).is_file(), "{f}");
@@ -262,4 +269,48 @@ fn segregation_time_errors_match_the_spread_over_seeds() {
         }
     }
     assert!(failures.is_empty(), "{failures:?}");
+}
+
+/// A single small sphere among large ones (the Φ = 0⁺ experiment) is found in every cycle. Its
+/// species has one sphere, so the locator keeps the given small radius: fitted from the spheres, the
+/// mean was dragged to 0.75 of the truth by the small-template ghosts in the large spheres' gaps,
+/// and the intruder itself was then dropped as too far from its species' size (cycles 0, 3 and 6
+/// of this scene, among others).
+#[test]
+fn a_lone_small_sphere_is_located_in_every_cycle() {
+    use rims::geometry::{BoxMm, VoxelSize};
+    use rims::locate::{LocateSettings, Locator};
+    use rims::synth::demo::DemoParams;
+    use rims::synth::series::make_series;
+    use rims::theory::FluxKind;
+    use rims::theory::fit::FitParams;
+    let bx = BoxMm::new(24.0, 24.0, 24.0).unwrap();
+    let voxel = VoxelSize::isotropic(0.3).unwrap();
+    let fit = FitParams { theta_max: 30.0, ..FitParams::default() };
+    let d = DemoParams {
+        seed: 11,
+        cycles: 7,
+        rms_step: 0.5,
+        fraction: Some(0.45),
+        sr: 0.06,
+        flux: FluxKind::Cubic,
+        kappa: 0.6,
+        n_small: Some(1),
+        ..DemoParams::default()
+    };
+    let scene = d.scene(bx, [2.0, 4.0], voxel);
+    let exp = make_series(&scene, &d.series(&fit, [2.0, 4.0]), &ProgressBar::hidden()).unwrap();
+    let truth = exp.truth();
+    for frame in [0usize, 3, 6] {
+        let volume = exp.render_cycle(frame, &scene, &ProgressBar::hidden()).unwrap();
+        let locator =
+            Locator::new(volume.grid(), LocateSettings { diameters: [2.0, 4.0], ..Default::default() })
+                .unwrap();
+        let found = locator.locate(volume, &ProgressBar::hidden()).unwrap().particles;
+        let small: Vec<_> = found.iter().filter(|p| p.species == rims::Species::Small).collect();
+        let want = truth.frame(frame as u32).iter().find(|p| p.species == rims::Species::Small).unwrap();
+        assert_eq!(small.len(), 1, "cycle {frame}: {} small spheres found", small.len());
+        let err: f64 = (0..3).map(|c| (small[0].xyz()[c] - want.xyz()[c]).powi(2)).sum::<f64>().sqrt();
+        assert!(err < 0.05, "cycle {frame}: intruder {err} mm from the truth");
+    }
 }

@@ -490,3 +490,31 @@ fn learned_sweep() {
     .unwrap();
     eprintln!("wrote {path}");
 }
+
+/// A lone small sphere (the Φ = 0⁺ intruder) stepping 1.5 small diameters per cycle through a lattice
+/// of large ones: its species is too sparse to learn a step model from, so it links within half
+/// its smallest spacing (here: no second small sphere, so 2 d), not the fixed 0.6 d it outran.
+#[test]
+fn a_lone_sphere_too_sparse_to_learn_from_is_one_track() {
+    let mut rows = Vec::new();
+    for f in 0..12u32 {
+        for i in 0..4 {
+            for j in 0..4 {
+                for k in 0..4 {
+                    let c = [3.0 + 5.0 * i as f64, 3.0 + 5.0 * j as f64, 3.0 + 5.0 * k as f64];
+                    // The large spheres jiggle so that their steps can be learned.
+                    let w = 0.05 * ((f as f64 + i as f64 * 1.3 + j as f64 * 0.7 + k as f64).sin());
+                    rows.push(Particle::new(f, [c[0] + w, c[1] - w, c[2] + 0.5 * w], 4.0, Species::Large));
+                }
+            }
+        }
+        let z = 19.0 - 1.5 * f as f64;
+        rows.push(Particle::new(f, [10.5 + 0.2 * (f % 2) as f64, 10.5, z], 2.0, Species::Small));
+    }
+    let l = run(&Positions::new(rows), LinkParams::default());
+    let ids: std::collections::BTreeSet<u64> =
+        l.tracks.rows.iter().filter(|p| p.species == Species::Small).filter_map(|p| p.particle).collect();
+    assert_eq!(ids.len(), 1, "one track for the lone sphere, radius {:?}", l.report().search_radius_mm);
+    let learned = l.report().learned.unwrap();
+    assert!(learned.species[0].is_none() && learned.sparse_radius[0] == Some(4.0), "{learned:?}");
+}
