@@ -173,6 +173,27 @@ fn campaign_file_errors_name_the_experiment_and_key() {
         assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
     }
     assert!(!dir.join("out").exists(), "nothing written for a bad campaign file");
+    // A mistyped scan folder of the last experiment stops the campaign before the first one runs.
+    let text = r#"
+name = "t"
+out = "out"
+[base.geometry]
+voxel = [0.3, 0.3, 0.3]
+box = [12.0, 12.0, 12.0]
+diameters = [2.0, 4.0]
+[[experiment]]
+name = "a"
+demo = { cycles = 3 }
+[[experiment]]
+name = "b"
+input = { folder = "no_such_scans" }
+"#;
+    let f = write_campaign(&dir, text);
+    let out = Command::new(env!("CARGO_BIN_EXE_rims")).arg("run").arg(&f).arg("--quiet").output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("experiment b") && err.contains("no_such_scans"), "{err}");
+    assert!(!dir.join("out").join("experiments").join("a").exists(), "experiment a must not have run");
     let _ = fs::remove_dir_all(&dir);
 }
 

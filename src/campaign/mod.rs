@@ -145,6 +145,26 @@ pub fn run(
             return Err(CampaignError::Unfinished { names: unfinished });
         }
     }
+    // Every experiment's scans are found before the first experiment runs: a mistyped folder of the
+    // last one is reported now, not after the others have run for an hour.
+    for (i, e) in c.experiments.iter().enumerate() {
+        if opts.shard.is_some_and(|s| !s.owns(i as u64)) {
+            continue;
+        }
+        if let crate::pipeline::config::Source::Folder { folder, .. } = &e.pipeline.source {
+            match crate::io::experiment::scan_cycles(folder) {
+                Ok(scan) if !scan.cycles.is_empty() => {}
+                Ok(_) => {
+                    let source = PipelineError::NoCycles { dir: folder.clone(), range: false };
+                    return Err(CampaignError::Experiment { name: e.name.clone(), source });
+                }
+                Err(err) => {
+                    let source = PipelineError::from(err);
+                    return Err(CampaignError::Experiment { name: e.name.clone(), source });
+                }
+            }
+        }
+    }
     let n = c.experiments.len();
     for (i, e) in c.experiments.iter().enumerate() {
         if opts.shard.is_some_and(|s| !s.owns(i as u64)) {
