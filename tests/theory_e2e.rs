@@ -72,8 +72,6 @@ fn report(r: &FitReport) -> String {
         + &format!("\nchosen {:?}", r.best().kind)
 }
 
-/// The scene of the end-to-end fits: 80 × 80 × 40 mm, d 2 / 4 mm, Φ 0.5 layered (large below),
-/// solid fraction 0.45, 0.3 mm voxels (d_s = 6.7 voxels), the default imaging effects.
 /// The coverage seeds' experiment: the quadratic series of `scene()` (seed 100 + `seed`), 61
 /// cycles at S_r = `sr`, D_r = `dr`, θ_max 30°; with its box.
 fn quadratic_series(seed: u64, sr: f64, dr: f64) -> (Experiment, BoxMm) {
@@ -91,6 +89,8 @@ fn quadratic_series(seed: u64, sr: f64, dr: f64) -> (Experiment, BoxMm) {
     (make_series(&sc, &series, &ProgressBar::hidden()).unwrap(), bx)
 }
 
+/// The scene of the end-to-end fits: 80 × 80 × 40 mm, d 2 / 4 mm, Φ 0.5 layered (large below),
+/// solid fraction 0.45, 0.3 mm voxels (d_s = 6.7 voxels), the default imaging effects.
 fn fit_scene(seed: u64) -> SceneSettings {
     SceneSettings {
         seed,
@@ -601,18 +601,7 @@ fn error_bars_on_the_continuum_with_counting_noise() {
     use rand_distr::{Distribution, StandardNormal};
     let draws = env("E2E_SEEDS", 20.0) as u64;
     let (sr, dr) = (0.05, 0.005);
-    let mut sc = scene();
-    sc.seed = 101;
-    let bx = sc.packing.box_mm;
-    let a = bx.lz() * 30f64.to_radians().tan();
-    let series = SeriesSettings {
-        flux: FluxKind::Quadratic,
-        sr,
-        theta_max_deg: 30.0,
-        rms_step: (6.0 * dr * a * a).sqrt(),
-        ..SeriesSettings::new(61)
-    };
-    let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+    let (exp, bx) = quadratic_series(1, sr, dr);
     let cont = exp.continuum_profiles().unwrap();
     let cells = cont.frames().next().unwrap().1.len();
     let per = cells / bx.lz().round() as usize;

@@ -119,9 +119,7 @@ impl Campaign {
 
     pub fn parse(file: &Path, text: &str) -> Result<Campaign, ConfigError> {
         let mut top: Table = text.parse().map_err(|e: toml::de::Error| {
-            let before = &text[..e.span().map_or(0, |s| s.start).min(text.len())];
-            let line = before.matches('\n').count() + 1;
-            let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+            let (line, column) = crate::pipeline::config::line_col(text, e.span().map_or(0, |s| s.start));
             ConfigError::Parse {
                 file: file.to_path_buf(),
                 line,

@@ -10,7 +10,7 @@ use crate::pipeline::config::Source;
 use crate::stats::{RmsdFit, RmsdRow};
 use crate::table::{Positions, Profiles, Species};
 use crate::theory::fit::{
-    ModelFit, ModelRecord, TimesFitParams, choose, fit_segregation_times, segregation_times,
+    ModelFit, ModelRecord, TimesFitParams, band_entry, choose, fit_segregation_times, segregation_times,
 };
 use crate::theory::{Flux, FluxKind, Normalisation};
 use indicatif::ProgressBar;
@@ -210,7 +210,7 @@ pub fn segregation_time(curves: &[Vec<Option<f64>>], t: &[f64], tol: f64, window
     if n < window + 2 {
         return None;
     }
-    let mut last_out: Option<(usize, f64)> = None;
+    let mut last_out: Option<f64> = None;
     for c in curves {
         let tail: Vec<f64> = c[n - window..].iter().flatten().copied().collect();
         let start = c.iter().flatten().next().copied()?;
@@ -230,16 +230,11 @@ pub fn segregation_time(curves: &[Vec<Option<f64>>], t: &[f64], tol: f64, window
         if i + 1 >= n - window + 1 {
             return None;
         }
-        // Fraction of the step to the next frame at which the curve enters the band.
-        let (a, b) = (c[i].unwrap_or(end), c[i + 1].unwrap_or(end));
-        let (da, db) = ((a - end).abs() - band, (b - end).abs() - band);
-        let f = if da > 0.0 && db <= 0.0 && da - db > 0.0 { da / (da - db) } else { 0.0 };
+        let f = band_entry(c[i].unwrap_or(end), c[i + 1].unwrap_or(end), end, band);
         let ti = t[i] + f * (t[i + 1] - t[i]);
-        if last_out.is_none_or(|(_, t0)| ti > t0) {
-            last_out = Some((i, ti));
-        }
+        last_out = Some(last_out.map_or(ti, |t0: f64| t0.max(ti)));
     }
-    Some(last_out.map_or(t[0], |(_, ti)| ti))
+    Some(last_out.unwrap_or(t[0]))
 }
 
 /// A measured segregation time with its error: a row of `segregation_times.csv`.
@@ -419,19 +414,21 @@ fn noise_paths(g: &[&Track], n: usize) -> Vec<Vec<f64>> {
             })
             .collect()
     };
-    for t in g {
-        for (k, b, dz) in steps(t).into_iter().flatten() {
+    let per_track: Vec<Vec<Option<(usize, i64, f64)>>> = g.iter().map(|t| steps(t)).collect();
+    for st in &per_track {
+        for &(k, b, dz) in st.iter().flatten() {
             let e = bins[k].entry(b).or_insert((0.0, 0));
             e.0 += dz;
             e.1 += 1;
         }
     }
-    g.iter()
-        .map(|t| {
+    per_track
+        .iter()
+        .map(|st| {
             let mut acc = 0.0;
             let mut path = vec![0.0];
-            for st in steps(t) {
-                if let Some((k, b, dz)) = st {
+            for step in st {
+                if let &Some((k, b, dz)) = step {
                     let (sum, count) = bins[k][&b];
                     // A bin of one step has no mean apart from it: no noise seen there.
                     if count > 1 {

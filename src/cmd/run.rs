@@ -61,14 +61,7 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
     let s = run_pipeline(&pipeline, &opts, &bar)?;
     // A skipped cycle is lost data: shown even with --quiet, and the run says its results are partial
     // (it exits 0: the pipeline asked to skip bad cycles rather than fail).
-    for b in &s.bad {
-        super::to_stderr(&format!(
-            "rims: warning: {}: cycle {} skipped: {}",
-            b.path.display(),
-            b.cycle,
-            b.reason
-        ));
-    }
+    warn_skipped("", &s.bad);
     if !s.bad.is_empty() {
         super::to_stderr(&format!(
             "rims: warning: results are partial: {} of {} cycles skipped (on_bad_cycle = \"skip\"); fix or remove them and run again, or set on_bad_cycle = \"fail\"",
@@ -159,14 +152,7 @@ fn run_campaign(args: RunArgs, text: &str, g: &Global) -> Result<()> {
             r.particles,
             r.total_seconds
         ));
-        for b in &r.bad {
-            super::to_stderr(&format!(
-                "rims: warning: {name}: {}: cycle {} skipped: {}",
-                b.path.display(),
-                b.cycle,
-                b.reason
-            ));
-        }
+        warn_skipped(&format!("{name}: "), &r.bad);
         for w in r.warnings.iter().filter(|w| !w.contains("skipped:")) {
             g.say(format!("rims: warning: {name}: {w}"));
         }
@@ -198,4 +184,16 @@ fn run_campaign(args: RunArgs, text: &str, g: &Global) -> Result<()> {
         )),
     }
     Ok(())
+}
+
+/// Each skipped cycle on stderr, even with --quiet (lost data), after `prefix` (the experiment).
+fn warn_skipped(prefix: &str, bad: &[rims::pipeline::BadCycle]) {
+    for b in bad {
+        super::to_stderr(&format!(
+            "rims: warning: {prefix}{}: cycle {} skipped: {}",
+            b.path.display(),
+            b.cycle,
+            b.reason
+        ));
+    }
 }

@@ -90,7 +90,7 @@ fn velocity_chart(r: &CrossReport) -> Option<LineChart> {
         if rows.is_empty() {
             continue;
         }
-        let colour = if s == Species::Small { 1 } else { 2 };
+        let colour = super::stats::colour(s);
         let pts = rows.iter().map(|v| [v.phi, v.w.unwrap_or(0.0)]).collect();
         let err = rows
             .iter()
@@ -120,7 +120,7 @@ fn velocity_chart(r: &CrossReport) -> Option<LineChart> {
 fn intruder_charts(d: &ExperimentData, species: Species) -> [LineChart; 2] {
     let rows: Vec<_> = d.tracks.rows.iter().filter(|p| p.species == species).collect();
     let t0 = d.tracks.rows.first().map_or(0, |p| p.frame);
-    let colour = if species == Species::Small { 1 } else { 2 };
+    let colour = super::stats::colour(species);
     let mut z = LineChart::new(
         &format!("{}: the {} intruder's height", d.label, species.as_str()),
         "time (cycles)",

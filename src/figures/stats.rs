@@ -90,7 +90,7 @@ fn label(s: Species) -> &'static str {
 }
 
 /// Colour of a species in every figure: small blue, large vermillion (Okabe–Ito).
-fn colour(s: Species) -> usize {
+pub(super) fn colour(s: Species) -> usize {
     match s {
         Species::Small => 1,
         Species::Large => 2,

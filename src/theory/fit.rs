@@ -1074,12 +1074,15 @@ fn segregation_time(
     let Some(i) = track.iter().rposition(outside) else { return Ok(0.0) };
     let (t0, zs_a, zl_a) = track[i];
     let (t1, zs_b, zl_b) = track[(i + 1).min(track.len() - 1)];
-    let frac = |a: f64, b: f64, end: f64, tol: f64| {
-        let (da, db) = ((a - end).abs() - tol, (b - end).abs() - tol);
-        if da > 0.0 && db <= 0.0 && da - db > 0.0 { da / (da - db) } else { 0.0 }
-    };
-    let f = frac(zs_a, zs_b, zs_end, tol_s).max(frac(zl_a, zl_b, zl_end, tol_l));
+    let f = band_entry(zs_a, zs_b, zs_end, tol_s).max(band_entry(zl_a, zl_b, zl_end, tol_l));
     Ok(t0 + f * (t1 - t0))
+}
+
+/// The fraction of a step from a to b at which |z − end| falls to `band`, linearly interpolated (0
+/// when the step does not enter the band): the crossing time of a segregation time between samples.
+pub fn band_entry(a: f64, b: f64, end: f64, band: f64) -> f64 {
+    let (da, db) = ((a - end).abs() - band, (b - end).abs() - band);
+    if da > 0.0 && db <= 0.0 && da - db > 0.0 { da / (da - db) } else { 0.0 }
 }
 
 /// Predicted segregation times (cycles) for each Φ at S_r, with D_r = S_r/ratio.
