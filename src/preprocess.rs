@@ -239,6 +239,21 @@ fn smooth_map(sum: &[f64], count: &[f64], rows: usize, cols: usize, half: usize)
     s.iter().zip(&c).map(|(s, c)| if *c > 0.0 { (*s / *c) as f32 } else { f32::NAN }).collect()
 }
 
+/// What preprocessing measured on a scan, to apply unchanged to any part of it: a scan too big for
+/// memory is measured once and located part by part, and every part must be corrected alike.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Correction {
+    /// Raw grey levels of particles and liquid.
+    pub particle: f32,
+    pub liquid: f32,
+    /// The in-plane light map (rows × columns) divided out, when flattening is on.
+    pub light_map: Option<Vec<f32>>,
+    /// When de-streaking is on: the mean line level each slice's level is taken relative to.
+    pub line_level: Option<f32>,
+    /// Half-width (lines) of the trend each line's stripe factor is measured against.
+    pub trend_half: usize,
+}
+
 /// Normalise `vol` in place to particle ≈ 1, liquid ≈ 0, flattening illumination and stripes first
 /// where asked or detected. `smooth_voxels` is the half-width (voxels) of the illumination-map smoothing,
 /// about a small-sphere radius.
@@ -247,6 +262,15 @@ pub fn preprocess(
     settings: &PreprocessSettings,
     smooth_voxels: usize,
 ) -> Result<PreprocessReport, PreprocessError> {
+    measure_and_correct(vol, settings, smooth_voxels).map(|(r, _)| r)
+}
+
+/// [`preprocess`], also returning what it measured for [`apply`].
+pub fn measure_and_correct(
+    vol: &mut Volume,
+    settings: &PreprocessSettings,
+    smooth_voxels: usize,
+) -> Result<(PreprocessReport, Correction), PreprocessError> {
     if vol.is_empty() {
         return Err(PreprocessError::Empty);
     }
@@ -265,8 +289,7 @@ pub fn preprocess(
     if (m1 - m0) < 3.0 * noise || (m1 - m0) <= f32::EPSILON * m1.abs().max(1.0) {
         return Err(PreprocessError::NoContrast { lo: m0.min(m1), hi: m0.max(m1), noise });
     }
-    // Liquid voxels: beyond 70 % of the way from the particle to the liquid level.
-    let is_liquid = move |v: f32| (v - particle) / (liquid - particle) > 0.7;
+    let is_liquid = liquid_test(particle, liquid);
 
     // Illumination map over (row, column), averaged over slices and smoothed.
     // Parallel over rows, each summing its slices in order: the result must not depend on how rayon
@@ -301,14 +324,89 @@ pub fn preprocess(
         Toggle::Auto => illumination_spread > FLATTEN_AUTO,
     };
     if flattened {
-        vol.data.axis_iter_mut(Axis(0)).into_par_iter().for_each(|mut slice| {
-            for ((k, i), v) in slice.indexed_iter_mut() {
-                *v = particle + (*v - particle) / map[k * nx + i];
-            }
-        });
+        flatten(vol, particle, &map);
     }
 
-    // Stripes along the beam: one factor per (slice, row) line.
+    // Stripes change from one line to the next; what the packing does to a line's liquid average
+    // (edges, few liquid voxels) changes over many lines, as the spheres span them. So the stripe
+    // strength is measured from differences of neighbouring lines, and only each line's departure
+    // from its neighbours' smooth trend (plus each slice's overall level, the drift) is divided out.
+    let half = (smooth_voxels / 2).max(2);
+    let (line_factors, trend) = line_trend(vol, particle, liquid, half);
+    let mut diffs: Vec<f32> = Vec::new();
+    for row in line_factors.chunks(nz) {
+        for k in 0..nz.saturating_sub(1) {
+            if row[k].is_finite() && row[k + 1].is_finite() {
+                diffs.push((row[k + 1] - row[k]).abs());
+            }
+        }
+    }
+    let streak_spread = if diffs.len() > 8 { sigma_of_differences(&mut diffs) } else { 0.0 };
+    // Noise alone spreads line means by about noise/(contrast·√(liquid voxels per line)).
+    let expected = noise / (liquid - particle).abs() / ((nx as f32) * 0.3).sqrt();
+    let destreaked = match settings.destreak {
+        Toggle::On => true,
+        Toggle::Off => false,
+        Toggle::Auto => streak_spread > settings.auto_threshold.max(3.0 * expected),
+    };
+    let line_level = destreaked.then(|| {
+        let finite: Vec<f32> = trend.iter().copied().filter(|v| v.is_finite()).collect();
+        if finite.is_empty() { 1.0 } else { finite.iter().sum::<f32>() / finite.len() as f32 }
+    });
+    if let Some(global) = line_level {
+        destreak(vol, particle, &line_factors, &trend, global);
+    }
+    normalise(vol, particle, liquid);
+    let report = PreprocessReport {
+        particle_level: particle,
+        liquid_level: liquid,
+        noise,
+        cnr: ((liquid - particle).abs() / noise.max(f32::MIN_POSITIVE)).min(1.0e6),
+        illumination_spread,
+        flattened,
+        streak_spread,
+        destreaked,
+        polarity: if settings.polarity == Polarity::Bright { Polarity::Bright } else { Polarity::Dark },
+        polarity_fit: [f32::INFINITY; 2],
+    };
+    let correction =
+        Correction { particle, liquid, light_map: flattened.then_some(map), line_level, trend_half: half };
+    Ok((report, correction))
+}
+
+/// Correct and normalise `vol` (any part of the scan `c` was measured on, whole slices) as
+/// [`measure_and_correct`] did the scan: each slice is treated alone, so a part comes out equal
+/// to the same slices of the whole.
+pub fn apply(vol: &mut Volume, c: &Correction) {
+    if let Some(map) = &c.light_map {
+        flatten(vol, c.particle, map);
+    }
+    if let Some(global) = c.line_level {
+        let (line_factors, trend) = line_trend(vol, c.particle, c.liquid, c.trend_half);
+        destreak(vol, c.particle, &line_factors, &trend, global);
+    }
+    normalise(vol, c.particle, c.liquid);
+}
+
+/// Liquid voxels: beyond 70 % of the way from the particle to the liquid level.
+fn liquid_test(particle: f32, liquid: f32) -> impl Fn(f32) -> bool + Copy + Sync {
+    move |v: f32| (v - particle) / (liquid - particle) > 0.7
+}
+
+fn flatten(vol: &mut Volume, particle: f32, map: &[f32]) {
+    let nx = vol.data.dim().2;
+    vol.data.axis_iter_mut(Axis(0)).into_par_iter().for_each(|mut slice| {
+        for ((k, i), v) in slice.indexed_iter_mut() {
+            *v = particle + (*v - particle) / map[k * nx + i];
+        }
+    });
+}
+
+/// Each (slice, row) line's liquid level relative to the contrast, and its neighbours' trend (the
+/// median over ±`half` rows of the same slice).
+fn line_trend(vol: &Volume, particle: f32, liquid: f32, half: usize) -> (Vec<f32>, Vec<f32>) {
+    let (ny, nz, _) = vol.data.dim();
+    let is_liquid = liquid_test(particle, liquid);
     let line_factors: Vec<f32> = vol
         .data
         .lanes(Axis(2))
@@ -324,13 +422,7 @@ pub fn preprocess(
             if c >= 8 { (s / c as f64) as f32 / (liquid - particle) } else { f32::NAN }
         })
         .collect();
-    // Stripes change from one line to the next; what the packing does to a line's liquid average
-    // (edges, few liquid voxels) changes over many lines, as the spheres span them. So the stripe
-    // strength is measured from differences of neighbouring lines, and only each line's departure
-    // from its neighbours' smooth trend (plus each slice's overall level, the drift) is divided out.
-    let half = (smooth_voxels / 2).max(2);
     let mut trend = vec![f32::NAN; ny * nz];
-    let mut diffs: Vec<f32> = Vec::new();
     for j in 0..ny {
         let row = &line_factors[j * nz..(j + 1) * nz];
         for k in 0..nz {
@@ -341,59 +433,39 @@ pub fn preprocess(
                 let (_, m, _) = w.select_nth_unstable_by(mid, f32::total_cmp);
                 trend[j * nz + k] = *m;
             }
-            if k + 1 < nz && row[k].is_finite() && row[k + 1].is_finite() {
-                diffs.push((row[k + 1] - row[k]).abs());
-            }
         }
     }
-    let streak_spread = if diffs.len() > 8 { sigma_of_differences(&mut diffs) } else { 0.0 };
-    // Noise alone spreads line means by about noise/(contrast·√(liquid voxels per line)).
-    let expected = noise / (liquid - particle).abs() / ((nx as f32) * 0.3).sqrt();
-    let destreaked = match settings.destreak {
-        Toggle::On => true,
-        Toggle::Off => false,
-        Toggle::Auto => streak_spread > settings.auto_threshold.max(3.0 * expected),
-    };
-    if destreaked {
-        let finite: Vec<f32> = trend.iter().copied().filter(|v| v.is_finite()).collect();
-        let global = if finite.is_empty() { 1.0 } else { finite.iter().sum::<f32>() / finite.len() as f32 };
-        let slice_level: Vec<f32> = (0..ny)
-            .map(|j| {
-                let t: Vec<f32> =
-                    trend[j * nz..(j + 1) * nz].iter().copied().filter(|v| v.is_finite()).collect();
-                if t.is_empty() { 1.0 } else { t.iter().sum::<f32>() / t.len() as f32 / global }
-            })
-            .collect();
-        let factors: Vec<f32> = (0..ny * nz)
-            .map(|idx| {
-                let (f, t) = (line_factors[idx], trend[idx]);
-                let ratio = if f.is_finite() && t.is_finite() && t > 0.05 { f / t } else { 1.0 };
-                ratio * slice_level[idx / nz]
-            })
-            .collect();
-        Zip::from(vol.data.lanes_mut(Axis(2)))
-            .and(&ndarray::ArrayView2::from_shape((ny, nz), &factors).expect("line count"))
-            .par_for_each(|mut line, &f| {
-                let f = if f.is_finite() && f > 0.05 { f } else { 1.0 };
-                line.mapv_inplace(|v| particle + (v - particle) / f);
-            });
-    }
+    (line_factors, trend)
+}
 
-    // Normalise: particle → 1, liquid → 0 (for either polarity).
+/// Divide out each line's departure from its trend and each slice's level relative to `global`.
+fn destreak(vol: &mut Volume, particle: f32, line_factors: &[f32], trend: &[f32], global: f32) {
+    let (ny, nz, _) = vol.data.dim();
+    let slice_level: Vec<f32> = (0..ny)
+        .map(|j| {
+            let t: Vec<f32> = trend[j * nz..(j + 1) * nz].iter().copied().filter(|v| v.is_finite()).collect();
+            if t.is_empty() { 1.0 } else { t.iter().sum::<f32>() / t.len() as f32 / global }
+        })
+        .collect();
+    let factors: Vec<f32> = (0..ny * nz)
+        .map(|idx| {
+            let (f, t) = (line_factors[idx], trend[idx]);
+            let ratio = if f.is_finite() && t.is_finite() && t > 0.05 { f / t } else { 1.0 };
+            ratio * slice_level[idx / nz]
+        })
+        .collect();
+    Zip::from(vol.data.lanes_mut(Axis(2)))
+        .and(&ndarray::ArrayView2::from_shape((ny, nz), &factors).expect("line count"))
+        .par_for_each(|mut line, &f| {
+            let f = if f.is_finite() && f > 0.05 { f } else { 1.0 };
+            line.mapv_inplace(|v| particle + (v - particle) / f);
+        });
+}
+
+/// Particle → 1, liquid → 0 (for either polarity).
+fn normalise(vol: &mut Volume, particle: f32, liquid: f32) {
     let span = liquid - particle;
     vol.data.par_mapv_inplace(|v| (liquid - v) / span);
-    Ok(PreprocessReport {
-        particle_level: particle,
-        liquid_level: liquid,
-        noise,
-        cnr: (span.abs() / noise.max(f32::MIN_POSITIVE)).min(1.0e6),
-        illumination_spread,
-        flattened,
-        streak_spread,
-        destreaked,
-        polarity: if settings.polarity == Polarity::Bright { Polarity::Bright } else { Polarity::Dark },
-        polarity_fit: [f32::INFINITY; 2],
-    })
 }
 
 #[cfg(test)]

@@ -2,10 +2,11 @@
 
 use super::Global;
 use anyhow::{Context, Result, bail};
+use rims::geometry::Grid;
 use rims::geometry::{VoxelSize, parse_pair};
-use rims::io::stack::read_volume_with;
+use rims::io::stack::{StackError, read_volume_with, stack_shape};
 use rims::io::tables::write_positions;
-use rims::locate::{Coarsen, LocateSettings, Locator};
+use rims::locate::{Coarsen, LocateSettings, Locator, parts};
 use rims::preprocess::{Polarity, PreprocessSettings, Toggle};
 use rims::table::Positions;
 use std::path::PathBuf;
@@ -62,6 +63,13 @@ pub struct LocateArgs {
     /// Print the wall time of each stage per frame.
     #[arg(long)]
     timings: bool,
+    /// Locate N slices (along y) at a time, each part read with an overlap, the imaging model
+    /// measured once [default: the whole scan when it fits --memory-gb, else parts that fit].
+    #[arg(long)]
+    part_slices: Option<usize>,
+    /// Overlap read on each side of a part, in large diameters.
+    #[arg(long, default_value_t = d().part_overlap, allow_negative_numbers = true)]
+    part_overlap: f64,
     /// Largest normalised χ² of a candidate.
     #[arg(long, default_value_t = d().max_chi2, allow_negative_numbers = true)]
     max_chi2: f64,
@@ -104,6 +112,8 @@ impl LocateArgs {
             fixed_radii: d().fixed_radii || self.fixed_radii,
             radius_prior: self.radius_prior,
             residual_rounds: self.residual_rounds,
+            part_slices: self.part_slices,
+            part_overlap: self.part_overlap,
             preprocess: PreprocessSettings {
                 polarity: if self.bright {
                     Polarity::Bright
@@ -127,17 +137,18 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
     let read = args.read.options()?.for_locate();
     let bar = g.bar(args.stacks.len() as u64 * 5, "locate");
     let mut locator: Option<Locator> = None;
+    let mut first: Option<Grid> = None;
     let mut rows = Vec::new();
     let mut frames_meta = Vec::new();
     let start = Instant::now();
     for (frame, path) in args.stacks.iter().enumerate() {
-        let volume = read_volume_with(path, args.voxel, &read)?;
-        let loc = match &locator {
-            Some(l) => l,
-            None => locator.insert(Locator::new(volume.grid(), settings)?),
-        };
-        let grid = volume.grid();
-        if grid != loc.grid() {
+        // The headers first: a scan too big for the memory budget is located in parts.
+        let shape = stack_shape(path, &read)?;
+        let voxel =
+            args.voxel.or(shape.voxel).ok_or_else(|| StackError::NoVoxelSize { path: path.to_path_buf() })?;
+        let grid = Grid::new(voxel, shape.columns, shape.slices, shape.rows);
+        let first = *first.get_or_insert(grid);
+        if grid != first {
             bail!(
                 "{}: {} × {} × {} voxels at {} differs from the first stack ({} × {} × {} at {})",
                 path.display(),
@@ -145,17 +156,34 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                 grid.ny,
                 grid.nz,
                 grid.voxel,
-                loc.grid().nx,
-                loc.grid().ny,
-                loc.grid().nz,
-                loc.grid().voxel
+                first.nx,
+                first.ny,
+                first.nz,
+                first.voxel
             );
         }
-        let result = loc.locate(volume, &bar).with_context(|| path.display().to_string())?;
+        let result = match parts::plan(path, &shape, voxel, &settings, &read)? {
+            Some(plan) => {
+                // One step per part and one for the model's measurement, in the stack's 5 steps.
+                let part_bar = g.bar(plan.cores.len() as u64 + 1, "locate in parts");
+                let r = parts::locate_in_parts(path, voxel, &plan, &settings, &read, &part_bar)?;
+                part_bar.finish_and_clear();
+                bar.inc(5);
+                r
+            }
+            None => {
+                let volume = read_volume_with(path, Some(voxel), &read)?;
+                let loc = match &locator {
+                    Some(l) => l,
+                    None => locator.insert(Locator::new(volume.grid(), settings)?),
+                };
+                loc.locate(volume, &bar).with_context(|| path.display().to_string())?
+            }
+        };
         let r = &result.report;
         bar.suspend(|| {
             g.say(format!(
-                "frame {frame}: {} particles{}; {} small + {} large spheres ({} from the residual; {} ghosts and {} duplicates dropped); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}",
+                "frame {frame}: {} particles{}; {} small + {} large spheres ({} from the residual; {} ghosts and {} duplicates dropped); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}{}",
                 r.preprocess.polarity.name(),
                 match r.preprocess.polarity_fit {
                     [d, b] if d.is_finite() && b.is_finite() => format!(" (candidates leave {:.0} % of the variance unexplained as dark, {:.0} % as bright)", 100.0 * d, 100.0 * b),
@@ -185,6 +213,13 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                     format!("; stripes removed ({:.1} % line to line)", 100.0 * r.preprocess.streak_spread)
                 } else {
                     String::new()
+                },
+                match r.parts {
+                    Some(p) => format!(
+                        "; located in {} parts of {} slices (each read with {} more on both sides), the imaging model measured on slices {} to {}",
+                        p.parts, p.slices, p.overlap, p.measured_on[0], p.measured_on[1]
+                    ),
+                    None => String::new(),
                 },
             ));
             if args.timings {

@@ -17,6 +17,7 @@ use rayon::prelude::*;
 use std::cmp::Ordering;
 use std::fs::File;
 use std::io::{self, BufReader, Read};
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use tiff::ColorType;
 use tiff::decoder::{Decoder, DecodingResult, Limits};
@@ -179,6 +180,8 @@ pub enum StackError {
     DuplicateCycle { first: PathBuf, second: PathBuf, cycle: u64 },
     #[error("{}: experiment folder holds no stacks (TIFF files or folders of slices)", path.display())]
     EmptyExperiment { path: PathBuf },
+    #[error("{}: slices {start} to {end} asked for, but the stack has {slices}", path.display())]
+    SliceRange { path: PathBuf, start: usize, end: usize, slices: usize },
 }
 
 fn page_note(page: Option<usize>) -> String {
@@ -669,7 +672,11 @@ fn chosen_channel(path: &Path, hyper: Option<&Hyperstack>, opts: &ReadOptions) -
 
 /// Read a multi-page TIFF: one page per slice, in file order (of one channel, for a multi-channel
 /// hyperstack).
-fn read_multipage_tiff(path: &Path, opts: &ReadOptions) -> Result<Stack, StackError> {
+fn read_multipage_tiff(
+    path: &Path,
+    opts: &ReadOptions,
+    range: Option<Range<usize>>,
+) -> Result<Stack, StackError> {
     let mut dec = open_tiff(path, opts)?;
     let first = tiff_page_info(&mut dec, path, Some(0))?;
     let described = tiff_described(&mut dec);
@@ -685,29 +692,44 @@ fn read_multipage_tiff(path: &Path, opts: &ReadOptions) -> Result<Stack, StackEr
         Some(h) => h.slices,
         None => usize::try_from(file_len / bytes_per_page).unwrap_or(usize::MAX).max(1),
     };
+    let pages = range.as_ref().map_or(pages, |r| pages.min(r.len()));
     check_budget(path, pages as u128 * page_len as u128, opts)?;
     let mut data: Vec<f32> = Vec::with_capacity(pages * page_len);
     let mut buf = DecodingResult::U8(Vec::new());
     let mut page = 0usize;
+    // Slices of the chosen channel seen so far: the index `range` counts in.
+    let mut slice = 0usize;
     loop {
         if page > 0 {
             let info = tiff_page_info(&mut dec, path, Some(page))?;
             check_same(path, Some(page), info, path, first)?;
         }
         if hyper.is_none_or(|h| h.channel_of(page) == channel) {
-            // Compressed pages can hold more than the file size suggests: check as they come.
-            check_budget(path, (data.len() + page_len) as u128, opts)?;
-            let start = data.len();
-            data.resize(start + page_len, 0.0);
-            decode_tiff_page(&mut dec, path, Some(page), &mut buf, &mut data[start..])?;
+            if range.as_ref().is_none_or(|r| r.contains(&slice)) {
+                // Compressed pages can hold more than the file size suggests: check as they come.
+                check_budget(path, (data.len() + page_len) as u128, opts)?;
+                let start = data.len();
+                data.resize(start + page_len, 0.0);
+                decode_tiff_page(&mut dec, path, Some(page), &mut buf, &mut data[start..])?;
+            }
+            slice += 1;
         }
-        if !dec.more_images() {
+        // A part of the stack ends where its last slice was read.
+        if range.as_ref().is_some_and(|r| slice >= r.end) || !dec.more_images() {
             break;
         }
         page += 1;
         dec.next_image().map_err(|e| tiff_error(path, Some(page), e))?;
     }
-    if let Some(h) = hyper {
+    if let Some(r) = range.as_ref().filter(|r| slice < r.end) {
+        return Err(StackError::SliceRange {
+            path: path.to_path_buf(),
+            start: r.start,
+            end: r.end,
+            slices: slice,
+        });
+    }
+    if let Some(h) = hyper.filter(|_| range.is_none()) {
         let expected = h.channels.saturating_mul(h.slices).saturating_mul(h.frames);
         if page + 1 != expected {
             return Err(StackError::PageCount {
@@ -893,8 +915,23 @@ pub fn slice_files(dir: &Path) -> Result<Vec<PathBuf>, StackError> {
 
 /// Read a folder of single-slice images, in parallel (one slice per task, one decode buffer per
 /// worker thread).
-fn read_slice_folder(dir: &Path, opts: &ReadOptions) -> Result<Stack, StackError> {
-    let files = slice_files(dir)?;
+fn read_slice_folder(
+    dir: &Path,
+    opts: &ReadOptions,
+    range: Option<Range<usize>>,
+) -> Result<Stack, StackError> {
+    let mut files = slice_files(dir)?;
+    if let Some(r) = range {
+        if r.end > files.len() {
+            return Err(StackError::SliceRange {
+                path: dir.to_path_buf(),
+                start: r.start,
+                end: r.end,
+                slices: files.len(),
+            });
+        }
+        files = files[r].to_vec();
+    }
     chosen_channel(dir, None, opts)?;
     let (_, first, voxel) = slice_info(&files[0], opts)?;
     let page_len = first.width as usize * first.height as usize;
@@ -938,12 +975,30 @@ pub fn read_stack(path: &Path) -> Result<Stack, StackError> {
 
 /// [`read_stack`] within a memory budget and, for a multi-channel file, of one channel.
 pub fn read_stack_with(path: &Path, opts: &ReadOptions) -> Result<Stack, StackError> {
+    read_stack_part(path, opts, None)
+}
+
+/// Slices `range` (along y, from 0) of a stack, read without the others: how a scan too big for
+/// memory is located, part by part.
+pub fn read_stack_slices(path: &Path, opts: &ReadOptions, range: Range<usize>) -> Result<Stack, StackError> {
+    read_stack_part(path, opts, Some(range))
+}
+
+fn read_stack_part(
+    path: &Path,
+    opts: &ReadOptions,
+    range: Option<Range<usize>>,
+) -> Result<Stack, StackError> {
     let meta = std::fs::metadata(path).map_err(|e| open_error(path, e))?;
     if meta.is_dir() {
-        return read_slice_folder(path, opts);
+        return read_slice_folder(path, opts, range);
     }
     match sniff(path)? {
-        Format::Tiff => read_multipage_tiff(path, opts),
+        Format::Tiff => read_multipage_tiff(path, opts, range),
+        Format::Png if range.as_ref().is_some_and(|r| r.start > 0 || r.end > 1) => {
+            let r = range.unwrap_or_default();
+            Err(StackError::SliceRange { path: path.to_path_buf(), start: r.start, end: r.end, slices: 1 })
+        }
         Format::Png => {
             chosen_channel(path, None, opts)?;
             let (info, voxel) = png_info(path)?;
@@ -979,6 +1034,82 @@ pub fn read_volume_with(
     let stack = read_stack_with(path, opts)?;
     let voxel = voxel.or(stack.voxel).ok_or_else(|| StackError::NoVoxelSize { path: path.to_path_buf() })?;
     Ok(Volume::new(stack.data, voxel))
+}
+
+/// A stack's size and voxel size, read from its headers without decoding a pixel.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StackShape {
+    /// Slices (along y), rows (z) and columns (x).
+    pub slices: usize,
+    pub rows: usize,
+    pub columns: usize,
+    pub depth: BitDepth,
+    pub voxel: Option<VoxelSize>,
+}
+
+impl StackShape {
+    pub fn voxels(&self) -> u128 {
+        self.slices as u128 * self.rows as u128 * self.columns as u128
+    }
+}
+
+/// The shape of a stack (every page's header checked, as a read does), without reading its pixels.
+pub fn stack_shape(path: &Path, opts: &ReadOptions) -> Result<StackShape, StackError> {
+    let meta = std::fs::metadata(path).map_err(|e| open_error(path, e))?;
+    if meta.is_dir() {
+        let files = slice_files(path)?;
+        chosen_channel(path, None, opts)?;
+        let (_, first, voxel) = slice_info(&files[0], opts)?;
+        return Ok(StackShape {
+            slices: files.len(),
+            rows: first.height as usize,
+            columns: first.width as usize,
+            depth: first.depth,
+            voxel: voxel.map(|v| v.0),
+        });
+    }
+    match sniff(path)? {
+        Format::Png => {
+            chosen_channel(path, None, opts)?;
+            let (info, voxel) = png_info(path)?;
+            Ok(StackShape {
+                slices: 1,
+                rows: info.height as usize,
+                columns: info.width as usize,
+                depth: info.depth,
+                voxel,
+            })
+        }
+        Format::Tiff => {
+            let mut dec = open_tiff(path, opts)?;
+            let first = tiff_page_info(&mut dec, path, Some(0))?;
+            let described = tiff_described(&mut dec);
+            let hyper = described.hyper.as_ref();
+            let channel = chosen_channel(path, hyper, opts)?;
+            let (mut page, mut slices) = (0usize, 0usize);
+            loop {
+                if page > 0 {
+                    let info = tiff_page_info(&mut dec, path, Some(page))?;
+                    check_same(path, Some(page), info, path, first)?;
+                }
+                if hyper.is_none_or(|h| h.channel_of(page) == channel) {
+                    slices += 1;
+                }
+                if !dec.more_images() {
+                    break;
+                }
+                page += 1;
+                dec.next_image().map_err(|e| tiff_error(path, Some(page), e))?;
+            }
+            Ok(StackShape {
+                slices,
+                rows: first.height as usize,
+                columns: first.width as usize,
+                depth: first.depth,
+                voxel: described.voxel,
+            })
+        }
+    }
 }
 
 fn to_u8(slice: ndarray::ArrayView2<f32>, out: &mut [u8]) {

@@ -15,11 +15,12 @@
 
 pub mod chi2;
 pub mod fft;
+pub mod parts;
 pub mod refine;
 
 use crate::geometry::Grid;
 use crate::linalg::quantile;
-use crate::preprocess::{Polarity, PreprocessError, PreprocessReport, PreprocessSettings, preprocess};
+use crate::preprocess::{self, Polarity, PreprocessError, PreprocessReport, PreprocessSettings};
 use crate::settings::{self, Invalid};
 use crate::table::{Particle, Species};
 use crate::volume::Volume;
@@ -131,6 +132,15 @@ pub struct LocateSettings {
     pub radius_prior: f64,
     /// Rounds of searching the residual for missed spheres.
     pub residual_rounds: usize,
+    /// Slices (along y) located at a time. `None`: the whole scan when it fits the memory budget,
+    /// else parts sized to fit it ([`parts`]).
+    pub part_slices: Option<usize>,
+    /// Slices read on each side of a part beyond it, in large diameters: the spheres near a part's
+    /// ends are fitted among their neighbours as in the whole scan. What a part's cut faces do to
+    /// the spheres inside fades with the distance, through the chains of touching neighbours
+    /// (tests/parts.rs, reference scan: largest change 4·10⁻⁴ mm at 2, 2·10⁻⁴ at 3, 1·10⁻⁵ at 3.5,
+    /// 9·10⁻⁷ at 4 large diameters).
+    pub part_overlap: f64,
     #[serde(skip)]
     pub preprocess: PreprocessSettings,
 }
@@ -149,6 +159,8 @@ impl Default for LocateSettings {
             fixed_radii: false,
             radius_prior: 0.05,
             residual_rounds: 1,
+            part_slices: None,
+            part_overlap: 4.0,
             preprocess: PreprocessSettings::default(),
         }
     }
@@ -215,6 +227,8 @@ pub struct LocateReport {
     pub first_pass: usize,
     /// Wall time of each stage in seconds.
     pub timings: Vec<(&'static str, f64)>,
+    /// How a scan too big for memory was split (`None`: located whole).
+    pub parts: Option<parts::PartsInfo>,
 }
 
 impl LocateReport {
@@ -236,8 +250,26 @@ impl LocateReport {
             "dropped_ghosts_duplicates": self.dropped,
             "cnr": self.preprocess.cnr,
             "warnings": self.warnings,
+            "parts": self.parts,
         })
     }
+}
+
+/// What locating one part of a scan measured, to locate its other parts alike: the preprocessing's
+/// levels and corrections, the polarity, the imaging model and the statistics the fit of each
+/// sphere is weighted by.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanModel {
+    pub correction: preprocess::Correction,
+    pub preprocess: PreprocessReport,
+    /// The scan was normalised as dark and found bright: the normalised image is turned over.
+    pub flip: bool,
+    pub model: Model,
+    /// Residual variance per shell voxel weighting the radius prior.
+    pub sigma2: f64,
+    /// Largest departure of a sphere's radius from its species' mean (relative) before it counts
+    /// as swollen over two spheres.
+    pub swelling: [f64; 2],
 }
 
 /// The located spheres of one stack (frame 0; the caller sets frames) and the report.
@@ -289,8 +321,44 @@ impl LocateSettings {
         if let Coarsen::Factor(0) = self.coarsen {
             return Err(Invalid::new("coarsen", "must be ≥ 1"));
         }
+        if let Some(n) = self.part_slices {
+            settings::at_least("part_slices", n, 1)?;
+        }
+        // A sphere at a part's end must have its neighbours across it in the part.
+        if !(self.part_overlap >= 1.0 && self.part_overlap.is_finite()) {
+            return Err(Invalid::new(
+                "part_overlap",
+                format!("must be at least 1 large diameter (got {})", self.part_overlap),
+            ));
+        }
         self.preprocess.validate()
     }
+}
+
+/// Block size (fine voxels along y, z, x) of the coarse χ² grid for `settings` on voxels `voxel`.
+pub fn coarse_block(
+    settings: &LocateSettings,
+    voxel: crate::geometry::VoxelSize,
+) -> Result<[usize; 3], Invalid> {
+    let [dx, dy, dz] = voxel.xyz();
+    let ds = settings.diameters[0];
+    let span = ds / dx.max(dy).max(dz);
+    let rs = 0.5 * ds;
+    Ok(match settings.coarsen {
+        Coarsen::Factor(f) => {
+            if (f as f64) >= span / 2.0 {
+                return Err(Invalid::new(
+                    "coarsen",
+                    format!("{f} leaves fewer than 2 coarse voxels per small diameter ({span:.1} voxels)"),
+                ));
+            }
+            [f; 3]
+        }
+        // Candidates need only be within a voxel or so: refinement does the rest. A small radius of
+        // 2.5 coarse voxels still separates touching spheres (same F1 and RMSE as full resolution
+        // on the paper scene, at a sixth of the FFT memory).
+        Coarsen::Auto => [dy, dz, dx].map(|d| ((rs / 2.5) / d).floor().max(1.0) as usize),
+    })
 }
 
 impl Locator {
@@ -321,24 +389,7 @@ impl Locator {
         let edge = Model::new([0.5 * ds, 0.5 * dl], sigma, true).tanh_width();
         let rs = 0.5 * ds;
         let fine_mm = [dy, dz, dx];
-        let block = match settings.coarsen {
-            Coarsen::Factor(f) => {
-                if (f as f64) >= span / 2.0 {
-                    return Err(Invalid::new(
-                        "coarsen",
-                        format!(
-                            "{f} leaves fewer than 2 coarse voxels per small diameter ({span:.1} voxels)"
-                        ),
-                    )
-                    .into());
-                }
-                [f; 3]
-            }
-            // Candidates need only be within a voxel or so: refinement does the rest. A small radius of
-            // 2.5 coarse voxels still separates touching spheres (same F1 and RMSE as full resolution
-            // on the paper scene, at a sixth of the FFT memory).
-            Coarsen::Auto => fine_mm.map(|d| ((rs / 2.5) / d).floor().max(1.0) as usize),
-        };
+        let block = coarse_block(&settings, grid.voxel)?;
         let coarse = CoarseGrid::new([grid.ny, grid.nz, grid.nx], block, fine_mm);
         let n_sizes = if (dl - ds).abs() < 1e-9 { 1 } else { 2 };
         let radius = [rs, 0.5 * dl];
@@ -365,7 +416,38 @@ impl Locator {
     }
 
     /// Locate the spheres of one stack. `progress` advances through the stages (length 5).
-    pub fn locate(&self, mut volume: Volume, progress: &ProgressBar) -> Result<LocateResult, LocateError> {
+    pub fn locate(&self, volume: Volume, progress: &ProgressBar) -> Result<LocateResult, LocateError> {
+        self.run(volume, None, progress).map(|(r, _)| r)
+    }
+
+    /// [`Locator::locate`], also returning the imaging model it measured, for the other parts of a
+    /// scan located part by part ([`Locator::locate_with`]).
+    pub fn measure(
+        &self,
+        volume: Volume,
+        progress: &ProgressBar,
+    ) -> Result<(LocateResult, ScanModel), LocateError> {
+        self.run(volume, None, progress)
+    }
+
+    /// Locate the spheres of a part of a scan with the imaging model measured on another part:
+    /// nothing of the scan's model (levels, polarity, PSF, light, species radii) is fitted again,
+    /// so every part is located alike. An empty part is an empty table, not an error.
+    pub fn locate_with(
+        &self,
+        volume: Volume,
+        model: &ScanModel,
+        progress: &ProgressBar,
+    ) -> Result<LocateResult, LocateError> {
+        self.run(volume, Some(model), progress).map(|(r, _)| r)
+    }
+
+    fn run(
+        &self,
+        mut volume: Volume,
+        given: Option<&ScanModel>,
+        progress: &ProgressBar,
+    ) -> Result<(LocateResult, ScanModel), LocateError> {
         let g = volume.grid();
         if (g.nx, g.ny, g.nz) != (self.grid.nx, self.grid.ny, self.grid.nz) || g.voxel != self.grid.voxel {
             return Err(LocateError::GridMismatch {
@@ -381,7 +463,16 @@ impl Locator {
         }
         let mut clock = Clock::new();
         let smooth = (self.radius[0] / self.grid.voxel.dx().max(self.grid.voxel.dz())).round() as usize;
-        let mut pre = preprocess(&mut volume, &self.settings.preprocess, smooth)?;
+        let (mut pre, correction) = match given {
+            Some(g) => {
+                preprocess::apply(&mut volume, &g.correction);
+                if g.flip {
+                    volume.data.par_mapv_inplace(|v| 1.0 - v);
+                }
+                (g.preprocess, g.correction.clone())
+            }
+            None => preprocess::measure_and_correct(&mut volume, &self.settings.preprocess, smooth)?,
+        };
         clock.lap("preprocess");
         progress.inc(1);
         let mut img = volume.data;
@@ -393,8 +484,9 @@ impl Locator {
         drop(maps);
         let mut n_candidates = cands.len();
         let mut spheres = self.select(cands, &[]);
-        let fit_dark = self.unexplained(&coarse_img, &spheres);
-        if self.settings.preprocess.polarity == Polarity::Auto {
+        let mut flip = false;
+        let fit_dark = if given.is_some() { 0.0 } else { self.unexplained(&coarse_img, &spheres) };
+        if self.settings.preprocess.polarity == Polarity::Auto && given.is_none() {
             // Bright particles are the same scan normalised the other way up; the polarity whose
             // candidates explain more of the scan is the scan's.
             let flipped = coarse_img.mapv(|v| 1.0 - v);
@@ -412,17 +504,23 @@ impl Locator {
                 n_candidates = n_bright;
                 pre.polarity = Polarity::Bright;
                 std::mem::swap(&mut pre.particle_level, &mut pre.liquid_level);
+                flip = true;
             }
             clock.lap("polarity");
         }
-        let best_fit = pre.polarity_fit[0].min(pre.polarity_fit[1]).min(fit_dark);
-        if spheres.is_empty() || best_fit > MAX_UNEXPLAINED {
-            return Err(LocateError::NoSpheres { unexplained: best_fit });
+        if given.is_none() {
+            let best_fit = pre.polarity_fit[0].min(pre.polarity_fit[1]).min(fit_dark);
+            if spheres.is_empty() || best_fit > MAX_UNEXPLAINED {
+                return Err(LocateError::NoSpheres { unexplained: best_fit });
+            }
         }
         let first_pass = spheres.len();
         clock.lap("candidates");
         let dark = pre.polarity != Polarity::Bright;
-        let mut model = Model::new(self.radius, self.sigma, dark);
+        let mut model = match given {
+            Some(g) => g.model,
+            None => Model::new(self.radius, self.sigma, dark),
+        };
         let voxel = self.grid.voxel.xyz();
         let (vmin, vmax) =
             (voxel.iter().cloned().fold(f64::INFINITY, f64::min), voxel.iter().cloned().fold(0.0, f64::max));
@@ -437,17 +535,26 @@ impl Locator {
             min_sigma: 0.2 * vmin,
             // Light that varies smoothly over the image is part of the model unless the scan was
             // flattened already.
-            fit_light: self.settings.fit_model && !pre.flattened,
+            fit_light: self.settings.fit_model && !pre.flattened && given.is_none(),
+            held: given.map(|g| g.sigma2),
+        };
+        let refine_settings = match given {
+            Some(_) => RefineSettings { fit_model: false, ..refine_settings },
+            None => refine_settings,
         };
         let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+        let sigma2 = rep.sigma2;
         clock.lap("refine");
         progress.inc(1);
         let mut from_residual = 0;
         // A template that swelled to cover two spheres merged by the blur (touching along the sheet)
         // is taken out before the residual search, which then finds the two.
+        let swelling = match given {
+            Some(g) => g.swelling,
+            None => swelling_limits(&spheres, &model),
+        };
         if self.settings.residual_rounds > 0 {
-            let limit = swelling_limits(&spheres, &model);
-            spheres.retain(|s| radius_departure(s, &model) < limit[s.species]);
+            spheres.retain(|s| radius_departure(s, &model) < swelling[s.species]);
         }
         for _ in 0..self.settings.residual_rounds {
             let residual = self.coarse_residual(&coarse_img, &spheres, &model);
@@ -498,7 +605,8 @@ impl Locator {
             })
             .collect();
         progress.inc(1);
-        Ok(LocateResult { particles, report })
+        let scan = ScanModel { correction, preprocess: report.preprocess, flip, model, sigma2, swelling };
+        Ok((LocateResult { particles, report }, scan))
     }
 
     /// Local minima of each χ̃² map below the cut-off, with parabolic sub-voxel positions.
@@ -777,6 +885,7 @@ impl Locator {
             dropped: [0, 0],
             first_pass: 0,
             timings: Vec::new(),
+            parts: None,
         }
     }
 }

@@ -138,6 +138,10 @@ pub struct RefineSettings {
     pub min_sigma: f64,
     /// Fit the illumination map over the image plane with the model.
     pub fit_light: bool,
+    /// The model was measured on another part of the scan (a scan located part by part): the
+    /// species' mean radii stay the model's and the radius prior is weighted by this residual
+    /// variance, so that no part's own statistics change how its spheres are fitted.
+    pub held: Option<f64>,
 }
 
 /// Below this the model counts as liquid, above 1 − this as solid particle: the shell is between.
@@ -902,6 +906,8 @@ pub struct RefineReport {
     pub rms_residual: f64,
     /// Largest position step (mm) of each iteration: the convergence history.
     pub steps: Vec<f64>,
+    /// Residual variance per shell voxel (contrast units²) that weighted the radius prior.
+    pub sigma2: f64,
 }
 
 /// Refine `spheres` and (optionally) the shared `model` against the normalised image.
@@ -912,7 +918,12 @@ pub fn refine(
     model: &mut Model,
     settings: &RefineSettings,
 ) -> RefineReport {
-    let mut report = RefineReport { iterations: 0, rms_residual: 0.0, steps: Vec::new() };
+    let mut report = RefineReport {
+        iterations: 0,
+        rms_residual: 0.0,
+        steps: Vec::new(),
+        sigma2: settings.held.unwrap_or(0.01),
+    };
     if spheres.is_empty() {
         return report;
     }
@@ -939,7 +950,7 @@ pub fn refine(
     let sampled = phase == Phase::Sample;
     let mut last_step = vec![[0.0f64; 3]; spheres.len()];
     // Residual variance for the radius prior's weight, updated as the fit improves.
-    let mut sigma2 = 0.01;
+    let mut sigma2 = settings.held.unwrap_or(0.01);
     let mut species_radius = model.radius;
     let mut model_changed = f64::INFINITY;
     for it in 0..4 * settings.iterations.max(1) {
@@ -1116,7 +1127,7 @@ pub fn refine(
         }
         accs = fresh.into_iter().map(|(a, _)| a).collect();
         let (ss, cnt): (f64, usize) = accs.iter().fold((0.0, 0), |(s, c), a| (s + a.ss, c + a.n));
-        if cnt > 0 {
+        if cnt > 0 && settings.held.is_none() {
             sigma2 = (ss / cnt as f64).max(1e-8);
         }
         report.iterations = it + 1;
@@ -1148,8 +1159,10 @@ pub fn refine(
             p => Some(p),
         };
         if settings.radius_prior.is_some() {
-            species_radius = mean_radii(spheres, model.radius);
-            model.radius = species_radius;
+            if settings.held.is_none() {
+                species_radius = mean_radii(spheres, model.radius);
+                model.radius = species_radius;
+            }
         } else {
             for s in spheres.iter_mut() {
                 s.radius = model.radius[s.species];
@@ -1187,6 +1200,7 @@ pub fn refine(
         .filter(|s| s.residual.is_finite())
         .fold((0.0, 0usize), |(ss, n), s| (ss + s.residual * s.residual * s.voxels as f64, n + s.voxels));
     report.rms_residual = if n > 0 { (ss / n as f64).sqrt() } else { sigma2.sqrt() };
+    report.sigma2 = sigma2;
     spheres.iter_mut().for_each(|s| s.settled = true);
     report
 }
@@ -1542,6 +1556,7 @@ mod tests {
             max_step: 0.2,
             min_sigma: 0.01,
             fit_light: false,
+            held: None,
         };
         let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
         for (s, (c, r0)) in spheres.iter().zip(centres) {

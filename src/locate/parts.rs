@@ -1,0 +1,302 @@
+//! Locating a scan too big for memory: part by part along the scan axis (y, the page order of a
+//! stack, so a part is a run of pages read on its own), each part read with an overlap on both
+//! sides. The imaging model is measured once, on a part at the middle of the scan, and held for
+//! every part, so that no part's own statistics change how its spheres are fitted; each part keeps
+//! the spheres whose centres lie in it, and the overlap lets those near its ends be fitted among
+//! the same neighbours as in the whole scan.
+
+use super::{LocateError, LocateReport, LocateResult, LocateSettings, Locator, ScanModel, coarse_block};
+use crate::geometry::{Grid, VoxelSize};
+use crate::io::stack::{LOCATE_BYTES_PER_VOXEL, ReadOptions, StackError, StackShape, read_stack_slices};
+use crate::table::{Particle, Species};
+use crate::volume::Volume;
+use indicatif::ProgressBar;
+use serde::Serialize;
+use std::collections::HashMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+/// How a scan was split.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PartsInfo {
+    pub parts: usize,
+    /// Slices each part keeps the spheres of (the last may have fewer), and slices read beyond it
+    /// on each side.
+    pub slices: usize,
+    pub overlap: usize,
+    /// Slices of the part the imaging model was measured on (overlap included).
+    pub measured_on: [usize; 2],
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PartsError {
+    #[error(transparent)]
+    Read(#[from] StackError),
+    #[error("{}: {source}", path.display())]
+    Locate { path: PathBuf, source: LocateError },
+    #[error(
+        "{}: a part needs at least {needed} slices ({overlap} of overlap on each side) but the memory budget holds {fits} ({:.2} GiB at {bytes_per_voxel} B/voxel of {page} voxels per slice): raise --memory-gb",
+        path.display(), *budget as f64 / (1u64 << 30) as f64
+    )]
+    Budget {
+        path: PathBuf,
+        needed: usize,
+        overlap: usize,
+        fits: usize,
+        budget: u64,
+        bytes_per_voxel: f64,
+        page: usize,
+    },
+}
+
+/// The split of `slices` slices: cores of `core` slices (the last may be shorter), each read with
+/// `overlap` slices more on both sides.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    pub core: usize,
+    pub overlap: usize,
+    pub cores: Vec<Range<usize>>,
+    pub slices: usize,
+}
+
+impl Plan {
+    /// The slices read for a core.
+    pub fn read_range(&self, core: &Range<usize>) -> Range<usize> {
+        core.start.saturating_sub(self.overlap)..(core.end + self.overlap).min(self.slices)
+    }
+
+    /// The slices the model is measured on: one part's worth at the middle of the scan, starting on
+    /// a coarse block.
+    pub fn measure_range(&self, block: usize) -> Range<usize> {
+        let len = (self.core + 2 * self.overlap).min(self.slices);
+        let start = ((self.slices - len) / 2) / block * block;
+        start..(start + len).min(self.slices)
+    }
+}
+
+/// Slices of overlap for `settings` on voxels `voxel`, a whole number of coarse blocks along y
+/// (so every part's coarse grid is the whole scan's).
+fn overlap_slices(settings: &LocateSettings, voxel: VoxelSize, block: usize) -> usize {
+    let mm = settings.part_overlap * settings.diameters[1];
+    let slices = (mm / voxel.dy()).ceil() as usize;
+    slices.div_ceil(block) * block
+}
+
+/// Whether the scan of `shape` must be located in parts, and how: `None` when it is located whole
+/// (it fits the budget and no part size was asked for).
+pub fn plan(
+    path: &Path,
+    shape: &StackShape,
+    voxel: VoxelSize,
+    settings: &LocateSettings,
+    read: &ReadOptions,
+) -> Result<Option<Plan>, PartsError> {
+    let budget = read.memory_budget();
+    let page = shape.rows * shape.columns;
+    let whole = shape.voxels() as f64 * LOCATE_BYTES_PER_VOXEL;
+    if settings.part_slices.is_none() && whole <= budget as f64 {
+        return Ok(None);
+    }
+    let block = coarse_block(settings, voxel)
+        .map_err(|e| PartsError::Locate { path: path.to_path_buf(), source: LocateError::Invalid(e) })?[0];
+    let overlap = overlap_slices(settings, voxel, block);
+    let fits = (budget as f64 / (LOCATE_BYTES_PER_VOXEL * page.max(1) as f64)).floor() as usize;
+    let core = match settings.part_slices {
+        Some(n) => n.div_ceil(block) * block,
+        None => {
+            let core = fits.saturating_sub(2 * overlap) / block * block;
+            // A part must hold more than its overlap, or most of what is read is read again.
+            if core < overlap.max(block) {
+                return Err(PartsError::Budget {
+                    path: path.to_path_buf(),
+                    needed: 2 * overlap + overlap.max(block),
+                    overlap,
+                    fits,
+                    budget,
+                    bytes_per_voxel: LOCATE_BYTES_PER_VOXEL,
+                    page,
+                });
+            }
+            core
+        }
+    };
+    // Parts of equal size (to the block), none much thinner than the others.
+    let n = shape.slices.div_ceil(core.max(1)).max(1);
+    let core = shape.slices.div_ceil(n).div_ceil(block) * block;
+    let cores = (0..shape.slices).step_by(core).map(|a| a..(a + core).min(shape.slices)).collect();
+    Ok(Some(Plan { core, overlap, cores, slices: shape.slices }))
+}
+
+/// Locate the stack at `path` part by part as `plan` says. `progress` advances once for the
+/// model's measurement and once per part.
+pub fn locate_in_parts(
+    path: &Path,
+    voxel: VoxelSize,
+    plan: &Plan,
+    settings: &LocateSettings,
+    read: &ReadOptions,
+    progress: &ProgressBar,
+) -> Result<LocateResult, PartsError> {
+    let fail = |source| PartsError::Locate { path: path.to_path_buf(), source };
+    let block = coarse_block(settings, voxel).map_err(|e| fail(LocateError::Invalid(e)))?[0];
+    let mut locators: HashMap<usize, Locator> = HashMap::new();
+    let read_part = |range: Range<usize>| -> Result<Volume, PartsError> {
+        let stack = read_stack_slices(path, read, range)?;
+        Ok(Volume::new(stack.data, voxel))
+    };
+    let hidden = ProgressBar::hidden();
+    let measured_on = plan.measure_range(block);
+    let volume = read_part(measured_on.clone())?;
+    let loc = locator_for(&mut locators, volume.grid(), settings).map_err(fail)?;
+    let (measured, scan) = loc.measure(volume, &hidden).map_err(fail)?;
+    progress.inc(1);
+    let (particles, reports) =
+        locate_parts_with(path, voxel, plan, settings, read, &scan, &mut locators, progress)?;
+    let info = PartsInfo {
+        parts: plan.cores.len(),
+        slices: plan.core,
+        overlap: plan.overlap,
+        measured_on: [measured_on.start, measured_on.end],
+    };
+    let report = combined_report(measured.report, &reports, &particles, &scan, info);
+    Ok(LocateResult { particles, report })
+}
+
+// Plans and template spectra per part thickness: all parts but the ends share one.
+fn locator_for<'a>(
+    locators: &'a mut HashMap<usize, Locator>,
+    grid: Grid,
+    settings: &LocateSettings,
+) -> Result<&'a Locator, LocateError> {
+    use std::collections::hash_map::Entry;
+    match locators.entry(grid.ny) {
+        Entry::Occupied(e) => Ok(e.into_mut()),
+        Entry::Vacant(e) => Ok(e.insert(Locator::new(grid, *settings)?)),
+    }
+}
+
+/// The spheres of every part of the stack at `path` located with the imaging model `scan`, and
+/// each part's report. (Public for the tests that compare a split scan with the whole.)
+#[allow(clippy::too_many_arguments)]
+pub fn locate_parts_with(
+    path: &Path,
+    voxel: VoxelSize,
+    plan: &Plan,
+    settings: &LocateSettings,
+    read: &ReadOptions,
+    scan: &ScanModel,
+    locators: &mut HashMap<usize, Locator>,
+    progress: &ProgressBar,
+) -> Result<(Vec<Particle>, Vec<LocateReport>), PartsError> {
+    let fail = |source| PartsError::Locate { path: path.to_path_buf(), source };
+    let hidden = ProgressBar::hidden();
+    let read_part = |range: Range<usize>| -> Result<Volume, PartsError> {
+        let stack = read_stack_slices(path, read, range)?;
+        Ok(Volume::new(stack.data, voxel))
+    };
+    let dy = voxel.dy();
+    // A sphere may come out just past a part's end in one part and just before it in the next:
+    // each part keeps a little beyond its core and the pairs so found once are merged.
+    let margin = 0.1 * settings.diameters[0];
+    let mut kept: Vec<(Particle, bool)> = Vec::new();
+    let mut reports: Vec<LocateReport> = Vec::new();
+    for core in &plan.cores {
+        let range = plan.read_range(core);
+        let volume = read_part(range.clone())?;
+        let loc = locator_for(locators, volume.grid(), settings).map_err(fail)?;
+        let result = loc.locate_with(volume, scan, &hidden).map_err(fail)?;
+        let (lo, hi) = (core.start as f64 * dy, core.end as f64 * dy);
+        let first = core.start == 0;
+        let last = core.end == plan.slices;
+        for mut p in result.particles {
+            p.y += range.start as f64 * dy;
+            let inside = (first || p.y >= lo) && (last || p.y < hi);
+            if inside || (p.y >= lo - margin && p.y < hi + margin) {
+                kept.push((p, inside));
+            }
+        }
+        reports.push(result.report);
+        progress.inc(1);
+    }
+    Ok((merge_boundaries(kept, plan, dy, margin), reports))
+}
+
+/// The spheres of all parts with each one found on both sides of a part boundary kept once (the
+/// copy inside its own part's core, else the lower part's).
+fn merge_boundaries(kept: Vec<(Particle, bool)>, plan: &Plan, dy: f64, margin: f64) -> Vec<Particle> {
+    let near = |p: &Particle| plan.cores.iter().skip(1).any(|c| (p.y - c.start as f64 * dy).abs() < margin);
+    let mut drop = vec![false; kept.len()];
+    let boundary: Vec<usize> = (0..kept.len()).filter(|&i| near(&kept[i].0)).collect();
+    for (a, &i) in boundary.iter().enumerate() {
+        for &j in &boundary[a + 1..] {
+            if drop[i] || drop[j] {
+                continue;
+            }
+            let (p, q) = (&kept[i].0, &kept[j].0);
+            let d = ((p.x - q.x).powi(2) + (p.y - q.y).powi(2) + (p.z - q.z).powi(2)).sqrt();
+            // The same sphere twice, as the locator's own duplicate test has it.
+            if d < 0.25 * (p.diameter + q.diameter) {
+                // `kept` is in part order: i came from the lower part.
+                let drop_i = !kept[i].1 && kept[j].1;
+                drop[if drop_i { i } else { j }] = true;
+            }
+        }
+    }
+    // A copy just outside its part with no twin in the next is a sphere only that part found: kept.
+    kept.into_iter().zip(drop).filter(|(_, dropped)| !dropped).map(|((p, _), _)| p).collect()
+}
+
+/// One report for the whole scan: the model as measured, counts and statistics over the parts.
+fn combined_report(
+    measured: LocateReport,
+    parts: &[LocateReport],
+    particles: &[Particle],
+    scan: &ScanModel,
+    info: PartsInfo,
+) -> LocateReport {
+    let mut r = measured;
+    r.preprocess = scan.preprocess;
+    r.candidates = parts.iter().map(|p| p.candidates).sum();
+    r.from_residual = parts.iter().map(|p| p.from_residual).sum();
+    r.first_pass = parts.iter().map(|p| p.first_pass).sum();
+    r.dropped = parts.iter().fold([0, 0], |a, p| [a[0] + p.dropped[0], a[1] + p.dropped[1]]);
+    r.count = [0, 0];
+    for p in particles {
+        r.count[usize::from(p.species == Species::Large)] += 1;
+    }
+    r.diameter_spread = [Species::Small, Species::Large].map(|sp| {
+        let d: Vec<f64> = particles.iter().filter(|p| p.species == sp).map(|p| p.diameter).collect();
+        if d.len() < 2 {
+            return 0.0;
+        }
+        let m = d.iter().sum::<f64>() / d.len() as f64;
+        (d.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (d.len() - 1) as f64).sqrt() / m
+    });
+    let res: Vec<f64> = particles.iter().filter_map(|p| p.residual).collect();
+    if !res.is_empty() {
+        r.refine.rms_residual = (res.iter().map(|v| v * v).sum::<f64>() / res.len() as f64).sqrt();
+        let mut sorted = res.clone();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        r.low_confidence = res.iter().filter(|&&v| v > 3.0 * median).count() as f64 / res.len() as f64;
+    }
+    let mut warnings: Vec<String> = r.warnings.clone();
+    for w in parts.iter().flat_map(|p| &p.warnings) {
+        if !warnings.contains(w) {
+            warnings.push(w.clone());
+        }
+    }
+    r.warnings = warnings;
+    let mut timings: Vec<(&'static str, f64)> = r.timings.iter().map(|(n, t)| (*n, *t)).collect();
+    for p in parts {
+        for (n, t) in &p.timings {
+            match timings.iter_mut().find(|(m, _)| m == n) {
+                Some(e) => e.1 += t,
+                None => timings.push((n, *t)),
+            }
+        }
+    }
+    r.timings = timings;
+    r.parts = Some(info);
+    r
+}

@@ -1,0 +1,191 @@
+//! A scan located in parts (as one too big for memory is) against the same scan located whole, on
+//! a scan drawn by the independent reference renderer (tests/common/refrender.rs).
+
+mod common;
+
+use common::refrender::{self, EdgeFamily, RefScene};
+use indicatif::ProgressBar;
+use rims::geometry::VoxelSize;
+use rims::io::stack::{BitDepth, ReadOptions, read_stack_slices, stack_shape, write_tiff};
+use rims::locate::parts::{self, Plan};
+use rims::locate::{LocateSettings, Locator};
+use rims::score::detect::score_detections;
+use rims::table::{Particle, Positions, Species};
+use rims::volume::Volume;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// A scan long along y (the page order), with the sheet, light falloff and streaks.
+fn scene() -> RefScene {
+    RefScene {
+        box_mm: [16.0, 36.0, 16.0],
+        voxel: [0.4, 0.4, 0.4],
+        psf: [0.1, 0.3, 0.1],
+        falloff: 0.3,
+        streaks: 0.02,
+        noise: 0.04,
+        edge: EdgeFamily::PartialVolume { sub: 3 },
+        seed: 4,
+        ..RefScene::small()
+    }
+}
+
+fn write_scene(dir: &Path) -> (std::path::PathBuf, Positions, VoxelSize) {
+    let s = scene();
+    let (img, balls) = refrender::render(&s);
+    let voxel = VoxelSize::new(s.voxel[0], s.voxel[1], s.voxel[2]).unwrap();
+    let path = dir.join("scan.tif");
+    write_tiff(&path, &Volume::new(img, voxel), BitDepth::Eight).unwrap();
+    let truth = Positions::new(
+        balls
+            .iter()
+            .map(|b| Particle::new(0, b.c, b.d, if b.species == 0 { Species::Small } else { Species::Large }))
+            .collect(),
+    );
+    (path, truth, voxel)
+}
+
+/// The largest distance (mm) from a sphere of `a` to the nearest of `b`, and whether every sphere
+/// of each has a partner within a tenth of a diameter in the other.
+fn largest_difference(a: &[Particle], b: &[Particle]) -> (f64, bool) {
+    let nearest = |p: &Particle, set: &[Particle]| {
+        set.iter()
+            .map(|q| ((p.x - q.x).powi(2) + (p.y - q.y).powi(2) + (p.z - q.z).powi(2)).sqrt())
+            .fold(f64::INFINITY, f64::min)
+    };
+    let worst = a.iter().map(|p| nearest(p, b)).fold(0.0f64, f64::max);
+    let back = b.iter().map(|p| nearest(p, a)).fold(0.0f64, f64::max);
+    (worst.max(back), a.len() == b.len() && worst.max(back) < 0.1 * 2.0)
+}
+
+#[test]
+fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
+    let dir = std::env::temp_dir().join(format!("rims-parts-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (path, truth, voxel) = write_scene(&dir);
+    let read = ReadOptions::default();
+    let shape = stack_shape(&path, &read).unwrap();
+    assert_eq!(shape.slices, 90);
+    let settings =
+        LocateSettings { diameters: [2.0, 4.0], part_slices: Some(23), ..LocateSettings::default() };
+    let plan: Plan = parts::plan(&path, &shape, voxel, &settings, &read).unwrap().expect("parts asked for");
+    assert_eq!(plan.cores.len(), 4);
+    // The model measured on the middle part, then the whole scan located with it and the parts.
+    let block = rims::locate::coarse_block(&settings, voxel).unwrap()[0];
+    let measured_on = plan.measure_range(block);
+    let part = Volume::new(read_stack_slices(&path, &read, measured_on).unwrap().data, voxel);
+    let hidden = ProgressBar::hidden();
+    let (_, scan) = Locator::new(part.grid(), settings).unwrap().measure(part, &hidden).unwrap();
+    let whole = Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
+    let one = Locator::new(whole.grid(), settings).unwrap().locate_with(whole, &scan, &hidden).unwrap();
+    let mut locators = HashMap::new();
+    let (split, _) =
+        parts::locate_parts_with(&path, voxel, &plan, &settings, &read, &scan, &mut locators, &hidden)
+            .unwrap();
+    let (diff, paired) = largest_difference(&one.particles, &split);
+    if std::env::var("PARTS_DEBUG").is_ok() {
+        let mut v: Vec<(f64, &Particle)> = one
+            .particles
+            .iter()
+            .map(|p| {
+                let d = split
+                    .iter()
+                    .map(|q| ((p.x - q.x).powi(2) + (p.y - q.y).powi(2) + (p.z - q.z).powi(2)).sqrt())
+                    .fold(f64::INFINITY, f64::min);
+                (d, p)
+            })
+            .collect();
+        v.sort_by(|a, b| b.0.total_cmp(&a.0));
+        for (d, p) in v.iter().take(15) {
+            eprintln!("{d:.2e} y {:.2} x {:.2} z {:.2} d {:.3}", p.y, p.x, p.z, p.diameter);
+        }
+        eprintln!("whole steps {:?}", one.report.refine.steps);
+        let n = |t: f64| v.iter().filter(|(d, _)| *d > t).count();
+        eprintln!(">1e-6 {} >1e-5 {} >1e-4 {}", n(1e-6), n(1e-5), n(1e-4));
+    }
+    eprintln!("{} whole, {} in parts; largest difference {diff:.3e} mm", one.particles.len(), split.len());
+    assert!(paired, "{} whole against {} in parts", one.particles.len(), split.len());
+    assert!(diff < 1e-6, "largest difference {diff} mm");
+    // And both are right: every sphere found, none twice.
+    let found = Positions::new(split);
+    let s = score_detections(&truth, &found, None, Some(voxel)).unwrap();
+    for sp in &s.species {
+        assert!(sp.f1 > 0.999, "{sp:?}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+fn rims(args: &[&str]) -> (bool, String) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_rims")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn a_scan_over_the_memory_budget_is_located_in_parts() {
+    let dir = std::env::temp_dir().join(format!("rims-parts-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (path, truth, voxel) = write_scene(&dir);
+    let scan = path.to_str().unwrap();
+    let whole = dir.join("whole.csv");
+    let split = dir.join("split.csv");
+    let (ok, err) = rims(&["locate", scan, "--diameters", "2,4", "--out", whole.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(!err.contains("located in"), "{err}");
+    // 40 × 40 voxels a slice at 10 B/voxel: 1.07 MB holds 67 slices of the 90.
+    let budget = "0.001";
+    let (ok, err) = rims(&[
+        "locate",
+        scan,
+        "--diameters",
+        "2,4",
+        "--memory-gb",
+        budget,
+        "--out",
+        split.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("raise --memory-gb") && err.contains("scan.tif"), "{err}");
+    assert!(!split.exists());
+    let (ok, err) = rims(&[
+        "locate",
+        scan,
+        "--diameters",
+        "2,4",
+        "--memory-gb",
+        budget,
+        "--part-overlap",
+        "1.5",
+        "--out",
+        split.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    // 15 slices of overlap (1.5 × 4 mm) on both sides leave 37 of the 67 for each of 3 parts.
+    assert!(err.contains("located in 3 parts of 30 slices"), "{err}");
+    for table in [&whole, &split] {
+        let found = rims::io::tables::read_positions(table).unwrap();
+        let s = score_detections(&truth, &found, None, Some(voxel)).unwrap();
+        for sp in &s.species {
+            assert!(sp.f1 > 0.999 && sp.rmse_3d_mm < 0.1 * voxel.dx(), "{}: {sp:?}", table.display());
+        }
+    }
+    let meta = std::fs::read_to_string(dir.join("split.csv.json")).unwrap();
+    assert!(meta.contains("\"parts\": 3"), "{meta}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn slices_beyond_the_stack_are_an_error() {
+    let dir = std::env::temp_dir().join(format!("rims-parts-range-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let voxel = VoxelSize::isotropic(0.5).unwrap();
+    let path = dir.join("small.tif");
+    write_tiff(&path, &Volume::new(ndarray::Array3::from_elem((5, 4, 3), 10.0), voxel), BitDepth::Eight)
+        .unwrap();
+    let read = ReadOptions::default();
+    assert_eq!(stack_shape(&path, &read).unwrap().slices, 5);
+    assert_eq!(read_stack_slices(&path, &read, 1..4).unwrap().data.dim(), (3, 4, 3));
+    let e = read_stack_slices(&path, &read, 3..7).unwrap_err().to_string();
+    assert!(e.contains("small.tif") && e.contains("slices 3 to 7") && e.contains("has 5"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
