@@ -508,6 +508,17 @@ mod tests {
     }
 
     #[test]
+    fn a_part_is_corrected_as_the_same_slices_of_the_whole() {
+        let settings = PreprocessSettings { flatten: Toggle::On, destreak: Toggle::On, ..Default::default() };
+        let mut whole = scene(0.01, 0.1);
+        let (_, c) = measure_and_correct(&mut whole, &settings, 5).unwrap();
+        let raw = scene(0.01, 0.1);
+        let mut part = Volume::new(raw.data.slice(ndarray::s![2..6, .., ..]).to_owned(), raw.voxel);
+        apply(&mut part, &c);
+        assert_eq!(part.data, whole.data.slice(ndarray::s![2..6, .., ..]));
+    }
+
+    #[test]
     fn flat_stack_has_no_contrast() {
         let mut v = Volume::new(Array3::from_elem((4, 5, 6), 100.0), VoxelSize::isotropic(0.2).unwrap());
         assert!(matches!(

@@ -495,15 +495,44 @@ fn locate<'py>(
             Err(volume_of(stack, voxel.ok_or_else(|| value_err("voxel: needed with an array stack"))?)?)
         }
     };
+    if source.is_err() && s.part_slices.is_some() {
+        return Err(value_err("part_slices: parts are read from a stack file; an array is in memory already"));
+    }
     let work = move || -> Result<(Positions, String), Failure> {
-        let volume = match source {
-            Ok(path) => rims::io::stack::read_volume(&path, voxel).map_err(fail)?,
-            Err(v) => v,
+        let result = match source {
+            Ok(path) => {
+                // As `rims locate`: a stack too big for the memory budget is located in parts.
+                let read = rims::io::stack::ReadOptions::default().for_locate();
+                let shape = rims::io::stack::stack_shape(&path, &read).map_err(fail)?;
+                let voxel = voxel
+                    .or(shape.voxel)
+                    .ok_or_else(|| fail(rims::io::stack::StackError::NoVoxelSize { path: path.clone() }))?;
+                match rims::locate::parts::plan(&path, &shape, voxel, &s, &read).map_err(fail)? {
+                    Some(plan) => {
+                        let b = bar(progress, plan.cores.len() as u64 + 1, "locate in parts");
+                        let r = rims::locate::parts::locate_in_parts(&path, voxel, &plan, &s, &read, &b)
+                            .map_err(fail)?;
+                        done(&b);
+                        r
+                    }
+                    None => {
+                        let volume = rims::io::stack::read_volume_with(&path, Some(voxel), &read).map_err(fail)?;
+                        let loc = Locator::new(volume.grid(), s).map_err(fail)?;
+                        let b = bar(progress, 5, "locate");
+                        let r = loc.locate(volume, &b).map_err(fail)?;
+                        done(&b);
+                        r
+                    }
+                }
+            }
+            Err(volume) => {
+                let loc = Locator::new(volume.grid(), s).map_err(fail)?;
+                let b = bar(progress, 5, "locate");
+                let r = loc.locate(volume, &b).map_err(fail)?;
+                done(&b);
+                r
+            }
         };
-        let loc = Locator::new(volume.grid(), s).map_err(fail)?;
-        let b = bar(progress, 5, "locate");
-        let result = loc.locate(volume, &b).map_err(fail)?;
-        done(&b);
         let meta = result.report.summary_json(frame);
         let rows = result.particles.into_iter().map(|mut p| {
             p.frame = frame;

@@ -281,3 +281,16 @@ def test_read_stack_budget_and_channel_give_the_cli_message():
         rims.read_stack(STACK, memory_gb=0)
     data, voxel = rims.read_stack(STACK, channel=1)
     assert data.ndim == 3 and len(voxel) == 3
+
+
+def test_locate_in_parts_from_a_path_gives_the_cli_bytes(tmp_path):
+    cli_out = tmp_path / "cli.csv"
+    run_cli("locate", STACK, "--diameters", DIAMETERS, "--part-slices", 40, "--part-overlap", 1, "--out", cli_out)
+    df = rims.locate(STACK, diameters=(2, 4), part_slices=40, part_overlap=1)
+    assert df.attrs["rims"]["parts"]["parts"] == 2
+    out = tmp_path / "py.csv"
+    rims.write_positions(df, out)
+    assert out.read_bytes() == cli_out.read_bytes()
+    stack, voxel = rims.read_stack(STACK)
+    with pytest.raises(ValueError, match="part_slices: parts are read from a stack file"):
+        rims.locate(stack, voxel=voxel, diameters=(2, 4), part_slices=40)

@@ -34,6 +34,9 @@ use serde::{Deserialize, Serialize};
 /// coarse grid, before refinement) in both polarities holds no spheres of the given sizes.
 const MAX_UNEXPLAINED: f32 = 0.6;
 
+/// The warning of a scan in which no sphere was found.
+const NO_SPHERES: &str = "no spheres found: the table is empty";
+
 /// A refined sphere's own radius stays within this relative distance of its species' mean.
 const MAX_RADIUS_DEPARTURE: f64 = 0.3;
 
@@ -832,7 +835,7 @@ impl Locator {
         let low_confidence = if spheres.is_empty() { 0.0 } else { low as f64 / spheres.len() as f64 };
         let mut warnings = Vec::new();
         if spheres.is_empty() {
-            warnings.push("no spheres found: the table is empty".to_string());
+            warnings.push(NO_SPHERES.to_string());
         }
         // The residual holds the noise too (1/CNR in contrast units). Stability sweeps: fits limited by
         // noise alone stay below 0.95× that floor (CNR 4: residual 0.285, positions within 0.07 voxel),

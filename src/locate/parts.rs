@@ -200,11 +200,16 @@ pub fn locate_parts_with(
     let margin = 0.1 * settings.diameters[0];
     let mut kept: Vec<(Particle, bool)> = Vec::new();
     let mut reports: Vec<LocateReport> = Vec::new();
-    for core in &plan.cores {
+    let lengths: Vec<usize> = plan.cores.iter().map(|c| plan.read_range(c).len()).collect();
+    for (n, core) in plan.cores.iter().enumerate() {
         let range = plan.read_range(core);
         let volume = read_part(range.clone())?;
         let loc = locator_for(locators, volume.grid(), settings).map_err(fail)?;
         let result = loc.locate_with(volume, scan, &hidden).map_err(fail)?;
+        // A locator's spectra are a part's coarse grid over: none is kept past its last part.
+        if !lengths[n + 1..].contains(&range.len()) {
+            locators.remove(&range.len());
+        }
         let (lo, hi) = (core.start as f64 * dy, core.end as f64 * dy);
         let first = core.start == 0;
         let last = core.end == plan.slices;
@@ -280,11 +285,16 @@ fn combined_report(
         let median = sorted[sorted.len() / 2];
         r.low_confidence = res.iter().filter(|&&v| v > 3.0 * median).count() as f64 / res.len() as f64;
     }
-    let mut warnings: Vec<String> = r.warnings.clone();
-    for w in parts.iter().flat_map(|p| &p.warnings) {
-        if !warnings.contains(w) {
+    // A part may hold no sphere (an empty end of the scan); the scan is empty only if all are.
+    let empty = |w: &String| w == super::NO_SPHERES;
+    let mut warnings: Vec<String> = Vec::new();
+    for w in r.warnings.iter().chain(parts.iter().flat_map(|p| &p.warnings)) {
+        if !warnings.contains(w) && !empty(w) {
             warnings.push(w.clone());
         }
+    }
+    if particles.is_empty() {
+        warnings.push(super::NO_SPHERES.to_string());
     }
     r.warnings = warnings;
     let mut timings: Vec<(&'static str, f64)> = r.timings.iter().map(|(n, t)| (*n, *t)).collect();

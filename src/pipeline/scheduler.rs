@@ -32,7 +32,32 @@ pub(super) fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, Pipel
         settings.push_str(&format!(" channel {c}"));
     }
     // The validated settings (diameters and preprocessing are in them, skipped by serde: added here).
-    Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.locate.preprocess), &json(&p.locate)]))
+    let locate = locate_key_text(&p.locate);
+    Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.locate.preprocess), &locate]))
+}
+
+/// The locate settings in a cycle's key. The pipeline locates whole scans, which the settings of
+/// locating in parts do not change: they are left out, so every cache made before they existed
+/// still holds. (The two are adjacent in the struct's order, so their text is cut out of the
+/// struct's.)
+fn locate_key_text(l: &crate::locate::LocateSettings) -> String {
+    let parts =
+        format!(",\"part_slices\":{},\"part_overlap\":{}", json(&l.part_slices), json(&l.part_overlap));
+    json(l).replacen(&parts, "", 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::locate::LocateSettings;
+
+    #[test]
+    fn the_parts_settings_are_not_in_the_key() {
+        let d = LocateSettings::default();
+        let key = locate_key_text(&d);
+        assert!(key.ends_with("\"residual_rounds\":1}") && !key.contains("part_"), "{key}");
+        assert_eq!(locate_key_text(&LocateSettings { part_overlap: 6.0, ..d }), key);
+    }
 }
 
 pub(super) enum Failure {
