@@ -666,3 +666,118 @@ fn error_bars_on_the_continuum_with_counting_noise() {
         100.0 * in_dr as f64 / draws as f64
     );
 }
+
+/// The continuum binned to `bin` mm bins, every `k`-th frame (ν unknown: unweighted fits).
+fn continuum_bins(exp: &Experiment, k: u32, bin: f64) -> Profiles {
+    let cont = exp.continuum_profiles().unwrap();
+    let cells = cont.frames().next().unwrap().1.len();
+    let per = (cells as f64 / (exp.box_mm.lz() / bin)).round() as usize;
+    Profiles::new(
+        cont.frames()
+            .filter(|(f, _)| f % k == 0)
+            .flat_map(|(f, rows)| {
+                rows.chunks(per)
+                    .enumerate()
+                    .map(move |(b, c)| rims::table::ProfileRow {
+                        frame: f,
+                        z: (b as f64 + 0.5) * bin,
+                        phi: Some(
+                            (c.iter().map(|r| r.phi.unwrap()).sum::<f64>() / c.len() as f64).clamp(0.0, 1.0),
+                        ),
+                        nu_small: None,
+                        nu_large: None,
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect(),
+    )
+}
+
+/// Where a series departs from the continuum that drove it, cycle by cycle and per species, at
+/// truth level: in the bulk (bins `E2E_MARGIN` = 6 mm from the walls) each species' volume profile
+/// over the bulk's mean solid fraction, p_s = ν_s/ν̄ and p_l = ν_l/ν̄, against φ and 1 − φ of the
+/// continuum — its excess mass and centre-of-mass shift — and the RMS of φ, for the spheres'
+/// volumes at their continuum heights ζ and at their centre heights z, and the slab profiles of
+/// `fields`; then the quadratic/cubic fit of each. `E2E_SR`, `E2E_RATIO`, `E2E_KAPPA` (> 0: cubic),
+/// `E2E_CYCLES`, `E2E_EVERY`, `E2E_BIN`, `E2E_L`, `E2E_H`, `E2E_SEED`, `E2E_PHI`. Asserts nothing.
+#[test]
+#[ignore]
+fn departure_from_the_continuum() {
+    let mut sc = scene();
+    sc.packing.phi = Some(env("E2E_PHI", 0.5));
+    let bx = sc.packing.box_mm;
+    let h = bx.lz();
+    let a = h * 30f64.to_radians().tan();
+    let (sr, ratio, kappa) = (env("E2E_SR", 0.05), env("E2E_RATIO", 10.0), env("E2E_KAPPA", 0.0));
+    let dr = sr / ratio;
+    let k = env("E2E_EVERY", 4.0) as u32;
+    let bin = env("E2E_BIN", 1.0);
+    let m = env("E2E_MARGIN", 6.0);
+    let series = SeriesSettings {
+        flux: if kappa > 0.0 { FluxKind::Cubic } else { FluxKind::Quadratic },
+        kappa,
+        sr,
+        theta_max_deg: 30.0,
+        rms_step: (6.0 * dr * a * a).sqrt(),
+        ..SeriesSettings::for_diameter(env("E2E_CYCLES", 61.0) as u32, sc.packing.d_small)
+    };
+    let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+    let cont = continuum_bins(&exp, k, bin);
+    let tables = [
+        ("centres ζ", sphere_profiles(&exp, k as usize, bin, true, false)),
+        ("centres z", sphere_profiles(&exp, k as usize, bin, false, false)),
+        ("slab z", profiles(&every(&exp.truth(), k), bx, bin)),
+    ];
+    let cf: Vec<(u32, Vec<f64>)> =
+        cont.frames().map(|(f, r)| (f, r.iter().map(|r| r.phi.unwrap()).collect())).collect();
+    eprintln!(
+        "{} spheres, S_r {sr}, S_r/D_r {ratio}, κ {kappa}, bulk [{m}, {}] mm; per species: excess mass %, com shift mm",
+        exp.cycles[0].len(),
+        h - m
+    );
+    for (name, t) in &tables {
+        eprintln!("{name}:  frame | small: mass, com | large: mass, com | rms φ");
+        for ((f, rows), (_, q)) in t.frames().zip(&cf) {
+            let bulk: Vec<usize> = (0..rows.len())
+                .filter(|&b| rows[b].z - 0.5 * bin >= m - 1e-9 && h - rows[b].z - 0.5 * bin >= m - 1e-9)
+                .collect();
+            let nu: f64 =
+                bulk.iter().map(|&b| rows[b].nu_small.unwrap() + rows[b].nu_large.unwrap()).sum::<f64>()
+                    / bulk.len() as f64;
+            let mut line = format!("{f:>4}");
+            for sp in 0..2 {
+                let p = |b: usize| if sp == 0 { rows[b].nu_small.unwrap() } else { rows[b].nu_large.unwrap() } / nu;
+                let qq = |b: usize| if sp == 0 { q[b] } else { 1.0 - q[b] };
+                let (sp_, sq) =
+                    (bulk.iter().map(|&b| p(b)).sum::<f64>(), bulk.iter().map(|&b| qq(b)).sum::<f64>());
+                let (zp, zq) = (
+                    bulk.iter().map(|&b| p(b) * rows[b].z).sum::<f64>() / sp_.max(1e-12),
+                    bulk.iter().map(|&b| qq(b) * rows[b].z).sum::<f64>() / sq.max(1e-12),
+                );
+                line += &format!(" | {:+6.2} {:+6.3}", 100.0 * (sp_ / sq.max(1e-12) - 1.0), zp - zq);
+            }
+            let rms = (bulk.iter().map(|&b| (rows[b].phi.unwrap() - q[b]).powi(2)).sum::<f64>()
+                / bulk.len() as f64)
+                .sqrt();
+            eprintln!("{line} | {rms:.4}");
+        }
+    }
+    for (name, t) in std::iter::once(&("continuum", cont.clone())).chain(tables.iter()) {
+        let mut p = FitParams::new(if kappa > 0.0 { ModelChoice::Cubic } else { ModelChoice::Quadratic })
+            .for_diameters([sc.packing.d_small, sc.packing.d_large]);
+        p.noise = noise();
+        p.wall_margin = Some(m);
+        p.theta_max = 30.0;
+        p.fill_height = Some(h);
+        let r = fit_profiles(t, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap();
+        let q = &r.fits[0];
+        eprintln!(
+            "fit {name:>10}: S_r {:+.2} % ± {:.2} %, D_r {:+.1} % ± {:.1} %, κ {:?}",
+            100.0 * rel(q.sr.value, sr),
+            100.0 * q.sr.sigma / sr,
+            100.0 * rel(q.dr.value, dr),
+            100.0 * q.dr.sigma / dr,
+            q.kappa.map(|k| (k.value, k.sigma))
+        );
+    }
+}
