@@ -96,9 +96,12 @@ fn large_steps_end_to_end_stay_near_the_best_possible() {
         eprintln!("RMS {rms} mm: best possible {best:?}\nend to end {s:?}\nwarnings {:?}", l.warnings);
         assert!(!hard || best.fraction < 0.95, "some links should be ambiguous: {best:?}");
         // Beyond the spacing the located positions' errors tip ambiguous assignments: measured 2.5
-        // points below the best possible at RMS 0.5 d_s (1 mm) with the continuum drive. At 0.2 d_s the
-        // gap is a few links of ~800 (5 since the relaxation keeps the drift, 0.6 points).
-        let slack = if hard { 0.03 } else { 0.01 };
+        // points below the best possible at RMS 0.5 d_s (1 mm) with the continuum drive, 4.0 points
+        // (58.2 % vs 62.3 %) since the series' wall layers hold the continuum's wall strips (in this
+        // 18 mm box the two 6 mm layers are two thirds of the height, and their spheres sit closer
+        // together, so more of them are ambiguous). At 0.2 d_s the gap is a few links of ~800 (5
+        // since the relaxation keeps the drift, 0.6 points).
+        let slack = if hard { 0.05 } else { 0.01 };
         assert!(
             s.correct_fraction >= best.fraction - slack,
             "RMS {rms} mm: end to end {} vs best possible {}",

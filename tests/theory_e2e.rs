@@ -370,8 +370,8 @@ fn pe_kappa_recovery_grid() {
 
 /// φ(z, t) of every `k`-th cycle from the spheres themselves, without the slab code: each sphere's
 /// volume at its centre (`slab` false) or spread over its height (`slab` true), at its centre height
-/// z or at its continuum height ζ (`zeta`: the series' map of the centres' range [r, h − r] onto
-/// [0, h]). Bins of `bin` mm; ν in volume fractions of the box's slabs.
+/// z or at its continuum height ζ (`zeta`: the series' wall map, the identity outside the wall
+/// layers). Bins of `bin` mm; ν in volume fractions of the box's slabs.
 fn sphere_profiles(exp: &Experiment, k: usize, bin: f64, zeta: bool, slab: bool) -> Profiles {
     let (h, lx, ly) = (exp.box_mm.lz(), exp.box_mm.lx(), exp.box_mm.ly());
     let nb = (h / bin).round() as usize;
@@ -380,7 +380,7 @@ fn sphere_profiles(exp: &Experiment, k: usize, bin: f64, zeta: bool, slab: bool)
         let mut nu = [vec![0.0; nb], vec![0.0; nb]];
         for s in spheres {
             let r = s.radius;
-            let u = if zeta { (s.center[2] - r) * h / (h - 2.0 * r) } else { s.center[2] };
+            let u = if zeta { exp.continuum_height(s) } else { s.center[2] };
             let sp = usize::from(s.species == rims::table::Species::Large);
             if slab {
                 let cum = |z: f64| {

@@ -413,6 +413,9 @@ fn run_series(
         exp.relax.iter().filter(|s| !s.converged).count(),
         exp.relax.len()
     ));
+    for w in &exp.warnings {
+        eprintln!("rims: warning: {w}");
+    }
     if let Some(f) = exp.followed() {
         global.say(format!(
             "the spheres followed their continuum: small spheres' mean height {:+.3} mm over the series, \

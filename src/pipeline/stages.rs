@@ -51,6 +51,9 @@ pub fn render_demo(
         let scene = d.scene(p.box_mm, p.locate.diameters, voxel);
         let series = d.series(p.fit.params(), p.locate.diameters);
         let experiment = make_series(&scene, &series, &ProgressBar::hidden())?;
+        for w in &experiment.warnings {
+            eprintln!("rims: warning: [demo]: {w}");
+        }
         bar.set_length(d.cycles as u64);
         let mut outputs = Vec::new();
         std::fs::create_dir_all(&scans).map_err(write_err(&scans))?;
@@ -78,7 +81,15 @@ pub fn render_key(p: &Pipeline) -> String {
     };
     // The file names are part of what the stage wrote: a change of naming renders again.
     let names = crate::io::experiment::cycle_file_name(0);
-    key_of(&["render", super::VERSION, &demo, &json(&p.raw.geometry), &json(p.fit.params()), &names])
+    key_of(&[
+        "render",
+        super::VERSION,
+        crate::synth::series::GENERATOR,
+        &demo,
+        &json(&p.raw.geometry),
+        &json(p.fit.params()),
+        &names,
+    ])
 }
 
 /// What linking found: the library's one link record.

@@ -134,6 +134,10 @@ impl std::str::FromStr for Drive {
     }
 }
 
+/// What moves the spheres, in the demo's render key: a rendered demo from an older generator is
+/// rendered again rather than reused.
+pub const GENERATOR: &str = "continuum drive, wall layers";
+
 /// Largest substeps × cells of one cycle's continuum snapshots under [`Drive::Continuum`]
 /// (8 bytes each: 256 MiB).
 const MAX_SUBSTEP_CELLS: usize = 32 << 20;
@@ -324,6 +328,11 @@ pub struct Experiment {
     /// Under [`Drive::Continuum`]: the solution that drove the series, φ per cell (equal cells over
     /// [0, LZ], bottom first) at every cycle.
     pub continuum: Option<Vec<Vec<f64>>>,
+    /// Width (mm) of the wall layers into which the continuum's wall strips are squeezed
+    /// ([`WallMap`]); outside them the spheres sit at their continuum heights.
+    pub wall_layer: f64,
+    /// Where the spheres cannot follow the kinematics they were given (say it with the series).
+    pub warnings: Vec<String>,
 }
 
 impl Experiment {
@@ -365,11 +374,17 @@ impl Experiment {
             let (sum, n) = sp
                 .iter()
                 .filter(|s| s.species == Species::Small)
-                .fold((0.0, 0usize), |(a, n), s| (a + WallMap::new(h, s.radius).to_zeta(s.center[2]), n + 1));
+                .fold((0.0, 0usize), |(a, n), s| (a + self.continuum_height(s), n + 1));
             (n > 0).then(|| sum / n as f64)
         };
         let spheres = mean_zeta(self.cycles.last()?)? - mean_zeta(&self.cycles[0])?;
         Some(Followed { spheres_mm: spheres, solution_mm: com(last) - com(first) })
+    }
+
+    /// A sphere's height in the continuum that drove the series ([`WallMap`]): its centre height
+    /// outside the wall layers, mm.
+    pub fn continuum_height(&self, s: &Sphere) -> f64 {
+        WallMap::new(self.box_mm.lz(), s.radius, self.wall_layer).to_zeta(s.center[2])
     }
 
     /// The driving solution as a profiles table (frame, z = the cell's centre, φ): what a fit of
@@ -464,8 +479,11 @@ pub fn make_series(
     let bx = scene.packing.box_mm;
     let flux = series.flux_function()?;
     let amplitude = series.amplitude(bx);
+    let mut warnings = Vec::new();
     let (cycles, relax_stats, continuum) = match series.drive {
-        Drive::Continuum => continuum_cycles(scene, series, packing.spheres, &flux, amplitude, bar)?,
+        Drive::Continuum => {
+            continuum_cycles(scene, series, packing.spheres, &flux, amplitude, &mut warnings, bar)?
+        }
         Drive::Local => local_cycles(scene, series, packing.spheres, &flux, amplitude, bar)?,
     };
     Ok(Experiment {
@@ -477,6 +495,8 @@ pub fn make_series(
         pack: packing.report,
         relax: relax_stats,
         continuum,
+        wall_layer: wall_layer(scene),
+        warnings,
     })
 }
 
@@ -550,14 +570,49 @@ fn continuum_cycles(
     start: Vec<Sphere>,
     flux: &Flux,
     amplitude: f64,
+    warnings: &mut Vec<String>,
     bar: &ProgressBar,
 ) -> Result<Cycles, SynthError> {
     let bx = scene.packing.box_mm;
     let h = bx.lz();
+    let layer = wall_layer(scene);
     // Cells a quarter of a small diameter high resolve the packing's initial interface.
     let cells = ((h / (0.25 * scene.packing.d_small)).ceil() as usize).clamp(50, 4000);
     let mean_phi = scene.packing.phi.unwrap_or(0.5);
-    let initial = centre_share(&start, h, cells, 0.5 * scene.packing.d_small, mean_phi);
+    let opts = RelaxOptions {
+        vertical: CONTINUUM_VERTICAL_PUSH,
+        ..RelaxOptions::isotropic(scene.packing.overlap_tol * scene.packing.d_small, series.relax_sweeps)
+    };
+    // The packing's centres are uniform on [r, h − r] and the continuum's density on [0, h]: read
+    // each centre's continuum height from the whole range (uniform stays uniform) and place it by
+    // the wall map, so the bulk holds the continuum's density of each size and the wall layers its
+    // strips. Left at their packed heights, the wall layers held too few spheres for their
+    // continuum content and S_r came out 1–2.5 % high (2 seeds, S_r/D_r = 10).
+    let mut start = start;
+    for s in start.iter_mut() {
+        let whole = WallMap::new(h, s.radius, 0.5 * h);
+        s.center[2] = WallMap::new(h, s.radius, layer).to_z(whole.to_zeta(s.center[2]));
+    }
+    let placed = relax(&mut start, bx, &opts);
+    if !placed.converged {
+        warnings.push(format!(
+            "the start could not be placed on the continuum's heights without overlaps (worst {:.3} mm): \
+             loosen the packing (--fraction)",
+            placed.worst_overlap
+        ));
+    }
+    if 2.0 * layer > h {
+        let speed = |d: f64| 100.0 * (h - d) / h;
+        warnings.push(format!(
+            "the box ({h} mm high) is lower than its two wall layers (2 × 1.5 d_l = {:.1} mm): the spheres' \
+             heights are squeezed over the whole box, so each size moves at (h − d)/h of the continuum's speed \
+             (small {:.0} %, large {:.0} %) and the φ(z, t) of its centres is not the continuum's",
+            2.0 * layer,
+            speed(scene.packing.d_small),
+            speed(scene.packing.d_large)
+        ));
+    }
+    let initial = centre_share(&start, h, cells, 0.5 * scene.packing.d_small, mean_phi, layer);
     let (f, scale) = (series.tail_fraction, series.tail_scale);
     let d = continuum_diffusivity(series);
     // Without a drift (S_r = 0 or θ_max = 0) the solver still needs a height scale; φ then only
@@ -588,10 +643,6 @@ fn continuum_cycles(
             ),
         });
     }
-    let opts = RelaxOptions {
-        vertical: CONTINUUM_VERTICAL_PUSH,
-        ..RelaxOptions::isotropic(scene.packing.overlap_tol * scene.packing.d_small, series.relax_sweeps)
-    };
     let step_sigma = (2.0 * series.rms_step.powi(2) / 6.0 * dt).sqrt();
     let cell_h = h / cells as f64;
     bar.set_length(u64::from(series.cycles));
@@ -624,7 +675,7 @@ fn continuum_cycles(
             // Heavy tails: a share of the spheres takes the whole cycle's steps wider.
             let w = if f > 0.0 && rng.random::<f64>() < f { scale } else { 1.0 };
             let sigma = w * step_sigma;
-            let map = WallMap::new(h, s.radius);
+            let map = WallMap::new(h, s.radius, layer);
             let mut zeta = map.to_zeta(s.center[2]);
             for k in 0..substeps {
                 for (axis, l) in lateral.iter().enumerate() {
@@ -681,34 +732,64 @@ fn relax_keeping_drift(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -
     stats
 }
 
-/// Between a sphere's continuum height ζ ∈ [0, h] and its centre height z ∈ [r, h − r]. A centre
-/// cannot come closer than r to the floor or the top, which would shorten each species' domain by
-/// its diameter and speed up its segregation and remixing by d/h (S_r +10 %, D_r +20 % at
-/// h = 10 d_l, measured); so the spheres move in ζ on the continuum's whole domain, mapped affinely
-/// onto the centres' range. A uniform density stays uniform, the two sizes meet undistorted at
-/// mid-height and are displaced against each other by at most (r_l − r_s)·|1 − 2z/h| elsewhere.
-/// (A map that is the identity in the bulk and squeezes wall layers of 2r to half left D_r
-/// +4.1 % ± 3.1 % high over 6 seeds, against −0.8 % ± 1.3 % for this one: the squeezed layers
-/// crowd, and the crowding leaks into the bulk.)
+/// Between a sphere's continuum height ζ ∈ [0, h] and its centre height z ∈ [r, h − r]: the
+/// identity in the bulk, and each wall layer of `w` (the same for both sizes) squeezed affinely onto
+/// [r, w] (at the top [h − w, h − r]). A centre cannot come within r of the floor or the top, so the
+/// continuum's content of those strips must go somewhere; it goes into the wall layers, which a fit
+/// leaves out (`fit.wall_margin`, 1.5 d_l by default, is the layer's width), so outside them the
+/// spheres sit at the continuum's heights and move at its speeds. The map that was here before
+/// squeezed the whole height affinely per size (z = r + ζ(h − 2r)/h): each size's speeds became
+/// (h − 2r)/h of the continuum's and its bulk density h/(h − 2r) of it, so the bulk φ(z, t) was
+/// not the continuum's (small spheres' bulk volume 2–4 % short; truth-level S_r +3 % at
+/// S_r/D_r = 10, −11 % on the demo). With w = h/2 (boxes lower than two layers) this map is that
+/// one again, and [`Experiment::warnings`] says so.
 struct WallMap {
     h: f64,
     r: f64,
-    /// (h − 2r)/h: centre range over continuum range.
-    scale: f64,
+    w: f64,
 }
 
 impl WallMap {
-    fn new(h: f64, r: f64) -> Self {
-        Self { h, r, scale: ((h - 2.0 * r) / h).max(0.0) }
+    fn new(h: f64, r: f64, layer: f64) -> Self {
+        Self { h, r, w: layer.min(0.5 * h).max(r + 1e-9) }
+    }
+
+    /// (w − r)/w: the layer's centre range over its continuum range.
+    fn squeeze(&self) -> f64 {
+        ((self.w - self.r) / self.w).max(0.0)
     }
 
     fn to_z(&self, zeta: f64) -> f64 {
-        self.r + zeta * self.scale
+        let (h, r, w) = (self.h, self.r, self.w);
+        if zeta < w {
+            r + zeta * self.squeeze()
+        } else if zeta > h - w {
+            h - r - (h - zeta) * self.squeeze()
+        } else {
+            zeta
+        }
     }
 
     fn to_zeta(&self, z: f64) -> f64 {
-        if self.scale == 0.0 { 0.5 * self.h } else { ((z - self.r) / self.scale).clamp(0.0, self.h) }
+        let (h, r, w) = (self.h, self.r, self.w);
+        let k = self.squeeze();
+        if k == 0.0 {
+            return 0.5 * h;
+        }
+        let zeta = if z < w {
+            (z - r) / k
+        } else if z > h - w {
+            h - (h - r - z) / k
+        } else {
+            z
+        };
+        zeta.clamp(0.0, h)
     }
+}
+
+/// The wall layer of [`WallMap`] for a scene: the fit's default wall margin, 1.5 d_l.
+fn wall_layer(scene: &SceneSettings) -> f64 {
+    crate::theory::fit::WALL_MARGIN_DIAMETERS * scene.packing.d_large
 }
 
 /// Diffusivity (mm² per cycle, per axis) of the series' random steps, heavy tails included:
@@ -741,11 +822,11 @@ fn reflect(mut v: f64, lo: f64, hi: f64) -> f64 {
 /// volume profile is smeared by a radius at a layered interface and biased towards the small near
 /// the walls, which the spheres would then not follow. Cells without centres take the nearest
 /// defined value (`fallback` when none is).
-fn centre_share(spheres: &[Sphere], h: f64, cells: usize, sigma: f64, fallback: f64) -> Vec<f64> {
+fn centre_share(spheres: &[Sphere], h: f64, cells: usize, sigma: f64, fallback: f64, layer: f64) -> Vec<f64> {
     let dz = h / cells as f64;
     let mut nu = [vec![0.0; cells], vec![0.0; cells]];
     for s in spheres {
-        let zeta = WallMap::new(h, s.radius).to_zeta(s.center[2]);
+        let zeta = WallMap::new(h, s.radius, layer).to_zeta(s.center[2]);
         let lo = (((zeta - 3.0 * sigma) / dz).floor().max(0.0)) as usize;
         let hi = ((((zeta + 3.0 * sigma) / dz).ceil()) as usize).min(cells);
         let w: Vec<f64> =
@@ -874,15 +955,48 @@ mod tests {
 
     #[test]
     fn wall_map_spans_the_centres_range_and_inverts() {
-        let m = WallMap::new(40.0, 2.0);
+        let m = WallMap::new(40.0, 2.0, 6.0);
         assert_eq!(m.to_z(0.0), 2.0);
         assert_eq!(m.to_z(40.0), 38.0);
-        assert_eq!(m.to_z(20.0), 20.0);
+        // The bulk is the continuum's own heights; the wall layers are squeezed.
+        for zeta in [6.0, 13.5, 20.0, 34.0] {
+            assert_eq!(m.to_z(zeta), zeta);
+        }
+        assert!((m.to_z(3.0) - 4.0).abs() < 1e-12);
         for zeta in [0.0, 1.0, 3.9, 20.0, 37.5, 40.0] {
             assert!((m.to_zeta(m.to_z(zeta)) - zeta).abs() < 1e-12, "{zeta}");
         }
+        // Layers of half the box: the affine map of the whole range onto the centres'.
+        let whole = WallMap::new(40.0, 2.0, 25.0);
+        for zeta in [0.0, 7.0, 20.0, 33.0, 40.0] {
+            assert!((whole.to_z(zeta) - (2.0 + zeta * 36.0 / 40.0)).abs() < 1e-12, "{zeta}");
+        }
         assert_eq!(reflect(-0.5, 0.0, 10.0), 0.5);
         assert_eq!(reflect(10.25, 0.0, 10.0), 9.75);
+    }
+
+    #[test]
+    fn a_box_lower_than_its_wall_layers_is_reported() {
+        // 10 mm high with 4 mm spheres: layers of 6 mm cannot fit, the bulk speeds are not the
+        // continuum's.
+        let mut sc = scene(true);
+        sc.packing.box_mm = BoxMm::new(12.0, 12.0, 10.0).unwrap();
+        sc.packing.fraction = 0.4;
+        let series = SeriesSettings { sr: 0.05, theta_max_deg: 30.0, ..SeriesSettings::new(2) };
+        let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+        assert!(
+            exp.warnings.iter().any(|w| w.contains("lower than its two wall layers")),
+            "{:?}",
+            exp.warnings
+        );
+        let tall = {
+            let mut t = scene(true);
+            t.packing.box_mm = BoxMm::new(12.0, 12.0, 32.0).unwrap();
+            t.packing.fraction = 0.45;
+            t
+        };
+        let exp = make_series(&tall, &series, &ProgressBar::hidden()).unwrap();
+        assert!(exp.warnings.is_empty(), "{:?}", exp.warnings);
     }
 
     #[test]
@@ -908,15 +1022,13 @@ mod tests {
             make_series(&sc, &SeriesSettings { drive: Drive::Local, ..series }, &ProgressBar::hidden())
                 .unwrap();
         assert!(local.continuum.is_none());
-        // Centre heights: the continuum drive's descent in ζ maps onto the small centres' range
-        // (32 − 2 mm of 32).
         let small_z = |sp: &[Sphere]| {
             let v: Vec<f64> =
                 sp.iter().filter(|s| s.species == Species::Small).map(|s| s.center[2]).collect();
             v.iter().sum::<f64>() / v.len() as f64
         };
         let lagged = small_z(&local.cycles[7]) - small_z(&local.cycles[0]);
-        let driven = spheres * 30.0 / 32.0;
+        let driven = small_z(&exp.cycles[7]) - small_z(&exp.cycles[0]);
         assert!(lagged > driven, "local drive {lagged} mm vs continuum drive {driven} mm");
     }
 
