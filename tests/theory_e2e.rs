@@ -273,9 +273,9 @@ fn seed_spread_of_the_truth_level_fit() {
 /// and D_r must contain the imposed values in 90–98 % of the seeds. `E2E_SEEDS` (default 20),
 /// `E2E_RATIO` (S_r/D_r, default 10), `E2E_NOISE` (`constant` for unweighted fits). Prints one line
 /// per seed and the coverage, also of the same spheres' profiles at their continuum heights ζ
-/// ([`sphere_profiles`]), where the series' continuum is defined: the slab profiles at the centres'
-/// heights z carry the centres' range map, which alone puts S_r about 3 % high
-/// ([`bias_decomposition`]); the assertion is on those, what a user measures.
+/// ([`sphere_profiles`]), where the series' continuum is defined (the same heights as z outside the
+/// wall layers; until the wall layers the whole-height map put S_r about 3 % high at z,
+/// [`bias_decomposition`]); the assertion is on the slab profiles, what a user measures.
 #[test]
 #[ignore]
 fn error_bars_cover_the_imposed_values() {
@@ -421,8 +421,8 @@ fn sphere_profiles(exp: &Experiment, k: usize, bin: f64, zeta: bool, slab: bool)
 
 /// Where the truth-level S_r bias comes from: the same series fitted from (a) the continuum that
 /// drove it, (b) sphere volumes at their continuum heights ζ (the particles' following and noise
-/// only), (c) at their centre heights z (adds the centres' range map), (d) spread over their height
-/// in ζ (adds finite size, no range map), (e) the slab profiles of `fields` (both: what the test of
+/// only), (c) at their centre heights z (adds the wall map, the identity outside the wall layers),
+/// (d) spread over their height in ζ (adds finite size, no map), (e) the slab profiles of `fields` (both: what the test of
 /// the error bars fits). Quadratic, S_r = 0.05, S_r/D_r = 10, the 40 mm box, every 4th of 61
 /// cycles, 1 mm bins, 6 mm wall margin; `E2E_SEEDS` seeds (default 8). Prints mean and sd of the
 /// relative errors per method; asserts nothing.
