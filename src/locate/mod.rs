@@ -443,11 +443,14 @@ impl Locator {
         clock.lap("refine");
         progress.inc(1);
         let mut from_residual = 0;
+        let mut swollen = 0;
         // A template that swelled to cover two spheres merged by the blur (touching along the sheet)
         // is taken out before the residual search, which then finds the two.
         if self.settings.residual_rounds > 0 {
             let limit = swelling_limits(&spheres, &model);
+            let before = spheres.len();
             spheres.retain(|s| radius_departure(s, &model) < limit[s.species]);
+            swollen = before - spheres.len();
         }
         for _ in 0..self.settings.residual_rounds {
             let residual = self.coarse_residual(&coarse_img, &spheres, &model);
@@ -477,6 +480,14 @@ impl Locator {
             }
             let settle = RefineSettings { iterations: 3, fit_model: false, ..refine_settings };
             let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle);
+            rep.steps.extend(steps.steps);
+            rep.rms_residual = steps.rms_residual;
+        }
+        // The model was measured on the first pass's spheres, among candidates that had swollen over
+        // two spheres merged by the sheet and next to spheres not yet found: measured again on the
+        // completed set, with every sphere settling in it.
+        if refine_settings.fit_model && (from_residual > 0 || swollen > 0 || !removed.is_empty()) {
+            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
             rep.steps.extend(steps.steps);
             rep.rms_residual = steps.rms_residual;
         }

@@ -928,6 +928,10 @@ pub fn refine(
         let stride = spheres.len().div_ceil(MODEL_SAMPLE).max(1);
         (0..spheres.len()).map(|n| n % stride == 0).collect()
     };
+    // Spheres placed by an earlier call (every one settled) while the model is to be fitted: the
+    // model is measured again on the sample, now among all its neighbours in place, and every sphere
+    // then settles with it; nothing needs spreading.
+    let remeasure = settings.fit_model && spheres.iter().all(|s| s.settled);
     let mut phase = if !settings.fit_model {
         Phase::Settle
     } else if spheres.len() > MODEL_SAMPLE {
@@ -1128,7 +1132,7 @@ pub fn refine(
                 // Every sphere now starts from the sample's model.
                 active.iter_mut().for_each(|a| *a = true);
                 moved.iter_mut().for_each(|m| *m = f64::INFINITY);
-                Some(Phase::Spread)
+                Some(if remeasure { Phase::Settle } else { Phase::Spread })
             }
             // A few candidates that are not spheres (ghosts, about to be pruned) wander for longer:
             // the bulk decides.
@@ -1137,7 +1141,7 @@ pub fn refine(
             }
             // After the sample's fit the joint steps only polish the model.
             Phase::Joint if model_changed < 2e-3 || (sampled && phase_iterations >= 2) || limit => {
-                if sampled {
+                if sampled || remeasure {
                     // The spheres outside the sample have not seen the polished model yet.
                     active.iter_mut().for_each(|a| *a = true);
                     moved.iter_mut().for_each(|m| *m = f64::INFINITY);
@@ -1504,6 +1508,73 @@ mod tests {
         let fd = (tp.value(v, 1.0) - tm.value(v, 1.0)) / 2e-3;
         let (s0, _) = t.sample(v, norm(v), 1.0, true).unwrap();
         assert!((fd - s0.d_sy2).abs() < 0.05 * fd.abs().max(0.05), "{fd} vs {}", s0.d_sy2);
+    }
+
+    /// Spheres placed by an earlier call, with a model measured wrongly (as on a first pass that
+    /// missed spheres): a call that fits the model measures it again among them and leaves every
+    /// sphere where it belongs. More spheres than the model's sample, so the sample path is taken.
+    #[test]
+    fn remeasures_the_model_among_placed_spheres() {
+        let grid = Grid::new(VoxelSize::isotropic(0.2).unwrap(), 64, 64, 64);
+        let (r0, truth_sigma) = (0.8, [0.12, 0.3]);
+        let tpl = Template::build(r0, truth_sigma[0], truth_sigma[1], [0.02, 0.02]);
+        let centres: Vec<[f64; 3]> = (0..6 * 6 * 6)
+            .map(|n| {
+                let (a, b, c) = (n % 6, (n / 6) % 6, n / 36);
+                let jitter = |k: usize| 0.05 * (((n * 7 + k * 13) % 11) as f64 / 10.0 - 0.5);
+                [
+                    1.6 + 2.0 * a as f64 + jitter(0),
+                    1.6 + 2.0 * b as f64 + jitter(1),
+                    1.6 + 2.0 * c as f64 + jitter(2),
+                ]
+            })
+            .collect();
+        let mut img = Array3::<f32>::zeros(grid.shape());
+        let reach = r0 + 2.0;
+        for ((j, k, i), v) in img.indexed_iter_mut() {
+            let p = grid.to_mm([j as f64, k as f64, i as f64]);
+            for c in &centres {
+                let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+                if d.iter().all(|x| x.abs() < reach) {
+                    *v += tpl.value(d, r0) as f32;
+                }
+            }
+        }
+        let mut spheres: Vec<Sphere> = centres
+            .iter()
+            .map(|&c| Sphere {
+                c,
+                radius: r0,
+                species: 0,
+                residual: 0.0,
+                sigma: 0.0,
+                voxels: 0,
+                contrast: 0.0,
+                settled: true,
+            })
+            .collect();
+        let mut model = Model::new([r0, 2.0 * r0], [0.1, 0.4], true);
+        let settings = RefineSettings {
+            iterations: 16,
+            fit_model: true,
+            radius_prior: Some(0.05),
+            tolerance: 1e-4,
+            max_step: 0.2,
+            min_sigma: 0.01,
+            fit_light: false,
+        };
+        let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
+        assert!(
+            (model.sigma[0] - truth_sigma[0]).abs() < 3e-3 && (model.sigma[1] - truth_sigma[1]).abs() < 3e-3,
+            "{model:?} {rep:?}"
+        );
+        let worst = spheres
+            .iter()
+            .zip(&centres)
+            .map(|(s, c)| (0..3).map(|a| (s.c[a] - c[a]).powi(2)).sum::<f64>().sqrt())
+            .fold(0.0f64, f64::max);
+        assert!(worst < 2e-3, "worst centre error {worst} mm; {rep:?}");
+        assert!(spheres.iter().all(|s| (s.radius - r0).abs() < 3e-3));
     }
 
     /// An image drawn with the model itself is fitted back: centres, radii and both widths.
