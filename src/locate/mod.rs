@@ -550,6 +550,7 @@ impl Locator {
         clock.lap("refine");
         progress.inc(1);
         let mut from_residual = 0;
+        let mut swollen = 0;
         // A template that swelled to cover two spheres merged by the blur (touching along the sheet)
         // is taken out before the residual search, which then finds the two.
         let swelling = match given {
@@ -557,7 +558,9 @@ impl Locator {
             None => swelling_limits(&spheres, &model),
         };
         if self.settings.residual_rounds > 0 {
+            let before = spheres.len();
             spheres.retain(|s| radius_departure(s, &model) < swelling[s.species]);
+            swollen = before - spheres.len();
         }
         for _ in 0..self.settings.residual_rounds {
             let residual = self.coarse_residual(&coarse_img, &spheres, &model);
@@ -589,6 +592,16 @@ impl Locator {
             let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle);
             rep.steps.extend(steps.steps);
             rep.rms_residual = steps.rms_residual;
+        }
+        // The model was measured on the first pass's spheres, among candidates that had swollen over
+        // two spheres merged by the sheet and next to spheres not yet found: measured again on the
+        // completed set, with every sphere settling in it.
+        let mut sigma2 = sigma2;
+        if refine_settings.fit_model && (from_residual > 0 || swollen > 0 || !removed.is_empty()) {
+            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+            rep.steps.extend(steps.steps);
+            rep.rms_residual = steps.rms_residual;
+            sigma2 = steps.sigma2;
         }
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
         report.dropped = dropped;
