@@ -17,4 +17,4 @@ column -s, -t < "$out/sweep.csv"
 column -s, -t < "$out/trackpy.csv"
 # The same comparison end to end (rendered and located series), printed as CSV.
 cargo test --release --locked --quiet --test series -- --ignored --exact learned_linking_end_to_end --nocapture 2>&1 \
-    | grep -E '^(rms_step|[0-9])'
+    | grep -E '^(seed|[0-9])'

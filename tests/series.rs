@@ -288,17 +288,32 @@ fn paper_series_from_disk() {
 #[test]
 #[ignore]
 fn learned_linking_end_to_end() {
-    let sc = scene(18.0, false, 6);
+    // One series per step size is ~1,300 links: a few links are tenths of a point. More packings
+    // (`RIMS_E2E_SEEDS=6,7,8`) tell a change from that noise.
+    let seeds: Vec<u64> = std::env::var("RIMS_E2E_SEEDS")
+        .map(|s| s.split(',').map(|x| x.trim().parse().unwrap()).collect())
+        .unwrap_or_else(|_| vec![6]);
     eprintln!(
-        "rms_step_ds,best_possible,rims_learned,rims_fixed_defaults,rims_tuned,learned_radius_small_mm,memory,drift"
+        "seed,rms_step_ds,best_possible,rims_learned,rims_fixed_defaults,rims_tuned,learned_radius_small_mm,memory,drift"
     );
-    for ratio in [0.1, 0.2, 0.3, 0.35, 0.4, 0.5, 0.6] {
+    for (seed, ratio) in seeds.iter().flat_map(|&s| [0.1, 0.2, 0.3, 0.35, 0.4, 0.5, 0.6].map(|r| (s, r))) {
+        let sc = scene(18.0, false, seed);
         let rms = ratio * 2.0;
         let series = SeriesSettings { rms_step: rms, phi_width: 2.0, ..SeriesSettings::new(6) };
         let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
         let truth = exp.truth_in_view();
         let best = best_possible(&truth).unwrap().fraction;
         let det = locate_all(&exp, &sc);
+        if let Ok(dir) = std::env::var("RIMS_E2E_DIR") {
+            let d = PathBuf::from(dir).join(if seed == 6 {
+                format!("step_{ratio}")
+            } else {
+                format!("seed{seed}_step_{ratio}")
+            });
+            std::fs::create_dir_all(&d).unwrap();
+            rims::io::tables::write_positions(&d.join("truth.csv"), &truth).unwrap();
+            rims::io::tables::write_positions(&d.join("detections.csv"), &det).unwrap();
+        }
         let run = |p: LinkParams| link(&det, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap();
         let learned = run(LinkParams::default());
         let fixed = run(LinkParams { learn: false, ..LinkParams::default() });
@@ -310,7 +325,7 @@ fn learned_linking_end_to_end() {
         });
         let c = |l: &Linked| score(&l.tracks, &truth).correct_fraction;
         eprintln!(
-            "{ratio},{best:.5},{:.5},{:.5},{:.5},{:.3},{},{}",
+            "{seed},{ratio},{best:.5},{:.5},{:.5},{:.5},{:.3},{},{}",
             c(&learned),
             c(&fixed),
             c(&tuned),

@@ -113,6 +113,16 @@ pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
                     100.0 * l.coverage,
                     100.0 * m.tail_share
                 ));
+                if m.heavy_tail {
+                    g.say(format!(
+                        "learned ({} spheres): heavy-tailed steps: costs weighted by the RMS step per axis ({:.3}, \
+                         {:.3}, {:.3}) mm, search radius covering an exponential tail",
+                        rims::Species::BOTH[sp].as_str(),
+                        m.rms[0],
+                        m.rms[1],
+                        m.rms[2]
+                    ));
+                }
             }
         }
         for (sp, r) in l.sparse_radius.iter().enumerate() {

@@ -9,6 +9,14 @@
 //! robust (1.4826 × MAD of the displacements after the drift fit, which trims wrong links), so the
 //! few wrong pilot links do not inflate them; the radius is the larger of the Gaussian radius at the
 //! coverage probability and 1.2 × the pilot steps' empirical quantile at it (heavy tails).
+//!
+//! Heavy tails (more than [`HEAVY_TAIL_SHARE`] of the pilot steps beyond the Gaussian radius, where a
+//! Gaussian puts 1 − coverage): the core's widths then say little about the large steps, which are
+//! where links get confused, and a few thousand pilot steps cannot show a 10⁻⁴ quantile. The costs
+//! are then weighted by the per-axis RMS steps (the tail dominates them), and the radius also covers
+//! an exponential tail fitted to the longest tenth of the pilot steps, extrapolated to the coverage.
+//! On the rendered end-to-end series (kurtosis 6–25 per axis) the core was widest in z and the tail
+//! narrowest there; core weights lost 6 links of 1,325 at 0.3 d_s against the optimal assignment.
 
 use super::{Drift, Step, fit_drift, median};
 use crate::linalg::quantile;
@@ -29,6 +37,13 @@ const GAP_SHARE_ON: f64 = 1e-3;
 /// spheres stepping alike) are the localisation noise, and so small a radius would lose every
 /// link the drift estimate is a little off for; at 0.3 d no neighbour is ever within reach.
 const MIN_RADIUS_D: f64 = 0.3;
+/// Share of pilot steps beyond the Gaussian radius above which the steps count as heavy-tailed (at
+/// least ten times the 1 − coverage a Gaussian puts there). Gaussian steps give ≤ 0.04 % (the
+/// position-level sweep up to 0.6 of the spacing, wrong pilot links included); the rendered series
+/// and the demo 3.5–17 %.
+pub const HEAVY_TAIL_SHARE: f64 = 0.01;
+/// Share of the longest pilot steps the exponential tail is fitted to.
+const TAIL_FIT_SHARE: f64 = 0.1;
 
 /// What was learned for one species.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
@@ -54,6 +69,13 @@ pub struct SpeciesModel {
     /// The drift model fitted to the pilot steps.
     #[serde(skip)]
     pub drift_model: Drift,
+    /// RMS of the pilot steps per axis (x, y, z), mm per cycle, drift removed: the tail included.
+    #[serde(default)]
+    pub rms: [f64; 3],
+    /// More than [`HEAVY_TAIL_SHARE`] of the steps beyond the Gaussian radius: costs weighted by
+    /// `rms` instead of `sigma`, and the radius covers an exponential tail.
+    #[serde(default)]
+    pub heavy_tail: bool,
 }
 
 /// The model learned from the data (reported in full; each value a user gives overrides it).
@@ -97,8 +119,21 @@ impl SpeciesModel {
     /// Per-axis weights of the squared step, normalised to the RMS width (so an isotropic model
     /// has weights 1 and costs in mm²).
     pub fn weights(&self) -> [f64; 3] {
-        let s2 = self.sigma_ref().powi(2);
-        self.sigma.map(|s| s2 / (s * s).max(1e-12 * s2.max(1e-30)))
+        let w = self.widths();
+        let s2 = w.iter().map(|s| s * s).sum::<f64>() / 3.0;
+        w.map(|s| s2 / (s * s).max(1e-12 * s2.max(1e-30)))
+    }
+
+    /// The per-axis widths the costs are weighted by.
+    pub fn widths(&self) -> [f64; 3] {
+        if self.heavy_tail { self.rms } else { self.sigma }
+    }
+
+    /// The RMS width of the step model the cost gaps are priced in: the core's for Gaussian steps;
+    /// with heavy tails the whole distribution's, since confusions happen among the large steps.
+    pub fn pricing_width(&self) -> f64 {
+        let w = self.widths();
+        (w.iter().map(|s| s * s).sum::<f64>() / 3.0).sqrt()
     }
 
     /// The RMS of the per-axis widths.
@@ -123,6 +158,19 @@ pub fn chi2_3_quantile(p: f64) -> f64 {
         }
     }
     0.5 * (lo + hi)
+}
+
+/// The step length exceeded with probability 1 − `coverage` under an exponential tail fitted (mean
+/// excess) to the longest [`TAIL_FIT_SHARE`] of `lengths`: the 10⁻⁴ quantile lies beyond the few
+/// thousand pilot steps, and the demo's steps are exponential beyond ~3 σ.
+fn exponential_tail(lengths: &[f64], coverage: f64) -> f64 {
+    let u = quantile(lengths, 1.0 - TAIL_FIT_SHARE);
+    let over: Vec<f64> = lengths.iter().filter(|&&l| l > u).map(|l| l - u).collect();
+    if over.is_empty() {
+        return u;
+    }
+    let scale = over.iter().sum::<f64>() / over.len() as f64;
+    u + scale * (TAIL_FIT_SHARE / (1.0 - coverage)).max(1.0).ln()
 }
 
 /// One species' detections per frame index (consecutive entries of `frames`).
@@ -211,14 +259,24 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
             });
             let mean_step: [f64; 3] =
                 std::array::from_fn(|c| median(samples.iter().map(|s| s.1[c]).collect()).unwrap_or(0.0));
-            let mut m = SpeciesModel { steps: samples.len(), sigma, mean_step, ..Default::default() };
-            let wt = m.weights();
-            let lengths: Vec<f64> =
-                res.iter().map(|r| (0..3).map(|c| wt[c] * r[c] * r[c]).sum::<f64>().sqrt()).collect();
+            let rms: [f64; 3] = std::array::from_fn(|c| {
+                (res.iter().map(|r| r[c] * r[c]).sum::<f64>() / res.len() as f64).sqrt().max(1e-3 * d)
+            });
+            let mut m = SpeciesModel { steps: samples.len(), sigma, mean_step, rms, ..Default::default() };
+            let lengths_of = |wt: [f64; 3]| -> Vec<f64> {
+                res.iter().map(|r| (0..3).map(|c| wt[c] * r[c] * r[c]).sum::<f64>().sqrt()).collect()
+            };
+            let mut lengths = lengths_of(m.weights());
             let sref = m.sigma_ref();
             let g = gauss * sref;
             m.tail_share = lengths.iter().filter(|&&l| l > g).count() as f64 / lengths.len() as f64;
-            let empirical = 1.2 * quantile(&lengths, coverage);
+            m.heavy_tail = m.tail_share > HEAVY_TAIL_SHARE.max(10.0 * (1.0 - coverage));
+            let mut empirical = 1.2 * quantile(&lengths, coverage);
+            if m.heavy_tail {
+                lengths = lengths_of(m.weights());
+                empirical = (1.2 * quantile(&lengths, coverage)).max(exponential_tail(&lengths, coverage));
+            }
+            let wt = m.weights();
             let mut want = g.max(empirical).max(MIN_RADIUS_D * d);
             if want > MAX_RADIUS_D * d {
                 want = MAX_RADIUS_D * d;

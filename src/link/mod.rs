@@ -694,7 +694,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         s.search_radius.or(learned).or(sparse).unwrap_or(0.6 * diameter[sp])
     });
     let weights: [[f64; 3]; 2] = std::array::from_fn(|sp| model(sp).map_or([1.0; 3], |m| m.weights()));
-    let nll: [Option<f64>; 2] = std::array::from_fn(|sp| model(sp).map(|m| 0.5 / m.sigma_ref().powi(2)));
+    let nll: [Option<f64>; 2] = std::array::from_fn(|sp| model(sp).map(|m| 0.5 / m.pricing_width().powi(2)));
     let memory = s.memory.unwrap_or(learned.as_ref().map_or(LinkParams::DEFAULT_MEMORY, |l| l.memory));
     let missing: u64 = frames.windows(2).map(|w| (w[1].0 - w[0].0 - 1) as u64).sum();
     if missing > 0 {

@@ -226,7 +226,7 @@ pub fn markdown(r: &ReportInput) -> String {
             if let Some(sm) = sm {
                 let _ = writeln!(
                     s,
-                    "| {} | {} | {:.3}, {:.3}, {:.3} | {:.3}, {:.3}, {:.3} | {:.3}{} | {:.3} % |",
+                    "| {} | {} | {:.3}, {:.3}, {:.3} | {:.3}, {:.3}, {:.3} | {:.3}{} | {:.3} %{} |",
                     crate::table::Species::BOTH[sp].as_str(),
                     sm.steps,
                     sm.sigma[0],
@@ -237,7 +237,15 @@ pub fn markdown(r: &ReportInput) -> String {
                     sm.mean_step[2],
                     sm.radius,
                     if sm.capped { " (capped at 2 d)" } else { "" },
-                    100.0 * sm.tail_share
+                    100.0 * sm.tail_share,
+                    if sm.heavy_tail {
+                        format!(
+                            " (heavy tail: costs weighted by the RMS steps {:.3}, {:.3}, {:.3} mm)",
+                            sm.rms[0], sm.rms[1], sm.rms[2]
+                        )
+                    } else {
+                        String::new()
+                    }
                 );
             }
         }
