@@ -427,8 +427,41 @@ fn learned_defaults_come_within_a_fifth_of_a_point_of_the_best_possible() {
     // The widths are the generator's 0.8 mm per axis; nothing goes missing, so no gap closing.
     for m in l.species.iter().flatten() {
         assert!(m.sigma.iter().all(|s| (s - 0.8).abs() < 0.06), "{m:?}");
+        assert!(!m.heavy_tail && m.mixture.is_none(), "Gaussian steps taken as heavy-tailed: {m:?}");
     }
     assert_eq!((l.memory, l.drift), (0, false));
+}
+
+/// Steps from a scale mixture (10 % three times wider, as segregation and relaxation moves are):
+/// the pilot sees the tail, prices the cost gaps with a fitted mixture, and the expected number of
+/// wrong links comes within a factor two of the actual (Gaussian pricing of the core alone put it
+/// 4–15× low on heavy tails).
+#[test]
+fn heavy_tailed_steps_are_priced_by_their_tail() {
+    let s = series(SeriesSpec {
+        frames: 6,
+        rms_step: 0.6 * 3f64.sqrt(),
+        tail_fraction: 0.1,
+        tail_scale: 3.0,
+        seed: 23,
+        ..Default::default()
+    });
+    let best = best_possible(&s.truth).unwrap();
+    let learned = run(&s.detections, LinkParams::default());
+    let sl = score(&learned.tracks, &s.truth);
+    let l = learned.stats.learned.as_ref().unwrap();
+    let m = l.species[0].unwrap();
+    let wrong = sl.false_links as f64;
+    eprintln!(
+        "best {:.4}, learned {:.4}; small {m:?}; expected wrong {:.1}, actually wrong {wrong} of {} links",
+        best.fraction, sl.correct_fraction, learned.stats.expected_wrong, sl.track_links
+    );
+    assert!(m.heavy_tail, "{m:?}");
+    let [core, wide] = m.mixture.expect("a mixture for heavy tails");
+    assert!((0.04..0.2).contains(&wide.0) && (2.0..4.5).contains(&(wide.1 / core.1)), "{m:?}");
+    let e = learned.stats.expected_wrong;
+    assert!(wrong > 20.0 && e > 0.5 * wrong && e < 2.0 * wrong, "expected {e}, actual {wrong}");
+    assert!(sl.correct_fraction >= best.fraction - 0.002, "learned {sl:?} vs best {best:?}");
 }
 
 /// Issue 12's sweep (scripts/link_learned_sweep.sh): RMS step / small-sphere spacing from 0.05 to

@@ -14,7 +14,8 @@
 //! Gaussian puts 1 − coverage): the core's widths then say little about the large steps, which are
 //! where links get confused, and a few thousand pilot steps cannot show a 10⁻⁴ quantile. The costs
 //! are then weighted by the per-axis RMS steps (the tail dominates them), and the radius also covers
-//! an exponential tail fitted to the longest tenth of the pilot steps, extrapolated to the coverage.
+//! an exponential tail fitted to the longest tenth of the pilot steps, extrapolated to the coverage;
+//! the expected wrong links are priced with a two-Gaussian scale mixture fitted to the pilot steps.
 //! On the rendered end-to-end series (kurtosis 6–25 per axis) the core was widest in z and the tail
 //! narrowest there; core weights lost 6 links of 1,325 at 0.3 d_s against the optimal assignment.
 
@@ -76,6 +77,11 @@ pub struct SpeciesModel {
     /// `rms` instead of `sigma`, and the radius covers an exponential tail.
     #[serde(default)]
     pub heavy_tail: bool,
+    /// With heavy tails, a two-Gaussian scale mixture fitted to the pilot steps' weighted squared
+    /// lengths, pricing the cost gaps for the expected wrong links: (share, RMS width per axis, mm)
+    /// of the core and of the wide component.
+    #[serde(default)]
+    pub mixture: Option<[(f64, f64); 2]>,
 }
 
 /// The model learned from the data (reported in full; each value a user gives overrides it).
@@ -129,6 +135,17 @@ impl SpeciesModel {
         if self.heavy_tail { self.rms } else { self.sigma }
     }
 
+    /// The rise of the step model's negative log-likelihood when a link of cost `cost` (weighted
+    /// squared step, mm²) is replaced by one `gap` dearer: `gap / 2σ²` for a Gaussian; with a
+    /// mixture, the difference of its negative log-likelihoods, so a gap among the large steps (the
+    /// wide component's) weighs as little as it does there.
+    pub fn nll_rise(&self, cost: f64, gap: f64) -> f64 {
+        match self.mixture {
+            Some(mix) => mixture_nll(&mix, cost + gap) - mixture_nll(&mix, cost),
+            None => gap / (2.0 * self.pricing_width().powi(2)),
+        }
+    }
+
     /// The RMS width of the step model the cost gaps are priced in: the core's for Gaussian steps;
     /// with heavy tails the whole distribution's, since confusions happen among the large steps.
     pub fn pricing_width(&self) -> f64 {
@@ -171,6 +188,53 @@ fn exponential_tail(lengths: &[f64], coverage: f64) -> f64 {
     }
     let scale = over.iter().sum::<f64>() / over.len() as f64;
     u + scale * (TAIL_FIT_SHARE / (1.0 - coverage)).max(1.0).ln()
+}
+
+/// Negative log-likelihood (up to a constant) of a 3D step with weighted squared length `q` under a
+/// scale mixture of isotropic Gaussians (share, per-axis width).
+fn mixture_nll(mix: &[(f64, f64); 2], q: f64) -> f64 {
+    // Shifted by the core's exponent so that neither term underflows.
+    let e: Vec<f64> = mix.iter().map(|&(_, s)| -q / (2.0 * s * s)).collect();
+    let top = e.iter().copied().fold(f64::MIN, f64::max);
+    let sum: f64 = mix.iter().zip(&e).map(|(&(p, s), &x)| p * s.powi(-3) * (x - top).exp()).sum();
+    -(top + sum.max(1e-300).ln())
+}
+
+/// A two-component scale mixture of isotropic Gaussians fitted by EM to weighted squared step
+/// lengths `q` (χ²₃ × σ² each), started from the core width `core`.
+fn fit_mixture(q: &[f64], core: f64) -> Option<[(f64, f64); 2]> {
+    if q.len() < MIN_STEPS || core <= 0.0 {
+        return None;
+    }
+    let mut mix: [(f64, f64); 2] = [(0.8, core), (0.2, 3.0 * core)];
+    for _ in 0..200 {
+        let mut acc = [(0.0, 0.0); 2];
+        for &x in q {
+            let e: Vec<f64> = mix.iter().map(|&(p, s)| p.ln() - 3.0 * s.ln() - x / (2.0 * s * s)).collect();
+            let top = e[0].max(e[1]);
+            let w: Vec<f64> = e.iter().map(|v| (v - top).exp()).collect();
+            let tot = w[0] + w[1];
+            for k in 0..2 {
+                acc[k].0 += w[k] / tot;
+                acc[k].1 += w[k] / tot * x;
+            }
+        }
+        let old = mix;
+        for k in 0..2 {
+            let share = acc[k].0 / q.len() as f64;
+            if share < 1e-6 {
+                return None;
+            }
+            mix[k] = (share, (acc[k].1 / (3.0 * acc[k].0)).sqrt().max(1e-9));
+        }
+        if (0..2).all(|k| (mix[k].1 - old[k].1).abs() < 1e-6 * old[k].1) {
+            break;
+        }
+    }
+    if mix[0].1 > mix[1].1 {
+        mix.swap(0, 1);
+    }
+    Some(mix)
 }
 
 /// One species' detections per frame index (consecutive entries of `frames`).
@@ -275,6 +339,8 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
             if m.heavy_tail {
                 lengths = lengths_of(m.weights());
                 empirical = (1.2 * quantile(&lengths, coverage)).max(exponential_tail(&lengths, coverage));
+                let q: Vec<f64> = lengths.iter().map(|l| l * l).collect();
+                m.mixture = fit_mixture(&q, sref);
             }
             let wt = m.weights();
             let mut want = g.max(empirical).max(MIN_RADIUS_D * d);
@@ -373,5 +439,41 @@ mod tests {
         for (p, q) in [(0.95, 7.815), (0.99, 11.345), (0.9999, 21.108)] {
             assert!((chi2_3_quantile(p) - q).abs() < 2e-3, "{p}: {}", chi2_3_quantile(p));
         }
+    }
+
+    #[test]
+    fn exponential_tail_extrapolates_beyond_the_sample() {
+        // 2,000 exponential lengths of scale 0.5 (quantile grid): the 10⁻⁴ quantile, 0.5 ln 10⁴ =
+        // 4.61, lies beyond the longest of them (3.8).
+        let n = 2000;
+        let l: Vec<f64> = (0..n).map(|i| -0.5 * (1.0 - (i as f64 + 0.5) / n as f64).ln()).collect();
+        let x = exponential_tail(&l, 0.9999);
+        assert!((x - 0.5 * 1e4f64.ln()).abs() < 0.1, "{x}");
+    }
+
+    #[test]
+    fn mixture_recovers_a_core_and_a_tail() {
+        // Weighted squared lengths of 3D steps: 85 % of width 0.3 mm, 15 % of 1.0 mm.
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let q: Vec<f64> = (0..20_000)
+            .map(|i| {
+                let s: f64 = if i % 20 < 17 { 0.3 } else { 1.0 };
+                (0..3)
+                    .map(|_| {
+                        let z: f64 = StandardNormal.sample(&mut rng);
+                        (s * z).powi(2)
+                    })
+                    .sum()
+            })
+            .collect();
+        let [core, wide] = fit_mixture(&q, 0.3).unwrap();
+        assert!((core.0 - 0.85).abs() < 0.02 && (core.1 - 0.3).abs() < 0.01, "{core:?}");
+        assert!((wide.1 - 1.0).abs() < 0.05, "{wide:?}");
+        // Far out, a step 1 mm² dearer costs what the wide component says, not the core.
+        let m = SpeciesModel { mixture: Some([core, wide]), ..Default::default() };
+        let rise = m.nll_rise(9.0, 1.0);
+        assert!((rise - 0.5 / wide.1.powi(2)).abs() < 0.05, "{rise}");
     }
 }

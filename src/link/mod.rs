@@ -27,7 +27,8 @@
 //! Link quality: per pair of cycles, the chosen links with a near-equal alternative and the
 //! expected number of wrong links, Σ 1 / (1 + exp(Δ)) over the chosen links, Δ the rise of the
 //! negative log-likelihood when the link is forbidden and the component re-solved (in the learned
-//! model's units).
+//! model's units: Gaussian, or for heavy-tailed steps a two-Gaussian scale mixture, under which a
+//! gap among large steps is less telling than the same gap among small ones).
 //!
 //! Frame numbers with no rows (a gap in `frame`) are not an error: they are cycles without
 //! detections, bridged only when `memory` is large enough, and reported in a warning.
@@ -488,10 +489,10 @@ impl Step<'_> {
         comps
     }
 
-    /// Solve the step; `nll` converts a cost gap into the rise of the negative log-likelihood
-    /// (1 / 2σ² of the learned model), for the expected wrong links; `quality: false` skips the
+    /// Solve the step; `nll` (the learned model) converts a cost gap into the rise of the negative
+    /// log-likelihood, for the expected wrong links; `quality: false` skips the
     /// ambiguity and wrong-link estimates (the pilot links of [`learn`]).
-    fn run(&self, settings: &LinkParams, nll: Option<f64>, quality: bool) -> StepOut {
+    fn run(&self, settings: &LinkParams, nll: Option<&learn::SpeciesModel>, quality: bool) -> StepOut {
         let cand = self.candidates();
         let capped = cand.iter().filter(|c| c.len() >= MAX_CANDIDATES.get()).count();
         let comps = self.components(&cand);
@@ -518,7 +519,9 @@ impl Step<'_> {
                     Vec::new()
                 };
                 let uncertain = gaps.iter().filter(|&&g| g <= margin).count();
-                let wrong = nll.map_or(0.0, |k| gaps.iter().map(|&g| 1.0 / (1.0 + (k * g).exp())).sum());
+                let wrong = nll.map_or(0.0, |m| {
+                    gaps.iter().zip(&local).map(|(&g, l)| 1.0 / (1.0 + m.nll_rise(l.2, g).exp())).sum()
+                });
                 let links = local.into_iter().map(|(i, j, w)| (c.tracks[i], c.dets[j], w)).collect();
                 (links, uncertain, wrong, oversized, size, c.dets.len())
             })
@@ -694,7 +697,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         s.search_radius.or(learned).or(sparse).unwrap_or(0.6 * diameter[sp])
     });
     let weights: [[f64; 3]; 2] = std::array::from_fn(|sp| model(sp).map_or([1.0; 3], |m| m.weights()));
-    let nll: [Option<f64>; 2] = std::array::from_fn(|sp| model(sp).map(|m| 0.5 / m.pricing_width().powi(2)));
+    let nll: [Option<learn::SpeciesModel>; 2] = std::array::from_fn(model);
     let memory = s.memory.unwrap_or(learned.as_ref().map_or(LinkParams::DEFAULT_MEMORY, |l| l.memory));
     let missing: u64 = frames.windows(2).map(|w| (w[1].0 - w[0].0 - 1) as u64).sum();
     if missing > 0 {
@@ -824,7 +827,8 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         if fitted {
             stats.drift.push((frame, drift));
         }
-        let outs: [StepOut; 2] = std::array::from_fn(|sp| step_of(sp, &drift[sp]).run(s, nll[sp], true));
+        let outs: [StepOut; 2] =
+            std::array::from_fn(|sp| step_of(sp, &drift[sp]).run(s, nll[sp].as_ref(), true));
         if f_idx > 0 {
             stats.pairs.push(PairQuality {
                 frame,
