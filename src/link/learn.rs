@@ -41,7 +41,7 @@ const MIN_RADIUS_D: f64 = 0.3;
 /// Share of pilot steps beyond the Gaussian radius above which the steps count as heavy-tailed (at
 /// least ten times the 1 − coverage a Gaussian puts there). Gaussian steps give ≤ 0.04 % (the
 /// position-level sweep up to 0.6 of the spacing, wrong pilot links included); the rendered series
-/// and the demo 3.5–17 %.
+/// and the demo 1.6–19 %.
 pub const HEAVY_TAIL_SHARE: f64 = 0.01;
 /// Share of the longest pilot steps the exponential tail is fitted to.
 const TAIL_FIT_SHARE: f64 = 0.1;
