@@ -252,6 +252,9 @@ pub struct Correction {
     pub line_level: Option<f32>,
     /// Half-width (lines) of the trend each line's stripe factor is measured against.
     pub trend_half: usize,
+    /// Rows and columns of the slices it was measured on (the light map's shape).
+    pub rows: usize,
+    pub columns: usize,
 }
 
 /// Normalise `vol` in place to particle ≈ 1, liquid ≈ 0, flattening illumination and stripes first
@@ -369,8 +372,15 @@ pub fn measure_and_correct(
         polarity: if settings.polarity == Polarity::Bright { Polarity::Bright } else { Polarity::Dark },
         polarity_fit: [f32::INFINITY; 2],
     };
-    let correction =
-        Correction { particle, liquid, light_map: flattened.then_some(map), line_level, trend_half: half };
+    let correction = Correction {
+        particle,
+        liquid,
+        light_map: flattened.then_some(map),
+        line_level,
+        trend_half: half,
+        rows: nz,
+        columns: nx,
+    };
     Ok((report, correction))
 }
 

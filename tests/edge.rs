@@ -338,8 +338,13 @@ fn the_memory_budget_and_the_channel_are_flags() {
         "--out",
         out.to_str().unwrap(),
     ]);
+    // Over the budget, locate splits the scan into parts; this one's slices with their overlaps
+    // do not fit either.
     assert!(
-        !ok && err.contains("to read and locate") && err.contains("more than the memory budget of 4.00 MiB"),
+        !ok && err.lines().count() == 1
+            && err.contains("a part needs at least")
+            && err.contains("memory budget of 4.00 MiB")
+            && err.contains("raise --memory-gb"),
         "{err}"
     );
     assert!(!out.exists());

@@ -66,51 +66,42 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     let read = ReadOptions::default();
     let shape = stack_shape(&path, &read).unwrap();
     assert_eq!(shape.slices, 90);
-    let settings =
-        LocateSettings { diameters: [2.0, 4.0], part_slices: Some(23), ..LocateSettings::default() };
-    let plan: Plan = parts::plan(&path, &shape, voxel, &settings, &read).unwrap().expect("parts asked for");
-    assert_eq!(plan.cores.len(), 4);
-    // The model measured on the middle part, then the whole scan located with it and the parts.
-    let block = rims::locate::coarse_block(&settings, voxel).unwrap()[0];
-    let measured_on = plan.measure_range(block);
-    let part = Volume::new(read_stack_slices(&path, &read, measured_on).unwrap().data, voxel);
     let hidden = ProgressBar::hidden();
-    let (_, scan) = Locator::new(part.grid(), settings).unwrap().measure(part, &hidden).unwrap();
-    let whole = Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
-    let one = Locator::new(whole.grid(), settings).unwrap().locate_with(whole, &scan, &hidden).unwrap();
-    let mut locators = HashMap::new();
-    let (split, _) =
-        parts::locate_parts_with(&path, voxel, &plan, &settings, &read, &scan, &mut locators, &hidden)
-            .unwrap();
-    let (diff, paired) = largest_difference(&one.particles, &split);
-    if std::env::var("PARTS_DEBUG").is_ok() {
-        let mut v: Vec<(f64, &Particle)> = one
-            .particles
-            .iter()
-            .map(|p| {
-                let d = split
-                    .iter()
-                    .map(|q| ((p.x - q.x).powi(2) + (p.y - q.y).powi(2) + (p.z - q.z).powi(2)).sqrt())
-                    .fold(f64::INFINITY, f64::min);
-                (d, p)
-            })
-            .collect();
-        v.sort_by(|a, b| b.0.total_cmp(&a.0));
-        for (d, p) in v.iter().take(15) {
-            eprintln!("{d:.2e} y {:.2} x {:.2} z {:.2} d {:.3}", p.y, p.x, p.z, p.diameter);
+    // 4 parts of 23 slices (9.2 mm) and 9 of 10 (4 mm), each read with 40 slices (16 mm) more on
+    // both sides: the whole scan and the parts located with the model measured on the middle part.
+    // The 4 agree to the last digits; with 9, parts whose cut ends lie closer to the spheres at
+    // the side walls (fixed only loosely along the wall's normal by their cut shells) end them on
+    // another path within the refinement's convergence tolerance (3·10⁻³ voxel).
+    for (slices, parts, within) in [(23, 4, 1e-6), (10, 9, 3e-3 * voxel.dx())] {
+        let settings =
+            LocateSettings { diameters: [2.0, 4.0], part_slices: Some(slices), ..LocateSettings::default() };
+        let plan: Plan =
+            parts::plan(&path, &shape, voxel, &settings, &read).unwrap().expect("parts asked for");
+        assert_eq!(plan.cores.len(), parts);
+        let block = rims::locate::coarse_block(&settings, voxel).unwrap()[0];
+        let measured_on = plan.measure_range(block);
+        let part = Volume::new(read_stack_slices(&path, &read, measured_on).unwrap().data, voxel);
+        let (_, scan) = Locator::new(part.grid(), settings).unwrap().measure(part, &hidden).unwrap();
+        let whole = Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
+        let one = Locator::new(whole.grid(), settings).unwrap().locate_with(whole, &scan, &hidden).unwrap();
+        let mut locators = HashMap::new();
+        let (split, _) =
+            parts::locate_parts_with(&path, voxel, &plan, &settings, &read, &scan, &mut locators, &hidden)
+                .unwrap();
+        let (diff, paired) = largest_difference(&one.particles, &split);
+        eprintln!(
+            "{parts} parts: {} whole, {} in parts; largest difference {diff:.3e} mm",
+            one.particles.len(),
+            split.len()
+        );
+        assert!(paired, "{} whole against {} in parts", one.particles.len(), split.len());
+        assert!(diff < within, "{parts} parts: largest difference {diff} mm");
+        // And both are right: every sphere found, none twice.
+        let found = Positions::new(split);
+        let s = score_detections(&truth, &found, None, Some(voxel)).unwrap();
+        for sp in &s.species {
+            assert!(sp.f1 > 0.999, "{sp:?}");
         }
-        eprintln!("whole steps {:?}", one.report.refine.steps);
-        let n = |t: f64| v.iter().filter(|(d, _)| *d > t).count();
-        eprintln!(">1e-6 {} >1e-5 {} >1e-4 {}", n(1e-6), n(1e-5), n(1e-4));
-    }
-    eprintln!("{} whole, {} in parts; largest difference {diff:.3e} mm", one.particles.len(), split.len());
-    assert!(paired, "{} whole against {} in parts", one.particles.len(), split.len());
-    assert!(diff < 1e-6, "largest difference {diff} mm");
-    // And both are right: every sphere found, none twice.
-    let found = Positions::new(split);
-    let s = score_detections(&truth, &found, None, Some(voxel)).unwrap();
-    for sp in &s.species {
-        assert!(sp.f1 > 0.999, "{sp:?}");
     }
     std::fs::remove_dir_all(&dir).ok();
 }

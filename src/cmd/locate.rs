@@ -216,7 +216,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                 },
                 match r.parts {
                     Some(p) => format!(
-                        "; located in {} parts of {} slices (each read with {} more on both sides), the imaging model measured on slices {} to {}",
+                        "; located in {} parts of {} slices (each read with {} more on both sides; the residual and dropped counts are the parts' sums, overlaps included), the imaging model measured on slices {} to {}",
                         p.parts, p.slices, p.overlap, p.measured_on[0], p.measured_on[1]
                     ),
                     None => String::new(),

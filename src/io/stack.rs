@@ -182,6 +182,8 @@ pub enum StackError {
     EmptyExperiment { path: PathBuf },
     #[error("{}: slices {start} to {end} asked for, but the stack has {slices}", path.display())]
     SliceRange { path: PathBuf, start: usize, end: usize, slices: usize },
+    #[error("{}: slices {start} to {end} asked for: no slice", path.display())]
+    EmptyRange { path: PathBuf, start: usize, end: usize },
 }
 
 fn page_note(page: Option<usize>) -> String {
@@ -192,7 +194,7 @@ fn page_note(page: Option<usize>) -> String {
 pub const GIB: f64 = 1024.0 * 1024.0 * 1024.0;
 
 /// A size in GiB, or MiB below a tenth of one.
-fn size(bytes: u64) -> String {
+pub fn size(bytes: u64) -> String {
     let gib = bytes as f64 / GIB;
     if gib >= 0.1 { format!("{gib:.2} GiB") } else { format!("{:.2} MiB", gib * 1024.0) }
 }
@@ -989,6 +991,9 @@ fn read_stack_part(
     opts: &ReadOptions,
     range: Option<Range<usize>>,
 ) -> Result<Stack, StackError> {
+    if let Some(r) = range.as_ref().filter(|r| r.start >= r.end) {
+        return Err(StackError::EmptyRange { path: path.to_path_buf(), start: r.start, end: r.end });
+    }
     let meta = std::fs::metadata(path).map_err(|e| open_error(path, e))?;
     if meta.is_dir() {
         return read_slice_folder(path, opts, range);
@@ -1053,7 +1058,8 @@ impl StackShape {
     }
 }
 
-/// The shape of a stack (every page's header checked, as a read does), without reading its pixels.
+/// The shape of a stack without reading its pixels: every page's header checked as a read checks
+/// it (of a folder, the first slice's; the others are checked as they are read).
 pub fn stack_shape(path: &Path, opts: &ReadOptions) -> Result<StackShape, StackError> {
     let meta = std::fs::metadata(path).map_err(|e| open_error(path, e))?;
     if meta.is_dir() {
@@ -1100,6 +1106,21 @@ pub fn stack_shape(path: &Path, opts: &ReadOptions) -> Result<StackShape, StackE
                 }
                 page += 1;
                 dec.next_image().map_err(|e| tiff_error(path, Some(page), e))?;
+            }
+            // Parts are read without walking to the end: the page count is checked here, once.
+            if let Some(h) = hyper {
+                let expected = h.channels.saturating_mul(h.slices).saturating_mul(h.frames);
+                if page + 1 != expected {
+                    return Err(StackError::PageCount {
+                        path: path.to_path_buf(),
+                        software: h.source,
+                        expected,
+                        found: page + 1,
+                        channels: h.channels,
+                        slices: h.slices,
+                        frames: h.frames,
+                    });
+                }
             }
             Ok(StackShape {
                 slices,

@@ -200,6 +200,18 @@ pub enum LocateError {
     NoSpheres { unexplained: f32 },
     #[error(transparent)]
     Preprocess(#[from] PreprocessError),
+    #[error(
+        "the imaging model was measured on slices of {rows} rows × {columns} columns, this part has {got_rows} × {got_columns}"
+    )]
+    ModelMismatch { rows: usize, columns: usize, got_rows: usize, got_columns: usize },
+}
+
+fn g_rows(v: &Volume) -> usize {
+    v.data.dim().1
+}
+
+fn g_columns(v: &Volume) -> usize {
+    v.data.dim().2
 }
 
 /// What one `locate` call measured and did.
@@ -328,10 +340,10 @@ impl LocateSettings {
             settings::at_least("part_slices", n, 1)?;
         }
         // A sphere at a part's end must have its neighbours across it in the part.
-        if !(self.part_overlap >= 1.0 && self.part_overlap.is_finite()) {
+        if !(1.0..=100.0).contains(&self.part_overlap) {
             return Err(Invalid::new(
                 "part_overlap",
-                format!("must be at least 1 large diameter (got {})", self.part_overlap),
+                format!("must be 1 to 100 large diameters (got {})", self.part_overlap),
             ));
         }
         self.preprocess.validate()
@@ -467,6 +479,14 @@ impl Locator {
         let mut clock = Clock::new();
         let smooth = (self.radius[0] / self.grid.voxel.dx().max(self.grid.voxel.dz())).round() as usize;
         let (mut pre, correction) = match given {
+            Some(g) if (g.correction.rows, g.correction.columns) != (g_rows(&volume), g_columns(&volume)) => {
+                return Err(LocateError::ModelMismatch {
+                    rows: g.correction.rows,
+                    columns: g.correction.columns,
+                    got_rows: g_rows(&volume),
+                    got_columns: g_columns(&volume),
+                });
+            }
             Some(g) => {
                 preprocess::apply(&mut volume, &g.correction);
                 if g.flip {
@@ -542,6 +562,9 @@ impl Locator {
             held: given.map(|g| g.sigma2),
         };
         let refine_settings = match given {
+            // (A tighter tolerance here does not bring parts closer to the whole scan: spheres
+            // against the side walls, whose cut shells barely fix them along the wall's normal,
+            // then drift further along their own path, up to 6·10⁻³ mm on tests/parts.rs' scan.)
             Some(_) => RefineSettings { fit_model: false, ..refine_settings },
             None => refine_settings,
         };
@@ -829,69 +852,24 @@ impl Locator {
         model: &Model,
         refine: RefineReport,
     ) -> LocateReport {
-        let mut count = [0usize; 2];
-        for s in spheres {
-            count[s.species] += 1;
-        }
-        let mut res: Vec<f64> = spheres.iter().map(|s| s.residual).collect();
-        res.sort_by(f64::total_cmp);
-        let median = res.get(res.len() / 2).copied().unwrap_or(0.0);
-        let low = spheres.iter().filter(|s| s.residual > 3.0 * median).count();
-        let spread = [0, 1].map(|sp| {
-            let r: Vec<f64> = spheres.iter().filter(|s| s.species == sp).map(|s| s.radius).collect();
-            if r.len() < 2 {
-                return 0.0;
-            }
-            let m = r.iter().sum::<f64>() / r.len() as f64;
-            (r.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (r.len() - 1) as f64).sqrt() / m
-        });
-        let low_confidence = if spheres.is_empty() { 0.0 } else { low as f64 / spheres.len() as f64 };
-        let mut warnings = Vec::new();
-        if spheres.is_empty() {
-            warnings.push(NO_SPHERES.to_string());
-        }
-        // The residual holds the noise too (1/CNR in contrast units). Stability sweeps: fits limited by
-        // noise alone stay below 0.95× that floor (CNR 4: residual 0.285, positions within 0.07 voxel),
-        // while the failing scenes (sheet σ 0.8 mm, streaks 0.5, light lost 88 % across the box) sit at
-        // 1.3–2.1× it; so a large residual only warns when it is also well above the noise.
-        let noise_floor = 1.0 / f64::from(pre.cnr).max(1e-6);
-        if refine.rms_residual > 0.25 && refine.rms_residual > 1.2 * noise_floor {
-            warnings.push(format!(
-                "poor fit: RMS residual {:.3} of the particle–liquid contrast, {:.2}× the noise level 1/CNR (fits limited by noise stay below 1×); positions may be unreliable",
-                refine.rms_residual,
-                refine.rms_residual / noise_floor
-            ));
-        }
-        if low_confidence > 0.02 {
-            warnings.push(format!(
-                "{:.1} % of particles fit poorly (residual > 3× median)",
-                100.0 * low_confidence
-            ));
-        }
-        if pre.cnr < 3.0 {
-            warnings.push(format!("low contrast-to-noise ratio {:.1}", pre.cnr));
-        }
-        // Size-ratio sweep (docs/sweep_size_ratio.png): at d_l/d_s = 1.1 a third of the large spheres
-        // come out small while every fit still looks good; from 1.2 up the split is exact.
-        const MIN_SIZE_RATIO: f64 = 1.15;
-        let [ds, dl] = self.settings.diameters;
-        let fitted_ratio = model.radius[1] / model.radius[0];
-        if dl > ds && fitted_ratio < MIN_SIZE_RATIO {
-            warnings.push(format!(
-                "species barely separable: fitted diameters {:.3} and {:.3} mm differ by only {:.1} % (below {:.0} %); the small/large labels are unreliable",
-                2.0 * model.radius[0],
-                2.0 * model.radius[1],
-                100.0 * (fitted_ratio - 1.0),
-                100.0 * (MIN_SIZE_RATIO - 1.0)
-            ));
-        }
+        let (count, spread, low_confidence) =
+            sphere_figures(spheres.iter().map(|s| (s.species, s.radius, s.residual)));
+        let fitted_diameters = [2.0 * model.radius[0], 2.0 * model.radius[1]];
+        let warnings = warnings(
+            self.settings.diameters,
+            pre.cnr,
+            refine.rms_residual,
+            low_confidence,
+            fitted_diameters,
+            spheres.is_empty(),
+        );
         LocateReport {
             preprocess: pre,
             coarse_block: self.coarse.block,
             candidates,
             from_residual,
             count,
-            fitted_diameters: [2.0 * model.radius[0], 2.0 * model.radius[1]],
+            fitted_diameters,
             fitted_psf: model.psf(self.grid.voxel.xyz()),
             light_ratio: model.light_ratio(),
             diameter_spread: spread,
@@ -904,6 +882,83 @@ impl Locator {
             parts: None,
         }
     }
+}
+
+/// Per species the count and the relative spread of the sizes, and the share of spheres whose
+/// residual is more than 3× the median (a residual that is not finite counts), from (species,
+/// size, residual) of every sphere.
+pub(crate) fn sphere_figures(
+    spheres: impl Iterator<Item = (usize, f64, f64)>,
+) -> ([usize; 2], [f64; 2], f64) {
+    let all: Vec<(usize, f64, f64)> = spheres.collect();
+    let mut count = [0usize; 2];
+    for s in &all {
+        count[s.0] += 1;
+    }
+    let mut res: Vec<f64> = all.iter().map(|s| s.2).collect();
+    res.sort_by(f64::total_cmp);
+    let median = res.get(res.len() / 2).copied().unwrap_or(0.0);
+    let low = all.iter().filter(|s| s.2 > 3.0 * median).count();
+    let spread = [0, 1].map(|sp| {
+        let r: Vec<f64> = all.iter().filter(|s| s.0 == sp).map(|s| s.1).collect();
+        if r.len() < 2 {
+            return 0.0;
+        }
+        let m = r.iter().sum::<f64>() / r.len() as f64;
+        (r.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (r.len() - 1) as f64).sqrt() / m
+    });
+    let low_confidence = if all.is_empty() { 0.0 } else { low as f64 / all.len() as f64 };
+    (count, spread, low_confidence)
+}
+
+/// What the user should act on, from a locate's figures: `diameters` given, the scan's CNR, the
+/// RMS residual, the share of poorly fitting spheres and the fitted mean diameters.
+pub(crate) fn warnings(
+    diameters: [f64; 2],
+    cnr: f32,
+    rms_residual: f64,
+    low_confidence: f64,
+    fitted_diameters: [f64; 2],
+    empty: bool,
+) -> Vec<String> {
+    let mut warnings = Vec::new();
+    if empty {
+        warnings.push(NO_SPHERES.to_string());
+    }
+    // The residual holds the noise too (1/CNR in contrast units). Stability sweeps: fits limited by
+    // noise alone stay below 0.95× that floor (CNR 4: residual 0.285, positions within 0.07 voxel),
+    // while the failing scenes (sheet σ 0.8 mm, streaks 0.5, light lost 88 % across the box) sit at
+    // 1.3–2.1× it; so a large residual only warns when it is also well above the noise.
+    let noise_floor = 1.0 / f64::from(cnr).max(1e-6);
+    if rms_residual > 0.25 && rms_residual > 1.2 * noise_floor {
+        warnings.push(format!(
+            "poor fit: RMS residual {:.3} of the particle–liquid contrast, {:.2}× the noise level 1/CNR (fits limited by noise stay below 1×); positions may be unreliable",
+            rms_residual,
+            rms_residual / noise_floor
+        ));
+    }
+    if low_confidence > 0.02 {
+        warnings
+            .push(format!("{:.1} % of particles fit poorly (residual > 3× median)", 100.0 * low_confidence));
+    }
+    if cnr < 3.0 {
+        warnings.push(format!("low contrast-to-noise ratio {cnr:.1}"));
+    }
+    // Size-ratio sweep (docs/sweep_size_ratio.png): at d_l/d_s = 1.1 a third of the large spheres
+    // come out small while every fit still looks good; from 1.2 up the split is exact.
+    const MIN_SIZE_RATIO: f64 = 1.15;
+    let [ds, dl] = diameters;
+    let fitted_ratio = fitted_diameters[1] / fitted_diameters[0];
+    if dl > ds && fitted_ratio < MIN_SIZE_RATIO {
+        warnings.push(format!(
+            "species barely separable: fitted diameters {:.3} and {:.3} mm differ by only {:.1} % (below {:.0} %); the small/large labels are unreliable",
+            fitted_diameters[0],
+            fitted_diameters[1],
+            100.0 * (fitted_ratio - 1.0),
+            100.0 * (MIN_SIZE_RATIO - 1.0)
+        ));
+    }
+    warnings
 }
 
 /// Wall-clock laps of the stages, for the report.

@@ -32,11 +32,13 @@ pub struct PartsInfo {
 pub enum PartsError {
     #[error(transparent)]
     Read(#[from] StackError),
-    #[error("{}: {source}", path.display())]
-    Locate { path: PathBuf, source: LocateError },
+    #[error("{}{}: {source}", path.display(), slices.as_ref().map(|s| format!(" (slices {} to {})", s.start, s.end)).unwrap_or_default())]
+    Locate { path: PathBuf, slices: Option<Range<usize>>, source: LocateError },
+    #[error("{}: the stack has no slice to locate", path.display())]
+    Empty { path: PathBuf },
     #[error(
-        "{}: a part needs at least {needed} slices ({overlap} of overlap on each side) but the memory budget holds {fits} ({:.2} GiB at {bytes_per_voxel} B/voxel of {page} voxels per slice): raise --memory-gb",
-        path.display(), *budget as f64 / (1u64 << 30) as f64
+        "{}: a part needs at least {needed} slices ({overlap} of overlap on each side) but the memory budget of {} holds {fits} ({bytes_per_voxel} B/voxel, {page} voxels a slice): raise --memory-gb, or lower --part-overlap",
+        path.display(), crate::io::stack::size(*budget)
     )]
     Budget {
         path: PathBuf,
@@ -76,10 +78,11 @@ impl Plan {
 
 /// Slices of overlap for `settings` on voxels `voxel`, a whole number of coarse blocks along y
 /// (so every part's coarse grid is the whole scan's).
-fn overlap_slices(settings: &LocateSettings, voxel: VoxelSize, block: usize) -> usize {
+fn overlap_slices(settings: &LocateSettings, voxel: VoxelSize, block: usize, slices: usize) -> usize {
     let mm = settings.part_overlap * settings.diameters[1];
-    let slices = (mm / voxel.dy()).ceil() as usize;
-    slices.div_ceil(block) * block
+    // More than the whole stack reads nothing more.
+    let n = ((mm / voxel.dy()).ceil().min(slices as f64)) as usize;
+    n.div_ceil(block) * block
 }
 
 /// Whether the scan of `shape` must be located in parts, and how: `None` when it is located whole
@@ -91,18 +94,24 @@ pub fn plan(
     settings: &LocateSettings,
     read: &ReadOptions,
 ) -> Result<Option<Plan>, PartsError> {
+    if shape.slices == 0 {
+        return Err(PartsError::Empty { path: path.to_path_buf() });
+    }
     let budget = read.memory_budget();
     let page = shape.rows * shape.columns;
     let whole = shape.voxels() as f64 * LOCATE_BYTES_PER_VOXEL;
     if settings.part_slices.is_none() && whole <= budget as f64 {
         return Ok(None);
     }
-    let block = coarse_block(settings, voxel)
-        .map_err(|e| PartsError::Locate { path: path.to_path_buf(), source: LocateError::Invalid(e) })?[0];
-    let overlap = overlap_slices(settings, voxel, block);
+    let block = coarse_block(settings, voxel).map_err(|e| PartsError::Locate {
+        path: path.to_path_buf(),
+        slices: None,
+        source: LocateError::Invalid(e),
+    })?[0];
+    let overlap = overlap_slices(settings, voxel, block, shape.slices);
     let fits = (budget as f64 / (LOCATE_BYTES_PER_VOXEL * page.max(1) as f64)).floor() as usize;
     let core = match settings.part_slices {
-        Some(n) => n.div_ceil(block) * block,
+        Some(n) => n.min(shape.slices).div_ceil(block) * block,
         None => {
             let core = fits.saturating_sub(2 * overlap) / block * block;
             // A part must hold more than its overlap, or most of what is read is read again.
@@ -137,8 +146,15 @@ pub fn locate_in_parts(
     read: &ReadOptions,
     progress: &ProgressBar,
 ) -> Result<LocateResult, PartsError> {
-    let fail = |source| PartsError::Locate { path: path.to_path_buf(), source };
-    let block = coarse_block(settings, voxel).map_err(|e| fail(LocateError::Invalid(e)))?[0];
+    let fail = |slices: &Range<usize>| {
+        let slices = slices.clone();
+        move |source| PartsError::Locate { path: path.to_path_buf(), slices: Some(slices), source }
+    };
+    let block = coarse_block(settings, voxel).map_err(|e| PartsError::Locate {
+        path: path.to_path_buf(),
+        slices: None,
+        source: LocateError::Invalid(e),
+    })?[0];
     let mut locators: HashMap<usize, Locator> = HashMap::new();
     let read_part = |range: Range<usize>| -> Result<Volume, PartsError> {
         let stack = read_stack_slices(path, read, range)?;
@@ -147,8 +163,12 @@ pub fn locate_in_parts(
     let hidden = ProgressBar::hidden();
     let measured_on = plan.measure_range(block);
     let volume = read_part(measured_on.clone())?;
-    let loc = locator_for(&mut locators, volume.grid(), settings).map_err(fail)?;
-    let (measured, scan) = loc.measure(volume, &hidden).map_err(fail)?;
+    let loc = locator_for(&mut locators, volume.grid(), settings).map_err(fail(&measured_on))?;
+    let (measured, scan) = loc.measure(volume, &hidden).map_err(fail(&measured_on))?;
+    // Its spectra are no part's unless a part reads as many slices.
+    if !plan.cores.iter().any(|c| plan.read_range(c).len() == measured_on.len()) {
+        locators.remove(&measured_on.len());
+    }
     progress.inc(1);
     let (particles, reports) =
         locate_parts_with(path, voxel, plan, settings, read, &scan, &mut locators, progress)?;
@@ -158,7 +178,7 @@ pub fn locate_in_parts(
         overlap: plan.overlap,
         measured_on: [measured_on.start, measured_on.end],
     };
-    let report = combined_report(measured.report, &reports, &particles, &scan, info);
+    let report = combined_report(settings.diameters, measured.report, &reports, &particles, &scan, info);
     Ok(LocateResult { particles, report })
 }
 
@@ -188,7 +208,6 @@ pub fn locate_parts_with(
     locators: &mut HashMap<usize, Locator>,
     progress: &ProgressBar,
 ) -> Result<(Vec<Particle>, Vec<LocateReport>), PartsError> {
-    let fail = |source| PartsError::Locate { path: path.to_path_buf(), source };
     let hidden = ProgressBar::hidden();
     let read_part = |range: Range<usize>| -> Result<Volume, PartsError> {
         let stack = read_stack_slices(path, read, range)?;
@@ -204,6 +223,8 @@ pub fn locate_parts_with(
     for (n, core) in plan.cores.iter().enumerate() {
         let range = plan.read_range(core);
         let volume = read_part(range.clone())?;
+        let fail =
+            |source| PartsError::Locate { path: path.to_path_buf(), slices: Some(range.clone()), source };
         let loc = locator_for(locators, volume.grid(), settings).map_err(fail)?;
         let result = loc.locate_with(volume, scan, &hidden).map_err(fail)?;
         // A locator's spectra are a part's coarse grid over: none is kept past its last part.
@@ -253,6 +274,7 @@ fn merge_boundaries(kept: Vec<(Particle, bool)>, plan: &Plan, dy: f64, margin: f
 
 /// One report for the whole scan: the model as measured, counts and statistics over the parts.
 fn combined_report(
+    settings_diameters: [f64; 2],
     measured: LocateReport,
     parts: &[LocateReport],
     particles: &[Particle],
@@ -265,38 +287,27 @@ fn combined_report(
     r.from_residual = parts.iter().map(|p| p.from_residual).sum();
     r.first_pass = parts.iter().map(|p| p.first_pass).sum();
     r.dropped = parts.iter().fold([0, 0], |a, p| [a[0] + p.dropped[0], a[1] + p.dropped[1]]);
-    r.count = [0, 0];
-    for p in particles {
-        r.count[usize::from(p.species == Species::Large)] += 1;
-    }
-    r.diameter_spread = [Species::Small, Species::Large].map(|sp| {
-        let d: Vec<f64> = particles.iter().filter(|p| p.species == sp).map(|p| p.diameter).collect();
-        if d.len() < 2 {
-            return 0.0;
-        }
-        let m = d.iter().sum::<f64>() / d.len() as f64;
-        (d.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (d.len() - 1) as f64).sqrt() / m
-    });
+    let (count, spread, low_confidence) = super::sphere_figures(particles.iter().map(|p| {
+        (usize::from(p.species == Species::Large), p.diameter, p.residual.unwrap_or(f64::INFINITY))
+    }));
+    r.count = count;
+    r.diameter_spread = spread;
+    r.low_confidence = low_confidence;
+    // An RMS over the kept spheres (each counts once; the whole-scan figure weights each by its
+    // shell's voxels).
     let res: Vec<f64> = particles.iter().filter_map(|p| p.residual).collect();
     if !res.is_empty() {
         r.refine.rms_residual = (res.iter().map(|v| v * v).sum::<f64>() / res.len() as f64).sqrt();
-        let mut sorted = res.clone();
-        sorted.sort_by(f64::total_cmp);
-        let median = sorted[sorted.len() / 2];
-        r.low_confidence = res.iter().filter(|&&v| v > 3.0 * median).count() as f64 / res.len() as f64;
     }
-    // A part may hold no sphere (an empty end of the scan); the scan is empty only if all are.
-    let empty = |w: &String| w == super::NO_SPHERES;
-    let mut warnings: Vec<String> = Vec::new();
-    for w in r.warnings.iter().chain(parts.iter().flat_map(|p| &p.warnings)) {
-        if !warnings.contains(w) && !empty(w) {
-            warnings.push(w.clone());
-        }
-    }
-    if particles.is_empty() {
-        warnings.push(super::NO_SPHERES.to_string());
-    }
-    r.warnings = warnings;
+    // Judged once on the whole scan's figures, as a scan located whole is.
+    r.warnings = super::warnings(
+        settings_diameters,
+        r.preprocess.cnr,
+        r.refine.rms_residual,
+        r.low_confidence,
+        r.fitted_diameters,
+        particles.is_empty(),
+    );
     let mut timings: Vec<(&'static str, f64)> = r.timings.iter().map(|(n, t)| (*n, *t)).collect();
     for p in parts {
         for (n, t) in &p.timings {

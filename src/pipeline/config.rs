@@ -324,10 +324,10 @@ impl Pipeline {
         raw.preprocess.validate().map_err(|e| c.invalid("preprocess", e))?;
         let locate = LocateSettings { diameters: g.diameters, preprocess: raw.preprocess, ..raw.locate };
         locate.validate().map_err(|e| c.invalid("locate", e))?;
-        if locate.part_slices.is_some() {
+        if locate.part_slices.is_some() || locate.part_overlap != LocateSettings::default().part_overlap {
             // The pipeline locates whole cycles (cropped, several in flight): parts are not built in.
             return Err(c.bad(
-                "locate.part_slices",
+                if locate.part_slices.is_some() { "locate.part_slices" } else { "locate.part_overlap" },
                 "rims run locates whole scans; locate a scan too big for memory with `rims locate --part-slices N` (or --memory-gb)",
             ));
         }
