@@ -672,6 +672,23 @@ fn chosen_channel(path: &Path, hyper: Option<&Hyperstack>, opts: &ReadOptions) -
     }
 }
 
+/// A hyperstack's pages must be as many as its description says.
+fn check_page_count(path: &Path, h: &Hyperstack, found: usize) -> Result<(), StackError> {
+    let expected = h.channels.saturating_mul(h.slices).saturating_mul(h.frames);
+    if found != expected {
+        return Err(StackError::PageCount {
+            path: path.to_path_buf(),
+            software: h.source,
+            expected,
+            found,
+            channels: h.channels,
+            slices: h.slices,
+            frames: h.frames,
+        });
+    }
+    Ok(())
+}
+
 /// Read a multi-page TIFF: one page per slice, in file order (of one channel, for a multi-channel
 /// hyperstack).
 fn read_multipage_tiff(
@@ -732,18 +749,7 @@ fn read_multipage_tiff(
         });
     }
     if let Some(h) = hyper.filter(|_| range.is_none()) {
-        let expected = h.channels.saturating_mul(h.slices).saturating_mul(h.frames);
-        if page + 1 != expected {
-            return Err(StackError::PageCount {
-                path: path.to_path_buf(),
-                software: h.source,
-                expected,
-                found: page + 1,
-                channels: h.channels,
-                slices: h.slices,
-                frames: h.frames,
-            });
-        }
+        check_page_count(path, h, page + 1)?;
     }
     let shape = (data.len() / page_len.max(1), first.height as usize, first.width as usize);
     let data = Array3::from_shape_vec(shape, data).map_err(|e| StackError::Undecodable {
@@ -1109,18 +1115,7 @@ pub fn stack_shape(path: &Path, opts: &ReadOptions) -> Result<StackShape, StackE
             }
             // Parts are read without walking to the end: the page count is checked here, once.
             if let Some(h) = hyper {
-                let expected = h.channels.saturating_mul(h.slices).saturating_mul(h.frames);
-                if page + 1 != expected {
-                    return Err(StackError::PageCount {
-                        path: path.to_path_buf(),
-                        software: h.source,
-                        expected,
-                        found: page + 1,
-                        channels: h.channels,
-                        slices: h.slices,
-                        frames: h.frames,
-                    });
-                }
+                check_page_count(path, h, page + 1)?;
             }
             Ok(StackShape {
                 slices,
