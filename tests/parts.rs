@@ -68,10 +68,13 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     assert_eq!(shape.slices, 90);
     let hidden = ProgressBar::hidden();
     // 4 parts of 23 slices (9.2 mm) and 9 of 10 (4 mm), each read with 40 slices (16 mm) more on
-    // both sides: the whole scan and the parts located with the model measured on the middle part.
+    // both sides: the whole scan and the parts located with one held model.
     // The 4 agree to the last digits; with 9, parts whose cut ends lie closer to the spheres at
     // the side walls (fixed only loosely along the wall's normal by their cut shells) end them on
     // another path within the refinement's convergence tolerance (3·10⁻³ voxel).
+    // Both splits measure the model on all 90 slices (a part with its overlaps spans them), so the
+    // model and the whole scan located with it serve both.
+    let mut held = None;
     for (slices, parts, within) in [(23, 4, 1e-6), (10, 9, 3e-3 * voxel.dx())] {
         let settings =
             LocateSettings { diameters: [2.0, 4.0], part_slices: Some(slices), ..LocateSettings::default() };
@@ -79,14 +82,17 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
             parts::plan(&path, &shape, voxel, &settings, &read).unwrap().expect("parts asked for");
         assert_eq!(plan.cores.len(), parts);
         let block = rims::locate::coarse_block(&settings, voxel).unwrap()[0];
-        let measured_on = plan.measure_range(block);
-        let part = Volume::new(read_stack_slices(&path, &read, measured_on).unwrap().data, voxel);
-        let (_, scan) = Locator::new(part.grid(), settings).unwrap().measure(part, &hidden).unwrap();
-        let whole = Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
-        let one = Locator::new(whole.grid(), settings).unwrap().locate_with(whole, &scan, &hidden).unwrap();
+        assert_eq!(plan.measure_range(block), 0..90);
+        let (scan, one) = &*held.get_or_insert_with(|| {
+            let whole = || Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
+            let loc = Locator::new(whole().grid(), settings).unwrap();
+            let (_, scan) = loc.measure(whole(), &hidden).unwrap();
+            let one = loc.locate_with(whole(), &scan, &hidden).unwrap();
+            (scan, one)
+        });
         let mut locators = HashMap::new();
         let (split, _) =
-            parts::locate_parts_with(&path, voxel, &plan, &settings, &read, &scan, &mut locators, &hidden)
+            parts::locate_parts_with(&path, voxel, &plan, &settings, &read, scan, &mut locators, &hidden)
                 .unwrap();
         let (diff, paired) = largest_difference(&one.particles, &split);
         eprintln!(
