@@ -85,6 +85,25 @@ fn overlap_slices(settings: &LocateSettings, voxel: VoxelSize, block: usize, sli
     n.div_ceil(block) * block
 }
 
+/// The coarse block along y: every part starts on one.
+fn block_y(path: &Path, settings: &LocateSettings, voxel: VoxelSize) -> Result<usize, PartsError> {
+    coarse_block(settings, voxel).map(|b| b[0]).map_err(|e| PartsError::Locate {
+        path: path.to_path_buf(),
+        slices: None,
+        source: LocateError::Invalid(e),
+    })
+}
+
+/// Slices `range` of the stack at `path` as a volume.
+fn read_part(
+    path: &Path,
+    read: &ReadOptions,
+    voxel: VoxelSize,
+    range: Range<usize>,
+) -> Result<Volume, PartsError> {
+    Ok(Volume::new(read_stack_slices(path, read, range)?.data, voxel))
+}
+
 /// Whether the scan of `shape` must be located in parts, and how: `None` when it is located whole
 /// (it fits the budget and no part size was asked for).
 pub fn plan(
@@ -103,11 +122,7 @@ pub fn plan(
     if settings.part_slices.is_none() && whole <= budget as f64 {
         return Ok(None);
     }
-    let block = coarse_block(settings, voxel).map_err(|e| PartsError::Locate {
-        path: path.to_path_buf(),
-        slices: None,
-        source: LocateError::Invalid(e),
-    })?[0];
+    let block = block_y(path, settings, voxel)?;
     let overlap = overlap_slices(settings, voxel, block, shape.slices);
     let fits = (budget as f64 / (LOCATE_BYTES_PER_VOXEL * page.max(1) as f64)).floor() as usize;
     let core = match settings.part_slices {
@@ -150,19 +165,11 @@ pub fn locate_in_parts(
         let slices = slices.clone();
         move |source| PartsError::Locate { path: path.to_path_buf(), slices: Some(slices), source }
     };
-    let block = coarse_block(settings, voxel).map_err(|e| PartsError::Locate {
-        path: path.to_path_buf(),
-        slices: None,
-        source: LocateError::Invalid(e),
-    })?[0];
+    let block = block_y(path, settings, voxel)?;
     let mut locators: HashMap<usize, Locator> = HashMap::new();
-    let read_part = |range: Range<usize>| -> Result<Volume, PartsError> {
-        let stack = read_stack_slices(path, read, range)?;
-        Ok(Volume::new(stack.data, voxel))
-    };
     let hidden = ProgressBar::hidden();
     let measured_on = plan.measure_range(block);
-    let volume = read_part(measured_on.clone())?;
+    let volume = read_part(path, read, voxel, measured_on.clone())?;
     let loc = locator_for(&mut locators, volume.grid(), settings).map_err(fail(&measured_on))?;
     let (measured, scan) = loc.measure(volume, &hidden).map_err(fail(&measured_on))?;
     // Its spectra are no part's unless a part reads as many slices.
@@ -209,10 +216,6 @@ pub fn locate_parts_with(
     progress: &ProgressBar,
 ) -> Result<(Vec<Particle>, Vec<LocateReport>), PartsError> {
     let hidden = ProgressBar::hidden();
-    let read_part = |range: Range<usize>| -> Result<Volume, PartsError> {
-        let stack = read_stack_slices(path, read, range)?;
-        Ok(Volume::new(stack.data, voxel))
-    };
     let dy = voxel.dy();
     // A sphere may come out just past a part's end in one part and just before it in the next:
     // each part keeps a little beyond its core and the pairs so found once are merged.
@@ -222,7 +225,7 @@ pub fn locate_parts_with(
     let lengths: Vec<usize> = plan.cores.iter().map(|c| plan.read_range(c).len()).collect();
     for (n, core) in plan.cores.iter().enumerate() {
         let range = plan.read_range(core);
-        let volume = read_part(range.clone())?;
+        let volume = read_part(path, read, voxel, range.clone())?;
         let fail =
             |source| PartsError::Locate { path: path.to_path_buf(), slices: Some(range.clone()), source };
         let loc = locator_for(locators, volume.grid(), settings).map_err(fail)?;
