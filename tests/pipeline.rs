@@ -578,5 +578,60 @@ fn a_run_budgets_for_locating_each_cycle_not_just_reading_it() {
     let res = rims(&["run", s(&a), "--quiet", "--memory-gb", &budget]);
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);
-    assert!(err.contains("to read and locate") && err.contains("--memory-gb"), "{err}");
+    // Too big to locate whole, the cycles are split; a part and its overlaps do not fit either.
+    assert!(err.contains("a part needs at least") && err.contains("--memory-gb"), "{err}");
+    assert!(err.lines().count() == 1 && !dir.join("out/positions.csv").exists(), "{err}");
+}
+
+/// Per cycle, the located spheres of an output folder's positions.csv: (x, y, z, diameter) in mm.
+fn positions_by_cycle(out: &Path) -> Vec<Vec<[f64; 4]>> {
+    let text = fs::read_to_string(out.join("positions.csv")).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| head.iter().position(|h| *h == name).unwrap();
+    let (f, x, y, z, d) = (col("frame"), col("x"), col("y"), col("z"), col("diameter"));
+    let mut cycles = vec![Vec::new(); CYCLES as usize];
+    for l in lines {
+        let v: Vec<&str> = l.split(',').collect();
+        let num = |i: usize| v[i].parse::<f64>().unwrap();
+        cycles[v[f].parse::<usize>().unwrap()].push([num(x), num(y), num(z), num(d)]);
+    }
+    cycles
+}
+
+#[test]
+fn a_run_locates_cycles_in_parts_as_it_locates_them_whole() {
+    let dir = tmp("parts-whole");
+    let whole = experiment(&dir, "whole", "");
+    run_ok(&["run", s(&whole), "--quiet"]);
+    let parts_dir = tmp("parts-split");
+    // 48 slices in parts of 16, each read with 16 more on both sides (one large diameter).
+    let split = experiment(&parts_dir, "split", "[locate]\npart_slices = 16\npart_overlap = 1.0\n");
+    let res = run_ok(&["run", s(&split)]);
+    let said = String::from_utf8_lossy(&res.stderr);
+    assert!(said.contains("each cycle located in 3 parts of 16 slices, read with 16 more"), "{said}");
+    let info = &run_json(&parts_dir.join("out"))["parts"];
+    assert_eq!((info["parts"].as_u64(), info["slices"].as_u64()), (Some(3), Some(16)), "{info}");
+    let (a, b) = (positions_by_cycle(&dir.join("out")), positions_by_cycle(&parts_dir.join("out")));
+    let mut largest = 0.0f64;
+    for (c, (a, b)) in a.iter().zip(&b).enumerate() {
+        assert_eq!((a.len(), b.len()), (28, 28), "cycle {c}");
+        // The same spheres: the model is measured on slices that hold the whole scan here, and each
+        // part is fitted with it held.
+        for p in a {
+            let d = b
+                .iter()
+                .map(|q| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt())
+                .fold(f64::INFINITY, f64::min);
+            assert!(d < 0.01, "cycle {c}: the sphere at {p:?} is {d} mm from its copy located in parts");
+            largest = largest.max(d);
+        }
+    }
+    eprintln!("largest difference, in parts against whole: {largest:.3e} mm");
+    // Resumed: nothing located again; another split is another key.
+    run_ok(&["run", s(&split), "--quiet"]);
+    assert!(located(&parts_dir.join("out")).is_empty());
+    experiment(&parts_dir, "split", "[locate]\npart_slices = 24\npart_overlap = 1.0\n");
+    run_ok(&["run", s(&split), "--quiet"]);
+    assert_eq!(located(&parts_dir.join("out")), (0..CYCLES).collect::<Vec<_>>());
 }

@@ -33,9 +33,10 @@ pub struct RunArgs {
     /// stage, refusing while an experiment is unfinished.
     #[arg(long, value_name = "SHARD_OUT", num_args = 0..)]
     pub merge: Option<Vec<PathBuf>>,
-    /// Memory budget (GiB) for reading one cycle's stack: a bigger one is refused before anything
-    /// is allocated [default: ¾ of this machine's memory]. (memory_gb in the pipeline file bounds
-    /// the cycles located at once.)
+    /// Memory budget (GiB) for reading and locating one cycle's stack: a bigger one is located in
+    /// parts along y (`[locate] part_slices`, `part_overlap`), each within the budget
+    /// [default: ¾ of this machine's memory]. (memory_gb in the pipeline file bounds the cycles
+    /// located at once, and a cycle too big for it is also located in parts.)
     #[arg(long, value_name = "GIB", allow_negative_numbers = true)]
     pub memory_gb: Option<f64>,
 }
@@ -91,6 +92,17 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
             s.in_flight,
             s.bytes_per_cycle / 1048576.0
         ));
+        if let Some(parts) = s.parts {
+            g.say(format!(
+                "each cycle located in {} parts of {} slices, read with {} more on each side (a whole cycle does not fit memory_gb at {} B/voxel, or locate.part_slices is set); its imaging model measured on slices {} to {}",
+                parts.parts,
+                parts.slices,
+                parts.overlap,
+                rims::io::stack::LOCATE_BYTES_PER_VOXEL,
+                parts.measured_on[0],
+                parts.measured_on[1]
+            ));
+        }
     }
     for (name, state) in &s.stages {
         let text = match state {

@@ -37,7 +37,7 @@ pub enum PartsError {
     #[error("{}: the stack has no slice to locate", path.display())]
     Empty { path: PathBuf },
     #[error(
-        "{}: a part needs at least {needed} slices ({overlap} of overlap on each side) but the memory budget of {} holds {fits} ({bytes_per_voxel} B/voxel, {page} voxels a slice): raise --memory-gb, or lower --part-overlap",
+        "{}: a part needs at least {needed} slices ({overlap} of overlap on each side) but the memory budget of {} holds {fits} ({bytes_per_voxel} B/voxel, {page} voxels a slice): raise --memory-gb (a pipeline's memory_gb), or lower --part-overlap (locate.part_overlap)",
         path.display(), crate::io::stack::size(*budget)
     )]
     Budget {
@@ -161,6 +161,19 @@ pub fn locate_in_parts(
     read: &ReadOptions,
     progress: &ProgressBar,
 ) -> Result<LocateResult, PartsError> {
+    locate_in_parts_from(path, voxel, plan, settings, &|r| read_part(path, read, voxel, r), progress)
+}
+
+/// As `locate_in_parts`, with slices read by `read_slices` (a run of the scan's slices as a volume:
+/// the pipeline reads them through its crop); `path` names the scan in errors.
+pub fn locate_in_parts_from(
+    path: &Path,
+    voxel: VoxelSize,
+    plan: &Plan,
+    settings: &LocateSettings,
+    read_slices: &dyn Fn(Range<usize>) -> Result<Volume, PartsError>,
+    progress: &ProgressBar,
+) -> Result<LocateResult, PartsError> {
     let fail = |slices: &Range<usize>| {
         let slices = slices.clone();
         move |source| PartsError::Locate { path: path.to_path_buf(), slices: Some(slices), source }
@@ -169,7 +182,7 @@ pub fn locate_in_parts(
     let mut locators: HashMap<usize, Locator> = HashMap::new();
     let hidden = ProgressBar::hidden();
     let measured_on = plan.measure_range(block);
-    let volume = read_part(path, read, voxel, measured_on.clone())?;
+    let volume = read_slices(measured_on.clone())?;
     let loc = locator_for(&mut locators, volume.grid(), settings).map_err(fail(&measured_on))?;
     let (measured, scan) = loc.measure(volume, &hidden).map_err(fail(&measured_on))?;
     // Its spectra are no part's unless a part reads as many slices.
@@ -178,7 +191,7 @@ pub fn locate_in_parts(
     }
     progress.inc(1);
     let (particles, reports) =
-        locate_parts_with(path, voxel, plan, settings, read, &scan, &mut locators, progress)?;
+        parts_with(path, voxel, plan, settings, read_slices, &scan, &mut locators, progress)?;
     let info = PartsInfo {
         parts: plan.cores.len(),
         slices: plan.core,
@@ -215,6 +228,20 @@ pub fn locate_parts_with(
     locators: &mut HashMap<usize, Locator>,
     progress: &ProgressBar,
 ) -> Result<(Vec<Particle>, Vec<LocateReport>), PartsError> {
+    parts_with(path, voxel, plan, settings, &|r| read_part(path, read, voxel, r), scan, locators, progress)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn parts_with(
+    path: &Path,
+    voxel: VoxelSize,
+    plan: &Plan,
+    settings: &LocateSettings,
+    read_slices: &dyn Fn(Range<usize>) -> Result<Volume, PartsError>,
+    scan: &ScanModel,
+    locators: &mut HashMap<usize, Locator>,
+    progress: &ProgressBar,
+) -> Result<(Vec<Particle>, Vec<LocateReport>), PartsError> {
     let hidden = ProgressBar::hidden();
     let dy = voxel.dy();
     // A sphere may come out just past a part's end in one part and just before it in the next:
@@ -225,7 +252,7 @@ pub fn locate_parts_with(
     let lengths: Vec<usize> = plan.cores.iter().map(|c| plan.read_range(c).len()).collect();
     for (n, core) in plan.cores.iter().enumerate() {
         let range = plan.read_range(core);
-        let volume = read_part(path, read, voxel, range.clone())?;
+        let volume = read_slices(range.clone())?;
         let fail =
             |source| PartsError::Locate { path: path.to_path_buf(), slices: Some(range.clone()), source };
         let loc = locator_for(locators, volume.grid(), settings).map_err(fail)?;

@@ -324,13 +324,6 @@ impl Pipeline {
         raw.preprocess.validate().map_err(|e| c.invalid("preprocess", e))?;
         let locate = LocateSettings { diameters: g.diameters, preprocess: raw.preprocess, ..raw.locate };
         locate.validate().map_err(|e| c.invalid("locate", e))?;
-        if locate.part_slices.is_some() || locate.part_overlap != LocateSettings::default().part_overlap {
-            // The pipeline locates whole cycles (cropped, several in flight): parts are not built in.
-            return Err(c.bad(
-                if locate.part_slices.is_some() { "locate.part_slices" } else { "locate.part_overlap" },
-                "rims run locates whole scans; locate a scan too big for memory with `rims locate --part-slices N` (or --memory-gb)",
-            ));
-        }
         let link = raw.link.clone().validate().map_err(|e| c.invalid("link", e))?;
         let profiles = raw.profiles.resolve(box_mm, ds).map_err(|e| c.invalid("profiles", e))?;
         let stats = StatsSettings::new(profiles, raw.stats).map_err(|e| match e {

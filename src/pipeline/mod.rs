@@ -36,11 +36,11 @@ mod output;
 mod scheduler;
 pub mod stages;
 
-pub use orient::orient_and_crop;
+pub use orient::{Crop, orient_and_crop};
 pub use output::{Manifest, manifest};
 use output::{claim_output, sweep_temporaries};
 pub use scheduler::cycles_in_flight;
-use scheduler::{Job, cycle_key, locate_stage};
+use scheduler::{Job, cycle_key, locate_stage, split_of};
 
 use crate::fields::{FieldError, profiles as compute_profiles};
 use crate::io::atomic::write_atomic_bytes;
@@ -112,6 +112,9 @@ pub enum PipelineError {
     NotMerged { out: PathBuf, count: usize, cycles: String },
     #[error("{}: locate settings do not suit the stacks", path.display())]
     Locate { path: PathBuf, source: LocateError },
+    /// A scan located in parts: a budget that cannot hold one part, or settings that do not suit it.
+    #[error(transparent)]
+    Parts(crate::locate::parts::PartsError),
     #[error("{stage}: {detail}")]
     Stage { stage: &'static str, detail: String },
     #[error(transparent)]
@@ -146,6 +149,9 @@ pub enum CycleError {
     Crop(String),
     #[error("{0}")]
     Locate(#[from] LocateError),
+    /// A cycle located in parts: its slices could not be read or located.
+    #[error("{0}")]
+    Parts(crate::locate::parts::PartsError),
 }
 
 pub(crate) fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError + '_ {
@@ -253,6 +259,8 @@ pub struct RunSummary {
     pub bytes_per_cycle: f64,
     /// Voxels of one cycle, for the locate rate (0 when nothing was located).
     pub voxels_per_cycle: usize,
+    /// How each cycle was split when located in parts (`bytes_per_cycle` is then a part's).
+    pub parts: Option<crate::locate::parts::PartsInfo>,
     pub particles: usize,
     pub stages: Vec<(Stage, StageRun)>,
     pub warnings: Vec<String>,
@@ -366,6 +374,14 @@ pub fn run(
     for c in cycles.into_iter().filter(|c| opts.shard.is_none_or(|s| s.owns(c.cycle))) {
         jobs.push(Job { key: cycle_key(p, &c)?, cycle: c });
     }
+    // Scans too big for the budget (or `locate.part_slices`) are located in parts; how they are
+    // split is in every key, so a cycle located whole is not taken for one located in parts.
+    let split = split_of(p, &jobs)?;
+    if let Some(sp) = &split {
+        for j in &mut jobs {
+            j.key = key_of(&[&j.key, "in parts", &sp.plan.core.to_string(), &sp.plan.overlap.to_string()]);
+        }
+    }
     let mut gaps: Vec<BadCycle> =
         gaps.into_iter().filter(|g| opts.shard.is_none_or(|s| s.owns(g.cycle))).collect();
     if p.raw.on_bad_cycle == OnBadCycle::Fail
@@ -416,7 +432,7 @@ pub fn run(
     // Locate.
     let t = Instant::now();
     let b = bar("locate", jobs.len() as u64);
-    let located = locate_stage(p, &jobs, &loc_dir, opts.merge_only.then_some(out), &b)?;
+    let located = locate_stage(p, &jobs, &loc_dir, opts.merge_only.then_some(out), split.as_ref(), &b)?;
     b.finish_and_clear();
     seconds.push((Stage::Locate, t.elapsed().as_secs_f64()));
     stage_runs.push((
@@ -438,6 +454,7 @@ pub fn run(
         in_flight: located.in_flight,
         bytes_per_cycle: located.bytes_per_cycle,
         voxels_per_cycle: located.voxels_per_cycle,
+        parts: located.parts,
         particles: 0,
         stages: stage_runs,
         warnings: Vec::new(),
@@ -637,5 +654,26 @@ diameters = [1.0, 1.0]
             orient_and_crop(Volume::new(Array3::zeros((3, 6, 4)), VoxelSize::isotropic(1.0).unwrap()), &p)
                 .unwrap_err();
         assert!(err.contains("along z (4 + 3 mm) exceeds the stack"), "{err}");
+    }
+
+    #[test]
+    fn a_run_of_slices_read_through_the_crop_is_that_run_of_the_cropped_volume() {
+        for flip in ["[]", "[\"y\"]", "[\"y\", \"x\", \"z\"]"] {
+            let text = format!(
+                "name = \"t\"\nout = \"o\"\n[input]\nfolder = \"s\"\n[geometry]\nbox = [3.0, 7.0, 4.0]\norigin = [1.0, 2.0, 1.0]\nflip = {flip}\ndiameters = [1.0, 1.0]\n"
+            );
+            let p = Pipeline::parse(Path::new("t.toml"), &text).unwrap();
+            let voxel = VoxelSize::isotropic(1.0).unwrap();
+            // 10 pages of 6 rows × 5 columns, every voxel its own value.
+            let stack = Array3::from_shape_fn((10, 6, 5), |(j, k, i)| (100 * j + 10 * k + i) as f32);
+            let whole = orient_and_crop(Volume::new(stack.clone(), voxel), &p).unwrap().data;
+            let crop = Crop::new([10, 6, 5], voxel, &p).unwrap();
+            assert_eq!((crop.slices(), crop.page()), (7, [4, 3]));
+            for r in [0..7, 0..3, 2..5, 4..7, 6..7] {
+                let pages = crop.pages(&r);
+                let part = crop.apply(stack.slice(ndarray::s![pages, .., ..]).to_owned());
+                assert_eq!(part, whole.slice(ndarray::s![r.clone(), .., ..]), "flip {flip}, slices {r:?}");
+            }
+        }
     }
 }

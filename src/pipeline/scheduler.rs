@@ -3,6 +3,106 @@
 //! positions and record cached atomically, bad cycles recorded with their reason.
 
 use super::*;
+use crate::geometry::VoxelSize;
+use crate::io::stack::{LOCATE_BYTES_PER_VOXEL, ReadOptions, StackShape, read_stack_slices, stack_shape};
+use crate::locate::LocateResult;
+use crate::locate::parts::{self, PartsError, PartsInfo, Plan};
+use std::ops::Range;
+
+/// How an experiment's cycles are located in parts: the first cycle's split, and its cropped grid
+/// (slices, rows, columns; voxel), which every cycle must share.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct Split {
+    pub(super) plan: Plan,
+    dims: [usize; 3],
+    voxel: VoxelSize,
+}
+
+/// A cycle's split (`None`: it is located whole), its crop and voxel, from its headers alone.
+fn cycle_split(p: &Pipeline, cycle: &CyclePath) -> Result<(Option<Plan>, Crop, VoxelSize), Failure> {
+    let path = &cycle.path;
+    let shape = stack_shape(path, &p.read).map_err(|e| Failure::Bad(e.into()))?;
+    let voxel = p
+        .voxel
+        .or(shape.voxel)
+        .ok_or_else(|| Failure::Bad(StackError::NoVoxelSize { path: path.clone() }.into()))?;
+    let crop = Crop::new([shape.slices, shape.rows, shape.columns], voxel, p)
+        .map_err(|e| Failure::Bad(CycleError::Crop(e)))?;
+    let [rows, columns] = crop.page();
+    let cropped = StackShape { slices: crop.slices(), rows, columns, ..shape };
+    // The budget of one cycle's read (`rims run --memory-gb`) or the run's (`memory_gb`), whichever
+    // is smaller.
+    let read =
+        ReadOptions { memory_gb: p.read.memory_gb.min(p.raw.memory_gb), ..p.read.clone() }.for_locate();
+    let plan = parts::plan(path, &cropped, voxel, &p.locate, &read)
+        .map_err(|e| Failure::Fatal(PipelineError::Parts(e)))?;
+    Ok((plan, crop, voxel))
+}
+
+/// Whether the experiment is located in parts, from the first cycle whose headers read (a cycle
+/// that cannot be read is reported when it is located).
+pub(super) fn split_of(p: &Pipeline, jobs: &[Job]) -> Result<Option<Split>, PipelineError> {
+    for job in jobs {
+        match cycle_split(p, &job.cycle) {
+            Ok((plan, crop, voxel)) => {
+                let [rows, columns] = crop.page();
+                return Ok(plan.map(|plan| Split { plan, dims: [crop.slices(), rows, columns], voxel }));
+            }
+            Err(Failure::Fatal(e)) => return Err(e),
+            Err(Failure::Bad(_)) => {}
+        }
+    }
+    Ok(None)
+}
+
+/// One cycle located in parts as `split` says, its slices read through its crop; its record, and
+/// the largest part's working memory (bytes) and how it was split.
+fn locate_in_parts(
+    job: &Job,
+    p: &Pipeline,
+    split: &Split,
+    dir: &Path,
+) -> Result<(CycleRecord, f64, Option<PartsInfo>), Failure> {
+    let path = &job.cycle.path;
+    let (plan, crop, voxel) = cycle_split(p, &job.cycle)?;
+    let [rows, columns] = crop.page();
+    let dims = [crop.slices(), rows, columns];
+    if plan.as_ref() != Some(&split.plan) || dims != split.dims || voxel != split.voxel {
+        let [gy, gz, gx] = dims;
+        let [wy, wz, wx] = split.dims;
+        return Err(Failure::Bad(CycleError::Locate(LocateError::GridMismatch {
+            got_x: gx,
+            got_y: gy,
+            got_z: gz,
+            got_voxel: voxel.to_string(),
+            want_x: wx,
+            want_y: wy,
+            want_z: wz,
+            want_voxel: split.voxel.to_string(),
+        })));
+    }
+    let plan = &split.plan;
+    let read_slices = |r: Range<usize>| -> Result<Volume, PartsError> {
+        let stack = read_stack_slices(path, &p.read, crop.pages(&r))?;
+        Ok(Volume::new(crop.apply(stack.data), voxel))
+    };
+    let result =
+        parts::locate_in_parts_from(path, voxel, plan, &p.locate, &read_slices, &ProgressBar::hidden())
+            .map_err(|e| match e {
+                PartsError::Read(_)
+                | PartsError::Locate {
+                    source:
+                        LocateError::GridMismatch { .. }
+                        | LocateError::Preprocess(_)
+                        | LocateError::NoSpheres { .. },
+                    ..
+                } => Failure::Bad(CycleError::Parts(e)),
+                e => Failure::Fatal(PipelineError::Parts(e)),
+            })?;
+    let widest = plan.cores.iter().map(|c| plan.read_range(c).len()).max().unwrap_or(0);
+    let bytes = (widest * rows * columns) as f64 * LOCATE_BYTES_PER_VOXEL;
+    Ok((store(job, &result, dir)?, bytes, result.report.parts))
+}
 
 /// One cycle to locate.
 #[derive(Debug, Clone)]
@@ -85,6 +185,11 @@ pub(super) fn locate_one(
             return Err(Failure::Fatal(PipelineError::Locate { path: job.cycle.path.clone(), source }));
         }
     };
+    store(job, &result, dir)
+}
+
+/// A located cycle's positions and record, cached.
+fn store(job: &Job, result: &LocateResult, dir: &Path) -> Result<CycleRecord, Failure> {
     let r = &result.report;
     let record = CycleRecord {
         cycle: job.cycle.cycle,
@@ -123,6 +228,7 @@ pub(super) struct Located {
     pub(super) bytes_per_cycle: f64,
     /// Voxels of one cycle (0 when none was read).
     pub(super) voxels_per_cycle: usize,
+    pub(super) parts: Option<PartsInfo>,
 }
 
 pub(super) fn bad_cycle(p: &Pipeline, job: &Job, source: CycleError) -> Result<BadCycle, PipelineError> {
@@ -141,6 +247,7 @@ pub(super) fn locate_stage(
     jobs: &[Job],
     dir: &Path,
     merging_into: Option<&Path>,
+    split: Option<&Split>,
     bar: &ProgressBar,
 ) -> Result<Located, PipelineError> {
     let mut records = Vec::new();
@@ -167,6 +274,9 @@ pub(super) fn locate_stage(
         });
     }
     bar.set_length(todo.len() as u64);
+    if let Some(split) = split {
+        return locate_stage_in_parts(p, &todo, dir, split, records, reused, bar);
+    }
     let mut bad = Vec::new();
     // The first readable cycle (in cycle order, so the choice is deterministic) fixes the grid.
     let mut first: Option<(usize, Volume)> = None;
@@ -192,6 +302,7 @@ pub(super) fn locate_stage(
             in_flight: 0,
             bytes_per_cycle: 0.0,
             voxels_per_cycle: 0,
+            parts: None,
         });
     };
     let locator = Locator::new(volume.grid(), p.locate)
@@ -267,5 +378,49 @@ pub(super) fn locate_stage(
         in_flight: k,
         bytes_per_cycle: bytes,
         voxels_per_cycle: voxels,
+        parts: None,
+    })
+}
+
+/// The locate stage for cycles located in parts: one cycle at a time (each part has every thread,
+/// and the budget holds one part).
+fn locate_stage_in_parts(
+    p: &Pipeline,
+    todo: &[&Job],
+    dir: &Path,
+    split: &Split,
+    mut records: Vec<CycleRecord>,
+    reused: Vec<u64>,
+    bar: &ProgressBar,
+) -> Result<Located, PipelineError> {
+    let started = std::time::Instant::now();
+    let voxels = split.dims.iter().product::<usize>();
+    let (mut located, mut bad, mut bytes, mut info) = (Vec::new(), Vec::new(), 0.0f64, None);
+    for job in todo {
+        match locate_in_parts(job, p, split, dir) {
+            Ok((record, b, parts)) => {
+                info = info.or(parts);
+                located.push(record.cycle);
+                records.push(record);
+                bytes = bytes.max(b);
+                let rate = (located.len() * voxels) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                bar.set_message(format!("locate {:.2} Mvox/s", rate / 1e6));
+            }
+            Err(Failure::Bad(reason)) => bad.push(bad_cycle(p, job, reason)?),
+            Err(Failure::Fatal(e)) => return Err(e),
+        }
+        bar.inc(1);
+    }
+    records.sort_by_key(|r| r.cycle);
+    bad.sort_by_key(|b| b.cycle);
+    Ok(Located {
+        records,
+        located,
+        reused,
+        bad,
+        in_flight: 1,
+        bytes_per_cycle: bytes,
+        voxels_per_cycle: voxels,
+        parts: info,
     })
 }
