@@ -578,8 +578,12 @@ fn a_run_budgets_for_locating_each_cycle_not_just_reading_it() {
     let res = rims(&["run", s(&a), "--quiet", "--memory-gb", &budget]);
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);
-    // Too big to locate whole, the cycles are split; a part and its overlaps do not fit either.
-    assert!(err.contains("a part needs at least") && err.contains("--memory-gb"), "{err}");
+    assert!(err.contains("to read and locate") && err.contains("--memory-gb"), "{err}");
+    // The pipeline file's budget splits the cycles; here a part and its overlaps do not fit either.
+    let b = experiment(&dir, "alpha", &format!("on_bad_cycle = \"fail\"\nmemory_gb = {budget}"));
+    let res = rims(&["run", s(&b), "--quiet"]);
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success() && err.contains("a part needs at least"), "{err}");
     assert!(err.lines().count() == 1 && !dir.join("out/positions.csv").exists(), "{err}");
 }
 

@@ -33,10 +33,10 @@ pub struct RunArgs {
     /// stage, refusing while an experiment is unfinished.
     #[arg(long, value_name = "SHARD_OUT", num_args = 0..)]
     pub merge: Option<Vec<PathBuf>>,
-    /// Memory budget (GiB) for reading and locating one cycle's stack: a bigger one is located in
-    /// parts along y (`[locate] part_slices`, `part_overlap`), each within the budget
-    /// [default: ¾ of this machine's memory]. (memory_gb in the pipeline file bounds the cycles
-    /// located at once, and a cycle too big for it is also located in parts.)
+    /// Memory budget (GiB) for reading one cycle's stack: a bigger one is refused before anything
+    /// is allocated [default: ¾ of this machine's memory]. (memory_gb in the pipeline file bounds
+    /// the cycles located at once, and a cycle too big for it is located in parts, each part within
+    /// it: the file's budget, so that every node splits alike.)
     #[arg(long, value_name = "GIB", allow_negative_numbers = true)]
     pub memory_gb: Option<f64>,
 }

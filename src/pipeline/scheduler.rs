@@ -30,10 +30,9 @@ fn cycle_split(p: &Pipeline, cycle: &CyclePath) -> Result<(Option<Plan>, Crop, V
         .map_err(|e| Failure::Bad(CycleError::Crop(e)))?;
     let [rows, columns] = crop.page();
     let cropped = StackShape { slices: crop.slices(), rows, columns, ..shape };
-    // The budget of one cycle's read (`rims run --memory-gb`) or the run's (`memory_gb`), whichever
-    // is smaller.
-    let read =
-        ReadOptions { memory_gb: p.read.memory_gb.min(p.raw.memory_gb), ..p.read.clone() }.for_locate();
+    // The pipeline file's budget, not this machine's (`--memory-gb`, ¾ of its memory): every shard,
+    // the merge and a later run on another node then split alike, and their cache keys agree.
+    let read = ReadOptions { memory_gb: p.raw.memory_gb, ..p.read.clone() }.for_locate();
     let plan = parts::plan(path, &cropped, voxel, &p.locate, &read)
         .map_err(|e| Failure::Fatal(PipelineError::Parts(e)))?;
     Ok((plan, crop, voxel))
