@@ -133,7 +133,8 @@ pub struct PipelineFile {
     pub out: PathBuf,
     #[serde(default)]
     pub on_bad_cycle: OnBadCycle,
-    /// Memory budget (GiB) for the cycles located at the same time.
+    /// Memory budget (GiB) for the cycles located at the same time; a cycle whose locate alone
+    /// exceeds it (10 B/voxel) is located in parts.
     #[serde(default = "default_memory")]
     pub memory_gb: f64,
     pub input: Option<InputTable>,
