@@ -424,6 +424,10 @@ fn learned_defaults_come_within_a_fifth_of_a_point_of_the_best_possible() {
     );
     assert!(sl.correct_fraction >= best.fraction - 0.002, "learned {sl:?} vs best {best:?}");
     assert!(sl.correct_fraction > sf.correct_fraction, "learned {sl:?} vs fixed {sf:?}");
+    // The expected wrong links, calibrated by simulating the pilot cycles, match the actual within a
+    // quarter (measured 325 against 319; the cost gaps alone, before 2026-12-20: 292).
+    let (e, wrong) = (learned.stats.expected_wrong, sl.false_links as f64);
+    assert!(wrong > 100.0 && (e - wrong).abs() < 0.25 * wrong, "expected {e}, actual {wrong}");
     // The widths are the generator's 0.8 mm per axis; nothing goes missing, so no gap closing.
     for m in l.species.iter().flatten() {
         assert!(m.sigma.iter().all(|s| (s - 0.8).abs() < 0.06), "{m:?}");
@@ -475,12 +479,19 @@ fn heavy_tailed_steps_are_priced_by_their_tail() {
 fn learned_sweep() {
     use std::io::Write;
     let dir = std::env::var("RIMS_LINK_SERIES_DIR").ok().map(PathBuf::from);
+    // More packings (`RIMS_LINK_SWEEP_SEEDS=5,6,7`) for the calibration of the expected wrong links;
+    // the series and the chart are the first seed's.
+    let seeds: Vec<u64> = std::env::var("RIMS_LINK_SWEEP_SEEDS")
+        .map(|s| s.split(',').map(|x| x.trim().parse().unwrap()).collect())
+        .unwrap_or_else(|_| vec![5]);
     let mut rows = Vec::new();
     // Spacing of the small spheres in this packing, measured once (~4.3 mm).
     let spacing = series(SeriesSpec { frames: 2, rms_step: 0.1, seed: 5, ..Default::default() }).spacing[0];
-    for ratio in [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6] {
+    for (seed, ratio) in
+        seeds.iter().flat_map(|&s| [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6].map(|r| (s, r)))
+    {
         let rms = ratio * spacing;
-        let s = series(SeriesSpec { frames: 6, rms_step: rms, seed: 5, ..Default::default() });
+        let s = series(SeriesSpec { frames: 6, rms_step: rms, seed, ..Default::default() });
         let best = best_possible(&s.truth).unwrap().fraction;
         let t0 = std::time::Instant::now();
         let learned = run(&s.detections, LinkParams::default());
@@ -493,16 +504,21 @@ fn learned_sweep() {
         );
         let c = |l: &Linked| score(&l.tracks, &s.truth).correct_fraction;
         let line = format!(
-            "{ratio},{:.4},{rms:.4},{best:.5},{:.5},{:.5},{:.5},{tuned_r:.3},{:.3},{:.1},{:.1}",
+            "{ratio},{:.4},{rms:.4},{best:.5},{:.5},{:.5},{:.5},{tuned_r:.3},{:.3},{:.1},{:.1},{seed},{},{}",
             s.spacing[0],
             c(&learned),
             c(&fixed),
             c(&tuned),
             learned.stats.radius[0],
             learned.stats.expected_wrong,
-            ms
+            ms,
+            learned.stats.links,
+            score(&learned.tracks, &s.truth).false_links
         );
         eprintln!("{line}");
+        if seed != seeds[0] {
+            continue;
+        }
         rows.push(line);
         if let Some(d) = &dir {
             let d = d.join(format!("step_{ratio}"));
@@ -516,7 +532,8 @@ fn learned_sweep() {
         writeln!(
             w,
             "step_over_spacing,spacing_mm,rms_step_mm,best_possible,rims_learned,rims_fixed_defaults,rims_tuned,\
-             tuned_radius_mm,learned_radius_small_mm,learned_expected_wrong,learned_ms"
+             tuned_radius_mm,learned_radius_small_mm,learned_expected_wrong,learned_ms,seed,learned_links,\
+             learned_wrong_links"
         )?;
         rows.iter().try_for_each(|r| writeln!(w, "{r}"))
     })

@@ -297,7 +297,8 @@ fn learned_linking_end_to_end() {
         .map(|s| s.split(',').map(|x| x.trim().parse().unwrap()).collect())
         .unwrap_or_else(|_| vec![6]);
     eprintln!(
-        "seed,rms_step_ds,best_possible,rims_learned,rims_fixed_defaults,rims_tuned,learned_radius_small_mm,memory,drift"
+        "seed,rms_step_ds,best_possible,rims_learned,rims_fixed_defaults,rims_tuned,learned_radius_small_mm,memory,drift,\
+         learned_links,learned_wrong_links,learned_expected_wrong"
     );
     for (seed, ratio) in seeds.iter().flat_map(|&s| [0.1, 0.2, 0.3, 0.35, 0.4, 0.5, 0.6].map(|r| (s, r))) {
         let sc = scene(18.0, false, seed);
@@ -327,14 +328,18 @@ fn learned_linking_end_to_end() {
             ..LinkParams::default()
         });
         let c = |l: &Linked| score(&l.tracks, &truth).correct_fraction;
+        let sl = score(&learned.tracks, &truth);
         eprintln!(
-            "{seed},{ratio},{best:.5},{:.5},{:.5},{:.5},{:.3},{},{}",
+            "{seed},{ratio},{best:.5},{:.5},{:.5},{:.5},{:.3},{},{},{},{},{:.1}",
             c(&learned),
             c(&fixed),
             c(&tuned),
             learned.stats.radius[0],
             learned.stats.memory,
-            learned.stats.drift_removed
+            learned.stats.drift_removed,
+            sl.track_links,
+            sl.false_links,
+            learned.stats.expected_wrong
         );
     }
 }

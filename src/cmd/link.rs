@@ -113,6 +113,16 @@ pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
                     100.0 * l.coverage,
                     100.0 * m.tail_share
                 ));
+                if m.step_scale > 0.0 {
+                    g.say(format!(
+                        "learned ({} spheres): expected wrong links calibrated by simulating the pilot cycles with steps \
+                         {:.2} × the learned ones: {:.2} % wrong there, cost-gap estimate × {}",
+                        rims::Species::BOTH[sp].as_str(),
+                        m.step_scale,
+                        100.0 * m.sim_wrong_share,
+                        m.wrong_factor.map_or("(too few priced: each link at that share)".to_string(), |f| format!("{f:.2}"))
+                    ));
+                }
                 if m.heavy_tail {
                     g.say(format!(
                         "learned ({} spheres): heavy-tailed steps: costs weighted by the RMS step per axis ({:.3}, \

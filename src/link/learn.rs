@@ -82,6 +82,21 @@ pub struct SpeciesModel {
     /// of the core and of the wide component.
     #[serde(default)]
     pub mixture: Option<[(f64, f64); 2]>,
+    /// Calibration of the expected wrong links by simulation ([`calibrate`]): the factor by which
+    /// the true steps are wider than the pilot links' (which pick near, and at large steps often
+    /// wrong, partners), found by matching the simulated pilot links' mean cost to the measured
+    /// (0: not calibrated).
+    #[serde(default)]
+    pub step_scale: f64,
+    /// Share of wrong links when the pilot's cycles, moved by steps of the model × `step_scale`,
+    /// are linked with the learned settings.
+    #[serde(default)]
+    pub sim_wrong_share: f64,
+    /// Simulated wrong links over the cost-gap estimate of them on the same simulated cycles: the
+    /// factor applied to the cost-gap estimate (None: the gaps priced too few links to scale, and
+    /// each link is priced at `sim_wrong_share`).
+    #[serde(default)]
+    pub wrong_factor: Option<f64>,
 }
 
 /// The model learned from the data (reported in full; each value a user gives overrides it).
@@ -140,9 +155,15 @@ impl SpeciesModel {
     /// mixture, the difference of its negative log-likelihoods, so a gap among the large steps (the
     /// wide component's) weighs as little as it does there.
     pub fn nll_rise(&self, cost: f64, gap: f64) -> f64 {
+        self.nll(cost + gap) - self.nll(cost)
+    }
+
+    /// The step model's negative log-likelihood (up to a constant) of a step of weighted squared
+    /// length `cost` (mm²).
+    pub fn nll(&self, cost: f64) -> f64 {
         match self.mixture {
-            Some(mix) => mixture_nll(&mix, cost + gap) - mixture_nll(&mix, cost),
-            None => gap / (2.0 * self.pricing_width().powi(2)),
+            Some(mix) => mixture_nll(&mix, cost),
+            None => cost / (2.0 * self.pricing_width().powi(2)),
         }
     }
 
@@ -255,6 +276,125 @@ fn pilot_starts(numbers: &[u32]) -> (Vec<usize>, bool) {
     }
     let picked = (0..PILOT_TRIPLETS).map(|k| pool[k * (pool.len() - 1) / (PILOT_TRIPLETS - 1)]).collect();
     (picked, triplet)
+}
+
+/// `a` moved by steps drawn from `m` × `scale` (`draws`: per point, the wide component? and three
+/// standard normal deviates, the same for every scale).
+fn moved(m: &SpeciesModel, a: &[[f64; 3]], draws: &[(bool, [f64; 3])], scale: f64) -> Vec<[f64; 3]> {
+    let wt = m.weights();
+    // Per-axis widths of the two components (one without a mixture).
+    let comps: [[f64; 3]; 2] = match m.mixture {
+        Some(mix) => mix.map(|(_, s)| std::array::from_fn(|c| s / wt[c].sqrt())),
+        None => [m.widths(); 2],
+    };
+    a.iter()
+        .zip(draws)
+        .map(|(p, &(wide, z))| std::array::from_fn(|c| p[c] + scale * comps[wide as usize][c] * z[c]))
+        .collect()
+}
+
+/// Mean number of points of `b` within weighted distance √`r2` of each of `pred`.
+fn near_count(pred: &[[f64; 3]], b: &[[f64; 3]], r2: f64, w: [f64; 3]) -> f64 {
+    let step = Step { pred: pred.to_vec(), dt: vec![1; pred.len()], dets: b, r2, w };
+    step.candidates().iter().map(|c| c.len()).sum::<usize>() as f64 / pred.len().max(1) as f64
+}
+
+/// Calibrates the expected wrong links by simulation. The pilot links are the linker's own: at
+/// large steps many are wrong, and wrong links pick near partners, so the widths measured from
+/// them are narrow (on the rendered series at 0.5 d_s, half the true RMS step) and a model that
+/// believes them is sure of links that are wrong; their mean cost cannot tell narrow steps linked
+/// right from wide steps linked wrong. What no linking decides is how many detections of the next
+/// cycle lie near each sphere's last position (within half a diameter): one, its own, while steps
+/// are short; fewer as its own moves away and others come close. The pilot's first cycles are
+/// moved by steps of the learned shape scaled by a factor, and the factor chosen where that count
+/// matches the measured one (others' steps independent: the distinct part of the van Hove function
+/// as the packing convolved with the step). At that factor the simulated cycles are linked with
+/// the learned settings, their wrong links counted, and the cost-gap estimate of them compared.
+fn calibrate(m: &mut SpeciesModel, pairs: &[(&[[f64; 3]], &[[f64; 3]])], d: f64) {
+    use rand::{RngExt, SeedableRng};
+    use rand_distr::StandardNormal;
+    m.step_scale = 0.0;
+    m.sim_wrong_share = 0.0;
+    m.wrong_factor = None;
+    if pairs.is_empty() {
+        return;
+    }
+    let (w, r0) = (m.weights(), (0.5 * d).powi(2));
+    let drift = m.drift_model;
+    let target = pairs
+        .iter()
+        .map(|(a, b)| {
+            let pred: Vec<[f64; 3]> = a
+                .iter()
+                .map(|p| {
+                    let at = drift.at(p[2]);
+                    std::array::from_fn(|c| p[c] + at[c])
+                })
+                .collect();
+            near_count(&pred, b, r0, w) * a.len() as f64
+        })
+        .sum::<f64>()
+        / pairs.iter().map(|p| p.0.len()).sum::<usize>().max(1) as f64;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+    let wide_share = m.mixture.map_or(0.0, |mix| mix[1].0);
+    let draws: Vec<Vec<(bool, [f64; 3])>> = pairs
+        .iter()
+        .map(|(a, _)| {
+            a.iter()
+                .map(|_| {
+                    let wide = rng.random::<f64>() < wide_share;
+                    (wide, std::array::from_fn(|_| rng.sample::<f64, _>(StandardNormal)))
+                })
+                .collect()
+        })
+        .collect();
+    let firsts: Vec<&[[f64; 3]]> = pairs.iter().map(|p| p.0).collect();
+    let n: usize = firsts.iter().map(|a| a.len()).sum();
+    // The count falls as the steps widen: bisect on the scale's logarithm between a half and four.
+    // Within the counting noise of the measured count at the learned scale (steps well inside half
+    // a diameter, where the count is one at any scale): the learned scale.
+    let at = |k: f64| {
+        firsts
+            .iter()
+            .zip(&draws)
+            .map(|(a, dr)| near_count(a, &moved(m, a, dr, k), r0, w) * a.len() as f64)
+            .sum::<f64>()
+            / n.max(1) as f64
+    };
+    let one = at(1.0);
+    let (mut lo, mut hi) = if one > target { (0.0, 4f64.ln()) } else { (0.5f64.ln(), 0.0) };
+    // Counting noise: the spheres that come near are few.
+    if (one - target).abs() * n as f64 <= 2.0 * ((target - 1.0).abs() * n as f64 + 1.0).sqrt() {
+        (lo, hi) = (0.0, 0.0);
+    } else if one > target && at(hi.exp()) > target {
+        lo = hi;
+    } else if one < target && at(lo.exp()) < target {
+        hi = lo;
+    } else {
+        for _ in 0..7 {
+            let mid = 0.5 * (lo + hi);
+            if at(mid.exp()) > target {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+    }
+    let k = (0.5 * (lo + hi)).exp();
+    let params = super::LinkParams::default();
+    let (mut links, mut wrong, mut est) = (0usize, 0usize, 0.0);
+    for (a, dr) in firsts.iter().zip(&draws) {
+        let b = moved(m, a, dr, k);
+        let step = Step { pred: a.to_vec(), dt: vec![1; a.len()], dets: &b, r2: m.radius * m.radius, w };
+        let out = step.run(&params, Some(m), true);
+        links += out.links.len();
+        wrong += out.links.iter().filter(|l| l.0 != l.1).count();
+        est += out.expected_wrong;
+    }
+    m.step_scale = k;
+    m.sim_wrong_share = wrong as f64 / links.max(1) as f64;
+    // Too few links priced by their gaps to scale: each link priced at the simulated share.
+    m.wrong_factor = (est >= 1.0 && est >= 0.05 * wrong as f64).then(|| wrong as f64 / est);
 }
 
 /// Links of one pair of cycles (index into `a`, index into `b`), isotropic-weighted by `w`.
@@ -374,6 +514,14 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
             if !grow {
                 break;
             }
+        }
+        if let Some(m) = model.as_mut() {
+            let pairs: Vec<(&[[f64; 3]], &[[f64; 3]])> = starts
+                .iter()
+                .flat_map(|&i| (0..(if triplets { 2 } else { 1 })).map(move |k| i + k))
+                .map(|i| (per[sp][i].as_slice(), per[sp][i + 1].as_slice()))
+                .collect();
+            calibrate(m, &pairs, d);
         }
         // Gaps: a detection whose pilot link to the next cycle broke, found again (unlinked) two
         // cycles on within the radius — a missed detection.

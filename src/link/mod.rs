@@ -231,6 +231,9 @@ impl PairQuality {
 #[derive(Debug, Clone)]
 pub struct Linked {
     pub tracks: Positions,
+    /// Per row of `tracks`: the estimated probability that the link to the track's previous
+    /// detection is wrong (NaN for a row that starts a track, or without a learned model).
+    pub link_wrong: Vec<f64>,
     pub warnings: Vec<String>,
     pub stats: LinkStats,
 }
@@ -368,6 +371,8 @@ impl Step<'_> {
 #[derive(Default)]
 struct StepOut {
     links: Vec<(usize, usize, f64)>,
+    /// Per link (same order): the estimated probability that it is wrong (NaN when not priced).
+    wrong: Vec<f64>,
     expected_wrong: f64,
     components: usize,
     ambiguous: usize,
@@ -379,8 +384,9 @@ struct StepOut {
     largest: usize,
 }
 
-/// One solved component: links, uncertain links, expected wrong links, oversized?, nodes, detections.
-type Solved = (Vec<(usize, usize, f64)>, usize, f64, bool, usize, usize);
+/// One solved component: links, their wrong-link probabilities, uncertain links, expected wrong
+/// links, oversized?, nodes, detections.
+type Solved = (Vec<(usize, usize, f64)>, Vec<f64>, usize, f64, bool, usize, usize);
 
 struct Component {
     tracks: Vec<usize>,
@@ -497,6 +503,9 @@ impl Step<'_> {
         let capped = cand.iter().filter(|c| c.len() >= MAX_CANDIDATES.get()).count();
         let comps = self.components(&cand);
         let margin = settings.ambiguity * self.r2;
+        // The learned model's calibration by simulation applies to the real pass (the simulation
+        // itself prices its links uncalibrated).
+        let calibrated = quality && nll.is_some_and(|m| m.step_scale > 0.0);
         let solved: Vec<Solved> = comps
             .par_iter()
             .with_min_len(16)
@@ -519,16 +528,28 @@ impl Step<'_> {
                     Vec::new()
                 };
                 let uncertain = gaps.iter().filter(|&&g| g <= margin).count();
-                let wrong = nll.map_or(0.0, |m| {
-                    gaps.iter().zip(&local).map(|(&g, l)| 1.0 / (1.0 + m.nll_rise(l.2, g).exp())).sum()
-                });
+                let p: Vec<f64> = match nll {
+                    Some(m) => {
+                        let gap = |k: usize| {
+                            gaps.get(k).map_or(0.0, |&g| 1.0 / (1.0 + m.nll_rise(local[k].2, g).exp()))
+                        };
+                        match (calibrated, m.wrong_factor) {
+                            (true, Some(f)) => (0..local.len()).map(|k| (f * gap(k)).min(1.0)).collect(),
+                            (true, None) => vec![m.sim_wrong_share; local.len()],
+                            _ => (0..local.len()).map(gap).collect(),
+                        }
+                    }
+                    None => vec![f64::NAN; local.len()],
+                };
+                let wrong = if nll.is_some() { p.iter().filter(|x| x.is_finite()).sum() } else { 0.0 };
                 let links = local.into_iter().map(|(i, j, w)| (c.tracks[i], c.dets[j], w)).collect();
-                (links, uncertain, wrong, oversized, size, c.dets.len())
+                (links, p, uncertain, wrong, oversized, size, c.dets.len())
             })
             .collect();
         let mut out = StepOut { components: solved.len(), capped, ..Default::default() };
-        for (links, uncertain, wrong, over, size, dets) in solved {
+        for (links, p, uncertain, wrong, over, size, dets) in solved {
             out.links.extend(links);
+            out.wrong.extend(p);
             out.expected_wrong += wrong;
             let amb = uncertain > 0;
             out.ambiguous += amb as usize;
@@ -722,6 +743,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
     }
     bar.set_length(frames.len() as u64);
     let mut rows = positions.rows.clone();
+    let mut link_wrong = vec![f64::NAN; rows.len()];
     let mut stats = LinkStats {
         frames: frames.len(),
         radius,
@@ -849,8 +871,9 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
             stats.capped_candidates += out.capped;
             stats.largest_component = stats.largest_component.max(out.largest);
             let mut det_track = vec![usize::MAX; dets[sp].len()];
-            for &(i, j, _) in &out.links {
+            for (k, &(i, j, _)) in out.links.iter().enumerate() {
                 det_track[j] = i;
+                link_wrong[det_rows[sp][j]] = out.wrong.get(k).copied().unwrap_or(f64::NAN);
             }
             let mut linked = vec![false; active[sp].len()];
             let mut new_tracks = Vec::new();
@@ -956,5 +979,5 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         ));
     }
     bar.finish_and_clear();
-    Ok(Linked { tracks: Positions { rows }, warnings, stats })
+    Ok(Linked { tracks: Positions { rows }, link_wrong, warnings, stats })
 }

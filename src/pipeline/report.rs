@@ -274,8 +274,10 @@ pub fn markdown(r: &ReportInput) -> String {
     if let Some(w) = l.expected_wrong {
         let _ = writeln!(
             s,
-            "\nExpected wrong links (from each link's cost gap to its best alternative under the learned model): \
-             {w:.1} of {} ({:.3} %).",
+            "\nExpected wrong links (from each link's cost gap to its best alternative under the learned model, \
+             scaled to the wrong links of the pilot cycles re-linked after moving them by simulated steps; steps \
+             that a dense packing refills the place of are not seen, see the README's Linking section): {w:.1} of {} \
+             ({:.3} %).",
             l.links,
             100.0 * w / l.links.max(1) as f64
         );
