@@ -28,7 +28,10 @@
 //! expected number of wrong links, Σ 1 / (1 + exp(Δ)) over the chosen links, Δ the rise of the
 //! negative log-likelihood when the link is forbidden and the component re-solved (in the learned
 //! model's units: Gaussian, or for heavy-tailed steps a two-Gaussian scale mixture, under which a
-//! gap among large steps is less telling than the same gap among small ones).
+//! gap among large steps is less telling than the same gap among small ones), scaled to the wrong
+//! links of a simulation of the pilot cycles ([`learn`]'s `calibrate`; per row in
+//! [`Linked::link_wrong`]). Calibrated where spheres move independently; on dense packings, which
+//! refill the places their spheres leave, a lower bound (README, Linking).
 //!
 //! Frame numbers with no rows (a gap in `frame`) are not an error: they are cycles without
 //! detections, bridged only when `memory` is large enough, and reported in a warning.
