@@ -84,8 +84,8 @@ pub struct SpeciesModel {
     pub mixture: Option<[(f64, f64); 2]>,
     /// Calibration of the expected wrong links by simulation ([`calibrate`]): the factor by which
     /// the true steps are wider than the pilot links' (which pick near, and at large steps often
-    /// wrong, partners), found by matching the simulated pilot links' mean cost to the measured
-    /// (0: not calibrated).
+    /// wrong, partners), found by matching the simulated count of next-cycle detections within half
+    /// a diameter of each sphere's last position to the measured one (0: not calibrated).
     #[serde(default)]
     pub step_scale: f64,
     /// Share of wrong links when the pilot's cycles, moved by steps of the model × `step_scale`,
