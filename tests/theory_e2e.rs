@@ -722,6 +722,15 @@ fn departure_from_the_continuum() {
         ..SeriesSettings::for_diameter(env("E2E_CYCLES", 61.0) as u32, sc.packing.d_small)
     };
     let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+    eprintln!(
+        "packing: {:?}\nrelaxation: worst overlap after a cycle {:.4} mm (tolerance {:.4}), {} of {} cycles above it; warnings: {:?}",
+        exp.pack,
+        exp.relax.iter().map(|r| r.worst_overlap).fold(0.0, f64::max),
+        sc.packing.overlap_tol * sc.packing.d_small,
+        exp.relax.iter().filter(|r| !r.converged).count(),
+        exp.relax.len(),
+        exp.warnings
+    );
     let cont = continuum_bins(&exp, k, bin);
     let tables = [
         ("centres ζ", sphere_profiles(&exp, k as usize, bin, true, false)),
@@ -762,7 +771,10 @@ fn departure_from_the_continuum() {
             eprintln!("{line} | {rms:.4}");
         }
     }
+    let from = env("E2E_FROM", 0.0) as u32;
+    let cut = |t: &Profiles| Profiles::new(t.rows.iter().filter(|r| r.frame >= from).cloned().collect());
     for (name, t) in std::iter::once(&("continuum", cont.clone())).chain(tables.iter()) {
+        let t = &cut(t);
         let mut p = FitParams::new(if kappa > 0.0 { ModelChoice::Cubic } else { ModelChoice::Quadratic })
             .for_diameters([sc.packing.d_small, sc.packing.d_large]);
         p.noise = noise();

@@ -136,7 +136,7 @@ impl std::str::FromStr for Drive {
 
 /// What moves the spheres, in the demo's render key: a rendered demo from an older generator is
 /// rendered again rather than reused.
-pub const GENERATOR: &str = "continuum drive, wall layers";
+pub const GENERATOR: &str = "continuum drive, wall layers, sharp start, marginals kept";
 
 /// Largest substeps × cells of one cycle's continuum snapshots under [`Drive::Continuum`]
 /// (8 bytes each: 256 MiB).
@@ -149,6 +149,14 @@ const CONTINUUM_VERTICAL_PUSH: f64 = 0.1;
 /// 0.25 mm on the demo, ten no further.
 const RELAX_BAND: f64 = 2.0;
 const RELAX_ROUNDS: usize = 3;
+
+/// Width of the Gaussian that spreads each centre over the continuum's start ([`centre_share`]), in
+/// small diameters: half a cell of the base grid (cells of ¼ d_s). The start was spread by ½ d_s
+/// before 2026-12-20; a smoother start than the spheres' own is a fan started earlier, and the
+/// spheres it drove segregated ahead of a fit started from their own first frame: truth-level
+/// S_r +7.8 % at S_r/D_r = 100 (point particles under the same drive, 20 copies of one start,
+/// no relaxation), +3.9 % at ¼ d_s, +2.2 % at ⅛ d_s.
+const START_SPREAD_DS: f64 = 0.125;
 
 fn default_tail_scale() -> f64 {
     3.0
@@ -576,8 +584,10 @@ fn continuum_cycles(
     let bx = scene.packing.box_mm;
     let h = bx.lz();
     let layer = wall_layer(scene);
-    // Cells a quarter of a small diameter high resolve the packing's initial interface.
-    let cells = ((h / (0.25 * scene.packing.d_small)).ceil() as usize).clamp(50, 4000);
+    // Cells a quarter of a small diameter high resolve the packing's initial interface; refined
+    // (by a whole factor, so bins of whole base cells stay whole) until two cells span the steady
+    // interface D/(S_r A) the diffusion sets, which at S_r/D_r ≥ 50 is thinner than a base cell.
+    let cells = continuum_cells(scene, series, amplitude);
     let mean_phi = scene.packing.phi.unwrap_or(0.5);
     let opts = RelaxOptions {
         vertical: CONTINUUM_VERTICAL_PUSH,
@@ -612,7 +622,7 @@ fn continuum_cycles(
             speed(scene.packing.d_large)
         ));
     }
-    let initial = centre_share(&start, h, cells, 0.5 * scene.packing.d_small, mean_phi, layer);
+    let initial = centre_share(&start, h, cells, START_SPREAD_DS * scene.packing.d_small, mean_phi, layer);
     let (f, scale) = (series.tail_fraction, series.tail_scale);
     let d = continuum_diffusivity(series);
     // Without a drift (S_r = 0 or θ_max = 0) the solver still needs a height scale; φ then only
@@ -667,24 +677,40 @@ fn continuum_cycles(
             let phi_here = (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0);
             a * flux.dz(sp, sr, phi_here)
         };
-        let seed = scene.seed ^ (0x5EED_C0DE_0000 + u64::from(c));
+        // One key per experiment and a stream per (cycle, sphere). (Until 2026-12-20 the key was
+        // seed ^ (K + cycle): the experiments of seeds s and s' drew the same steps in cycles c and
+        // s ^ s' ^ c, so seeds of one block of 64 summed nearly the same steps per sphere and their
+        // fits erred alike: S_r +1.6 % over seeds 1–15, −0.2 % over 101–120, +3.4 % over 201–204.)
+        let key = rand_chacha::ChaCha8Rng::seed_from_u64(scene.seed ^ 0x5EED_C0DE_0000).get_seed();
         let lateral = [bx.lx(), bx.ly()];
-        spheres.par_iter_mut().enumerate().for_each(|(i, s)| {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            rng.set_stream(i as u64);
-            // Heavy tails: a share of the spheres takes the whole cycle's steps wider.
-            let w = if f > 0.0 && rng.random::<f64>() < f { scale } else { 1.0 };
-            let sigma = w * step_sigma;
+        // Lateral steps now, vertical steps drawn per substep and kept for the drift pass.
+        let mut vertical: Vec<Vec<f64>> = spheres
+            .par_iter_mut()
+            .enumerate()
+            .map(|(i, s)| {
+                let mut rng = rand_chacha::ChaCha8Rng::from_seed(key);
+                rng.set_stream((u64::from(c) << 32) | i as u64);
+                // Heavy tails: a share of the spheres takes the whole cycle's steps wider.
+                let w = if f > 0.0 && rng.random::<f64>() < f { scale } else { 1.0 };
+                let sigma = w * step_sigma;
+                let mut steps = Vec::with_capacity(substeps);
+                for _ in 0..substeps {
+                    for (axis, l) in lateral.iter().enumerate() {
+                        let xi: f64 = StandardNormal.sample(&mut rng);
+                        s.center[axis] = reflect(s.center[axis] + sigma * xi, s.radius, l - s.radius);
+                    }
+                    let xi: f64 = StandardNormal.sample(&mut rng);
+                    steps.push(sigma * xi);
+                }
+                steps
+            })
+            .collect();
+        centre_species_steps(&spheres, &mut vertical, substeps);
+        spheres.par_iter_mut().zip(vertical.par_iter()).for_each(|(s, steps)| {
             let map = WallMap::new(h, s.radius, layer);
             let mut zeta = map.to_zeta(s.center[2]);
-            for k in 0..substeps {
-                for (axis, l) in lateral.iter().enumerate() {
-                    let xi: f64 = StandardNormal.sample(&mut rng);
-                    s.center[axis] = reflect(s.center[axis] + sigma * xi, s.radius, l - s.radius);
-                }
+            for (k, &noise) in steps.iter().enumerate() {
                 // Heun's predictor-corrector on the drift (weak order 2 for additive noise).
-                let xi: f64 = StandardNormal.sample(&mut rng);
-                let noise = sigma * xi;
                 let v0 = speed(&snaps[k], s.species, zeta);
                 let predicted = reflect(zeta + v0 * dt + noise, 0.0, h);
                 let v1 = speed(&snaps[k + 1], s.species, predicted);
@@ -698,6 +724,29 @@ fn continuum_cycles(
         bar.inc(1);
     }
     Ok((cycles, relax_stats, Some(solution)))
+}
+
+/// Take each species' mean out of its spheres' vertical steps, substep by substep, and rescale by
+/// √(n/(n − 1)) so each step keeps its variance. Independent steps move each species' centre of
+/// mass by a random walk of its own (the 430 large spheres of the tests' 40 mm box by ≈ 0.6 mm rms
+/// over 60 cycles at S_r/D_r = 10), a coherent shift of every profile that a fit cannot tell from
+/// a change of S_r and its residuals cannot see; the density each species follows in expectation
+/// is the same (the mean is 1/n of each step).
+fn centre_species_steps(spheres: &[Sphere], steps: &mut [Vec<f64>], substeps: usize) {
+    for species in [Species::Small, Species::Large] {
+        let members: Vec<usize> = (0..spheres.len()).filter(|&i| spheres[i].species == species).collect();
+        let n = members.len();
+        if n < 2 {
+            continue;
+        }
+        let gain = (n as f64 / (n - 1) as f64).sqrt();
+        for k in 0..substeps {
+            let mean = members.iter().map(|&i| steps[i][k]).sum::<f64>() / n as f64;
+            for &i in &members {
+                steps[i][k] = gain * (steps[i][k] - mean);
+            }
+        }
+    }
 }
 
 /// Relax overlaps without letting the relaxation carry either species up or down on average.
@@ -790,6 +839,26 @@ impl WallMap {
 /// The wall layer of [`WallMap`] for a scene: the fit's default wall margin, 1.5 d_l.
 fn wall_layer(scene: &SceneSettings) -> f64 {
     crate::theory::fit::WALL_MARGIN_DIAMETERS * scene.packing.d_large
+}
+
+/// Cells of the continuum under [`Drive::Continuum`] over the box height: ¼ d_s each, refined by a
+/// whole factor until two cells span the interface D/(S_r A_κ A) the diffusion holds against the
+/// drift (mm; at S_r/D_r = 100 and A = 23 mm it is 0.23 mm, under a base cell of 0.5 mm, where the
+/// solver's own numerical diffusion set the front the spheres were driven by), at most 4000.
+fn continuum_cells(scene: &SceneSettings, series: &SeriesSettings, amplitude: f64) -> usize {
+    let h = scene.packing.box_mm.lz();
+    let base = ((h / (0.25 * scene.packing.d_small)).ceil() as usize).clamp(50, 4000);
+    let a_kappa = series.flux_function().map_or(1.0, |f| f.max_speed());
+    let speed = series.sr * a_kappa * amplitude;
+    let d = continuum_diffusivity(series);
+    let refine = if speed > 0.0 && d > 0.0 {
+        let interface = d / speed;
+        ((h / base as f64) / (0.5 * interface)).ceil().max(1.0) as usize
+    } else {
+        1
+    };
+    let most = (4000 / base).max(1);
+    base * refine.min(most)
 }
 
 /// Diffusivity (mm² per cycle, per axis) of the series' random steps, heavy tails included:
