@@ -335,3 +335,77 @@ fn a_lone_small_sphere_is_located_in_every_cycle() {
         assert!(err < 0.05, "cycle {frame}: intruder {err} mm from the truth");
     }
 }
+
+/// Where the demo campaign's t_s departs from the imposed kinematics' prediction, at truth level:
+/// the same series' t_s from the spheres' centre heights z (what the campaign measures) and from
+/// their continuum heights ζ (the generator's wall map undone; the prediction's own heights), for
+/// `SEEDS` seeds (default 4) at Φ = 25 % and 50 % of the demo campaign. Prints; asserts nothing.
+#[test]
+#[ignore]
+fn segregation_time_at_centre_and_continuum_heights() {
+    use rims::campaign::cross::measure_time;
+    use rims::geometry::{BoxMm, VoxelSize};
+    use rims::synth::demo::DemoParams;
+    use rims::synth::series::make_series;
+    use rims::table::Positions;
+    use rims::theory::FluxKind;
+    use rims::theory::fit::FitParams;
+    let seeds: u64 = std::env::var("SEEDS").ok().and_then(|s| s.parse().ok()).unwrap_or(4);
+    let bx = BoxMm::new(20.0, 20.0, 24.0).unwrap();
+    let voxel = VoxelSize::isotropic(0.3).unwrap();
+    let fit = FitParams { theta_max: 30.0, ..FitParams::default() };
+    let cross = rims::campaign::CrossParams::default();
+    let base = DemoParams {
+        rms_step: 0.5,
+        fraction: Some(0.45),
+        sr: 0.06,
+        flux: FluxKind::Cubic,
+        kappa: 0.6,
+        ..DemoParams::default()
+    };
+    for (name, d) in [
+        ("Φ = 25 %", DemoParams { phi: 0.25, cycles: 48, ..base.clone() }),
+        ("Φ = 50 %", DemoParams { phi: 0.5, cycles: 56, ..base.clone() }),
+    ] {
+        let series = d.series(&fit, [2.0, 4.0]);
+        let a = series.amplitude(bx);
+        let dr = rims::synth::series::continuum_diffusivity(&series) / (a * a);
+        let flux = rims::theory::Flux::cubic(0.6, fit.normalisation).unwrap();
+        let mut tp = rims::theory::fit::TimesFitParams::new(FluxKind::Cubic, d.sr / dr, bx.lz() / a);
+        tp.tol = cross.tolerance;
+        let predicted =
+            rims::theory::fit::segregation_times(&[d.phi], &flux, d.sr, &tp.clone().validate().unwrap())
+                .unwrap()[0];
+        for cells in [200, 400, 800] {
+            let fine = rims::theory::fit::TimesFitParams { cells, ..tp.clone() };
+            let t = rims::theory::fit::segregation_times(&[d.phi], &flux, d.sr, &fine.validate().unwrap())
+                .unwrap()[0];
+            println!("{name}: predicted {t:.2} cycles with {cells} cells ({predicted:.2} with {})", tp.cells);
+        }
+        for seed in 1..=seeds {
+            let d = DemoParams { seed, ..d.clone() };
+            let scene = d.scene(bx, [2.0, 4.0], voxel);
+            let exp = make_series(&scene, &d.series(&fit, [2.0, 4.0]), &ProgressBar::hidden()).unwrap();
+            let truth = exp.truth();
+            let at_z = measure_time(&truth, &cross).t_s;
+            let zeta = Positions::new(
+                truth
+                    .rows
+                    .iter()
+                    .map(|p| {
+                        let s = &exp.cycles[p.frame as usize][p.particle.unwrap() as usize];
+                        let mut q = p.clone();
+                        q.z = exp.continuum_height(s);
+                        q
+                    })
+                    .collect(),
+            );
+            let at_zeta = measure_time(&zeta, &cross).t_s;
+            println!(
+                "{name} seed {seed}: t_s at z {:.2}, at ζ {:.2}, predicted {predicted:.2} cycles",
+                at_z.unwrap_or(f64::NAN),
+                at_zeta.unwrap_or(f64::NAN)
+            );
+        }
+    }
+}

@@ -622,6 +622,9 @@ fn continuum_cycles(
             speed(scene.packing.d_large)
         ));
     }
+    if let Some(w) = thin_interface_warning(scene, series, amplitude) {
+        warnings.push(w);
+    }
     let initial = centre_share(&start, h, cells, START_SPREAD_DS * scene.packing.d_small, mean_phi, layer);
     let (f, scale) = (series.tail_fraction, series.tail_scale);
     let d = continuum_diffusivity(series);
@@ -861,6 +864,31 @@ fn continuum_cells(scene: &SceneSettings, series: &SeriesSettings, amplitude: f6
     base * refine.min(most)
 }
 
+/// The interface the diffusion holds against the drift, ℓ = D/(S_r A_κ A), thinner than a small
+/// sphere (S_r A_κ/D_r > A/d_s): the centres follow their drift, but the spheres' volume profiles
+/// are smeared by their own size, so D_r cannot be read from them and S_r fitted from them departs
+/// (truth level, S_r/D_r = 100, A/d_s = 11.5: slab profiles −3.5, −3.5, −6.5, −9.0 % on 4 seeds,
+/// σ ≈ 3 %; before the sharper start of 2026-12-20 +8 to +9 %). Said with the series.
+fn thin_interface_warning(scene: &SceneSettings, series: &SeriesSettings, amplitude: f64) -> Option<String> {
+    let a_kappa = series.flux_function().map_or(1.0, |f| f.max_speed());
+    let speed = series.sr * a_kappa * amplitude;
+    let d = continuum_diffusivity(series);
+    let ds = scene.packing.d_small;
+    if !(speed > 0.0 && d > 0.0) || d / speed >= ds {
+        return None;
+    }
+    let ell = d / speed;
+    Some(format!(
+        "the interface the diffusion holds against the drift, D/(S_r A_κ A) = {ell:.3} mm, is thinner than a small \
+         sphere (d_s = {ds} mm; S_r A_κ/D_r = {:.0} above A/d_s = {:.1}): the spheres' centres follow the drift, but \
+         their volume profiles φ(z, t) are smeared by their own size, D_r cannot be recovered from them and S_r \
+         fitted from them departs by several % (S_r/D_r = 100: −4 to −9 % at truth level); for a measurable D_r \
+         raise the RMS step (--rms-step, [demo] rms_step) or lower S_r (--sr, [demo] sr)",
+        series.sr * a_kappa * amplitude * amplitude / d,
+        amplitude / ds
+    ))
+}
+
 /// Diffusivity (mm² per cycle, per axis) of the series' random steps, heavy tails included:
 /// D = rms²/6 · ((1 − f) + f·s²).
 pub fn continuum_diffusivity(series: &SeriesSettings) -> f64 {
@@ -1065,6 +1093,12 @@ mod tests {
             t
         };
         let exp = make_series(&tall, &series, &ProgressBar::hidden()).unwrap();
+        assert!(!exp.warnings.iter().any(|w| w.contains("wall layers")), "{:?}", exp.warnings);
+        // RMS 0.2 mm at S_r = 0.05: an interface of 0.007 mm, far thinner than a 2 mm sphere.
+        assert!(exp.warnings.iter().any(|w| w.contains("thinner than a small sphere")), "{:?}", exp.warnings);
+        // RMS 4 mm: 2.9 mm, wider than one; no warning.
+        let wide = SeriesSettings { rms_step: 4.0, ..series.clone() };
+        let exp = make_series(&tall, &wide, &ProgressBar::hidden()).unwrap();
         assert!(exp.warnings.is_empty(), "{:?}", exp.warnings);
     }
 
