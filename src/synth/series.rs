@@ -136,7 +136,7 @@ impl std::str::FromStr for Drive {
 
 /// What moves the spheres, in the demo's render key: a rendered demo from an older generator is
 /// rendered again rather than reused.
-pub const GENERATOR: &str = "continuum drive, wall layers, sharp start, marginals kept";
+pub const GENERATOR: &str = "continuum drive, wall layers, independent seeds, sharp start";
 
 /// Largest substeps × cells of one cycle's continuum snapshots under [`Drive::Continuum`]
 /// (8 bytes each: 256 MiB).
