@@ -357,12 +357,14 @@ pub fn run(
 
     // Render (demo only).
     let mut stage_runs = Vec::new();
+    let mut generator = Vec::new();
     let (cycles, gaps) = match listed {
         Some(listed) => listed,
         None => {
             let t = Instant::now();
             let b = bar("render", 0);
-            let (run, folder) = stages::render_demo(p, out, &stages_dir, &b)?;
+            let (run, folder, said) = stages::render_demo(p, out, &stages_dir, &b)?;
+            generator = said;
             b.finish_and_clear();
             stage_runs.push((Stage::Render, run));
             seconds.push((Stage::Render, t.elapsed().as_secs_f64()));
@@ -582,6 +584,7 @@ pub fn run(
         link: &link,
         fit: &fit,
         figures: &figures,
+        generator: &generator,
     };
     summary.warnings = report::warnings(&rep);
     if located.bytes_per_cycle > p.memory_bytes {

@@ -25,6 +25,8 @@ pub struct ReportInput<'a> {
     pub link: &'a LinkSummary,
     pub fit: &'a FitSummary,
     pub figures: &'a Figures,
+    /// The demo generator's warnings (none for scans read from a folder).
+    pub generator: &'a [String],
 }
 
 /// Warnings of a run, each once with the cycles it concerns: bad cycles, cycles with too few
@@ -33,7 +35,7 @@ pub struct ReportInput<'a> {
 /// here.
 pub fn warnings(r: &ReportInput) -> Vec<String> {
     let p = r.pipeline;
-    let mut out = Vec::new();
+    let mut out: Vec<String> = r.generator.iter().map(|w| format!("[demo] {w}")).collect();
     for b in r.bad {
         out.push(format!("cycle {} ({}): skipped: {}", b.cycle, b.path.display(), b.reason));
     }

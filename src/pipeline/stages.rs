@@ -33,7 +33,7 @@ pub fn render_demo(
     out: &Path,
     stages_dir: &Path,
     bar: &ProgressBar,
-) -> Result<(StageRun, PathBuf), PipelineError> {
+) -> Result<(StageRun, PathBuf, Vec<String>), PipelineError> {
     let Source::Demo(d) = &p.source else {
         return Err(PipelineError::Stage {
             stage: "render",
@@ -51,12 +51,15 @@ pub fn render_demo(
         let scene = d.scene(p.box_mm, p.locate.diameters, voxel);
         let series = d.series(p.fit.params(), p.locate.diameters);
         let experiment = make_series(&scene, &series, &ProgressBar::hidden())?;
-        for w in &experiment.warnings {
-            eprintln!("rims: warning: [demo]: {w}");
-        }
         bar.set_length(d.cycles as u64);
         let mut outputs = Vec::new();
         std::fs::create_dir_all(&scans).map_err(write_err(&scans))?;
+        // The generator's warnings stay with the scans, so a run that finds them rendered already
+        // reports them too.
+        let said = dir.join(WARNINGS);
+        let text: String = experiment.warnings.iter().map(|w| format!("{w}\n")).collect();
+        write_atomic_bytes(&said, text.as_bytes()).map_err(write_err(&said))?;
+        outputs.push(said);
         for frame in 0..experiment.cycles.len() {
             let volume = experiment.render_cycle(frame, &scene, &ProgressBar::hidden())?;
             let path = scans.join(crate::io::experiment::cycle_file_name(frame as u64));
@@ -70,8 +73,12 @@ pub fn render_demo(
         outputs.push(truth);
         Ok((outputs, ()))
     })?;
-    Ok((run, scans))
+    let said = std::fs::read_to_string(dir.join(WARNINGS)).unwrap_or_default();
+    Ok((run, scans, said.lines().map(str::to_owned).collect()))
 }
+
+/// The demo generator's warnings, one a line, beside its scans.
+const WARNINGS: &str = "warnings.txt";
 
 /// The key of the rendered demo experiment: everything that defines the scans.
 pub fn render_key(p: &Pipeline) -> String {
