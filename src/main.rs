@@ -48,7 +48,7 @@ fn main() -> ExitCode {
     // glibc's malloc raises its mmap threshold each time a big buffer is freed, after which later
     // big buffers (maps, per-iteration tables) come from the heap and stay there once freed, so the
     // resident size grows through a locate. A fixed trim threshold keeps the mmap threshold fixed
-    // too: measured on the 10.3 M-voxel dy = 2·dx reference scan, peak RSS 100 → 76 MB, and on the
+    // too: measured on the 10.3 M-voxel dy = 2·dx reference scan, peak RSS 99–101 → 77 MB, and on the
     // 20.5 M-voxel one 123 → 116 MB, CPU time unchanged (README, speed of the exact model).
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets an allocator parameter; it is called before any thread starts.

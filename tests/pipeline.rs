@@ -632,6 +632,19 @@ fn a_run_locates_cycles_in_parts_as_it_locates_them_whole() {
         }
     }
     eprintln!("largest difference, in parts against whole: {largest:.3e} mm");
+    // Shards split as the single run does (the split is the whole experiment's), so their merge
+    // gives its bytes.
+    let shards: Vec<PathBuf> = (0..2).map(|i| parts_dir.join(format!("shard{i}"))).collect();
+    for (i, d) in shards.iter().enumerate() {
+        run_ok(&["run", s(&split), "--out", s(d), "--shard", &format!("{i}/2"), "--quiet"]);
+    }
+    let merged = parts_dir.join("merged");
+    let mut args = vec!["run", s(&split), "--out", s(&merged), "--quiet", "--merge"];
+    args.extend(shards.iter().map(|d| s(d)));
+    run_ok(&args);
+    assert!(located(&merged).is_empty(), "the merge located {:?}", located(&merged));
+    assert_eq!(results(&merged), results(&parts_dir.join("out")));
+    assert_eq!(run_json(&merged)["parts"]["parts"].as_u64(), Some(3));
     // Resumed: nothing located again; another split is another key.
     run_ok(&["run", s(&split), "--quiet"]);
     assert!(located(&parts_dir.join("out")).is_empty());

@@ -92,17 +92,17 @@ pub fn run(args: RunArgs, g: &Global) -> Result<()> {
             s.in_flight,
             s.bytes_per_cycle / 1048576.0
         ));
-        if let Some(parts) = s.parts {
-            g.say(format!(
-                "each cycle located in {} parts of {} slices, read with {} more on each side (a whole cycle does not fit memory_gb at {} B/voxel, or locate.part_slices is set); its imaging model measured on slices {} to {}",
-                parts.parts,
-                parts.slices,
-                parts.overlap,
-                rims::io::stack::LOCATE_BYTES_PER_VOXEL,
-                parts.measured_on[0],
-                parts.measured_on[1]
-            ));
-        }
+    }
+    if let Some(parts) = s.parts {
+        g.say(format!(
+            "each cycle located in {} parts of {} slices, read with {} more on each side (a whole cycle does not fit memory_gb at {} B/voxel, or locate.part_slices is set); its imaging model measured on slices {} to {} of the cropped volume",
+            parts.parts,
+            parts.slices,
+            parts.overlap,
+            rims::io::stack::LOCATE_BYTES_PER_VOXEL,
+            parts.measured_on[0],
+            parts.measured_on[1]
+        ));
     }
     for (name, state) in &s.stages {
         let text = match state {

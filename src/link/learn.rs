@@ -394,7 +394,9 @@ fn calibrate(m: &mut SpeciesModel, pairs: &[(&[[f64; 3]], &[[f64; 3]])], d: f64)
     m.step_scale = k;
     m.sim_wrong_share = wrong as f64 / links.max(1) as f64;
     // Too few links priced by their gaps to scale: each link priced at the simulated share.
-    m.wrong_factor = (est >= 1.0 && est >= 0.05 * wrong as f64).then(|| wrong as f64 / est);
+    // Half a link added to both: a simulation that found no wrong link bounds the factor, it does
+    // not make every real link certain.
+    m.wrong_factor = (est >= 1.0 && est >= 0.05 * wrong as f64).then(|| (wrong as f64 + 0.5) / (est + 0.5));
 }
 
 /// Links of one pair of cycles (index into `a`, index into `b`), isotropic-weighted by `w`.

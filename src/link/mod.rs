@@ -235,7 +235,9 @@ impl PairQuality {
 pub struct Linked {
     pub tracks: Positions,
     /// Per row of `tracks`: the estimated probability that the link to the track's previous
-    /// detection is wrong (NaN for a row that starts a track, or without a learned model).
+    /// detection is wrong (NaN for a row that starts a track, or without a learned model; 0, or the
+    /// simulated share of wrong links where the gaps priced too few, for a link with no competitor
+    /// in its component).
     pub link_wrong: Vec<f64>,
     pub warnings: Vec<String>,
     pub stats: LinkStats,
@@ -374,7 +376,8 @@ impl Step<'_> {
 #[derive(Default)]
 struct StepOut {
     links: Vec<(usize, usize, f64)>,
-    /// Per link (same order): the estimated probability that it is wrong (NaN when not priced).
+    /// Per link (same order): the estimated probability that it is wrong (NaN without a model; see
+    /// `Linked::link_wrong` for links without a competitor).
     wrong: Vec<f64>,
     expected_wrong: f64,
     components: usize,

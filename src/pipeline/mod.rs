@@ -61,6 +61,10 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Mutex, PoisonError};
 use std::time::Instant;
 
+/// The linker's revision, in the link stage's key: a cache linked before it changed is linked again
+/// (its expected wrong links were not calibrated).
+const LINKER: &str = "linker with calibrated expected wrong links (2026-12-20)";
+
 /// The crate version, part of every key (a new version may locate differently).
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
@@ -372,13 +376,15 @@ pub fn run(
         }
     };
     let first_cycle = cycles[0].cycle.min(gaps.first().map_or(u64::MAX, |g| g.cycle));
+    // Scans too big for the budget (or `locate.part_slices`) are located in parts; how they are
+    // split is in every key, so a cycle located whole is not taken for one located in parts. It is
+    // decided on the whole experiment's cycles, before a shard takes its share, so that every shard
+    // and the merge split alike.
+    let split = split_of(p, &cycles)?;
     let mut jobs = Vec::new();
     for c in cycles.into_iter().filter(|c| opts.shard.is_none_or(|s| s.owns(c.cycle))) {
         jobs.push(Job { key: cycle_key(p, &c)?, cycle: c });
     }
-    // Scans too big for the budget (or `locate.part_slices`) are located in parts; how they are
-    // split is in every key, so a cycle located whole is not taken for one located in parts.
-    let split = split_of(p, &jobs)?;
     if let Some(sp) = &split {
         for j in &mut jobs {
             j.key = key_of(&[&j.key, "in parts", &sp.plan.core.to_string(), &sp.plan.overlap.to_string()]);
@@ -503,7 +509,7 @@ pub fn run(
     summary.stages.push((Stage::Positions, run));
 
     // Link. Later stages read the tracks back from disk, so a resumed run sees the same bytes.
-    let link_key = key_of(&["link", &pos_key, &json(&p.link)]);
+    let link_key = key_of(&["link", LINKER, &pos_key, &json(&p.link)]);
     let tracks_path = out.join("tracks.csv");
     let t = Instant::now();
     let (run, link) =
@@ -587,7 +593,7 @@ pub fn run(
         generator: &generator,
     };
     summary.warnings = report::warnings(&rep);
-    if located.bytes_per_cycle > p.memory_bytes {
+    if located.parts.is_none() && located.bytes_per_cycle > p.memory_bytes {
         summary.warnings.push(format!(
             "one cycle needs about {:.2} GiB, more than memory_gb = {}: cycles were located one at a time",
             located.bytes_per_cycle / crate::io::stack::GIB,

@@ -16,10 +16,18 @@ pub(super) struct Split {
     pub(super) plan: Plan,
     dims: [usize; 3],
     voxel: VoxelSize,
+    /// How each cycle is split, for the summary (also when every cycle comes from the cache).
+    info: PartsInfo,
+    /// Working memory of the widest part (bytes).
+    bytes: f64,
 }
 
-/// A cycle's split (`None`: it is located whole), its crop and voxel, from its headers alone.
-fn cycle_split(p: &Pipeline, cycle: &CyclePath) -> Result<(Option<Plan>, Crop, VoxelSize), Failure> {
+/// A cycle's split (`None`: it is located whole), its crop, voxel and stack shape, from its headers
+/// alone.
+fn cycle_split(
+    p: &Pipeline,
+    cycle: &CyclePath,
+) -> Result<(Option<Plan>, Crop, VoxelSize, StackShape), Failure> {
     let path = &cycle.path;
     let shape = stack_shape(path, &p.read).map_err(|e| Failure::Bad(e.into()))?;
     let voxel = p
@@ -35,35 +43,57 @@ fn cycle_split(p: &Pipeline, cycle: &CyclePath) -> Result<(Option<Plan>, Crop, V
     let read = ReadOptions { memory_gb: p.raw.memory_gb, ..p.read.clone() }.for_locate();
     let plan = parts::plan(path, &cropped, voxel, &p.locate, &read)
         .map_err(|e| Failure::Fatal(PipelineError::Parts(e)))?;
-    Ok((plan, crop, voxel))
+    Ok((plan, crop, voxel, shape))
 }
 
-/// Whether the experiment is located in parts, from the first cycle whose headers read (a cycle
-/// that cannot be read is reported when it is located).
-pub(super) fn split_of(p: &Pipeline, jobs: &[Job]) -> Result<Option<Split>, PipelineError> {
-    for job in jobs {
-        match cycle_split(p, &job.cycle) {
-            Ok((plan, crop, voxel)) => {
-                let [rows, columns] = crop.page();
-                return Ok(plan.map(|plan| Split { plan, dims: [crop.slices(), rows, columns], voxel }));
-            }
+/// Whether the experiment is located in parts, from the first of `cycles` whose headers read (a
+/// cycle that cannot be read is reported when it is located).
+pub(super) fn split_of(p: &Pipeline, cycles: &[CyclePath]) -> Result<Option<Split>, PipelineError> {
+    for cycle in cycles {
+        let (plan, crop, voxel, shape) = match cycle_split(p, cycle) {
+            Ok(found) => found,
             Err(Failure::Fatal(e)) => return Err(e),
-            Err(Failure::Bad(_)) => {}
+            Err(Failure::Bad(_)) => continue,
+        };
+        let Some(plan) = plan else { return Ok(None) };
+        let [rows, columns] = crop.page();
+        let widest = plan.cores.iter().map(|c| plan.read_range(c).len()).max().unwrap_or(0);
+        // A part is read as whole pages (the crop comes after): they must fit this machine's read
+        // budget too, or every cycle would fail alike.
+        let read_bytes = (widest * shape.rows * shape.columns) as f64 * p.read.bytes_per_voxel;
+        if read_bytes > p.read.memory_budget() as f64 {
+            return Err(PipelineError::Stage {
+                stage: "locate",
+                detail: format!(
+                    "{}: a part of {widest} slices needs {} to read, more than the budget of {} (--memory-gb): raise --memory-gb, or lower memory_gb or locate.part_slices in the pipeline file",
+                    cycle.path.display(),
+                    crate::io::stack::size(read_bytes as u64),
+                    crate::io::stack::size(p.read.memory_budget())
+                ),
+            });
         }
+        let block = crate::locate::coarse_block(&p.locate, voxel).map_or(1, |b| b[0]);
+        let measured = plan.measure_range(block);
+        let info = PartsInfo {
+            parts: plan.cores.len(),
+            slices: plan.core,
+            overlap: plan.overlap,
+            measured_on: [measured.start, measured.end],
+        };
+        let bytes = (widest * rows * columns) as f64 * LOCATE_BYTES_PER_VOXEL;
+        return Ok(Some(Split { plan, dims: [crop.slices(), rows, columns], voxel, info, bytes }));
     }
     Ok(None)
 }
 
-/// One cycle located in parts as `split` says, its slices read through its crop; its record, and
-/// the largest part's working memory (bytes) and how it was split.
-fn locate_in_parts(
-    job: &Job,
-    p: &Pipeline,
-    split: &Split,
-    dir: &Path,
-) -> Result<(CycleRecord, f64, Option<PartsInfo>), Failure> {
+/// One cycle located in parts as `split` says, its slices read through its crop, and its record.
+fn locate_in_parts(job: &Job, p: &Pipeline, split: &Split, dir: &Path) -> Result<CycleRecord, Failure> {
     let path = &job.cycle.path;
-    let (plan, crop, voxel) = cycle_split(p, &job.cycle)?;
+    // A cycle that cannot be split as the first was is a bad cycle, not the end of the run.
+    let (plan, crop, voxel, _) = match cycle_split(p, &job.cycle) {
+        Err(Failure::Fatal(PipelineError::Parts(e))) => return Err(Failure::Bad(CycleError::Parts(e))),
+        other => other?,
+    };
     let [rows, columns] = crop.page();
     let dims = [crop.slices(), rows, columns];
     if plan.as_ref() != Some(&split.plan) || dims != split.dims || voxel != split.voxel {
@@ -88,19 +118,16 @@ fn locate_in_parts(
     let result =
         parts::locate_in_parts_from(path, voxel, plan, &p.locate, &read_slices, &ProgressBar::hidden())
             .map_err(|e| match e {
+                // As for a cycle located whole: a scan no sphere explains ends the run (its
+                // diameters or polarity are wrong for every cycle).
                 PartsError::Read(_)
                 | PartsError::Locate {
-                    source:
-                        LocateError::GridMismatch { .. }
-                        | LocateError::Preprocess(_)
-                        | LocateError::NoSpheres { .. },
+                    source: LocateError::GridMismatch { .. } | LocateError::Preprocess(_),
                     ..
                 } => Failure::Bad(CycleError::Parts(e)),
                 e => Failure::Fatal(PipelineError::Parts(e)),
             })?;
-    let widest = plan.cores.iter().map(|c| plan.read_range(c).len()).max().unwrap_or(0);
-    let bytes = (widest * rows * columns) as f64 * LOCATE_BYTES_PER_VOXEL;
-    Ok((store(job, &result, dir)?, bytes, result.report.parts))
+    store(job, &result, dir)
 }
 
 /// One cycle to locate.
@@ -135,9 +162,9 @@ pub(super) fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, Pipel
     Ok(key_of(&["locate", VERSION, &id, &settings, &json(&p.locate.preprocess), &locate]))
 }
 
-/// The locate settings in a cycle's key. The pipeline locates whole scans, which the settings of
-/// locating in parts do not change: they are left out, so every cache made before they existed
-/// still holds. (The two are adjacent in the struct's order, so their text is cut out of the
+/// The locate settings in a cycle's key. The settings of locating in parts are left out, so every
+/// cache made before they existed still holds: a cycle located in parts gets how it was split
+/// (core and overlap, which with the settings here fix the parts) appended to its key instead. (The two are adjacent in the struct's order, so their text is cut out of the
 /// struct's.)
 fn locate_key_text(l: &crate::locate::LocateSettings) -> String {
     let parts =
@@ -394,14 +421,12 @@ fn locate_stage_in_parts(
 ) -> Result<Located, PipelineError> {
     let started = std::time::Instant::now();
     let voxels = split.dims.iter().product::<usize>();
-    let (mut located, mut bad, mut bytes, mut info) = (Vec::new(), Vec::new(), 0.0f64, None);
+    let (mut located, mut bad) = (Vec::new(), Vec::new());
     for job in todo {
         match locate_in_parts(job, p, split, dir) {
-            Ok((record, b, parts)) => {
-                info = info.or(parts);
+            Ok(record) => {
                 located.push(record.cycle);
                 records.push(record);
-                bytes = bytes.max(b);
                 let rate = (located.len() * voxels) as f64 / started.elapsed().as_secs_f64().max(1e-9);
                 bar.set_message(format!("locate {:.2} Mvox/s", rate / 1e6));
             }
@@ -418,8 +443,8 @@ fn locate_stage_in_parts(
         reused,
         bad,
         in_flight: 1,
-        bytes_per_cycle: bytes,
+        bytes_per_cycle: split.bytes,
         voxels_per_cycle: voxels,
-        parts: info,
+        parts: Some(split.info),
     })
 }

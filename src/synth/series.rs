@@ -730,7 +730,9 @@ fn continuum_cycles(
 }
 
 /// Take each species' mean out of its spheres' vertical steps, substep by substep, and rescale by
-/// √(n/(n − 1)) so each step keeps its variance. Independent steps move each species' centre of
+/// √(n/(n − 1)), which keeps each step's variance where the species' steps share one width (with
+/// heavy tails the centring moves an O(1/n) share of it from the wide steps to the others). It runs
+/// before the walls reflect the steps, so the species' realised mean step is near zero, not zero. Independent steps move each species' centre of
 /// mass by a random walk of its own (the 430 large spheres of the tests' 40 mm box by ≈ 0.6 mm rms
 /// over 60 cycles at S_r/D_r = 10), a coherent shift of every profile that a fit cannot tell from
 /// a change of S_r and its residuals cannot see; the density each species follows in expectation
