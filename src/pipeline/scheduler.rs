@@ -87,7 +87,14 @@ pub(super) fn split_of(p: &Pipeline, cycles: &[CyclePath]) -> Result<Option<Spli
 }
 
 /// One cycle located in parts as `split` says, its slices read through its crop, and its record.
-fn locate_in_parts(job: &Job, p: &Pipeline, split: &Split, dir: &Path) -> Result<CycleRecord, Failure> {
+/// `bar` advances once for the model's measurement and once per part.
+fn locate_in_parts(
+    job: &Job,
+    p: &Pipeline,
+    split: &Split,
+    dir: &Path,
+    bar: &ProgressBar,
+) -> Result<CycleRecord, Failure> {
     let path = &job.cycle.path;
     // A cycle that cannot be split as the first was is a bad cycle, not the end of the run.
     let (plan, crop, voxel, _) = match cycle_split(p, &job.cycle) {
@@ -115,18 +122,18 @@ fn locate_in_parts(job: &Job, p: &Pipeline, split: &Split, dir: &Path) -> Result
         let stack = read_stack_slices(path, &p.read, crop.pages(&r))?;
         Ok(Volume::new(crop.apply(stack.data), voxel))
     };
-    let result =
-        parts::locate_in_parts_from(path, voxel, plan, &p.locate, &read_slices, &ProgressBar::hidden())
-            .map_err(|e| match e {
-                // As for a cycle located whole: a scan no sphere explains ends the run (its
-                // diameters or polarity are wrong for every cycle).
-                PartsError::Read(_)
-                | PartsError::Locate {
-                    source: LocateError::GridMismatch { .. } | LocateError::Preprocess(_),
-                    ..
-                } => Failure::Bad(CycleError::Parts(e)),
-                e => Failure::Fatal(PipelineError::Parts(e)),
-            })?;
+    let result = parts::locate_in_parts_from(path, voxel, plan, &p.locate, &read_slices, bar).map_err(
+        |e| match e {
+            // As for a cycle located whole: a scan no sphere explains ends the run (its
+            // diameters or polarity are wrong for every cycle).
+            PartsError::Read(_)
+            | PartsError::Locate {
+                source: LocateError::GridMismatch { .. } | LocateError::Preprocess(_),
+                ..
+            } => Failure::Bad(CycleError::Parts(e)),
+            e => Failure::Fatal(PipelineError::Parts(e)),
+        },
+    )?;
     store(job, &result, dir)
 }
 
@@ -422,8 +429,11 @@ fn locate_stage_in_parts(
     let started = std::time::Instant::now();
     let voxels = split.dims.iter().product::<usize>();
     let (mut located, mut bad) = (Vec::new(), Vec::new());
-    for job in todo {
-        match locate_in_parts(job, p, split, dir) {
+    // A cycle in parts may take long: the bar moves with its measurement and each part.
+    let steps = split.info.parts as u64 + 1;
+    bar.set_length(todo.len() as u64 * steps);
+    for (n, job) in todo.iter().enumerate() {
+        match locate_in_parts(job, p, split, dir, bar) {
             Ok(record) => {
                 located.push(record.cycle);
                 records.push(record);
@@ -433,7 +443,8 @@ fn locate_stage_in_parts(
             Err(Failure::Bad(reason)) => bad.push(bad_cycle(p, job, reason)?),
             Err(Failure::Fatal(e)) => return Err(e),
         }
-        bar.inc(1);
+        // A bad cycle stops short of its parts.
+        bar.set_position((n as u64 + 1) * steps);
     }
     records.sort_by_key(|r| r.cycle);
     bad.sort_by_key(|b| b.cycle);
