@@ -81,8 +81,7 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
         let plan: Plan =
             parts::plan(&path, &shape, voxel, &settings, &read).unwrap().expect("parts asked for");
         assert_eq!(plan.cores.len(), parts);
-        let block = rims::locate::coarse_block(&settings, voxel).unwrap()[0];
-        assert_eq!(plan.measure_range(block), 0..90);
+        assert_eq!(plan.measure_range(), 0..90);
         let (scan, one) = &*held.get_or_insert_with(|| {
             let whole = || Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
             let loc = Locator::new(whole().grid(), settings).unwrap();

@@ -59,6 +59,8 @@ pub struct Plan {
     pub overlap: usize,
     pub cores: Vec<Range<usize>>,
     pub slices: usize,
+    /// The coarse block along y, which every part and the measurement start on.
+    pub block: usize,
 }
 
 impl Plan {
@@ -69,10 +71,26 @@ impl Plan {
 
     /// The slices the model is measured on: one part's worth at the middle of the scan, starting on
     /// a coarse block.
-    pub fn measure_range(&self, block: usize) -> Range<usize> {
+    pub fn measure_range(&self) -> Range<usize> {
         let len = (self.core + 2 * self.overlap).min(self.slices);
-        let start = ((self.slices - len) / 2) / block * block;
+        let start = ((self.slices - len) / 2) / self.block * self.block;
         start..(start + len).min(self.slices)
+    }
+
+    /// Slices read for the widest part, overlaps included.
+    pub fn widest(&self) -> usize {
+        self.cores.iter().map(|c| self.read_range(c).len()).max().unwrap_or(0)
+    }
+
+    /// How the scan is split, as reports give it.
+    pub fn info(&self) -> PartsInfo {
+        let measured = self.measure_range();
+        PartsInfo {
+            parts: self.cores.len(),
+            slices: self.core,
+            overlap: self.overlap,
+            measured_on: [measured.start, measured.end],
+        }
     }
 }
 
@@ -148,7 +166,7 @@ pub fn plan(
     let n = shape.slices.div_ceil(core.max(1)).max(1);
     let core = shape.slices.div_ceil(n).div_ceil(block) * block;
     let cores = (0..shape.slices).step_by(core).map(|a| a..(a + core).min(shape.slices)).collect();
-    Ok(Some(Plan { core, overlap, cores, slices: shape.slices }))
+    Ok(Some(Plan { core, overlap, cores, slices: shape.slices, block }))
 }
 
 /// Locate the stack at `path` part by part as `plan` says. `progress` advances once for the
@@ -178,10 +196,9 @@ pub fn locate_in_parts_from(
         let slices = slices.clone();
         move |source| PartsError::Locate { path: path.to_path_buf(), slices: Some(slices), source }
     };
-    let block = block_y(path, settings, voxel)?;
     let mut locators: HashMap<usize, Locator> = HashMap::new();
     let hidden = ProgressBar::hidden();
-    let measured_on = plan.measure_range(block);
+    let measured_on = plan.measure_range();
     let volume = read_slices(measured_on.clone())?;
     let loc = locator_for(&mut locators, volume.grid(), settings).map_err(fail(&measured_on))?;
     let (measured, scan) = loc.measure(volume, &hidden).map_err(fail(&measured_on))?;
@@ -192,13 +209,8 @@ pub fn locate_in_parts_from(
     progress.inc(1);
     let (particles, reports) =
         parts_with(path, voxel, plan, settings, read_slices, &scan, &mut locators, progress)?;
-    let info = PartsInfo {
-        parts: plan.cores.len(),
-        slices: plan.core,
-        overlap: plan.overlap,
-        measured_on: [measured_on.start, measured_on.end],
-    };
-    let report = combined_report(settings.diameters, measured.report, &reports, &particles, &scan, info);
+    let report =
+        combined_report(settings.diameters, measured.report, &reports, &particles, &scan, plan.info());
     Ok(LocateResult { particles, report })
 }
 

@@ -16,10 +16,6 @@ pub(super) struct Split {
     pub(super) plan: Plan,
     dims: [usize; 3],
     voxel: VoxelSize,
-    /// How each cycle is split, for the summary (also when every cycle comes from the cache).
-    info: PartsInfo,
-    /// Working memory of the widest part (bytes).
-    bytes: f64,
 }
 
 /// A cycle's split (`None`: it is located whole), its crop, voxel and stack shape, from its headers
@@ -57,7 +53,7 @@ pub(super) fn split_of(p: &Pipeline, cycles: &[CyclePath]) -> Result<Option<Spli
         };
         let Some(plan) = plan else { return Ok(None) };
         let [rows, columns] = crop.page();
-        let widest = plan.cores.iter().map(|c| plan.read_range(c).len()).max().unwrap_or(0);
+        let widest = plan.widest();
         // A part is read as whole pages (the crop comes after): they must fit this machine's read
         // budget too, or every cycle would fail alike.
         let read_bytes = (widest * shape.rows * shape.columns) as f64 * p.read.bytes_per_voxel;
@@ -72,16 +68,7 @@ pub(super) fn split_of(p: &Pipeline, cycles: &[CyclePath]) -> Result<Option<Spli
                 ),
             });
         }
-        let block = crate::locate::coarse_block(&p.locate, voxel).map_or(1, |b| b[0]);
-        let measured = plan.measure_range(block);
-        let info = PartsInfo {
-            parts: plan.cores.len(),
-            slices: plan.core,
-            overlap: plan.overlap,
-            measured_on: [measured.start, measured.end],
-        };
-        let bytes = (widest * rows * columns) as f64 * LOCATE_BYTES_PER_VOXEL;
-        return Ok(Some(Split { plan, dims: [crop.slices(), rows, columns], voxel, info, bytes }));
+        return Ok(Some(Split { plan, dims: [crop.slices(), rows, columns], voxel }));
     }
     Ok(None)
 }
@@ -430,7 +417,7 @@ fn locate_stage_in_parts(
     let voxels = split.dims.iter().product::<usize>();
     let (mut located, mut bad) = (Vec::new(), Vec::new());
     // A cycle in parts may take long: the bar moves with its measurement and each part.
-    let steps = split.info.parts as u64 + 1;
+    let steps = split.plan.cores.len() as u64 + 1;
     bar.set_length(todo.len() as u64 * steps);
     for (n, job) in todo.iter().enumerate() {
         match locate_in_parts(job, p, split, dir, bar) {
@@ -454,8 +441,11 @@ fn locate_stage_in_parts(
         reused,
         bad,
         in_flight: 1,
-        bytes_per_cycle: split.bytes,
+        // The widest part's working memory, and how the cycles are split (also when every cycle
+        // comes from the cache).
+        bytes_per_cycle: (split.plan.widest() * split.dims[1] * split.dims[2]) as f64
+            * LOCATE_BYTES_PER_VOXEL,
         voxels_per_cycle: voxels,
-        parts: Some(split.info),
+        parts: Some(split.plan.info()),
     })
 }
