@@ -10,6 +10,7 @@
 use indicatif::ProgressBar;
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
+use rims::synth::series::ContinuumDrive;
 use rims::table::{ProfileRow, Profiles, Species};
 use rims::theory::fit::{FitParams, ModelChoice, NoiseModel, fit_profiles};
 use rims::theory::flux::Flux;
@@ -17,19 +18,6 @@ use rims::theory::solve::{Initial, SolveParams, Stepper};
 
 fn env(n: &str, d: f64) -> f64 {
     std::env::var(n).ok().and_then(|v| v.parse().ok()).unwrap_or(d)
-}
-
-fn reflect(mut v: f64, lo: f64, hi: f64) -> f64 {
-    for _ in 0..8 {
-        if v < lo {
-            v = 2.0 * lo - v
-        } else if v > hi {
-            v = 2.0 * hi - v
-        } else {
-            return v;
-        }
-    }
-    v.clamp(lo, hi)
 }
 
 #[test]
@@ -116,20 +104,12 @@ fn point_particles_under_the_continuum_drive() {
                 stepper.step();
                 snaps.push(stepper.phi().to_vec());
             }
-            let speed = |phi: &[f64], sp: Species, zeta: f64| {
-                let u = (zeta / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
-                let i = (u.floor() as usize).min(cells - 2);
-                let t = u - i as f64;
-                a * flux.dz(sp, sr, (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0))
-            };
+            // The generator's own drive step, on points instead of packed spheres.
+            let drive = ContinuumDrive { flux: &flux, sr, amplitude: a, h, cell_h, dt };
             for (sp, z) in zs.iter_mut() {
                 for k in 0..substeps {
                     let xi: f64 = StandardNormal.sample(&mut rng);
-                    let noise = sigma * xi;
-                    let v0 = speed(&snaps[k], *sp, *z);
-                    let pr = reflect(*z + v0 * dt + noise, 0.0, h);
-                    let v1 = speed(&snaps[k + 1], *sp, pr);
-                    *z = reflect(*z + 0.5 * (v0 + v1) * dt + noise, 0.0, h);
+                    *z = drive.step(&snaps[k], &snaps[k + 1], *sp, *z, sigma * xi);
                 }
             }
         }

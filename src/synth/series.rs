@@ -572,6 +572,40 @@ fn local_cycles(
 }
 
 /// [`Drive::Continuum`]: drift from the continuum solution, advanced in the solver's time steps.
+/// How the continuum drives a sphere at continuum height ζ ∈ [0, h] (mm) through one substep of
+/// `dt` cycles: at A times its species' flux speed at the φ of its height (cells of `cell_h` mm),
+/// plus its diffusive step, walls reflecting.
+pub struct ContinuumDrive<'a> {
+    pub flux: &'a Flux,
+    pub sr: f64,
+    /// A = h tan θ_max (mm).
+    pub amplitude: f64,
+    pub h: f64,
+    pub cell_h: f64,
+    pub dt: f64,
+}
+
+impl ContinuumDrive<'_> {
+    /// Speed (mm per cycle) of species `sp` at height `zeta` in the continuum `phi`.
+    pub fn speed(&self, phi: &[f64], sp: Species, zeta: f64) -> f64 {
+        let cells = phi.len();
+        let u = (zeta / self.cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
+        let i = (u.floor() as usize).min(cells - 2);
+        let t = u - i as f64;
+        let phi_here = (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0);
+        self.amplitude * self.flux.dz(sp, self.sr, phi_here)
+    }
+
+    /// ζ after one substep from the continuum `phi0` to `phi1`, with the diffusive step `noise`
+    /// (mm): Heun's predictor-corrector on the drift (weak order 2 for additive noise).
+    pub fn step(&self, phi0: &[f64], phi1: &[f64], sp: Species, zeta: f64, noise: f64) -> f64 {
+        let v0 = self.speed(phi0, sp, zeta);
+        let predicted = reflect(zeta + v0 * self.dt + noise, 0.0, self.h);
+        let v1 = self.speed(phi1, sp, predicted);
+        reflect(zeta + 0.5 * (v0 + v1) * self.dt + noise, 0.0, self.h)
+    }
+}
+
 fn continuum_cycles(
     scene: &SceneSettings,
     series: &SeriesSettings,
@@ -673,13 +707,7 @@ fn continuum_cycles(
             stepper.step();
             snaps.push(stepper.phi().to_vec());
         }
-        let speed = |phi: &[f64], sp: Species, zeta: f64| {
-            let u = (zeta / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
-            let i = (u.floor() as usize).min(cells - 2);
-            let t = u - i as f64;
-            let phi_here = (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0);
-            a * flux.dz(sp, sr, phi_here)
-        };
+        let drive = ContinuumDrive { flux, sr, amplitude: a, h, cell_h, dt };
         // One key per experiment and a stream per (cycle, sphere). (Until 2026-12-20 the key was
         // seed ^ (K + cycle): the experiments of seeds s and s' drew the same steps in cycles c and
         // s ^ s' ^ c, so seeds of one block of 64 summed nearly the same steps per sphere and their
@@ -713,11 +741,7 @@ fn continuum_cycles(
             let map = WallMap::new(h, s.radius, layer);
             let mut zeta = map.to_zeta(s.center[2]);
             for (k, &noise) in steps.iter().enumerate() {
-                // Heun's predictor-corrector on the drift (weak order 2 for additive noise).
-                let v0 = speed(&snaps[k], s.species, zeta);
-                let predicted = reflect(zeta + v0 * dt + noise, 0.0, h);
-                let v1 = speed(&snaps[k + 1], s.species, predicted);
-                zeta = reflect(zeta + 0.5 * (v0 + v1) * dt + noise, 0.0, h);
+                zeta = drive.step(&snaps[k], &snaps[k + 1], s.species, zeta, noise);
             }
             s.center[2] = map.to_z(zeta);
         });
