@@ -103,18 +103,22 @@ fn fit_scene(seed: u64) -> SceneSettings {
     }
 }
 
-/// Known kinematics: S_r = 0.05, S_r/D_r = 10, θ_max = 30° (A = 23.1 mm), 61 cycles.
-fn fit_series(kappa: f64) -> SeriesSettings {
-    let (sr, dr) = (0.05, 0.005);
-    let a = 40.0 * 30f64.to_radians().tan();
+/// Known kinematics on top of `base`: the cubic flux for κ > 0 (else the quadratic), S_r, θ_max =
+/// 30°, and D_r through the RMS step for A = `a` mm.
+fn kinematics(kappa: f64, sr: f64, dr: f64, a: f64, base: SeriesSettings) -> SeriesSettings {
     SeriesSettings {
         flux: if kappa > 0.0 { FluxKind::Cubic } else { FluxKind::Quadratic },
         kappa,
         sr,
         theta_max_deg: 30.0,
         rms_step: (6.0 * dr * a * a).sqrt(),
-        ..SeriesSettings::new(61)
+        ..base
     }
+}
+
+/// Known kinematics: S_r = 0.05, S_r/D_r = 10, θ_max = 30° (A = 23.1 mm), 61 cycles.
+fn fit_series(kappa: f64) -> SeriesSettings {
+    kinematics(kappa, 0.05, 0.005, 40.0 * 30f64.to_radians().tan(), SeriesSettings::new(61))
 }
 
 /// Render and locate every `k`-th cycle (frame = cycle).
@@ -341,14 +345,8 @@ fn pe_kappa_recovery_grid() {
                 let bx = sc.packing.box_mm;
                 let a = bx.lz() * 30f64.to_radians().tan();
                 let dr = sr / pe;
-                let series = SeriesSettings {
-                    flux: if kappa > 0.0 { FluxKind::Cubic } else { FluxKind::Quadratic },
-                    kappa,
-                    sr,
-                    theta_max_deg: 30.0,
-                    rms_step: (6.0 * dr * a * a).sqrt(),
-                    ..SeriesSettings::for_diameter(61, sc.packing.d_small)
-                };
+                let series =
+                    kinematics(kappa, sr, dr, a, SeriesSettings::for_diameter(61, sc.packing.d_small));
                 let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
                 let followed = exp.followed().map_or(f64::NAN, |f| f.ratio());
                 let table = profiles(&every(&exp.truth(), 4), bx, 1.0);
@@ -713,14 +711,13 @@ fn departure_from_the_continuum() {
     let k = env("E2E_EVERY", 4.0) as u32;
     let bin = env("E2E_BIN", 1.0);
     let m = env("E2E_MARGIN", 6.0);
-    let series = SeriesSettings {
-        flux: if kappa > 0.0 { FluxKind::Cubic } else { FluxKind::Quadratic },
+    let series = kinematics(
         kappa,
         sr,
-        theta_max_deg: 30.0,
-        rms_step: (6.0 * dr * a * a).sqrt(),
-        ..SeriesSettings::for_diameter(env("E2E_CYCLES", 61.0) as u32, sc.packing.d_small)
-    };
+        dr,
+        a,
+        SeriesSettings::for_diameter(env("E2E_CYCLES", 61.0) as u32, sc.packing.d_small),
+    );
     let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
     eprintln!(
         "packing: {:?}\nrelaxation: worst overlap after a cycle {:.4} mm (tolerance {:.4}), {} of {} cycles above it; warnings: {:?}",
