@@ -197,6 +197,33 @@ input = { folder = "no_such_scans" }
     let _ = fs::remove_dir_all(&dir);
 }
 
+/// The demo campaign's kinematics at truth level, for the ignored tests below: the box, voxels,
+/// fit and cross-experiment settings, and the experiment their cases vary.
+fn campaign_kinematics() -> (
+    rims::geometry::BoxMm,
+    rims::geometry::VoxelSize,
+    rims::theory::fit::FitParams,
+    rims::campaign::CrossParams,
+    rims::synth::demo::DemoParams,
+) {
+    use rims::synth::demo::DemoParams;
+    let base = DemoParams {
+        rms_step: 0.5,
+        fraction: Some(0.45),
+        sr: 0.06,
+        flux: rims::theory::FluxKind::Cubic,
+        kappa: 0.6,
+        ..DemoParams::default()
+    };
+    (
+        rims::geometry::BoxMm::new(20.0, 20.0, 24.0).unwrap(),
+        rims::geometry::VoxelSize::isotropic(0.3).unwrap(),
+        rims::theory::fit::FitParams { theta_max: 30.0, ..rims::theory::fit::FitParams::default() },
+        rims::campaign::CrossParams::default(),
+        base,
+    )
+}
+
 /// The reported t_s errors against the spread of t_s over seeds, at truth level (the true
 /// trajectories of the demo campaign's kinematics, no rendering): a bootstrap over tracks for a
 /// mixture, the first-passage scatter for a single intruder. Ignored (about 3 min):
@@ -205,24 +232,11 @@ input = { folder = "no_such_scans" }
 #[ignore]
 fn segregation_time_errors_match_the_spread_over_seeds() {
     use rims::campaign::cross::measure_time;
-    use rims::geometry::{BoxMm, VoxelSize};
     use rims::synth::demo::DemoParams;
     use rims::synth::series::make_series;
     use rims::theory::FluxKind;
-    use rims::theory::fit::FitParams;
     let seeds: u64 = std::env::var("SEEDS").ok().and_then(|s| s.parse().ok()).unwrap_or(12);
-    let bx = BoxMm::new(20.0, 20.0, 24.0).unwrap();
-    let voxel = VoxelSize::isotropic(0.3).unwrap();
-    let fit = FitParams { theta_max: 30.0, ..FitParams::default() };
-    let cross = rims::campaign::CrossParams::default();
-    let base = DemoParams {
-        rms_step: 0.5,
-        fraction: Some(0.45),
-        sr: 0.06,
-        flux: FluxKind::Cubic,
-        kappa: 0.6,
-        ..DemoParams::default()
-    };
+    let (bx, voxel, fit, cross, base) = campaign_kinematics();
     let cases = [
         ("Φ = 25 %", DemoParams { phi: 0.25, cycles: 48, ..base.clone() }),
         ("Φ = 50 %", DemoParams { phi: 0.5, cycles: 56, ..base.clone() }),
@@ -344,25 +358,12 @@ fn a_lone_small_sphere_is_located_in_every_cycle() {
 #[ignore]
 fn segregation_time_at_centre_and_continuum_heights() {
     use rims::campaign::cross::measure_time;
-    use rims::geometry::{BoxMm, VoxelSize};
     use rims::synth::demo::DemoParams;
     use rims::synth::series::make_series;
     use rims::table::Positions;
     use rims::theory::FluxKind;
-    use rims::theory::fit::FitParams;
     let seeds: u64 = std::env::var("SEEDS").ok().and_then(|s| s.parse().ok()).unwrap_or(4);
-    let bx = BoxMm::new(20.0, 20.0, 24.0).unwrap();
-    let voxel = VoxelSize::isotropic(0.3).unwrap();
-    let fit = FitParams { theta_max: 30.0, ..FitParams::default() };
-    let cross = rims::campaign::CrossParams::default();
-    let base = DemoParams {
-        rms_step: 0.5,
-        fraction: Some(0.45),
-        sr: 0.06,
-        flux: FluxKind::Cubic,
-        kappa: 0.6,
-        ..DemoParams::default()
-    };
+    let (bx, voxel, fit, cross, base) = campaign_kinematics();
     for (name, d) in [
         ("Φ = 25 %", DemoParams { phi: 0.25, cycles: 48, ..base.clone() }),
         ("Φ = 50 %", DemoParams { phi: 0.5, cycles: 56, ..base.clone() }),
