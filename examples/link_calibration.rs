@@ -168,22 +168,20 @@ fn main() {
             "  small spheres: true steps RMS {rms:.3?} mm; within d/2 of their last position, next cycle: {real:.3} \
              (own {own:.3}); true steps resampled independently: {indep:.3}"
         );
-        for (b, x) in bin.iter().enumerate() {
-            println!(
-                "  p in [{:.2}, {:.2}): {} links, {} wrong, {:.1} expected",
-                bins[b],
-                bins[b + 1],
-                x.0,
-                x.1,
-                x.2
-            );
-            total[b].0 += x.0;
-            total[b].1 += x.1;
-            total[b].2 += x.2;
+        print_bins(&bins, &bin);
+        for (t, x) in total.iter_mut().zip(&bin) {
+            t.0 += x.0;
+            t.1 += x.1;
+            t.2 += x.2;
         }
     }
     println!("all:");
-    for (b, x) in total.iter().enumerate() {
+    print_bins(&bins, &total);
+}
+
+/// One line per probability bin: its links, how many are wrong, and how many were expected.
+fn print_bins(bins: &[f64], rows: &[(usize, usize, f64)]) {
+    for (b, x) in rows.iter().enumerate() {
         println!(
             "  p in [{:.2}, {:.2}): {} links, {} wrong, {:.1} expected",
             bins[b],
