@@ -436,6 +436,28 @@ fn learned_defaults_come_within_a_fifth_of_a_point_of_the_best_possible() {
     assert_eq!((l.memory, l.drift), (0, false));
 }
 
+/// The same case linked with a search radius the user gave, tighter (1.2 mm) or wider (2.4 mm) than
+/// the learned (RMS steps of 1.39 mm): the expected wrong links are calibrated for linking with
+/// that radius. (Calibrated with the learned radius, as before 2026-12-20, the estimate was 0.56–0.67×
+/// the actual at 1.2 mm and 1.25–1.36× at 2.4 mm on seeds 30–37; with the user's, 0.89–1.18×.)
+#[test]
+fn expected_wrong_links_are_calibrated_for_the_users_radius() {
+    let s = series(SeriesSpec { frames: 8, rms_step: 0.8 * 3f64.sqrt(), seed: 21, ..Default::default() });
+    for radius in [1.2, 2.4] {
+        let linked = run(&s.detections, LinkParams { search_radius: Some(radius), ..Default::default() });
+        let sc = score(&linked.tracks, &s.truth);
+        let (e, wrong) = (linked.stats.expected_wrong, sc.false_links as f64);
+        eprintln!(
+            "radius {radius} mm: expected wrong {e:.1}, actual {wrong:.0} of {} links",
+            linked.stats.links
+        );
+        assert!(
+            wrong > 100.0 && (e / wrong - 1.0).abs() < 0.22,
+            "radius {radius}: expected {e}, actual {wrong}"
+        );
+    }
+}
+
 /// Steps from a scale mixture (10 % three times wider, as segregation and relaxation moves are):
 /// the pilot sees the tail, prices the cost gaps with a fitted mixture, and the expected number of
 /// wrong links comes within a factor two of the actual (Gaussian pricing of the core alone put it

@@ -309,8 +309,10 @@ fn near_count(pred: &[[f64; 3]], b: &[[f64; 3]], r2: f64, w: [f64; 3]) -> f64 {
 /// moved by steps of the learned shape scaled by a factor, and the factor chosen where that count
 /// matches the measured one (others' steps independent: the distinct part of the van Hove function
 /// as the packing convolved with the step). At that factor the simulated cycles are linked with
-/// the learned settings, their wrong links counted, and the cost-gap estimate of them compared.
-fn calibrate(m: &mut SpeciesModel, pairs: &[(&[[f64; 3]], &[[f64; 3]])], d: f64) {
+/// the settings the series will be linked with (`params`: the user's radius, method and component
+/// limit where given, else the learned), their wrong links counted, and the cost-gap estimate of
+/// them compared.
+fn calibrate(m: &mut SpeciesModel, pairs: &[(&[[f64; 3]], &[[f64; 3]])], d: f64, params: &super::LinkParams) {
     use rand::{RngExt, SeedableRng};
     use rand_distr::StandardNormal;
     m.step_scale = 0.0;
@@ -381,12 +383,12 @@ fn calibrate(m: &mut SpeciesModel, pairs: &[(&[[f64; 3]], &[[f64; 3]])], d: f64)
         }
     }
     let k = (0.5 * (lo + hi)).exp();
-    let params = super::LinkParams::default();
+    let radius = params.search_radius.unwrap_or(m.radius);
     let (mut links, mut wrong, mut est) = (0usize, 0usize, 0.0);
     for (a, dr) in firsts.iter().zip(&draws) {
         let b = moved(m, a, dr, k);
-        let step = Step { pred: a.to_vec(), dt: vec![1; a.len()], dets: &b, r2: m.radius * m.radius, w };
-        let out = step.run(&params, Some(m), true);
+        let step = Step { pred: a.to_vec(), dt: vec![1; a.len()], dets: &b, r2: radius * radius, w };
+        let out = step.run(params, Some(m), true);
         links += out.links.len();
         wrong += out.links.iter().filter(|l| l.0 != l.1).count();
         est += out.expected_wrong;
@@ -407,8 +409,10 @@ fn pair_links(a: &[[f64; 3]], b: &[[f64; 3]], r2: f64, w: [f64; 3]) -> Vec<(usiz
 }
 
 /// Learn the motion model from `frames` (frame number, rows), for the species' median diameters
-/// `diameter`, covering steps with probability `coverage`.
-pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -> Learned {
+/// `diameter`, covering steps with probability `params.coverage`; the expected wrong links are
+/// calibrated for linking with `params` (its method, component limit and any search radius given).
+pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], params: &super::LinkParams) -> Learned {
+    let coverage = params.coverage;
     let numbers: Vec<u32> = frames.iter().map(|f| f.0).collect();
     let (starts, triplets) = pilot_starts(&numbers);
     // Whole cycles without detections (gaps in the frame numbers) are misses too.
@@ -523,7 +527,7 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], coverage: f64) -
                 .flat_map(|&i| (0..(if triplets { 2 } else { 1 })).map(move |k| i + k))
                 .map(|i| (per[sp][i].as_slice(), per[sp][i + 1].as_slice()))
                 .collect();
-            calibrate(m, &pairs, d);
+            calibrate(m, &pairs, d, params);
         }
         // Gaps: a detection whose pilot link to the next cycle broke, found again (unlinked) two
         // cycles on within the radius — a missed detection.

@@ -714,7 +714,7 @@ pub fn link(positions: &Positions, settings: &LinkSettings, bar: &ProgressBar) -
         let d = positions.rows.iter().filter(|p| p.species == sp).map(|p| p.diameter).collect();
         median(d).unwrap_or(1.0)
     });
-    let learned = s.learn.then(|| learn::learn(&frames, diameter, s.coverage));
+    let learned = s.learn.then(|| learn::learn(&frames, diameter, s));
     let model = |sp: usize| learned.as_ref().and_then(|l| l.species[sp]);
     let learned_all = learned.as_ref();
     let use_drift = s.drift.unwrap_or(learned.as_ref().is_some_and(|l| l.drift));

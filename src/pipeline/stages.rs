@@ -73,7 +73,10 @@ pub fn render_demo(
         outputs.push(truth);
         Ok((outputs, ()))
     })?;
-    let said = std::fs::read_to_string(dir.join(WARNINGS)).unwrap_or_default();
+    // The stage's outputs were checked present; a warnings file that cannot be read is an error,
+    // not a run reported as free of warnings.
+    let said = dir.join(WARNINGS);
+    let said = std::fs::read_to_string(&said).map_err(|source| PipelineError::Read { path: said, source })?;
     Ok((run, scans, said.lines().map(str::to_owned).collect()))
 }
 
