@@ -63,8 +63,39 @@ fn laser_sheet_and_optics_blur_are_measured_and_do_not_bias() {
     let psf = o.result.report.fitted_psf;
     assert!((psf[1] - 0.3).abs() < 0.03, "sheet σ fitted {} for 0.3 mm", psf[1]);
     assert!((psf[0] - 0.1).abs() < 0.03, "in-plane σ fitted {} for 0.1 mm", psf[0]);
-    // Nothing to flatten or destreak on this scan: auto leaves both off.
+    // Nothing to flatten or destreak on this scan: auto leaves both off, and the lines' light
+    // measured against the model shows no stripes.
     assert!(!o.result.report.preprocess.flattened && !o.result.report.preprocess.destreaked);
+    let st = o.result.report.stripes.expect("stripes measured");
+    assert!(!st.divided && st.spread < 0.005, "{st:?}");
+}
+
+/// Stripes along the beam (3 % per line, constant along x) are measured against the fitted model
+/// once the spheres are placed, divided out, and the spheres settle again: their light is found
+/// within a fifth and the centres are closer to the truth than with the stripes left in.
+#[test]
+fn stripes_along_the_beam_are_measured_against_the_model() {
+    let scene = RefScene { psf: [0.1, 0.3, 0.1], streaks: 0.03, noise: 0.04, seed: 13, ..RefScene::small() };
+    let o = locate(&scene, LocateSettings::default()).unwrap();
+    let st = o.result.report.stripes.expect("stripes measured");
+    assert!(st.divided && (st.spread - 0.03).abs() < 0.006, "{st:?}");
+    let off = locate(
+        &scene,
+        LocateSettings {
+            preprocess: rims::preprocess::PreprocessSettings {
+                destreak: rims::preprocess::Toggle::Off,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(off.result.report.stripes.is_none());
+    for ((f1, rmse, _), (_, rmse_off, _)) in score(&o, 0.2).into_iter().zip(score(&off, 0.2)) {
+        eprintln!("{st:?}: 3D RMSE {rmse:.4} voxel divided out, {rmse_off:.4} left in");
+        assert_eq!(f1, 1.0);
+        assert!(rmse < rmse_off, "3D RMSE {rmse} voxel with the stripes divided out, {rmse_off} without");
+    }
 }
 
 #[test]

@@ -9,6 +9,7 @@ use rims::geometry::VoxelSize;
 use rims::io::stack::{BitDepth, ReadOptions, read_stack_slices, stack_shape, write_tiff};
 use rims::locate::parts::{self, Plan};
 use rims::locate::{LocateSettings, Locator};
+use rims::preprocess::{PreprocessSettings, Toggle};
 use rims::score::detect::score_detections;
 use rims::table::{Particle, Positions, Species};
 use rims::volume::Volume;
@@ -74,15 +75,25 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     // another path within the refinement's convergence tolerance (3·10⁻³ voxel).
     // Both splits measure the model on all 90 slices (a part with its overlaps spans them), so the
     // model and the whole scan located with it serve both.
-    let mut held = None;
-    for (slices, parts, within) in [(23, 4, 1e-6), (10, 9, 3e-3 * voxel.dx())] {
-        let settings =
-            LocateSettings { diameters: [2.0, 4.0], part_slices: Some(slices), ..LocateSettings::default() };
+    // The scene has stripes along the beam (2 % per line), divided out against the model
+    // (`locate::streaks`): a part's lines near its cut faces miss the spheres beyond them, and what
+    // that does fades over the overlap to 3·10⁻⁵ mm at 4 large diameters (1·10⁻⁶ with 5); without
+    // the stripes divided out the 4 parts agree to 1·10⁻⁶ mm.
+    let mut held = HashMap::new();
+    for (slices, parts, within, destreak) in
+        [(23, 4, 1e-6, Toggle::Off), (23, 4, 1e-4, Toggle::Auto), (10, 9, 3e-3 * voxel.dx(), Toggle::Auto)]
+    {
+        let settings = LocateSettings {
+            diameters: [2.0, 4.0],
+            part_slices: Some(slices),
+            preprocess: PreprocessSettings { destreak, ..Default::default() },
+            ..LocateSettings::default()
+        };
         let plan: Plan =
             parts::plan(&path, &shape, voxel, &settings, &read).unwrap().expect("parts asked for");
         assert_eq!(plan.cores.len(), parts);
         assert_eq!(plan.measure_range(), 0..90);
-        let (scan, one) = &*held.get_or_insert_with(|| {
+        let (scan, one) = &*held.entry(destreak as u8).or_insert_with(|| {
             let whole = || Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
             let loc = Locator::new(whole().grid(), settings).unwrap();
             let (_, scan) = loc.measure(whole(), &hidden).unwrap();
@@ -95,7 +106,7 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
                 .unwrap();
         let (diff, paired) = largest_difference(&one.particles, &split);
         eprintln!(
-            "{parts} parts: {} whole, {} in parts; largest difference {diff:.3e} mm",
+            "{parts} parts, destreak {destreak}: {} whole, {} in parts; largest difference {diff:.3e} mm",
             one.particles.len(),
             split.len()
         );

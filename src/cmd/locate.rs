@@ -183,7 +183,7 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
         let r = &result.report;
         bar.suspend(|| {
             g.say(format!(
-                "frame {frame}: {} particles{}; {} small + {} large spheres ({} from the residual; {} ghosts and {} duplicates dropped); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}{}",
+                "frame {frame}: {} particles{}; {} small + {} large spheres ({} from the residual; {} ghosts and {} duplicates dropped); mean d = {:.3}, {:.3} mm (spread {:.1} %, {:.1} %); PSF σ x, y, z = {:.3}, {:.3}, {:.3} mm; light across x {:.2}× (fitted); RMS residual {:.3} of contrast; CNR {:.1}{}{}{}{}",
                 r.preprocess.polarity.name(),
                 match r.preprocess.polarity_fit {
                     [d, b] if d.is_finite() && b.is_finite() => format!(" (candidates leave {:.0} % of the variance unexplained as dark, {:.0} % as bright)", 100.0 * d, 100.0 * b),
@@ -213,6 +213,14 @@ pub fn run(args: LocateArgs, g: &Global) -> Result<()> {
                     format!("; stripes removed ({:.1} % line to line)", 100.0 * r.preprocess.streak_spread)
                 } else {
                     String::new()
+                },
+                match r.stripes {
+                    Some(st) if st.divided => format!(
+                        "; stripes along the beam measured against the model and divided out ({:.1} % line to line beyond the noise of {:.1} % per line)",
+                        100.0 * st.spread,
+                        100.0 * st.noise
+                    ),
+                    _ => String::new(),
                 },
                 match r.parts {
                     Some(p) => format!(

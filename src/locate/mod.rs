@@ -17,10 +17,11 @@ pub mod chi2;
 pub mod fft;
 pub mod parts;
 pub mod refine;
+pub mod streaks;
 
 use crate::geometry::Grid;
 use crate::linalg::quantile;
-use crate::preprocess::{self, Polarity, PreprocessError, PreprocessReport, PreprocessSettings};
+use crate::preprocess::{self, Polarity, PreprocessError, PreprocessReport, PreprocessSettings, Toggle};
 use crate::settings::{self, Invalid};
 use crate::table::{Particle, Species};
 use crate::volume::Volume;
@@ -244,6 +245,9 @@ pub struct LocateReport {
     pub timings: Vec<(&'static str, f64)>,
     /// How a scan too big for memory was split (`None`: located whole).
     pub parts: Option<parts::PartsInfo>,
+    /// Stripes along the beam measured against the fitted model (`None`: not measured, with
+    /// `destreak` off or no sphere found).
+    pub stripes: Option<streaks::StripeSummary>,
 }
 
 impl LocateReport {
@@ -261,6 +265,7 @@ impl LocateReport {
             "light_ratio_across_x": self.light_ratio,
             "flattened": self.preprocess.flattened,
             "destreaked": self.preprocess.destreaked,
+            "stripes": self.stripes,
             "rms_residual": self.refine.rms_residual,
             "dropped_ghosts_duplicates": self.dropped,
             "cnr": self.preprocess.cnr,
@@ -285,6 +290,9 @@ pub struct ScanModel {
     /// Largest departure of a sphere's radius from its species' mean (relative) before it counts
     /// as swollen over two spheres.
     pub swelling: [f64; 2],
+    /// The scan has stripes along the beam ([`streaks`]): every part divides out its lines' own,
+    /// shrunk with these statistics.
+    pub stripes: Option<streaks::StripeStats>,
 }
 
 /// The located spheres of one stack (frame 0; the caller sets frames) and the report.
@@ -620,15 +628,39 @@ impl Locator {
         // two spheres merged by the sheet and next to spheres not yet found: measured again on the
         // completed set, with every sphere settling in it.
         let mut sigma2 = sigma2;
-        if refine_settings.fit_model && (from_residual > 0 || swollen > 0 || !removed.is_empty()) {
+        // Stripes along the beam, measured against the model now that the spheres are in place
+        // (what the packing does to a line is then known); a scan located in parts divides them
+        // out where the part the model was measured on found them.
+        let mut stripes = None;
+        let mut stats = None;
+        if self.settings.preprocess.destreak != Toggle::Off && !spheres.is_empty() {
+            let held = given.and_then(|g| g.stripes);
+            let fit = streaks::measure(&img, &self.grid, &spheres, &model, held);
+            let divide = given.map_or(fit.present(), |g| g.stripes.is_some());
+            if divide {
+                streaks::divide_out(&mut img, &model, &fit);
+            }
+            stripes = Some(fit.summary(divide));
+            stats = divide.then_some(fit.stats);
+        }
+        let destriped = stripes.is_some_and(|s| s.divided);
+        if refine_settings.fit_model && (from_residual > 0 || swollen > 0 || !removed.is_empty() || destriped)
+        {
             let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
             rep.steps.extend(steps.steps);
             rep.rms_residual = steps.rms_residual;
             sigma2 = steps.sigma2;
+        } else if destriped {
+            spheres.iter_mut().for_each(|s| s.settled = false);
+            let settle = RefineSettings { fit_model: false, ..refine_settings };
+            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle);
+            rep.steps.extend(steps.steps);
+            rep.rms_residual = steps.rms_residual;
         }
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
         report.dropped = dropped;
         report.first_pass = first_pass;
+        report.stripes = stripes;
         clock.lap("prune");
         report.timings = clock.laps;
         let particles = spheres
@@ -644,7 +676,15 @@ impl Locator {
             })
             .collect();
         progress.inc(1);
-        let scan = ScanModel { correction, preprocess: report.preprocess, flip, model, sigma2, swelling };
+        let scan = ScanModel {
+            correction,
+            preprocess: report.preprocess,
+            flip,
+            model,
+            sigma2,
+            swelling,
+            stripes: stats,
+        };
         Ok((LocateResult { particles, report }, scan))
     }
 
@@ -880,6 +920,7 @@ impl Locator {
             first_pass: 0,
             timings: Vec::new(),
             parts: None,
+            stripes: None,
         }
     }
 }
