@@ -10,7 +10,7 @@ use rims::synth::series::{Experiment, SeriesSettings, make_series};
 use rims::synth::{Effects, PackSettings, SceneSettings};
 use rims::table::{Particle, Positions, Profiles};
 use rims::theory::FluxKind;
-use rims::theory::fit::{FitParams, FitReport, ModelChoice, NoiseModel, fit_profiles};
+use rims::theory::fit::{ErrorBars, FitParams, FitReport, ModelChoice, NoiseModel, fit_profiles};
 
 fn env(name: &str, default: f64) -> f64 {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
@@ -43,7 +43,8 @@ fn profiles(positions: &Positions, bx: BoxMm, bin: f64) -> Profiles {
 }
 
 fn fit(table: &Profiles, h: f64) -> FitReport {
-    fit_margin(table, h, env("E2E_MARGIN", 0.0))
+    let l = env("E2E_L", 40.0);
+    fit_margin(table, h, l * l, env("E2E_MARGIN", 0.0))
 }
 
 fn every(t: &Positions, k: u32) -> Positions {
@@ -137,6 +138,15 @@ fn locate_every(exp: &Experiment, sc: &SceneSettings, k: usize) -> Positions {
     Positions::new(rows)
 }
 
+/// The error bars of the fits: `E2E_ERRORS=sandwich` for the residuals' alone, else the parametric
+/// bootstrap of the dynamics (`E2E_REPLICATES`, default the library's).
+fn error_bars() -> ErrorBars {
+    match std::env::var("E2E_ERRORS").as_deref() {
+        Ok("sandwich") => ErrorBars::Sandwich,
+        _ => ErrorBars::Bootstrap,
+    }
+}
+
 /// The noise model of the fits: `E2E_NOISE=constant` for ordinary least squares, else counts.
 fn noise() -> NoiseModel {
     match std::env::var("E2E_NOISE").as_deref() {
@@ -145,10 +155,20 @@ fn noise() -> NoiseModel {
     }
 }
 
-fn fit_margin(table: &Profiles, h: f64, margin: f64) -> FitReport {
-    let mut p =
-        FitParams::new(ModelChoice::Auto).for_diameters([env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0)]);
+/// Fit with `fit.model = auto` (or `model`) over the cross-section `area` (mm²) and the wall margin `margin`.
+fn fit_margin(table: &Profiles, h: f64, area: f64, margin: f64) -> FitReport {
+    fit_model(table, h, area, margin, ModelChoice::Auto)
+}
+
+fn fit_model(table: &Profiles, h: f64, area: f64, margin: f64, model: ModelChoice) -> FitReport {
+    let mut p = FitParams::new(model)
+        .for_diameters([env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0)])
+        .for_cross_section(area);
     p.noise = noise();
+    p.error_bars = error_bars();
+    if let Ok(r) = std::env::var("E2E_REPLICATES") {
+        p.bootstrap_replicates = r.parse().unwrap();
+    }
     p.wall_margin = Some(margin);
     p.theta_max = 30.0;
     p.fill_height = Some(h);
@@ -169,8 +189,8 @@ fn end_to_end(kappa: f64) -> (FitReport, FitReport) {
     let located = locate_every(&exp, &sc, 5);
     let t2 = std::time::Instant::now();
     let margin = 1.5 * sc.packing.d_large;
-    let measured = fit_margin(&profiles(&located, bx, 1.0), bx.lz(), margin);
-    let truth = fit_margin(&profiles(&every(&exp.truth(), 5), bx, 1.0), bx.lz(), margin);
+    let measured = fit_margin(&profiles(&located, bx, 1.0), bx.lz(), bx.lx() * bx.ly(), margin);
+    let truth = fit_margin(&profiles(&every(&exp.truth(), 5), bx, 1.0), bx.lz(), bx.lx() * bx.ly(), margin);
     eprintln!(
         "κ = {kappa}: {} spheres, series {:.1} s, render + locate {} frames {:.1} s, fits {:.1} s\nlocated:\n{}\ntruth:\n{}",
         exp.cycles[0].len(),
@@ -284,21 +304,40 @@ fn seed_spread_of_the_truth_level_fit() {
 #[ignore]
 fn error_bars_cover_the_imposed_values() {
     let seeds = env("E2E_SEEDS", 20.0) as u64;
+    let first = env("E2E_FIRST_SEED", 1.0) as u64;
     let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
-    // [slab profiles at z, the same at ζ] × [S_r, D_r]: seeds whose 2σ interval holds the truth.
+    // [slab profiles at z, the same at ζ] × [S_r, D_r]: seeds whose 2σ interval holds the truth,
+    // and per seed (relative error, relative σ, relative σ of the sandwich alone).
     let mut inside = [[0usize; 2]; 2];
-    for seed in 1..=seeds {
+    let mut errs: [[Vec<(f64, f64, f64)>; 2]; 2] = Default::default();
+    let mut fit_time = 0.0;
+    for seed in first..first + seeds {
         let (exp, bx) = quadratic_series(seed, sr, dr);
         let tables = [profiles(&every(&exp.truth(), 4), bx, 1.0), sphere_profiles(&exp, 4, 1.0, true, true)];
         for (which, (table, count)) in tables.iter().zip(&mut inside).enumerate() {
-            let r = fit_margin(table, bx.lz(), 6.0);
+            let t0 = std::time::Instant::now();
+            // The quadratic alone: it is the model of the truth, and `auto` fits it alike.
+            let r = fit_model(table, bx.lz(), bx.lx() * bx.ly(), 6.0, ModelChoice::Quadratic);
+            fit_time += t0.elapsed().as_secs_f64();
             let q = &r.fits[0];
             let (s_ok, d_ok) =
                 ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);
             count[0] += usize::from(s_ok);
             count[1] += usize::from(d_ok);
+            let boot = q.errors.bootstrap;
+            let sandwich = |rel: Option<f64>, own: f64| rel.unwrap_or(own);
+            errs[which][0].push((
+                rel(q.sr.value, sr),
+                q.sr.sigma / sr,
+                sandwich(boot.map(|b| b.sr_rel_sigma_sandwich * q.sr.value / sr), q.sr.sigma / sr),
+            ));
+            errs[which][1].push((
+                rel(q.dr.value, dr),
+                q.dr.sigma / dr,
+                sandwich(boot.map(|b| b.dr_rel_sigma_sandwich * q.dr.value / dr), q.dr.sigma / dr),
+            ));
             eprintln!(
-                "seed {seed} {}: S_r {:.5} ± {:.5} ({:+.1} %, {}) D_r {:.6} ± {:.6} ({:+.1} %, {})",
+                "seed {seed} {}: S_r {:.5} ± {:.5} ({:+.2} %, {}) D_r {:.6} ± {:.6} ({:+.1} %, {}){}",
                 ["z", "ζ"][which],
                 q.sr.value,
                 q.sr.sigma,
@@ -307,19 +346,43 @@ fn error_bars_cover_the_imposed_values() {
                 q.dr.value,
                 q.dr.sigma,
                 100.0 * rel(q.dr.value, dr),
-                if d_ok { "in" } else { "out" }
+                if d_ok { "in" } else { "out" },
+                boot.map_or(String::new(), |b| format!(
+                    " | bootstrap S_r ±{:.2} % (sandwich ±{:.2} %) shift {:+.2} %, D_r ±{:.1} % (±{:.1} %) shift {:+.1} %",
+                    100.0 * b.sr_rel_sigma_replicates,
+                    100.0 * b.sr_rel_sigma_sandwich,
+                    100.0 * b.sr_rel_shift,
+                    100.0 * b.dr_rel_sigma_replicates,
+                    100.0 * b.dr_rel_sigma_sandwich,
+                    100.0 * b.dr_rel_shift
+                ))
             );
         }
     }
     let cover = |n: usize| n as f64 / seeds as f64;
+    let ms = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0).max(1.0)).sqrt())
+    };
     for (which, c) in inside.iter().enumerate() {
-        eprintln!(
-            "2σ coverage over {seeds} seeds, profiles at {}: S_r {:.0} %, D_r {:.0} %",
-            ["z (slab)", "ζ (continuum heights)"][which],
-            100.0 * cover(c[0]),
-            100.0 * cover(c[1])
-        );
+        let mut line = format!("profiles at {}:", ["z (slab)", "ζ (continuum heights)"][which]);
+        for (p, name) in ["S_r", "D_r"].iter().enumerate() {
+            let e = &errs[which][p];
+            let (m, sd) = ms(&e.iter().map(|x| x.0).collect::<Vec<_>>());
+            let (sig, _) = ms(&e.iter().map(|x| x.1).collect::<Vec<_>>());
+            let (sand, _) = ms(&e.iter().map(|x| x.2).collect::<Vec<_>>());
+            line += &format!(
+                " {name} {:+.2} % ± {:.2} % (sd), mean σ {:.2} % (sandwich {:.2} %), 2σ coverage {:.0} %;",
+                100.0 * m,
+                100.0 * sd,
+                100.0 * sig,
+                100.0 * sand,
+                100.0 * cover(c[p])
+            );
+        }
+        eprintln!("{seeds} seeds from {first}, {line}");
     }
+    eprintln!("fits: {:.1} s each (mean over {} fits)", fit_time / (2 * seeds) as f64, 2 * seeds);
     let (cs, cd) = (cover(inside[0][0]), cover(inside[0][1]));
     assert!((0.9..=0.98).contains(&cs) && (0.9..=0.98).contains(&cd), "coverage S_r {cs}, D_r {cd}");
 }
@@ -350,7 +413,7 @@ fn pe_kappa_recovery_grid() {
                 let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
                 let followed = exp.followed().map_or(f64::NAN, |f| f.ratio());
                 let table = profiles(&every(&exp.truth(), 4), bx, 1.0);
-                let r = fit_margin(&table, bx.lz(), 6.0);
+                let r = fit_margin(&table, bx.lz(), bx.lx() * bx.ly(), 6.0);
                 let b = r.best();
                 let (k, ks) = b.kappa.map_or((f64::NAN, f64::NAN), |k| (k.value, k.sigma));
                 println!(
@@ -636,7 +699,7 @@ fn error_bars_on_the_continuum_with_counting_noise() {
                 });
             }
         }
-        let r = fit_margin(&Profiles::new(rows), bx.lz(), 6.0);
+        let r = fit_margin(&Profiles::new(rows), bx.lz(), bx.lx() * bx.ly(), 6.0);
         let q = &r.fits[0];
         let (s_ok, d_ok) =
             ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);

@@ -20,6 +20,8 @@ use crate::geometry::{BoxMm, Grid};
 use crate::synth::tracks::{SeriesSpec, evolve};
 use crate::table::{Particle, Positions, Species};
 use crate::theory::flux::{Flux, FluxKind, Normalisation};
+pub use crate::theory::particles::ContinuumDrive;
+use crate::theory::particles::{centre_species_steps, reflect};
 use crate::theory::solve::{Initial, SolveParams, Stepper};
 use crate::volume::Volume;
 use indicatif::ProgressBar;
@@ -572,40 +574,6 @@ fn local_cycles(
 }
 
 /// [`Drive::Continuum`]: drift from the continuum solution, advanced in the solver's time steps.
-/// How the continuum drives a sphere at continuum height ζ ∈ [0, h] (mm) through one substep of
-/// `dt` cycles: at A times its species' flux speed at the φ of its height (cells of `cell_h` mm),
-/// plus its diffusive step, walls reflecting.
-pub struct ContinuumDrive<'a> {
-    pub flux: &'a Flux,
-    pub sr: f64,
-    /// A = h tan θ_max (mm).
-    pub amplitude: f64,
-    pub h: f64,
-    pub cell_h: f64,
-    pub dt: f64,
-}
-
-impl ContinuumDrive<'_> {
-    /// Speed (mm per cycle) of species `sp` at height `zeta` in the continuum `phi`.
-    pub fn speed(&self, phi: &[f64], sp: Species, zeta: f64) -> f64 {
-        let cells = phi.len();
-        let u = (zeta / self.cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
-        let i = (u.floor() as usize).min(cells - 2);
-        let t = u - i as f64;
-        let phi_here = (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0);
-        self.amplitude * self.flux.dz(sp, self.sr, phi_here)
-    }
-
-    /// ζ after one substep from the continuum `phi0` to `phi1`, with the diffusive step `noise`
-    /// (mm): Heun's predictor-corrector on the drift (weak order 2 for additive noise).
-    pub fn step(&self, phi0: &[f64], phi1: &[f64], sp: Species, zeta: f64, noise: f64) -> f64 {
-        let v0 = self.speed(phi0, sp, zeta);
-        let predicted = reflect(zeta + v0 * self.dt + noise, 0.0, self.h);
-        let v1 = self.speed(phi1, sp, predicted);
-        reflect(zeta + 0.5 * (v0 + v1) * self.dt + noise, 0.0, self.h)
-    }
-}
-
 fn continuum_cycles(
     scene: &SceneSettings,
     series: &SeriesSettings,
@@ -736,7 +704,8 @@ fn continuum_cycles(
                 steps
             })
             .collect();
-        centre_species_steps(&spheres, &mut vertical, substeps);
+        let species: Vec<Species> = spheres.iter().map(|s| s.species).collect();
+        centre_species_steps(&species, &mut vertical, substeps);
         spheres.par_iter_mut().zip(vertical.par_iter()).for_each(|(s, steps)| {
             let map = WallMap::new(h, s.radius, layer);
             let mut zeta = map.to_zeta(s.center[2]);
@@ -751,31 +720,6 @@ fn continuum_cycles(
         bar.inc(1);
     }
     Ok((cycles, relax_stats, Some(solution)))
-}
-
-/// Take each species' mean out of its spheres' vertical steps, substep by substep, and rescale by
-/// √(n/(n − 1)), which keeps each step's variance where the species' steps share one width (with
-/// heavy tails the centring moves an O(1/n) share of it from the wide steps to the others). It runs
-/// before the walls reflect the steps, so the species' realised mean step is near zero, not zero. Independent steps move each species' centre of
-/// mass by a random walk of its own (the 430 large spheres of the tests' 40 mm box by ≈ 0.6 mm rms
-/// over 60 cycles at S_r/D_r = 10), a coherent shift of every profile that a fit cannot tell from
-/// a change of S_r and its residuals cannot see; the density each species follows in expectation
-/// is the same (the mean is 1/n of each step).
-fn centre_species_steps(spheres: &[Sphere], steps: &mut [Vec<f64>], substeps: usize) {
-    for species in [Species::Small, Species::Large] {
-        let members: Vec<usize> = (0..spheres.len()).filter(|&i| spheres[i].species == species).collect();
-        let n = members.len();
-        if n < 2 {
-            continue;
-        }
-        let gain = (n as f64 / (n - 1) as f64).sqrt();
-        for k in 0..substeps {
-            let mean = members.iter().map(|&i| steps[i][k]).sum::<f64>() / n as f64;
-            for &i in &members {
-                steps[i][k] = gain * (steps[i][k] - mean);
-            }
-        }
-    }
 }
 
 /// Relax overlaps without letting the relaxation carry either species up or down on average.
@@ -920,23 +864,6 @@ fn thin_interface_warning(scene: &SceneSettings, series: &SeriesSettings, amplit
 pub fn continuum_diffusivity(series: &SeriesSettings) -> f64 {
     let f = series.tail_fraction;
     series.rms_step.powi(2) / 6.0 * ((1.0 - f) + f * series.tail_scale.powi(2))
-}
-
-/// Fold `v` back into [lo, hi] (reflecting walls); the midpoint when the range is empty.
-fn reflect(mut v: f64, lo: f64, hi: f64) -> f64 {
-    if hi <= lo {
-        return 0.5 * (lo + hi);
-    }
-    for _ in 0..8 {
-        if v < lo {
-            v = 2.0 * lo - v;
-        } else if v > hi {
-            v = 2.0 * hi - v;
-        } else {
-            return v;
-        }
-    }
-    v.clamp(lo, hi)
 }
 
 /// The small spheres' share of the volume of the centres in each of `cells` equal cells of

@@ -75,6 +75,34 @@ pub struct FitParams {
     /// pipeline takes them from its geometry). Without them both sizes count alike.
     #[serde(skip_deserializing)]
     pub diameters: Option<[f64; 2]>,
+    /// How the error bars are estimated ([`ErrorBars`]).
+    pub error_bars: ErrorBars,
+    /// Replicates of the parametric bootstrap ([`ErrorBars::Bootstrap`]).
+    pub bootstrap_replicates: usize,
+    /// Seed of the bootstrap's random streams: the same seed gives the same error bars.
+    pub bootstrap_seed: u64,
+    /// Cross-section (unit of z squared, mm² for the experiment) the profiles average over: with the
+    /// solid fractions and the diameters it counts the spheres the bootstrap moves. Set by the
+    /// pipeline from its box (not a key of the `[fit]` table).
+    #[serde(skip_deserializing)]
+    pub cross_section: Option<f64>,
+}
+
+/// How a profile fit's error bars are estimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ErrorBars {
+    /// From the residuals alone: the sandwich estimator of [`Covariance::Sandwich`]. Blind to the
+    /// spheres' coherent departure from their continuum, which the fit absorbs into S_r.
+    #[default]
+    Sandwich,
+    /// Parametric bootstrap of the dynamics: the fitted model run on the experiment's own number of
+    /// point particles from its first frame ([`crate::theory::particles::ParticleModel`]),
+    /// coarse-grained like the measurement, each replicate refitted by a Gauss–Newton step from the
+    /// optimum; σ the larger of the replicates' spread and the sandwich's. Needs the solid fractions
+    /// in the table, the diameters and the cross-section; without them the sandwich is used and the
+    /// record says why.
+    Bootstrap,
 }
 
 /// The noise model of the profile fit: how the variance of a measured φ varies from bin to bin.
@@ -92,11 +120,35 @@ pub enum NoiseModel {
 }
 
 /// The error model a fit used, as its record says: the weights and the covariance estimator.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ErrorModel {
     /// [`NoiseModel::Counts`] only where the table carried ν; otherwise constant.
     pub noise: NoiseModel,
     pub covariance: Covariance,
+    /// The bootstrap's figures where [`Covariance::Bootstrap`] was used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bootstrap: Option<BootstrapRecord>,
+    /// Why a bootstrap that was asked for was not made (the sandwich's σ stand).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bootstrap_skipped: Option<String>,
+}
+
+/// What a parametric bootstrap of the dynamics found ([`ErrorBars::Bootstrap`]): relative 1σ of S_r
+/// and D_r from the residuals (sandwich) and from the replicates' spread, and the replicates' mean
+/// shift from the fitted values (relative; the estimator's bias under the particle model, reported,
+/// not corrected).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BootstrapRecord {
+    pub replicates: usize,
+    pub seed: u64,
+    /// Spheres moved per replicate, [small, large].
+    pub spheres: [usize; 2],
+    pub sr_rel_sigma_sandwich: f64,
+    pub sr_rel_sigma_replicates: f64,
+    pub dr_rel_sigma_sandwich: f64,
+    pub dr_rel_sigma_replicates: f64,
+    pub sr_rel_shift: f64,
+    pub dr_rel_shift: f64,
 }
 
 impl ErrorModel {
@@ -113,8 +165,32 @@ impl ErrorModel {
             Covariance::Sandwich => {
                 "σ from a sandwich estimator allowing for residuals correlated along z and t"
             }
+            Covariance::Bootstrap => {
+                "σ the larger of a sandwich estimator's (residuals correlated along z and t) and a parametric \
+                 bootstrap's of the fitted dynamics on the experiment's own number of spheres"
+            }
         };
-        format!("{noise}; {cov}")
+        let mut out = format!("{noise}; {cov}");
+        if let Some(b) = &self.bootstrap {
+            out += &format!(
+                " ({} replicates of {} + {} spheres, seed {}: S_r ±{:.2} % replicates, ±{:.2} % sandwich; D_r ±{:.1} %, \
+                 ±{:.1} %; replicates' mean shift S_r {:+.2} %, D_r {:+.1} %)",
+                b.replicates,
+                b.spheres[0],
+                b.spheres[1],
+                b.seed,
+                100.0 * b.sr_rel_sigma_replicates,
+                100.0 * b.sr_rel_sigma_sandwich,
+                100.0 * b.dr_rel_sigma_replicates,
+                100.0 * b.dr_rel_sigma_sandwich,
+                100.0 * b.sr_rel_shift,
+                100.0 * b.dr_rel_shift
+            );
+        }
+        if let Some(why) = &self.bootstrap_skipped {
+            out += &format!(" (no bootstrap: {why})");
+        }
+        out
     }
 }
 
@@ -126,6 +202,8 @@ pub enum Covariance {
     Independent,
     /// Sandwich allowing for residuals correlated along z and t ([`correlated_cov`]).
     Sandwich,
+    /// The larger of the sandwich's σ and a parametric bootstrap's ([`ErrorBars::Bootstrap`]).
+    Bootstrap,
 }
 
 /// φ(1 − φ) in the counting noise is floored at its value at this φ: bins at φ = 0 or 1 (a pure
@@ -145,6 +223,10 @@ impl Default for FitParams {
             max_iter: 60,
             noise: NoiseModel::Counts,
             diameters: None,
+            error_bars: ErrorBars::default(),
+            bootstrap_replicates: 40,
+            bootstrap_seed: 1,
+            cross_section: None,
         }
     }
 }
@@ -161,6 +243,12 @@ impl FitParams {
     pub fn for_diameters(mut self, diameters: [f64; 2]) -> Self {
         self.wall_margin.get_or_insert(WALL_MARGIN_DIAMETERS * diameters[1]);
         self.diameters.get_or_insert(diameters);
+        self
+    }
+
+    /// The cross-section the profiles average over (unit of z²), unless one was given.
+    pub fn for_cross_section(mut self, area: f64) -> Self {
+        self.cross_section.get_or_insert(area);
         self
     }
 
@@ -184,6 +272,11 @@ impl FitParams {
         }
         settings::at_least("refine", self.refine, 1)?;
         settings::at_least("max_iter", self.max_iter, 1)?;
+        // Fewer replicates than this estimate a standard deviation to worse than ±25 %.
+        settings::at_least("bootstrap_replicates", self.bootstrap_replicates, 8)?;
+        if let Some(a) = self.cross_section {
+            settings::positive("cross_section", a)?;
+        }
         Ok(FitSettings { p: self })
     }
 }
@@ -345,6 +438,10 @@ struct Data {
     /// Bin height, unit of z.
     dz: f64,
     last: usize,
+    /// The first frame's [ν_s, ν_l] per bin, where every bin has them.
+    first_nu: Option<Vec<[f64; 2]>>,
+    /// The first and last bulk bins (outside the wall margin).
+    bulk: (usize, usize),
 }
 
 fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
@@ -401,11 +498,28 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
             }
         }
     }
+    fill_walls(&mut initial, (first_bulk, last_bulk));
+    let solids = solids.into_iter().collect::<Option<Vec<f64>>>();
+    let first_nu = rows0.iter().map(|r| Some([r.nu_small?, r.nu_large?])).collect::<Option<Vec<_>>>();
+    Ok(Data {
+        bins: zs.len(),
+        height_hat: (top - bottom) / a,
+        amplitude: a,
+        initial,
+        obs,
+        solids,
+        dz,
+        last,
+        first_nu,
+        bulk: (first_bulk, last_bulk),
+    })
+}
+
+/// The initial profile in the wall layers takes the nearest bulk bin's value.
+fn fill_walls(initial: &mut [f64], (first_bulk, last_bulk): (usize, usize)) {
     let (low, high) = (initial[first_bulk], initial[last_bulk]);
     initial[..first_bulk].fill(low);
     initial[last_bulk + 1..].fill(high);
-    let solids = solids.into_iter().collect::<Option<Vec<f64>>>();
-    Ok(Data { bins: zs.len(), height_hat: (top - bottom) / a, amplitude: a, initial, obs, solids, dz, last })
 }
 
 /// Model parameters x = [ln S_r, ln D_r, κ] (κ only for the cubic) → flux and coefficients.
@@ -438,16 +552,29 @@ fn profile_residuals(
     x: &[f64],
     dt: f64,
 ) -> Result<Vec<f64>, FitError> {
+    let m = model_values(d, s, kind, x, &d.initial, dt)?;
+    Ok(m.iter().zip(&d.obs).map(|(m, o)| m - o.2).collect())
+}
+
+/// The model's φ at every observation, solved from `initial` (per bin).
+fn model_values(
+    d: &Data,
+    s: &FitSettings,
+    kind: FluxKind,
+    x: &[f64],
+    initial: &[f64],
+    dt: f64,
+) -> Result<Vec<f64>, FitError> {
     let (flux, sr, dr) = unpack(kind, s.p.normalisation, x);
     let mut p = SolveParams::new(flux, sr, dr, d.height_hat, 0.0, d.last as u32);
     p.cells = d.bins * s.p.refine;
-    p.initial = Initial::Profile(d.initial.clone());
+    p.initial = Initial::Profile(initial.to_vec());
     p.order = Order::Second(Limiter::VanLeer);
     p.max_dt = Some(dt);
     let settings = p.validate()?;
     let sol = crate::theory::solve::solve(&settings, &ProgressBar::hidden());
     let binned = bin_solution(&sol, d.bins);
-    Ok(d.obs.iter().map(|&(t, b, v)| binned[t][b] - v).collect())
+    Ok(d.obs.iter().map(|&(t, b, _)| binned[t][b]).collect())
 }
 
 struct LmResult {
@@ -649,6 +776,7 @@ fn fit_one(
     kind: FluxKind,
     start: Start,
     w: Option<&[f64]>,
+    bootstrap: bool,
     bar: &ProgressBar,
 ) -> Result<ModelFit, FitError> {
     let k = match kind {
@@ -709,20 +837,124 @@ fn fit_one(
     let (flux, sr, dr) = unpack(kind, s.p.normalisation, &lm.x);
     let (aic, bic) = criteria(lm.rss, lm.n, k);
     let noise = if w.is_some() { NoiseModel::Counts } else { NoiseModel::Constant };
+    let mut errors = ErrorModel { noise, covariance, bootstrap: None, bootstrap_skipped: None };
+    let mut sig: Vec<f64> = (0..k).map(|i| sigma(&lm.cov, i)).collect();
+    if bootstrap && s.p.error_bars == ErrorBars::Bootstrap {
+        match bootstrap_spread(d, s, kind, &lm, w) {
+            Ok(b) => {
+                errors.bootstrap = Some(BootstrapRecord {
+                    replicates: s.p.bootstrap_replicates,
+                    seed: s.p.bootstrap_seed,
+                    spheres: b.spheres,
+                    sr_rel_sigma_sandwich: sig[0],
+                    sr_rel_sigma_replicates: b.sd[0],
+                    dr_rel_sigma_sandwich: sig[1],
+                    dr_rel_sigma_replicates: b.sd[1],
+                    sr_rel_shift: b.mean[0].exp() - 1.0,
+                    dr_rel_shift: b.mean[1].exp() - 1.0,
+                });
+                sig.iter_mut().zip(&b.sd).for_each(|(a, b)| *a = a.max(*b));
+                errors.covariance = Covariance::Bootstrap;
+            }
+            Err(why) => errors.bootstrap_skipped = Some(why),
+        }
+    }
     Ok(ModelFit {
         kind,
         flux,
-        sr: Estimate { value: sr, sigma: sr * sigma(&lm.cov, 0) },
-        dr: Estimate { value: dr, sigma: dr * sigma(&lm.cov, 1) },
-        kappa: (kind == FluxKind::Cubic).then(|| Estimate { value: flux.kappa(), sigma: sigma(&lm.cov, 2) }),
+        sr: Estimate { value: sr, sigma: sr * sig[0] },
+        dr: Estimate { value: dr, sigma: dr * sig[1] },
+        kappa: (kind == FluxKind::Cubic).then(|| Estimate { value: flux.kappa(), sigma: sig[2] }),
         rss: lm.rss,
         n: lm.n,
         k,
         aic,
         bic,
         iterations: lm.iterations,
-        errors: ErrorModel { noise, covariance },
+        errors,
     })
+}
+
+/// The parametric bootstrap's replicates of a fit, each as the shift of its refit from the
+/// fitted x = [ln S_r, ln D_r, (κ)]: mean and standard deviation per parameter.
+struct Spread {
+    mean: Vec<f64>,
+    sd: Vec<f64>,
+    spheres: [usize; 2],
+}
+
+/// [`ErrorBars::Bootstrap`] for the fit `lm` of model `kind`: the fitted model's dynamics replicated
+/// on the experiment's spheres ([`ParticleModel`]), each replicate's profiles refitted with the
+/// measured fit's weights. A refit is one Gauss–Newton step from the optimum, Δx = −(JᵀJ)⁻¹Jᵀr, with
+/// the optimum's Jacobian and r the weighted residuals of the replicate against the model solved from
+/// the replicate's own first frame (as the measured fit solves from its own): the replicates move x
+/// by about a σ, where the model is close to linear, and a full fit per replicate would cost a fit
+/// each. `Err` says why no bootstrap could be made.
+fn bootstrap_spread(
+    d: &Data,
+    s: &FitSettings,
+    kind: FluxKind,
+    lm: &LmResult,
+    w: Option<&[f64]>,
+) -> Result<Spread, String> {
+    use crate::theory::particles::ParticleModel;
+    let first = d
+        .first_nu
+        .as_deref()
+        .ok_or("the table has no solid fractions (nu_small, nu_large) to count the spheres from")?;
+    let diameters = s.p.diameters.ok_or("no diameters to count the spheres with (--diameters DS,DL)")?;
+    let area = s.p.cross_section.ok_or("no cross-section to count the spheres over (--cross-section)")?;
+    let inv = lm.jtj_inv.as_ref().ok_or("a singular Jacobian")?;
+    let (flux, sr, dr) = unpack(kind, s.p.normalisation, &lm.x);
+    let mut times: Vec<usize> = d.obs.iter().map(|o| o.0).collect();
+    times.sort_unstable();
+    times.dedup();
+    let model = ParticleModel {
+        flux,
+        sr,
+        dr,
+        amplitude: d.amplitude,
+        dz: d.dz,
+        refine: s.p.refine,
+        radii: [0.5 * diameters[0], 0.5 * diameters[1]],
+        area,
+        first,
+        times: &times,
+    };
+    let reps = model.replicate(s.p.bootstrap_replicates, s.p.bootstrap_seed).map_err(|e| e.to_string())?;
+    let mut initial = fill_nearest(&reps.start);
+    fill_walls(&mut initial, d.bulk);
+    let m = model_values(d, s, kind, &lm.x, &initial, profile_dt(d, s, &lm.x)).map_err(|e| e.to_string())?;
+    let k = lm.x.len();
+    let at: Vec<usize> = d.obs.iter().map(|o| times.binary_search(&o.0).unwrap_or(0)).collect();
+    let shifts: Vec<Vec<f64>> = reps
+        .runs
+        .iter()
+        .map(|run| {
+            let r: Vec<f64> = d
+                .obs
+                .iter()
+                .enumerate()
+                .map(|(i, &(_, b, _))| run[at[i]][b].map_or(0.0, |y| (m[i] - y) * w.map_or(1.0, |w| w[i])))
+                .collect();
+            let g: Vec<f64> = (0..k).map(|a| lm.cols[a].iter().zip(&r).map(|(j, r)| j * r).sum()).collect();
+            (0..k).map(|a| -(0..k).map(|c| inv[a][c] * g[c]).sum::<f64>()).collect()
+        })
+        .collect();
+    let n = shifts.len() as f64;
+    let mean: Vec<f64> = (0..k).map(|a| shifts.iter().map(|x| x[a]).sum::<f64>() / n).collect();
+    let sd = (0..k)
+        .map(|a| (shifts.iter().map(|x| (x[a] - mean[a]).powi(2)).sum::<f64>() / (n - 1.0)).sqrt())
+        .collect();
+    Ok(Spread { mean, sd, spheres: reps.spheres })
+}
+
+/// φ per bin with bins that have none taking the nearest defined value (0.5 when none is).
+fn fill_nearest(phi: &[Option<f64>]) -> Vec<f64> {
+    let defined: Vec<(usize, f64)> = phi.iter().enumerate().filter_map(|(i, p)| p.map(|v| (i, v))).collect();
+    (0..phi.len())
+        .map(|i| defined.iter().min_by_key(|(j, _)| j.abs_diff(i)).map_or(0.5, |d| d.1))
+        .collect()
 }
 
 /// A sphere's effective volume in the counting noise of a bin `dz` high: the mean of its volume
@@ -815,7 +1047,7 @@ impl From<&ModelFit> for ModelRecord {
             bic: f.bic,
             iterations: f.iterations,
             undetermined: f.undetermined(),
-            error_model: Some(f.errors),
+            error_model: Some(f.errors.clone()),
         }
     }
 }
@@ -875,7 +1107,7 @@ pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Res
     let mut first = None;
     let weights = match (s.p.noise, &d.solids) {
         (NoiseModel::Counts, Some(_)) => {
-            let f = fit_one(&d, s, kinds[0], Start::Grid { nested: None }, None, bar)?;
+            let f = fit_one(&d, s, kinds[0], Start::Grid { nested: None }, None, false, bar)?;
             let x = params_of(&f);
             let r = profile_residuals(&d, s, f.kind, &x, profile_dt(&d, s, &x))?;
             let model: Vec<f64> = r.iter().zip(&d.obs).map(|(r, o)| r + o.2).collect();
@@ -890,7 +1122,7 @@ pub fn fit_profiles(table: &Profiles, s: &FitSettings, bar: &ProgressBar) -> Res
             Some(f) if f.kind == k => Start::At(params_of(f)),
             _ => Start::Grid { nested: fits.iter().find(|f| f.kind == FluxKind::Quadratic) },
         };
-        let fit = fit_one(&d, s, k, start, weights.as_deref(), bar)?;
+        let fit = fit_one(&d, s, k, start, weights.as_deref(), true, bar)?;
         fits.push(fit);
     }
     Ok(FitReport { chosen: choose(&fits), fits, amplitude: d.amplitude })
@@ -1172,7 +1404,12 @@ pub fn fit_segregation_times(
         aic,
         bic,
         iterations: lm.iterations,
-        errors: ErrorModel { noise: NoiseModel::Constant, covariance: Covariance::Independent },
+        errors: ErrorModel {
+            noise: NoiseModel::Constant,
+            covariance: Covariance::Independent,
+            bootstrap: None,
+            bootstrap_skipped: None,
+        },
     })
 }
 

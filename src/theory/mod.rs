@@ -3,6 +3,7 @@
 
 pub mod fit;
 pub mod flux;
+pub mod particles;
 pub mod solve;
 
 pub use flux::{Flux, FluxError, FluxKind, Normalisation};
