@@ -161,11 +161,17 @@ fn fit_margin(table: &Profiles, h: f64, area: f64, margin: f64) -> FitReport {
 }
 
 fn fit_model(table: &Profiles, h: f64, area: f64, margin: f64, model: ModelChoice) -> FitReport {
+    fit_seeded(table, h, area, margin, model, FitParams::default().bootstrap_seed)
+}
+
+/// [`fit_model`] with the bootstrap's seed `boot_seed`.
+fn fit_seeded(table: &Profiles, h: f64, area: f64, margin: f64, model: ModelChoice, boot_seed: u64) -> FitReport {
     let mut p = FitParams::new(model)
         .for_diameters([env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0)])
         .for_cross_section(area);
     p.noise = noise();
     p.error_bars = error_bars();
+    p.bootstrap_seed = boot_seed;
     if let Ok(r) = std::env::var("E2E_REPLICATES") {
         p.bootstrap_replicates = r.parse().unwrap();
     }
@@ -316,8 +322,11 @@ fn error_bars_cover_the_imposed_values() {
         let tables = [profiles(&every(&exp.truth(), 4), bx, 1.0), sphere_profiles(&exp, 4, 1.0, true, true)];
         for (which, (table, count)) in tables.iter().zip(&mut inside).enumerate() {
             let t0 = std::time::Instant::now();
-            // The quadratic alone: it is the model of the truth, and `auto` fits it alike.
-            let r = fit_model(table, bx.lz(), bx.lx() * bx.ly(), 6.0, ModelChoice::Quadratic);
+            // The quadratic alone: it is the model of the truth, and `auto` fits it alike. Each seed's
+            // bootstrap on streams of its own: with one bootstrap seed for all, every experiment's
+            // replicates drew the same numbers and the bars' own sampling error (±11 % at 40
+            // replicates) was one error shared by all seeds, not averaged over them.
+            let r = fit_seeded(table, bx.lz(), bx.lx() * bx.ly(), 6.0, ModelChoice::Quadratic, seed);
             fit_time += t0.elapsed().as_secs_f64();
             let q = &r.fits[0];
             let (s_ok, d_ok) =
@@ -371,8 +380,11 @@ fn error_bars_cover_the_imposed_values() {
             let (m, sd) = ms(&e.iter().map(|x| x.0).collect::<Vec<_>>());
             let (sig, _) = ms(&e.iter().map(|x| x.1).collect::<Vec<_>>());
             let (sand, _) = ms(&e.iter().map(|x| x.2).collect::<Vec<_>>());
+            // (fit − truth)/σ over the seeds: sd 1 where the bars are as wide as the scatter; a
+            // sharper check than 20 seeds' coverage, whose binomial sd is ±5 points.
+            let (zm, zsd) = ms(&e.iter().map(|x| x.0 / x.1).collect::<Vec<_>>());
             line += &format!(
-                " {name} {:+.2} % ± {:.2} % (sd), mean σ {:.2} % (sandwich {:.2} %), 2σ coverage {:.0} %;",
+                " {name} {:+.2} % ± {:.2} % (sd), mean σ {:.2} % (sandwich {:.2} %), error/σ {zm:+.2} ± {zsd:.2}, 2σ coverage {:.0} %;",
                 100.0 * m,
                 100.0 * sd,
                 100.0 * sig,
@@ -850,6 +862,60 @@ fn departure_from_the_continuum() {
             100.0 * rel(q.dr.value, dr),
             100.0 * q.dr.sigma / dr,
             q.kappa.map(|k| (k.value, k.sigma))
+        );
+    }
+}
+
+/// The spheres' own vertical diffusivity against the one imposed (D = rms²/6 per axis): per cycle,
+/// each sphere's change of continuum height ζ (from 8 mm off the walls) less the mean of its species
+/// in its 2 mm band
+/// (the drift), squared, over 2D; seeds `E2E_FIRST_SEED` on (`E2E_SEEDS`, default 4) of the
+/// coverage test's series. The overlap relaxation moves spheres too: where this is above 1 the
+/// series diffuses faster than its continuum, and D_r fitted from it comes out high by as much.
+/// Asserts nothing.
+#[test]
+#[ignore]
+fn sphere_diffusivity_against_the_imposed() {
+    let seeds = env("E2E_SEEDS", 4.0) as u64;
+    let first = env("E2E_FIRST_SEED", 1.0) as u64;
+    let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
+    for seed in first..first + seeds {
+        let (exp, bx) = quadratic_series(seed, sr, dr);
+        let (h, a) = (bx.lz(), exp.amplitude);
+        let d = dr * a * a;
+        let band = 2.0;
+        let bands = (h / band).ceil() as usize;
+        // [species] × (Σ (Δζ − band mean)², count), bulk spheres only.
+        let mut acc = [(0.0f64, 0usize); 2];
+        for c in 0..exp.cycles.len() - 1 {
+            let (now, next) = (&exp.cycles[c], &exp.cycles[c + 1]);
+            let mut groups: Vec<Vec<f64>> = vec![Vec::new(); 2 * bands];
+            for (s0, s1) in now.iter().zip(next) {
+                let (z0, z1) = (exp.continuum_height(s0), exp.continuum_height(s1));
+                // Selected on the start alone: a cut on the end would drop the widest steps.
+                if z0 < 8.0 || z0 > h - 8.0 {
+                    continue;
+                }
+                let g = 2 * ((z0 / band) as usize).min(bands - 1) + s0.species.index();
+                groups[g].push(z1 - z0);
+            }
+            for (g, v) in groups.iter().enumerate() {
+                if v.len() < 2 {
+                    continue;
+                }
+                let m = v.iter().sum::<f64>() / v.len() as f64;
+                // Unbiased about the band's mean.
+                let ss: f64 = v.iter().map(|x| (x - m).powi(2)).sum();
+                acc[g % 2].0 += ss * v.len() as f64 / (v.len() - 1) as f64;
+                acc[g % 2].1 += v.len();
+            }
+        }
+        eprintln!(
+            "seed {seed}: vertical Var Δζ / 2D per cycle (imposed D = {d:.3} mm²): small {:.3} ({} steps), large {:.3} ({})",
+            acc[0].0 / acc[0].1 as f64 / (2.0 * d),
+            acc[0].1,
+            acc[1].0 / acc[1].1 as f64 / (2.0 * d),
+            acc[1].1
         );
     }
 }

@@ -199,7 +199,8 @@ fn fit_flags_and_keys_share_the_library_defaults() {
     // The pipeline knows the diameters, so its default wall margin is 1.5 d_l; `rims fit` gets the
     // same with --diameters.
     let p = Pipeline::parse(Path::new("p.toml"), PIPE).unwrap();
-    let cli = parse::<FitArgs>(&["profiles.csv", "--diameters", "4,8"]).params();
+    // It also knows the box, whose cross-section the bootstrap counts the spheres over.
+    let cli = parse::<FitArgs>(&["profiles.csv", "--diameters", "4,8", "--cross-section", "1600"]).params();
     assert_eq!(p.fit.params(), &cli);
     assert_eq!(cli.wall_margin, Some(12.0));
     // θ_max: one default for every command that takes it.

@@ -10,7 +10,7 @@ use crate::cmd::solve::{NormArg, ScaleArgs};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use rims::theory::fit::{
-    self, BIC_MARGIN, Estimate, FitParams, ModelChoice, ModelFit, NoiseModel, TimesFitParams,
+    self, BIC_MARGIN, ErrorBars, Estimate, FitParams, ModelChoice, ModelFit, NoiseModel, TimesFitParams,
 };
 use std::path::PathBuf;
 
@@ -55,6 +55,34 @@ impl From<NoiseArg> for NoiseModel {
         match n {
             NoiseArg::Counts => NoiseModel::Counts,
             NoiseArg::Constant => NoiseModel::Constant,
+        }
+    }
+}
+
+/// How the profile fit's error bars are estimated.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum ErrorBarsArg {
+    /// From the residuals alone (sandwich estimator, residuals correlated along z and t).
+    Sandwich,
+    /// Also a parametric bootstrap of the fitted dynamics on the experiment's own spheres (needs the
+    /// table's ν columns, --diameters and --cross-section); σ the larger of the two.
+    Bootstrap,
+}
+
+impl From<ErrorBars> for ErrorBarsArg {
+    fn from(e: ErrorBars) -> Self {
+        match e {
+            ErrorBars::Sandwich => ErrorBarsArg::Sandwich,
+            ErrorBars::Bootstrap => ErrorBarsArg::Bootstrap,
+        }
+    }
+}
+
+impl From<ErrorBarsArg> for ErrorBars {
+    fn from(e: ErrorBarsArg) -> Self {
+        match e {
+            ErrorBarsArg::Sandwich => ErrorBars::Sandwich,
+            ErrorBarsArg::Bootstrap => ErrorBars::Bootstrap,
         }
     }
 }
@@ -104,6 +132,19 @@ pub struct FitArgs {
     /// Solver cells per data bin.
     #[arg(long, default_value_t = FitParams::default().refine)]
     pub refine: usize,
+    /// How the error bars are estimated.
+    #[arg(long, value_enum, default_value_t = FitParams::default().error_bars.into())]
+    pub error_bars: ErrorBarsArg,
+    /// Replicates of the bootstrap (--error-bars bootstrap).
+    #[arg(long, default_value_t = FitParams::default().bootstrap_replicates)]
+    pub bootstrap_replicates: usize,
+    /// Seed of the bootstrap's random streams (the same seed gives the same error bars).
+    #[arg(long, default_value_t = FitParams::default().bootstrap_seed)]
+    pub bootstrap_seed: u64,
+    /// Cross-section the profiles average over, in the unit of z squared (mm²: the box's LX·LY):
+    /// with ν and the diameters it counts the spheres the bootstrap moves.
+    #[arg(long, value_name = "AREA")]
+    pub cross_section: Option<f64>,
     /// Fit segregation times t̂_s(Φ) instead of profiles (S_r/D_r held at --ratio).
     #[arg(long)]
     pub times: bool,
@@ -175,6 +216,10 @@ impl FitArgs {
             wall_margin: self.wall_margin,
             refine: self.refine,
             noise: self.noise.into(),
+            error_bars: self.error_bars.into(),
+            bootstrap_replicates: self.bootstrap_replicates,
+            bootstrap_seed: self.bootstrap_seed,
+            cross_section: self.cross_section,
             ..FitParams::default()
         };
         self.scale.apply(&mut p);
@@ -256,6 +301,9 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
             ));
         }
         super::to_stdout(&format!("errors (1σ): {}", best.errors.describe()));
+        if let Some(why) = &best.errors.bootstrap_skipped {
+            g.say(format!("rims: warning: --error-bars bootstrap was asked for but not made ({why}): the σ are the sandwich's"));
+        }
         if let Some(d) = &drift {
             super::to_stdout(&format!(
                 "from ⟨Δz⟩(φ) ({} flux held): S_r = {:.5} ± {:.2e} /cycle over {} φ bins (χ²/dof {:.2})",

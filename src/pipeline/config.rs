@@ -331,7 +331,13 @@ impl Pipeline {
             StatsError::Invalid(e) => c.invalid("stats", e),
             source => ConfigError::Stats { file: file.to_path_buf(), source },
         })?;
-        let fit = raw.fit.clone().for_diameters(g.diameters).validate().map_err(|e| c.invalid("fit", e))?;
+        let fit = raw
+            .fit
+            .clone()
+            .for_diameters(g.diameters)
+            .for_cross_section(box_mm.lx() * box_mm.ly())
+            .validate()
+            .map_err(|e| c.invalid("fit", e))?;
         c.positive("checks.min_cnr", raw.checks.min_cnr)?;
 
         Ok(Pipeline {

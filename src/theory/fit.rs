@@ -82,9 +82,8 @@ pub struct FitParams {
     /// Seed of the bootstrap's random streams: the same seed gives the same error bars.
     pub bootstrap_seed: u64,
     /// Cross-section (unit of z squared, mm² for the experiment) the profiles average over: with the
-    /// solid fractions and the diameters it counts the spheres the bootstrap moves. Set by the
-    /// pipeline from its box (not a key of the `[fit]` table).
-    #[serde(skip_deserializing)]
+    /// solid fractions and the diameters it counts the spheres the bootstrap moves. The pipeline's
+    /// default is its box's LX·LY ([`FitParams::for_cross_section`]).
     pub cross_section: Option<f64>,
 }
 
