@@ -683,3 +683,68 @@ fn parameters_the_data_cannot_determine_are_named() {
     let good = fit::fit_profiles(&data, &settings(ModelChoice::Quadratic), &ProgressBar::hidden()).unwrap();
     assert!(good.fits[0].undetermined().is_empty(), "{good:?}");
 }
+
+#[test]
+fn bootstrap_bars_come_from_the_particles_and_the_same_seed_gives_the_same_bytes() {
+    // The continuum itself as the data (no noise: the residuals' sandwich sees almost nothing),
+    // with the solid fractions of a 20 × 20 mm cross-section of 2 and 4 mm spheres (≈ 860 small,
+    // 110 large): the bootstrap's bars are the spread of the fitted dynamics on those spheres.
+    let (sr, dr, h) = (0.05, 0.005, 40.0);
+    let a = h * 30f64.to_radians().tan();
+    let mut p = SolveParams::new(Flux::quadratic(), sr, dr, h / a, 0.5, 40);
+    p.cells = 40 * 4;
+    let sol = solve(&p.validate().unwrap(), &ProgressBar::hidden());
+    let bins = fit::bin_solution(&sol, 40);
+    let rows = bins
+        .iter()
+        .enumerate()
+        .step_by(4)
+        .flat_map(|(t, prof)| {
+            prof.iter().enumerate().map(move |(i, &v)| rims::ProfileRow {
+                frame: t as u32,
+                z: i as f64 + 0.5,
+                phi: Some(v),
+                nu_small: Some(0.45 * v),
+                nu_large: Some(0.45 * (1.0 - v)),
+            })
+        })
+        .collect();
+    let data = rims::Profiles::new(rows);
+    let fit_with = |area: Option<f64>, seed: u64| {
+        let mut s = FitParams::new(ModelChoice::Quadratic).for_diameters([2.0, 4.0]);
+        s.cross_section = area;
+        s.wall_margin = Some(6.0);
+        s.error_bars = fit::ErrorBars::Bootstrap;
+        s.bootstrap_replicates = 12;
+        s.bootstrap_seed = seed;
+        let r = fit::fit_profiles(&data, &s.validate().unwrap(), &ProgressBar::hidden()).unwrap();
+        r.fits[0].clone()
+    };
+    let f = fit_with(Some(400.0), 1);
+    assert_eq!(f.errors.covariance, Covariance::Bootstrap);
+    let b = f.errors.bootstrap.expect("a bootstrap record");
+    assert_eq!(b.replicates, 12);
+    let expect = [
+        0.45 * 0.5 * 400.0 * 40.0 / (std::f64::consts::PI / 6.0 * 8.0),
+        0.45 * 0.5 * 400.0 * 40.0 / (std::f64::consts::PI / 6.0 * 64.0),
+    ];
+    for (n, e) in b.spheres.iter().zip(expect) {
+        assert!((*n as f64 - e).abs() <= 0.02 * e + 1.0, "spheres {:?}, expected {expect:?}", b.spheres);
+    }
+    // Some 970 spheres depart from their continuum by far more than the noise-free residuals say,
+    // and σ is the larger of the two.
+    assert!(b.sr_rel_sigma_replicates > 3.0 * b.sr_rel_sigma_sandwich, "{b:?}");
+    assert!((f.sr.sigma / f.sr.value - b.sr_rel_sigma_replicates).abs() < 1e-12, "{:?} {b:?}", f.sr);
+    assert!((0.002..0.1).contains(&b.sr_rel_sigma_replicates), "{b:?}");
+    let json = |f: &fit::ModelFit| serde_json::to_string(&fit::ModelRecord::from(f)).unwrap();
+    assert_eq!(json(&f), json(&fit_with(Some(400.0), 1)), "the same seed must give the same record");
+    assert_ne!(f.sr.sigma, fit_with(Some(400.0), 2).sr.sigma);
+    // Without a cross-section the spheres cannot be counted: the sandwich, and the record says why.
+    let s = fit_with(None, 1);
+    assert_eq!(s.errors.covariance, Covariance::Sandwich);
+    assert!(
+        s.errors.bootstrap_skipped.as_deref().is_some_and(|w| w.contains("cross-section")),
+        "{:?}",
+        s.errors
+    );
+}

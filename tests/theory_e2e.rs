@@ -165,7 +165,14 @@ fn fit_model(table: &Profiles, h: f64, area: f64, margin: f64, model: ModelChoic
 }
 
 /// [`fit_model`] with the bootstrap's seed `boot_seed`.
-fn fit_seeded(table: &Profiles, h: f64, area: f64, margin: f64, model: ModelChoice, boot_seed: u64) -> FitReport {
+fn fit_seeded(
+    table: &Profiles,
+    h: f64,
+    area: f64,
+    margin: f64,
+    model: ModelChoice,
+    boot_seed: u64,
+) -> FitReport {
     let mut p = FitParams::new(model)
         .for_diameters([env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0)])
         .for_cross_section(area);

@@ -302,7 +302,11 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
         }
         super::to_stdout(&format!("errors (1σ): {}", best.errors.describe()));
         if let Some(why) = &best.errors.bootstrap_skipped {
-            g.say(format!("rims: warning: --error-bars bootstrap was asked for but not made ({why}): the σ are the sandwich's"));
+            g.say(format!(
+                "rims: warning: no bootstrap of the dynamics ({why}): the σ are the sandwich's, which on synthetic \
+                 truth were 2.3× narrower than the seeds' scatter of S_r (give --diameters and --cross-section, or \
+                 --error-bars sandwich to silence this)"
+            ));
         }
         if let Some(d) = &drift {
             super::to_stdout(&format!(

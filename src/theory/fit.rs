@@ -92,15 +92,17 @@ pub struct FitParams {
 #[serde(rename_all = "lowercase")]
 pub enum ErrorBars {
     /// From the residuals alone: the sandwich estimator of [`Covariance::Sandwich`]. Blind to the
-    /// spheres' coherent departure from their continuum, which the fit absorbs into S_r.
-    #[default]
+    /// spheres' coherent departure from their continuum, which the fit absorbs into S_r: on 20
+    /// seeds of synthetic truth its 2σ bars held the imposed S_r in 50 % of them.
     Sandwich,
     /// Parametric bootstrap of the dynamics: the fitted model run on the experiment's own number of
     /// point particles from its first frame ([`crate::theory::particles::ParticleModel`]),
     /// coarse-grained like the measurement, each replicate refitted by a Gauss–Newton step from the
     /// optimum; σ the larger of the replicates' spread and the sandwich's. Needs the solid fractions
     /// in the table, the diameters and the cross-section; without them the sandwich is used and the
-    /// record says why.
+    /// record says why. The default: 95 % coverage of S_r on the same 20 seeds, at about 20× the
+    /// cost of a fit (6 s instead of 0.3 s for 3,900 spheres over 60 cycles).
+    #[default]
     Bootstrap,
 }
 
@@ -951,9 +953,7 @@ fn bootstrap_spread(
 /// φ per bin with bins that have none taking the nearest defined value (0.5 when none is).
 fn fill_nearest(phi: &[Option<f64>]) -> Vec<f64> {
     let defined: Vec<(usize, f64)> = phi.iter().enumerate().filter_map(|(i, p)| p.map(|v| (i, v))).collect();
-    (0..phi.len())
-        .map(|i| defined.iter().min_by_key(|(j, _)| j.abs_diff(i)).map_or(0.5, |d| d.1))
-        .collect()
+    (0..phi.len()).map(|i| defined.iter().min_by_key(|(j, _)| j.abs_diff(i)).map_or(0.5, |d| d.1)).collect()
 }
 
 /// A sphere's effective volume in the counting noise of a bin `dz` high: the mean of its volume

@@ -52,7 +52,6 @@ impl ContinuumDrive<'_> {
     }
 }
 
-
 /// Fold `v` back into [lo, hi] (reflecting walls); the midpoint when the range is empty.
 pub fn reflect(mut v: f64, lo: f64, hi: f64) -> f64 {
     if hi <= lo {
@@ -69,7 +68,6 @@ pub fn reflect(mut v: f64, lo: f64, hi: f64) -> f64 {
     }
     v.clamp(lo, hi)
 }
-
 
 /// Take each species' mean out of its spheres' vertical steps, substep by substep, and rescale by
 /// √(n/(n − 1)), which keeps each step's variance where the species' steps share one width (with
@@ -95,7 +93,6 @@ pub fn centre_species_steps(kinds: &[Species], steps: &mut [Vec<f64>], substeps:
         }
     }
 }
-
 
 /// Why a model cannot be replicated on particles.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -164,7 +161,8 @@ impl ParticleModel<'_> {
         let mut out = Vec::new();
         for (k, sp) in [Species::Small, Species::Large].into_iter().enumerate() {
             let v = 4.0 / 3.0 * std::f64::consts::PI * self.radii[k].powi(3);
-            let count: Vec<f64> = self.first.iter().map(|nu| nu[k].max(0.0) * self.area * self.dz / v).collect();
+            let count: Vec<f64> =
+                self.first.iter().map(|nu| nu[k].max(0.0) * self.area * self.dz / v).collect();
             let total: f64 = count.iter().sum();
             let n = total.round() as usize;
             let (mut bin, mut below) = (0usize, 0.0);
@@ -252,7 +250,8 @@ impl ParticleModel<'_> {
             snaps.push(stepper.phi().to_vec());
         }
         let sigma = (2.0 * self.dr * self.amplitude * self.amplitude * dt).sqrt();
-        let drive = ContinuumDrive { flux: &self.flux, sr: self.sr, amplitude: self.amplitude, h, cell_h, dt };
+        let drive =
+            ContinuumDrive { flux: &self.flux, sr: self.sr, amplitude: self.amplitude, h, cell_h, dt };
         let key = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xB007_57A9_0000).get_seed();
         let runs = (0..replicates)
             .into_par_iter()
