@@ -926,3 +926,82 @@ fn sphere_diffusivity_against_the_imposed() {
         );
     }
 }
+
+/// The bootstrap's one-step refits against full fits of the same replicates: seed `E2E_SEED` (default
+/// 1) of the coverage series, its fit with `E2E_REPLICATES` (default 24) replicates, and the same
+/// replicates (same model, seed and streams) each made a profiles table (the measured ν columns, so
+/// the same weights) and fitted from scratch. Prints the mean shift and spread of S_r and D_r both
+/// ways; asserts nothing.
+#[test]
+#[ignore]
+fn bootstrap_refits_step_like_full_fits() {
+    use rims::theory::particles::ParticleModel;
+    let seed = env("E2E_SEED", 1.0) as u64;
+    let reps = env("E2E_REPLICATES", 24.0) as usize;
+    let (sr, dr) = (0.05, 0.005);
+    let (exp, bx) = quadratic_series(seed, sr, dr);
+    let table = profiles(&every(&exp.truth(), 4), bx, 1.0);
+    let fit_one = |t: &Profiles, bars: ErrorBars| {
+        let mut p = FitParams::new(ModelChoice::Quadratic)
+            .for_diameters([2.0, 4.0])
+            .for_cross_section(bx.lx() * bx.ly());
+        p.wall_margin = Some(6.0);
+        p.fill_height = Some(bx.lz());
+        p.error_bars = bars;
+        p.bootstrap_replicates = reps;
+        fit_profiles(t, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap()
+    };
+    let r = fit_one(&table, ErrorBars::Bootstrap);
+    let q = r.fits[0].clone();
+    let b = q.errors.bootstrap.expect("a bootstrap");
+    let frames: Vec<(u32, Vec<rims::table::ProfileRow>)> =
+        table.frames().map(|(f, rows)| (f, rows.to_vec())).collect();
+    let first: Vec<[f64; 2]> =
+        frames[0].1.iter().map(|r| [r.nu_small.unwrap(), r.nu_large.unwrap()]).collect();
+    let times: Vec<usize> = frames[1..].iter().map(|(f, _)| *f as usize).collect();
+    let model = ParticleModel {
+        flux: q.flux,
+        sr: q.sr.value,
+        dr: q.dr.value,
+        amplitude: r.amplitude,
+        dz: 1.0,
+        refine: FitParams::default().refine,
+        radii: [1.0, 2.0],
+        area: bx.lx() * bx.ly(),
+        first: &first,
+        times: &times,
+    };
+    let out = model.replicate(reps, FitParams::default().bootstrap_seed).unwrap();
+    let (mut ls, mut ld) = (Vec::new(), Vec::new());
+    for run in &out.runs {
+        let mut rows = Vec::new();
+        for (k, (f, fr)) in frames.iter().enumerate() {
+            let phi: &[Option<f64>] = if k == 0 { &out.start } else { &run[k - 1] };
+            for (row, p) in fr.iter().zip(phi) {
+                rows.push(rims::table::ProfileRow { frame: *f, phi: p.or(row.phi), ..*row });
+            }
+        }
+        let f = fit_one(&Profiles::new(rows), ErrorBars::Sandwich);
+        ls.push((f.fits[0].sr.value / q.sr.value).ln());
+        ld.push((f.fits[0].dr.value / q.dr.value).ln());
+    }
+    let ms = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0)).sqrt())
+    };
+    let ((a, c), (d, e)) = (ms(&ls), ms(&ld));
+    eprintln!(
+        "seed {seed}, {reps} replicates: one Gauss–Newton step: S_r shift {:+.2} %, spread {:.2} %; D_r {:+.1} %, {:.1} %",
+        100.0 * b.sr_rel_shift,
+        100.0 * b.sr_rel_sigma_replicates,
+        100.0 * b.dr_rel_shift,
+        100.0 * b.dr_rel_sigma_replicates
+    );
+    eprintln!(
+        "                         full refits:          S_r shift {:+.2} %, spread {:.2} %; D_r {:+.1} %, {:.1} %",
+        100.0 * (a.exp() - 1.0),
+        100.0 * c,
+        100.0 * (d.exp() - 1.0),
+        100.0 * e
+    );
+}

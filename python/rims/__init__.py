@@ -297,7 +297,10 @@ def fit(profiles: pd.DataFrame, flux: str = "auto", diameters: Optional[Sequence
     margin 1.5 d_l and the sphere volumes of the counting noise;
     ``mean_dz``: the ``mean_dz_phi`` table of :func:`stats` (as ``--mean-dz``), for a second estimate
     of S_r from the displacement statistics under ``drift``; ``settings``: ``theta_max``,
-    ``amplitude``, ``fill_height``, ``wall_margin``, ``noise`` ("counts" or "constant"), …"""
+    ``amplitude``, ``fill_height``, ``wall_margin``, ``noise`` ("counts" or "constant"),
+    ``error_bars`` ("bootstrap", the default, or "sandwich"), ``cross_section`` (the profiles'
+    LX·LY in the unit of z², which with ``diameters`` the bootstrap needs), ``bootstrap_replicates``,
+    ``bootstrap_seed``, …"""
     settings["model"] = flux
     d = None if diameters is None else _pair(diameters, "diameters")
     bins = None
