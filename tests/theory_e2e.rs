@@ -511,7 +511,15 @@ fn sphere_profiles(exp: &Experiment, k: usize, bin: f64, zeta: bool, slab: bool)
 fn bias_decomposition() {
     let seeds = env("E2E_SEEDS", 8.0) as u64;
     let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
-    let names = ["continuum", "centres ζ", "centres z", "slab ζ", "slab z (fields)", "continuum, start ζ"];
+    let names = [
+        "continuum",
+        "centres ζ",
+        "centres z",
+        "slab ζ",
+        "slab z (fields)",
+        "continuum, start ζ",
+        "continuum, start slab",
+    ];
     let mut errs = vec![Vec::new(); names.len()];
     let mut slabs: Vec<Profiles> = Vec::new();
     for seed in 1..=seeds {
@@ -547,13 +555,25 @@ fn bias_decomposition() {
                 .map(|r| rims::table::ProfileRow { nu_small: None, nu_large: None, ..*r })
                 .collect(),
         );
+        let slab = profiles(&every(&exp.truth(), 4), bx, 1.0);
+        // The continuum's later frames from the slab profiles' first frame: what the measured
+        // start (each sphere's volume over its height) alone does to the fit.
+        let start_slab = Profiles::new(
+            slab.rows
+                .iter()
+                .filter(|r| r.frame == 0)
+                .chain(cont.rows.iter().filter(|r| r.frame > 0))
+                .map(|r| rims::table::ProfileRow { nu_small: None, nu_large: None, ..*r })
+                .collect(),
+        );
         let tables = [
             cont,
             sphere_profiles(&exp, 4, 1.0, true, false),
             sphere_profiles(&exp, 4, 1.0, false, false),
             sphere_profiles(&exp, 4, 1.0, true, true),
-            profiles(&every(&exp.truth(), 4), bx, 1.0),
+            slab,
             start_zeta,
+            start_slab,
         ];
         slabs.push(tables[4].clone());
         let mut line = format!("seed {seed}:");
@@ -876,7 +896,7 @@ fn departure_from_the_continuum() {
 /// The spheres' own vertical diffusivity against the one imposed (D = rms²/6 per axis): per cycle,
 /// each sphere's change of continuum height ζ (from 8 mm off the walls) less the mean of its species
 /// in its 2 mm band
-/// (the drift), squared, over 2D; seeds `E2E_FIRST_SEED` on (`E2E_SEEDS`, default 4) of the
+/// (the drift), squared, over 2D (over 2DL at a lag of `E2E_LAG` = L cycles); seeds `E2E_FIRST_SEED` on (`E2E_SEEDS`, default 4) of the
 /// coverage test's series. The overlap relaxation moves spheres too: where this is above 1 the
 /// series diffuses faster than its continuum, and D_r fitted from it comes out high by as much.
 /// Asserts nothing.
@@ -885,6 +905,7 @@ fn departure_from_the_continuum() {
 fn sphere_diffusivity_against_the_imposed() {
     let seeds = env("E2E_SEEDS", 4.0) as u64;
     let first = env("E2E_FIRST_SEED", 1.0) as u64;
+    let lag = env("E2E_LAG", 1.0) as usize;
     let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
     for seed in first..first + seeds {
         let (exp, bx) = quadratic_series(seed, sr, dr);
@@ -894,8 +915,8 @@ fn sphere_diffusivity_against_the_imposed() {
         let bands = (h / band).ceil() as usize;
         // [species] × (Σ (Δζ − band mean)², count), bulk spheres only.
         let mut acc = [(0.0f64, 0usize); 2];
-        for c in 0..exp.cycles.len() - 1 {
-            let (now, next) = (&exp.cycles[c], &exp.cycles[c + 1]);
+        for c in 0..exp.cycles.len() - lag {
+            let (now, next) = (&exp.cycles[c], &exp.cycles[c + lag]);
             let mut groups: Vec<Vec<f64>> = vec![Vec::new(); 2 * bands];
             for (s0, s1) in now.iter().zip(next) {
                 let (z0, z1) = (exp.continuum_height(s0), exp.continuum_height(s1));
@@ -918,10 +939,10 @@ fn sphere_diffusivity_against_the_imposed() {
             }
         }
         eprintln!(
-            "seed {seed}: vertical Var Δζ / 2D per cycle (imposed D = {d:.3} mm²): small {:.3} ({} steps), large {:.3} ({})",
-            acc[0].0 / acc[0].1 as f64 / (2.0 * d),
+            "seed {seed}: vertical Var Δζ / 2DL over L = {lag} cycles (imposed D = {d:.3} mm²): small {:.3} ({} steps), large {:.3} ({})",
+            acc[0].0 / acc[0].1 as f64 / (2.0 * d * lag as f64),
             acc[0].1,
-            acc[1].0 / acc[1].1 as f64 / (2.0 * d),
+            acc[1].0 / acc[1].1 as f64 / (2.0 * d * lag as f64),
             acc[1].1
         );
     }
