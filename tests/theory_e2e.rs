@@ -161,23 +161,24 @@ fn fit_margin(table: &Profiles, h: f64, area: f64, margin: f64) -> FitReport {
 }
 
 fn fit_model(table: &Profiles, h: f64, area: f64, margin: f64, model: ModelChoice) -> FitReport {
-    fit_seeded(table, h, area, margin, model, FitParams::default().bootstrap_seed)
+    fit_seeded(table, h, area, margin, model, error_bars(), FitParams::default().bootstrap_seed)
 }
 
-/// [`fit_model`] with the bootstrap's seed `boot_seed`.
+/// [`fit_model`] with the error bars `bars` and the bootstrap's seed `boot_seed`.
 fn fit_seeded(
     table: &Profiles,
     h: f64,
     area: f64,
     margin: f64,
     model: ModelChoice,
+    bars: ErrorBars,
     boot_seed: u64,
 ) -> FitReport {
     let mut p = FitParams::new(model)
         .for_diameters([env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0)])
         .for_cross_section(area);
     p.noise = noise();
-    p.error_bars = error_bars();
+    p.error_bars = bars;
     p.bootstrap_seed = boot_seed;
     if let Ok(r) = std::env::var("E2E_REPLICATES") {
         p.bootstrap_replicates = r.parse().unwrap();
@@ -333,7 +334,15 @@ fn error_bars_cover_the_imposed_values() {
             // bootstrap on streams of its own: with one bootstrap seed for all, every experiment's
             // replicates drew the same numbers and the bars' own sampling error (±11 % at 40
             // replicates) was one error shared by all seeds, not averaged over them.
-            let r = fit_seeded(table, bx.lz(), bx.lx() * bx.ly(), 6.0, ModelChoice::Quadratic, seed);
+            let r = fit_seeded(
+                table,
+                bx.lz(),
+                bx.lx() * bx.ly(),
+                6.0,
+                ModelChoice::Quadratic,
+                error_bars(),
+                seed,
+            );
             fit_time += t0.elapsed().as_secs_f64();
             let q = &r.fits[0];
             let (s_ok, d_ok) =
@@ -738,7 +747,16 @@ fn error_bars_on_the_continuum_with_counting_noise() {
                 });
             }
         }
-        let r = fit_margin(&Profiles::new(rows), bx.lz(), bx.lx() * bx.ly(), 6.0);
+        // The residuals' estimator alone: this is its measurement.
+        let r = fit_seeded(
+            &Profiles::new(rows),
+            bx.lz(),
+            bx.lx() * bx.ly(),
+            6.0,
+            ModelChoice::Auto,
+            ErrorBars::Sandwich,
+            1,
+        );
         let q = &r.fits[0];
         let (s_ok, d_ok) =
             ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);
