@@ -966,8 +966,8 @@ fn sphere_diffusivity_against_the_imposed() {
     }
 }
 
-/// The bootstrap's one-step refits against full fits of the same replicates: seed `E2E_SEED` (default
-/// 1) of the coverage series, its fit with `E2E_REPLICATES` (default 24) replicates, and the same
+/// The bootstrap's one-step refits against full fits of the same replicates: the coverage series of
+/// seed `E2E_SEED` (default 1), its fit with `E2E_REPLICATES` (default 24) replicates, and the same
 /// replicates (same model, seed and streams) each made a profiles table (the measured ν columns, so
 /// the same weights) and fitted from scratch. Prints the mean shift and spread of S_r and D_r both
 /// ways; asserts nothing.
