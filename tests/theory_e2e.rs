@@ -10,7 +10,7 @@ use rims::synth::series::{Experiment, SeriesSettings, make_series};
 use rims::synth::{Effects, PackSettings, SceneSettings};
 use rims::table::{Particle, Positions, Profiles};
 use rims::theory::FluxKind;
-use rims::theory::fit::{FitParams, FitReport, ModelChoice, NoiseModel, fit_profiles};
+use rims::theory::fit::{ErrorBars, FitParams, FitReport, ModelChoice, NoiseModel, fit_profiles};
 
 fn env(name: &str, default: f64) -> f64 {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
@@ -43,7 +43,8 @@ fn profiles(positions: &Positions, bx: BoxMm, bin: f64) -> Profiles {
 }
 
 fn fit(table: &Profiles, h: f64) -> FitReport {
-    fit_margin(table, h, env("E2E_MARGIN", 0.0))
+    let l = env("E2E_L", 40.0);
+    fit_margin(table, h, l * l, env("E2E_MARGIN", 0.0))
 }
 
 fn every(t: &Positions, k: u32) -> Positions {
@@ -137,6 +138,15 @@ fn locate_every(exp: &Experiment, sc: &SceneSettings, k: usize) -> Positions {
     Positions::new(rows)
 }
 
+/// The error bars of the fits: `E2E_ERRORS=sandwich` for the residuals' alone, else the parametric
+/// bootstrap of the dynamics (`E2E_REPLICATES`, default the library's).
+fn error_bars() -> ErrorBars {
+    match std::env::var("E2E_ERRORS").as_deref() {
+        Ok("sandwich") => ErrorBars::Sandwich,
+        _ => ErrorBars::Bootstrap,
+    }
+}
+
 /// The noise model of the fits: `E2E_NOISE=constant` for ordinary least squares, else counts.
 fn noise() -> NoiseModel {
     match std::env::var("E2E_NOISE").as_deref() {
@@ -145,10 +155,34 @@ fn noise() -> NoiseModel {
     }
 }
 
-fn fit_margin(table: &Profiles, h: f64, margin: f64) -> FitReport {
-    let mut p =
-        FitParams::new(ModelChoice::Auto).for_diameters([env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0)]);
+/// Fit with `fit.model = auto` (or `model`) over the cross-section `area` (mm²) and the wall margin `margin`.
+fn fit_margin(table: &Profiles, h: f64, area: f64, margin: f64) -> FitReport {
+    fit_model(table, h, area, margin, ModelChoice::Auto)
+}
+
+fn fit_model(table: &Profiles, h: f64, area: f64, margin: f64, model: ModelChoice) -> FitReport {
+    fit_seeded(table, h, area, margin, model, error_bars(), FitParams::default().bootstrap_seed)
+}
+
+/// [`fit_model`] with the error bars `bars` and the bootstrap's seed `boot_seed`.
+fn fit_seeded(
+    table: &Profiles,
+    h: f64,
+    area: f64,
+    margin: f64,
+    model: ModelChoice,
+    bars: ErrorBars,
+    boot_seed: u64,
+) -> FitReport {
+    let mut p = FitParams::new(model)
+        .for_diameters([env("E2E_DS", 2.0), 2.0 * env("E2E_DS", 2.0)])
+        .for_cross_section(area);
     p.noise = noise();
+    p.error_bars = bars;
+    p.bootstrap_seed = boot_seed;
+    if let Ok(r) = std::env::var("E2E_REPLICATES") {
+        p.bootstrap_replicates = r.parse().unwrap();
+    }
     p.wall_margin = Some(margin);
     p.theta_max = 30.0;
     p.fill_height = Some(h);
@@ -169,8 +203,8 @@ fn end_to_end(kappa: f64) -> (FitReport, FitReport) {
     let located = locate_every(&exp, &sc, 5);
     let t2 = std::time::Instant::now();
     let margin = 1.5 * sc.packing.d_large;
-    let measured = fit_margin(&profiles(&located, bx, 1.0), bx.lz(), margin);
-    let truth = fit_margin(&profiles(&every(&exp.truth(), 5), bx, 1.0), bx.lz(), margin);
+    let measured = fit_margin(&profiles(&located, bx, 1.0), bx.lz(), bx.lx() * bx.ly(), margin);
+    let truth = fit_margin(&profiles(&every(&exp.truth(), 5), bx, 1.0), bx.lz(), bx.lx() * bx.ly(), margin);
     eprintln!(
         "κ = {kappa}: {} spheres, series {:.1} s, render + locate {} frames {:.1} s, fits {:.1} s\nlocated:\n{}\ntruth:\n{}",
         exp.cycles[0].len(),
@@ -284,21 +318,51 @@ fn seed_spread_of_the_truth_level_fit() {
 #[ignore]
 fn error_bars_cover_the_imposed_values() {
     let seeds = env("E2E_SEEDS", 20.0) as u64;
+    let first = env("E2E_FIRST_SEED", 1.0) as u64;
     let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
-    // [slab profiles at z, the same at ζ] × [S_r, D_r]: seeds whose 2σ interval holds the truth.
+    // [slab profiles at z, the same at ζ] × [S_r, D_r]: seeds whose 2σ interval holds the truth,
+    // and per seed (relative error, relative σ, relative σ of the sandwich alone).
     let mut inside = [[0usize; 2]; 2];
-    for seed in 1..=seeds {
+    let mut errs: [[Vec<(f64, f64, f64)>; 2]; 2] = Default::default();
+    let mut fit_time = 0.0;
+    for seed in first..first + seeds {
         let (exp, bx) = quadratic_series(seed, sr, dr);
         let tables = [profiles(&every(&exp.truth(), 4), bx, 1.0), sphere_profiles(&exp, 4, 1.0, true, true)];
         for (which, (table, count)) in tables.iter().zip(&mut inside).enumerate() {
-            let r = fit_margin(table, bx.lz(), 6.0);
+            let t0 = std::time::Instant::now();
+            // The quadratic alone: it is the model of the truth, and `auto` fits it alike. Each seed's
+            // bootstrap on streams of its own: with one bootstrap seed for all, every experiment's
+            // replicates drew the same numbers and the bars' own sampling error (±11 % at 40
+            // replicates) was one error shared by all seeds, not averaged over them.
+            let r = fit_seeded(
+                table,
+                bx.lz(),
+                bx.lx() * bx.ly(),
+                6.0,
+                ModelChoice::Quadratic,
+                error_bars(),
+                seed,
+            );
+            fit_time += t0.elapsed().as_secs_f64();
             let q = &r.fits[0];
             let (s_ok, d_ok) =
                 ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);
             count[0] += usize::from(s_ok);
             count[1] += usize::from(d_ok);
+            let boot = q.errors.bootstrap;
+            let sandwich = |rel: Option<f64>, own: f64| rel.unwrap_or(own);
+            errs[which][0].push((
+                rel(q.sr.value, sr),
+                q.sr.sigma / sr,
+                sandwich(boot.map(|b| b.sr_rel_sigma_sandwich * q.sr.value / sr), q.sr.sigma / sr),
+            ));
+            errs[which][1].push((
+                rel(q.dr.value, dr),
+                q.dr.sigma / dr,
+                sandwich(boot.map(|b| b.dr_rel_sigma_sandwich * q.dr.value / dr), q.dr.sigma / dr),
+            ));
             eprintln!(
-                "seed {seed} {}: S_r {:.5} ± {:.5} ({:+.1} %, {}) D_r {:.6} ± {:.6} ({:+.1} %, {})",
+                "seed {seed} {}: S_r {:.5} ± {:.5} ({:+.2} %, {}) D_r {:.6} ± {:.6} ({:+.1} %, {}){}",
                 ["z", "ζ"][which],
                 q.sr.value,
                 q.sr.sigma,
@@ -307,19 +371,46 @@ fn error_bars_cover_the_imposed_values() {
                 q.dr.value,
                 q.dr.sigma,
                 100.0 * rel(q.dr.value, dr),
-                if d_ok { "in" } else { "out" }
+                if d_ok { "in" } else { "out" },
+                boot.map_or(String::new(), |b| format!(
+                    " | bootstrap S_r ±{:.2} % (sandwich ±{:.2} %) shift {:+.2} %, D_r ±{:.1} % (±{:.1} %) shift {:+.1} %",
+                    100.0 * b.sr_rel_sigma_replicates,
+                    100.0 * b.sr_rel_sigma_sandwich,
+                    100.0 * b.sr_rel_shift,
+                    100.0 * b.dr_rel_sigma_replicates,
+                    100.0 * b.dr_rel_sigma_sandwich,
+                    100.0 * b.dr_rel_shift
+                ))
             );
         }
     }
     let cover = |n: usize| n as f64 / seeds as f64;
+    let ms = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0).max(1.0)).sqrt())
+    };
     for (which, c) in inside.iter().enumerate() {
-        eprintln!(
-            "2σ coverage over {seeds} seeds, profiles at {}: S_r {:.0} %, D_r {:.0} %",
-            ["z (slab)", "ζ (continuum heights)"][which],
-            100.0 * cover(c[0]),
-            100.0 * cover(c[1])
-        );
+        let mut line = format!("profiles at {}:", ["z (slab)", "ζ (continuum heights)"][which]);
+        for (p, name) in ["S_r", "D_r"].iter().enumerate() {
+            let e = &errs[which][p];
+            let (m, sd) = ms(&e.iter().map(|x| x.0).collect::<Vec<_>>());
+            let (sig, _) = ms(&e.iter().map(|x| x.1).collect::<Vec<_>>());
+            let (sand, _) = ms(&e.iter().map(|x| x.2).collect::<Vec<_>>());
+            // (fit − truth)/σ over the seeds: sd 1 where the bars are as wide as the scatter; a
+            // sharper check than 20 seeds' coverage, whose binomial sd is ±5 points.
+            let (zm, zsd) = ms(&e.iter().map(|x| x.0 / x.1).collect::<Vec<_>>());
+            line += &format!(
+                " {name} {:+.2} % ± {:.2} % (sd), mean σ {:.2} % (sandwich {:.2} %), error/σ {zm:+.2} ± {zsd:.2}, 2σ coverage {:.0} %;",
+                100.0 * m,
+                100.0 * sd,
+                100.0 * sig,
+                100.0 * sand,
+                100.0 * cover(c[p])
+            );
+        }
+        eprintln!("{seeds} seeds from {first}, {line}");
     }
+    eprintln!("fits: {:.1} s each (mean over {} fits)", fit_time / (2 * seeds) as f64, 2 * seeds);
     let (cs, cd) = (cover(inside[0][0]), cover(inside[0][1]));
     assert!((0.9..=0.98).contains(&cs) && (0.9..=0.98).contains(&cd), "coverage S_r {cs}, D_r {cd}");
 }
@@ -350,7 +441,7 @@ fn pe_kappa_recovery_grid() {
                 let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
                 let followed = exp.followed().map_or(f64::NAN, |f| f.ratio());
                 let table = profiles(&every(&exp.truth(), 4), bx, 1.0);
-                let r = fit_margin(&table, bx.lz(), 6.0);
+                let r = fit_margin(&table, bx.lz(), bx.lx() * bx.ly(), 6.0);
                 let b = r.best();
                 let (k, ks) = b.kappa.map_or((f64::NAN, f64::NAN), |k| (k.value, k.sigma));
                 println!(
@@ -429,7 +520,15 @@ fn sphere_profiles(exp: &Experiment, k: usize, bin: f64, zeta: bool, slab: bool)
 fn bias_decomposition() {
     let seeds = env("E2E_SEEDS", 8.0) as u64;
     let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
-    let names = ["continuum", "centres ζ", "centres z", "slab ζ", "slab z (fields)", "continuum, start ζ"];
+    let names = [
+        "continuum",
+        "centres ζ",
+        "centres z",
+        "slab ζ",
+        "slab z (fields)",
+        "continuum, start ζ",
+        "continuum, start slab",
+    ];
     let mut errs = vec![Vec::new(); names.len()];
     let mut slabs: Vec<Profiles> = Vec::new();
     for seed in 1..=seeds {
@@ -465,13 +564,25 @@ fn bias_decomposition() {
                 .map(|r| rims::table::ProfileRow { nu_small: None, nu_large: None, ..*r })
                 .collect(),
         );
+        let slab = profiles(&every(&exp.truth(), 4), bx, 1.0);
+        // The continuum's later frames from the slab profiles' first frame: what the measured
+        // start (each sphere's volume over its height) alone does to the fit.
+        let start_slab = Profiles::new(
+            slab.rows
+                .iter()
+                .filter(|r| r.frame == 0)
+                .chain(cont.rows.iter().filter(|r| r.frame > 0))
+                .map(|r| rims::table::ProfileRow { nu_small: None, nu_large: None, ..*r })
+                .collect(),
+        );
         let tables = [
             cont,
             sphere_profiles(&exp, 4, 1.0, true, false),
             sphere_profiles(&exp, 4, 1.0, false, false),
             sphere_profiles(&exp, 4, 1.0, true, true),
-            profiles(&every(&exp.truth(), 4), bx, 1.0),
+            slab,
             start_zeta,
+            start_slab,
         ];
         slabs.push(tables[4].clone());
         let mut line = format!("seed {seed}:");
@@ -636,7 +747,16 @@ fn error_bars_on_the_continuum_with_counting_noise() {
                 });
             }
         }
-        let r = fit_margin(&Profiles::new(rows), bx.lz(), 6.0);
+        // The residuals' estimator alone: this is its measurement.
+        let r = fit_seeded(
+            &Profiles::new(rows),
+            bx.lz(),
+            bx.lx() * bx.ly(),
+            6.0,
+            ModelChoice::Auto,
+            ErrorBars::Sandwich,
+            1,
+        );
         let q = &r.fits[0];
         let (s_ok, d_ok) =
             ((q.sr.value - sr).abs() < 2.0 * q.sr.sigma, (q.dr.value - dr).abs() < 2.0 * q.dr.sigma);
@@ -789,4 +909,138 @@ fn departure_from_the_continuum() {
             q.kappa.map(|k| (k.value, k.sigma))
         );
     }
+}
+
+/// The spheres' own vertical diffusivity against the one imposed (D = rms²/6 per axis): per cycle,
+/// each sphere's change of continuum height ζ (from 8 mm off the walls) less the mean of its species
+/// in its 2 mm band
+/// (the drift), squared, over 2D (over 2DL at a lag of `E2E_LAG` = L cycles); seeds `E2E_FIRST_SEED` on (`E2E_SEEDS`, default 4) of the
+/// coverage test's series. The overlap relaxation moves spheres too: where this is above 1 the
+/// series diffuses faster than its continuum, and D_r fitted from it comes out high by as much.
+/// Asserts nothing.
+#[test]
+#[ignore]
+fn sphere_diffusivity_against_the_imposed() {
+    let seeds = env("E2E_SEEDS", 4.0) as u64;
+    let first = env("E2E_FIRST_SEED", 1.0) as u64;
+    let lag = env("E2E_LAG", 1.0) as usize;
+    let (sr, dr) = (env("E2E_SR", 0.05), env("E2E_SR", 0.05) / env("E2E_RATIO", 10.0));
+    for seed in first..first + seeds {
+        let (exp, bx) = quadratic_series(seed, sr, dr);
+        let (h, a) = (bx.lz(), exp.amplitude);
+        let d = dr * a * a;
+        let band = 2.0;
+        let bands = (h / band).ceil() as usize;
+        // [species] × (Σ (Δζ − band mean)², count), bulk spheres only.
+        let mut acc = [(0.0f64, 0usize); 2];
+        for c in 0..exp.cycles.len() - lag {
+            let (now, next) = (&exp.cycles[c], &exp.cycles[c + lag]);
+            let mut groups: Vec<Vec<f64>> = vec![Vec::new(); 2 * bands];
+            for (s0, s1) in now.iter().zip(next) {
+                let (z0, z1) = (exp.continuum_height(s0), exp.continuum_height(s1));
+                // Selected on the start alone: a cut on the end would drop the widest steps.
+                if z0 < 8.0 || z0 > h - 8.0 {
+                    continue;
+                }
+                let g = 2 * ((z0 / band) as usize).min(bands - 1) + s0.species.index();
+                groups[g].push(z1 - z0);
+            }
+            for (g, v) in groups.iter().enumerate() {
+                if v.len() < 2 {
+                    continue;
+                }
+                let m = v.iter().sum::<f64>() / v.len() as f64;
+                // Unbiased about the band's mean.
+                let ss: f64 = v.iter().map(|x| (x - m).powi(2)).sum();
+                acc[g % 2].0 += ss * v.len() as f64 / (v.len() - 1) as f64;
+                acc[g % 2].1 += v.len();
+            }
+        }
+        eprintln!(
+            "seed {seed}: vertical Var Δζ / 2DL over L = {lag} cycles (imposed D = {d:.3} mm²): small {:.3} ({} steps), large {:.3} ({})",
+            acc[0].0 / acc[0].1 as f64 / (2.0 * d * lag as f64),
+            acc[0].1,
+            acc[1].0 / acc[1].1 as f64 / (2.0 * d * lag as f64),
+            acc[1].1
+        );
+    }
+}
+
+/// The bootstrap's one-step refits against full fits of the same replicates: the coverage series of
+/// seed `E2E_SEED` (default 1), its fit with `E2E_REPLICATES` (default 24) replicates, and the same
+/// replicates (same model, seed and streams) each made a profiles table (the measured ν columns, so
+/// the same weights) and fitted from scratch. Prints the mean shift and spread of S_r and D_r both
+/// ways; asserts nothing.
+#[test]
+#[ignore]
+fn bootstrap_refits_step_like_full_fits() {
+    use rims::theory::particles::ParticleModel;
+    let seed = env("E2E_SEED", 1.0) as u64;
+    let reps = env("E2E_REPLICATES", 24.0) as usize;
+    let (sr, dr) = (0.05, 0.005);
+    let (exp, bx) = quadratic_series(seed, sr, dr);
+    let table = profiles(&every(&exp.truth(), 4), bx, 1.0);
+    let fit_one = |t: &Profiles, bars: ErrorBars| {
+        let mut p = FitParams::new(ModelChoice::Quadratic)
+            .for_diameters([2.0, 4.0])
+            .for_cross_section(bx.lx() * bx.ly());
+        p.wall_margin = Some(6.0);
+        p.fill_height = Some(bx.lz());
+        p.error_bars = bars;
+        p.bootstrap_replicates = reps;
+        fit_profiles(t, &p.validate().unwrap(), &ProgressBar::hidden()).unwrap()
+    };
+    let r = fit_one(&table, ErrorBars::Bootstrap);
+    let q = r.fits[0].clone();
+    let b = q.errors.bootstrap.expect("a bootstrap");
+    let frames: Vec<(u32, Vec<rims::table::ProfileRow>)> =
+        table.frames().map(|(f, rows)| (f, rows.to_vec())).collect();
+    let first: Vec<[f64; 2]> =
+        frames[0].1.iter().map(|r| [r.nu_small.unwrap(), r.nu_large.unwrap()]).collect();
+    let times: Vec<usize> = frames[1..].iter().map(|(f, _)| *f as usize).collect();
+    let model = ParticleModel {
+        flux: q.flux,
+        sr: q.sr.value,
+        dr: q.dr.value,
+        amplitude: r.amplitude,
+        dz: 1.0,
+        refine: FitParams::default().refine,
+        radii: [1.0, 2.0],
+        area: bx.lx() * bx.ly(),
+        first: &first,
+        times: &times,
+    };
+    let out = model.replicate(reps, FitParams::default().bootstrap_seed).unwrap();
+    let (mut ls, mut ld) = (Vec::new(), Vec::new());
+    for run in &out.runs {
+        let mut rows = Vec::new();
+        for (k, (f, fr)) in frames.iter().enumerate() {
+            let phi: &[Option<f64>] = if k == 0 { &out.start } else { &run[k - 1] };
+            for (row, p) in fr.iter().zip(phi) {
+                rows.push(rims::table::ProfileRow { frame: *f, phi: p.or(row.phi), ..*row });
+            }
+        }
+        let f = fit_one(&Profiles::new(rows), ErrorBars::Sandwich);
+        ls.push((f.fits[0].sr.value / q.sr.value).ln());
+        ld.push((f.fits[0].dr.value / q.dr.value).ln());
+    }
+    let ms = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0)).sqrt())
+    };
+    let ((a, c), (d, e)) = (ms(&ls), ms(&ld));
+    eprintln!(
+        "seed {seed}, {reps} replicates: one Gauss–Newton step: S_r shift {:+.2} %, spread {:.2} %; D_r {:+.1} %, {:.1} %",
+        100.0 * b.sr_rel_shift,
+        100.0 * b.sr_rel_sigma_replicates,
+        100.0 * b.dr_rel_shift,
+        100.0 * b.dr_rel_sigma_replicates
+    );
+    eprintln!(
+        "                         full refits:          S_r shift {:+.2} %, spread {:.2} %; D_r {:+.1} %, {:.1} %",
+        100.0 * (a.exp() - 1.0),
+        100.0 * c,
+        100.0 * (d.exp() - 1.0),
+        100.0 * e
+    );
 }
