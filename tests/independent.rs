@@ -79,6 +79,8 @@ fn stripes_along_the_beam_are_measured_against_the_model() {
     let o = locate(&scene, LocateSettings::default()).unwrap();
     let st = o.result.report.stripes.expect("stripes measured");
     assert!(st.divided && (st.spread - 0.03).abs() < 0.006, "{st:?}");
+    // The preprocessing's line-to-line test stays off here: the gain below is the model's.
+    assert!(!o.result.report.preprocess.destreaked);
     let off = locate(
         &scene,
         LocateSettings {

@@ -439,7 +439,8 @@ fn learned_defaults_come_within_a_fifth_of_a_point_of_the_best_possible() {
 /// The same case linked with a search radius the user gave, tighter (1.2 mm) or wider (2.4 mm) than
 /// the learned (RMS steps of 1.39 mm): the expected wrong links are calibrated for linking with
 /// that radius. (Calibrated with the learned radius, as before 2026-12-20, the estimate was 0.56–0.67×
-/// the actual at 1.2 mm and 1.25–1.36× at 2.4 mm on seeds 30–37; with the user's, 0.89–1.18×.)
+/// the actual at 1.2 mm and 1.25–1.36× at 2.4 mm over seeds 30–37 of this series, with the user's
+/// 0.89–1.18×: measured once by looping this test over those seeds; it checks seed 21.)
 #[test]
 fn expected_wrong_links_are_calibrated_for_the_users_radius() {
     let s = series(SeriesSpec { frames: 8, rms_step: 0.8 * 3f64.sqrt(), seed: 21, ..Default::default() });

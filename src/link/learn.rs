@@ -309,10 +309,16 @@ fn near_count(pred: &[[f64; 3]], b: &[[f64; 3]], r2: f64, w: [f64; 3]) -> f64 {
 /// moved by steps of the learned shape scaled by a factor, and the factor chosen where that count
 /// matches the measured one (others' steps independent: the distinct part of the van Hove function
 /// as the packing convolved with the step). At that factor the simulated cycles are linked with
-/// the settings the series will be linked with (`params`: the user's radius, method and component
-/// limit where given, else the learned), their wrong links counted, and the cost-gap estimate of
+/// the settings the series will be linked with (`radius`, and `params`' method and component
+/// limit), their wrong links counted, and the cost-gap estimate of
 /// them compared.
-fn calibrate(m: &mut SpeciesModel, pairs: &[(&[[f64; 3]], &[[f64; 3]])], d: f64, params: &super::LinkParams) {
+fn calibrate(
+    m: &mut SpeciesModel,
+    pairs: &[(&[[f64; 3]], &[[f64; 3]])],
+    d: f64,
+    radius: f64,
+    params: &super::LinkParams,
+) {
     use rand::{RngExt, SeedableRng};
     use rand_distr::StandardNormal;
     m.step_scale = 0.0;
@@ -383,7 +389,6 @@ fn calibrate(m: &mut SpeciesModel, pairs: &[(&[[f64; 3]], &[[f64; 3]])], d: f64,
         }
     }
     let k = (0.5 * (lo + hi)).exp();
-    let radius = params.search_radius.unwrap_or(m.radius);
     let (mut links, mut wrong, mut est) = (0usize, 0usize, 0.0);
     for (a, dr) in firsts.iter().zip(&draws) {
         let b = moved(m, a, dr, k);
@@ -521,14 +526,6 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], params: &super::
                 break;
             }
         }
-        if let Some(m) = model.as_mut() {
-            let pairs: Vec<(&[[f64; 3]], &[[f64; 3]])> = starts
-                .iter()
-                .flat_map(|&i| (0..(if triplets { 2 } else { 1 })).map(move |k| i + k))
-                .map(|i| (per[sp][i].as_slice(), per[sp][i + 1].as_slice()))
-                .collect();
-            calibrate(m, &pairs, d, params);
-        }
         // Gaps: a detection whose pilot link to the next cycle broke, found again (unlinked) two
         // cycles on within the radius — a missed detection.
         if let (Some(m), true) = (model, triplets) {
@@ -568,6 +565,21 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], params: &super::
     learned.pairs = starts.len() * if triplets { 2 } else { 1 };
     // Judged on each species' final pilot round (earlier rounds may have cut the steps short).
     learned.drift = learned.species.iter().flatten().any(|m| m.drift_seen);
+    // Calibrated once drift is decided: without drift removal the series is linked with the radius
+    // that reaches drifted steps.
+    let use_drift = params.drift.unwrap_or(learned.drift);
+    for sp in 0..2 {
+        if let Some(m) = learned.species[sp].as_mut() {
+            let pairs: Vec<(&[[f64; 3]], &[[f64; 3]])> = starts
+                .iter()
+                .flat_map(|&i| (0..(if triplets { 2 } else { 1 })).map(move |k| i + k))
+                .map(|i| (per[sp][i].as_slice(), per[sp][i + 1].as_slice()))
+                .collect();
+            let radius =
+                params.search_radius.unwrap_or(if use_drift { m.radius } else { m.radius_with_drift });
+            calibrate(m, &pairs, diameter[sp], radius, params);
+        }
+    }
     learned.gap_share = if gap_dets == 0 { 0.0 } else { gap_found as f64 / gap_dets as f64 };
     // With the same number of detections of each species in every cycle nothing is missing: the
     // "re-found" detections are then steps beyond the radius, which gap closing cannot mend.

@@ -291,8 +291,8 @@ pub struct ScanModel {
     /// as swollen over two spheres.
     pub swelling: [f64; 2],
     /// The scan has stripes along the beam ([`streaks`]): every part divides out its lines' own,
-    /// shrunk with these statistics.
-    pub stripes: Option<streaks::StripeStats>,
+    /// measured against this model (the one they were found with) and shrunk with these statistics.
+    pub stripes: Option<(streaks::StripeStats, Model)>,
 }
 
 /// The located spheres of one stack (frame 0; the caller sets frames) and the report.
@@ -634,14 +634,17 @@ impl Locator {
         let mut stripes = None;
         let mut stats = None;
         if self.settings.preprocess.destreak != Toggle::Off && !spheres.is_empty() {
+            // A part measures and divides its lines as the measured part did: with the model and
+            // the statistics that part had then (before the model was measured again without them).
             let held = given.and_then(|g| g.stripes);
-            let fit = streaks::measure(&img, &self.grid, &spheres, &model, held);
-            let divide = given.map_or(fit.present(), |g| g.stripes.is_some());
+            let with = held.map_or(model, |h| h.1);
+            let fit = streaks::measure(&img, &self.grid, &spheres, &with, held.map(|h| h.0));
+            let divide = fit.lines > 0 && given.map_or(fit.present(), |g| g.stripes.is_some());
             if divide {
-                streaks::divide_out(&mut img, &model, &fit);
+                streaks::divide_out(&mut img, &with, &fit);
             }
             stripes = Some(fit.summary(divide));
-            stats = divide.then_some(fit.stats);
+            stats = divide.then_some((fit.stats, with));
         }
         let destriped = stripes.is_some_and(|s| s.divided);
         if refine_settings.fit_model && (from_residual > 0 || swollen > 0 || !removed.is_empty() || destriped)

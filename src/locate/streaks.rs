@@ -100,7 +100,7 @@ pub fn measure(
     // Dark particles: the light is the liquid's, read outside every sphere's reach. Bright: the
     // particles', read inside each sphere's core.
     let dark = model.dark;
-    let per_slice: Vec<Vec<(f64, f64, f64, f64)>> = (0..ny)
+    let per_slice: Vec<Vec<[f64; 5]>> = (0..ny)
         .into_par_iter()
         .map(|j| {
             let y = grid.y_of_slice(j as f64);
@@ -113,7 +113,9 @@ pub fn measure(
                     } else {
                         (s.radius - CLEAR * sp, s.radius - CLEAR * sy)
                     };
-                    (a > 0.0 && b > 0.0 && (y - s.c[1]).abs() < b).then_some((s.c, a, b))
+                    // Dark: the ramp reaches out to 1 + RAMP of the region's size.
+                    let reach = if dark { (1.0 + RAMP) * b } else { b };
+                    (a > 0.0 && b > 0.0 && (y - s.c[1]).abs() < reach).then_some((s.c, a, b))
                 })
                 .collect();
             // Each voxel's weight: how surely the model knows it is liquid (dark) or interior
@@ -146,7 +148,7 @@ pub fn measure(
                         }
                     }
                     // Least squares of the line's light s: value − model without stripes = ∓amp·L·(s − 1).
-                    let (mut dl, mut ll, mut dd, mut n) = (0.0, 0.0, 0.0, 0.0);
+                    let (mut dl, mut ll, mut dd, mut n, mut w2ll) = (0.0, 0.0, 0.0, 0.0, 0.0);
                     for (i, &v) in img.slice(ndarray::s![j, k, ..]).iter().enumerate() {
                         let w = weight[i];
                         if w == 0.0 {
@@ -162,21 +164,23 @@ pub fn measure(
                         ll += w * l * l;
                         dd += w * d * d;
                         n += w;
+                        w2ll += w * w * l * l;
                     }
-                    (dl, ll, dd, n)
+                    [dl, ll, dd, n, w2ll]
                 })
                 .collect()
         })
         .collect();
     let lines = ny * nz;
-    // Per line: light s = Σd·l / Σl² (l = amp·L), its residual sum Σd² − s·Σd·l.
+    // Per line: light s = Σw·d·l / Σw·l² (l = amp·L), whose variance is σ²·Σw²l²/(Σw·l²)² = σ²/ℓ
+    // (ℓ the line's effective Σl²), and the line's residual variance per voxel.
     let est: Vec<Option<(f64, f64, f64)>> = per_slice
         .iter()
         .flatten()
-        .map(|&(dl, ll, dd, n)| {
-            (n >= MIN_VOXELS && ll > 0.0).then(|| (dl / ll, ll, (dd - dl * dl / ll).max(0.0), n))
+        .map(|&[dl, ll, dd, n, w2ll]| {
+            (n >= MIN_VOXELS && ll > 0.0 && w2ll > 0.0)
+                .then(|| (dl / ll, ll * ll / w2ll, (dd - dl * dl / ll).max(0.0) / (n - 1.0)))
         })
-        .map(|e| e.map(|(s, ll, rss, n)| (s, ll, rss / (n - 1.0))))
         .collect();
     let used: Vec<(f64, f64, f64)> = est.iter().flatten().copied().collect();
     let none = StreakFit {
@@ -187,15 +191,23 @@ pub fn measure(
         factors: vec![1.0; lines],
         stats: StripeStats { mean: 1.0, true_var: 0.0, var_voxel: 0.0 },
     };
-    if used.len() < 10 {
+    // Too few lines to measure the scan's statistics (held ones serve any number).
+    if used.is_empty() || (used.len() < 10 && held.is_none()) {
         return none;
     }
     // The noise of a voxel, pooled over the lines (within-line scatter: stripes do not enter it).
     let var_voxel =
         held.map_or_else(|| used.iter().map(|u| u.2).sum::<f64>() / used.len() as f64, |h| h.var_voxel);
+    // A noise-free scan (or one fitted exactly) has no scatter to weigh lines by.
+    if !(var_voxel > 0.0 && var_voxel.is_finite()) {
+        return none;
+    }
     let var_of = |ll: f64| var_voxel / ll;
     let w_sum: f64 = used.iter().map(|u| 1.0 / var_of(u.1)).sum();
     let mean = held.map_or_else(|| used.iter().map(|u| u.0 / var_of(u.1)).sum::<f64>() / w_sum, |h| h.mean);
+    if !(mean > 0.0 && mean.is_finite()) {
+        return none;
+    }
     let n = used.len() as f64;
     let chi2: f64 = used.iter().map(|u| (u.0 - mean).powi(2) / var_of(u.1)).sum();
     let score = (chi2 - n) / (2.0 * n).sqrt();

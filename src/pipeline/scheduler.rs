@@ -156,13 +156,13 @@ pub(super) fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, Pipel
     Ok(key_of(&["locate", VERSION, LOCATOR, &id, &settings, &json(&p.locate.preprocess), &locate]))
 }
 
+/// The locator's revision, in each cycle's key: a cycle located before it changed is located again.
+const LOCATOR: &str = "stripes along the beam measured against the model (2026-12-20)";
+
 /// The locate settings in a cycle's key. The settings of locating in parts are left out, so every
 /// cache made before they existed still holds: a cycle located in parts gets how it was split
 /// (core and overlap, which with the settings here fix the parts) appended to its key instead. (The two are adjacent in the struct's order, so their text is cut out of the
 /// struct's.)
-/// The locator's revision, in each cycle's key: a cycle located before it changed is located again.
-const LOCATOR: &str = "stripes along the beam measured against the model (2026-12-20)";
-
 fn locate_key_text(l: &crate::locate::LocateSettings) -> String {
     let parts =
         format!(",\"part_slices\":{},\"part_overlap\":{}", json(&l.part_slices), json(&l.part_overlap));

@@ -97,7 +97,9 @@ pub fn render_key(p: &Pipeline) -> String {
         crate::synth::series::GENERATOR,
         &demo,
         &json(&p.raw.geometry),
-        &json(p.fit.params()),
+        // What of the fit settings the series reads (`Demo::series`): the error bars' settings do
+        // not render the scans again.
+        &json(&(p.fit.params().normalisation, p.fit.params().theta_max)),
         &names,
     ])
 }

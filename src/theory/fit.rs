@@ -275,12 +275,22 @@ impl FitParams {
         settings::at_least("max_iter", self.max_iter, 1)?;
         // Fewer replicates than this estimate a standard deviation to worse than ±25 %.
         settings::at_least("bootstrap_replicates", self.bootstrap_replicates, 8)?;
+        // Each replicate is a run of the dynamics: beyond this a fit would run for hours.
+        if self.bootstrap_replicates > MAX_REPLICATES {
+            return Err(Invalid::new(
+                "bootstrap_replicates",
+                format!("must be at most {MAX_REPLICATES}, got {}", self.bootstrap_replicates),
+            ));
+        }
         if let Some(a) = self.cross_section {
             settings::positive("cross_section", a)?;
         }
         Ok(FitSettings { p: self })
     }
 }
+
+/// Most replicates a bootstrap may ask for.
+const MAX_REPLICATES: usize = 10_000;
 
 /// Validated [`FitParams`].
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -841,7 +851,15 @@ fn fit_one(
     let mut errors = ErrorModel { noise, covariance, bootstrap: None, bootstrap_skipped: None };
     let mut sig: Vec<f64> = (0..k).map(|i| sigma(&lm.cov, i)).collect();
     if bootstrap && s.p.error_bars == ErrorBars::Bootstrap {
-        match bootstrap_spread(d, s, kind, &lm, w) {
+        // A spread that is not a number (replicates whose refits all failed) is no bootstrap.
+        let spread = bootstrap_spread(d, s, kind, &lm, w).and_then(|b| {
+            if b.sd.iter().all(|v| v.is_finite()) {
+                Ok(b)
+            } else {
+                Err("the replicates' refits gave no finite spread".to_string())
+            }
+        });
+        match spread {
             Ok(b) => {
                 errors.bootstrap = Some(BootstrapRecord {
                     replicates: s.p.bootstrap_replicates,

@@ -104,7 +104,17 @@ pub enum ReplicateError {
          too fast for a bootstrap of the dynamics"
     )]
     TooLarge { substeps: usize, cycles: usize, cells: usize },
+    #[error("the first frame holds no spheres over the cross-section: nothing to move")]
+    NoParticles,
+    #[error(
+        "{particles} spheres × {substeps} substeps a cycle are too many for a bootstrap of the dynamics (check the \
+         cross-section's unit: mm²)"
+    )]
+    TooMany { particles: usize, substeps: usize },
 }
+
+/// Most particles × substeps of one cycle a replicate holds (8 bytes each: 128 MiB).
+const MAX_PARTICLE_STEPS: usize = 16 << 20;
 
 /// Most substep snapshots × cells a replication keeps (8 bytes each: 256 MiB).
 const MAX_SNAPSHOT_CELLS: usize = 32 << 20;
@@ -157,12 +167,23 @@ impl ParticleModel<'_> {
     /// Each species' centres at the quantiles of its first-frame solid fraction (piecewise uniform
     /// in each bin): as many spheres as the bins hold, ν · area · dz over a sphere's volume. Even
     /// quantiles, not random draws: the start is the measured one, not a sample of it.
-    fn start(&self) -> Vec<(Species, f64)> {
+    fn start(&self) -> Result<Vec<(Species, f64)>, ReplicateError> {
+        let counts: Vec<Vec<f64>> = (0..2)
+            .map(|k| {
+                let v = 4.0 / 3.0 * std::f64::consts::PI * self.radii[k].powi(3);
+                self.first.iter().map(|nu| nu[k].max(0.0) * self.area * self.dz / v).collect()
+            })
+            .collect();
+        let all: f64 = counts.iter().flatten().sum();
+        if !(all >= 0.5) {
+            return Err(ReplicateError::NoParticles);
+        }
+        if all > MAX_PARTICLE_STEPS as f64 {
+            return Err(ReplicateError::TooMany { particles: all.round() as usize, substeps: 1 });
+        }
         let mut out = Vec::new();
         for (k, sp) in [Species::Small, Species::Large].into_iter().enumerate() {
-            let v = 4.0 / 3.0 * std::f64::consts::PI * self.radii[k].powi(3);
-            let count: Vec<f64> =
-                self.first.iter().map(|nu| nu[k].max(0.0) * self.area * self.dz / v).collect();
+            let count = &counts[k];
             let total: f64 = count.iter().sum();
             let n = total.round() as usize;
             let (mut bin, mut below) = (0usize, 0.0);
@@ -176,7 +197,7 @@ impl ParticleModel<'_> {
                 out.push((sp, (bin as f64 + f) * self.dz));
             }
         }
-        out
+        Ok(out)
     }
 
     /// φ per bin of particles at heights `z`, each sphere's volume spread over its height (the exact
@@ -211,7 +232,7 @@ impl ParticleModel<'_> {
         let bins = self.first.len();
         let cells = bins * self.refine.max(1);
         let cell_h = h / cells as f64;
-        let start = self.start();
+        let start = self.start()?;
         let kinds: Vec<Species> = start.iter().map(|p| p.0).collect();
         let z0: Vec<f64> = start.iter().map(|p| p.1).collect();
         // The drive's start is where the centres are, as the synthetic series starts its continuum.
@@ -241,6 +262,9 @@ impl ParticleModel<'_> {
         let substeps = (1.0 / dt).round() as usize;
         if substeps.saturating_mul(last).saturating_mul(cells) > MAX_SNAPSHOT_CELLS {
             return Err(ReplicateError::TooLarge { substeps, cycles: last, cells });
+        }
+        if start.len().saturating_mul(substeps) > MAX_PARTICLE_STEPS {
+            return Err(ReplicateError::TooMany { particles: start.len(), substeps });
         }
         // Every replicate is driven by the same continuum: keep it at every substep boundary.
         let mut snaps = Vec::with_capacity(last * substeps + 1);
