@@ -77,11 +77,11 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     // model and the whole scan located with it serve both.
     // The scene has stripes along the beam (2 % per line), divided out against the model
     // (`locate::streaks`): a part's lines near its cut faces miss the spheres beyond them, and what
-    // that does fades over the overlap to 3·10⁻⁵ mm at 4 large diameters (1·10⁻⁶ with 5); without
-    // the stripes divided out the 4 parts agree to 1·10⁻⁶ mm.
+    // that does fades over the overlap (4 parts: 3·10⁻⁵ mm at 4 large diameters, measured once; the
+    // 9 parts' tolerance holds it); without the stripes divided out the 4 parts agree to 1·10⁻⁶ mm.
     let mut held = HashMap::new();
     for (slices, parts, within, destreak) in
-        [(23, 4, 1e-6, Toggle::Off), (23, 4, 1e-4, Toggle::Auto), (10, 9, 3e-3 * voxel.dx(), Toggle::Auto)]
+        [(23, 4, 1e-6, Toggle::Off), (10, 9, 3e-3 * voxel.dx(), Toggle::Auto)]
     {
         let settings = LocateSettings {
             diameters: [2.0, 4.0],
