@@ -224,6 +224,24 @@ fn campaign_kinematics() -> (
     )
 }
 
+/// The flux and t_s fit settings with which the imposed kinematics of demo experiment `d` predict
+/// its t_s (as the campaign's table gives it).
+fn imposed_kinematics(
+    d: &rims::synth::demo::DemoParams,
+    fit: &rims::theory::fit::FitParams,
+    bx: rims::geometry::BoxMm,
+    cross: &rims::campaign::CrossParams,
+) -> (rims::theory::Flux, rims::theory::fit::TimesFitParams) {
+    let series = d.series(fit, [2.0, 4.0]);
+    let a = series.amplitude(bx);
+    let dr = rims::synth::series::continuum_diffusivity(&series) / (a * a);
+    let flux = rims::theory::Flux::cubic(0.6, fit.normalisation).unwrap();
+    let mut tp =
+        rims::theory::fit::TimesFitParams::new(rims::theory::FluxKind::Cubic, d.sr / dr, bx.lz() / a);
+    tp.tol = cross.tolerance;
+    (flux, tp)
+}
+
 /// The reported t_s errors against the spread of t_s over seeds, at truth level (the true
 /// trajectories of the demo campaign's kinematics, no rendering): a bootstrap over tracks for a
 /// mixture, the first-passage scatter for a single intruder. Ignored (about 3 min):
@@ -234,7 +252,6 @@ fn segregation_time_errors_match_the_spread_over_seeds() {
     use rims::campaign::cross::measure_time;
     use rims::synth::demo::DemoParams;
     use rims::synth::series::make_series;
-    use rims::theory::FluxKind;
     let seeds: u64 = std::env::var("SEEDS").ok().and_then(|s| s.parse().ok()).unwrap_or(12);
     let (bx, voxel, fit, cross, base) = campaign_kinematics();
     let cases = [
@@ -246,13 +263,7 @@ fn segregation_time_errors_match_the_spread_over_seeds() {
     for (name, d) in cases {
         let mut ts = Vec::new();
         let mut sig = Vec::new();
-        // The t_s the imposed kinematics predict at this Φ (as the campaign's table gives it).
-        let series = d.series(&fit, [2.0, 4.0]);
-        let a = series.amplitude(bx);
-        let dr = rims::synth::series::continuum_diffusivity(&series) / (a * a);
-        let flux = rims::theory::Flux::cubic(0.6, fit.normalisation).unwrap();
-        let mut tp = rims::theory::fit::TimesFitParams::new(FluxKind::Cubic, d.sr / dr, bx.lz() / a);
-        tp.tol = cross.tolerance;
+        let (flux, tp) = imposed_kinematics(&d, &fit, bx, &cross);
         let mut predicted = None;
         for seed in 1..=seeds {
             let d = DemoParams { seed, ..d.clone() };
@@ -361,19 +372,13 @@ fn segregation_time_at_centre_and_continuum_heights() {
     use rims::synth::demo::DemoParams;
     use rims::synth::series::make_series;
     use rims::table::Positions;
-    use rims::theory::FluxKind;
     let seeds: u64 = std::env::var("SEEDS").ok().and_then(|s| s.parse().ok()).unwrap_or(4);
     let (bx, voxel, fit, cross, base) = campaign_kinematics();
     for (name, d) in [
         ("Φ = 25 %", DemoParams { phi: 0.25, cycles: 48, ..base.clone() }),
         ("Φ = 50 %", DemoParams { phi: 0.5, cycles: 56, ..base.clone() }),
     ] {
-        let series = d.series(&fit, [2.0, 4.0]);
-        let a = series.amplitude(bx);
-        let dr = rims::synth::series::continuum_diffusivity(&series) / (a * a);
-        let flux = rims::theory::Flux::cubic(0.6, fit.normalisation).unwrap();
-        let mut tp = rims::theory::fit::TimesFitParams::new(FluxKind::Cubic, d.sr / dr, bx.lz() / a);
-        tp.tol = cross.tolerance;
+        let (flux, tp) = imposed_kinematics(&d, &fit, bx, &cross);
         let predicted =
             rims::theory::fit::segregation_times(&[d.phi], &flux, d.sr, &tp.clone().validate().unwrap())
                 .unwrap()[0];
