@@ -604,9 +604,7 @@ impl Locator {
             spheres.extend(extra);
             // The model is measured; the new spheres and their neighbours settle with it.
             let settle = RefineSettings { fit_model: false, ..refine_settings };
-            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle);
-            rep.steps.extend(steps.steps);
-            rep.rms_residual = steps.rms_residual;
+            rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle));
         }
         clock.lap("residual search");
         progress.inc(1);
@@ -620,14 +618,8 @@ impl Locator {
                 }
             }
             let settle = RefineSettings { iterations: 3, fit_model: false, ..refine_settings };
-            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle);
-            rep.steps.extend(steps.steps);
-            rep.rms_residual = steps.rms_residual;
+            rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle));
         }
-        // The model was measured on the first pass's spheres, among candidates that had swollen over
-        // two spheres merged by the sheet and next to spheres not yet found: measured again on the
-        // completed set, with every sphere settling in it.
-        let mut sigma2 = sigma2;
         // Stripes along the beam, measured against the model now that the spheres are in place
         // (what the packing does to a line is then known); a scan located in parts divides them
         // out where the part the model was measured on found them.
@@ -646,19 +638,21 @@ impl Locator {
             stripes = Some(fit.summary(divide));
             stats = divide.then_some((fit.stats, with));
         }
-        let destriped = stripes.is_some_and(|s| s.divided);
+        // The model was measured on the first pass's spheres, among candidates that had swollen over
+        // two spheres merged by the sheet and next to spheres not yet found: measured again on the
+        // completed set, with every sphere settling in it; so too on the scan with its stripes
+        // divided out (where the model is held, the spheres alone settle in it).
+        let destriped = stats.is_some();
+        let mut sigma2 = sigma2;
         if refine_settings.fit_model && (from_residual > 0 || swollen > 0 || !removed.is_empty() || destriped)
         {
             let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
-            rep.steps.extend(steps.steps);
-            rep.rms_residual = steps.rms_residual;
+            rep.absorb(&steps);
             sigma2 = steps.sigma2;
         } else if destriped {
             spheres.iter_mut().for_each(|s| s.settled = false);
             let settle = RefineSettings { fit_model: false, ..refine_settings };
-            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle);
-            rep.steps.extend(steps.steps);
-            rep.rms_residual = steps.rms_residual;
+            rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle));
         }
         let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
         report.dropped = dropped;

@@ -81,6 +81,12 @@ impl Model {
         1.0 + (0..NL).map(|i| self.light[i] * t[i]).sum::<f64>()
     }
 
+    /// How much the model image moves between liquid and particle at point p (mm) of a volume of
+    /// extent `ext`: the amplitude times the light there.
+    pub fn lit(&self, p: [f64; 3], ext: [f64; 3]) -> f64 {
+        self.amp * self.light_at(&Self::light_terms(p, ext))
+    }
+
     /// The model image at point p (mm) of a volume of extent `ext` where the spheres' summed
     /// occupancy is `occupancy` (≤ 1).
     pub fn image(&self, p: [f64; 3], ext: [f64; 3], occupancy: f64) -> f64 {
@@ -908,6 +914,14 @@ pub struct RefineReport {
     pub steps: Vec<f64>,
     /// Residual variance per shell voxel (contrast units²) that weighted the radius prior.
     pub sigma2: f64,
+}
+
+impl RefineReport {
+    /// Take in a later call's report: its steps continue the history, its residual is the latest.
+    pub fn absorb(&mut self, later: &RefineReport) {
+        self.steps.extend(&later.steps);
+        self.rms_residual = later.rms_residual;
+    }
 }
 
 /// Refine `spheres` and (optionally) the shared `model` against the normalised image.

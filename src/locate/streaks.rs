@@ -100,6 +100,8 @@ pub fn measure(
     // Dark particles: the light is the liquid's, read outside every sphere's reach. Bright: the
     // particles', read inside each sphere's core.
     let dark = model.dark;
+    // Dark: each sphere's region ramps out to 1 + RAMP of its size; bright: in from its core's edge.
+    let grow = if dark { 1.0 + RAMP } else { 1.0 };
     let per_slice: Vec<Vec<[f64; 5]>> = (0..ny)
         .into_par_iter()
         .map(|j| {
@@ -113,9 +115,7 @@ pub fn measure(
                     } else {
                         (s.radius - CLEAR * sp, s.radius - CLEAR * sy)
                     };
-                    // Dark: the ramp reaches out to 1 + RAMP of the region's size.
-                    let reach = if dark { (1.0 + RAMP) * b } else { b };
-                    (a > 0.0 && b > 0.0 && (y - s.c[1]).abs() < reach).then_some((s.c, a, b))
+                    (a > 0.0 && b > 0.0 && (y - s.c[1]).abs() < grow * b).then_some((s.c, a, b))
                 })
                 .collect();
             // Each voxel's weight: how surely the model knows it is liquid (dark) or interior
@@ -126,8 +126,7 @@ pub fn measure(
             (0..nz)
                 .map(|k| {
                     let z = grid.z_of_row(k as f64);
-                    weight.iter_mut().for_each(|w| *w = if dark { 1.0 } else { 0.0 });
-                    let grow = if dark { 1.0 + RAMP } else { 1.0 };
+                    weight.fill(if dark { 1.0 } else { 0.0 });
                     for &(c, a, b) in &near {
                         let (ey, ez) = ((y - c[1]) / b, (z - c[2]) / a);
                         let q = grow * grow - ey * ey - ez * ez;
@@ -155,11 +154,10 @@ pub fn measure(
                             continue;
                         }
                         let p = [(i as f64 + 0.5) * dx, y, z];
-                        let light = model.image(p, ext, 1.0) - model.image(p, ext, 0.0);
                         // The lit part: dark, offset + amp − value = amp·L·s; bright, value − offset.
                         let d =
                             if dark { model.offset + model.amp - v as f64 } else { v as f64 - model.offset };
-                        let l = light.abs();
+                        let l = model.lit(p, ext).abs();
                         dl += w * d * l;
                         ll += w * l * l;
                         dd += w * d * d;
