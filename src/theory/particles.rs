@@ -208,14 +208,10 @@ impl ParticleModel<'_> {
         for (sp, &c) in kinds.iter().zip(z) {
             let k = sp.index();
             let r = self.radii[k];
-            let cum = |u: f64| {
-                let t = (u - c).clamp(-r, r);
-                r * r * t - t * t * t / 3.0
-            };
             let lo = ((c - r) / self.dz).floor().max(0.0) as usize;
             let hi = (((c + r) / self.dz).ceil().max(0.0) as usize).min(bins);
             for (b, v) in nu.iter_mut().enumerate().take(hi).skip(lo) {
-                v[k] += cum((b + 1) as f64 * self.dz) - cum(b as f64 * self.dz);
+                v[k] += crate::fields::slab_volume(c, r, b as f64 * self.dz, (b + 1) as f64 * self.dz);
             }
         }
         nu.iter().map(|v| (v[0] + v[1] > 0.0).then(|| v[0] / (v[0] + v[1]))).collect()
