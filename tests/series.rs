@@ -111,6 +111,28 @@ fn large_steps_end_to_end_stay_near_the_best_possible() {
     }
 }
 
+/// In a dense packing the expected wrong links are calibrated by a simulation that keeps the
+/// packing (the moved pilot cycles' overlaps relaxed): the true positions of a rendered-scale
+/// series at RMS 0.4 d_s per cycle (no rendering, so the wrong links are the linker's alone).
+/// Before the relaxation the estimate was 30–90× low on such series (located); here it measured
+/// 0.90, 0.87, 0.98, 0.75 and 0.76 of the actual on seeds 6–10 (the README's Linking section has
+/// the located series).
+#[test]
+fn expected_wrong_links_in_a_packing_are_calibrated() {
+    let sc = scene(18.0, false, 6);
+    let series = SeriesSettings { rms_step: 0.8, phi_width: 2.0, ..SeriesSettings::new(6) };
+    let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
+    let truth = exp.truth_in_view();
+    let det = Positions::new(truth.rows.iter().map(|p| Particle { particle: None, ..p.clone() }).collect());
+    let l = link_default(&det);
+    let s = score(&l.tracks, &truth);
+    let learned = l.stats.learned.as_ref().unwrap();
+    let (e, wrong) = (l.stats.expected_wrong, s.false_links as f64);
+    eprintln!("expected wrong {e:.1}, actual {wrong} of {} links; {learned:?}", s.track_links);
+    assert!(learned.hard_spheres, "a rendered packing's spheres do not overlap: {learned:?}");
+    assert!(wrong > 100.0 && e > 0.6 * wrong && e < 1.5 * wrong, "expected {e}, actual {wrong}");
+}
+
 #[test]
 fn shear_offset_and_field_of_view_end_to_end() {
     // A bulk shear offset of up to 0.45 d_s per cycle at the top, spheres leaving and entering a view

@@ -205,9 +205,25 @@ fn relax_repairs_a_disturbed_packing() {
         }
     }
     assert!(brute_worst_overlap(&p.spheres, 2.0) > 0.1);
+    // The linker's test for a packing of hard spheres: the share of spheres overlapping another by
+    // more than a tenth of their contact distance, against brute force.
+    let brute_share = |sp: &[Sphere]| {
+        let hit = (0..sp.len())
+            .filter(|&i| {
+                (0..sp.len()).any(|j| {
+                    let d = (0..3).map(|k| (sp[i].center[k] - sp[j].center[k]).powi(2)).sum::<f64>().sqrt();
+                    j != i && sp[i].radius + sp[j].radius - d > 0.1 * (sp[i].radius + sp[j].radius)
+                })
+            })
+            .count();
+        hit as f64 / sp.len() as f64
+    };
+    let disturbed = synth::overlapping_share(&p.spheres, 0.1);
+    assert!(disturbed > 0.05 && (disturbed - brute_share(&p.spheres)).abs() < 1e-12, "{disturbed}");
     let stats = relax(&mut p.spheres, small_box(), &RelaxOptions::isotropic(0.01 * 2.0, 20_000));
     assert!(stats.converged, "{stats:?}");
     assert!(brute_worst_overlap(&p.spheres, 2.0) <= 0.01 + 1e-9);
+    assert_eq!(synth::overlapping_share(&p.spheres, 0.1), 0.0);
     assert!(
         p.spheres.iter().all(|s| s
             .center

@@ -19,12 +19,18 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import warnings
 from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import pandas as pd
 
 from . import _rims
+
+
+class RimsWarning(UserWarning):
+    """Something in a result the user should act on (the CLI's ``rims: warning:`` lines)."""
+
 
 __version__ = _rims.__version__
 
@@ -44,6 +50,7 @@ __all__ = [
     "write_positions",
     "read_profiles",
     "write_profiles",
+    "RimsWarning",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -317,7 +324,18 @@ def fit(profiles: pd.DataFrame, flux: str = "auto", diameters: Optional[Sequence
             "dz_mean": mean_dz["dz_mean"].to_numpy(dtype=np.float64),
             "dz_sem": pd.to_numeric(mean_dz["dz_sem"], errors="coerce").to_numpy(dtype=np.float64),
         }
-    return json.loads(_rims.fit(_profile_columns(profiles), _kwargs(settings), d, bool(progress), bins))
+    out = json.loads(_rims.fit(_profile_columns(profiles), _kwargs(settings), d, bool(progress), bins))
+    why = (out.get("error_model") or {}).get("bootstrap_skipped")
+    if why:
+        # As `rims fit` warns: the bars are then the sandwich's alone.
+        warnings.warn(
+            f"no bootstrap of the dynamics ({why}): the sigmas are the sandwich's, which on synthetic truth were "
+            "2.3x narrower than the seeds' scatter of S_r (give diameters= and cross_section=, or "
+            "error_bars=\"sandwich\" to silence this)",
+            RimsWarning,
+            stacklevel=2,
+        )
+    return out
 
 
 def run(pipeline: PathLike, out: Optional[PathLike] = None, force: bool = False, progress: bool = False) -> Dict[str, Any]:

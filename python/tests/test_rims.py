@@ -5,6 +5,7 @@ The CLI binary is `RIMS_BIN`, or `target/release/rims` of the repository (built 
 that `.ci/run` runs first)."""
 
 import json
+import warnings
 import sys
 import os
 import subprocess
@@ -120,7 +121,15 @@ def test_link_profile_fit_and_solve_match_the_cli(tmp_path):
 
     r = subprocess.run([cli(), "fit", tmp_path / "cli_sol.csv", "--flux", "auto", "--json"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert rims.fit(rims.read_profiles(tmp_path / "cli_sol.csv"), flux="auto") == json.loads(r.stdout)
+    # A solver's table has no solid fractions to count spheres from: no bootstrap, and Python warns
+    # as the CLI does (unless the sandwich is asked for).
+    human = subprocess.run([cli(), "fit", tmp_path / "cli_sol.csv", "--flux", "auto"], capture_output=True, text=True)
+    assert "no bootstrap of the dynamics" in human.stderr
+    with pytest.warns(rims.RimsWarning, match="no bootstrap of the dynamics"):
+        assert rims.fit(rims.read_profiles(tmp_path / "cli_sol.csv"), flux="auto") == json.loads(r.stdout)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert rims.fit(rims.read_profiles(tmp_path / "cli_sol.csv"), error_bars="sandwich")["error_model"]["covariance"] != "bootstrap"
 
 
 def test_fit_with_the_displacement_statistics_matches_the_cli(tmp_path):
@@ -133,11 +142,13 @@ def test_fit_with_the_displacement_statistics_matches_the_cli(tmp_path):
     assert r.returncode == 0, r.stderr
     want = json.loads(r.stdout)
     s = rims.stats(rims.read_positions(pos), box=(40, 40, 40), bootstrap=20)
-    got = rims.fit(rims.read_profiles(tmp_path / "prof.csv"), mean_dz=pd.read_csv(tmp_path / "st" / "mean_dz_phi.csv"))
+    with pytest.warns(rims.RimsWarning, match="no bootstrap"):
+        got = rims.fit(rims.read_profiles(tmp_path / "prof.csv"), mean_dz=pd.read_csv(tmp_path / "st" / "mean_dz_phi.csv"))
     assert got == want
     assert set(want["drift"]) == {"sr", "sr_sigma", "chi2_red", "bins", "disagrees"}
     assert len(s["mean_dz_phi"]) == len(pd.read_csv(tmp_path / "st" / "mean_dz_phi.csv"))
-    with pytest.raises(ValueError, match="mean_dz: missing column `dz_sem`"):
+    with pytest.raises(ValueError, match="mean_dz: missing column `dz_sem`"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
         rims.fit(rims.read_profiles(tmp_path / "prof.csv"), mean_dz=s["mean_dz_phi"].drop(columns=["dz_sem"]))
 
 

@@ -116,11 +116,16 @@ pub fn run(args: &LinkArgs, g: &Global) -> anyhow::Result<()> {
                 if m.step_scale > 0.0 {
                     g.say(format!(
                         "learned ({} spheres): expected wrong links calibrated by simulating the pilot cycles with steps \
-                         {:.2} × the learned ones: {:.2} % wrong there, cost-gap estimate × {}",
+                         {:.2} × the learned ones{}: {:.2} % wrong there, cost-gap estimate {}",
                         rims::Species::BOTH[sp].as_str(),
                         m.step_scale,
+                        if l.hard_spheres { ", overlaps relaxed as in a packing" } else { "" },
                         100.0 * m.sim_wrong_share,
-                        m.wrong_factor.map_or("(too few priced: each link at that share)".to_string(), |f| format!("{f:.2}"))
+                        match (m.uncaught_share, m.wrong_factor) {
+                            (Some(u), _) => format!("+ {:.2} % per link (wrong links the gaps miss)", 100.0 * u),
+                            (None, Some(f)) => format!("× {f:.2}"),
+                            (None, None) => "(too few priced: each link at that share)".to_string(),
+                        }
                     ));
                 }
                 if m.heavy_tail {

@@ -97,6 +97,13 @@ pub struct SpeciesModel {
     /// each link is priced at `sim_wrong_share`).
     #[serde(default)]
     pub wrong_factor: Option<f64>,
+    /// In a packing of hard spheres ([`Learned::hard_spheres`]): the share of the simulated links
+    /// that are wrong beyond what their cost gaps price, added to each link's cost-gap
+    /// probability instead of `wrong_factor`. In a packing the cost gaps miss most wrong links
+    /// (on the rendered series 7,255 of 8,220 had a cost-gap probability below 1 %), so scaling
+    /// them cannot bring back those they price at 0.
+    #[serde(default)]
+    pub uncaught_share: Option<f64>,
 }
 
 /// The model learned from the data (reported in full; each value a user gives overrides it).
@@ -120,6 +127,10 @@ pub struct Learned {
     /// 2 median diameters — since no two of them can then reach the same sphere.
     #[serde(default)]
     pub sparse_radius: [Option<f64>; 2],
+    /// The pilot's next cycles look like a packing of hard spheres (their detections do not
+    /// overlap), so the calibration's simulated cycles were relaxed to keep the packing.
+    #[serde(default)]
+    pub hard_spheres: bool,
 }
 
 /// Half the smallest distance between two detections of one cycle, over all cycles (infinite when
@@ -278,25 +289,102 @@ fn pilot_starts(numbers: &[u32]) -> (Vec<usize>, bool) {
     (picked, triplet)
 }
 
-/// `a` moved by steps drawn from `m` × `scale` (`draws`: per point, the wide component? and three
-/// standard normal deviates, the same for every scale).
-fn moved(m: &SpeciesModel, a: &[[f64; 3]], draws: &[(bool, [f64; 3])], scale: f64) -> Vec<[f64; 3]> {
-    let wt = m.weights();
-    // Per-axis widths of the two components (one without a mixture).
-    let comps: [[f64; 3]; 2] = match m.mixture {
-        Some(mix) => mix.map(|(_, s)| std::array::from_fn(|c| s / wt[c].sqrt())),
-        None => [m.widths(); 2],
-    };
-    a.iter()
-        .zip(draws)
-        .map(|(p, &(wide, z))| std::array::from_fn(|c| p[c] + scale * comps[wide as usize][c] * z[c]))
-        .collect()
-}
-
 /// Mean number of points of `b` within weighted distance √`r2` of each of `pred`.
 fn near_count(pred: &[[f64; 3]], b: &[[f64; 3]], r2: f64, w: [f64; 3]) -> f64 {
     let step = Step { pred: pred.to_vec(), dt: vec![1; pred.len()], dets: b, r2, w };
     step.candidates().iter().map(|c| c.len()).sum::<usize>() as f64 / pred.len().max(1) as f64
+}
+
+/// Share of a pilot pair's next-cycle detections overlapping another by more than this share of
+/// their contact distance, below which the scene is taken to be a packing of hard spheres (located
+/// positions are within a few hundredths of a diameter; points walking through each other overlap
+/// by far more).
+const OVERLAP_SHARE: f64 = 0.1;
+/// Largest share of overlapping detections of a hard-sphere packing.
+const HARD_SHARE: f64 = 0.01;
+/// Sweeps of the overlap relaxation per simulated cycle: enough to take the moved packing's
+/// overlaps to a few % of a diameter (the near counts and wrong links of the rendered series
+/// changed by the counting noise between 30 and 3,000 sweeps).
+const SIM_RELAX_SWEEPS: usize = 30;
+/// Spheres relaxed per evaluation of the step scale's search (whole pilot cycles, at least one).
+const SCALE_SPHERES: usize = 6_000;
+/// Spheres relaxed and linked for the simulated wrong links (whole pilot cycles, at least one).
+const LINK_SPHERES: usize = 12_000;
+
+/// The pilot's first cycles, both species: positions and species indices.
+struct SimCycle {
+    pos: Vec<[f64; 3]>,
+    species: Vec<usize>,
+    /// Per sphere: the wide component? and three standard normal deviates (the same at every scale).
+    draws: Vec<(bool, [f64; 3])>,
+}
+
+impl SimCycle {
+    /// Moved by steps of each species' model × its scale; with `hard`, the overlaps then relaxed as
+    /// the packing's own spheres would (diameters `d`). Per species, the moved positions in the
+    /// order of the cycle's detections of that species.
+    fn moved(
+        &self,
+        models: &[Option<SpeciesModel>; 2],
+        k: [f64; 2],
+        d: [f64; 2],
+        hard: bool,
+    ) -> [Vec<[f64; 3]>; 2] {
+        let comps: [[[f64; 3]; 2]; 2] = std::array::from_fn(|sp| match models[sp] {
+            Some(m) => {
+                let wt = m.weights();
+                match m.mixture {
+                    Some(mix) => mix.map(|(_, s)| std::array::from_fn(|c| s / wt[c].sqrt())),
+                    None => [m.widths(); 2],
+                }
+            }
+            None => [[0.0; 3]; 2],
+        });
+        let mut spheres: Vec<crate::synth::Sphere> = self
+            .pos
+            .iter()
+            .zip(&self.species)
+            .zip(&self.draws)
+            .map(|((p, &sp), &(wide, z))| crate::synth::Sphere {
+                center: std::array::from_fn(|c| p[c] + k[sp] * comps[sp][wide as usize][c] * z[c]),
+                radius: 0.5 * d[sp],
+                species: Species::BOTH[sp],
+            })
+            .collect();
+        if hard && spheres.len() > 1 {
+            // Walls at the detections' extent (the field of view's faces are not walls, but the
+            // spheres there move little across them in one cycle).
+            let lo: [f64; 3] = std::array::from_fn(|c| {
+                self.pos
+                    .iter()
+                    .zip(&self.species)
+                    .map(|(p, &sp)| p[c] - 0.5 * d[sp])
+                    .fold(f64::INFINITY, f64::min)
+            });
+            let hi: [f64; 3] = std::array::from_fn(|c| {
+                self.pos
+                    .iter()
+                    .zip(&self.species)
+                    .map(|(p, &sp)| p[c] + 0.5 * d[sp])
+                    .fold(f64::NEG_INFINITY, f64::max)
+            });
+            if let Ok(bx) = crate::BoxMm::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) {
+                spheres.iter_mut().for_each(|s| (0..3).for_each(|c| s.center[c] -= lo[c]));
+                let tol = 0.02 * d[0].min(d[1]);
+                crate::synth::relax(
+                    &mut spheres,
+                    bx,
+                    &crate::synth::RelaxOptions::isotropic(tol, SIM_RELAX_SWEEPS),
+                );
+                spheres.iter_mut().for_each(|s| (0..3).for_each(|c| s.center[c] += lo[c]));
+            }
+        }
+        let mut out: [Vec<[f64; 3]>; 2] = [Vec::new(), Vec::new()];
+        for (s, &sp) in spheres.iter().zip(&self.species) {
+            out[sp].push(s.center);
+        }
+        out
+    }
 }
 
 /// Calibrates the expected wrong links by simulation. The pilot links are the linker's own: at
@@ -306,104 +394,205 @@ fn near_count(pred: &[[f64; 3]], b: &[[f64; 3]], r2: f64, w: [f64; 3]) -> f64 {
 /// right from wide steps linked wrong. What no linking decides is how many detections of the next
 /// cycle lie near each sphere's last position (within half a diameter): one, its own, while steps
 /// are short; fewer as its own moves away and others come close. The pilot's first cycles are
-/// moved by steps of the learned shape scaled by a factor, and the factor chosen where that count
-/// matches the measured one (others' steps independent: the distinct part of the van Hove function
-/// as the packing convolved with the step). At that factor the simulated cycles are linked with
-/// the settings the series will be linked with (`radius`, and `params`' method and component
-/// limit), their wrong links counted, and the cost-gap estimate of
-/// them compared.
+/// moved by steps of the learned shape scaled by a factor per species, and the factors chosen
+/// where that count matches the measured one. In a packing of hard spheres (`hard`: the next
+/// cycles' detections do not overlap) the moved spheres' overlaps are relaxed before counting,
+/// since a dense packing refills the places its spheres leave: with independent steps alone the
+/// rendered series' count was matched by the narrow learned steps and the simulation found ~2 %
+/// wrong links where 37 % were. At those factors the simulated cycles are linked with the settings
+/// the series will be linked with (`radius`, and `params`' method and component limit), their
+/// wrong links counted, and the cost-gap estimate of them compared: scaled to them, or in a
+/// packing the excess spread over every link. Returns `hard`.
 fn calibrate(
-    m: &mut SpeciesModel,
-    pairs: &[(&[[f64; 3]], &[[f64; 3]])],
-    d: f64,
-    radius: f64,
+    models: &mut [Option<SpeciesModel>; 2],
+    per: &[PerFrame; 2],
+    firsts: &[usize],
+    d: [f64; 2],
+    radius: [f64; 2],
     params: &super::LinkParams,
-) {
+) -> bool {
     use rand::{RngExt, SeedableRng};
     use rand_distr::StandardNormal;
-    m.step_scale = 0.0;
-    m.sim_wrong_share = 0.0;
-    m.wrong_factor = None;
-    if pairs.is_empty() {
-        return;
+    use rayon::prelude::*;
+    for m in models.iter_mut().flatten() {
+        m.step_scale = 0.0;
+        m.sim_wrong_share = 0.0;
+        m.wrong_factor = None;
+        m.uncaught_share = None;
     }
-    let (w, r0) = (m.weights(), (0.5 * d).powi(2));
-    let drift = m.drift_model;
-    let target = pairs
+    if firsts.is_empty() || models.iter().all(Option::is_none) {
+        return false;
+    }
+    let (w, r0): ([[f64; 3]; 2], [f64; 2]) = (
+        std::array::from_fn(|sp| models[sp].map_or([1.0; 3], |m| m.weights())),
+        d.map(|d| (0.5 * d).powi(2)),
+    );
+    // Hard spheres: the next cycles' detections, both species, do not overlap.
+    let hard = firsts.iter().take(4).all(|&i| {
+        let next: Vec<crate::synth::Sphere> = (0..2)
+            .flat_map(|sp| {
+                per[sp][i + 1].iter().map(move |&p| crate::synth::Sphere {
+                    center: p,
+                    radius: 0.5 * d[sp],
+                    species: Species::BOTH[sp],
+                })
+            })
+            .collect();
+        crate::synth::overlapping_share(&next, OVERLAP_SHARE) <= HARD_SHARE
+    });
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
+    let wide_share: [f64; 2] =
+        std::array::from_fn(|sp| models[sp].and_then(|m| m.mixture).map_or(0.0, |mix| mix[1].0));
+    let cycles: Vec<SimCycle> = firsts
         .iter()
-        .map(|(a, b)| {
+        .map(|&i| {
+            let mut c = SimCycle { pos: Vec::new(), species: Vec::new(), draws: Vec::new() };
+            for sp in 0..2 {
+                for &p in &per[sp][i] {
+                    c.pos.push(p);
+                    c.species.push(sp);
+                    let wide = rng.random::<f64>() < wide_share[sp];
+                    c.draws.push((wide, std::array::from_fn(|_| rng.sample::<f64, _>(StandardNormal))));
+                }
+            }
+            c
+        })
+        .collect();
+    // The scale's search on every pilot cycle; where each is relaxed, on whole cycles spread over
+    // the experiment (its later cycles may differ from its first) up to about SCALE_SPHERES spheres.
+    let total: usize = cycles.iter().map(|c| c.pos.len()).sum();
+    let stride = if hard { total.div_ceil(SCALE_SPHERES).max(1) } else { 1 };
+    let search: Vec<usize> = (0..cycles.len()).step_by(stride).collect();
+    // The measured count of next-cycle detections near each sphere's drift-predicted position.
+    let target: [f64; 2] = std::array::from_fn(|sp| {
+        let Some(m) = models[sp] else { return 0.0 };
+        let (mut sum, mut n) = (0.0, 0usize);
+        for &c in &search {
+            let i = firsts[c];
+            let (a, b) = (&per[sp][i], &per[sp][i + 1]);
             let pred: Vec<[f64; 3]> = a
                 .iter()
                 .map(|p| {
-                    let at = drift.at(p[2]);
+                    let at = m.drift_model.at(p[2]);
                     std::array::from_fn(|c| p[c] + at[c])
                 })
                 .collect();
-            near_count(&pred, b, r0, w) * a.len() as f64
-        })
-        .sum::<f64>()
-        / pairs.iter().map(|p| p.0.len()).sum::<usize>().max(1) as f64;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
-    let wide_share = m.mixture.map_or(0.0, |mix| mix[1].0);
-    let draws: Vec<Vec<(bool, [f64; 3])>> = pairs
-        .iter()
-        .map(|(a, _)| {
-            a.iter()
-                .map(|_| {
-                    let wide = rng.random::<f64>() < wide_share;
-                    (wide, std::array::from_fn(|_| rng.sample::<f64, _>(StandardNormal)))
+            sum += near_count(&pred, b, r0[sp], w[sp]) * a.len() as f64;
+            n += a.len();
+        }
+        sum / n.max(1) as f64
+    });
+    let counts = |k: [f64; 2]| -> [f64; 2] {
+        let per_cycle: Vec<[(f64, usize); 2]> = search
+            .par_iter()
+            .map(|&c| {
+                let b = cycles[c].moved(models, k, d, hard);
+                std::array::from_fn(|sp| {
+                    let a = &per[sp][firsts[c]];
+                    (near_count(a, &b[sp], r0[sp], w[sp]) * a.len() as f64, a.len())
                 })
-                .collect()
+            })
+            .collect();
+        std::array::from_fn(|sp| {
+            let (s, n) = per_cycle.iter().fold((0.0, 0), |(s, n), x| (s + x[sp].0, n + x[sp].1));
+            s / n.max(1) as f64
         })
-        .collect();
-    let firsts: Vec<&[[f64; 3]]> = pairs.iter().map(|p| p.0).collect();
-    let n: usize = firsts.iter().map(|a| a.len()).sum();
-    // The count falls as the steps widen: bisect on the scale's logarithm between a half and four.
+    };
+    let n: [usize; 2] = std::array::from_fn(|sp| search.iter().map(|&c| per[sp][firsts[c]].len()).sum());
+    // The count falls as the steps widen: bisect on each scale's logarithm between a half and four,
+    // both species in step (each searched on its own count; the other's scale moves with it).
     // Within the counting noise of the measured count at the learned scale (steps well inside half
     // a diameter, where the count is one at any scale): the learned scale.
-    let at = |k: f64| {
-        firsts
-            .iter()
-            .zip(&draws)
-            .map(|(a, dr)| near_count(a, &moved(m, a, dr, k), r0, w) * a.len() as f64)
-            .sum::<f64>()
-            / n.max(1) as f64
-    };
-    let one = at(1.0);
-    let (mut lo, mut hi) = if one > target { (0.0, 4f64.ln()) } else { (0.5f64.ln(), 0.0) };
-    // Counting noise: the spheres that come near are few.
-    if (one - target).abs() * n as f64 <= 2.0 * ((target - 1.0).abs() * n as f64 + 1.0).sqrt() {
-        (lo, hi) = (0.0, 0.0);
-    } else if one > target && at(hi.exp()) > target {
-        lo = hi;
-    } else if one < target && at(lo.exp()) < target {
-        hi = lo;
-    } else {
-        for _ in 0..7 {
-            let mid = 0.5 * (lo + hi);
-            if at(mid.exp()) > target {
-                lo = mid;
+    let one = counts([1.0; 2]);
+    let mut bounds = [(0.0f64, 0.0f64); 2];
+    let mut active = [false; 2];
+    for sp in 0..2 {
+        if models[sp].is_none() {
+            continue;
+        }
+        let (t, o, nn) = (target[sp], one[sp], n[sp] as f64);
+        bounds[sp] = if o > t { (0.0, 4f64.ln()) } else { (0.5f64.ln(), 0.0) };
+        // Counting noise: the spheres that come near are few.
+        active[sp] = (o - t).abs() * nn > 2.0 * ((t - 1.0).abs() * nn + 1.0).sqrt();
+        if !active[sp] {
+            bounds[sp] = (0.0, 0.0);
+        }
+    }
+    if active.iter().any(|&a| a) {
+        // The far ends: where the target is not bracketed, the scale stays at that end.
+        let far: [f64; 2] = std::array::from_fn(|sp| {
+            if !active[sp] {
+                1.0
+            } else if one[sp] > target[sp] {
+                bounds[sp].1.exp()
             } else {
-                hi = mid;
+                bounds[sp].0.exp()
+            }
+        });
+        let at_far = counts(far);
+        for sp in 0..2 {
+            if !active[sp] {
+                continue;
+            }
+            if one[sp] > target[sp] && at_far[sp] > target[sp] {
+                bounds[sp].0 = bounds[sp].1;
+                active[sp] = false;
+            } else if one[sp] < target[sp] && at_far[sp] < target[sp] {
+                bounds[sp].1 = bounds[sp].0;
+                active[sp] = false;
+            }
+        }
+        for _ in 0..7 {
+            if !active.iter().any(|&a| a) {
+                break;
+            }
+            let mid: [f64; 2] = std::array::from_fn(|sp| 0.5 * (bounds[sp].0 + bounds[sp].1));
+            let at = counts(mid.map(f64::exp));
+            for sp in (0..2).filter(|&sp| active[sp]) {
+                if at[sp] > target[sp] {
+                    bounds[sp].0 = mid[sp];
+                } else {
+                    bounds[sp].1 = mid[sp];
+                }
             }
         }
     }
-    let k = (0.5 * (lo + hi)).exp();
-    let (mut links, mut wrong, mut est) = (0usize, 0usize, 0.0);
-    for (a, dr) in firsts.iter().zip(&draws) {
-        let b = moved(m, a, dr, k);
-        let step = Step { pred: a.to_vec(), dt: vec![1; a.len()], dets: &b, r2: radius * radius, w };
-        let out = step.run(params, Some(m), true);
-        links += out.links.len();
-        wrong += out.links.iter().filter(|l| l.0 != l.1).count();
-        est += out.expected_wrong;
+    let k: [f64; 2] = bounds.map(|(lo, hi)| (0.5 * (lo + hi)).exp());
+    // Linked on every pilot cycle; where each is relaxed, on up to about LINK_SPHERES spheres.
+    let stride = if hard { total.div_ceil(LINK_SPHERES).max(1) } else { 1 };
+    let linked: Vec<usize> = (0..cycles.len()).step_by(stride).collect();
+    let sims: Vec<[Vec<[f64; 3]>; 2]> =
+        linked.par_iter().map(|&c| cycles[c].moved(models, k, d, hard)).collect();
+    for sp in 0..2 {
+        let Some(m) = models[sp].as_mut() else { continue };
+        let (mut links, mut wrong, mut est) = (0usize, 0usize, 0.0);
+        for (&c, b) in linked.iter().zip(&sims) {
+            let a = &per[sp][firsts[c]];
+            let step = Step {
+                pred: a.to_vec(),
+                dt: vec![1; a.len()],
+                dets: &b[sp],
+                r2: radius[sp] * radius[sp],
+                w: w[sp],
+            };
+            let out = step.run(params, Some(m), true);
+            links += out.links.len();
+            wrong += out.links.iter().filter(|l| l.0 != l.1).count();
+            est += out.expected_wrong;
+        }
+        m.step_scale = k[sp];
+        m.sim_wrong_share = wrong as f64 / links.max(1) as f64;
+        // Too few links priced by their gaps to scale: each link priced at the simulated share.
+        // Half a link added to both: a simulation that found no wrong link bounds the factor, it
+        // does not make every real link certain.
+        if hard {
+            m.uncaught_share = Some(((wrong as f64 - est) / links.max(1) as f64).max(0.0));
+        } else {
+            m.wrong_factor =
+                (est >= 1.0 && est >= 0.05 * wrong as f64).then(|| (wrong as f64 + 0.5) / (est + 0.5));
+        }
     }
-    m.step_scale = k;
-    m.sim_wrong_share = wrong as f64 / links.max(1) as f64;
-    // Too few links priced by their gaps to scale: each link priced at the simulated share.
-    // Half a link added to both: a simulation that found no wrong link bounds the factor, it does
-    // not make every real link certain.
-    m.wrong_factor = (est >= 1.0 && est >= 0.05 * wrong as f64).then(|| (wrong as f64 + 0.5) / (est + 0.5));
+    hard
 }
 
 /// Links of one pair of cycles (index into `a`, index into `b`), isotropic-weighted by `w`.
@@ -568,18 +757,14 @@ pub fn learn(frames: &[(u32, &[Particle])], diameter: [f64; 2], params: &super::
     // Calibrated once drift is decided: without drift removal the series is linked with the radius
     // that reaches drifted steps.
     let use_drift = params.drift.unwrap_or(learned.drift);
-    for sp in 0..2 {
-        if let Some(m) = learned.species[sp].as_mut() {
-            let pairs: Vec<(&[[f64; 3]], &[[f64; 3]])> = starts
-                .iter()
-                .flat_map(|&i| (0..(if triplets { 2 } else { 1 })).map(move |k| i + k))
-                .map(|i| (per[sp][i].as_slice(), per[sp][i + 1].as_slice()))
-                .collect();
-            let radius =
-                params.search_radius.unwrap_or(if use_drift { m.radius } else { m.radius_with_drift });
-            calibrate(m, &pairs, diameter[sp], radius, params);
-        }
-    }
+    let firsts: Vec<usize> =
+        starts.iter().flat_map(|&i| (0..(if triplets { 2 } else { 1 })).map(move |k| i + k)).collect();
+    let radius: [f64; 2] = std::array::from_fn(|sp| {
+        learned.species[sp].map_or(0.0, |m| {
+            params.search_radius.unwrap_or(if use_drift { m.radius } else { m.radius_with_drift })
+        })
+    });
+    learned.hard_spheres = calibrate(&mut learned.species, &per, &firsts, diameter, radius, params);
     learned.gap_share = if gap_dets == 0 { 0.0 } else { gap_found as f64 / gap_dets as f64 };
     // With the same number of detections of each species in every cycle nothing is missing: the
     // "re-found" detections are then steps beyond the radius, which gap closing cannot mend.

@@ -539,9 +539,12 @@ impl Step<'_> {
                         let gap = |k: usize| {
                             gaps.get(k).map_or(0.0, |&g| 1.0 / (1.0 + m.nll_rise(local[k].2, g).exp()))
                         };
-                        match (calibrated, m.wrong_factor) {
-                            (true, Some(f)) => (0..local.len()).map(|k| (f * gap(k)).min(1.0)).collect(),
-                            (true, None) => vec![m.sim_wrong_share; local.len()],
+                        match (calibrated, m.uncaught_share, m.wrong_factor) {
+                            (true, Some(u), _) => (0..local.len()).map(|k| (gap(k) + u).min(1.0)).collect(),
+                            (true, None, Some(f)) => {
+                                (0..local.len()).map(|k| (f * gap(k)).min(1.0)).collect()
+                            }
+                            (true, None, None) => vec![m.sim_wrong_share; local.len()],
                             _ => (0..local.len()).map(gap).collect(),
                         }
                     }

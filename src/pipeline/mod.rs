@@ -62,9 +62,9 @@ use std::sync::{Mutex, PoisonError};
 use std::time::Instant;
 
 /// The linker's revision, in the link stage's key: a cache linked before it changed is linked again
-/// (its expected wrong links were not calibrated, or calibrated for the learned radius instead of
-/// the one the pipeline gives).
-const LINKER: &str = "linker with expected wrong links calibrated for the link settings (2026-12-20b)";
+/// (its expected wrong links were not calibrated, calibrated for the learned radius instead of the one
+/// the pipeline gives, or calibrated with independent steps in a packing).
+const LINKER: &str = "linker with expected wrong links calibrated in a relaxed packing (2026-12-20c)";
 
 /// The crate version, part of every key (a new version may locate differently).
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");

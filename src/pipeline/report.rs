@@ -277,9 +277,9 @@ pub fn markdown(r: &ReportInput) -> String {
         let _ = writeln!(
             s,
             "\nExpected wrong links (from each link's cost gap to its best alternative under the learned model, \
-             scaled to the wrong links of the pilot cycles re-linked after moving them by simulated steps; steps \
-             that a dense packing refills the place of are not seen, see the README's Linking section): {w:.1} of {} \
-             ({:.3} %).",
+             calibrated on the pilot cycles re-linked after moving them by simulated steps, in a packing with the \
+             overlaps relaxed; on rims's own rendered series 0.8–1.0× the actual summed over five packings, on \
+             this demo 2.2× it: see the README's Linking section): {w:.1} of {} ({:.3} %).",
             l.links,
             100.0 * w / l.links.max(1) as f64
         );

@@ -8,7 +8,9 @@ pub mod render;
 pub mod series;
 pub mod tracks;
 
-pub use packing::{PackReport, PackSettings, Packing, RelaxOptions, RelaxStats, pack, relax};
+pub use packing::{
+    PackReport, PackSettings, Packing, RelaxOptions, RelaxStats, overlapping_share, pack, relax,
+};
 pub use render::{Effects, Streaks, gaussian_kernel, render, scene_grid};
 
 use crate::geometry::VoxelSize;

@@ -549,11 +549,10 @@ pub fn relax(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -> RelaxSta
     RelaxStats { sweeps, worst_overlap: worst_now, converged: worst_now <= opts.tol && worst.is_finite() }
 }
 
-/// Worst pair overlap r_i + r_j − |c_i − c_j| in mm (0 when no pair touches), over all pairs.
-pub fn worst_overlap(spheres: &[Sphere]) -> f64 {
-    if spheres.len() < 2 {
-        return 0.0;
-    }
+/// Calls `f(i, j, overlap)` for each pair i < j within contact distance of each other, overlap =
+/// r_i + r_j − |c_i − c_j| in mm, in any positions (no box needed). False when the spheres' extent
+/// is not finite.
+fn touching_pairs(spheres: &[Sphere], mut f: impl FnMut(usize, usize, f64)) -> bool {
     let lo = spheres
         .iter()
         .map(|s| s.center.map(|v| v - s.radius))
@@ -567,20 +566,53 @@ pub fn worst_overlap(spheres: &[Sphere]) -> f64 {
         .map(|s| s.center.map(|v| v + s.radius))
         .fold([0.0f64; 3], |m, c| std::array::from_fn(|a| m[a].max(c[a])));
     let Ok(bx) = BoxMm::new(hi[0].max(1e-9), hi[1].max(1e-9), hi[2].max(1e-9)) else {
-        return f64::NAN;
+        return false;
     };
     let rmax = max_radius(&shifted);
     let cells = Cells::new(&shifted, 2.0 * rmax, bx);
-    let mut worst = 0.0f64;
     for (i, s) in shifted.iter().enumerate() {
         cells.around(s.center, s.radius + rmax, |j| {
             if j > i {
                 let o = &shifted[j];
-                worst = worst.max(s.radius + o.radius - dist2(s.center, o.center).sqrt());
+                let overlap = s.radius + o.radius - dist2(s.center, o.center).sqrt();
+                if overlap > 0.0 {
+                    f(i, j, overlap);
+                }
             }
         });
     }
+    true
+}
+
+/// Worst pair overlap r_i + r_j − |c_i − c_j| in mm (0 when no pair touches), over all pairs.
+pub fn worst_overlap(spheres: &[Sphere]) -> f64 {
+    if spheres.len() < 2 {
+        return 0.0;
+    }
+    let mut worst = 0.0f64;
+    if !touching_pairs(spheres, |_, _, o| worst = worst.max(o)) {
+        return f64::NAN;
+    }
     worst
+}
+
+/// Share of the spheres that overlap some other by more than `share` of their contact distance
+/// r_i + r_j: 0 for a packing of hard spheres (located ones within their position errors), large
+/// for points that move through each other.
+pub fn overlapping_share(spheres: &[Sphere], share: f64) -> f64 {
+    if spheres.len() < 2 {
+        return 0.0;
+    }
+    let mut hit = vec![false; spheres.len()];
+    if !touching_pairs(spheres, |i, j, o| {
+        if o > share * (spheres[i].radius + spheres[j].radius) {
+            hit[i] = true;
+            hit[j] = true;
+        }
+    }) {
+        return f64::NAN;
+    }
+    hit.iter().filter(|&&h| h).count() as f64 / spheres.len() as f64
 }
 
 /// Solid fraction of the box shrunk by `margin` on every side. `None` when nothing is left.
