@@ -738,6 +738,12 @@ fn bootstrap_bars_come_from_the_particles_and_the_same_seed_gives_the_same_bytes
     assert!((0.002..0.1).contains(&b.sr_rel_sigma_replicates), "{b:?}");
     let json = |f: &fit::ModelFit| serde_json::to_string(&fit::ModelRecord::from(f)).unwrap();
     assert_eq!(json(&f), json(&fit_with(Some(400.0), 1)), "the same seed must give the same record");
+    // On any number of threads (one stream per replicate, not per thread).
+    for threads in [1, 3] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let other = pool.install(|| fit_with(Some(400.0), 1));
+        assert_eq!(json(&f), json(&other), "{threads} threads gave another record");
+    }
     assert_ne!(f.sr.sigma, fit_with(Some(400.0), 2).sr.sigma);
     // Without a cross-section the spheres cannot be counted: the sandwich, and the record says why.
     let s = fit_with(None, 1);
