@@ -521,8 +521,17 @@ fn a_warning_is_shown_once_with_the_cycles_it_concerns() {
     );
     let csv = fs::read_to_string(dir.join("strict/cycles.csv")).unwrap();
     assert!(csv.starts_with(
-        "cycle,frame,file,status,n_small,n_large,cnr,rms_residual,low_confidence,ghosts,duplicates,warnings\n"
+        "cycle,frame,file,status,n_small,n_large,cnr,rms_residual,low_confidence,ghosts,duplicates,warnings,\
+         stripe_spread,stripes_divided\n"
     ));
+    // Each located cycle says what it measured of the stripes along the beam.
+    let row = csv.lines().nth(1).unwrap();
+    let cells: Vec<&str> = row.split(',').collect();
+    assert_eq!(cells.len(), 14, "{row}");
+    assert!(
+        cells[3] != "ok" || (cells[12].parse::<f64>().is_ok() && ["true", "false"].contains(&cells[13])),
+        "{row}"
+    );
     let report = fs::read_to_string(dir.join("strict/report.md")).unwrap();
     assert_eq!(report.matches("checks.min_particles = 1000").count(), 1, "{report}");
 }

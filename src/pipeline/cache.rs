@@ -127,6 +127,10 @@ pub struct CycleRecord {
     /// Candidates dropped after refinement: [ghosts, duplicates or outside the volume].
     #[serde(default)]
     pub dropped: [usize; 2],
+    /// Stripes along the beam measured against the fitted model (`None`: not measured, or a record
+    /// cached before 2026-12-20 that did not keep them).
+    #[serde(default)]
+    pub stripes: Option<crate::locate::streaks::StripeSummary>,
 }
 
 /// Paths of a cycle's cache files in `dir` (`OUT/cache/locate`).

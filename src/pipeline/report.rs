@@ -163,13 +163,13 @@ pub fn markdown(r: &ReportInput) -> String {
     );
     let _ = writeln!(
         s,
-        "| cycle | frame | file | small | large | CNR | RMS residual | fitted d_s, d_l (mm) | d spread s, l | PSF σ_x, σ_y, σ_z (mm) | low-confidence | ghosts, duplicates dropped |"
+        "| cycle | frame | file | small | large | CNR | RMS residual | fitted d_s, d_l (mm) | d spread s, l | PSF σ_x, σ_y, σ_z (mm) | low-confidence | ghosts, duplicates dropped | stripes along the beam |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for c in r.records {
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {:.1} | {:.4} | {:.3}, {:.3} | {:.1} %, {:.1} % | {:.3}, {:.3}, {:.3} | {:.1} % | {}, {} |",
+            "| {} | {} | {} | {} | {} | {:.1} | {:.4} | {:.3}, {:.3} | {:.1} %, {:.1} % | {:.3}, {:.3}, {:.3} | {:.1} % | {}, {} | {} |",
             c.cycle,
             c.cycle - r.first_cycle,
             c.file,
@@ -186,11 +186,18 @@ pub fn markdown(r: &ReportInput) -> String {
             c.fitted_psf[2],
             100.0 * c.low_confidence,
             c.dropped[0],
-            c.dropped[1]
+            c.dropped[1],
+            c.stripes.map_or("–".to_string(), |t| format!(
+                "{:.2} % spread, score {:.1}{}",
+                100.0 * t.spread,
+                t.score,
+                if t.divided { ", divided out" } else { "" }
+            ))
         );
     }
     for b in r.bad {
-        let _ = writeln!(s, "| {} | – | {} | bad: {} | | | | | | | | |", b.cycle, b.path.display(), b.reason);
+        let _ =
+            writeln!(s, "| {} | – | {} | bad: {} | | | | | | | | | |", b.cycle, b.path.display(), b.reason);
     }
 
     let _ = writeln!(s, "\n## Tracks\n");
@@ -462,6 +469,11 @@ struct CycleRow {
     ghosts: Option<usize>,
     duplicates: Option<usize>,
     warnings: Option<usize>,
+    /// Line-to-line spread of the light along the beam beyond the noise (a fraction; empty where
+    /// not measured), and whether it was divided out.
+    #[serde(serialize_with = "opt_display")]
+    stripe_spread: Option<f64>,
+    stripes_divided: Option<bool>,
 }
 
 /// The rows of `cycles.csv`: one per cycle, good or bad, in cycle order.
@@ -482,6 +494,8 @@ fn cycle_rows(r: &ReportInput) -> Vec<CycleRow> {
             ghosts: Some(c.dropped[0]),
             duplicates: Some(c.dropped[1]),
             warnings: Some(c.warnings.len()),
+            stripe_spread: c.stripes.map(|t| t.spread),
+            stripes_divided: c.stripes.map(|t| t.divided),
         })
         .collect();
     rows.extend(r.bad.iter().map(|b| CycleRow {

@@ -230,6 +230,7 @@ fn store(job: &Job, result: &LocateResult, dir: &Path) -> Result<CycleRecord, Fa
         destreaked: r.preprocess.destreaked,
         warnings: r.warnings.clone(),
         dropped: r.dropped,
+        stripes: r.stripes,
     };
     cache::store_cycle(dir, record, &result.particles).map_err(|e| Failure::Fatal(e.into()))
 }
