@@ -409,7 +409,7 @@ fn erf(x: f64) -> f64 {
 }
 
 /// Cumulative kernel weight up to offset `s` (mm) from the centre, on the scale −1 … 1.
-fn kernel_cdf(kernel: Kernel, s: f64) -> f64 {
+pub(crate) fn kernel_cdf(kernel: Kernel, s: f64) -> f64 {
     match kernel {
         // A point mass: the limit of a vanishing width.
         Kernel::Slab => s.signum(),

@@ -684,6 +684,53 @@ fn parameters_the_data_cannot_determine_are_named() {
     assert!(good.fits[0].undetermined().is_empty(), "{good:?}");
 }
 
+/// The bootstrap coarse-grains its replicates with the kernel the profiles were made with: from the
+/// same layered start, a Gaussian kernel of 2 bins gives a smoother start profile than the slab
+/// volumes, with the same mean composition; a kernel's width is checked where it is given.
+#[test]
+fn bootstrap_replicates_are_coarse_grained_with_the_profiles_kernel() {
+    use rims::fields::{Kernel, KernelKind};
+    use rims::theory::particles::ParticleModel;
+    // 40 bins of 1 mm: small spheres (2 mm) above z = 20, large (4 mm) below, ν = 0.55.
+    let first: Vec<[f64; 2]> = (0..40).map(|b| if b >= 20 { [0.55, 0.0] } else { [0.0, 0.55] }).collect();
+    let times = [4usize, 8];
+    let start = |kernel: Kernel| {
+        let m = ParticleModel {
+            flux: Flux::quadratic(),
+            sr: 0.05,
+            dr: 0.005,
+            amplitude: 40.0 * 30f64.to_radians().tan(),
+            dz: 1.0,
+            refine: 4,
+            radii: [1.0, 2.0],
+            area: 400.0,
+            kernel,
+            first: &first,
+            times: &times,
+        };
+        let r = m.replicate(8, 1).unwrap();
+        assert_eq!(r.runs.len(), 8);
+        assert!(r.runs.iter().all(|run| run.len() == times.len() && run.iter().all(|p| p.len() == 40)));
+        r.start.iter().map(|v| v.unwrap_or(0.0)).collect::<Vec<f64>>()
+    };
+    let (slab, smooth) = (start(Kernel::Slab), start(Kernel::Gaussian { width: 2.0 }));
+    let steepest = |p: &[f64]| p.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
+    assert!(steepest(&smooth) < 0.6 * steepest(&slab), "slab {slab:?}\ngaussian {smooth:?}");
+    let mean = |p: &[f64]| p.iter().sum::<f64>() / p.len() as f64;
+    assert!((mean(&smooth) - mean(&slab)).abs() < 0.02, "{} {}", mean(&smooth), mean(&slab));
+    // The settings: a width only with a smoothing kernel, and always with one.
+    let with = |kind: KernelKind, width: Option<f64>| {
+        FitParams { profile_kernel: kind, profile_width: width, ..FitParams::default() }.validate()
+    };
+    assert!(with(KernelKind::Gaussian, Some(1.0)).is_ok() && with(KernelKind::Slab, None).is_ok());
+    for (kind, width) in
+        [(KernelKind::Slab, Some(1.0)), (KernelKind::Lucy, None), (KernelKind::Gaussian, Some(-1.0))]
+    {
+        let e = with(kind, width).unwrap_err().to_string();
+        assert!(e.contains("profile_width"), "{e}");
+    }
+}
+
 #[test]
 fn bootstrap_bars_come_from_the_particles_and_the_same_seed_gives_the_same_bytes() {
     // The continuum itself as the data (no noise: the residuals' sandwich sees almost nothing),

@@ -1007,6 +1007,7 @@ fn bootstrap_refits_step_like_full_fits() {
         refine: FitParams::default().refine,
         radii: [1.0, 2.0],
         area: bx.lx() * bx.ly(),
+        kernel: rims::fields::Kernel::Slab,
         first: &first,
         times: &times,
     };

@@ -145,6 +145,13 @@ pub struct FitArgs {
     /// with ν and the diameters it counts the spheres the bootstrap moves.
     #[arg(long, value_name = "AREA")]
     pub cross_section: Option<f64>,
+    /// The kernel the profiles were made with (`rims profile --kernel`): the bootstrap
+    /// coarse-grains its replicates alike.
+    #[arg(long, value_enum, default_value_t = FitParams::default().profile_kernel.into())]
+    pub profile_kernel: crate::cmd::profile::KernelArg,
+    /// That kernel's width (`rims profile --width`), in the unit of z.
+    #[arg(long, value_name = "W")]
+    pub profile_width: Option<f64>,
     /// Fit segregation times t̂_s(Φ) instead of profiles (S_r/D_r held at --ratio).
     #[arg(long)]
     pub times: bool,
@@ -220,6 +227,8 @@ impl FitArgs {
             bootstrap_replicates: self.bootstrap_replicates,
             bootstrap_seed: self.bootstrap_seed,
             cross_section: self.cross_section,
+            profile_kernel: self.profile_kernel.into(),
+            profile_width: self.profile_width,
             ..FitParams::default()
         };
         self.scale.apply(&mut p);

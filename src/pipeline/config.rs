@@ -336,6 +336,7 @@ impl Pipeline {
             .clone()
             .for_diameters(g.diameters)
             .for_cross_section(box_mm.lx() * box_mm.ly())
+            .for_profiles(&raw.profiles)
             .validate()
             .map_err(|e| c.invalid("fit", e))?;
         c.positive("checks.min_cnr", raw.checks.min_cnr)?;

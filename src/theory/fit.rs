@@ -85,6 +85,12 @@ pub struct FitParams {
     /// solid fractions and the diameters it counts the spheres the bootstrap moves. The pipeline's
     /// default is its box's LX·LY ([`FitParams::for_cross_section`]).
     pub cross_section: Option<f64>,
+    /// The kernel the profiles were coarse-grained with (`rims profile --kernel`, the pipeline's
+    /// `[profiles]`): the bootstrap coarse-grains its replicates alike. The pipeline sets it from
+    /// its profiles.
+    pub profile_kernel: crate::fields::KernelKind,
+    /// Its width (unit of z; gaussian and lucy only).
+    pub profile_width: Option<f64>,
 }
 
 /// How a profile fit's error bars are estimated.
@@ -228,6 +234,8 @@ impl Default for FitParams {
             bootstrap_replicates: 40,
             bootstrap_seed: 1,
             cross_section: None,
+            profile_kernel: crate::fields::KernelKind::Slab,
+            profile_width: None,
         }
     }
 }
@@ -250,6 +258,13 @@ impl FitParams {
     /// The cross-section the profiles average over (unit of z²), unless one was given.
     pub fn for_cross_section(mut self, area: f64) -> Self {
         self.cross_section.get_or_insert(area);
+        self
+    }
+
+    /// The kernel of the profiles made with `profiles` (a pipeline's own: it overrides any given).
+    pub fn for_profiles(mut self, profiles: &crate::fields::ProfileParams) -> Self {
+        self.profile_kernel = profiles.kernel;
+        self.profile_width = profiles.width;
         self
     }
 
@@ -285,6 +300,22 @@ impl FitParams {
         if let Some(a) = self.cross_section {
             settings::positive("cross_section", a)?;
         }
+        use crate::fields::KernelKind;
+        match (self.profile_kernel, self.profile_width) {
+            (KernelKind::Slab, Some(_)) => {
+                return Err(Invalid::new("profile_width", "only for profile_kernel gaussian or lucy"));
+            }
+            (KernelKind::Gaussian | KernelKind::Lucy, None) => {
+                return Err(Invalid::new(
+                    "profile_width",
+                    "profile_kernel gaussian or lucy needs the kernel's width",
+                ));
+            }
+            (_, Some(w)) => {
+                settings::positive("profile_width", w)?;
+            }
+            (KernelKind::Slab, None) => {}
+        }
         Ok(FitSettings { p: self })
     }
 }
@@ -301,6 +332,17 @@ pub struct FitSettings {
 impl FitSettings {
     pub fn params(&self) -> &FitParams {
         &self.p
+    }
+
+    /// The profiles' kernel ([`FitParams::profile_kernel`]).
+    pub fn profile_kernel(&self) -> crate::fields::Kernel {
+        use crate::fields::{Kernel, KernelKind};
+        let width = self.p.profile_width.unwrap_or(0.0);
+        match self.p.profile_kernel {
+            KernelKind::Slab => Kernel::Slab,
+            KernelKind::Gaussian => Kernel::Gaussian { width },
+            KernelKind::Lucy => Kernel::Lucy { width },
+        }
     }
 }
 
@@ -937,6 +979,7 @@ fn bootstrap_spread(
         refine: s.p.refine,
         radii: [0.5 * diameters[0], 0.5 * diameters[1]],
         area,
+        kernel: s.profile_kernel(),
         first,
         times: &times,
     };

@@ -143,6 +143,8 @@ pub struct ParticleModel<'a> {
     pub radii: [f64; 2],
     /// Cross-section the profiles average over (unit of z²).
     pub area: f64,
+    /// The kernel the measured profiles were coarse-grained with; the replicates' alike.
+    pub kernel: crate::fields::Kernel,
     /// The first frame's solid fractions [ν_s, ν_l] per bin, bottom first.
     pub first: &'a [[f64; 2]],
     /// Cycles after the first frame at which profiles are taken, ascending.
@@ -200,18 +202,45 @@ impl ParticleModel<'_> {
         Ok(out)
     }
 
-    /// φ per bin of particles at heights `z`, each sphere's volume spread over its height (the exact
-    /// sphere–slab volumes of the slab profiles), cut at the floor and the top.
+    /// φ per bin of particles at heights `z`, coarse-grained as the measured profiles were
+    /// (`kernel`, as `fields::frame_profile` does): with the slab kernel each sphere's volume spread
+    /// over its height (the exact sphere–slab volumes), cut at the floor and the top; with a
+    /// smoothing kernel its volume inside the box spread by the kernel about its centre, normalised
+    /// over the height.
     fn profile(&self, kinds: &[Species], z: &[f64]) -> Vec<Option<f64>> {
+        use crate::fields::{Kernel, kernel_cdf, slab_volume};
         let bins = self.first.len();
+        let h = self.height();
         let mut nu = vec![[0.0f64; 2]; bins];
         for (sp, &c) in kinds.iter().zip(z) {
             let k = sp.index();
             let r = self.radii[k];
-            let lo = ((c - r) / self.dz).floor().max(0.0) as usize;
-            let hi = (((c + r) / self.dz).ceil().max(0.0) as usize).min(bins);
-            for (b, v) in nu.iter_mut().enumerate().take(hi).skip(lo) {
-                v[k] += crate::fields::slab_volume(c, r, b as f64 * self.dz, (b + 1) as f64 * self.dz);
+            match self.kernel {
+                Kernel::Slab => {
+                    let lo = ((c - r) / self.dz).floor().max(0.0) as usize;
+                    let hi = (((c + r) / self.dz).ceil().max(0.0) as usize).min(bins);
+                    for (b, v) in nu.iter_mut().enumerate().take(hi).skip(lo) {
+                        v[k] += slab_volume(c, r, b as f64 * self.dz, (b + 1) as f64 * self.dz);
+                    }
+                }
+                kernel => {
+                    let vol = slab_volume(c, r, 0.0, h);
+                    let norm = kernel_cdf(kernel, h - c) - kernel_cdf(kernel, -c);
+                    if vol <= 0.0 || norm <= 1e-12 {
+                        continue;
+                    }
+                    // Both smoothing kernels reach 3 widths.
+                    let reach = match kernel {
+                        Kernel::Gaussian { width } | Kernel::Lucy { width } => 3.0 * width,
+                        Kernel::Slab => r,
+                    };
+                    let first = ((c - reach) / self.dz).floor().max(0.0) as usize;
+                    let last = (((c + reach) / self.dz).ceil().max(0.0) as usize).min(bins);
+                    for (b, v) in nu.iter_mut().enumerate().take(last).skip(first) {
+                        let (lo, hi) = (b as f64 * self.dz, (b + 1) as f64 * self.dz);
+                        v[k] += vol * (kernel_cdf(kernel, hi - c) - kernel_cdf(kernel, lo - c)) / norm;
+                    }
+                }
             }
         }
         nu.iter().map(|v| (v[0] + v[1] > 0.0).then(|| v[0] / (v[0] + v[1]))).collect()
