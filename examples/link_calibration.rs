@@ -151,7 +151,7 @@ fn main() {
             if let Some(m) = m {
                 println!(
                     "  {}: widths {:.3?} (rms {:.3?}), heavy tail {}, mixture {:.3?}; scale {:.3}, simulated wrong {:.4}, \
-                     factor {:?}",
+                     factor {:?}, uncaught share {:?}, packing relaxed {}",
                     Species::BOTH[sp],
                     m.sigma,
                     m.rms,
@@ -159,7 +159,9 @@ fn main() {
                     m.mixture,
                     m.step_scale,
                     m.sim_wrong_share,
-                    m.wrong_factor
+                    m.wrong_factor,
+                    m.uncaught_share,
+                    learned.hard_spheres
                 );
             }
         }

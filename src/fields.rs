@@ -56,6 +56,33 @@ pub enum KernelKind {
     Lucy,
 }
 
+impl KernelKind {
+    /// The kernel of this family with `width` (mm), checked: a width with gaussian and lucy only,
+    /// and always with them. `keys` name the family's and the width's settings in the messages
+    /// (the profiles' `kernel`, `width`; the fit's `profile_kernel`, `profile_width`).
+    pub fn with_width(self, width: Option<f64>, keys: [&str; 2]) -> Result<Kernel, crate::settings::Invalid> {
+        use crate::settings::{self, Invalid};
+        let [kind_key, width_key] = keys;
+        match (self, width) {
+            (KernelKind::Slab, None) => Ok(Kernel::Slab),
+            (KernelKind::Slab, Some(_)) => {
+                Err(Invalid::new(width_key, format!("only for {kind_key} gaussian or lucy")))
+            }
+            (KernelKind::Gaussian | KernelKind::Lucy, None) => {
+                Err(Invalid::new(width_key, format!("{kind_key} gaussian or lucy needs a width (mm)")))
+            }
+            (k, Some(w)) => {
+                settings::positive(width_key, w)?;
+                Ok(if k == KernelKind::Gaussian {
+                    Kernel::Gaussian { width: w }
+                } else {
+                    Kernel::Lucy { width: w }
+                })
+            }
+        }
+    }
+}
+
 /// Settings of the profiles (the pipeline's `[profiles]` table); [`ProfileParams::resolve`] checks
 /// them against the box and turns them into [`ProfileSettings`].
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
@@ -94,29 +121,10 @@ impl ProfileParams {
         }
         let n = (lz / asked).round().max(1.0);
         let bin = lz / n;
-        let kernel = match (self.kernel, self.width) {
-            (KernelKind::Slab, None) => Kernel::Slab,
-            (KernelKind::Slab, Some(_)) => {
-                return Err(Invalid::new("width", "only for kernel gaussian or lucy"));
-            }
-            (KernelKind::Gaussian | KernelKind::Lucy, None) => {
-                return Err(Invalid::new("width", "kernel gaussian or lucy needs a width (mm)"));
-            }
-            (k, Some(w)) => {
-                settings::positive("width", w)?;
-                if w >= lz {
-                    return Err(Invalid::new(
-                        "width",
-                        format!("{w} mm must be below the box height {lz} mm"),
-                    ));
-                }
-                if k == KernelKind::Gaussian {
-                    Kernel::Gaussian { width: w }
-                } else {
-                    Kernel::Lucy { width: w }
-                }
-            }
-        };
+        let kernel = self.kernel.with_width(self.width, ["kernel", "width"])?;
+        if let Some(w) = self.width.filter(|&w| w >= lz) {
+            return Err(Invalid::new("width", format!("{w} mm must be below the box height {lz} mm")));
+        }
         let mut s =
             ProfileSettings::new(box_mm, bin, kernel).map_err(|e| Invalid::new("bin", e.to_string()))?;
         if self.bin.is_some() && (bin - asked).abs() > 1e-9 * asked {

@@ -169,6 +169,12 @@ fn config_errors_name_the_key() {
     fs::write(&file, text).unwrap();
     let err = String::from_utf8_lossy(&rims(&["run", s(&file)]).stderr).into_owned();
     assert!(err.contains("stats.tolerance: must be in (0, 1)"), "{err}");
+    // The fit's profile kernel is the pipeline's own profiles' ([profiles]); another is refused.
+    let text = fs::read_to_string(&file).unwrap().replace("tolerance = 1.5", "")
+        + "\n[fit]\nprofile_kernel = \"gaussian\"\nprofile_width = 1.0\n";
+    fs::write(&file, text).unwrap();
+    let err = String::from_utf8_lossy(&rims(&["run", s(&file)]).stderr).into_owned();
+    assert!(err.contains("fit.profile_kernel: the pipeline's profiles are made with [profiles]"), "{err}");
     // Nothing was made before the check failed.
     assert!(!dir.join("out").exists());
 }

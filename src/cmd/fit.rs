@@ -150,7 +150,7 @@ pub struct FitArgs {
     #[arg(long, value_enum, default_value_t = FitParams::default().profile_kernel.into())]
     pub profile_kernel: crate::cmd::profile::KernelArg,
     /// That kernel's width (`rims profile --width`), in the unit of z.
-    #[arg(long, value_name = "W")]
+    #[arg(long, value_name = "W", allow_negative_numbers = true)]
     pub profile_width: Option<f64>,
     /// Fit segregation times t̂_s(Φ) instead of profiles (S_r/D_r held at --ratio).
     #[arg(long)]

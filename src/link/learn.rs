@@ -302,6 +302,10 @@ fn near_count(pred: &[[f64; 3]], b: &[[f64; 3]], r2: f64, w: [f64; 3]) -> f64 {
 const OVERLAP_SHARE: f64 = 0.1;
 /// Largest share of overlapping detections of a hard-sphere packing.
 const HARD_SHARE: f64 = 0.01;
+/// Least solid fraction of the detections' extent (their bounding box) for a packing: a dense
+/// packing fills ~0.6 of its bulk, and the field of view's cut spheres and loose wall layers take
+/// some of that; dilute tracers or walkers fill far less.
+const PACKED_FRACTION: f64 = 0.3;
 /// Sweeps of the overlap relaxation per simulated cycle: enough to take the moved packing's
 /// overlaps to a few % of a diameter (the near counts and wrong links of the rendered series
 /// changed by the counting noise between 30 and 3,000 sweeps).
@@ -370,7 +374,12 @@ impl SimCycle {
             });
             if let Ok(bx) = crate::BoxMm::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) {
                 spheres.iter_mut().for_each(|s| (0..3).for_each(|c| s.center[c] -= lo[c]));
-                let tol = 0.02 * d[0].min(d[1]);
+                // The species present (one without detections has a placeholder diameter).
+                let tol = 0.02
+                    * (0..2)
+                        .filter(|&sp| self.species.contains(&sp))
+                        .map(|sp| d[sp])
+                        .fold(f64::INFINITY, f64::min);
                 crate::synth::relax(
                     &mut spheres,
                     bx,
@@ -427,7 +436,8 @@ fn calibrate(
         std::array::from_fn(|sp| models[sp].map_or([1.0; 3], |m| m.weights())),
         d.map(|d| (0.5 * d).powi(2)),
     );
-    // Hard spheres: the next cycles' detections, both species, do not overlap.
+    // Hard spheres: the next cycles' detections, both species, fill their extent as a packing does
+    // and do not overlap (points that never touch because they are few are no packing).
     let hard = firsts.iter().take(4).all(|&i| {
         let next: Vec<crate::synth::Sphere> = (0..2)
             .flat_map(|sp| {
@@ -438,7 +448,18 @@ fn calibrate(
                 })
             })
             .collect();
-        crate::synth::overlapping_share(&next, OVERLAP_SHARE) <= HARD_SHARE
+        let solid: f64 = next.iter().map(|s| 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3)).sum();
+        let extent: f64 = (0..3)
+            .map(|c| {
+                let (lo, hi) = next.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
+                    (lo.min(s.center[c] - s.radius), hi.max(s.center[c] + s.radius))
+                });
+                (hi - lo).max(0.0)
+            })
+            .product();
+        next.len() >= 2
+            && solid >= PACKED_FRACTION * extent
+            && crate::synth::overlapping_share(&next, OVERLAP_SHARE) <= HARD_SHARE
     });
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed);
     let wide_share: [f64; 2] =
@@ -585,8 +606,10 @@ fn calibrate(
         // Too few links priced by their gaps to scale: each link priced at the simulated share.
         // Half a link added to both: a simulation that found no wrong link bounds the factor, it
         // does not make every real link certain.
-        if hard {
-            m.uncaught_share = Some(((wrong as f64 - est) / links.max(1) as f64).max(0.0));
+        // In a packing the wrong links the gaps miss are spread over every link; where the gaps
+        // price more than the simulation found, they are scaled down as elsewhere.
+        if hard && wrong as f64 >= est {
+            m.uncaught_share = Some((wrong as f64 - est) / links.max(1) as f64);
         } else {
             m.wrong_factor =
                 (est >= 1.0 && est >= 0.05 * wrong as f64).then(|| (wrong as f64 + 0.5) / (est + 0.5));

@@ -331,6 +331,14 @@ impl Pipeline {
             StatsError::Invalid(e) => c.invalid("stats", e),
             source => ConfigError::Stats { file: file.to_path_buf(), source },
         })?;
+        // The pipeline makes its own profiles: their kernel is the one in [profiles].
+        let given = (raw.fit.profile_kernel, raw.fit.profile_width);
+        if given != (Default::default(), None) && given != (raw.profiles.kernel, raw.profiles.width) {
+            return Err(c.bad(
+                "fit.profile_kernel",
+                "the pipeline's profiles are made with [profiles] kernel and width: set the kernel there",
+            ));
+        }
         let fit = raw
             .fit
             .clone()

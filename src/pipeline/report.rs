@@ -187,7 +187,7 @@ pub fn markdown(r: &ReportInput) -> String {
             100.0 * c.low_confidence,
             c.dropped[0],
             c.dropped[1],
-            c.stripes.map_or("–".to_string(), |t| format!(
+            c.stripes.filter(|t| t.lines > 0).map_or("–".to_string(), |t| format!(
                 "{:.2} % spread, score {:.1}{}",
                 100.0 * t.spread,
                 t.score,
@@ -284,9 +284,14 @@ pub fn markdown(r: &ReportInput) -> String {
         let _ = writeln!(
             s,
             "\nExpected wrong links (from each link's cost gap to its best alternative under the learned model, \
-             calibrated on the pilot cycles re-linked after moving them by simulated steps, in a packing with the \
-             overlaps relaxed; on rims's own rendered series 0.8–1.0× the actual summed over five packings, on \
-             this demo 2.2× it: see the README's Linking section): {w:.1} of {} ({:.3} %).",
+             calibrated on the pilot cycles re-linked after moving them by simulated steps{}; see the README's \
+             Linking section): {w:.1} of {} ({:.3} %).",
+            if l.learned.as_ref().is_some_and(|m| m.hard_spheres) {
+                ", with their overlaps relaxed as in a packing (on rims's own rendered packings 0.8–1.0× the \
+                 actual wrong links summed over five of them, on the demo pipeline 2.2×)"
+            } else {
+                ""
+            },
             l.links,
             100.0 * w / l.links.max(1) as f64
         );
@@ -494,8 +499,8 @@ fn cycle_rows(r: &ReportInput) -> Vec<CycleRow> {
             ghosts: Some(c.dropped[0]),
             duplicates: Some(c.dropped[1]),
             warnings: Some(c.warnings.len()),
-            stripe_spread: c.stripes.map(|t| t.spread),
-            stripes_divided: c.stripes.map(|t| t.divided),
+            stripe_spread: c.stripes.filter(|t| t.lines > 0).map(|t| t.spread),
+            stripes_divided: c.stripes.filter(|t| t.lines > 0).map(|t| t.divided),
         })
         .collect();
     rows.extend(r.bad.iter().map(|b| CycleRow {

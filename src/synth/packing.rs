@@ -400,6 +400,9 @@ struct Cells {
 
 impl Cells {
     fn new(spheres: &[Sphere], size: f64, bx: BoxMm) -> Self {
+        // At most ~4 cells per sphere, however sparse the spheres are for their size (a stray far
+        // away, or tiny spheres in a large volume: the linker asks this of any positions table).
+        let size = size.max((bx.volume() / (4.0 * spheres.len().max(1) as f64)).cbrt());
         let n = bx.xyz().map(|l| ((l / size).floor() as usize).max(1));
         let cell_of = |c: &[f64; 3]| -> usize {
             let idx = |a: usize| ((c[a] / size).floor().max(0.0) as usize).min(n[a] - 1);

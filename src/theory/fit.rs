@@ -234,7 +234,7 @@ impl Default for FitParams {
             bootstrap_replicates: 40,
             bootstrap_seed: 1,
             cross_section: None,
-            profile_kernel: crate::fields::KernelKind::Slab,
+            profile_kernel: crate::fields::KernelKind::default(),
             profile_width: None,
         }
     }
@@ -300,23 +300,9 @@ impl FitParams {
         if let Some(a) = self.cross_section {
             settings::positive("cross_section", a)?;
         }
-        use crate::fields::KernelKind;
-        match (self.profile_kernel, self.profile_width) {
-            (KernelKind::Slab, Some(_)) => {
-                return Err(Invalid::new("profile_width", "only for profile_kernel gaussian or lucy"));
-            }
-            (KernelKind::Gaussian | KernelKind::Lucy, None) => {
-                return Err(Invalid::new(
-                    "profile_width",
-                    "profile_kernel gaussian or lucy needs the kernel's width",
-                ));
-            }
-            (_, Some(w)) => {
-                settings::positive("profile_width", w)?;
-            }
-            (KernelKind::Slab, None) => {}
-        }
-        Ok(FitSettings { p: self })
+        let kernel =
+            self.profile_kernel.with_width(self.profile_width, ["profile_kernel", "profile_width"])?;
+        Ok(FitSettings { p: self, kernel })
     }
 }
 
@@ -327,6 +313,8 @@ const MAX_REPLICATES: usize = 10_000;
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FitSettings {
     p: FitParams,
+    #[serde(skip)]
+    kernel: crate::fields::Kernel,
 }
 
 impl FitSettings {
@@ -336,13 +324,7 @@ impl FitSettings {
 
     /// The profiles' kernel ([`FitParams::profile_kernel`]).
     pub fn profile_kernel(&self) -> crate::fields::Kernel {
-        use crate::fields::{Kernel, KernelKind};
-        let width = self.p.profile_width.unwrap_or(0.0);
-        match self.p.profile_kernel {
-            KernelKind::Slab => Kernel::Slab,
-            KernelKind::Gaussian => Kernel::Gaussian { width },
-            KernelKind::Lucy => Kernel::Lucy { width },
-        }
+        self.kernel
     }
 }
 

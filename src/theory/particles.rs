@@ -226,7 +226,12 @@ impl ParticleModel<'_> {
                 kernel => {
                     let vol = slab_volume(c, r, 0.0, h);
                     let norm = kernel_cdf(kernel, h - c) - kernel_cdf(kernel, -c);
-                    if vol <= 0.0 || norm <= 1e-12 {
+                    if vol <= 0.0 {
+                        continue;
+                    }
+                    if norm <= 1e-12 {
+                        // As the profiles do: the mass in the nearest bin rather than lost.
+                        nu[((c / self.dz).max(0.0) as usize).min(bins - 1)][k] += vol;
                         continue;
                     }
                     // Both smoothing kernels reach 3 widths.
