@@ -591,3 +591,38 @@ fn a_lone_sphere_too_sparse_to_learn_from_is_one_track() {
     let learned = l.report().learned.unwrap();
     assert!(learned.species[0].is_none() && learned.sparse_radius[0] == Some(4.0), "{learned:?}");
 }
+
+/// Tracers far smaller than their spacing (0.05 mm in a 50 mm volume) with one stray far off:
+/// nothing like a packing, so no relaxation is simulated, and the neighbour grids stay small (a
+/// grid of one diameter's cells over that extent would be 10⁹ cells or more).
+#[test]
+fn tiny_tracers_far_apart_are_not_taken_for_a_packing() {
+    use rand::{RngExt, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let start: Vec<[f64; 3]> =
+        (0..400).map(|_| std::array::from_fn(|_| rng.random::<f64>() * 50.0)).collect();
+    let mut rows = Vec::new();
+    for frame in 0..6u32 {
+        for (i, p) in start.iter().enumerate() {
+            let at: [f64; 3] = std::array::from_fn(|c| p[c] + 0.005 * frame as f64 * (1.0 + 0.1 * c as f64));
+            rows.push(Particle::new(
+                frame,
+                at,
+                0.05,
+                if i % 2 == 0 { Species::Small } else { Species::Large },
+            ));
+        }
+        rows.push(Particle::new(frame, [1e6, 1e6, 1e6], 0.05, Species::Small));
+    }
+    // The overlap test itself on such a frame: a small grid, no overlap.
+    let frame: Vec<rims::synth::Sphere> = rows
+        .iter()
+        .filter(|p| p.frame == 0)
+        .map(|p| rims::synth::Sphere { center: p.xyz(), radius: 0.025, species: p.species })
+        .collect();
+    assert_eq!(rims::synth::overlapping_share(&frame, 0.1), 0.0);
+    let l = run(&Positions::new(rows), LinkParams::default());
+    let learned = l.stats.learned.as_ref().unwrap();
+    assert!(!learned.hard_spheres, "{learned:?}");
+    assert!(l.stats.links >= 5 * 400, "{:?}", l.stats.links);
+}
