@@ -30,10 +30,24 @@ fn scene(lz: f64, mixed: bool, seed: u64) -> SceneSettings {
     }
 }
 
-/// Locate every cycle with one locator.
+/// Locate every cycle with one locator, at defaults.
 fn locate_all(exp: &Experiment, scene: &SceneSettings) -> Positions {
+    locate_with(exp, scene, LocateSettings { diameters: [2.0, 4.0], ..Default::default() })
+}
+
+/// Locate every cycle as the linking tests of the suite do: the stripes along the beam left in
+/// (`destreak = off`), which spares each cycle a re-measure of the model and a settle (a quarter of
+/// this file's time) and moves the centres by thousandths of a voxel, far below what linking sees;
+/// `tests/independent.rs` checks the stripes' removal.
+fn locate_fast(exp: &Experiment, scene: &SceneSettings) -> Positions {
+    use rims::preprocess::{PreprocessSettings, Toggle};
+    let preprocess = PreprocessSettings { destreak: Toggle::Off, ..Default::default() };
+    locate_with(exp, scene, LocateSettings { diameters: [2.0, 4.0], preprocess, ..Default::default() })
+}
+
+fn locate_with(exp: &Experiment, scene: &SceneSettings, settings: LocateSettings) -> Positions {
     let grid = exp.grid(scene);
-    let loc = Locator::new(grid, LocateSettings { diameters: [2.0, 4.0], ..Default::default() }).unwrap();
+    let loc = Locator::new(grid, settings).unwrap();
     let mut rows: Vec<Particle> = Vec::new();
     for frame in 0..exp.cycles.len() {
         let volume = exp.render_cycle(frame, scene, &ProgressBar::hidden()).unwrap();
@@ -62,7 +76,7 @@ fn small_steps_end_to_end_link_almost_perfectly() {
     let series = SeriesSettings { rms_step: 0.1, phi_width: 2.0, ..SeriesSettings::new(5) };
     let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
     let truth = exp.truth_in_view();
-    let det = locate_all(&exp, &sc);
+    let det = locate_fast(&exp, &sc);
     let l = link_default(&det);
     let s = score(&l.tracks, &truth);
     eprintln!("small steps: {s:?}");
@@ -89,7 +103,7 @@ fn large_steps_end_to_end_stay_near_the_best_possible() {
         let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
         let truth = exp.truth_in_view();
         let best = best_possible(&truth).unwrap();
-        let det = locate_all(&exp, &sc);
+        let det = locate_fast(&exp, &sc);
         let params = LinkParams { search_radius: Some(2.0), ..LinkParams::default() };
         let l = link(&det, &params.validate().unwrap(), &ProgressBar::hidden()).unwrap();
         let s = score(&l.tracks, &truth);
@@ -150,7 +164,7 @@ fn shear_offset_and_field_of_view_end_to_end() {
     let exp = make_series(&sc, &series, &ProgressBar::hidden()).unwrap();
     let truth = exp.truth_in_view();
     assert!(truth.len() < exp.truth().len());
-    let det = locate_all(&exp, &sc);
+    let det = locate_fast(&exp, &sc);
     let params = LinkParams { drift: Some(true), ..LinkParams::default() };
     let l = link(&det, &params.validate().unwrap(), &ProgressBar::hidden()).unwrap();
     let s = score(&l.tracks, &truth);
