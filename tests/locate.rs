@@ -59,6 +59,35 @@ fn testdata_noise_free_reaches_a_hundredth_of_a_voxel() {
     assert_quality(&score_testdata("layered_clean"), 1.0, 0.01, 0.01);
 }
 
+/// `destreak = on` forces both steps, the model's division of the lines included, even on a scan
+/// without stripes (where `auto` measures them and leaves them); the centres stay where they were.
+#[test]
+fn destreak_on_divides_the_stripes_out_whatever_their_score() {
+    use rims::preprocess::{PreprocessSettings, Toggle};
+    let dir = Path::new("testdata").join("layered_clean");
+    let run = |destreak: Toggle| {
+        let volume = read_volume(&dir.join("stack.tif"), None).unwrap();
+        let preprocess = PreprocessSettings { destreak, ..Default::default() };
+        let loc = Locator::new(
+            volume.grid(),
+            LocateSettings { diameters: [2.0, 4.0], preprocess, ..Default::default() },
+        )
+        .unwrap();
+        let r = loc.locate(volume, &ProgressBar::hidden()).unwrap();
+        (
+            r.report.stripes.expect("stripes measured"),
+            r.report.preprocess.destreaked,
+            Positions::new(r.particles),
+        )
+    };
+    let (auto, _, _) = run(Toggle::Auto);
+    let (on, pre, found) = run(Toggle::On);
+    assert!(!auto.divided && on.divided && pre, "auto {auto:?}, on {on:?}");
+    let truth = read_positions(&dir.join("truth.csv")).unwrap();
+    let voxel = read_volume(&dir.join("stack.tif"), None).unwrap().voxel;
+    assert_quality(&score_detections(&truth, &found, None, Some(voxel)).unwrap(), 1.0, 0.02, 0.02);
+}
+
 #[test]
 fn testdata_anisotropic_voxels() {
     // dy = 2·dx: a small sphere spans only five slices.

@@ -631,7 +631,10 @@ impl Locator {
             let held = given.and_then(|g| g.stripes);
             let with = held.map_or(model, |h| h.1);
             let fit = streaks::measure(&img, &self.grid, &spheres, &with, held.map(|h| h.0));
-            let divide = fit.lines > 0 && given.map_or(fit.present(), |g| g.stripes.is_some());
+            // `destreak = on` divides them out whatever their score (shrunk by their own noise, so
+            // lines that vary only by it are hardly touched).
+            let forced = self.settings.preprocess.destreak == Toggle::On;
+            let divide = fit.lines > 0 && given.map_or(fit.present() || forced, |g| g.stripes.is_some());
             if divide {
                 streaks::divide_out(&mut img, &with, &fit);
             }

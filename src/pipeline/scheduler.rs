@@ -152,7 +152,12 @@ pub(super) fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, Pipel
         settings.push_str(&format!(" channel {c}"));
     }
     // The validated settings (diameters and preprocessing are in them, skipped by serde: added here).
-    let locate = locate_key_text(&p.locate);
+    let mut locate = locate_key_text(&p.locate);
+    // `destreak = on` changed meaning (it now forces the model's division of the stripes too):
+    // only the cycles located with it are located again.
+    if p.locate.preprocess.destreak == crate::preprocess::Toggle::On {
+        locate.push_str(" destreak on forces the model's division (2026-12-20)");
+    }
     Ok(key_of(&["locate", VERSION, LOCATOR, &id, &settings, &json(&p.locate.preprocess), &locate]))
 }
 
