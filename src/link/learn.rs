@@ -321,19 +321,27 @@ struct SimCycle {
     species: Vec<usize>,
     /// Per sphere: the wide component? and three standard normal deviates (the same at every scale).
     draws: Vec<(bool, [f64; 3])>,
+    /// In a packing, the relaxation's walls: the detections' extent (its lowest corner and size).
+    walls: Option<([f64; 3], crate::BoxMm)>,
+}
+
+/// Spheres at `pos` of the species `species`, each of its species' diameter in `d`.
+fn spheres_of(pos: &[[f64; 3]], species: &[usize], d: [f64; 2]) -> Vec<crate::synth::Sphere> {
+    pos.iter()
+        .zip(species)
+        .map(|(&center, &sp)| crate::synth::Sphere {
+            center,
+            radius: 0.5 * d[sp],
+            species: Species::BOTH[sp],
+        })
+        .collect()
 }
 
 impl SimCycle {
-    /// Moved by steps of each species' model × its scale; with `hard`, the overlaps then relaxed as
-    /// the packing's own spheres would (diameters `d`). Per species, the moved positions in the
-    /// order of the cycle's detections of that species.
-    fn moved(
-        &self,
-        models: &[Option<SpeciesModel>; 2],
-        k: [f64; 2],
-        d: [f64; 2],
-        hard: bool,
-    ) -> [Vec<[f64; 3]>; 2] {
+    /// Moved by steps of each species' model × its scale; with walls (a packing), the overlaps then
+    /// relaxed as the packing's own spheres would (diameters `d`). Per species, the moved positions
+    /// in the order of the cycle's detections of that species.
+    fn moved(&self, models: &[Option<SpeciesModel>; 2], k: [f64; 2], d: [f64; 2]) -> [Vec<[f64; 3]>; 2] {
         let comps: [[[f64; 3]; 2]; 2] = std::array::from_fn(|sp| match models[sp] {
             Some(m) => {
                 let wt = m.weights();
@@ -344,35 +352,18 @@ impl SimCycle {
             }
             None => [[0.0; 3]; 2],
         });
-        let mut spheres: Vec<crate::synth::Sphere> = self
+        let moved: Vec<[f64; 3]> = self
             .pos
             .iter()
             .zip(&self.species)
             .zip(&self.draws)
-            .map(|((p, &sp), &(wide, z))| crate::synth::Sphere {
-                center: std::array::from_fn(|c| p[c] + k[sp] * comps[sp][wide as usize][c] * z[c]),
-                radius: 0.5 * d[sp],
-                species: Species::BOTH[sp],
+            .map(|((p, &sp), &(wide, z))| {
+                std::array::from_fn(|c| p[c] + k[sp] * comps[sp][wide as usize][c] * z[c])
             })
             .collect();
-        if hard && spheres.len() > 1 {
-            // Walls at the detections' extent (the field of view's faces are not walls, but the
-            // spheres there move little across them in one cycle).
-            let lo: [f64; 3] = std::array::from_fn(|c| {
-                self.pos
-                    .iter()
-                    .zip(&self.species)
-                    .map(|(p, &sp)| p[c] - 0.5 * d[sp])
-                    .fold(f64::INFINITY, f64::min)
-            });
-            let hi: [f64; 3] = std::array::from_fn(|c| {
-                self.pos
-                    .iter()
-                    .zip(&self.species)
-                    .map(|(p, &sp)| p[c] + 0.5 * d[sp])
-                    .fold(f64::NEG_INFINITY, f64::max)
-            });
-            if let Ok(bx) = crate::BoxMm::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) {
+        let mut spheres = spheres_of(&moved, &self.species, d);
+        if spheres.len() > 1 {
+            if let Some((lo, bx)) = self.walls {
                 spheres.iter_mut().for_each(|s| (0..3).for_each(|c| s.center[c] -= lo[c]));
                 // The species present (one without detections has a placeholder diameter).
                 let tol = 0.02
@@ -439,24 +430,12 @@ fn calibrate(
     // Hard spheres: the next cycles' detections, both species, fill their extent as a packing does
     // and do not overlap (points that never touch because they are few are no packing).
     let hard = firsts.iter().take(4).all(|&i| {
-        let next: Vec<crate::synth::Sphere> = (0..2)
-            .flat_map(|sp| {
-                per[sp][i + 1].iter().map(move |&p| crate::synth::Sphere {
-                    center: p,
-                    radius: 0.5 * d[sp],
-                    species: Species::BOTH[sp],
-                })
-            })
-            .collect();
-        let solid: f64 = next.iter().map(|s| 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3)).sum();
-        let extent: f64 = (0..3)
-            .map(|c| {
-                let (lo, hi) = next.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), s| {
-                    (lo.min(s.center[c] - s.radius), hi.max(s.center[c] + s.radius))
-                });
-                (hi - lo).max(0.0)
-            })
-            .product();
+        let (pos, species): (Vec<[f64; 3]>, Vec<usize>) =
+            (0..2).flat_map(|sp| per[sp][i + 1].iter().map(move |&p| (p, sp))).unzip();
+        let next = spheres_of(&pos, &species, d);
+        let solid: f64 = species.iter().map(|&sp| crate::synth::packing::ball(d[sp])).sum();
+        let (lo, hi) = crate::synth::extent(&next);
+        let extent: f64 = (0..3).map(|c| (hi[c] - lo[c]).max(0.0)).product();
         next.len() >= 2
             && solid >= PACKED_FRACTION * extent
             && crate::synth::overlapping_share(&next, OVERLAP_SHARE) <= HARD_SHARE
@@ -467,7 +446,7 @@ fn calibrate(
     let cycles: Vec<SimCycle> = firsts
         .iter()
         .map(|&i| {
-            let mut c = SimCycle { pos: Vec::new(), species: Vec::new(), draws: Vec::new() };
+            let mut c = SimCycle { pos: Vec::new(), species: Vec::new(), draws: Vec::new(), walls: None };
             for sp in 0..2 {
                 for &p in &per[sp][i] {
                     c.pos.push(p);
@@ -475,6 +454,13 @@ fn calibrate(
                     let wide = rng.random::<f64>() < wide_share[sp];
                     c.draws.push((wide, std::array::from_fn(|_| rng.sample::<f64, _>(StandardNormal))));
                 }
+            }
+            // Walls at the detections' extent (the field of view's faces are not walls, but the
+            // spheres there move little across them in one cycle).
+            if hard {
+                let (lo, hi) = crate::synth::extent(&spheres_of(&c.pos, &c.species, d));
+                c.walls =
+                    crate::BoxMm::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]).ok().map(|bx| (lo, bx));
             }
             c
         })
@@ -507,7 +493,7 @@ fn calibrate(
         let per_cycle: Vec<[(f64, usize); 2]> = search
             .par_iter()
             .map(|&c| {
-                let b = cycles[c].moved(models, k, d, hard);
+                let b = cycles[c].moved(models, k, d);
                 std::array::from_fn(|sp| {
                     let a = &per[sp][firsts[c]];
                     (near_count(a, &b[sp], r0[sp], w[sp]) * a.len() as f64, a.len())
@@ -582,8 +568,7 @@ fn calibrate(
     // Linked on every pilot cycle; where each is relaxed, on up to about LINK_SPHERES spheres.
     let stride = if hard { total.div_ceil(LINK_SPHERES).max(1) } else { 1 };
     let linked: Vec<usize> = (0..cycles.len()).step_by(stride).collect();
-    let sims: Vec<[Vec<[f64; 3]>; 2]> =
-        linked.par_iter().map(|&c| cycles[c].moved(models, k, d, hard)).collect();
+    let sims: Vec<[Vec<[f64; 3]>; 2]> = linked.par_iter().map(|&c| cycles[c].moved(models, k, d)).collect();
     for sp in 0..2 {
         let Some(m) = models[sp].as_mut() else { continue };
         let (mut links, mut wrong, mut est) = (0usize, 0usize, 0.0);

@@ -133,6 +133,13 @@ pub struct CycleRecord {
     pub stripes: Option<crate::locate::streaks::StripeSummary>,
 }
 
+impl CycleRecord {
+    /// The stripes where any line was measured (`None` also for a scan with no measurable line).
+    pub fn stripes_measured(&self) -> Option<crate::locate::streaks::StripeSummary> {
+        self.stripes.filter(|t| t.lines > 0)
+    }
+}
+
 /// Paths of a cycle's cache files in `dir` (`OUT/cache/locate`).
 pub fn cycle_paths(dir: &Path, cycle: u64) -> (PathBuf, PathBuf) {
     (dir.join(format!("cycle_{cycle:06}.csv")), dir.join(format!("cycle_{cycle:06}.json")))

@@ -187,7 +187,7 @@ pub fn markdown(r: &ReportInput) -> String {
             100.0 * c.low_confidence,
             c.dropped[0],
             c.dropped[1],
-            c.stripes.filter(|t| t.lines > 0).map_or("–".to_string(), |t| format!(
+            c.stripes_measured().map_or("–".to_string(), |t| format!(
                 "{:.2} % spread, score {:.1}{}",
                 100.0 * t.spread,
                 t.score,
@@ -499,8 +499,8 @@ fn cycle_rows(r: &ReportInput) -> Vec<CycleRow> {
             ghosts: Some(c.dropped[0]),
             duplicates: Some(c.dropped[1]),
             warnings: Some(c.warnings.len()),
-            stripe_spread: c.stripes.filter(|t| t.lines > 0).map(|t| t.spread),
-            stripes_divided: c.stripes.filter(|t| t.lines > 0).map(|t| t.divided),
+            stripe_spread: c.stripes_measured().map(|t| t.spread),
+            stripes_divided: c.stripes_measured().map(|t| t.divided),
         })
         .collect();
     rows.extend(r.bad.iter().map(|b| CycleRow {

@@ -9,7 +9,7 @@ pub mod series;
 pub mod tracks;
 
 pub use packing::{
-    PackReport, PackSettings, Packing, RelaxOptions, RelaxStats, overlapping_share, pack, relax,
+    PackReport, PackSettings, Packing, RelaxOptions, RelaxStats, extent, overlapping_share, pack, relax,
 };
 pub use render::{Effects, Streaks, gaussian_kernel, render, scene_grid};
 

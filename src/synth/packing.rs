@@ -552,23 +552,27 @@ pub fn relax(spheres: &mut [Sphere], bx: BoxMm, opts: &RelaxOptions) -> RelaxSta
     RelaxStats { sweeps, worst_overlap: worst_now, converged: worst_now <= opts.tol && worst.is_finite() }
 }
 
+/// The spheres' bounding box (lowest and highest corner, mm): infinite corners for no spheres.
+pub fn extent(spheres: &[Sphere]) -> ([f64; 3], [f64; 3]) {
+    spheres.iter().fold(([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]), |(lo, hi), s| {
+        (
+            std::array::from_fn(|a| lo[a].min(s.center[a] - s.radius)),
+            std::array::from_fn(|a| hi[a].max(s.center[a] + s.radius)),
+        )
+    })
+}
+
 /// Calls `f(i, j, overlap)` for each pair i < j within contact distance of each other, overlap =
 /// r_i + r_j − |c_i − c_j| in mm, in any positions (no box needed). False when the spheres' extent
 /// is not finite.
 fn touching_pairs(spheres: &[Sphere], mut f: impl FnMut(usize, usize, f64)) -> bool {
-    let lo = spheres
-        .iter()
-        .map(|s| s.center.map(|v| v - s.radius))
-        .fold([f64::INFINITY; 3], |m, c| std::array::from_fn(|a| m[a].min(c[a])));
+    let (lo, hi) = extent(spheres);
     let shifted: Vec<Sphere> = spheres
         .iter()
         .map(|s| Sphere { center: std::array::from_fn(|a| s.center[a] - lo[a]), ..*s })
         .collect();
-    let hi = shifted
-        .iter()
-        .map(|s| s.center.map(|v| v + s.radius))
-        .fold([0.0f64; 3], |m, c| std::array::from_fn(|a| m[a].max(c[a])));
-    let Ok(bx) = BoxMm::new(hi[0].max(1e-9), hi[1].max(1e-9), hi[2].max(1e-9)) else {
+    let size: [f64; 3] = std::array::from_fn(|a| (hi[a] - lo[a]).max(1e-9));
+    let Ok(bx) = BoxMm::new(size[0], size[1], size[2]) else {
         return false;
     };
     let rmax = max_radius(&shifted);
