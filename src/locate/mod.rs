@@ -568,6 +568,7 @@ impl Locator {
             // flattened already.
             fit_light: self.settings.fit_model && !pre.flattened && given.is_none(),
             held: given.map(|g| g.sigma2),
+            settle: true,
         };
         let refine_settings = match given {
             // (A tighter tolerance here does not bring parts closer to the whole scan: spheres
@@ -576,50 +577,24 @@ impl Locator {
             Some(_) => RefineSettings { fit_model: false, ..refine_settings },
             None => refine_settings,
         };
-        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+        // Where the model is measured, it is measured again on the completed set of spheres (below):
+        // the first pass only places them, and they settle on their whole shells once, at the end.
+        // (Settling them here as well cost a quarter of the time on the paper-scale reference scan.)
+        let first = RefineSettings { settle: !refine_settings.fit_model, ..refine_settings };
+        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &first);
         let sigma2 = rep.sigma2;
         clock.lap("refine");
         progress.inc(1);
-        let mut from_residual = 0;
-        let mut swollen = 0;
         // A template that swelled to cover two spheres merged by the blur (touching along the sheet)
         // is taken out before the residual search, which then finds the two.
         let swelling = match given {
             Some(g) => g.swelling,
             None => swelling_limits(&spheres, &model),
         };
-        if self.settings.residual_rounds > 0 {
-            let before = spheres.len();
-            spheres.retain(|s| radius_departure(s, &model) < swelling[s.species]);
-            swollen = before - spheres.len();
-        }
-        for _ in 0..self.settings.residual_rounds {
-            let residual = self.coarse_residual(&coarse_img, &spheres, &model);
-            let maps = self.bank.maps(&residual);
-            let extra = self.select(self.candidates(&maps), &spheres);
-            if extra.is_empty() {
-                break;
-            }
-            from_residual += extra.len();
-            spheres.extend(extra);
-            // The model is measured; the new spheres and their neighbours settle with it.
-            let settle = RefineSettings { fit_model: false, ..refine_settings };
-            rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle));
-        }
-        clock.lap("residual search");
+        let place = RefineSettings { fit_model: false, ..first };
+        let mut done = self.complete(&img, &coarse_img, &mut spheres, &mut model, swelling, &place, &mut rep);
+        clock.lap("residual search and prune");
         progress.inc(1);
-        let (dropped, removed) = self.prune(&mut spheres, &model);
-        if !removed.is_empty() {
-            // Removing a ghost changes what its neighbours' residuals contain: let them settle.
-            let reach = 2.0 * self.radius[1] + 10.0 * model.sigma[0].max(model.sigma[1]);
-            for gone in &removed {
-                for s in spheres.iter_mut().filter(|s| dist(s.c, *gone) < reach) {
-                    s.settled = false;
-                }
-            }
-            let settle = RefineSettings { iterations: 3, fit_model: false, ..refine_settings };
-            rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle));
-        }
         // Stripes along the beam, measured against the model now that the spheres are in place
         // (what the packing does to a line is then known); a scan located in parts divides them
         // out where the part the model was measured on found them.
@@ -641,27 +616,37 @@ impl Locator {
             stripes = Some(fit.summary(divide));
             stats = divide.then_some((fit.stats, with));
         }
+        clock.lap("stripes");
         // The model was measured on the first pass's spheres, among candidates that had swollen over
         // two spheres merged by the sheet and next to spheres not yet found: measured again on the
-        // completed set, with every sphere settling in it; so too on the scan with its stripes
-        // divided out (where the model is held, the spheres alone settle in it).
+        // completed set (and on the scan with its stripes divided out), with every sphere settling in
+        // it. Where the model is held, the spheres alone settle in it.
         let destriped = stats.is_some();
         let mut sigma2 = sigma2;
-        if refine_settings.fit_model && (from_residual > 0 || swollen > 0 || !removed.is_empty() || destriped)
-        {
+        let mut swelling = swelling;
+        if refine_settings.fit_model {
             let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
             rep.absorb(&steps);
             sigma2 = steps.sigma2;
+            // A sphere may swell over two only on its whole shell, which the first pass did not
+            // fit: the limits from the settled radii, and the set completed again where one did.
+            swelling = swelling_limits(&spheres, &model);
+            if spheres.iter().any(|s| radius_departure(s, &model) >= swelling[s.species]) {
+                let settle = RefineSettings { fit_model: false, ..refine_settings };
+                let again =
+                    self.complete(&img, &coarse_img, &mut spheres, &mut model, swelling, &settle, &mut rep);
+                done.absorb(&again);
+            }
         } else if destriped {
             spheres.iter_mut().for_each(|s| s.settled = false);
             let settle = RefineSettings { fit_model: false, ..refine_settings };
             rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle));
         }
-        let mut report = self.report(pre, n_candidates, from_residual, &spheres, &model, rep);
-        report.dropped = dropped;
+        let mut report = self.report(pre, n_candidates, done.from_residual, &spheres, &model, rep);
+        report.dropped = done.dropped;
         report.first_pass = first_pass;
         report.stripes = stripes;
-        clock.lap("prune");
+        clock.lap("settle");
         report.timings = clock.laps;
         let particles = spheres
             .iter()
@@ -686,6 +671,52 @@ impl Locator {
             stripes: stats,
         };
         Ok((LocateResult { particles, report }, scan))
+    }
+
+    /// Complete the set of spheres: take out those swollen beyond `swelling` over two merged by the
+    /// blur, add what the residual search finds, then prune ghosts, duplicates and spheres outside;
+    /// spheres added, and the neighbours of those taken out, are refined with `settle` (the model
+    /// held).
+    #[allow(clippy::too_many_arguments)]
+    fn complete(
+        &self,
+        img: &Array3<f32>,
+        coarse_img: &Array3<f32>,
+        spheres: &mut Vec<Sphere>,
+        model: &mut Model,
+        swelling: [f64; 2],
+        settle: &RefineSettings,
+        rep: &mut refine::RefineReport,
+    ) -> Completion {
+        let mut done = Completion::default();
+        if self.settings.residual_rounds > 0 {
+            spheres.retain(|s| radius_departure(s, model) < swelling[s.species]);
+        }
+        for _ in 0..self.settings.residual_rounds {
+            let residual = self.coarse_residual(coarse_img, spheres, model);
+            let maps = self.bank.maps(&residual);
+            let extra = self.select(self.candidates(&maps), spheres);
+            if extra.is_empty() {
+                break;
+            }
+            done.from_residual += extra.len();
+            spheres.extend(extra);
+            rep.absorb(&refine::refine(img, &self.grid, spheres, model, settle));
+        }
+        let (dropped, removed) = self.prune(spheres, model);
+        if !removed.is_empty() {
+            // Removing a ghost changes what its neighbours' residuals contain: let them settle.
+            let reach = 2.0 * self.radius[1] + 10.0 * model.sigma[0].max(model.sigma[1]);
+            for gone in &removed {
+                for s in spheres.iter_mut().filter(|s| dist(s.c, *gone) < reach) {
+                    s.settled = false;
+                }
+            }
+            let settle = RefineSettings { iterations: 3, ..*settle };
+            rep.absorb(&refine::refine(img, &self.grid, spheres, model, &settle));
+        }
+        done.dropped = dropped;
+        done
     }
 
     /// Local minima of each χ̃² map below the cut-off, with parabolic sub-voxel positions.
@@ -1051,6 +1082,21 @@ fn swelling_limits(spheres: &[Sphere], model: &Model) -> [f64; 2] {
         let spread = 1.4826 * quantile(&dev, 0.5);
         (4.0 * spread).clamp(0.05, MAX_RADIUS_DEPARTURE / 2.0)
     })
+}
+
+/// What completing the set of spheres did (routine counts).
+#[derive(Debug, Default)]
+struct Completion {
+    from_residual: usize,
+    /// Ghosts, then duplicates and spheres outside the volume.
+    dropped: [usize; 2],
+}
+
+impl Completion {
+    fn absorb(&mut self, later: &Completion) {
+        self.from_residual += later.from_residual;
+        self.dropped = [0, 1].map(|k| self.dropped[k] + later.dropped[k]);
+    }
 }
 
 /// `retain` that notes the centres of the spheres it drops.

@@ -148,6 +148,10 @@ pub struct RefineSettings {
     /// species' mean radii stay the model's and the radius prior is weighted by this residual
     /// variance, so that no part's own statistics change how its spheres are fitted.
     pub held: Option<f64>,
+    /// Finish with the full-shell settle. Without it a call that fits the model stops once every
+    /// sphere is placed and the model measured: a caller that will measure the model again (on a
+    /// completed set of spheres, or a scan with its stripes divided out) settles them only then.
+    pub settle: bool,
 }
 
 /// Below this the model counts as liquid, above 1 − this as solid particle: the shell is between.
@@ -957,7 +961,13 @@ pub fn refine(
     // model is measured again on the sample, now among all its neighbours in place, and every sphere
     // then settles with it; nothing needs spreading.
     let remeasure = settings.fit_model && spheres.iter().all(|s| s.settled);
-    let mut phase = if !settings.fit_model {
+    // A call that neither fits the model nor settles places the spheres not yet settled (found by
+    // the residual search, or next to a ghost taken out) among the others held where they are: all
+    // of them settle later, and waking each one a new sphere moves would settle the whole packing.
+    let place_new = !settings.fit_model && !settings.settle;
+    let mut phase = if place_new {
+        Phase::Spread
+    } else if !settings.fit_model {
         Phase::Settle
     } else if spheres.len() > MODEL_SAMPLE {
         Phase::Sample
@@ -999,8 +1009,9 @@ pub fn refine(
                     return ((previous[n], false), (Vec::new(), Vec::new()));
                 }
                 let idx = neighbours(snapshot, pad, &tree, n);
-                let wake =
-                    with_model || active[n] || idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance);
+                let wake = with_model
+                    || active[n]
+                    || (!place_new && idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance));
                 let s = &snapshot[n];
                 if wake {
                     let nb: Vec<Neighbour> = idx
@@ -1161,6 +1172,7 @@ pub fn refine(
             }
             // A few candidates that are not spheres (ghosts, about to be pruned) wander for longer:
             // the bulk decides.
+            Phase::Spread if place_new => (largest >= 20.0 * settings.tolerance && !limit).then_some(phase),
             Phase::Spread if crate::linalg::quantile(&moved, 0.95) < 20.0 * settings.tolerance || limit => {
                 Some(Phase::Joint)
             }
@@ -1190,6 +1202,7 @@ pub fn refine(
         templates.update(model);
         match next {
             None => break,
+            Some(Phase::Settle) if phase != Phase::Settle && !settings.settle => break,
             Some(p) if p != phase => {
                 phase = p;
                 phase_iterations = 0;
@@ -1591,6 +1604,7 @@ mod tests {
             min_sigma: 0.01,
             fit_light: false,
             held: None,
+            settle: true,
         };
         let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
         assert!(
@@ -1643,6 +1657,7 @@ mod tests {
             min_sigma: 0.01,
             fit_light: false,
             held: None,
+            settle: true,
         };
         let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
         for (s, (c, r0)) in spheres.iter().zip(centres) {
