@@ -631,11 +631,21 @@ impl Locator {
             // A sphere may swell over two only on its whole shell, which the first pass did not
             // fit: the limits from the settled radii, and the set completed again where one did.
             swelling = swelling_limits(&spheres, &model);
-            if spheres.iter().any(|s| radius_departure(s, &model) >= swelling[s.species]) {
-                let settle = RefineSettings { fit_model: false, ..refine_settings };
+            let settle = RefineSettings { fit_model: false, ..refine_settings };
+            let swollen = spheres.iter().any(|s| radius_departure(s, &model) >= swelling[s.species]);
+            if swollen && self.settings.residual_rounds > 0 {
+                // The residual is searched on the scan as it is now (its stripes divided out).
+                if destriped {
+                    coarse_img = chi2::downsample(&img, &self.coarse);
+                }
                 let again =
                     self.complete(&img, &coarse_img, &mut spheres, &mut model, swelling, &settle, &mut rep);
                 done.absorb(&again);
+            } else {
+                // The settle may have pushed a sphere onto another, out of the volume or off its
+                // contrast; the figures are now whole-shell ones.
+                let dropped = self.prune_and_refit(&img, &mut spheres, &mut model, &settle, &mut rep);
+                done.absorb(&Completion { from_residual: 0, dropped });
             }
         } else if destriped {
             spheres.iter_mut().for_each(|s| s.settled = false);
@@ -703,9 +713,23 @@ impl Locator {
             spheres.extend(extra);
             rep.absorb(&refine::refine(img, &self.grid, spheres, model, settle));
         }
-        let (dropped, removed) = self.prune(spheres, model);
+        done.dropped = self.prune_and_refit(img, spheres, model, settle, rep);
+        done
+    }
+
+    /// `prune`, then the neighbours of the spheres dropped are refined with `settle` (removing a
+    /// ghost changes what their residuals contain); the figures are whole-shell ones when `settle`
+    /// settles. Returns the counts of `prune`.
+    fn prune_and_refit(
+        &self,
+        img: &Array3<f32>,
+        spheres: &mut Vec<Sphere>,
+        model: &mut Model,
+        settle: &RefineSettings,
+        rep: &mut refine::RefineReport,
+    ) -> [usize; 2] {
+        let (dropped, removed) = self.prune(spheres, model, settle.settle);
         if !removed.is_empty() {
-            // Removing a ghost changes what its neighbours' residuals contain: let them settle.
             let reach = 2.0 * self.radius[1] + 10.0 * model.sigma[0].max(model.sigma[1]);
             for gone in &removed {
                 for s in spheres.iter_mut().filter(|s| dist(s.c, *gone) < reach) {
@@ -715,8 +739,7 @@ impl Locator {
             let settle = RefineSettings { iterations: 3, ..*settle };
             rep.absorb(&refine::refine(img, &self.grid, spheres, model, &settle));
         }
-        done.dropped = dropped;
-        done
+        dropped
     }
 
     /// Local minima of each χ̃² map below the cut-off, with parabolic sub-voxel positions.
@@ -876,7 +899,10 @@ impl Locator {
     /// Drop ghosts (no contrast of their own, or far from their species' size), then duplicates and
     /// spheres outside the volume; returns how many of each (routine counts: the locator doing its
     /// job) and where they were.
-    fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model) -> ([usize; 2], Vec<[f64; 3]>) {
+    /// `measured`: the spheres' figures come from their whole shells (after a settle), so a sphere
+    /// without an uncertainty is no measurement; placed on quarter shells, a sphere in a corner may
+    /// have too few voxels for one yet and is kept until it settles.
+    fn prune(&self, spheres: &mut Vec<Sphere>, model: &Model, measured: bool) -> ([usize; 2], Vec<[f64; 3]>) {
         let [ex, ey, ez] = self.grid.extent();
         let mut removed = Vec::new();
         // A template that had to shrink or swell far from its species' size to fit is not a sphere of
@@ -890,10 +916,9 @@ impl Locator {
                 && (0.0..=ex).contains(&s.c[0])
                 && (0.0..=ey).contains(&s.c[1])
                 && (0.0..=ez).contains(&s.c[2])
-                && s.residual.is_finite()
                 // A sphere whose shell does not determine its centre (too few voxels inside the
                 // volume) has no uncertainty to report and is no measurement.
-                && s.sigma.is_finite()
+                && (!measured || (s.residual.is_finite() && s.sigma.is_finite()))
         });
         let mut order: Vec<usize> = (0..spheres.len()).collect();
         order.sort_by(|&a, &b| spheres[a].residual.total_cmp(&spheres[b].residual));

@@ -35,7 +35,8 @@ pub struct Sphere {
     /// Least-squares amplitude of its own template against what the neighbours leave unexplained:
     /// ≈ 1 for a real sphere, ≈ 0 for a ghost in liquid or inside another sphere.
     pub contrast: f64,
-    /// Refined already: a later call wakes it only if a neighbour moves.
+    /// Refined already: a later call wakes it only if a neighbour moves (or, placing new spheres
+    /// among held ones, not at all).
     pub settled: bool,
 }
 
@@ -150,7 +151,9 @@ pub struct RefineSettings {
     pub held: Option<f64>,
     /// Finish with the full-shell settle. Without it a call that fits the model stops once every
     /// sphere is placed and the model measured: a caller that will measure the model again (on a
-    /// completed set of spheres, or a scan with its stripes divided out) settles them only then.
+    /// completed set of spheres, or a scan with its stripes divided out) settles them only then. A
+    /// call that neither fits the model nor settles places the spheres not yet settled on quarter
+    /// shells, the others held, until its largest step is below 20× the tolerance.
     pub settle: bool,
 }
 
@@ -952,7 +955,8 @@ pub fn refine(
     let mut moved: Vec<f64> = spheres.iter().map(|s| if s.settled { 0.0 } else { f64::INFINITY }).collect();
     // The model is measured first on a sample of spheres spread through the volume (their
     // neighbours held where the χ² maps put them), then every sphere is refined with it, then model
-    // and spheres take joint steps until both settle, and the spheres settle once more.
+    // and spheres take joint steps until both settle, and the spheres settle once more (unless the
+    // caller settles them later: `settle`).
     let sample: Vec<bool> = {
         let stride = spheres.len().div_ceil(MODEL_SAMPLE).max(1);
         (0..spheres.len()).map(|n| n % stride == 0).collect()
@@ -1170,9 +1174,10 @@ pub fn refine(
                 moved.iter_mut().for_each(|m| *m = f64::INFINITY);
                 Some(if remeasure { Phase::Settle } else { Phase::Spread })
             }
+            // A few new spheres among held ones: the largest step decides.
+            Phase::Spread if place_new => (largest >= 20.0 * settings.tolerance && !limit).then_some(phase),
             // A few candidates that are not spheres (ghosts, about to be pruned) wander for longer:
             // the bulk decides.
-            Phase::Spread if place_new => (largest >= 20.0 * settings.tolerance && !limit).then_some(phase),
             Phase::Spread if crate::linalg::quantile(&moved, 0.95) < 20.0 * settings.tolerance || limit => {
                 Some(Phase::Joint)
             }
