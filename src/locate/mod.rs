@@ -700,7 +700,13 @@ impl Locator {
     ) -> Completion {
         let mut done = Completion::default();
         if self.settings.residual_rounds > 0 {
-            spheres.retain(|s| radius_departure(s, model) < swelling[s.species]);
+            let mut swollen = Vec::new();
+            retain_noting(spheres, &mut swollen, |s| radius_departure(s, model) < swelling[s.species]);
+            // Settled spheres were fitted beside the swollen template: they settle again without it
+            // (placed ones settle later in any case).
+            if settle.settle {
+                self.wake_around(spheres, &swollen, model);
+            }
         }
         for _ in 0..self.settings.residual_rounds {
             let residual = self.coarse_residual(coarse_img, spheres, model);
@@ -729,17 +735,22 @@ impl Locator {
         rep: &mut refine::RefineReport,
     ) -> [usize; 2] {
         let (dropped, removed) = self.prune(spheres, model, settle.settle);
-        if !removed.is_empty() {
-            let reach = 2.0 * self.radius[1] + 10.0 * model.sigma[0].max(model.sigma[1]);
-            for gone in &removed {
-                for s in spheres.iter_mut().filter(|s| dist(s.c, *gone) < reach) {
-                    s.settled = false;
-                }
-            }
+        self.wake_around(spheres, &removed, model);
+        if spheres.iter().any(|s| !s.settled) {
             let settle = RefineSettings { iterations: 3, ..*settle };
             rep.absorb(&refine::refine(img, &self.grid, spheres, model, &settle));
         }
         dropped
+    }
+
+    /// Mark the spheres within reach of the centres `gone` (spheres taken out) as not settled.
+    fn wake_around(&self, spheres: &mut [Sphere], gone: &[[f64; 3]], model: &Model) {
+        let reach = 2.0 * self.radius[1] + 10.0 * model.sigma[0].max(model.sigma[1]);
+        for g in gone {
+            for s in spheres.iter_mut().filter(|s| dist(s.c, *g) < reach) {
+                s.settled = false;
+            }
+        }
     }
 
     /// Local minima of each χ̃² map below the cut-off, with parabolic sub-voxel positions.
@@ -893,9 +904,6 @@ impl Locator {
         res
     }
 
-    /// Drop ghosts (a template that explains no contrast of its own), spheres that refinement pushed
-    /// onto another (keeping the better fit) and spheres pushed out of the volume.
-    /// Returns the notes and the centres of the spheres dropped.
     /// Drop ghosts (no contrast of their own, or far from their species' size), then duplicates and
     /// spheres outside the volume; returns how many of each (routine counts: the locator doing its
     /// job) and where they were.
