@@ -981,6 +981,8 @@ pub fn refine(
     let mut phase_iterations = 0;
     let sampled = phase == Phase::Sample;
     let mut last_step = vec![[0.0f64; 3]; spheres.len()];
+    // Spheres stopped at a kink of their objective in the settle (below).
+    let mut pinned = vec![false; spheres.len()];
     // Residual variance for the radius prior's weight, updated as the fit improves.
     let mut sigma2 = settings.held.unwrap_or(0.01);
     let mut species_radius = model.radius;
@@ -1135,14 +1137,28 @@ pub fn refine(
             moved[n] = 0.0;
             active[n] = false;
             let mean_r = species_radius[s.species];
+            if pinned[n] {
+                continue;
+            }
             if let Some(step) = *step {
                 let len = (step[0] * step[0] + step[1] * step[1] + step[2] * step[2]).sqrt();
                 let mut scale = if len > settings.max_step { settings.max_step / len } else { 1.0 };
                 // Where the neighbours are held (the sample phase) touching spheres still step from
                 // each other's old state and may overshoot (Jacobi); a step that turns back is halved.
                 let p = last_step[n];
-                if !couple && p[0] * step[0] + p[1] * step[1] + p[2] * step[2] < 0.0 {
+                let turns = p[0] * step[0] + p[1] * step[1] + p[2] * step[2] < 0.0;
+                if !couple && turns {
                     scale *= 0.5;
+                }
+                // In the settle a sphere on a kink of its objective (a voxel entering or leaving its
+                // band) can see-saw across it by exactly the step it came by (0.003–0.005 mm on the
+                // dy = 2·dx reference scans, hundreds of neighbours kept awake to the iteration cap),
+                // where a converging step shrinks ~30×: it stops halfway, at the kink.
+                let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                let back = norm([step[0] * scale + p[0], step[1] * scale + p[1], step[2] * scale + p[2]]);
+                if phase == Phase::Settle && turns && norm(p) > settings.tolerance && back < 0.1 * norm(p) {
+                    scale *= 0.5;
+                    pinned[n] = true;
                 }
                 last_step[n] = [step[0] * scale, step[1] * scale, step[2] * scale];
                 for p in 0..3 {
