@@ -624,6 +624,7 @@ impl Locator {
         let destriped = stats.is_some();
         let mut sigma2 = sigma2;
         let mut swelling = swelling;
+        let settle = RefineSettings { fit_model: false, ..refine_settings };
         if refine_settings.fit_model {
             let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
             rep.absorb(&steps);
@@ -631,7 +632,6 @@ impl Locator {
             // A sphere may swell over two only on its whole shell, which the first pass did not
             // fit: the limits from the settled radii, and the set completed again where one did.
             swelling = swelling_limits(&spheres, &model);
-            let settle = RefineSettings { fit_model: false, ..refine_settings };
             let swollen = spheres.iter().any(|s| radius_departure(s, &model) >= swelling[s.species]);
             if swollen && self.settings.residual_rounds > 0 {
                 // The residual is searched on the scan as it is now (its stripes divided out).
@@ -649,7 +649,6 @@ impl Locator {
             }
         } else if destriped {
             spheres.iter_mut().for_each(|s| s.settled = false);
-            let settle = RefineSettings { fit_model: false, ..refine_settings };
             rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle));
         }
         let mut report = self.report(pre, n_candidates, done.from_residual, &spheres, &model, rep);

@@ -1141,7 +1141,8 @@ pub fn refine(
                 continue;
             }
             if let Some(step) = *step {
-                let len = (step[0] * step[0] + step[1] * step[1] + step[2] * step[2]).sqrt();
+                let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                let len = norm([step[0], step[1], step[2]]);
                 let mut scale = if len > settings.max_step { settings.max_step / len } else { 1.0 };
                 // Where the neighbours are held (the sample phase) touching spheres still step from
                 // each other's old state and may overshoot (Jacobi); a step that turns back is halved.
@@ -1154,7 +1155,6 @@ pub fn refine(
                 // band) can see-saw across it by exactly the step it came by (0.003–0.005 mm on the
                 // dy = 2·dx reference scans, hundreds of neighbours kept awake to the iteration cap),
                 // where a converging step shrinks ~30×: it stops halfway, at the kink.
-                let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                 let back = norm([step[0] * scale + p[0], step[1] * scale + p[1], step[2] * scale + p[2]]);
                 if phase == Phase::Settle && turns && norm(p) > settings.tolerance && back < 0.1 * norm(p) {
                     scale *= 0.5;
