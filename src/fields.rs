@@ -417,7 +417,7 @@ fn erf(x: f64) -> f64 {
 }
 
 /// Cumulative kernel weight up to offset `s` (mm) from the centre, on the scale −1 … 1.
-pub(crate) fn kernel_cdf(kernel: Kernel, s: f64) -> f64 {
+fn kernel_cdf(kernel: Kernel, s: f64) -> f64 {
     match kernel {
         // A point mass: the limit of a vanishing width.
         Kernel::Slab => s.signum(),
@@ -431,6 +431,35 @@ pub(crate) fn kernel_cdf(kernel: Kernel, s: f64) -> f64 {
             let g = |t: f64| t - 2.0 * t.powi(3) + 2.0 * t.powi(4) - 0.6 * t.powi(5);
             t.signum() * g(t.abs())
         }
+    }
+}
+
+/// Add the volume `vol` of a sphere centred at height `z` to the bins of `edges` (`nu`, one per bin),
+/// spread by the smoothing `kernel` and normalised over the heights the edges span (the box): the
+/// profiles' coarse-graining, shared with the fit's bootstrap replicates. A sphere whose centre lies
+/// beyond the kernel's cut-off outside the box, its cap inside, has no weight inside: its volume
+/// goes to the nearest bin rather than being lost.
+pub(crate) fn spread_by_kernel(kernel: Kernel, z: f64, vol: f64, edges: &[f64], nu: &mut [f64]) {
+    let n = edges.len() - 1;
+    let (bottom, top) = (edges[0], edges[n]);
+    if vol <= 0.0 {
+        return;
+    }
+    let norm = kernel_cdf(kernel, top - z) - kernel_cdf(kernel, bottom - z);
+    if norm <= 1e-12 {
+        nu[edges.partition_point(|&e| e <= z.clamp(bottom, top)).clamp(1, n) - 1] += vol;
+        return;
+    }
+    // Beyond its cut-off (3 widths) the kernel's weight is exactly 0: only the bins within reach.
+    let reach = match kernel {
+        Kernel::Gaussian { width } | Kernel::Lucy { width } => 3.0 * width,
+        Kernel::Slab => 0.0,
+    };
+    let first = edges[1..].partition_point(|&e| e <= z - reach);
+    let last = edges[..n].partition_point(|&e| e < z + reach);
+    for k in first..last.max(first) {
+        let w = kernel_cdf(kernel, edges[k + 1] - z) - kernel_cdf(kernel, edges[k] - z);
+        nu[k] += vol * w / norm;
     }
 }
 
@@ -454,24 +483,7 @@ pub fn frame_profile(frame: u32, particles: &[Particle], settings: &ProfileSetti
                     nu[s][k] += slab_volume_in_box(p, edges[k], edges[k + 1], box_mm);
                 }
             }
-            kernel => {
-                let v = volume_in_box(p, box_mm);
-                let norm = kernel_cdf(kernel, box_mm.lz() - p.z) - kernel_cdf(kernel, -p.z);
-                if v <= 0.0 {
-                    continue;
-                }
-                if norm <= 1e-12 {
-                    // Centre more than the cut-off outside the box but its cap inside: keep its mass
-                    // in the nearest bin rather than lose it.
-                    let k = edges.partition_point(|&e| e <= p.z.clamp(0.0, box_mm.lz())).clamp(1, n) - 1;
-                    nu[s][k] += v;
-                    continue;
-                }
-                for k in 0..n {
-                    let w = kernel_cdf(kernel, edges[k + 1] - p.z) - kernel_cdf(kernel, edges[k] - p.z);
-                    nu[s][k] += v * w / norm;
-                }
-            }
+            kernel => spread_by_kernel(kernel, p.z, volume_in_box(p, box_mm), &edges, &mut nu[s]),
         }
     }
     for species in &mut nu {

@@ -208,10 +208,11 @@ impl ParticleModel<'_> {
     /// smoothing kernel its volume inside the box spread by the kernel about its centre, normalised
     /// over the height.
     fn profile(&self, kinds: &[Species], z: &[f64]) -> Vec<Option<f64>> {
-        use crate::fields::{Kernel, kernel_cdf, slab_volume};
+        use crate::fields::{Kernel, slab_volume, spread_by_kernel};
         let bins = self.first.len();
         let h = self.height();
-        let mut nu = vec![[0.0f64; 2]; bins];
+        let edges: Vec<f64> = (0..=bins).map(|b| b as f64 * self.dz).collect();
+        let mut nu = [vec![0.0f64; bins], vec![0.0f64; bins]];
         for (sp, &c) in kinds.iter().zip(z) {
             let k = sp.index();
             let r = self.radii[k];
@@ -219,36 +220,14 @@ impl ParticleModel<'_> {
                 Kernel::Slab => {
                     let lo = ((c - r) / self.dz).floor().max(0.0) as usize;
                     let hi = (((c + r) / self.dz).ceil().max(0.0) as usize).min(bins);
-                    for (b, v) in nu.iter_mut().enumerate().take(hi).skip(lo) {
-                        v[k] += slab_volume(c, r, b as f64 * self.dz, (b + 1) as f64 * self.dz);
+                    for (b, v) in nu[k].iter_mut().enumerate().take(hi).skip(lo) {
+                        *v += slab_volume(c, r, b as f64 * self.dz, (b + 1) as f64 * self.dz);
                     }
                 }
-                kernel => {
-                    let vol = slab_volume(c, r, 0.0, h);
-                    let norm = kernel_cdf(kernel, h - c) - kernel_cdf(kernel, -c);
-                    if vol <= 0.0 {
-                        continue;
-                    }
-                    if norm <= 1e-12 {
-                        // As the profiles do: the mass in the nearest bin rather than lost.
-                        nu[((c / self.dz).max(0.0) as usize).min(bins - 1)][k] += vol;
-                        continue;
-                    }
-                    // Both smoothing kernels reach 3 widths.
-                    let reach = match kernel {
-                        Kernel::Gaussian { width } | Kernel::Lucy { width } => 3.0 * width,
-                        Kernel::Slab => r,
-                    };
-                    let first = ((c - reach) / self.dz).floor().max(0.0) as usize;
-                    let last = (((c + reach) / self.dz).ceil().max(0.0) as usize).min(bins);
-                    for (b, v) in nu.iter_mut().enumerate().take(last).skip(first) {
-                        let (lo, hi) = (b as f64 * self.dz, (b + 1) as f64 * self.dz);
-                        v[k] += vol * (kernel_cdf(kernel, hi - c) - kernel_cdf(kernel, lo - c)) / norm;
-                    }
-                }
+                kernel => spread_by_kernel(kernel, c, slab_volume(c, r, 0.0, h), &edges, &mut nu[k]),
             }
         }
-        nu.iter().map(|v| (v[0] + v[1] > 0.0).then(|| v[0] / (v[0] + v[1]))).collect()
+        nu[0].iter().zip(&nu[1]).map(|(&s, &l)| (s + l > 0.0).then(|| s / (s + l))).collect()
     }
 
     /// `replicates` runs of the model's particle dynamics from the measured start, each on its own
