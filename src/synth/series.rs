@@ -7,7 +7,9 @@
 //! Δz_s = −A S_r F/φ, Δz_l = +A S_r F/(1 − φ), A = h tan θ_max with h the box height; (2) takes a
 //! diffusive random step drawn by [`crate::synth::tracks::evolve`] (the position-level generator;
 //! this module adds the physics it lacks: drift from φ and overlap relaxation); (3) is pushed out of
-//! overlaps by [`super::relax`], which also keeps it inside the walls. A bulk shear offset between
+//! overlaps by [`super::relax`], which also keeps it inside the walls (under the continuum drive
+//! the relaxation's own mixing of the sizes is measured each cycle and the vertical steps narrowed to
+//! make up for it, so φ(z, t) spreads at the continuum's D). A bulk shear offset between
 //! cycles is an offset of the recorded positions, x + c · shear · z in cycle c (each scan catching the
 //! bed further along a steady shear): hard walls would otherwise squeeze it into a non-uniform
 //! compression. Spheres it carries out of the box leave the image. A field of view narrower than the box
@@ -138,7 +140,8 @@ impl std::str::FromStr for Drive {
 
 /// What moves the spheres, in the demo's render key: a rendered demo from an older generator is
 /// rendered again rather than reused.
-pub const GENERATOR: &str = "continuum drive, wall layers, independent seeds, sharp start";
+pub const GENERATOR: &str =
+    "continuum drive, wall layers, independent seeds, sharp start, the relaxation's mixing made up for";
 
 /// Largest substeps × cells of one cycle's continuum snapshots under [`Drive::Continuum`]
 /// (8 bytes each: 256 MiB).
@@ -338,6 +341,12 @@ pub struct Experiment {
     /// Under [`Drive::Continuum`]: the solution that drove the series, φ per cell (equal cells over
     /// [0, LZ], bottom first) at every cycle.
     pub continuum: Option<Vec<Vec<f64>>>,
+    /// Under [`Drive::Continuum`]: the vertical mixing the overlap relaxations added, as a share of
+    /// the random steps' diffusivity (pooled over the series), which the steps were narrowed to
+    /// make up for: each cycle's vertical steps have the continuum's D/(1 + applied), `applied` the
+    /// share measured over the cycles before it, shrunk by its noise. φ(z, t) spreads at the
+    /// continuum's D; the spheres' own vertical self-diffusion is not the imposed D.
+    pub relax_mixing: Option<RelaxShare>,
     /// Width (mm) of the wall layers into which the continuum's wall strips are squeezed
     /// ([`WallMap`]); outside them the spheres sit at their continuum heights.
     pub wall_layer: f64,
@@ -490,27 +499,35 @@ pub fn make_series(
     let flux = series.flux_function()?;
     let amplitude = series.amplitude(bx);
     let mut warnings = Vec::new();
-    let (cycles, relax_stats, continuum) = match series.drive {
+    let driven = match series.drive {
         Drive::Continuum => {
             continuum_cycles(scene, series, packing.spheres, &flux, amplitude, &mut warnings, bar)?
         }
         Drive::Local => local_cycles(scene, series, packing.spheres, &flux, amplitude, bar)?,
     };
     Ok(Experiment {
-        cycles,
+        cycles: driven.cycles,
         shear: series.shear,
         box_mm: bx,
         view: series.view(bx)?,
         amplitude,
         pack: packing.report,
-        relax: relax_stats,
-        continuum,
+        relax: driven.relax,
+        continuum: driven.continuum,
+        relax_mixing: driven.relax_mixing,
         wall_layer: wall_layer(scene),
         warnings,
     })
 }
 
-type Cycles = (Vec<Vec<Sphere>>, Vec<RelaxStats>, Option<Vec<Vec<f64>>>);
+/// What a drive made: the spheres per cycle, each cycle's relaxation, and under
+/// [`Drive::Continuum`] the solution and the relaxation's mixing ([`Experiment::relax_mixing`]).
+struct Driven {
+    cycles: Vec<Vec<Sphere>>,
+    relax: Vec<RelaxStats>,
+    continuum: Option<Vec<Vec<f64>>>,
+    relax_mixing: Option<RelaxShare>,
+}
 
 /// [`Drive::Local`]: drift from the local φ of the current positions, one step per cycle.
 fn local_cycles(
@@ -520,7 +537,7 @@ fn local_cycles(
     flux: &Flux,
     amplitude: f64,
     bar: &ProgressBar,
-) -> Result<Cycles, SynthError> {
+) -> Result<Driven, SynthError> {
     let bx = scene.packing.box_mm;
     let profile_settings =
         ProfileSettings::new(bx, 0.25 * series.phi_width, Kernel::Gaussian { width: series.phi_width })
@@ -570,7 +587,7 @@ fn local_cycles(
         cycles.push(spheres);
         bar.inc(1);
     }
-    Ok((cycles, relax_stats, None))
+    Ok(Driven { cycles, relax: relax_stats, continuum: None, relax_mixing: None })
 }
 
 /// [`Drive::Continuum`]: drift from the continuum solution, advanced in the solver's time steps.
@@ -582,7 +599,7 @@ fn continuum_cycles(
     amplitude: f64,
     warnings: &mut Vec<String>,
     bar: &ProgressBar,
-) -> Result<Cycles, SynthError> {
+) -> Result<Driven, SynthError> {
     let bx = scene.packing.box_mm;
     let h = bx.lz();
     let layer = wall_layer(scene);
@@ -665,6 +682,7 @@ fn continuum_cycles(
     let mut cycles = vec![start];
     let mut relax_stats = Vec::new();
     let mut solution = vec![stepper.phi().to_vec()];
+    let mut mixing = RelaxMixing::default();
     for c in 1..series.cycles {
         let mut spheres = cycles[cycles.len() - 1].clone();
         // The continuum through this cycle at every substep boundary, then each sphere through the
@@ -706,20 +724,141 @@ fn continuum_cycles(
             .collect();
         let species: Vec<Species> = spheres.iter().map(|s| s.species).collect();
         centre_species_steps(&species, &mut vertical, substeps);
+        // The relaxation mixes the sizes too (a share of the steps' own diffusivity, measured over
+        // the cycles so far): the vertical steps are narrowed so that steps and relaxation together
+        // spread φ at the continuum's D.
+        let scale = (1.0 / (1.0 + mixing.applied())).sqrt();
         spheres.par_iter_mut().zip(vertical.par_iter()).for_each(|(s, steps)| {
             let map = WallMap::new(h, s.radius, layer);
             let mut zeta = map.to_zeta(s.center[2]);
             for (k, &noise) in steps.iter().enumerate() {
-                zeta = drive.step(&snaps[k], &snaps[k + 1], s.species, zeta, noise);
+                zeta = drive.step(&snaps[k], &snaps[k + 1], s.species, zeta, scale * noise);
             }
             s.center[2] = map.to_z(zeta);
         });
         solution.push(stepper.phi().to_vec());
+        let before: Vec<f64> =
+            spheres.iter().map(|s| WallMap::new(h, s.radius, layer).to_zeta(s.center[2])).collect();
         relax_stats.push(relax_keeping_drift(&mut spheres, bx, &opts));
+        mixing.add(&before, &spheres, h, layer, stepper.phi(), d * scale * scale);
         cycles.push(spheres);
         bar.inc(1);
     }
-    Ok((cycles, relax_stats, Some(solution)))
+    let (share, se) = mixing.estimate();
+    if share.abs() - 2.0 * se > MAX_RELAX_MIXING {
+        warnings.push(format!(
+            "the overlap relaxation {} the sizes by {:.0} % of the imposed diffusivity, beyond the {:.0} % the \
+             random steps can make up for: φ(z, t) spreads at another D_r than the continuum's; loosen the \
+             packing (--fraction) or shorten the RMS step (--rms-step, [demo] rms_step)",
+            if share > 0.0 { "mixes" } else { "unmixes" },
+            100.0 * share.abs(),
+            100.0 * MAX_RELAX_MIXING
+        ));
+    }
+    let relax_mixing = Some(RelaxShare { share, sigma: se, applied: mixing.applied() });
+    Ok(Driven { cycles, relax: relax_stats, continuum: Some(solution), relax_mixing })
+}
+
+/// [`RelaxMixing`]'s outcome over a series: the relaxations' vertical mixing of the sizes as a share
+/// of the random steps' diffusivity, its standard error over the cycles (infinite when fewer than
+/// two cycles had a gradient), and the share last made up for (the estimate shrunk by its noise).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RelaxShare {
+    pub share: f64,
+    #[serde(skip_serializing_if = "not_finite")]
+    pub sigma: f64,
+    pub applied: f64,
+}
+
+fn not_finite(v: &f64) -> bool {
+    !v.is_finite()
+}
+
+/// Largest share of the random steps' diffusivity the relaxation's own mixing may take up (or add,
+/// when it unmixes) before the series says that it cannot follow its continuum's D.
+const MAX_RELAX_MIXING: f64 = 0.5;
+
+/// The vertical mixing of the overlap relaxations against the random steps' diffusivity, pooled
+/// over cycles. Each cycle's relaxation carries volume of each size through the continuum's cell
+/// boundaries of the bulk (outside the wall layers): J_k, the small spheres' volume carried up
+/// through boundary k less the large spheres'. Where it spreads φ as diffusion does, −J_k =
+/// D_relax ∂(c_s − c_l)/∂ζ = 2 S ν̄ D_relax g_k, with g_k = ∂φ/∂ζ of the continuum and S ν̄ the
+/// bulk's solid volume per mm of height; least squares over boundaries and cycles, each cycle's
+/// D_relax over that cycle's step diffusivity. Measured (40 mm box, 3,900 spheres 2/4 mm, solid
+/// fraction 0.45, S_r/D_r = 10, 12 seeds): the relaxation added 5–9 % of the steps' D, and D_r
+/// fitted at truth level came out +5.7 % high for it (+1.0 % at solid fraction 0.30; +10.7 % with
+/// the pushes' vertical weight raised from 0.1 to 0.5).
+#[derive(Default)]
+struct RelaxMixing {
+    /// Per cycle: (Σ_k −J_k g_k, Σ_k 2 S ν̄ g_k² D_steps).
+    cycles: Vec<(f64, f64)>,
+}
+
+impl RelaxMixing {
+    /// One cycle: the spheres' continuum heights `before` the relaxation and the spheres after it,
+    /// the continuum `phi` (cells over [0, h]), the steps' diffusivity `d_steps` (mm² per cycle).
+    fn add(&mut self, before: &[f64], spheres: &[Sphere], h: f64, layer: f64, phi: &[f64], d_steps: f64) {
+        let cells = phi.len();
+        let dz = h / cells as f64;
+        let first = ((layer / dz).ceil() as usize).max(1);
+        let last = (((h - layer) / dz).floor() as usize).min(cells.saturating_sub(1));
+        if first > last || h <= 2.0 * layer {
+            return;
+        }
+        let mut carried = vec![0.0f64; cells];
+        let mut bulk_volume = 0.0;
+        for (s, &z0) in spheres.iter().zip(before) {
+            let z1 = WallMap::new(h, s.radius, layer).to_zeta(s.center[2]);
+            let v = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
+            if (layer..=h - layer).contains(&z1) {
+                bulk_volume += v;
+            }
+            let signed = if s.species == Species::Small { v } else { -v };
+            let (lo, hi, up) = if z1 > z0 { (z0, z1, signed) } else { (z1, z0, -signed) };
+            // The boundaries k·dz in (lo, hi].
+            let k0 = ((lo / dz).floor() as usize + 1).max(first);
+            let k1 = ((hi / dz).floor() as usize).min(last);
+            for c in carried.iter_mut().take(k1 + 1).skip(k0) {
+                *c += up;
+            }
+        }
+        let per_mm = bulk_volume / (h - 2.0 * layer);
+        let (mut num, mut den) = (0.0, 0.0);
+        for k in first..=last {
+            let g = (phi[k] - phi[k - 1]) / dz;
+            num -= carried[k] * g;
+            den += 2.0 * per_mm * g * g * d_steps;
+        }
+        self.cycles.push((num, den));
+    }
+
+    /// D_relax over the steps' D, pooled over the cycles (0 before a gradient was seen), and its
+    /// standard error from the cycles' scatter about it (infinite before two cycles with one).
+    fn estimate(&self) -> (f64, f64) {
+        let den: f64 = self.cycles.iter().map(|c| c.1).sum();
+        let n = self.cycles.iter().filter(|c| c.1 > 0.0).count();
+        if den <= 0.0 {
+            return (0.0, f64::INFINITY);
+        }
+        let share = self.cycles.iter().map(|c| c.0).sum::<f64>() / den;
+        if n < 2 {
+            return (share, f64::INFINITY);
+        }
+        let spread: f64 = self.cycles.iter().map(|c| (c.0 - share * c.1).powi(2)).sum();
+        (share, (spread * n as f64 / (n - 1) as f64).sqrt() / den)
+    }
+
+    /// The share made up for: the estimate shrunk by its own noise, share · max(0, 1 − (se/share)²),
+    /// so a few cycles of few spheres (whose estimate is mostly noise) leave the steps as they are,
+    /// and held within ±[`MAX_RELAX_MIXING`].
+    fn applied(&self) -> f64 {
+        let (share, se) = self.estimate();
+        if share == 0.0 || !se.is_finite() {
+            return 0.0;
+        }
+        let shrunk = share * (1.0 - (se / share).powi(2)).max(0.0);
+        shrunk.clamp(-MAX_RELAX_MIXING, MAX_RELAX_MIXING)
+    }
 }
 
 /// Relax overlaps without letting the relaxation carry either species up or down on average.
@@ -932,6 +1071,10 @@ pub fn series_toml(
         /// Worst overlap after each cycle's relaxation, largest over the series, mm.
         worst_relaxed_overlap_mm: f64,
         relax_unconverged_cycles: usize,
+        /// The relaxations' vertical mixing over the random steps' diffusivity, made up for by
+        /// narrower vertical steps ([`Experiment::relax_mixing`]); absent under the local drive.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        relax_mixing: Option<RelaxShare>,
     }
     #[derive(Serialize)]
     struct File<'a> {
@@ -951,6 +1094,7 @@ pub fn series_toml(
         view_extent_mm: exp.view.1.xyz(),
         worst_relaxed_overlap_mm: exp.relax.iter().map(|r| r.worst_overlap).fold(0.0, f64::max),
         relax_unconverged_cycles: exp.relax.iter().filter(|r| !r.converged).count(),
+        relax_mixing: exp.relax_mixing,
     };
     let file = File { scene, series, derived, report: &exp.pack };
     let text =
@@ -963,6 +1107,50 @@ mod tests {
     use super::*;
     use crate::geometry::VoxelSize;
     use crate::synth::{Effects, PackSettings};
+
+    /// Spheres whose sizes follow a tanh interface φ(ζ) (6 mm wide) at uniform solid density, each
+    /// jittered up or down by `delta` mm: a diffusion of δ²/2 mm² per cycle, which [`RelaxMixing`]
+    /// must read off the volume it carries through the cell boundaries against φ's gradient.
+    fn jittered(delta: f64, smalls_on_top: bool) -> f64 {
+        let (h, layer, cells) = (40.0, 0.5, 400);
+        let phi_at = |z: f64| {
+            let t = 0.4 * ((z - 20.0) / 6.0).tanh();
+            0.5 + if smalls_on_top { t } else { -t }
+        };
+        let phi: Vec<f64> = (0..cells).map(|i| phi_at((i as f64 + 0.5) * h / cells as f64)).collect();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut spheres = Vec::new();
+        // Small spheres at density ∝ φ, large (8× the volume) at an eighth of the density ∝ 1 − φ.
+        for (species, radius, trials) in [(Species::Small, 0.01, 400_000), (Species::Large, 0.02, 50_000)] {
+            for _ in 0..trials {
+                let z = 0.5 + 39.0 * rng.random::<f64>();
+                let share = if species == Species::Small { phi_at(z) } else { 1.0 - phi_at(z) };
+                if rng.random::<f64>() < share {
+                    spheres.push(Sphere { center: [0.0, 0.0, z], radius, species });
+                }
+            }
+        }
+        let before: Vec<f64> = spheres.iter().map(|s| s.center[2]).collect();
+        for s in spheres.iter_mut() {
+            s.center[2] += if rng.random::<bool>() { delta } else { -delta };
+        }
+        let mut m = RelaxMixing::default();
+        m.add(&before, &spheres, h, layer, &phi, 2.0);
+        m.estimate().0
+    }
+
+    #[test]
+    fn relaxation_mixing_reads_a_known_diffusion() {
+        // Against steps of D = 2 mm² per cycle: δ = 2 mm is a share of 1, δ = 1 mm a quarter, either
+        // way up (over 6 seeds of the spheres: 0.95–1.11 and 0.21–0.29).
+        for top in [true, false] {
+            let share = jittered(2.0, top);
+            assert!((share - 1.0).abs() < 0.15, "share {share}");
+            let share = jittered(1.0, top);
+            assert!((share - 0.25).abs() < 0.07, "share {share}");
+        }
+        assert_eq!(jittered(0.0, true), 0.0);
+    }
 
     fn scene(mixed: bool) -> SceneSettings {
         SceneSettings {
