@@ -342,10 +342,11 @@ pub struct Experiment {
     /// [0, LZ], bottom first) at every cycle.
     pub continuum: Option<Vec<Vec<f64>>>,
     /// Under [`Drive::Continuum`]: the vertical mixing the overlap relaxations added, as a share of
-    /// the random steps' diffusivity (pooled over the series), which the steps were narrowed to
-    /// make up for: each cycle's vertical steps have the continuum's D/(1 + applied), `applied` the
-    /// share measured over the cycles before it, shrunk by its noise. φ(z, t) spreads at the
-    /// continuum's D; the spheres' own vertical self-diffusion is not the imposed D.
+    /// the random steps' diffusivity (pooled over the series and by bins of φ), which the steps
+    /// were narrowed to make up for: each cycle's vertical steps at φ have the continuum's
+    /// D/(1 + share(φ)), share(φ) measured over the cycles before it and shrunk by its noise.
+    /// φ(z, t) spreads at the continuum's D; the spheres' own vertical self-diffusion is not the
+    /// imposed D.
     pub relax_mixing: Option<RelaxShare>,
     /// Width (mm) of the wall layers into which the continuum's wall strips are squeezed
     /// ([`WallMap`]); outside them the spheres sit at their continuum heights.
@@ -727,12 +728,16 @@ fn continuum_cycles(
         // The relaxation mixes the sizes too (a share of the steps' own diffusivity, measured over
         // the cycles so far): the vertical steps are narrowed so that steps and relaxation together
         // spread φ at the continuum's D.
-        let scale = (1.0 / (1.0 + mixing.applied())).sqrt();
+        let profile = ShareProfile { bins: mixing.applied_bins() };
         spheres.par_iter_mut().zip(vertical.par_iter()).for_each(|(s, steps)| {
             let map = WallMap::new(h, s.radius, layer);
             let mut zeta = map.to_zeta(s.center[2]);
             for (k, &noise) in steps.iter().enumerate() {
-                zeta = drive.step(&snaps[k], &snaps[k + 1], s.species, zeta, scale * noise);
+                // Steps of D/(1 + share(φ)) at the sphere's φ, with no drift for their varying
+                // width: the relaxation's pushes are a jitter whose strength varies with φ, and two
+                // jitters whose strengths sum to D everywhere spread φ as one of D does.
+                let share = profile.at(phi_at(&snaps[k], cell_h, zeta));
+                zeta = drive.step(&snaps[k], &snaps[k + 1], s.species, zeta, noise / (1.0 + share).sqrt());
             }
             s.center[2] = map.to_z(zeta);
         });
@@ -740,7 +745,7 @@ fn continuum_cycles(
         let before: Vec<f64> =
             spheres.iter().map(|s| WallMap::new(h, s.radius, layer).to_zeta(s.center[2])).collect();
         relax_stats.push(relax_keeping_drift(&mut spheres, bx, &opts));
-        mixing.add(&before, &spheres, h, layer, stepper.phi(), d * scale * scale);
+        mixing.add(&before, &spheres, h, layer, stepper.phi(), |p| d / (1.0 + profile.at(p)));
         cycles.push(spheres);
         bar.inc(1);
     }
@@ -755,19 +760,44 @@ fn continuum_cycles(
             100.0 * MAX_RELAX_MIXING
         ));
     }
-    let relax_mixing = Some(RelaxShare { share, sigma: se, applied: mixing.applied() });
+    let relax_mixing = Some(RelaxShare { share, sigma: se, by_phi: mixing.applied_bins() });
     Ok(Driven { cycles, relax: relax_stats, continuum: Some(solution), relax_mixing })
 }
 
+/// The share made up for as a function of φ: piecewise linear between the bins' centres, flat
+/// beyond the outer ones.
+struct ShareProfile {
+    bins: [f64; MIXING_BINS],
+}
+
+impl ShareProfile {
+    fn at(&self, phi: f64) -> f64 {
+        let u = (phi * MIXING_BINS as f64 - 0.5).clamp(0.0, (MIXING_BINS - 1) as f64);
+        let i = (u.floor() as usize).min(MIXING_BINS - 2);
+        let t = u - i as f64;
+        self.bins[i] * (1.0 - t) + self.bins[i + 1] * t
+    }
+}
+
+/// φ of the continuum `phi` (cells of `cell_h`) at ζ, linear between cell centres.
+fn phi_at(phi: &[f64], cell_h: f64, zeta: f64) -> f64 {
+    let cells = phi.len();
+    let u = (zeta / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
+    let i = (u.floor() as usize).min(cells - 2);
+    let t = u - i as f64;
+    (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0)
+}
+
 /// [`RelaxMixing`]'s outcome over a series: the relaxations' vertical mixing of the sizes as a share
-/// of the random steps' diffusivity, its standard error over the cycles (infinite when fewer than
-/// two cycles had a gradient), and the share last made up for (the estimate shrunk by its noise).
+/// of the random steps' diffusivity, over all φ, its standard error over the cycles (infinite when
+/// fewer than two cycles had a gradient), and the shares last made up for in each of the
+/// [`MIXING_BINS`] equal bins of φ (each bin's estimate shrunk by its noise).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct RelaxShare {
     pub share: f64,
     #[serde(skip_serializing_if = "not_finite")]
     pub sigma: f64,
-    pub applied: f64,
+    pub by_phi: [f64; MIXING_BINS],
 }
 
 fn not_finite(v: &f64) -> bool {
@@ -784,20 +814,59 @@ const MAX_RELAX_MIXING: f64 = 0.5;
 /// through boundary k less the large spheres'. Where it spreads φ as diffusion does, −J_k =
 /// D_relax ∂(c_s − c_l)/∂ζ = 2 S ν̄ D_relax g_k, with g_k = ∂φ/∂ζ of the continuum and S ν̄ the
 /// bulk's solid volume per mm of height; least squares over boundaries and cycles, each cycle's
-/// D_relax over that cycle's step diffusivity. Measured (40 mm box, 3,900 spheres 2/4 mm, solid
-/// fraction 0.45, S_r/D_r = 10, 12 seeds): the relaxation added 5–9 % of the steps' D, and D_r
-/// fitted at truth level came out +5.7 % high for it (+1.0 % at solid fraction 0.30; +10.7 % with
-/// the pushes' vertical weight raised from 0.1 to 0.5).
+/// D_relax over that cycle's step diffusivity, over all boundaries and by the continuum's φ there.
+/// Measured (40 mm box, 3,900 spheres 2/4 mm, solid fraction 0.45, S_r/D_r = 10, 12 seeds): the
+/// relaxation added 5–9 % of the steps' D, and D_r fitted at truth level came out +5.7 % high for
+/// it (+1.0 % at solid fraction 0.30; +10.7 % with the pushes' vertical weight raised from 0.1 to
+/// 0.5); by φ (4 seeds) 17–30 % where φ < 0.2 (a few small spheres among large ones, which every
+/// push moves twice as far), 6–12 % at 0.2–0.4, 4–9 % at 0.4–0.6, 2–5 % above.
 #[derive(Default)]
 struct RelaxMixing {
     /// Per cycle: (Σ_k −J_k g_k, Σ_k 2 S ν̄ g_k² D_steps).
     cycles: Vec<(f64, f64)>,
+    /// The same per cycle and bin of the continuum's φ at the boundary ([`MIXING_BINS`]).
+    binned: Vec<[(f64, f64); MIXING_BINS]>,
+}
+
+/// Bins of φ (equal, over [0, 1]) over which the relaxation's mixing is measured and made up for.
+pub const MIXING_BINS: usize = 5;
+
+/// Pooled share and its standard error over cycles of (num, den).
+fn pooled(cycles: impl Iterator<Item = (f64, f64)> + Clone) -> (f64, f64) {
+    let den: f64 = cycles.clone().map(|c| c.1).sum();
+    let n = cycles.clone().filter(|c| c.1 > 0.0).count();
+    if den <= 0.0 {
+        return (0.0, f64::INFINITY);
+    }
+    let share = cycles.clone().map(|c| c.0).sum::<f64>() / den;
+    if n < 2 {
+        return (share, f64::INFINITY);
+    }
+    let spread: f64 = cycles.map(|c| (c.0 - share * c.1).powi(2)).sum();
+    (share, (spread * n as f64 / (n - 1) as f64).sqrt() / den)
+}
+
+/// A share shrunk by its own noise, share · max(0, 1 − (se/share)²) (a positive-part shrinkage
+/// towards no correction), held within ±[`MAX_RELAX_MIXING`].
+fn shrunk((share, se): (f64, f64)) -> f64 {
+    if share == 0.0 || !se.is_finite() {
+        return 0.0;
+    }
+    (share * (1.0 - (se / share).powi(2)).max(0.0)).clamp(-MAX_RELAX_MIXING, MAX_RELAX_MIXING)
 }
 
 impl RelaxMixing {
     /// One cycle: the spheres' continuum heights `before` the relaxation and the spheres after it,
     /// the continuum `phi` (cells over [0, h]), the steps' diffusivity `d_steps` (mm² per cycle).
-    fn add(&mut self, before: &[f64], spheres: &[Sphere], h: f64, layer: f64, phi: &[f64], d_steps: f64) {
+    fn add(
+        &mut self,
+        before: &[f64],
+        spheres: &[Sphere],
+        h: f64,
+        layer: f64,
+        phi: &[f64],
+        d_steps: impl Fn(f64) -> f64,
+    ) {
         let cells = phi.len();
         let dz = h / cells as f64;
         let first = ((layer / dz).ceil() as usize).max(1);
@@ -824,40 +893,30 @@ impl RelaxMixing {
         }
         let per_mm = bulk_volume / (h - 2.0 * layer);
         let (mut num, mut den) = (0.0, 0.0);
+        let mut bins = [(0.0, 0.0); MIXING_BINS];
         for k in first..=last {
             let g = (phi[k] - phi[k - 1]) / dz;
+            let d_here = d_steps(0.5 * (phi[k] + phi[k - 1]));
             num -= carried[k] * g;
-            den += 2.0 * per_mm * g * g * d_steps;
+            den += 2.0 * per_mm * g * g * d_here;
+            let b = ((0.5 * (phi[k] + phi[k - 1]) * MIXING_BINS as f64) as usize).min(MIXING_BINS - 1);
+            bins[b].0 -= carried[k] * g;
+            bins[b].1 += 2.0 * per_mm * g * g * d_here;
         }
         self.cycles.push((num, den));
+        self.binned.push(bins);
+    }
+
+    /// The shares made up for per bin of φ: each bin's estimate shrunk by its own noise ([`shrunk`]),
+    /// so a few cycles of few spheres (an estimate mostly noise) leave the steps as they are.
+    fn applied_bins(&self) -> [f64; MIXING_BINS] {
+        std::array::from_fn(|b| shrunk(pooled(self.binned.iter().map(|c| c[b]))))
     }
 
     /// D_relax over the steps' D, pooled over the cycles (0 before a gradient was seen), and its
     /// standard error from the cycles' scatter about it (infinite before two cycles with one).
     fn estimate(&self) -> (f64, f64) {
-        let den: f64 = self.cycles.iter().map(|c| c.1).sum();
-        let n = self.cycles.iter().filter(|c| c.1 > 0.0).count();
-        if den <= 0.0 {
-            return (0.0, f64::INFINITY);
-        }
-        let share = self.cycles.iter().map(|c| c.0).sum::<f64>() / den;
-        if n < 2 {
-            return (share, f64::INFINITY);
-        }
-        let spread: f64 = self.cycles.iter().map(|c| (c.0 - share * c.1).powi(2)).sum();
-        (share, (spread * n as f64 / (n - 1) as f64).sqrt() / den)
-    }
-
-    /// The share made up for: the estimate shrunk by its own noise, share · max(0, 1 − (se/share)²),
-    /// so a few cycles of few spheres (whose estimate is mostly noise) leave the steps as they are,
-    /// and held within ±[`MAX_RELAX_MIXING`].
-    fn applied(&self) -> f64 {
-        let (share, se) = self.estimate();
-        if share == 0.0 || !se.is_finite() {
-            return 0.0;
-        }
-        let shrunk = share * (1.0 - (se / share).powi(2)).max(0.0);
-        shrunk.clamp(-MAX_RELAX_MIXING, MAX_RELAX_MIXING)
+        pooled(self.cycles.iter().copied())
     }
 }
 
@@ -1135,7 +1194,7 @@ mod tests {
             s.center[2] += if rng.random::<bool>() { delta } else { -delta };
         }
         let mut m = RelaxMixing::default();
-        m.add(&before, &spheres, h, layer, &phi, 2.0);
+        m.add(&before, &spheres, h, layer, &phi, |_| 2.0);
         m.estimate().0
     }
 
