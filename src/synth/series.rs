@@ -684,6 +684,7 @@ fn continuum_cycles(
     let mut relax_stats = Vec::new();
     let mut solution = vec![stepper.phi().to_vec()];
     let mut mixing = RelaxMixing::default();
+    let mut last_applied = [0.0; MIXING_BINS];
     for c in 1..series.cycles {
         let mut spheres = cycles[cycles.len() - 1].clone();
         // The continuum through this cycle at every substep boundary, then each sphere through the
@@ -729,13 +730,16 @@ fn continuum_cycles(
         // the cycles so far): the vertical steps are narrowed so that steps and relaxation together
         // spread φ at the continuum's D.
         let profile = ShareProfile { bins: mixing.applied_bins() };
+        last_applied = profile.bins;
         spheres.par_iter_mut().zip(vertical.par_iter()).for_each(|(s, steps)| {
             let map = WallMap::new(h, s.radius, layer);
             let mut zeta = map.to_zeta(s.center[2]);
             for (k, &noise) in steps.iter().enumerate() {
                 // Steps of D/(1 + share(φ)) at the sphere's φ, with no drift for their varying
-                // width: the relaxation's pushes are a jitter whose strength varies with φ, and two
-                // jitters whose strengths sum to D everywhere spread φ as one of D does.
+                // width. Were the relaxation's pushes a jitter whose strength varies with φ, two
+                // jitters whose strengths sum to D everywhere would spread φ as one of D does; that is
+                // a model, and the measurement is what keeps it: with the Itô drift that makes the
+                // steps alone Fickian, S_r came out +1.56 % on 12 seeds, without it +0.35 %.
                 let share = profile.at(phi_at(&snaps[k], cell_h, zeta));
                 zeta = drive.step(&snaps[k], &snaps[k + 1], s.species, zeta, noise / (1.0 + share).sqrt());
             }
@@ -749,18 +753,21 @@ fn continuum_cycles(
         cycles.push(spheres);
         bar.inc(1);
     }
-    let (share, se) = mixing.estimate();
-    if share.abs() - 2.0 * se > MAX_RELAX_MIXING {
+    if let Some((share, range)) = mixing.beyond_limit() {
         warnings.push(format!(
-            "the overlap relaxation {} the sizes by {:.0} % of the imposed diffusivity, beyond the {:.0} % the \
-             random steps can make up for: φ(z, t) spreads at another D_r than the continuum's; loosen the \
-             packing (--fraction) or shorten the RMS step (--rms-step, [demo] rms_step)",
+            "the overlap relaxation {} the sizes{range} by {:.0} % of the random steps' diffusivity, beyond the \
+             {:.0} % the steps can make up for: φ(z, t) spreads {} than the continuum's D_r there, so a fitted \
+             D_r is not the imposed one; loosen the packing (--fraction, [demo] fraction) or lengthen the RMS \
+             step against the drift (--rms-step, [demo] rms_step): the pushes that undo the drift's overlaps \
+             mix too",
             if share > 0.0 { "mixes" } else { "unmixes" },
             100.0 * share.abs(),
-            100.0 * MAX_RELAX_MIXING
+            100.0 * MAX_RELAX_MIXING,
+            if share > 0.0 { "faster" } else { "slower" },
         ));
     }
-    let relax_mixing = Some(RelaxShare { share, sigma: se, by_phi: mixing.applied_bins() });
+    let (share, sigma) = mixing.estimate();
+    let relax_mixing = mixing.measured().then_some(RelaxShare { share, sigma, by_phi: last_applied });
     Ok(Driven { cycles, relax: relax_stats, continuum: Some(solution), relax_mixing })
 }
 
@@ -772,6 +779,9 @@ struct ShareProfile {
 
 impl ShareProfile {
     fn at(&self, phi: f64) -> f64 {
+        if !phi.is_finite() {
+            return 0.0;
+        }
         let u = (phi * MIXING_BINS as f64 - 0.5).clamp(0.0, (MIXING_BINS - 1) as f64);
         let i = (u.floor() as usize).min(MIXING_BINS - 2);
         let t = u - i as f64;
@@ -790,8 +800,9 @@ fn phi_at(phi: &[f64], cell_h: f64, zeta: f64) -> f64 {
 
 /// [`RelaxMixing`]'s outcome over a series: the relaxations' vertical mixing of the sizes as a share
 /// of the random steps' diffusivity, over all φ, its standard error over the cycles (infinite when
-/// fewer than two cycles had a gradient), and the shares last made up for in each of the
-/// [`MIXING_BINS`] equal bins of φ (each bin's estimate shrunk by its noise).
+/// only one cycle had a gradient), and the shares made up for in the last cycle in each of the
+/// [`MIXING_BINS`] equal bins of φ (each bin's estimate over the cycles before it, shrunk by its
+/// noise). Absent when no cycle had a gradient to measure against.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct RelaxShare {
     pub share: f64,
@@ -813,8 +824,9 @@ const MAX_RELAX_MIXING: f64 = 0.5;
 /// boundaries of the bulk (outside the wall layers): J_k, the small spheres' volume carried up
 /// through boundary k less the large spheres'. Where it spreads φ as diffusion does, −J_k =
 /// D_relax ∂(c_s − c_l)/∂ζ = 2 S ν̄ D_relax g_k, with g_k = ∂φ/∂ζ of the continuum and S ν̄ the
-/// bulk's solid volume per mm of height; least squares over boundaries and cycles, each cycle's
-/// D_relax over that cycle's step diffusivity, over all boundaries and by the continuum's φ there.
+/// bulk's solid volume per mm of height; pooled as a ratio of sums over boundaries and cycles,
+/// Σ −J_k g_k / Σ 2 S ν̄ g_k² D_steps (a least-squares fit weighted by 1/D_steps), over all boundaries
+/// and by the continuum's φ there. Its standard error treats the cycles as independent.
 /// Measured (40 mm box, 3,900 spheres 2/4 mm, solid fraction 0.45, S_r/D_r = 10, 12 seeds): the
 /// relaxation added 5–9 % of the steps' D, and D_r fitted at truth level came out +5.7 % high for
 /// it (+1.0 % at solid fraction 0.30; +10.7 % with the pushes' vertical weight raised from 0.1 to
@@ -917,6 +929,32 @@ impl RelaxMixing {
     /// standard error from the cycles' scatter about it (infinite before two cycles with one).
     fn estimate(&self) -> (f64, f64) {
         pooled(self.cycles.iter().copied())
+    }
+
+    /// Whether any cycle had a gradient to measure the mixing against.
+    fn measured(&self) -> bool {
+        self.cycles.iter().any(|c| c.1 > 0.0)
+    }
+
+    /// The share, over all φ or in a bin of φ (the worst), that lies beyond ±[`MAX_RELAX_MIXING`]
+    /// by more than two standard errors, with the bin's range for the message ("" for all φ): there
+    /// the steps' narrowing is held at the limit and the series does not follow its continuum's D.
+    fn beyond_limit(&self) -> Option<(f64, String)> {
+        let over = |(share, se): (f64, f64)| share.abs() - 2.0 * se - MAX_RELAX_MIXING;
+        let all = self.estimate();
+        let mut worst = (over(all) > 0.0).then(|| (over(all), all.0, String::new()));
+        for b in 0..MIXING_BINS {
+            let e = pooled(self.binned.iter().map(|c| c[b]));
+            if over(e) > 0.0 && worst.as_ref().is_none_or(|w| over(e) > w.0) {
+                let w = 1.0 / MIXING_BINS as f64;
+                worst = Some((
+                    over(e),
+                    e.0,
+                    format!(" where φ is {:.1}–{:.1}", b as f64 * w, (b + 1) as f64 * w),
+                ));
+            }
+        }
+        worst.map(|(_, share, range)| (share, range))
     }
 }
 
@@ -1196,6 +1234,44 @@ mod tests {
         let mut m = RelaxMixing::default();
         m.add(&before, &spheres, h, layer, &phi, |_| 2.0);
         m.estimate().0
+    }
+
+    #[test]
+    fn relaxation_mixing_counts_the_boundaries_crossed() {
+        // Cells of 0.1 mm over 40 mm, φ stepping from 0 to 1 at the boundary 10.1 mm (g = 10 per mm):
+        // one small sphere carried from 10.05 to 10.15 mm crosses it, its volume v all of the bulk's
+        // (S ν̄ = v/39 mm): share = −v g / (2 (v/39) g² D) = −39/20 at D = 1.
+        let phi: Vec<f64> = (0..400).map(|i| if i >= 101 { 1.0 } else { 0.0 }).collect();
+        let share = |from: f64, to: f64| {
+            let mut m = RelaxMixing::default();
+            let sphere = Sphere { center: [0.0, 0.0, to], radius: 0.01, species: Species::Small };
+            m.add(&[from], &[sphere], 40.0, 0.5, &phi, |_| 1.0);
+            m.estimate().0
+        };
+        assert!((share(10.05, 10.15) + 1.95).abs() < 1e-9, "{}", share(10.05, 10.15));
+        assert!((share(10.15, 10.05) - 1.95).abs() < 1e-9, "{}", share(10.15, 10.05));
+        // From just above the boundary, or below it to below it: nothing carried through it.
+        assert_eq!(share(10.15, 10.25), 0.0);
+        assert_eq!(share(10.0, 10.05), 0.0);
+    }
+
+    #[test]
+    fn pooled_shares_shrink_by_their_noise() {
+        // Two cycles of shares 0.1 and 0.3 at equal weight: 0.2, standard error 0.1.
+        let (share, se) = pooled([(0.1, 1.0), (0.3, 1.0)].into_iter());
+        assert!((share - 0.2).abs() < 1e-12 && (se - 0.1).abs() < 1e-12, "{share} {se}");
+        assert!((shrunk((share, se)) - 0.15).abs() < 1e-12);
+        // Noise as large as the share: no correction; one cycle: no standard error, none either.
+        assert_eq!(shrunk((0.1, 0.1)), 0.0);
+        assert_eq!(pooled([(0.1, 1.0)].into_iter()).1, f64::INFINITY);
+        assert_eq!(shrunk((0.1, f64::INFINITY)), 0.0);
+        // Held at the limit.
+        assert_eq!(shrunk((2.0, 0.01)), MAX_RELAX_MIXING);
+        // The profile: the bins' values at their centres, linear between, flat beyond.
+        let p = ShareProfile { bins: [0.5, 0.1, 0.0, 0.0, 0.2] };
+        assert!((p.at(0.1) - 0.5).abs() < 1e-12 && (p.at(0.2) - 0.3).abs() < 1e-12);
+        assert!((p.at(0.0) - 0.5).abs() < 1e-12 && (p.at(1.0) - 0.2).abs() < 1e-12);
+        assert_eq!(p.at(f64::NAN), 0.0);
     }
 
     #[test]
