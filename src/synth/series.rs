@@ -23,7 +23,7 @@ use crate::synth::tracks::{SeriesSpec, evolve};
 use crate::table::{Particle, Positions, Species};
 use crate::theory::flux::{Flux, FluxKind, Normalisation};
 pub use crate::theory::particles::ContinuumDrive;
-use crate::theory::particles::{centre_species_steps, reflect};
+use crate::theory::particles::{centre_species_steps, phi_at, reflect};
 use crate::theory::solve::{Initial, SolveParams, Stepper};
 use crate::volume::Volume;
 use indicatif::ProgressBar;
@@ -787,15 +787,6 @@ impl ShareProfile {
         let t = u - i as f64;
         self.bins[i] * (1.0 - t) + self.bins[i + 1] * t
     }
-}
-
-/// φ of the continuum `phi` (cells of `cell_h`) at ζ, linear between cell centres.
-fn phi_at(phi: &[f64], cell_h: f64, zeta: f64) -> f64 {
-    let cells = phi.len();
-    let u = (zeta / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
-    let i = (u.floor() as usize).min(cells - 2);
-    let t = u - i as f64;
-    (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0)
 }
 
 /// [`RelaxMixing`]'s outcome over a series: the relaxations' vertical mixing of the sizes as a share

@@ -34,12 +34,7 @@ pub struct ContinuumDrive<'a> {
 impl ContinuumDrive<'_> {
     /// Speed (mm per cycle) of species `sp` at height `zeta` in the continuum `phi`.
     pub fn speed(&self, phi: &[f64], sp: Species, zeta: f64) -> f64 {
-        let cells = phi.len();
-        let u = (zeta / self.cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
-        let i = (u.floor() as usize).min(cells - 2);
-        let t = u - i as f64;
-        let phi_here = (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0);
-        self.amplitude * self.flux.dz(sp, self.sr, phi_here)
+        self.amplitude * self.flux.dz(sp, self.sr, phi_at(phi, self.cell_h, zeta))
     }
 
     /// ζ after one substep from the continuum `phi0` to `phi1`, with the diffusive step `noise`
@@ -50,6 +45,16 @@ impl ContinuumDrive<'_> {
         let v1 = self.speed(phi1, sp, predicted);
         reflect(zeta + 0.5 * (v0 + v1) * self.dt + noise, 0.0, self.h)
     }
+}
+
+/// φ of a continuum `phi` (at least two cells of `cell_h` over [0, h]) at height ζ, linear between
+/// the cells' centres and held beyond the outer ones, within [0, 1].
+pub fn phi_at(phi: &[f64], cell_h: f64, zeta: f64) -> f64 {
+    let cells = phi.len();
+    let u = (zeta / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
+    let i = (u.floor() as usize).min(cells - 2);
+    let t = u - i as f64;
+    (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0)
 }
 
 /// Fold `v` back into [lo, hi] (reflecting walls); the midpoint when the range is empty.
