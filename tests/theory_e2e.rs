@@ -915,8 +915,9 @@ fn departure_from_the_continuum() {
 /// each sphere's change of continuum height ζ (from 8 mm off the walls) less the mean of its species
 /// in its 2 mm band
 /// (the drift), squared, over 2D (over 2DL at a lag of `E2E_LAG` = L cycles); seeds `E2E_FIRST_SEED` on (`E2E_SEEDS`, default 4) of the
-/// coverage test's series. The overlap relaxation moves spheres too: where this is above 1 the
-/// series diffuses faster than its continuum, and D_r fitted from it comes out high by as much.
+/// coverage test's series. The overlap relaxation moves spheres too. Since 2026-12-25 the generator
+/// narrows the vertical steps to make up for the relaxation's mixing of φ, so this is below 1 by
+/// design (0.92–0.98): φ spreads at the continuum's D, each sphere's own walk does not.
 /// Asserts nothing.
 #[test]
 #[ignore]

@@ -346,7 +346,7 @@ pub struct Experiment {
     /// were narrowed to make up for: each cycle's vertical steps at φ have the continuum's
     /// D/(1 + share(φ)), share(φ) measured over the cycles before it and shrunk by its noise.
     /// φ(z, t) spreads at the continuum's D; the spheres' own vertical self-diffusion is not the
-    /// imposed D.
+    /// imposed D. `None` under the local drive or when no cycle had a gradient to measure against.
     pub relax_mixing: Option<RelaxShare>,
     /// Width (mm) of the wall layers into which the continuum's wall strips are squeezed
     /// ([`WallMap`]); outside them the spheres sit at their continuum heights.
@@ -756,8 +756,8 @@ fn continuum_cycles(
     if let Some((share, range)) = mixing.beyond_limit() {
         warnings.push(format!(
             "the overlap relaxation {} the sizes{range} by {:.0} % of the random steps' diffusivity, beyond the \
-             {:.0} % the steps can make up for: φ(z, t) spreads {} than the continuum's D_r there, so a fitted \
-             D_r is not the imposed one; loosen the packing (--fraction, [demo] fraction) or lengthen the RMS \
+             {:.0} % the steps can make up for: φ(z, t) spreads {} than at the continuum's D_r, so a \
+             fitted D_r is not the imposed one; loosen the packing (--fraction, [demo] fraction) or lengthen the RMS \
              step against the drift (--rms-step, [demo] rms_step): the pushes that undo the drift's overlaps \
              mix too",
             if share > 0.0 { "mixes" } else { "unmixes" },
@@ -1160,7 +1160,8 @@ pub fn series_toml(
         worst_relaxed_overlap_mm: f64,
         relax_unconverged_cycles: usize,
         /// The relaxations' vertical mixing over the random steps' diffusivity, made up for by
-        /// narrower vertical steps ([`Experiment::relax_mixing`]); absent under the local drive.
+        /// narrower vertical steps ([`Experiment::relax_mixing`]); absent under the local drive and
+        /// when no cycle had a gradient.
         #[serde(skip_serializing_if = "Option::is_none")]
         relax_mixing: Option<RelaxShare>,
     }
@@ -1233,14 +1234,22 @@ mod tests {
         // one small sphere carried from 10.05 to 10.15 mm crosses it, its volume v all of the bulk's
         // (S ν̄ = v/39 mm): share = −v g / (2 (v/39) g² D) = −39/20 at D = 1.
         let phi: Vec<f64> = (0..400).map(|i| if i >= 101 { 1.0 } else { 0.0 }).collect();
-        let share = |from: f64, to: f64| {
+        // D_steps is read at the boundary's φ, ½ (read anywhere else, 10⁶ would shrink the share).
+        let carried = |from: f64, to: f64, species: Species| {
             let mut m = RelaxMixing::default();
-            let sphere = Sphere { center: [0.0, 0.0, to], radius: 0.01, species: Species::Small };
-            m.add(&[from], &[sphere], 40.0, 0.5, &phi, |_| 1.0);
-            m.estimate().0
+            let sphere = Sphere { center: [0.0, 0.0, to], radius: 0.01, species };
+            m.add(&[from], &[sphere], 40.0, 0.5, &phi, |p| if (p - 0.5).abs() < 1e-12 { 1.0 } else { 1e6 });
+            m
         };
+        let share = |from: f64, to: f64| carried(from, to, Species::Small).estimate().0;
         assert!((share(10.05, 10.15) + 1.95).abs() < 1e-9, "{}", share(10.05, 10.15));
         assert!((share(10.15, 10.05) - 1.95).abs() < 1e-9, "{}", share(10.15, 10.05));
+        // A large sphere carried up counts against the small: the opposite sign. All of it in the
+        // bin of φ = ½.
+        let m = carried(10.05, 10.15, Species::Large);
+        assert!((m.estimate().0 - 1.95).abs() < 1e-9, "{}", m.estimate().0);
+        let bin = pooled(m.binned.iter().map(|c| c[2])).0;
+        assert!((bin - 1.95).abs() < 1e-9 && m.binned[0][0].1 == 0.0 && m.binned[0][4].1 == 0.0, "{bin}");
         // From just above the boundary, or below it to below it: nothing carried through it.
         assert_eq!(share(10.15, 10.25), 0.0);
         assert_eq!(share(10.0, 10.05), 0.0);
@@ -1256,8 +1265,9 @@ mod tests {
         assert_eq!(shrunk((0.1, 0.1)), 0.0);
         assert_eq!(pooled([(0.1, 1.0)].into_iter()).1, f64::INFINITY);
         assert_eq!(shrunk((0.1, f64::INFINITY)), 0.0);
-        // Held at the limit.
+        // Held at the limit, either way.
         assert_eq!(shrunk((2.0, 0.01)), MAX_RELAX_MIXING);
+        assert_eq!(shrunk((-2.0, 0.01)), -MAX_RELAX_MIXING);
         // The profile: the bins' values at their centres, linear between, flat beyond.
         let p = ShareProfile { bins: [0.5, 0.1, 0.0, 0.0, 0.2] };
         assert!((p.at(0.1) - 0.5).abs() < 1e-12 && (p.at(0.2) - 0.3).abs() < 1e-12);
