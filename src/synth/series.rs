@@ -825,9 +825,8 @@ const MAX_RELAX_MIXING: f64 = 0.5;
 /// push moves twice as far), 6–12 % at 0.2–0.4, 4–9 % at 0.4–0.6, 2–5 % above.
 #[derive(Default)]
 struct RelaxMixing {
-    /// Per cycle: (Σ_k −J_k g_k, Σ_k 2 S ν̄ g_k² D_steps).
-    cycles: Vec<(f64, f64)>,
-    /// The same per cycle and bin of the continuum's φ at the boundary ([`MIXING_BINS`]).
+    /// Per cycle and bin of the continuum's φ at the boundary ([`MIXING_BINS`]):
+    /// (Σ_k −J_k g_k, Σ_k 2 S ν̄ g_k² D_steps); a cycle's totals over all φ are their sums.
     binned: Vec<[(f64, f64); MIXING_BINS]>,
 }
 
@@ -895,19 +894,20 @@ impl RelaxMixing {
             }
         }
         let per_mm = bulk_volume / (h - 2.0 * layer);
-        let (mut num, mut den) = (0.0, 0.0);
         let mut bins = [(0.0, 0.0); MIXING_BINS];
         for k in first..=last {
             let g = (phi[k] - phi[k - 1]) / dz;
-            let d_here = d_steps(0.5 * (phi[k] + phi[k - 1]));
-            num -= carried[k] * g;
-            den += 2.0 * per_mm * g * g * d_here;
-            let b = ((0.5 * (phi[k] + phi[k - 1]) * MIXING_BINS as f64) as usize).min(MIXING_BINS - 1);
+            let phi_here = 0.5 * (phi[k] + phi[k - 1]);
+            let b = ((phi_here * MIXING_BINS as f64) as usize).min(MIXING_BINS - 1);
             bins[b].0 -= carried[k] * g;
-            bins[b].1 += 2.0 * per_mm * g * g * d_here;
+            bins[b].1 += 2.0 * per_mm * g * g * d_steps(phi_here);
         }
-        self.cycles.push((num, den));
         self.binned.push(bins);
+    }
+
+    /// Each cycle's totals over all φ.
+    fn totals(&self) -> impl Iterator<Item = (f64, f64)> + Clone + '_ {
+        self.binned.iter().map(|c| c.iter().fold((0.0, 0.0), |t, b| (t.0 + b.0, t.1 + b.1)))
     }
 
     /// The shares made up for per bin of φ: each bin's estimate shrunk by its own noise ([`shrunk`]),
@@ -919,12 +919,12 @@ impl RelaxMixing {
     /// D_relax over the steps' D, pooled over the cycles (0 before a gradient was seen), and its
     /// standard error from the cycles' scatter about it (infinite before two cycles with one).
     fn estimate(&self) -> (f64, f64) {
-        pooled(self.cycles.iter().copied())
+        pooled(self.totals())
     }
 
     /// Whether any cycle had a gradient to measure the mixing against.
     fn measured(&self) -> bool {
-        self.cycles.iter().any(|c| c.1 > 0.0)
+        self.totals().any(|c| c.1 > 0.0)
     }
 
     /// The share, over all φ or in a bin of φ (the worst), that lies beyond ±[`MAX_RELAX_MIXING`]
@@ -1202,18 +1202,18 @@ mod tests {
     /// must read off the volume it carries through the cell boundaries against φ's gradient.
     fn jittered(delta: f64, smalls_on_top: bool) -> f64 {
         let (h, layer, cells) = (40.0, 0.5, 400);
-        let phi_at = |z: f64| {
+        let interface = |z: f64| {
             let t = 0.4 * ((z - 20.0) / 6.0).tanh();
             0.5 + if smalls_on_top { t } else { -t }
         };
-        let phi: Vec<f64> = (0..cells).map(|i| phi_at((i as f64 + 0.5) * h / cells as f64)).collect();
+        let phi: Vec<f64> = (0..cells).map(|i| interface((i as f64 + 0.5) * h / cells as f64)).collect();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let mut spheres = Vec::new();
         // Small spheres at density ∝ φ, large (8× the volume) at an eighth of the density ∝ 1 − φ.
         for (species, radius, trials) in [(Species::Small, 0.01, 400_000), (Species::Large, 0.02, 50_000)] {
             for _ in 0..trials {
                 let z = 0.5 + 39.0 * rng.random::<f64>();
-                let share = if species == Species::Small { phi_at(z) } else { 1.0 - phi_at(z) };
+                let share = if species == Species::Small { interface(z) } else { 1.0 - interface(z) };
                 if rng.random::<f64>() < share {
                     spheres.push(Sphere { center: [0.0, 0.0, z], radius, species });
                 }
