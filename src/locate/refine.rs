@@ -429,8 +429,9 @@ impl Template {
 
     /// The table rows covering heights |y| ∈ [lo, hi] (mm), one row of margin above.
     fn rows_over(&self, lo: f64, hi: f64) -> std::ops::RangeInclusive<usize> {
-        let j0 = ((lo.max(0.0) / self.h_y).floor() as usize).min(self.n_y - 1);
-        let j1 = ((hi.max(0.0) / self.h_y).ceil() as usize + 1).min(self.n_y - 1);
+        // Both ≥ 0, so truncation is the floor (see `floor_i64`).
+        let j0 = ((lo.max(0.0) / self.h_y) as usize).min(self.n_y - 1);
+        let j1 = ((-floor_i64(-(hi.max(0.0) / self.h_y))) as usize + 1).min(self.n_y - 1);
         j0..=j1
     }
 
@@ -438,11 +439,16 @@ impl Template {
     #[inline(always)]
     fn lookup<const Q: usize>(&self, rho: f64, y: f64) -> Option<[f64; Q]> {
         let y = y.abs();
-        if rho >= self.rho_max || y >= self.y_max {
+        // Written so that NaN is turned away too.
+        if !(rho < self.rho_max && y < self.y_max) {
             return None;
         }
         let (fi, fj) = (rho * self.inv_h[0], y * self.inv_h[1]);
-        let (i, j) = ((fi as usize).min(self.n_rho - 2), (fj as usize).min(self.n_y - 2));
+        // SAFETY: rho and |y| are finite, ≥ 0 and below the table's extent, so fi and fj lie in
+        // [0, n) with n the table's (small) size: the truncation is exact. The checked `as usize`
+        // saturates through a long branchy sequence, a fifth of the look-up's instructions.
+        let (fi_t, fj_t): (u32, u32) = unsafe { (fi.to_int_unchecked(), fj.to_int_unchecked()) };
+        let (i, j) = ((fi_t as usize).min(self.n_rho - 2), (fj_t as usize).min(self.n_y - 2));
         let (a, b) = (fi - i as f64, fj - j as f64);
         let base = j * self.n_rho + i;
         let (t00, t01, t10, t11) =
@@ -483,9 +489,14 @@ impl Template {
         let inv_rho = if rho > 1e-12 { 1.0 / rho } else { 0.0 };
         let grad = [tr * vp[0] * inv_rho, ty * vp[1].signum(), tr * vp[2] * inv_rho];
         // ½(∂²/∂x² + ∂²/∂z²) of an axisymmetric function: ½(T_ρρ + T_ρ/ρ).
-        let lap_p = if rho > 2.0 * self.h_rho { trr + tr * inv_rho } else { 2.0 * trr };
+        let (d_sp2, d_sy2) = if full {
+            let lap_p = if rho > 2.0 * self.h_rho { trr + tr * inv_rho } else { 2.0 * trr };
+            (0.5 * lap_p, 0.5 * tyy)
+        } else {
+            (0.0, 0.0)
+        };
         let n = [v[0] * inv_r, v[1] * inv_r, v[2] * inv_r];
-        Some((Sample { value: t, grad, d_sp2: 0.5 * lap_p, d_sy2: 0.5 * tyy, k }, n))
+        Some((Sample { value: t, grad, d_sp2, d_sy2, k }, n))
     }
 }
 
@@ -557,6 +568,7 @@ fn model_derivatives(smp: &Sample, n: [f64; 3]) -> [f64; 4] {
 /// the volume: f(offset v, r, sample, outward normal, value, neighbours' model there, and — with
 /// `couple` — the neighbours whose own shell the voxel is in, with their model's derivatives).
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn shell_voxels(
     img: &Array3<f32>,
     grid: &Grid,
@@ -573,6 +585,7 @@ fn shell_voxels(
     let eps = shell.eps();
     let tpl = &tpls.species[s.species];
     let (ny, nz, nx) = img.dim();
+    let voxels = img.as_slice().expect("the normalised scan is in standard layout");
     let grow = s.radius - tpl.radius;
     let slack = grow.abs() + tpl.h_rho.max(tpl.h_y);
     let dx = grid.voxel.dx();
@@ -582,6 +595,7 @@ fn shell_voxels(
     let (k0, k1) = range(grid.row_of_z(s.c[2] + rho_reach), grid.row_of_z(s.c[2] - rho_reach), nz);
     let mut row_nb: Vec<RowNeighbour> = Vec::with_capacity(nb.len());
     let mut slice_nb: Vec<(usize, f64)> = Vec::with_capacity(nb.len());
+    let mut seg_nb: Vec<usize> = Vec::with_capacity(nb.len());
     for j in j0..j1 {
         let yv = grid.y_of_slice(j as f64);
         let y = yv - s.c[1];
@@ -615,6 +629,13 @@ fn shell_voxels(
             }
             let xo = (hi * hi - z * z).sqrt();
             let xi = if lo > z.abs() { (lo * lo - z * z).sqrt() } else { 0.0 };
+            {
+                let next = k + if sampling == Sampling::Quarter { 2 } else { 1 };
+                if next < k1 {
+                    let (a, b) = range(grid.col_of_x(s.c[0] - xo), grid.col_of_x(s.c[0] + xo), nx);
+                    prefetch(&voxels[(j * nz + next) * nx..(j * nz + next + 1) * nx], a, b);
+                }
+            }
             row_nb.clear();
             for &(slot, reach) in &slice_nb {
                 let q = &nb[slot];
@@ -632,8 +653,8 @@ fn shell_voxels(
                     });
                 }
             }
-            let line = img.slice(ndarray::s![j, k, ..]);
-            let line = line.as_slice().expect("rows are contiguous");
+            // Rows by offset: an ndarray slice per row cost more than the row's prefetch.
+            let line = &voxels[(j * nz + k) * nx..(j * nz + k + 1) * nx];
             for (a, b) in [(s.c[0] - xo, s.c[0] - xi), (s.c[0] + xi, s.c[0] + xo)] {
                 let (mut i0, i1) = range(grid.col_of_x(a), grid.col_of_x(b), nx);
                 let stride = if sampling == Sampling::Quarter {
@@ -643,6 +664,13 @@ fn shell_voxels(
                 } else {
                     1
                 };
+                // The neighbours that reach this stretch of the row (one side of the shell is
+                // usually clear of those on the other).
+                if i1 > i0 {
+                    let (xa, xb) = ((i0 as f64 + 0.5) * dx, ((i1 - 1) as f64 + 0.5) * dx);
+                    seg_nb.clear();
+                    seg_nb.extend((0..row_nb.len()).filter(|&q| row_nb[q].hi > xa && row_nb[q].lo < xb));
+                }
                 for i in (i0..i1).step_by(stride) {
                     let value = line[i];
                     let xv = (i as f64 + 0.5) * dx;
@@ -654,7 +682,7 @@ fn shell_voxels(
                     {
                         let mut others = 0.0;
                         coupled.clear();
-                        for q in &row_nb {
+                        for q in seg_nb.iter().map(|&q| &row_nb[q]) {
                             if xv > q.lo && xv < q.hi {
                                 let vq = [xv - q.c[0], yv - q.c[1], zv - q.c[2]];
                                 if !couple {
@@ -678,10 +706,36 @@ fn shell_voxels(
     }
 }
 
+/// Ask for the cache lines of row[i0..i1] ahead of use: a shell visits short stretches of many
+/// rows, each a miss the hardware prefetcher does not foresee.
+#[inline(always)]
+fn prefetch(row: &[f32], i0: usize, i1: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        let mut i = i0 & !15;
+        while i < i1.min(row.len()) {
+            // SAFETY: i < row.len(), so the address lies inside the slice; a prefetch never faults.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().add(i) as *const i8) };
+            i += 16;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (row, i0, i1);
+}
+
 fn range(lo: f64, hi: f64, n: usize) -> (usize, usize) {
-    let a = lo.floor().max(0.0) as usize;
-    let b = (hi.ceil() as i64).clamp(-1, n as i64 - 1);
+    let a = floor_i64(lo).max(0) as usize;
+    let b = (-floor_i64(-hi)).clamp(-1, n as i64 - 1);
     (a, (b + 1).max(0) as usize)
+}
+
+/// ⌊x⌋ by truncation: on the x86-64 baseline (no SSE4.1) `f64::floor` is a library call, and the
+/// shell loops take several per row. Saturates beyond ±2⁶³ like `as`.
+#[inline(always)]
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) > x { t - 1 } else { t }
 }
 
 struct Neighbour {
@@ -724,34 +778,49 @@ struct Accum {
     hmp: [[f64; 4]; NS],
 }
 
-fn neighbours(spheres: &[Sphere], reach_pad: f64, tree: &ImmutableKdTree<f64, 3>, n: usize) -> Vec<usize> {
+/// The spheres whose model can reach sphere n's shell; `largest` is the largest radius of all.
+fn neighbours(
+    spheres: &[Sphere],
+    largest: f64,
+    reach_pad: f64,
+    tree: &ImmutableKdTree<f64, 3>,
+    n: usize,
+) -> Vec<usize> {
     let s = &spheres[n];
-    let largest = spheres.iter().fold(0.0f64, |a, q| a.max(q.radius));
     let reach = s.radius + largest + reach_pad;
+    // The tree is asked with the largest radius; each pair then with its own (a small neighbour of a
+    // small sphere reaches 2 mm less far than a large one, and every one kept is tested at every
+    // slice and row of the shell).
     tree.query(&s.c)
         .within::<SquaredEuclidean<f64>>(reach * reach)
         .unsorted()
         .execute()
         .into_iter()
+        .filter(|q| {
+            let m = q.item as usize;
+            let pair = s.radius + spheres[m].radius + reach_pad;
+            m != n && q.distance < pair * pair
+        })
         .map(|q| q.item as usize)
-        .filter(|&m| m != n)
         .collect()
 }
 
 #[allow(clippy::too_many_arguments)]
 /// Accumulate gradient, Gauss–Newton matrix and residual of particle `s` over its shell, with the
 /// neighbours' model included in the residual. `with_model` also accumulates the shared parameters.
-fn accumulate(
+fn accumulate<const WITH_MODEL: bool>(
     img: &Array3<f32>,
     grid: &Grid,
     s: &Sphere,
     nb: &[Neighbour],
     model: &Model,
     tpl: &Templates,
-    with_model: bool,
     sampling: Sampling,
     couple: bool,
 ) -> (Accum, Vec<Block>) {
+    // A constant, so that the position-only instance (most of the work) carries none of the
+    // shared parameters' sums.
+    let with_model = WITH_MODEL;
     let own = &tpl.species[s.species];
     let r0 = s.radius;
     let amp = model.amp;
@@ -948,6 +1017,14 @@ pub fn refine(
     if spheres.is_empty() {
         return report;
     }
+    // The shell loops read rows by offset.
+    let standard;
+    let img = if img.is_standard_layout() {
+        img
+    } else {
+        standard = img.as_standard_layout().into_owned();
+        &standard
+    };
     let mut templates = Templates::new(model, grid.voxel.xyz());
     let mut accs: Vec<Accum> = vec![Accum::default(); spheres.len()];
     // A particle is re-fitted while it or a neighbour still moves; the others keep their last sums.
@@ -1006,6 +1083,7 @@ pub fn refine(
         let snapshot: &[Sphere] = spheres;
         let previous = &accs;
         let pad = 2.0 * REACH * model.sigma[0].max(model.sigma[1]) + 4.0 * settings.max_step;
+        let largest_radius = snapshot.iter().fold(0.0f64, |a, q| a.max(q.radius));
         // In the sample phase the neighbours are held, so nothing is solved jointly.
         let couple = !only_sample;
         let (fresh, couplings): (Vec<(Accum, bool)>, Vec<Coupling>) = (0..snapshot.len())
@@ -1014,7 +1092,7 @@ pub fn refine(
                 if only_sample && !sample[n] {
                     return ((previous[n], false), (Vec::new(), Vec::new()));
                 }
-                let idx = neighbours(snapshot, pad, &tree, n);
+                let idx = neighbours(snapshot, largest_radius, pad, &tree, n);
                 let wake = with_model
                     || active[n]
                     || (!place_new && idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance));
@@ -1028,8 +1106,11 @@ pub fn refine(
                             species: snapshot[m].species,
                         })
                         .collect();
-                    let (acc, cross) =
-                        accumulate(img, grid, s, &nb, model, &templates, with_model, sampling, couple);
+                    let (acc, cross) = if with_model {
+                        accumulate::<true>(img, grid, s, &nb, model, &templates, sampling, couple)
+                    } else {
+                        accumulate::<false>(img, grid, s, &nb, model, &templates, sampling, couple)
+                    };
                     // Most spheres within reach share no shell voxel with this one: keep the others.
                     let coupling: Coupling = idx
                         .into_iter()
