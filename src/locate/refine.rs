@@ -538,6 +538,15 @@ impl Templates {
     }
 }
 
+/// A neighbour that reaches one slice of a shell, and how far in the plane (mm).
+struct SliceNeighbour<'a> {
+    slot: usize,
+    c: [f64; 3],
+    radius: f64,
+    tpl: &'a Template,
+    reach: f64,
+}
+
 /// A neighbour's reach along one image row: the x interval (mm) where its model is not liquid.
 struct RowNeighbour<'a> {
     /// Index into the neighbour list.
@@ -594,7 +603,7 @@ fn shell_voxels(
     let (j0, j1) = range(grid.slice_of_y(s.c[1] - y_reach), grid.slice_of_y(s.c[1] + y_reach), ny);
     let (k0, k1) = range(grid.row_of_z(s.c[2] + rho_reach), grid.row_of_z(s.c[2] - rho_reach), nz);
     let mut row_nb: Vec<RowNeighbour> = Vec::with_capacity(nb.len());
-    let mut slice_nb: Vec<(usize, f64)> = Vec::with_capacity(nb.len());
+    let mut slice_nb: Vec<SliceNeighbour> = Vec::with_capacity(nb.len());
     let mut seg_nb: Vec<usize> = Vec::with_capacity(nb.len());
     for j in j0..j1 {
         let yv = grid.y_of_slice(j as f64);
@@ -615,7 +624,13 @@ fn shell_voxels(
                 return None;
             }
             let outer = qt.outer_over(yq - qslack, yq + qslack);
-            (outer >= 0.0).then_some((q, outer + qslack))
+            (outer >= 0.0).then_some(SliceNeighbour {
+                slot: q,
+                c: nb[q].c,
+                radius: nb[q].radius,
+                tpl: qt,
+                reach: outer + qslack,
+            })
         }));
         let (lo, hi) = ((lo - slack).max(0.0), hi + slack);
         for k in k0..k1 {
@@ -637,17 +652,15 @@ fn shell_voxels(
                 }
             }
             row_nb.clear();
-            for &(slot, reach) in &slice_nb {
-                let q = &nb[slot];
-                let qt = &tpls.species[q.species];
+            for q in &slice_nb {
                 let qz = zv - q.c[2];
-                if qz.abs() < reach {
-                    let h = (reach * reach - qz * qz).sqrt();
+                if qz.abs() < q.reach {
+                    let h = (q.reach * q.reach - qz * qz).sqrt();
                     row_nb.push(RowNeighbour {
-                        slot,
+                        slot: q.slot,
                         c: q.c,
                         radius: q.radius,
-                        tpl: qt,
+                        tpl: q.tpl,
                         lo: q.c[0] - h,
                         hi: q.c[0] + h,
                     });
@@ -884,17 +897,23 @@ fn accumulate<const WITH_MODEL: bool>(
             let d = model.offset + amp * shape - value;
             let f = if clipped { 0.0 } else { amp * light };
             let gr = model_derivatives(smp, n).map(|t| f * t);
+            // The factors of each product grouped as they always were ((w·d)·g, (w·g)·g,
+            // ((w·g)·f)·t): bit-identical sums with the common factors formed once.
+            let wd = weight * d;
+            let wg = gr.map(|g| weight * g);
             for a in 0..4 {
-                acc.g[a] += weight * d * gr[a];
+                acc.g[a] += wd * gr[a];
                 for b in a..4 {
-                    acc.h[a][b] += weight * gr[a] * gr[b];
+                    acc.h[a][b] += wg[a] * gr[b];
                 }
             }
             if f != 0.0 {
+                let wgf = wg.map(|g| g * f);
                 for (slot, tq) in coupled {
-                    for (row, ga) in cross[*slot].iter_mut().zip(gr) {
-                        for (c, tb) in row.iter_mut().zip(tq) {
-                            *c += weight * ga * f * tb;
+                    let block = &mut cross[*slot];
+                    for a in 0..4 {
+                        for b in 0..4 {
+                            block[a][b] += wgf[a] * tq[b];
                         }
                     }
                 }
@@ -909,13 +928,15 @@ fn accumulate<const WITH_MODEL: bool>(
                 for i in 0..NL {
                     jm[5 + i] = amp * d_light * terms[i];
                 }
+                // Grouped as before ((w·d)·j, (w·j)·j, (w·j)·g): bit-identical sums.
+                let wj = jm.map(|j| weight * j);
                 for a in 0..NS {
-                    acc.gm[a] += weight * d * jm[a];
+                    acc.gm[a] += wd * jm[a];
                     for b in a..NS {
-                        acc.hm[a][b] += weight * jm[a] * jm[b];
+                        acc.hm[a][b] += wj[a] * jm[b];
                     }
                     for b in 0..4 {
-                        acc.hmp[a][b] += weight * jm[a] * gr[b];
+                        acc.hmp[a][b] += wj[a] * gr[b];
                     }
                 }
             }
