@@ -431,7 +431,9 @@ impl Template {
     fn rows_over(&self, lo: f64, hi: f64) -> std::ops::RangeInclusive<usize> {
         // Both ≥ 0, so truncation is the floor (see `floor_i64`).
         let j0 = ((lo.max(0.0) / self.h_y) as usize).min(self.n_y - 1);
-        let j1 = ((-floor_i64(-(hi.max(0.0) / self.h_y))) as usize + 1).min(self.n_y - 1);
+        let j1 = (floor_i64(-(hi.max(0.0) / self.h_y)).saturating_neg() as usize)
+            .saturating_add(1)
+            .min(self.n_y - 1);
         j0..=j1
     }
 
@@ -444,10 +446,13 @@ impl Template {
             return None;
         }
         let (fi, fj) = (rho * self.inv_h[0], y * self.inv_h[1]);
-        // SAFETY: rho and |y| are finite, ≥ 0 and below the table's extent, so fi and fj lie in
-        // [0, n) with n the table's (small) size: the truncation is exact. The checked `as usize`
-        // saturates through a long branchy sequence, a fifth of the look-up's instructions.
-        let (fi_t, fj_t): (u32, u32) = unsafe { (fi.to_int_unchecked(), fj.to_int_unchecked()) };
+        // SAFETY: past the guard both are finite and below the table's extent, so fi.max(0) and
+        // fj.max(0) lie in [0, n) with n the table's (small) size and the truncation is exact. (ρ
+        // can be negative where `value` moves a neighbour's table out by more than the distance;
+        // clamped at 0 it takes row 0 as the saturating `as usize` did.) The checked conversion is
+        // a long branchy sequence, a fifth of the look-up's instructions.
+        let (fi_t, fj_t): (u32, u32) =
+            unsafe { (fi.max(0.0).to_int_unchecked(), fj.max(0.0).to_int_unchecked()) };
         let (i, j) = ((fi_t as usize).min(self.n_rho - 2), (fj_t as usize).min(self.n_y - 2));
         let (a, b) = (fi - i as f64, fj - j as f64);
         let base = j * self.n_rho + i;
@@ -644,12 +649,13 @@ fn shell_voxels(
             }
             let xo = (hi * hi - z * z).sqrt();
             let xi = if lo > z.abs() { (lo * lo - z * z).sqrt() } else { 0.0 };
-            {
-                let next = k + if sampling == Sampling::Quarter { 2 } else { 1 };
-                if next < k1 {
-                    let (a, b) = range(grid.col_of_x(s.c[0] - xo), grid.col_of_x(s.c[0] + xo), nx);
-                    prefetch(&voxels[(j * nz + next) * nx..(j * nz + next + 1) * nx], a, b);
-                }
+            // The next row's chord (its hole included: a line or two more, and no test).
+            let next = k + if sampling == Sampling::Quarter { 2 } else { 1 };
+            let zn = grid.z_of_row(next as f64) - s.c[2];
+            if next < k1 && zn.abs() < hi {
+                let xn = (hi * hi - zn * zn).sqrt();
+                let (a, b) = range(grid.col_of_x(s.c[0] - xn), grid.col_of_x(s.c[0] + xn), nx);
+                prefetch(&voxels[(j * nz + next) * nx..(j * nz + next + 1) * nx], a, b);
             }
             row_nb.clear();
             for q in &slice_nb {
@@ -726,11 +732,12 @@ fn prefetch(row: &[f32], i0: usize, i1: usize) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
-        let mut i = i0 & !15;
-        while i < i1.min(row.len()) {
+        let end = i1.min(row.len());
+        // A cache line every 16 values from i0, and the last value's line, which the stride can
+        // step past when the row does not start on a line.
+        for i in (i0..end).step_by(16).chain((end > i0).then(|| end - 1)) {
             // SAFETY: i < row.len(), so the address lies inside the slice; a prefetch never faults.
             unsafe { _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().add(i) as *const i8) };
-            i += 16;
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -739,16 +746,16 @@ fn prefetch(row: &[f32], i0: usize, i1: usize) {
 
 fn range(lo: f64, hi: f64, n: usize) -> (usize, usize) {
     let a = floor_i64(lo).max(0) as usize;
-    let b = (-floor_i64(-hi)).clamp(-1, n as i64 - 1);
+    let b = floor_i64(-hi).saturating_neg().clamp(-1, n as i64 - 1);
     (a, (b + 1).max(0) as usize)
 }
 
 /// ⌊x⌋ by truncation: on the x86-64 baseline (no SSE4.1) `f64::floor` is a library call, and the
-/// shell loops take several per row. Saturates beyond ±2⁶³ like `as`.
+/// shell loops take several per row. Saturates beyond ±2⁶³ like `as` (NaN gives 0).
 #[inline(always)]
 fn floor_i64(x: f64) -> i64 {
     let t = x as i64;
-    if (t as f64) > x { t - 1 } else { t }
+    if (t as f64) > x { t.saturating_sub(1) } else { t }
 }
 
 struct Neighbour {
@@ -1623,6 +1630,32 @@ fn global_map(species: usize) -> [usize; NS] {
 mod tests {
     use super::*;
     use crate::geometry::VoxelSize;
+
+    #[test]
+    fn index_ranges_match_floor_and_ceil() {
+        // `range` and `floor_i64` stand in for f64::floor/ceil in the shell loops.
+        let old = |lo: f64, hi: f64, n: usize| {
+            let a = lo.floor().max(0.0) as usize;
+            let b = (hi.ceil() as i64).clamp(-1, n as i64 - 1);
+            (a, (b + 1).max(0) as usize)
+        };
+        // (Beyond ±2⁶³ the two differ only in where an empty range's ends saturate.)
+        let xs =
+            [-1e15, -7.0, -2.5, -1.0, -0.5, -1e-12, -0.0, 0.0, 1e-12, 0.5, 1.0, 2.5, 7.0, 9.999, 10.0, 1e15];
+        for &lo in &xs {
+            for &hi in &xs {
+                for n in [0, 1, 10] {
+                    assert_eq!(range(lo, hi, n), old(lo, hi, n), "range({lo}, {hi}, {n})");
+                }
+            }
+        }
+        for x in xs.iter().copied().chain([1e30, -1e30, f64::NAN, f64::INFINITY, f64::NEG_INFINITY]) {
+            let want = x.floor();
+            let want = if want.is_nan() { 0 } else { want as i64 };
+            assert_eq!(floor_i64(x), want, "floor_i64({x})");
+        }
+        assert_eq!(range(f64::NAN, f64::NAN, 10), old(f64::NAN, f64::NAN, 10));
+    }
 
     #[test]
     fn template_matches_the_isotropic_closed_form() {
