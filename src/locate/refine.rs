@@ -333,6 +333,8 @@ impl Template {
         let n_rho = (rho_max / h_rho).ceil() as usize + 2;
         let n_y = (y_max / h_y).ceil() as usize + 2;
         debug_assert!(disc.n_rho >= n_rho && disc.radius >= r);
+        // The look-up truncates its indices to u32.
+        assert!(n_rho < u32::MAX as usize && n_y < u32::MAX as usize, "template table too large");
         // T(ρ_i, y_j) = ∫ g(y′ − y) D(ρ_i; a(y′)) dy′ over the ball's heights, y′ = R sin ψ. A row's
         // nodes, their weights and where they fall in the disc table do not depend on ρ: they are
         // found once per row, not once per entry (the exponentials and the nodes' rotation were
@@ -446,8 +448,9 @@ impl Template {
             return None;
         }
         let (fi, fj) = (rho * self.inv_h[0], y * self.inv_h[1]);
-        // SAFETY: past the guard both are finite and below the table's extent, so fi.max(0) and
-        // fj.max(0) lie in [0, n) with n the table's (small) size and the truncation is exact. (ρ
+        // SAFETY: past the guard neither is NaN nor at or above the table's extent (ρ may be −∞), so
+        // fi.max(0) and fj.max(0) lie in [0, n) with n < 2³² the table's size (asserted where it is
+        // built) and the truncation is exact. (ρ
         // can be negative where `value` moves a neighbour's table out by more than the distance;
         // clamped at 0 it takes row 0 as the saturating `as usize` did.) The checked conversion is
         // a long branchy sequence, a fifth of the look-up's instructions.
