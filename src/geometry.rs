@@ -20,6 +20,11 @@ pub enum GeometryError {
     BadPair { name: &'static str, text: String },
 }
 
+/// Volume (mm³) of a sphere of radius `r` (mm).
+pub fn sphere_volume(r: f64) -> f64 {
+    4.0 / 3.0 * std::f64::consts::PI * r.powi(3)
+}
+
 fn positive(name: &'static str, value: f64) -> Result<f64, GeometryError> {
     if value.is_finite() && value > 0.0 { Ok(value) } else { Err(GeometryError::NotPositive { name, value }) }
 }

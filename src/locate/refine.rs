@@ -433,9 +433,7 @@ impl Template {
     fn rows_over(&self, lo: f64, hi: f64) -> std::ops::RangeInclusive<usize> {
         // Both ≥ 0, so truncation is the floor (see `floor_i64`).
         let j0 = ((lo.max(0.0) / self.h_y) as usize).min(self.n_y - 1);
-        let j1 = (floor_i64(-(hi.max(0.0) / self.h_y)).saturating_neg() as usize)
-            .saturating_add(1)
-            .min(self.n_y - 1);
+        let j1 = (ceil_i64(hi.max(0.0) / self.h_y) as usize).saturating_add(1).min(self.n_y - 1);
         j0..=j1
     }
 
@@ -450,10 +448,10 @@ impl Template {
         let (fi, fj) = (rho * self.inv_h[0], y * self.inv_h[1]);
         // SAFETY: past the guard neither is NaN nor at or above the table's extent (ρ may be −∞), so
         // fi.max(0) and fj.max(0) lie in [0, n) with n < 2³² the table's size (asserted where it is
-        // built) and the truncation is exact. (ρ
-        // can be negative where `value` moves a neighbour's table out by more than the distance;
-        // clamped at 0 it takes row 0 as the saturating `as usize` did.) The checked conversion is
-        // a long branchy sequence, a fifth of the look-up's instructions.
+        // built) and the truncation is exact. (ρ can be negative where `value` moves a neighbour's
+        // table out by more than the distance; clamped at 0 it takes row 0 as the saturating `as
+        // usize` did.) The checked conversion is a long branchy sequence, a fifth of the look-up's
+        // instructions.
         let (fi_t, fj_t): (u32, u32) =
             unsafe { (fi.max(0.0).to_int_unchecked(), fj.max(0.0).to_int_unchecked()) };
         let (i, j) = ((fi_t as usize).min(self.n_rho - 2), (fj_t as usize).min(self.n_y - 2));
@@ -749,7 +747,7 @@ fn prefetch(row: &[f32], i0: usize, i1: usize) {
 
 fn range(lo: f64, hi: f64, n: usize) -> (usize, usize) {
     let a = floor_i64(lo).max(0) as usize;
-    let b = floor_i64(-hi).saturating_neg().clamp(-1, n as i64 - 1);
+    let b = ceil_i64(hi).clamp(-1, n as i64 - 1);
     (a, (b + 1).max(0) as usize)
 }
 
@@ -759,6 +757,12 @@ fn range(lo: f64, hi: f64, n: usize) -> (usize, usize) {
 fn floor_i64(x: f64) -> i64 {
     let t = x as i64;
     if (t as f64) > x { t.saturating_sub(1) } else { t }
+}
+
+/// ⌈x⌉ the same way.
+#[inline(always)]
+fn ceil_i64(x: f64) -> i64 {
+    floor_i64(-x).saturating_neg()
 }
 
 struct Neighbour {
@@ -830,7 +834,7 @@ fn neighbours(
 
 #[allow(clippy::too_many_arguments)]
 /// Accumulate gradient, Gauss–Newton matrix and residual of particle `s` over its shell, with the
-/// neighbours' model included in the residual. `with_model` also accumulates the shared parameters.
+/// neighbours' model included in the residual. `WITH_MODEL` also accumulates the shared parameters.
 fn accumulate<const WITH_MODEL: bool>(
     img: &Array3<f32>,
     grid: &Grid,

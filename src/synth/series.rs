@@ -23,7 +23,7 @@ use crate::synth::tracks::{SeriesSpec, evolve};
 use crate::table::{Particle, Positions, Species};
 use crate::theory::flux::{Flux, FluxKind, Normalisation};
 pub use crate::theory::particles::ContinuumDrive;
-use crate::theory::particles::{centre_species_steps, phi_at, reflect};
+use crate::theory::particles::{at_fraction, centre_species_steps, phi_at, reflect};
 use crate::theory::solve::{Initial, SolveParams, Stepper};
 use crate::volume::Volume;
 use indicatif::ProgressBar;
@@ -782,10 +782,7 @@ impl ShareProfile {
         if !phi.is_finite() {
             return 0.0;
         }
-        let u = (phi * MIXING_BINS as f64 - 0.5).clamp(0.0, (MIXING_BINS - 1) as f64);
-        let i = (u.floor() as usize).min(MIXING_BINS - 2);
-        let t = u - i as f64;
-        self.bins[i] * (1.0 - t) + self.bins[i + 1] * t
+        at_fraction(&self.bins, phi * MIXING_BINS as f64 - 0.5)
     }
 }
 
@@ -880,7 +877,7 @@ impl RelaxMixing {
         let mut bulk_volume = 0.0;
         for (s, &z0) in spheres.iter().zip(before) {
             let z1 = WallMap::new(h, s.radius, layer).to_zeta(s.center[2]);
-            let v = 4.0 / 3.0 * std::f64::consts::PI * s.radius.powi(3);
+            let v = crate::geometry::sphere_volume(s.radius);
             if (layer..=h - layer).contains(&z1) {
                 bulk_volume += v;
             }

@@ -50,11 +50,17 @@ impl ContinuumDrive<'_> {
 /// φ of a continuum `phi` (at least two cells of `cell_h` over [0, h]) at height ζ, linear between
 /// the cells' centres and held beyond the outer ones, within [0, 1].
 pub fn phi_at(phi: &[f64], cell_h: f64, zeta: f64) -> f64 {
-    let cells = phi.len();
-    let u = (zeta / cell_h - 0.5).clamp(0.0, (cells - 1) as f64);
-    let i = (u.floor() as usize).min(cells - 2);
+    at_fraction(phi, zeta / cell_h - 0.5).clamp(0.0, 1.0)
+}
+
+/// `values` (at least two) at the fractional index `u`: linear between neighbours, held beyond the
+/// ends.
+pub fn at_fraction(values: &[f64], u: f64) -> f64 {
+    let n = values.len();
+    let u = u.clamp(0.0, (n - 1) as f64);
+    let i = (u.floor() as usize).min(n - 2);
     let t = u - i as f64;
-    (phi[i] * (1.0 - t) + phi[i + 1] * t).clamp(0.0, 1.0)
+    values[i] * (1.0 - t) + values[i + 1] * t
 }
 
 /// Fold `v` back into [lo, hi] (reflecting walls); the midpoint when the range is empty.
@@ -177,7 +183,7 @@ impl ParticleModel<'_> {
     fn start(&self) -> Result<Vec<(Species, f64)>, ReplicateError> {
         let counts: Vec<Vec<f64>> = (0..2)
             .map(|k| {
-                let v = 4.0 / 3.0 * std::f64::consts::PI * self.radii[k].powi(3);
+                let v = crate::geometry::sphere_volume(self.radii[k]);
                 self.first.iter().map(|nu| nu[k].max(0.0) * self.area * self.dz / v).collect()
             })
             .collect();
