@@ -581,7 +581,8 @@ impl Locator {
         // the first pass only places them, and they settle on their whole shells once, at the end.
         // (Settling them here as well cost a quarter of the time on the paper-scale reference scan.)
         let first = RefineSettings { settle: !refine_settings.fit_model, ..refine_settings };
-        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &first);
+        let mut cache = refine::TemplateCache::default();
+        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &first, &mut cache);
         let sigma2 = rep.sigma2;
         clock.lap("refine");
         progress.inc(1);
@@ -592,7 +593,16 @@ impl Locator {
             None => swelling_limits(&spheres, &model),
         };
         let place = RefineSettings { fit_model: false, ..first };
-        let mut done = self.complete(&img, &coarse_img, &mut spheres, &mut model, swelling, &place, &mut rep);
+        let mut done = self.complete(
+            &img,
+            &coarse_img,
+            &mut spheres,
+            &mut model,
+            swelling,
+            &place,
+            &mut rep,
+            &mut cache,
+        );
         clock.lap("residual search and prune");
         progress.inc(1);
         // Stripes along the beam, measured against the model now that the spheres are in place
@@ -626,7 +636,8 @@ impl Locator {
         let mut swelling = swelling;
         let settle = RefineSettings { fit_model: false, ..refine_settings };
         if refine_settings.fit_model {
-            let steps = refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings);
+            let steps =
+                refine::refine(&img, &self.grid, &mut spheres, &mut model, &refine_settings, &mut cache);
             rep.absorb(&steps);
             sigma2 = steps.sigma2;
             // A sphere may swell over two only on its whole shell, which the first pass did not
@@ -638,18 +649,27 @@ impl Locator {
                 if destriped {
                     coarse_img = chi2::downsample(&img, &self.coarse);
                 }
-                let again =
-                    self.complete(&img, &coarse_img, &mut spheres, &mut model, swelling, &settle, &mut rep);
+                let again = self.complete(
+                    &img,
+                    &coarse_img,
+                    &mut spheres,
+                    &mut model,
+                    swelling,
+                    &settle,
+                    &mut rep,
+                    &mut cache,
+                );
                 done.absorb(&again);
             } else {
                 // The settle may have pushed a sphere onto another, out of the volume or off its
                 // contrast; the figures are now whole-shell ones.
-                let dropped = self.prune_and_refit(&img, &mut spheres, &mut model, &settle, &mut rep);
+                let dropped =
+                    self.prune_and_refit(&img, &mut spheres, &mut model, &settle, &mut rep, &mut cache);
                 done.absorb(&Completion { from_residual: 0, dropped });
             }
         } else if destriped {
             spheres.iter_mut().for_each(|s| s.settled = false);
-            rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle));
+            rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &settle, &mut cache));
         }
         let mut report = self.report(pre, n_candidates, done.from_residual, &spheres, &model, rep);
         report.dropped = done.dropped;
@@ -696,6 +716,7 @@ impl Locator {
         swelling: [f64; 2],
         settle: &RefineSettings,
         rep: &mut refine::RefineReport,
+        cache: &mut refine::TemplateCache,
     ) -> Completion {
         let mut done = Completion::default();
         if self.settings.residual_rounds > 0 {
@@ -716,9 +737,9 @@ impl Locator {
             }
             done.from_residual += extra.len();
             spheres.extend(extra);
-            rep.absorb(&refine::refine(img, &self.grid, spheres, model, settle));
+            rep.absorb(&refine::refine(img, &self.grid, spheres, model, settle, cache));
         }
-        done.dropped = self.prune_and_refit(img, spheres, model, settle, rep);
+        done.dropped = self.prune_and_refit(img, spheres, model, settle, rep, cache);
         done
     }
 
@@ -732,12 +753,13 @@ impl Locator {
         model: &mut Model,
         settle: &RefineSettings,
         rep: &mut refine::RefineReport,
+        cache: &mut refine::TemplateCache,
     ) -> [usize; 2] {
         let (dropped, removed) = self.prune(spheres, model, settle.settle);
         self.wake_around(spheres, &removed, model);
         if spheres.iter().any(|s| !s.settled) {
             let settle = RefineSettings { iterations: 3, ..*settle };
-            rep.absorb(&refine::refine(img, &self.grid, spheres, model, &settle));
+            rep.absorb(&refine::refine(img, &self.grid, spheres, model, &settle, cache));
         }
         dropped
     }

@@ -514,12 +514,28 @@ pub struct Templates {
     spacing: [f64; 2],
 }
 
+/// The templates a refinement ended with, for the next call on the same scan: reused while they
+/// serve the model as they would within one call (`Templates::update`). A build is ~20 ms on two
+/// cores, and every call that holds the model would otherwise build the same tables again.
+#[derive(Debug, Default)]
+pub struct TemplateCache(Option<Templates>);
+
 impl Templates {
     /// Templates for `model` on voxels `voxel` (mm): tables at a tenth of a voxel.
     pub fn new(model: &Model, voxel: [f64; 3]) -> Self {
+        Self::with_spacing(model, Self::spacing(voxel))
+    }
+    /// The tables' spacings (ρ, y; mm) on voxels `voxel`.
+    fn spacing(voxel: [f64; 3]) -> [f64; 2] {
         let h_rho = voxel[0].min(voxel[2]) / 10.0;
-        let spacing = [h_rho, (voxel[1] / 10.0).min(2.0 * h_rho)];
-        Self::with_spacing(model, spacing)
+        [h_rho, (voxel[1] / 10.0).min(2.0 * h_rho)]
+    }
+    /// The cached templates if they serve `model` on `voxel`, else new ones.
+    fn cached(cache: &mut TemplateCache, model: &Model, voxel: [f64; 3]) -> Self {
+        match cache.0.take() {
+            Some(t) if !t.stale(model) && t.spacing == Self::spacing(voxel) => t,
+            _ => Self::new(model, voxel),
+        }
     }
     fn with_spacing(model: &Model, spacing: [f64; 2]) -> Self {
         let (sp, sy) = (model.sigma[0], model.sigma[1]);
@@ -532,13 +548,16 @@ impl Templates {
         };
         Self { species: [t0, t1], built_for: *model, spacing }
     }
-    /// Rebuild if the model's radii or widths have moved since the last build.
-    fn update(&mut self, model: &Model) {
+    /// The model's radii or widths have moved since the build.
+    fn stale(&self, model: &Model) -> bool {
         let b = &self.built_for;
         // Radii are followed by moving the table's sphere radially; rebuild only when that shift grows.
-        let moved = (0..2).any(|k| (b.radius[k] - model.radius[k]).abs() > 0.01 * model.radius[k])
-            || (0..2).any(|k| (b.sigma[k] - model.sigma[k]).abs() > 1e-6 * model.sigma[k]);
-        if moved {
+        (0..2).any(|k| (b.radius[k] - model.radius[k]).abs() > 0.01 * model.radius[k])
+            || (0..2).any(|k| (b.sigma[k] - model.sigma[k]).abs() > 1e-6 * model.sigma[k])
+    }
+    /// Rebuild if `stale`.
+    fn update(&mut self, model: &Model) {
+        if self.stale(model) {
             *self = Self::with_spacing(model, self.spacing);
         }
     }
@@ -580,8 +599,9 @@ fn model_derivatives(smp: &Sample, n: [f64; 3]) -> [f64; 4] {
 }
 
 /// Visit every voxel of sphere `s`'s shell (where its model is neither liquid nor solid), inside
-/// the volume: f(offset v, r, sample, outward normal, value, neighbours' model there, and — with
-/// `couple` — the neighbours whose own shell the voxel is in, with their model's derivatives).
+/// the volume: f(offset v, r, sample, outward normal, value, neighbours' model there, with `full`
+/// its derivatives with respect to σ_p² and σ_y², and — with `couple` — the neighbours whose own
+/// shell the voxel is in, with their model's derivatives).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn shell_voxels(
@@ -594,7 +614,7 @@ fn shell_voxels(
     full: bool,
     couple: bool,
     shell: Shell,
-    mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64, f64, &[(usize, [f64; 4])]),
+    mut f: impl FnMut([f64; 3], f64, &Sample, [f64; 3], f64, f64, [f64; 2], &[(usize, [f64; 4])]),
 ) {
     let mut coupled: Vec<(usize, [f64; 4])> = Vec::with_capacity(8);
     let eps = shell.eps();
@@ -701,24 +721,32 @@ fn shell_voxels(
                         && smp.value < 1.0 - eps
                     {
                         let mut others = 0.0;
+                        let mut others_d = [0.0; 2];
                         coupled.clear();
                         for q in seg_nb.iter().map(|&q| &row_nb[q]) {
                             if xv > q.lo && xv < q.hi {
                                 let vq = [xv - q.c[0], yv - q.c[1], zv - q.c[2]];
-                                if !couple {
+                                if !couple && !full {
                                     others += q.tpl.value(vq, q.radius);
                                     continue;
                                 }
                                 let rq = (vq[0] * vq[0] + vq[1] * vq[1] + vq[2] * vq[2]).sqrt().max(1e-9);
-                                if let Some((sq, nq)) = q.tpl.sample(vq, rq, q.radius, false) {
+                                if let Some((sq, nq)) = q.tpl.sample(vq, rq, q.radius, full) {
                                     others += sq.value;
-                                    if sq.value > eps && sq.value < 1.0 - eps {
+                                    // The neighbours' model moves with the widths too: left out, the
+                                    // widths' steps fell short (converging ~0.4× per iteration on the
+                                    // 0.6 mm sheet reference scan, quadratically with them). With
+                                    // radii fixed at the species' means their radius terms are still
+                                    // left out; by default each sphere fits its own.
+                                    others_d[0] += sq.d_sp2;
+                                    others_d[1] += sq.d_sy2;
+                                    if couple && sq.value > eps && sq.value < 1.0 - eps {
                                         coupled.push((q.slot, model_derivatives(&sq, nq)));
                                     }
                                 }
                             }
                         }
-                        f([x, y, z], r, &smp, n, value as f64, others, &coupled);
+                        f([x, y, z], r, &smp, n, value as f64, others, others_d, &coupled);
                     }
                 }
             }
@@ -887,7 +915,7 @@ fn accumulate<const WITH_MODEL: bool>(
         with_model,
         couple,
         if with_model { Shell::Model } else { Shell::Centre },
-        |v, r, smp, n, value, others, coupled| {
+        |v, r, smp, n, value, others, others_d, coupled| {
             let weight = if near_border { border_weight(v, r) } else { 1.0 };
             if weight == 0.0 {
                 return;
@@ -938,7 +966,13 @@ fn accumulate<const WITH_MODEL: bool>(
             acc.sip2 += (light * ip) * (light * ip);
             if with_model {
                 let mut jm = [0.0; NS];
-                jm[..5].copy_from_slice(&[shape, 1.0, gr[3], f * smp.d_sp2, f * smp.d_sy2]);
+                jm[..5].copy_from_slice(&[
+                    shape,
+                    1.0,
+                    gr[3],
+                    f * (smp.d_sp2 + others_d[0]),
+                    f * (smp.d_sy2 + others_d[1]),
+                ]);
                 for i in 0..NL {
                     jm[5 + i] = amp * d_light * terms[i];
                 }
@@ -1042,6 +1076,7 @@ pub fn refine(
     spheres: &mut [Sphere],
     model: &mut Model,
     settings: &RefineSettings,
+    cache: &mut TemplateCache,
 ) -> RefineReport {
     let mut report = RefineReport {
         iterations: 0,
@@ -1060,7 +1095,7 @@ pub fn refine(
         standard = img.as_standard_layout().into_owned();
         &standard
     };
-    let mut templates = Templates::new(model, grid.voxel.xyz());
+    let mut templates = Templates::cached(cache, model, grid.voxel.xyz());
     let mut accs: Vec<Accum> = vec![Accum::default(); spheres.len()];
     // A particle is re-fitted while it or a neighbour still moves; the others keep their last sums.
     let mut active: Vec<bool> = spheres.iter().map(|s| !s.settled).collect();
@@ -1370,6 +1405,7 @@ pub fn refine(
     report.rms_residual = if n > 0 { (ss / n as f64).sqrt() } else { sigma2.sqrt() };
     report.sigma2 = sigma2;
     spheres.iter_mut().for_each(|s| s.settled = true);
+    cache.0 = Some(templates);
     report
 }
 
@@ -1769,7 +1805,7 @@ mod tests {
             held: None,
             settle: true,
         };
-        let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
+        let rep = refine(&img, &grid, &mut spheres, &mut model, &settings, &mut TemplateCache::default());
         assert!(
             (model.sigma[0] - truth_sigma[0]).abs() < 3e-3 && (model.sigma[1] - truth_sigma[1]).abs() < 3e-3,
             "{model:?} {rep:?}"
@@ -1822,7 +1858,7 @@ mod tests {
             held: None,
             settle: true,
         };
-        let rep = refine(&img, &grid, &mut spheres, &mut model, &settings);
+        let rep = refine(&img, &grid, &mut spheres, &mut model, &settings, &mut TemplateCache::default());
         for (s, (c, r0)) in spheres.iter().zip(centres) {
             let e = ((s.c[0] - c[0]).powi(2) + (s.c[1] - c[1]).powi(2) + (s.c[2] - c[2]).powi(2)).sqrt();
             assert!(e < 2e-3 && (s.radius - r0).abs() < 2e-3, "{s:?} vs {c:?} {r0}; {model:?} {rep:?}");
