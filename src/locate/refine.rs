@@ -1021,6 +1021,16 @@ const NG: usize = 6 + NL;
 /// Spheres in the sample the model is first measured on.
 const MODEL_SAMPLE: usize = 150;
 
+/// The largest step while spreading, relative to `max_step`. The χ² maps' candidates come from a
+/// coarse grid: on the 0.6 mm sheet reference scan 16 % of them (41 % of the large) were more than
+/// a voxel from where the first step took them, mostly along the sheet, up to 3 voxels; capped at
+/// one voxel they took a third iteration to arrive.
+const SPREAD_STEP: f64 = 2.0;
+
+/// Spreading ends when 95 % of the spheres step by less than this many tolerances: the settle's
+/// full-shell steps shrink ~30× per iteration, so one takes them within 2 tolerances.
+const SPREAD_DONE: f64 = 60.0;
+
 /// Which voxels of a shell an iteration visits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Sampling {
@@ -1294,7 +1304,9 @@ pub fn refine(
             if let Some(step) = *step {
                 let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                 let len = norm([step[0], step[1], step[2]]);
-                let mut scale = if len > settings.max_step { settings.max_step / len } else { 1.0 };
+                let max_step =
+                    if phase == Phase::Spread { SPREAD_STEP * settings.max_step } else { settings.max_step };
+                let mut scale = if len > max_step { max_step / len } else { 1.0 };
                 // Where the neighbours are held (the sample phase) touching spheres still step from
                 // each other's old state and may overshoot (Jacobi); a step that turns back is halved.
                 let p = last_step[n];
@@ -1345,7 +1357,9 @@ pub fn refine(
             Phase::Spread if place_new => (largest >= 20.0 * settings.tolerance && !limit).then_some(phase),
             // A few candidates that are not spheres (ghosts, about to be pruned) wander for longer:
             // the bulk decides.
-            Phase::Spread if crate::linalg::quantile(&moved, 0.95) < 20.0 * settings.tolerance || limit => {
+            Phase::Spread
+                if crate::linalg::quantile(&moved, 0.95) < SPREAD_DONE * settings.tolerance || limit =>
+            {
                 Some(Phase::Joint)
             }
             // After the sample's fit the joint steps only polish the model.
