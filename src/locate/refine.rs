@@ -228,6 +228,8 @@ struct Disc {
     n_rho: usize,
     n_a: usize,
     d: Vec<f32>,
+    /// Per radius row: the ρ index from which the row is 0.
+    zero_from: Vec<usize>,
 }
 
 impl Disc {
@@ -252,8 +254,10 @@ impl Disc {
                 });
                 sum as f32
             })
-            .collect();
-        Self { radius, h, n_rho, n_a, d }
+            .collect::<Vec<f32>>();
+        let zero_from =
+            d.chunks(n_rho).map(|row| row.iter().rposition(|&v| v != 0.0).map_or(0, |i| i + 1)).collect();
+        Self { radius, h, n_rho, n_a, d, zero_from }
     }
 
     /// Where radius a falls in the table: the row below it and the fraction towards the next.
@@ -261,12 +265,6 @@ impl Disc {
         let f = (a / self.h).clamp(0.0, (self.n_a - 1) as f64);
         let k = (f as usize).min(self.n_a - 2);
         (k, f - k as f64)
-    }
-
-    /// D(ρ_i; a) for a at `node` (k, t), linear in a.
-    #[inline(always)]
-    fn at_node(&self, i: usize, k: usize, t: f64) -> f64 {
-        self.d[k * self.n_rho + i] as f64 * (1.0 - t) + self.d[(k + 1) * self.n_rho + i] as f64 * t
     }
 }
 
@@ -348,16 +346,19 @@ impl Template {
                     let (k, t) = disc.node(a.min(r));
                     nodes.push((gauss_pdf(yp - y, sy), k, t, a, dp));
                 });
-                (0..n_rho).map(move |i| {
+                // Node by node over the row, each entry's sum still in node order (the same
+                // sums), skipping where both of a node's disc rows are 0 (adding 0 changes none).
+                let mut sums = vec![0.0f64; n_rho];
+                for &(g, k, t, a, dp) in &nodes {
+                    let end = disc.zero_from[k].max(disc.zero_from[k + 1]).min(n_rho);
+                    let (d0, d1) = (&disc.d[k * disc.n_rho..][..end], &disc.d[(k + 1) * disc.n_rho..][..end]);
+                    for ((sum, &v0), &v1) in sums.iter_mut().zip(d0).zip(d1) {
+                        *sum += g * (v0 as f64 * (1.0 - t) + v1 as f64 * t) * a * dp;
+                    }
+                }
+                sums.into_iter().enumerate().map(move |(i, sum)| {
                     let rho = i as f64 * h_rho;
-                    if rho > r + TAIL * sp + h_rho {
-                        return 0.0;
-                    }
-                    let mut sum = 0.0;
-                    for &(g, k, t, a, dp) in &nodes {
-                        sum += g * disc.at_node(i, k, t) * a * dp;
-                    }
-                    sum.min(1.0)
+                    if rho > r + TAIL * sp + h_rho { 0.0 } else { sum.min(1.0) }
                 })
             })
             .collect();

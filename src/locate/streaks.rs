@@ -138,11 +138,20 @@ pub fn measure(
                         let hi = (grid.col_of_x(c[0] + h).floor() as i64).min(nx as i64 - 1);
                         for (i, w) in weight.iter_mut().enumerate().take((hi + 1).max(0) as usize).skip(lo) {
                             let ex = ((i as f64 + 0.5) * dx - c[0]) / a;
-                            let e = (ex * ex + ey * ey + ez * ez).sqrt();
+                            let e2 = ex * ex + ey * ey + ez * ez;
+                            // Inside the region's core (dark) or outside the sphere's (bright) the
+                            // ramp is 0 and the weight settles without the square root (√ is
+                            // monotone and exact at 1, so the same weights).
                             *w = if dark {
-                                w.min(((e - 1.0) / RAMP).clamp(0.0, 1.0))
+                                if e2 <= 1.0 {
+                                    0.0
+                                } else {
+                                    w.min(((e2.sqrt() - 1.0) / RAMP).clamp(0.0, 1.0))
+                                }
+                            } else if e2 >= 1.0 {
+                                *w
                             } else {
-                                w.max(((1.0 - e) / RAMP).clamp(0.0, 1.0))
+                                w.max(((1.0 - e2.sqrt()) / RAMP).clamp(0.0, 1.0))
                             };
                         }
                     }
