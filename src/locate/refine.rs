@@ -139,7 +139,7 @@ pub struct RefineSettings {
     pub radius_prior: Option<f64>,
     /// Stop when the largest step is below this (mm).
     pub tolerance: f64,
-    /// Largest step per iteration (mm).
+    /// Largest step per iteration (mm); `SPREAD_STEP` times it while spreading.
     pub max_step: f64,
     /// Smallest effective width the model fit may reach (mm).
     pub min_sigma: f64,
@@ -516,8 +516,9 @@ pub struct Templates {
 }
 
 /// The templates a refinement ended with, for the next call on the same scan: reused while they
-/// serve the model as they would within one call (`Templates::update`). A build is ~20 ms on two
-/// cores, and every call that holds the model would otherwise build the same tables again.
+/// serve the model as they would within one call (`Templates::update`: radii within 1 %, widths
+/// within 10⁻⁶). A build is ~20 ms on two cores, and every call that holds the model would
+/// otherwise build tables that differ only by the species' mean radii having moved a little.
 #[derive(Debug, Default)]
 pub struct TemplateCache(Option<Templates>);
 
@@ -1025,7 +1026,8 @@ const MODEL_SAMPLE: usize = 150;
 /// The largest step while spreading, relative to `max_step`. The χ² maps' candidates come from a
 /// coarse grid: on the 0.6 mm sheet reference scan 16 % of them (41 % of the large) were more than
 /// a voxel from where the first step took them, mostly along the sheet, up to 3 voxels; capped at
-/// one voxel they took a third iteration to arrive.
+/// one voxel they took a third iteration to arrive. The residual search's candidates, placed among
+/// held spheres, come from the same coarse grid and spread the same way.
 const SPREAD_STEP: f64 = 2.0;
 
 /// Spreading ends when 95 % of the spheres step by less than this many tolerances: the settle's
