@@ -228,7 +228,8 @@ struct Disc {
     n_rho: usize,
     n_a: usize,
     d: Vec<f32>,
-    /// Per radius row: the ρ index from which the row is 0.
+    /// Per radius row: one past its last non-zero entry (0 if all are 0); a template's row sums
+    /// stop there.
     zero_from: Vec<usize>,
 }
 
@@ -258,6 +259,11 @@ impl Disc {
         let zero_from =
             d.chunks(n_rho).map(|row| row.iter().rposition(|&v| v != 0.0).map_or(0, |i| i + 1)).collect();
         Self { radius, h, n_rho, n_a, d, zero_from }
+    }
+
+    /// D(ρ_i; a_k) over i.
+    fn row(&self, k: usize) -> &[f32] {
+        &self.d[k * self.n_rho..(k + 1) * self.n_rho]
     }
 
     /// Where radius a falls in the table: the row below it and the fraction towards the next.
@@ -346,12 +352,14 @@ impl Template {
                     let (k, t) = disc.node(a.min(r));
                     nodes.push((gauss_pdf(yp - y, sy), k, t, a, dp));
                 });
-                // Node by node over the row, each entry's sum still in node order (the same
-                // sums), skipping where both of a node's disc rows are 0 (adding 0 changes none).
+                // Node by node rather than entry by entry, so that each node stops at its disc
+                // rows' zero tail (`zero_from`) and the inner loop runs over contiguous rows. Each
+                // entry still adds its nodes in the same order (adding +0 changes nothing): the
+                // same sums.
                 let mut sums = vec![0.0f64; n_rho];
                 for &(g, k, t, a, dp) in &nodes {
                     let end = disc.zero_from[k].max(disc.zero_from[k + 1]).min(n_rho);
-                    let (d0, d1) = (&disc.d[k * disc.n_rho..][..end], &disc.d[(k + 1) * disc.n_rho..][..end]);
+                    let (d0, d1) = (&disc.row(k)[..end], &disc.row(k + 1)[..end]);
                     for ((sum, &v0), &v1) in sums.iter_mut().zip(d0).zip(d1) {
                         *sum += g * (v0 as f64 * (1.0 - t) + v1 as f64 * t) * a * dp;
                     }
@@ -517,7 +525,7 @@ pub struct Templates {
 
 /// The templates a refinement ended with, for the next call on the same scan: reused while they
 /// serve the model as they would within one call (`Templates::update`: radii within 1 %, widths
-/// within 10⁻⁶). A build is ~20 ms on two cores, and every call that holds the model would
+/// within 10⁻⁶ relative). A build is ~20 ms on two cores, and every call that holds the model would
 /// otherwise build tables that differ only by the species' mean radii having moved a little.
 #[derive(Debug, Default)]
 pub struct TemplateCache(Option<Templates>);
@@ -525,17 +533,18 @@ pub struct TemplateCache(Option<Templates>);
 impl Templates {
     /// Templates for `model` on voxels `voxel` (mm): tables at a tenth of a voxel.
     pub fn new(model: &Model, voxel: [f64; 3]) -> Self {
-        Self::with_spacing(model, Self::spacing(voxel))
+        Self::with_spacing(model, Self::spacing_for(voxel))
     }
     /// The tables' spacings (ρ, y; mm) on voxels `voxel`.
-    fn spacing(voxel: [f64; 3]) -> [f64; 2] {
+    fn spacing_for(voxel: [f64; 3]) -> [f64; 2] {
         let h_rho = voxel[0].min(voxel[2]) / 10.0;
         [h_rho, (voxel[1] / 10.0).min(2.0 * h_rho)]
     }
-    /// The cached templates if they serve `model` on `voxel`, else new ones.
+    /// The templates taken out of `cache` if they are not stale for `model` and have `voxel`'s
+    /// spacings, else new ones (`refine` puts its templates back when it ends).
     fn cached(cache: &mut TemplateCache, model: &Model, voxel: [f64; 3]) -> Self {
         match cache.0.take() {
-            Some(t) if !t.stale(model) && t.spacing == Self::spacing(voxel) => t,
+            Some(t) if !t.stale(model) && t.spacing == Self::spacing_for(voxel) => t,
             _ => Self::new(model, voxel),
         }
     }
@@ -550,7 +559,8 @@ impl Templates {
         };
         Self { species: [t0, t1], built_for: *model, spacing }
     }
-    /// The model's radii or widths have moved since the build.
+    /// The model's radii (by more than 1 %) or widths (by more than 10⁻⁶, relative) differ from
+    /// those the tables were built for.
     fn stale(&self, model: &Model) -> bool {
         let b = &self.built_for;
         // Radii are followed by moving the table's sphere radially; rebuild only when that shift grows.
@@ -601,9 +611,9 @@ fn model_derivatives(smp: &Sample, n: [f64; 3]) -> [f64; 4] {
 }
 
 /// Visit every voxel of sphere `s`'s shell (where its model is neither liquid nor solid), inside
-/// the volume: f(offset v, r, sample, outward normal, value, neighbours' model there, with `full`
-/// its derivatives with respect to σ_p² and σ_y², and — with `couple` — the neighbours whose own
-/// shell the voxel is in, with their model's derivatives).
+/// the volume: f(offset v, r, sample, outward normal, value, the neighbours' summed model there and
+/// its derivatives with respect to σ_p² and σ_y² ([0, 0] unless `full`), and — with `couple` — the
+/// neighbours whose own shell the voxel is in, with their model's derivatives).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn shell_voxels(
@@ -723,7 +733,7 @@ fn shell_voxels(
                         && smp.value < 1.0 - eps
                     {
                         let mut others = 0.0;
-                        let mut others_d = [0.0; 2];
+                        let mut others_dsigma2 = [0.0; 2];
                         coupled.clear();
                         for q in seg_nb.iter().map(|&q| &row_nb[q]) {
                             if xv > q.lo && xv < q.hi {
@@ -737,18 +747,19 @@ fn shell_voxels(
                                     others += sq.value;
                                     // The neighbours' model moves with the widths too: left out, the
                                     // widths' steps fell short (converging ~0.4× per iteration on the
-                                    // 0.6 mm sheet reference scan, quadratically with them). With
+                                    // 0.6 mm sheet reference scan and running into the cap of 9;
+                                    // with them the sample stops after 6). With
                                     // radii fixed at the species' means their radius terms are still
                                     // left out; by default each sphere fits its own.
-                                    others_d[0] += sq.d_sp2;
-                                    others_d[1] += sq.d_sy2;
+                                    others_dsigma2[0] += sq.d_sp2;
+                                    others_dsigma2[1] += sq.d_sy2;
                                     if couple && sq.value > eps && sq.value < 1.0 - eps {
                                         coupled.push((q.slot, model_derivatives(&sq, nq)));
                                     }
                                 }
                             }
                         }
-                        f([x, y, z], r, &smp, n, value as f64, others, others_d, &coupled);
+                        f([x, y, z], r, &smp, n, value as f64, others, others_dsigma2, &coupled);
                     }
                 }
             }
@@ -917,7 +928,7 @@ fn accumulate<const WITH_MODEL: bool>(
         with_model,
         couple,
         if with_model { Shell::Model } else { Shell::Centre },
-        |v, r, smp, n, value, others, others_d, coupled| {
+        |v, r, smp, n, value, others, others_dsigma2, coupled| {
             let weight = if near_border { border_weight(v, r) } else { 1.0 };
             if weight == 0.0 {
                 return;
@@ -972,8 +983,8 @@ fn accumulate<const WITH_MODEL: bool>(
                     shape,
                     1.0,
                     gr[3],
-                    f * (smp.d_sp2 + others_d[0]),
-                    f * (smp.d_sy2 + others_d[1]),
+                    f * (smp.d_sp2 + others_dsigma2[0]),
+                    f * (smp.d_sy2 + others_dsigma2[1]),
                 ]);
                 for i in 0..NL {
                     jm[5 + i] = amp * d_light * terms[i];
@@ -1024,14 +1035,16 @@ const NG: usize = 6 + NL;
 const MODEL_SAMPLE: usize = 150;
 
 /// The largest step while spreading, relative to `max_step`. The χ² maps' candidates come from a
-/// coarse grid: on the 0.6 mm sheet reference scan 16 % of them (41 % of the large) were more than
-/// a voxel from where the first step took them, mostly along the sheet, up to 3 voxels; capped at
-/// one voxel they took a third iteration to arrive. The residual search's candidates, placed among
+/// coarse grid: on the 0.6 mm sheet reference scan 16 % of them (41 % of the large) asked for a
+/// first step of more than a voxel, mostly along the sheet, up to 3 voxels; capped at one voxel they
+/// took a third iteration to arrive. The residual search's candidates, placed among
 /// held spheres, come from the same coarse grid and spread the same way.
 const SPREAD_STEP: f64 = 2.0;
 
-/// Spreading ends when 95 % of the spheres step by less than this many tolerances: the settle's
-/// full-shell steps shrink ~30× per iteration, so one takes them within 2 tolerances.
+/// Spreading after the sample (not placing new spheres among held ones, which stops when the
+/// largest step is below 20 tolerances) ends when 95 % of the spheres step by less than this many
+/// tolerances (it was 20): a full-shell settle step shrinks ~30× per iteration, so one settle
+/// iteration brings these within 2 tolerances.
 const SPREAD_DONE: f64 = 60.0;
 
 /// Which voxels of a shell an iteration visits.
@@ -1082,7 +1095,9 @@ impl RefineReport {
     }
 }
 
-/// Refine `spheres` and (optionally) the shared `model` against the normalised image.
+/// Refine `spheres` and (optionally) the shared `model` against the normalised image. `cache`
+/// carries the templates from one call on a scan to the next; a first call passes
+/// `TemplateCache::default()`.
 pub fn refine(
     img: &Array3<f32>,
     grid: &Grid,
@@ -1292,6 +1307,8 @@ pub fn refine(
             .collect();
         let steps = coupled_steps(spheres, &systems, &couplings, settings.radius_prior.is_none());
         let mut largest: f64 = 0.0;
+        let max_step =
+            if phase == Phase::Spread { SPREAD_STEP * settings.max_step } else { settings.max_step };
         for (n, (s, (fitted, step))) in
             spheres.iter_mut().zip(fresh.iter().map(|f| f.1).zip(&steps)).enumerate()
         {
@@ -1307,8 +1324,6 @@ pub fn refine(
             if let Some(step) = *step {
                 let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
                 let len = norm([step[0], step[1], step[2]]);
-                let max_step =
-                    if phase == Phase::Spread { SPREAD_STEP * settings.max_step } else { settings.max_step };
                 let mut scale = if len > max_step { max_step / len } else { 1.0 };
                 // Where the neighbours are held (the sample phase) touching spheres still step from
                 // each other's old state and may overshoot (Jacobi); a step that turns back is halved.

@@ -139,10 +139,10 @@ pub fn measure(
                         for (i, w) in weight.iter_mut().enumerate().take((hi + 1).max(0) as usize).skip(lo) {
                             let ex = ((i as f64 + 0.5) * dx - c[0]) / a;
                             let e2 = ex * ex + ey * ey + ez * ez;
-                            // Inside the region (dark: the sphere grown by its blur) or outside it
-                            // (bright: the sphere's core) the ramp is 0 and the weight settles
-                            // without the square root (√ is monotone and exact at 1, so the same
-                            // weights).
+                            // Off the ramp the weight is known without the square root: dark,
+                            // inside the grown sphere (e ≤ 1), w.min(0) = 0 as w ≥ 0; bright,
+                            // outside the core (e ≥ 1), w is kept. √ is monotone and √1 = 1, so
+                            // the weights are the same.
                             *w = if dark {
                                 if e2 <= 1.0 {
                                     0.0
