@@ -748,9 +748,9 @@ fn shell_voxels(
                                     // The neighbours' model moves with the widths too: left out, the
                                     // widths' steps fell short (converging ~0.4× per iteration on the
                                     // 0.6 mm sheet reference scan and running into the cap of 9;
-                                    // with them the sample stops after 6). With
-                                    // radii fixed at the species' means their radius terms are still
-                                    // left out; by default each sphere fits its own.
+                                    // with them the sample stops after 6). With radii fixed at the
+                                    // species' means their radius terms are still left out; by
+                                    // default each sphere fits its own.
                                     others_dsigma2[0] += sq.d_sp2;
                                     others_dsigma2[1] += sq.d_sy2;
                                     if couple && sq.value > eps && sq.value < 1.0 - eps {
