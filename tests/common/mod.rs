@@ -1,6 +1,7 @@
 //! Helpers shared by integration tests.
 
 pub mod refrender;
+pub mod refsolve;
 
 /// A little-endian TIFF of one 8-bit page whose header claims `width` × `height` pixels in one strip
 /// of `count` bytes starting at `offset`, with `compression`: the file itself is only its header.

@@ -1,0 +1,242 @@
+//! `rims fit` judged on φ(z, t) it did not compute: profiles from the independent reference solver
+//! (tests/common/refsolve.rs, no code or method shared with `rims::theory`), checked first against
+//! the analytic oracles of SCIENCE.md §4 and against `rims::theory::solve`, then fitted.
+
+mod common;
+
+use common::refsolve::{self, RefFlux, RefProblem};
+use indicatif::ProgressBar;
+use rand::{RngExt, SeedableRng};
+use rims::theory::fit::{self, FitParams, ModelChoice};
+use rims::theory::{Flux, FluxKind, Normalisation, SolveParams, solve};
+
+/// The paper's geometry: fill height 87 mm, θ_max = 30°, Φ = 0.5, 29 bins of 3 mm.
+const H_MM: f64 = 87.0;
+const BINS: usize = 29;
+
+fn amplitude() -> f64 {
+    H_MM * 30f64.to_radians().tan()
+}
+
+fn paper_problem(flux: RefFlux, sr: f64, dr: f64, cells: usize) -> RefProblem {
+    RefProblem { flux, sr, dr, height: H_MM / amplitude(), cells, start: refsolve::layered(cells, 0.5) }
+}
+
+#[test]
+fn the_reference_solver_meets_the_steady_state_and_conserves_mass() {
+    // Quadratic steady state (SCIENCE.md §4): with z̃ = z/H, Pe = S_r H/D_r and mean φ̄,
+    // φ = (1 − e^{−Pe φ̄}) / [(1 − e^{−Pe φ̄}) + (e^{−Pe φ̄} − e^{−Pe}) e^{Pe z̃}].
+    let (sr, pe, mean) = (0.05f64, 10.0f64, 0.4f64);
+    let exact = |zt: f64| {
+        let a = 1.0 - (-pe * mean).exp();
+        a / (a + ((-pe * mean).exp() - (-pe).exp()) * (pe * zt).exp())
+    };
+    let mut errors = Vec::new();
+    for cells in [40, 80] {
+        let p = RefProblem {
+            flux: RefFlux::Quadratic,
+            sr,
+            dr: sr / pe,
+            height: 1.0,
+            cells,
+            start: refsolve::layered(cells, mean),
+        };
+        let snaps = p.solve(600);
+        let dz = 1.0 / cells as f64;
+        let m0: f64 = snaps[0].iter().sum::<f64>() * dz;
+        assert!((m0 - mean).abs() < 1e-14);
+        for (t, s) in snaps.iter().enumerate() {
+            let m: f64 = s.iter().sum::<f64>() * dz;
+            assert!((m - m0).abs() < 1e-12, "mass drifts by {:e} at cycle {t}", m - m0);
+            assert!(s.iter().all(|&v| (-1e-12..=1.0 + 1e-12).contains(&v)), "φ leaves [0, 1] at cycle {t}");
+        }
+        // Midpoint values against cell averages differ by O(Δz²) too.
+        let last = snaps.last().unwrap();
+        let l1: f64 =
+            last.iter().enumerate().map(|(i, v)| (v - exact((i as f64 + 0.5) * dz)).abs() * dz).sum();
+        errors.push(l1);
+    }
+    eprintln!("steady-state L1 error: {:.2e} (40 cells), {:.2e} (80 cells)", errors[0], errors[1]);
+    assert!(errors[1] < 2e-3, "{errors:?}");
+    // Second order in the bulk, first at the limiter's extrema and the end cells: at least 1.5.
+    assert!(errors[0] / errors[1] > 2.8, "{errors:?}");
+}
+
+#[test]
+fn the_reference_solver_and_rims_agree_at_the_papers_coefficients() {
+    // Both converge to one solution: on the paper's asymmetric case at 290 cells their binned
+    // profiles agree far below the counting noise of a measured profile (~0.06 at 60 spheres a bin).
+    let (sr, k) = (0.030, 0.89);
+    let dr = sr / 29.6;
+    let ours = paper_problem(RefFlux::cubic(k), sr, dr, 290).solve(120);
+    let mut p = SolveParams::new(
+        Flux::cubic(k, Normalisation::Amplitude).unwrap(),
+        sr,
+        dr,
+        H_MM / amplitude(),
+        0.5,
+        120,
+    );
+    p.cells = 290;
+    let theirs = solve(&p.validate().unwrap(), &ProgressBar::hidden());
+    let mut worst = 0.0f64;
+    for t in (0..=120).step_by(10) {
+        let (a, b) = (refsolve::bin(&ours[t], BINS), refsolve::bin(&theirs.phi[t], BINS));
+        let l1 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>() / BINS as f64;
+        worst = worst.max(l1);
+    }
+    eprintln!("largest binned L1 difference over cycles 0–120: {worst:.2e}");
+    assert!(worst < 2e-3, "{worst}");
+}
+
+/// Binned profiles every 10 cycles, with counting noise of ~60 spheres a bin (σ² = φ(1 − φ)/60,
+/// times `scale`); the start is given without noise, binned as a measured start is.
+fn noisy(snaps: &[Vec<f64>], seed: u64, scale: f64) -> rims::Profiles {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut rows = Vec::new();
+    for (t, cells) in snaps.iter().enumerate().step_by(10) {
+        for (i, v) in refsolve::bin(cells, BINS).into_iter().enumerate() {
+            let sd = scale * (v * (1.0 - v) / 60.0).max(0.0).sqrt();
+            let xi: f64 = (0..12).map(|_| rng.random::<f64>()).sum::<f64>() - 6.0;
+            rows.push(rims::ProfileRow {
+                frame: t as u32,
+                z: (i as f64 + 0.5) * H_MM / BINS as f64,
+                phi: Some(if t == 0 { v } else { (v + sd * xi).clamp(0.0, 1.0) }),
+                nu_small: None,
+                nu_large: None,
+            });
+        }
+    }
+    rims::Profiles::new(rows)
+}
+
+/// `rims fit --flux auto` at its defaults, with `refine` solver cells a bin if given.
+fn fit_auto(data: &rims::Profiles, refine: Option<usize>) -> fit::FitReport {
+    let mut s = FitParams::new(ModelChoice::Auto);
+    s.amplitude = Some(amplitude());
+    if let Some(r) = refine {
+        s.refine = r;
+    }
+    fit::fit_profiles(data, &s.validate().unwrap(), &ProgressBar::hidden()).unwrap()
+}
+
+#[test]
+fn quadratic_data_from_the_reference_solver_choose_the_quadratic() {
+    // The symmetric paper case (S_r = 0.016, S_r/D_r = 20.9), solved on coarse cells (4 a bin) and
+    // fine ones (20 a bin): the cubic nests the quadratic (its RSS never above), the quadratic is
+    // chosen, S_r and D_r within 10 % and within three of their reported σ.
+    let (sr, dr) = (0.016, 0.016 / 20.9);
+    for (cells, seed) in [(BINS * 4, 11), (BINS * 20, 12)] {
+        let snaps = paper_problem(RefFlux::Quadratic, sr, dr, cells).solve(250);
+        let report = fit_auto(&noisy(&snaps, seed, 1.0), None);
+        let q = report.fits.iter().find(|f| f.kind == FluxKind::Quadratic).unwrap();
+        let c = report.fits.iter().find(|f| f.kind == FluxKind::Cubic).unwrap();
+        eprintln!(
+            "{cells} cells: quadratic S_r {:.5} ± {:.5}, D_r {:.3e} ± {:.1e}, RSS {:.6}; cubic κ {:?}, RSS {:.6}; chosen {:?}",
+            q.sr.value,
+            q.sr.sigma,
+            q.dr.value,
+            q.dr.sigma,
+            q.rss,
+            c.kappa.map(|k| (k.value, k.sigma)),
+            c.rss,
+            report.best().kind
+        );
+        assert!(
+            c.rss <= q.rss * (1.0 + 1e-9),
+            "{cells} cells: cubic RSS {} above the quadratic's {}",
+            c.rss,
+            q.rss
+        );
+        assert_eq!(report.best().kind, FluxKind::Quadratic, "{cells} cells: {report:?}");
+        for (name, est, truth) in [("S_r", q.sr, sr), ("D_r", q.dr, dr)] {
+            assert!((est.value / truth - 1.0).abs() < 0.1, "{cells} cells: {name} {est:?} for {truth}");
+            assert!((est.value - truth).abs() < 3.0 * est.sigma, "{cells} cells: {name} {est:?} for {truth}");
+        }
+    }
+}
+
+#[test]
+fn cubic_data_from_the_reference_solver_choose_the_cubic() {
+    // The asymmetric paper case (S_r = 0.030, S_r/D_r = 29.6) at κ = 0.89 and at κ = 0.5: the
+    // cubic is chosen and S_r, D_r come back within 10 %, κ within 0.05.
+    let (sr, dr) = (0.030, 0.030 / 29.6);
+    for (k, seed) in [(0.89, 21), (0.5, 22)] {
+        let snaps = paper_problem(RefFlux::cubic(k), sr, dr, BINS * 8).solve(250);
+        let report = fit_auto(&noisy(&snaps, seed, 1.0), None);
+        let best = report.best();
+        let kappa = best.kappa.expect("a cubic fit has κ");
+        eprintln!(
+            "κ {k}: chosen {:?}, S_r {:.5} ± {:.5}, D_r {:.3e} ± {:.1e}, κ {:.3} ± {:.3}",
+            best.kind, best.sr.value, best.sr.sigma, best.dr.value, best.dr.sigma, kappa.value, kappa.sigma
+        );
+        assert_eq!(best.kind, FluxKind::Cubic, "κ {k}: {report:?}");
+        assert!((best.sr.value / sr - 1.0).abs() < 0.1, "κ {k}: S_r {:?}", best.sr);
+        assert!((best.dr.value / dr - 1.0).abs() < 0.1, "κ {k}: D_r {:?}", best.dr);
+        assert!((kappa.value - k).abs() < 0.05, "κ {k}: {kappa:?}");
+    }
+}
+
+#[test]
+#[ignore = "40 fits of each case, ~1.5 min: cargo test --release --test theory_independent -- --ignored --nocapture"]
+fn error_bars_cover_on_the_reference_solvers_data() {
+    // Coverage of the reported 2σ intervals over seeds of counting noise on one reference solution
+    // per case (the noise is independent between bins and cycles here, as the fit's error model
+    // assumes where no ν columns are given). `REF_SEEDS` sets the number of seeds (default 40),
+    // `REF_CELLS` the reference's cells a bin (default 8), `REF_REFINE` the fit's (its default 4),
+    // `REF_NOISE` a factor on the noise (`REF_NOISE=0.001 REF_SEEDS=1`: the bias without noise).
+    let env = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
+    let seeds = env("REF_SEEDS").map_or(40, |v| v as u64);
+    let per = env("REF_CELLS").map_or(8, |v| v as usize);
+    let refine = env("REF_REFINE").map(|v| v as usize);
+    let scale = env("REF_NOISE").unwrap_or(1.0);
+    let cases = [
+        ("quadratic, S_r 0.016, S_r/D_r 20.9", RefFlux::Quadratic, 0.016, 0.016 / 20.9, None),
+        ("cubic κ 0.89, S_r 0.030, S_r/D_r 29.6", RefFlux::cubic(0.89), 0.030, 0.030 / 29.6, Some(0.89)),
+    ];
+    eprintln!(
+        "| case | chosen as imposed | S_r − imposed (mean ± sd) | mean σ S_r | 2σ coverage S_r | D_r − imposed | mean σ D_r | 2σ coverage D_r | 2σ coverage κ |"
+    );
+    eprintln!("|---|---|---|---|---|---|---|---|---|");
+    for (name, flux, sr, dr, kappa) in cases {
+        let snaps = paper_problem(flux, sr, dr, BINS * per).solve(250);
+        let want = if kappa.is_some() { FluxKind::Cubic } else { FluxKind::Quadratic };
+        let (mut chosen, mut rel_sr, mut rel_dr, mut sig_sr, mut sig_dr) =
+            (0, vec![], vec![], vec![], vec![]);
+        let (mut cov_sr, mut cov_dr, mut cov_k) = (0, 0, 0);
+        for seed in 0..seeds {
+            let report = fit_auto(&noisy(&snaps, 1000 + seed, scale), refine);
+            chosen += (report.best().kind == want) as usize;
+            let f = report.fits.iter().find(|f| f.kind == want).unwrap();
+            rel_sr.push(f.sr.value / sr - 1.0);
+            rel_dr.push(f.dr.value / dr - 1.0);
+            sig_sr.push(f.sr.sigma / sr);
+            sig_dr.push(f.dr.sigma / dr);
+            cov_sr += ((f.sr.value - sr).abs() <= 2.0 * f.sr.sigma) as usize;
+            cov_dr += ((f.dr.value - dr).abs() <= 2.0 * f.dr.sigma) as usize;
+            if let (Some(k), Some(e)) = (kappa, f.kappa) {
+                cov_k += ((e.value - k).abs() <= 2.0 * e.sigma) as usize;
+            }
+        }
+        let stats = |v: &[f64]| {
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            (m, (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() as f64 - 1.0)).sqrt())
+        };
+        let pct = |c: usize| 100.0 * c as f64 / seeds as f64;
+        let ((ms, ss), (md, sd)) = (stats(&rel_sr), stats(&rel_dr));
+        eprintln!(
+            "| {name} | {:.0} % | {:+.2} % ± {:.2} % | {:.2} % | {:.0} % | {:+.2} % ± {:.2} % | {:.2} % | {:.0} % | {} |",
+            pct(chosen),
+            100.0 * ms,
+            100.0 * ss,
+            100.0 * stats(&sig_sr).0,
+            pct(cov_sr),
+            100.0 * md,
+            100.0 * sd,
+            100.0 * stats(&sig_dr).0,
+            pct(cov_dr),
+            kappa.map_or("—".to_string(), |_| format!("{:.0} %", pct(cov_k)))
+        );
+        assert!(pct(chosen) >= 90.0, "{name}: the imposed model chosen in {:.0} %", pct(chosen));
+    }
+}
