@@ -31,6 +31,11 @@ use ndarray::Array3;
 use refine::{Model, RefineReport, RefineSettings, Sphere};
 use serde::{Deserialize, Serialize};
 
+/// The first pass (model measured, every sphere placed) runs on the scan binned 2×2×2 where the
+/// small radius spans at least this many voxels along every axis (4 binned ones): it only places
+/// the spheres and gives the model a start, both measured again on the full scan after it.
+const BIN_FIRST_PASS: f64 = 8.0;
+
 /// A scan whose candidate spheres leave more than this share of its variance unexplained (on the
 /// coarse grid, before refinement) in both polarities holds no spheres of the given sizes.
 const MAX_UNEXPLAINED: f32 = 0.6;
@@ -582,7 +587,22 @@ impl Locator {
         // (Settling them here as well cost a quarter of the time on the paper-scale reference scan.)
         let first = RefineSettings { settle: !refine_settings.fit_model, ..refine_settings };
         let mut cache = refine::TemplateCache::default();
-        let mut rep = refine::refine(&img, &self.grid, &mut spheres, &mut model, &first, &mut cache);
+        let binned = refine_settings.fit_model && self.radius[0] >= BIN_FIRST_PASS * vmax;
+        let mut rep = if binned {
+            // The binned scan takes an eighth of the scan's memory while the coarse image, which
+            // the residual search needs only later, is made again from the scan (as it was made).
+            drop(coarse_img);
+            let mut rep = refine::first_pass_binned(&img, &self.grid, &mut spheres, &mut model, &first);
+            coarse_img = chi2::downsample(&img, &self.coarse);
+            // The model is measured on the full scan before the stripes are measured against it: the
+            // binned scan's widths carry over only roughly (a box of two voxels is no Gaussian),
+            // and stripes measured with them were divided out wrong (small-sphere RMSE along y
+            // and z up 12 % on three scenes of `rims render`). All settled, the sample measures it.
+            rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &first, &mut cache));
+            rep
+        } else {
+            refine::refine(&img, &self.grid, &mut spheres, &mut model, &first, &mut cache)
+        };
         let sigma2 = rep.sigma2;
         clock.lap("refine");
         progress.inc(1);

@@ -1095,6 +1095,56 @@ impl RefineReport {
     }
 }
 
+/// The first pass of a locate that measures its model (`settings.fit_model`, not settling), run on
+/// the scan binned 2×2×2: block means over whole blocks, so a binned voxel's centre is its block's
+/// and positions carry over in mm (an odd last slice or column is left out, and an odd top row:
+/// z counts up from the bottom row). It only places the spheres and starts the model, both
+/// measured again on the full scan afterwards, and an eighth of the voxels serves that as well.
+/// The PSF widths carry over by the voxels' own averaging ([`Model::effective_sigma`]: a binned
+/// voxel averages over twice the width); the tolerance scales with the voxel, the step cap stays
+/// the scan's (a larger one spread the spheres no faster).
+pub fn first_pass_binned(
+    img: &Array3<f32>,
+    grid: &Grid,
+    spheres: &mut [Sphere],
+    model: &mut Model,
+    settings: &RefineSettings,
+) -> RefineReport {
+    let (ny, nz, nx) = img.dim();
+    let (cy, cz, cx) = (ny / 2, nz / 2, nx / 2);
+    let top = nz % 2;
+    let mut binned = Array3::<f32>::zeros((cy, cz, cx));
+    binned.axis_iter_mut(ndarray::Axis(0)).into_par_iter().enumerate().for_each(|(j, mut plane)| {
+        for k in 0..cz {
+            let rows = [(0, 0), (0, 1), (1, 0), (1, 1)]
+                .map(|(a, b)| img.slice(ndarray::s![2 * j + a, top + 2 * k + b, ..]));
+            for i in 0..cx {
+                let sum: f32 = rows.iter().map(|r| r[2 * i] + r[2 * i + 1]).sum();
+                plane[[k, i]] = 0.125 * sum;
+            }
+        }
+    });
+    let [dx, dy, dz] = grid.voxel.xyz();
+    let coarse = Grid::new(
+        crate::geometry::VoxelSize::new(2.0 * dx, 2.0 * dy, 2.0 * dz).expect("positive voxels"),
+        cx,
+        cy,
+        cz,
+    );
+    // The voxel's own variance grows from v²/12 to (2v)²/12 along each axis.
+    let added = [(dx * dx + dz * dz) / 8.0, dy * dy / 4.0];
+    let fine_sigma = model.sigma;
+    model.sigma = [0, 1].map(|a| (fine_sigma[a].powi(2) + added[a]).sqrt());
+    let coarse_settings = RefineSettings {
+        tolerance: 2.0 * settings.tolerance,
+        min_sigma: 2.0 * settings.min_sigma,
+        ..*settings
+    };
+    let report = refine(&binned, &coarse, spheres, model, &coarse_settings, &mut TemplateCache::default());
+    model.sigma = [0, 1].map(|a| (model.sigma[a].powi(2) - added[a]).max(settings.min_sigma.powi(2)).sqrt());
+    report
+}
+
 /// Refine `spheres` and (optionally) the shared `model` against the normalised image. `cache`
 /// carries the templates from one call on a scan to the next; a first call passes
 /// `TemplateCache::default()`.
@@ -1210,11 +1260,14 @@ pub fn refine(
                         accumulate::<false>(img, grid, s, &nb, model, &templates, sampling, couple)
                     };
                     // Most spheres within reach share no shell voxel with this one: keep the others.
-                    let coupling: Coupling = idx
+                    let mut coupling: Coupling = idx
                         .into_iter()
                         .zip(cross)
                         .filter(|(_, c)| c.iter().flatten().any(|&v| v != 0.0))
                         .unzip();
+                    // Held for the whole iteration, a list per sphere: no growth slack.
+                    coupling.0.shrink_to_fit();
+                    coupling.1.shrink_to_fit();
                     ((acc, true), coupling)
                 } else {
                     ((previous[n], false), (Vec::new(), Vec::new()))
