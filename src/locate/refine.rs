@@ -1508,43 +1508,52 @@ fn coupled_steps(
     fixed_radius: bool,
 ) -> Vec<Option<[f64; 4]>> {
     let n = systems.len();
-    // Symmetric off-diagonal blocks between fitted particles: B_nm = ½(C_nm + C_mnᵀ).
-    let offdiag: Vec<Vec<(usize, Block)>> = (0..n)
+    // Symmetric off-diagonal blocks between fitted particles, B_nm = ½(C_nm + C_mnᵀ), formed where
+    // they are used from the two cross terms (held once, in `couplings`): per coupled pair only
+    // where the cross terms lie.
+    let block = |a: usize, at: usize, back: Option<usize>| -> Block {
+        let c_ab = &couplings[a].1[at];
+        let b = couplings[a].0[at];
+        let mut blk = [[0.0; 4]; 4];
+        for p in 0..4 {
+            for q in 0..4 {
+                blk[p][q] = match back {
+                    Some(k) => 0.5 * (c_ab[p][q] + couplings[b].1[k][q][p]),
+                    None => c_ab[p][q],
+                };
+                if fixed_radius && (p == 3 || q == 3) {
+                    blk[p][q] = 0.0;
+                }
+            }
+        }
+        blk
+    };
+    let offdiag: Vec<Vec<(usize, usize, Option<usize>)>> = (0..n)
         .into_par_iter()
         .map(|a| {
             let (idx, cross) = &couplings[a];
             if systems[a].is_none() || cross.is_empty() {
                 return Vec::new();
             }
-            idx.iter()
-                .zip(cross)
-                .filter(|&(&b, _)| systems[b].is_some())
+            let pairs: Vec<(usize, usize, Option<usize>)> = idx
+                .iter()
+                .enumerate()
+                .filter(|&(_, &b)| systems[b].is_some())
                 // Two candidates for one sphere (a duplicate or a ghost inside it, not yet pruned)
                 // make the joint system singular along their difference: they are left to step
                 // each from the other's place.
-                .filter(|&(&b, _)| {
+                .filter(|&(_, &b)| {
                     let (p, q) = (&spheres[a], &spheres[b]);
                     let d2: f64 = (0..3).map(|k| (p.c[k] - q.c[k]).powi(2)).sum();
                     d2 > (OVERLAPPING * (p.radius + q.radius)).powi(2)
                 })
-                .filter_map(|(&b, c_ab)| {
-                    let (idx_b, cross_b) = &couplings[b];
-                    let back = idx_b.iter().position(|&m| m == a).and_then(|p| cross_b.get(p));
-                    let mut blk = [[0.0; 4]; 4];
-                    for p in 0..4 {
-                        for q in 0..4 {
-                            blk[p][q] = match back {
-                                Some(c_ba) => 0.5 * (c_ab[p][q] + c_ba[q][p]),
-                                None => c_ab[p][q],
-                            };
-                            if fixed_radius && (p == 3 || q == 3) {
-                                blk[p][q] = 0.0;
-                            }
-                        }
-                    }
-                    (blk.iter().flatten().any(|&v| v != 0.0)).then_some((b, blk))
+                .filter_map(|(at, &b)| {
+                    let back = couplings[b].0.iter().position(|&m| m == a);
+                    let blk = block(a, at, back);
+                    (blk.iter().flatten().any(|&v| v != 0.0)).then_some((b, at, back))
                 })
-                .collect()
+                .collect();
+            pairs
         })
         .collect();
     let inv: Vec<Option<Block>> = systems
@@ -1577,9 +1586,9 @@ fn coupled_steps(
                 }
                 let (h, _) = systems[a].as_ref().expect("live");
                 let mut y = mul(h, &x[a]);
-                for (b, blk) in &offdiag[a] {
-                    if live(*b) {
-                        let t = mul(blk, &x[*b]);
+                for &(b, at, back) in &offdiag[a] {
+                    if live(b) {
+                        let t = mul(&block(a, at, back), &x[b]);
                         for p in 0..4 {
                             y[p] += t[p];
                         }
