@@ -70,9 +70,10 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     let hidden = ProgressBar::hidden();
     // 4 parts of 23 slices (9.2 mm) and 9 of 10 (4 mm), each read with 40 slices (16 mm) more on
     // both sides: the whole scan and the parts located with one held model.
-    // The 4 agree to the last digits; with 9, parts whose cut ends lie closer to the spheres at
-    // the side walls (fixed only loosely along the wall's normal by their cut shells) end them on
-    // another path within the refinement's convergence tolerance (3·10⁻³ voxel).
+    // The 4 agree to the last digits; with 9 the cut faces lie nearer: their effect fades ~7× per
+    // 2 mm through the chains of touching neighbours, and a decision on a threshold (a χ² minimum at
+    // the cut-off, a neighbour's step at the wake limit) that rounding turns the other way ends a
+    // sphere elsewhere within the refinement's convergence tolerance (3·10⁻³ voxel).
     // Both splits measure the model on all 90 slices (a part with its overlaps spans them), so the
     // model and the whole scan located with it serve both.
     // The scene has stripes along the beam (2 % per line), divided out against the model
