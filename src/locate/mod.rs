@@ -33,7 +33,9 @@ use serde::{Deserialize, Serialize};
 
 /// The first pass (model measured, every sphere placed) runs on the scan binned 2×2×2 where the
 /// small radius spans at least this many voxels along every axis (4 binned ones): it only places
-/// the spheres and gives the model a start, both measured again on the full scan after it.
+/// the spheres and gives the model a start; the model is measured again on the full scan right
+/// after it, the spheres in the final settle. (A scan passes `Locator::new` only if it spans a
+/// large diameter, so every binned axis then has at least 8 voxels.)
 const BIN_FIRST_PASS: f64 = 8.0;
 
 /// A scan whose candidate spheres leave more than this share of its variance unexplained (on the
@@ -590,7 +592,8 @@ impl Locator {
         let binned = refine_settings.fit_model && self.radius[0] >= BIN_FIRST_PASS * vmax;
         let mut rep = if binned {
             // The binned scan takes an eighth of the scan's memory while the coarse image, which
-            // the residual search needs only later, is made again from the scan (as it was made).
+            // the residual search needs only later, is made again from the scan (as after the
+            // stripes below; for bright particles equal to the flipped coarse image to rounding).
             drop(coarse_img);
             let mut rep = refine::first_pass_binned(&img, &self.grid, &mut spheres, &mut model, &first);
             coarse_img = chi2::downsample(&img, &self.coarse);

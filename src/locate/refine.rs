@@ -1098,8 +1098,9 @@ impl RefineReport {
 /// The first pass of a locate that measures its model (`settings.fit_model`, not settling), run on
 /// the scan binned 2×2×2: block means over whole blocks, so a binned voxel's centre is its block's
 /// and positions carry over in mm (an odd last slice or column is left out, and an odd top row:
-/// z counts up from the bottom row). It only places the spheres and starts the model, both
-/// measured again on the full scan afterwards, and an eighth of the voxels serves that as well.
+/// z counts up from the bottom row). It only places the spheres and starts the model (measured
+/// again on the full scan afterwards, the spheres settled on it at the end; until then their
+/// figures are the binned scan's), and an eighth of the voxels serves that as well.
 /// The PSF widths carry over by the voxels' own averaging ([`Model::effective_sigma`]: a binned
 /// voxel averages over twice the width); the tolerance scales with the voxel, the step cap stays
 /// the scan's (a larger one spread the spheres no faster).
