@@ -78,7 +78,7 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     // model and the whole scan located with it serve both.
     // The scene has stripes along the beam (2 % per line), divided out against the model
     // (`locate::streaks`): a part's lines near its cut faces miss the spheres beyond them, and what
-    // that does fades over the overlap (4 parts: 3·10⁻⁵ mm at 4 large diameters, measured once; the
+    // that does fades over the overlap (4 parts: 6.3·10⁻⁶ mm at 4 large diameters, 2026-12-25; the
     // 9 parts' tolerance holds it); without the stripes divided out the 4 parts agree to 1·10⁻⁶ mm.
     let mut held = HashMap::new();
     for (slices, parts, within, destreak) in

@@ -89,8 +89,8 @@ fn the_reference_solver_and_rims_agree_at_the_papers_coefficients() {
     assert!(worst < 2e-3, "{worst}");
 }
 
-/// Binned profiles every 10 cycles, with counting noise of ~60 spheres a bin (σ² = φ(1 − φ)/60,
-/// times `scale`); the start is given without noise, binned as a measured start is.
+/// Binned profiles every 10 cycles, with counting noise of ~60 spheres a bin (σ = `scale` ·
+/// √(φ(1 − φ)/60)); the start is given without noise, binned as a measured start is.
 fn noisy(snaps: &[Vec<f64>], seed: u64, scale: f64) -> rims::Profiles {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut rows = Vec::new();
@@ -165,12 +165,12 @@ fn cubic_data_from_the_reference_solver_choose_the_cubic() {
         let snaps = paper_problem(RefFlux::cubic(k), sr, dr, BINS * 8).solve(250);
         let report = fit_auto(&noisy(&snaps, seed, 1.0), None);
         let best = report.best();
+        assert_eq!(best.kind, FluxKind::Cubic, "κ {k}: {report:?}");
         let kappa = best.kappa.expect("a cubic fit has κ");
         eprintln!(
             "κ {k}: chosen {:?}, S_r {:.5} ± {:.5}, D_r {:.3e} ± {:.1e}, κ {:.3} ± {:.3}",
             best.kind, best.sr.value, best.sr.sigma, best.dr.value, best.dr.sigma, kappa.value, kappa.sigma
         );
-        assert_eq!(best.kind, FluxKind::Cubic, "κ {k}: {report:?}");
         assert!((best.sr.value / sr - 1.0).abs() < 0.1, "κ {k}: S_r {:?}", best.sr);
         assert!((best.dr.value / dr - 1.0).abs() < 0.1, "κ {k}: D_r {:?}", best.dr);
         assert!((kappa.value - k).abs() < 0.05, "κ {k}: {kappa:?}");
@@ -181,15 +181,24 @@ fn cubic_data_from_the_reference_solver_choose_the_cubic() {
 #[ignore = "40 fits of each case, ~1.5 min: cargo test --release --test theory_independent -- --ignored --nocapture"]
 fn error_bars_cover_on_the_reference_solvers_data() {
     // Coverage of the reported 2σ intervals over seeds of counting noise on one reference solution
-    // per case (the noise is independent between bins and cycles here, as the fit's error model
-    // assumes where no ν columns are given). `REF_SEEDS` sets the number of seeds (default 40),
-    // `REF_CELLS` the reference's cells a bin (default 8), `REF_REFINE` the fit's (its default 4),
-    // `REF_NOISE` a factor on the noise (`REF_NOISE=0.001 REF_SEEDS=1`: the bias without noise).
-    let env = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
-    let seeds = env("REF_SEEDS").map_or(40, |v| v as u64);
-    let per = env("REF_CELLS").map_or(8, |v| v as usize);
-    let refine = env("REF_REFINE").map(|v| v as usize);
-    let scale = env("REF_NOISE").unwrap_or(1.0);
+    // per case. The noise is independent between bins and cycles, its variance following φ; without
+    // ν columns the fit is unweighted, with the sandwich's bars. `REF_SEEDS` sets the number of
+    // seeds (default 40), `REF_CELLS` the reference's cells a bin (default 8), `REF_REFINE` the
+    // fit's (its default 4), `REF_NOISE` a factor on the noise's σ (`REF_NOISE=0.001 REF_SEEDS=1`:
+    // the bias without noise; the spread column is then empty).
+    fn env<T: std::str::FromStr>(name: &str, least: T) -> Option<T>
+    where
+        T: PartialOrd + std::fmt::Display + Copy,
+    {
+        let v = std::env::var(name).ok()?;
+        let x: T = v.parse().unwrap_or_else(|_| panic!("{name}={v}: not a number"));
+        assert!(x >= least, "{name}={v}: at least {least}");
+        Some(x)
+    }
+    let seeds = env::<u64>("REF_SEEDS", 1).unwrap_or(40);
+    let per = env::<usize>("REF_CELLS", 1).unwrap_or(8);
+    let refine = env::<usize>("REF_REFINE", 1);
+    let scale = env::<f64>("REF_NOISE", 0.0).unwrap_or(1.0);
     let cases = [
         ("quadratic, S_r 0.016, S_r/D_r 20.9", RefFlux::Quadratic, 0.016, 0.016 / 20.9, None),
         ("cubic κ 0.89, S_r 0.030, S_r/D_r 29.6", RefFlux::cubic(0.89), 0.030, 0.030 / 29.6, Some(0.89)),

@@ -38,6 +38,14 @@ impl RefFlux {
         }
     }
 
+    /// Where F″ = 0 (F′ has its extremum), if anywhere: the cubic's (1 + κ)/(3κ).
+    pub fn inflection(&self) -> Option<f64> {
+        match *self {
+            RefFlux::Quadratic => None,
+            RefFlux::Cubic { kappa, .. } => (kappa > 0.0).then(|| (1.0 + kappa) / (3.0 * kappa)),
+        }
+    }
+
     pub fn df(&self, p: f64) -> f64 {
         match *self {
             RefFlux::Quadratic => 1.0 - 2.0 * p,
@@ -96,7 +104,11 @@ impl RefProblem {
         for j in 1..n {
             let left = phi[j - 1] + 0.5 * slope[j - 1];
             let right = phi[j] - 0.5 * slope[j];
-            let speed = self.sr * self.flux.df(left).abs().max(self.flux.df(right).abs());
+            // The local speed is the largest |f′| between the two states: at the ends, or where
+            // F′ has its extremum (the cubic's inflection, φ = (1 + κ)/(3κ)) if it lies between.
+            let (lo, hi) = (left.min(right), left.max(right));
+            let inner = self.flux.inflection().map_or(0.0, |p| self.flux.df(p.clamp(lo, hi)).abs());
+            let speed = self.sr * self.flux.df(left).abs().max(self.flux.df(right).abs()).max(inner);
             let adv =
                 -0.5 * self.sr * (self.flux.f(left) + self.flux.f(right)) - 0.5 * speed * (right - left);
             let diff = -self.dr * (phi[j] - phi[j - 1]) / dz;
@@ -107,12 +119,12 @@ impl RefProblem {
         }
     }
 
-    /// The largest stable step: advective Courant number 0.2 (the scheme keeps φ in [0, 1] below
-    /// ⅛ per forward-Euler stage on the reconstruction; the SSP stages keep that), diffusion number ¼.
+    /// The largest stable step: advective Courant number ⅛ (where the scheme keeps φ in [0, 1] per
+    /// forward-Euler stage on the reconstruction; the SSP stages keep that), diffusion number ¼.
     fn max_dt(&self) -> f64 {
         let dz = self.dz();
         let speed = (0..=1000).map(|k| self.flux.df(k as f64 / 1000.0).abs()).fold(0.0, f64::max) * self.sr;
-        let adv = if speed > 0.0 { 0.2 * dz / speed } else { f64::INFINITY };
+        let adv = if speed > 0.0 { 0.125 * dz / speed } else { f64::INFINITY };
         let diff = if self.dr > 0.0 { 0.25 * dz * dz / self.dr } else { f64::INFINITY };
         adv.min(diff).min(1.0)
     }
