@@ -345,8 +345,14 @@ pub fn render(s: &RefScene) -> (Array3<f32>, Vec<Ball>) {
         let mut r = ChaCha8Rng::seed_from_u64(s.seed ^ (j as u64 + 1).wrapping_mul(0x2545_f491_4f6c_dd1d));
         for ((k, i), v) in slice.indexed_iter_mut() {
             let light = (1.0 - s.falloff * (i as f64 + 0.5) / nx as f64) * stripes[j * nz + k];
-            let value =
-                s.particle + contrast * light * (1.0 - *v as f64) + s.noise * contrast * gauss(&mut r);
+            // The light falls on what fluoresces: the liquid around dark particles, bright
+            // particles themselves (a bright scan is not a dark one inverted).
+            let lit = if s.particle <= s.liquid {
+                s.particle + contrast * light * (1.0 - *v as f64)
+            } else {
+                s.liquid + (s.particle - s.liquid) * light * *v as f64
+            };
+            let value = lit + s.noise * contrast * gauss(&mut r);
             *v = value as f32;
         }
     });
