@@ -602,11 +602,13 @@ impl Locator {
             // and stripes measured with them were divided out wrong (small-sphere RMSE along y
             // and z up 12 % on three scenes of `rims render`). All settled, the sample measures it.
             rep.absorb(&refine::refine(&img, &self.grid, &mut spheres, &mut model, &first, &mut cache));
-            // Bright particles' stripes are read inside the spheres, where a binned placement is
-            // too rough (the independent renderer's bright 0.6 mm sheet scan: four touching small
-            // spheres taken for one large, small-sphere RMSE 0.064 voxel): there the spheres are
-            // placed again on the full scan's quarter shells first (F1 1.000 large, 0.9996 small,
-            // 0.041 voxel; ~+25 % time, which on dark scans bought only 0.0218 → 0.0214 voxel).
+            // On bright scans the spheres are placed again on the full scan's quarter shells, with
+            // the model just measured there, before the stripes are read (inside the spheres, for
+            // bright particles). Measured, not explained: on the independent renderer's bright
+            // 0.6 mm sheet scan four touching small spheres were otherwise taken for one large
+            // (as by the unbinned first pass before), small-sphere RMSE 0.064 voxel; with it F1
+            // 1.000 large, 0.9996 small, 0.041 voxel, ~+25 % time. On dark scans the same step
+            // bought only 0.0218 → 0.0214 voxel.
             if !dark {
                 spheres.iter_mut().for_each(|s| s.settled = false);
                 let place = RefineSettings { fit_model: false, settle: false, ..first };
