@@ -178,6 +178,33 @@ fn cubic_data_from_the_reference_solver_choose_the_cubic() {
 }
 
 #[test]
+fn a_layered_start_is_fitted_sharp_not_as_its_binned_average() {
+    // Noise-free cubic data (κ 0.89) from a layered start whose interface (43.5 mm) falls mid-bin:
+    // solved from that bin's average spread flat over it, the model's early interface is too wide
+    // and S_r, D_r come out low (−0.35 %, −0.83 %); the start rebuilt sharp (the default `auto`
+    // takes a binned layered frame as layered) leaves +0.12 %, +0.28 %.
+    let (sr, dr) = (0.030, 0.030 / 29.6);
+    let snaps = paper_problem(RefFlux::cubic(0.89), sr, dr, BINS * 8).solve(250);
+    let data = noisy(&snaps, 31, 0.001);
+    let fit_with = |initial: fit::InitialChoice| {
+        let mut s = FitParams::new(ModelChoice::Cubic);
+        s.amplitude = Some(amplitude());
+        s.initial = initial;
+        fit::fit_profiles(&data, &s.validate().unwrap(), &ProgressBar::hidden()).unwrap().best().clone()
+    };
+    let sharp = fit_with(fit::InitialChoice::Auto);
+    let flat = fit_with(fit::InitialChoice::Measured);
+    let start = sharp.initial.clone().expect("a profile fit records its start");
+    assert_eq!(start.kind, "layered", "{start:?}");
+    assert!((start.interface.unwrap() - 0.5 * H_MM).abs() < 1e-6, "{start:?}");
+    let bias = |f: &fit::ModelFit| (f.sr.value / sr - 1.0, f.dr.value / dr - 1.0);
+    let (b_sharp, b_flat) = (bias(&sharp), bias(&flat));
+    eprintln!("S_r, D_r bias: sharp start {b_sharp:+.4?}, flat start {b_flat:+.4?}");
+    assert!(b_sharp.0.abs() < 0.002 && b_sharp.1.abs() < 0.005, "{b_sharp:?}");
+    assert!(b_flat.0 < -0.002 && b_flat.1 < -0.005, "{b_flat:?}");
+}
+
+#[test]
 #[ignore = "40 fits of each case, ~1.5 min: cargo test --release --test theory_independent -- --ignored --nocapture"]
 fn error_bars_cover_on_the_reference_solvers_data() {
     // Coverage of the reported 2σ intervals over seeds of counting noise on one reference solution

@@ -305,6 +305,8 @@ def fit(profiles: pd.DataFrame, flux: str = "auto", diameters: Optional[Sequence
     ``mean_dz``: the ``mean_dz_phi`` table of :func:`stats` (as ``--mean-dz``), for a second estimate
     of S_r from the displacement statistics under ``drift``; ``settings``: ``theta_max``,
     ``amplitude``, ``fill_height``, ``wall_margin``, ``noise`` ("counts" or "constant"),
+    ``initial`` ("auto", the default: a sharp layered start where the first frame is one binned,
+    else the measured bins; "measured"; "layered"),
     ``error_bars`` ("bootstrap", the default, or "sandwich"), ``cross_section`` (the profiles'
     LX·LY in the unit of z², which with ``diameters`` the bootstrap needs), ``bootstrap_replicates``,
     ``bootstrap_seed``, …"""

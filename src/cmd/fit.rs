@@ -10,7 +10,8 @@ use crate::cmd::solve::{NormArg, ScaleArgs};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use rims::theory::fit::{
-    self, BIC_MARGIN, ErrorBars, Estimate, FitParams, ModelChoice, ModelFit, NoiseModel, TimesFitParams,
+    self, BIC_MARGIN, ErrorBars, Estimate, FitParams, InitialChoice, ModelChoice, ModelFit, NoiseModel,
+    TimesFitParams,
 };
 use std::path::PathBuf;
 
@@ -55,6 +56,38 @@ impl From<NoiseArg> for NoiseModel {
         match n {
             NoiseArg::Counts => NoiseModel::Counts,
             NoiseArg::Constant => NoiseModel::Constant,
+        }
+    }
+}
+
+/// Where the profile fit's solve starts from the first frame.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum InitialArg {
+    /// Layered where the first frame is one (every bin within 0.1 of a sharp interface holding its
+    /// small fraction), else the measured bins.
+    Auto,
+    /// The first frame's bins, each flat.
+    Measured,
+    /// A sharp interface, large below and small on top, holding the first frame's small fraction.
+    Layered,
+}
+
+impl From<InitialChoice> for InitialArg {
+    fn from(c: InitialChoice) -> Self {
+        match c {
+            InitialChoice::Auto => InitialArg::Auto,
+            InitialChoice::Measured => InitialArg::Measured,
+            InitialChoice::Layered => InitialArg::Layered,
+        }
+    }
+}
+
+impl From<InitialArg> for InitialChoice {
+    fn from(c: InitialArg) -> Self {
+        match c {
+            InitialArg::Auto => InitialChoice::Auto,
+            InitialArg::Measured => InitialChoice::Measured,
+            InitialArg::Layered => InitialChoice::Layered,
         }
     }
 }
@@ -132,6 +165,10 @@ pub struct FitArgs {
     /// Solver cells per data bin.
     #[arg(long, default_value_t = FitParams::default().refine)]
     pub refine: usize,
+    /// Where the solve starts from the first frame (a layered start binned is a sharp interface
+    /// inside one mixed bin).
+    #[arg(long, value_enum, default_value_t = FitParams::default().initial.into())]
+    pub initial: InitialArg,
     /// How the error bars are estimated.
     #[arg(long, value_enum, default_value_t = FitParams::default().error_bars.into())]
     pub error_bars: ErrorBarsArg,
@@ -222,6 +259,7 @@ impl FitArgs {
             normalisation: self.normalisation.into(),
             wall_margin: self.wall_margin,
             refine: self.refine,
+            initial: self.initial.into(),
             noise: self.noise.into(),
             error_bars: self.error_bars.into(),
             bootstrap_replicates: self.bootstrap_replicates,
@@ -308,6 +346,9 @@ pub fn run(args: &FitArgs, g: &Global) -> Result<()> {
                 best.kind.as_str(),
                 fits[1].bic - fits[0].bic
             ));
+        }
+        if let Some(i) = &best.initial {
+            super::to_stdout(&format!("start: {}", i.describe()));
         }
         super::to_stdout(&format!("errors (1σ): {}", best.errors.describe()));
         if let Some(why) = &best.errors.bootstrap_skipped {

@@ -428,6 +428,9 @@ pub fn markdown(r: &ReportInput) -> String {
                     kappa
                 );
             }
+            if let Some(i) = &best.initial {
+                let _ = writeln!(s, "\nThe model is solved from {}.", i.describe());
+            }
             if let Some(e) = &best.error_model {
                 let _ = writeln!(s, "\nErrors are 1σ: {}.", e.describe());
             }

@@ -17,7 +17,7 @@ use crate::stats::compute as compute_stats;
 use crate::synth::series::make_series;
 use crate::table::{Positions, Profiles};
 use crate::theory::fit::{DriftRecord, ModelRecord, fit_profiles};
-use crate::theory::{Flux, FluxError, Initial, SolveParams, solve};
+use crate::theory::{Flux, FluxError, SolveParams, solve};
 use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -276,13 +276,13 @@ fn fitted_heatmap(
     let mut frames = profiles.frames();
     let (first, rows) = frames.next().ok_or("no profiles")?;
     let last = profiles.frames().last().map_or(first, |(f, _)| f);
-    let initial: Option<Vec<f64>> = rows.iter().map(|r| r.phi).collect();
-    let initial = initial.ok_or("the first profile has bins without spheres")?;
+    // The start the fit solved from (a layered one sharp inside its mixed bin, wall layers filled).
+    let (initial, _) = crate::theory::fit::fit_start(profiles, &p.fit)?;
     let flux = model_flux(p, m)?;
     let height_hat = p.box_mm.lz() / fit.amplitude_mm;
     let mut sp = SolveParams::new(flux, m.sr, m.dr, height_hat, 0.0, last - first);
-    sp.cells = initial.len() * 4;
-    sp.initial = Initial::Profile(initial);
+    sp.cells = rows.len() * 4;
+    sp.initial = initial;
     let settings = sp.validate()?;
     let sol = solve(&settings, &ProgressBar::hidden());
     let title = format!(

@@ -91,6 +91,61 @@ pub struct FitParams {
     pub profile_kernel: crate::fields::KernelKind,
     /// Its width (unit of z; gaussian and lucy only).
     pub profile_width: Option<f64>,
+    /// Where the solve starts from the first frame ([`InitialChoice`]).
+    pub initial: InitialChoice,
+}
+
+/// Where a profile fit's solve starts. A layered packing binned is a sharp interface inside one
+/// mixed bin; started from that bin's average spread flat over it, the model's early profiles are
+/// wider than the data's and S_r comes out low (−0.44 % bias and 72 % coverage of its 2σ bars
+/// over 40 seeds of the independent reference solver's cubic case).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InitialChoice {
+    /// Layered where the first frame is one: every bin within [`LAYERED_TOLERANCE`] of a sharp
+    /// interface (large below, small on top) at the height that holds the frame's small fraction;
+    /// otherwise the measured bins.
+    #[default]
+    Auto,
+    /// The first frame's bin averages, each flat over its bin.
+    Measured,
+    /// A sharp interface, large below and small on top, at the height that holds the first frame's
+    /// small fraction, whatever the frame looks like.
+    Layered,
+}
+
+/// Largest departure (in φ) of a first frame's bin from the binned sharp interface for `auto` to
+/// take it as layered. A layered packing binned departs by 0 (its one mixed bin holds the mass the
+/// interface's height is found from); a start mixed over two bins or more departs by the smaller
+/// bin's mixing, and a start that is really mixed by far more.
+pub const LAYERED_TOLERANCE: f64 = 0.1;
+
+/// The start a profile fit solved from, as its record says.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct InitialRecord {
+    /// `layered` or `measured`.
+    pub kind: String,
+    /// The first frame's small fraction Φ over the whole height (wall layers filled).
+    pub phi: f64,
+    /// The layered start's interface height (unit of z), where layered.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interface: Option<f64>,
+    /// The largest departure (in φ) of a first-frame bin from the binned sharp interface.
+    pub departure: f64,
+    /// Why this start: the setting, and for `auto` the departure against [`LAYERED_TOLERANCE`].
+    pub why: String,
+}
+
+impl InitialRecord {
+    /// One sentence for the CLI and the report.
+    pub fn describe(&self) -> String {
+        match self.interface {
+            Some(z) => {
+                format!("a sharp layered interface at z = {z:.2} mm (Φ = {:.4}; {})", self.phi, self.why)
+            }
+            None => format!("the first frame's bins, each flat (Φ = {:.4}; {})", self.phi, self.why),
+        }
+    }
 }
 
 /// How a profile fit's error bars are estimated.
@@ -236,6 +291,7 @@ impl Default for FitParams {
             cross_section: None,
             profile_kernel: crate::fields::KernelKind::default(),
             profile_width: None,
+            initial: InitialChoice::default(),
         }
     }
 }
@@ -386,6 +442,8 @@ pub struct ModelFit {
     pub bic: f64,
     pub iterations: usize,
     pub errors: ErrorModel,
+    /// Where a profile fit's solve started (none for segregation times).
+    pub initial: Option<InitialRecord>,
 }
 
 /// A fitted parameter the data do not determine, and why: one record for the CLI's JSON, the
@@ -465,7 +523,9 @@ struct Data {
     height_hat: f64,
     /// A, in the unit of z.
     amplitude: f64,
-    initial: Vec<f64>,
+    /// The solve's start ([`InitialChoice`]) and its record.
+    initial: Initial,
+    start: InitialRecord,
     /// (cycles after the first frame, bin, φ).
     obs: Vec<(usize, usize, f64)>,
     /// The solid fraction ν_s + ν_l of each observation's bin, where every one is in the table.
@@ -534,6 +594,7 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
         }
     }
     fill_walls(&mut initial, (first_bulk, last_bulk));
+    let (initial, start) = initial_condition(s.p.initial, &initial, bottom, dz);
     let solids = solids.into_iter().collect::<Option<Vec<f64>>>();
     let first_nu = rows0.iter().map(|r| Some([r.nu_small?, r.nu_large?])).collect::<Option<Vec<_>>>();
     Ok(Data {
@@ -541,6 +602,7 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
         height_hat: (top - bottom) / a,
         amplitude: a,
         initial,
+        start,
         obs,
         solids,
         dz,
@@ -548,6 +610,52 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
         first_nu,
         bulk: (first_bulk, last_bulk),
     })
+}
+
+/// The solver's start from a first frame's bins (wall layers filled, bottom first, `dz` high from
+/// `bottom`) under `choice`, and its record.
+fn initial_condition(choice: InitialChoice, bins: &[f64], bottom: f64, dz: f64) -> (Initial, InitialRecord) {
+    let n = bins.len() as f64;
+    let phi = (bins.iter().sum::<f64>() / n).clamp(0.0, 1.0);
+    // Small on top: the interface at (1 − Φ) of the height, each bin holding the share of it above.
+    let cut = (1.0 - phi) * n;
+    let departure = bins
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| (v - (i as f64 + 1.0 - cut).clamp(0.0, 1.0)).abs())
+        .fold(0.0, f64::max);
+    let (layered, why) = match choice {
+        InitialChoice::Layered => (true, "initial = layered".to_string()),
+        InitialChoice::Measured => (false, "initial = measured".to_string()),
+        InitialChoice::Auto if departure <= LAYERED_TOLERANCE && phi > 0.0 && phi < 1.0 => (
+            true,
+            format!(
+                "auto: every bin within {departure:.3} of it, at most {LAYERED_TOLERANCE} taken as layered"
+            ),
+        ),
+        InitialChoice::Auto => (
+            false,
+            format!(
+                "auto: a bin departs by {departure:.3} from a sharp interface, more than {LAYERED_TOLERANCE}"
+            ),
+        ),
+    };
+    let record = InitialRecord {
+        kind: if layered { "layered" } else { "measured" }.into(),
+        phi,
+        interface: layered.then(|| bottom + cut * dz),
+        departure,
+        why,
+    };
+    let initial = if layered { Initial::Layered { phi } } else { Initial::Profile(bins.to_vec()) };
+    (initial, record)
+}
+
+/// The solver's start a profile fit of `table` under `s` solves from ([`InitialChoice`]), and its
+/// record: for drawing the fitted model beside the data.
+pub fn fit_start(table: &Profiles, s: &FitSettings) -> Result<(Initial, InitialRecord), FitError> {
+    let d = prepare(table, s)?;
+    Ok((d.initial, d.start))
 }
 
 /// The initial profile in the wall layers takes the nearest bulk bin's value.
@@ -587,23 +695,23 @@ fn profile_residuals(
     x: &[f64],
     dt: f64,
 ) -> Result<Vec<f64>, FitError> {
-    let m = model_values(d, s, kind, x, &d.initial, dt)?;
+    let m = model_values(d, s, kind, x, d.initial.clone(), dt)?;
     Ok(m.iter().zip(&d.obs).map(|(m, o)| m - o.2).collect())
 }
 
-/// The model's φ at every observation, solved from `initial` (per bin).
+/// The model's φ at every observation, solved from `initial`.
 fn model_values(
     d: &Data,
     s: &FitSettings,
     kind: FluxKind,
     x: &[f64],
-    initial: &[f64],
+    initial: Initial,
     dt: f64,
 ) -> Result<Vec<f64>, FitError> {
     let (flux, sr, dr) = unpack(kind, s.p.normalisation, x);
     let mut p = SolveParams::new(flux, sr, dr, d.height_hat, 0.0, d.last as u32);
     p.cells = d.bins * s.p.refine;
-    p.initial = Initial::Profile(initial.to_vec());
+    p.initial = initial;
     p.order = Order::Second(Limiter::VanLeer);
     p.max_dt = Some(dt);
     let settings = p.validate()?;
@@ -915,6 +1023,7 @@ fn fit_one(
         bic,
         iterations: lm.iterations,
         errors,
+        initial: Some(d.start.clone()),
     })
 }
 
@@ -968,7 +1077,10 @@ fn bootstrap_spread(
     let reps = model.replicate(s.p.bootstrap_replicates, s.p.bootstrap_seed).map_err(|e| e.to_string())?;
     let mut initial = fill_nearest(&reps.start);
     fill_walls(&mut initial, d.bulk);
-    let m = model_values(d, s, kind, &lm.x, &initial, profile_dt(d, s, &lm.x)).map_err(|e| e.to_string())?;
+    // The replicates start as the measurement does: layered (at their own mass) where it is.
+    let choice = if d.start.interface.is_some() { InitialChoice::Layered } else { InitialChoice::Measured };
+    let (initial, _) = initial_condition(choice, &initial, 0.0, d.dz);
+    let m = model_values(d, s, kind, &lm.x, initial, profile_dt(d, s, &lm.x)).map_err(|e| e.to_string())?;
     let k = lm.x.len();
     let at: Vec<usize> = d.obs.iter().map(|o| times.binary_search(&o.0).unwrap_or(0)).collect();
     let shifts: Vec<Vec<f64>> = reps
@@ -1071,6 +1183,9 @@ pub struct ModelRecord {
     /// The noise model and covariance estimator behind the σ (absent in records of older fits).
     #[serde(default)]
     pub error_model: Option<ErrorModel>,
+    /// Where a profile fit's solve started (absent for segregation times and older records).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial: Option<InitialRecord>,
 }
 
 impl From<&ModelFit> for ModelRecord {
@@ -1090,6 +1205,7 @@ impl From<&ModelFit> for ModelRecord {
             iterations: f.iterations,
             undetermined: f.undetermined(),
             error_model: Some(f.errors.clone()),
+            initial: f.initial.clone(),
         }
     }
 }
@@ -1452,6 +1568,7 @@ pub fn fit_segregation_times(
             bootstrap: None,
             bootstrap_skipped: None,
         },
+        initial: None,
     })
 }
 
@@ -1492,6 +1609,29 @@ mod tests {
         assert!((effective_volume(r, 1000.0) / v - 1.0).abs() < 0.01);
         let thin = 0.01;
         assert!((effective_volume(r, thin) / (0.8 * std::f64::consts::PI * r * r * thin) - 1.0).abs() < 0.01);
+    }
+
+    #[test]
+    fn a_binned_layered_frame_starts_sharp_and_a_smeared_one_as_measured() {
+        // 10 bins of 2 mm from z = 0, Φ = 0.35: the interface at 13 mm cuts bin 6 in half.
+        let layered = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 1.0, 1.0, 1.0];
+        let (init, rec) = initial_condition(InitialChoice::Auto, &layered, 0.0, 2.0);
+        assert_eq!(init, Initial::Layered { phi: 0.35 });
+        assert_eq!(rec.kind, "layered");
+        assert!((rec.interface.unwrap() - 13.0).abs() < 1e-12 && rec.departure < 1e-12, "{rec:?}");
+        // The same mass mixed over two bins departs by 0.25 from the sharp interface.
+        let smeared = [0.0, 0.0, 0.0, 0.0, 0.0, 0.25, 0.25, 1.0, 1.0, 1.0];
+        let (init, rec) = initial_condition(InitialChoice::Auto, &smeared, 0.0, 2.0);
+        assert_eq!(init, Initial::Profile(smeared.to_vec()));
+        assert!(rec.interface.is_none() && (rec.departure - 0.25).abs() < 1e-12, "{rec:?}");
+        // Each setting overrides what the frame looks like; a uniform frame is not layered.
+        assert_eq!(
+            initial_condition(InitialChoice::Layered, &smeared, 0.0, 2.0).0,
+            Initial::Layered { phi: 0.35 }
+        );
+        let measured = initial_condition(InitialChoice::Measured, &layered, 0.0, 2.0).0;
+        assert_eq!(measured, Initial::Profile(layered.to_vec()));
+        assert_eq!(initial_condition(InitialChoice::Auto, &[0.0; 4], 0.0, 1.0).1.kind, "measured");
     }
 
     #[test]
