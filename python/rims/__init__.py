@@ -300,7 +300,7 @@ def solve(flux: str, sr: float, dr: float, phi: float, height: float, cycles: in
 def fit(profiles: pd.DataFrame, flux: str = "auto", diameters: Optional[Sequence[float]] = None, progress: bool = False, mean_dz: Optional[pd.DataFrame] = None, **settings: Any) -> Dict[str, Any]:
     """Fit S_r, D_r (and κ) to a profiles table: the dict of ``rims fit --json`` (``model, sr,
     sr_sigma, dr, dr_sigma, kappa, kappa_sigma, rss, n, aic, bic, undetermined, error_model,
-    candidates``). ``flux``: "quadratic", "cubic" or "auto"; ``diameters`` gives the default wall
+    initial, candidates``). ``flux``: "quadratic", "cubic" or "auto"; ``diameters`` gives the default wall
     margin 1.5 d_l and the sphere volumes of the counting noise;
     ``mean_dz``: the ``mean_dz_phi`` table of :func:`stats` (as ``--mean-dz``), for a second estimate
     of S_r from the displacement statistics under ``drift``; ``settings``: ``theta_max``,

@@ -162,7 +162,7 @@ pub(super) fn cycle_key(p: &Pipeline, cycle: &CyclePath) -> Result<String, Pipel
 }
 
 /// The locator's revision, in each cycle's key: a cycle located before it changed is located again.
-const LOCATOR: &str = "the first pass on the scan binned 2×2×2 where the small radius spans 8 voxels, bright scans placed again on the full scan (2026-12-25, fifteenth session)";
+const LOCATOR: &str = "the first pass on the scan binned 2×2×2 where the small radius spans 8 voxels, bright scans placed again on the full scan (2026-12-25, fifteenth session); the settle's iteration after the polish wakes no neighbours (sixteenth session)";
 
 /// The locate settings in a cycle's key. The settings of locating in parts are left out, so every
 /// cache made before they existed still holds: a cycle located in parts gets how it was split

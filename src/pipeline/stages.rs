@@ -251,7 +251,7 @@ pub fn figures(
             Ok(heat) => keep(
                 &mut figs,
                 "phi_fitted.png",
-                "fitted model φ(z, t) from the measured first profile",
+                "fitted model φ(z, t) from the fit's start (the first profile, or its layered interface made sharp)",
                 heat.write(&dir.join("phi_fitted.png")),
             )?,
             Err(why) => figs.skipped.push(format!("phi_fitted.png: {why}")),
@@ -265,8 +265,9 @@ fn model_flux(p: &Pipeline, m: &ModelRecord) -> Result<Flux, FluxError> {
     Flux::new(m.model, m.kappa.unwrap_or(0.0), p.fit.params().normalisation)
 }
 
-/// The chosen model solved from the measured first profile over the measured cycles, on the same
-/// height axis (z/h, h the box height) as the measured map.
+/// The chosen model solved from the fit's start (the measured first profile, or the sharp layered
+/// interface it was taken for: [`crate::theory::fit::fit_start`]) over the measured cycles, on the
+/// same height axis (z/h, h the box height) as the measured map.
 fn fitted_heatmap(
     p: &Pipeline,
     profiles: &Profiles,

@@ -141,7 +141,10 @@ impl InitialRecord {
     pub fn describe(&self) -> String {
         match self.interface {
             Some(z) => {
-                format!("a sharp layered interface at z = {z:.2} mm (Φ = {:.4}; {})", self.phi, self.why)
+                format!(
+                    "a sharp layered interface at z = {z:.2} (the table's unit of z, mm for rims's profiles; Φ = {:.4}; {})",
+                    self.phi, self.why
+                )
             }
             None => format!("the first frame's bins, each flat (Φ = {:.4}; {})", self.phi, self.why),
         }
@@ -627,7 +630,10 @@ fn initial_condition(choice: InitialChoice, bins: &[f64], bottom: f64, dz: f64) 
     let (layered, why) = match choice {
         InitialChoice::Layered => (true, "initial = layered".to_string()),
         InitialChoice::Measured => (false, "initial = measured".to_string()),
-        InitialChoice::Auto if departure <= LAYERED_TOLERANCE && phi > 0.0 && phi < 1.0 => (
+        InitialChoice::Auto if phi <= 0.0 || phi >= 1.0 => {
+            (false, format!("auto: Φ = {phi}, one species only, nothing to layer"))
+        }
+        InitialChoice::Auto if departure <= LAYERED_TOLERANCE => (
             true,
             format!(
                 "auto: every bin within {departure:.3} of it, at most {LAYERED_TOLERANCE} taken as layered"
@@ -1077,10 +1083,12 @@ fn bootstrap_spread(
     let reps = model.replicate(s.p.bootstrap_replicates, s.p.bootstrap_seed).map_err(|e| e.to_string())?;
     let mut initial = fill_nearest(&reps.start);
     fill_walls(&mut initial, d.bulk);
-    // The replicates start as the measurement does: layered (at their own mass) where it is.
-    let choice = if d.start.interface.is_some() { InitialChoice::Layered } else { InitialChoice::Measured };
-    let (initial, _) = initial_condition(choice, &initial, 0.0, d.dz);
-    let m = model_values(d, s, kind, &lm.x, initial, profile_dt(d, s, &lm.x)).map_err(|e| e.to_string())?;
+    // The replicates' spheres start spread evenly through each bin of the first frame (a layered
+    // frame's mixed bin too), so the model they are compared with starts from those bins, flat,
+    // whatever start the measured fit took: a sharp start here would shift every replicate alike
+    // and skew the replicates' mean shift the record reports as the estimator's bias.
+    let m = model_values(d, s, kind, &lm.x, Initial::Profile(initial), profile_dt(d, s, &lm.x))
+        .map_err(|e| e.to_string())?;
     let k = lm.x.len();
     let at: Vec<usize> = d.obs.iter().map(|o| times.binary_search(&o.0).unwrap_or(0)).collect();
     let shifts: Vec<Vec<f64>> = reps
@@ -1631,6 +1639,8 @@ mod tests {
         );
         let measured = initial_condition(InitialChoice::Measured, &layered, 0.0, 2.0).0;
         assert_eq!(measured, Initial::Profile(layered.to_vec()));
+        let uniform = initial_condition(InitialChoice::Auto, &[0.5; 4], 0.0, 1.0).1;
+        assert!(uniform.kind == "measured" && (uniform.departure - 0.5).abs() < 1e-12, "{uniform:?}");
         assert_eq!(initial_condition(InitialChoice::Auto, &[0.0; 4], 0.0, 1.0).1.kind, "measured");
     }
 
