@@ -1253,11 +1253,11 @@ pub fn refine(
                     return ((previous[n], false), (Vec::new(), Vec::new()));
                 }
                 let idx = neighbours(snapshot, largest_radius, pad, &tree, n);
+                // Fitted jointly with its neighbours in the polish: their moves do not wake it.
+                let joint = after_polish && polished[n];
                 let wake = with_model
                     || active[n]
-                    || (!place_new
-                        && !(after_polish && polished[n])
-                        && idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance));
+                    || (!(place_new || joint) && idx.iter().any(|&m| moved[m] > 4.0 * settings.tolerance));
                 let s = &snapshot[n];
                 if wake {
                     let nb: Vec<Neighbour> = idx
