@@ -1233,10 +1233,10 @@ pub fn refine(
         // not their neighbours as well where the polish fitted those too: its steps were solved
         // jointly with the neighbours' (the cross terms of their shared voxels), so such a
         // neighbour's own error after it is a Gauss–Newton step's share of its move, near the
-        // tolerance. (A sphere the polish held, beside one that moved, still wakes.) (On the independent renderer's
-        // nine paper-scale cases every centre RMSE the same to 10⁻⁴ voxel; 12.5 % fewer
-        // instructions on the 0.6 mm sheet scan, the second settle iteration's 514 spheres woken
-        // the most of it.)
+        // tolerance. A sphere the polish held, beside one that moved, still wakes. (On the
+        // independent renderer's nine paper-scale cases every centre RMSE the same to 10⁻⁴ voxel;
+        // 12.5 % fewer instructions on the 0.6 mm sheet scan, most of it the 514 spheres the
+        // second settle iteration woke before.)
         let after_polish = phase == Phase::Settle && phase_iterations == 1 && settings.fit_model;
         let points: Vec<[f64; 3]> = spheres.iter().map(|s| s.c).collect();
         let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&points).expect("finite positions");
