@@ -1552,8 +1552,7 @@ fn coupled_steps(
             if systems[a].is_none() || cross.is_empty() {
                 return Vec::new();
             }
-            let pairs: Vec<(usize, usize, Option<usize>)> = idx
-                .iter()
+            idx.iter()
                 .enumerate()
                 .filter(|&(_, &b)| systems[b].is_some())
                 // Two candidates for one sphere (a duplicate or a ghost inside it, not yet pruned)
@@ -1569,8 +1568,7 @@ fn coupled_steps(
                     let blk = block(a, at, back);
                     (blk.iter().flatten().any(|&v| v != 0.0)).then_some((b, at, back))
                 })
-                .collect();
-            pairs
+                .collect()
         })
         .collect();
     let inv: Vec<Option<Block>> = systems

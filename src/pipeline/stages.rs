@@ -278,7 +278,7 @@ fn fitted_heatmap(
     let (first, rows) = frames.next().ok_or("no profiles")?;
     let last = profiles.frames().last().map_or(first, |(f, _)| f);
     // The start the fit solved from (a layered one sharp inside its mixed bin, wall layers filled).
-    let (initial, _) = crate::theory::fit::fit_start(profiles, &p.fit)?;
+    let initial = crate::theory::fit::fit_start(profiles, &p.fit)?;
     let flux = model_flux(p, m)?;
     let height_hat = p.box_mm.lz() / fit.amplitude_mm;
     let mut sp = SolveParams::new(flux, m.sr, m.dr, height_hat, 0.0, last - first);

@@ -620,13 +620,9 @@ fn prepare(table: &Profiles, s: &FitSettings) -> Result<Data, FitError> {
 fn initial_condition(choice: InitialChoice, bins: &[f64], bottom: f64, dz: f64) -> (Initial, InitialRecord) {
     let n = bins.len() as f64;
     let phi = (bins.iter().sum::<f64>() / n).clamp(0.0, 1.0);
-    // Small on top: the interface at (1 − Φ) of the height, each bin holding the share of it above.
-    let cut = (1.0 - phi) * n;
-    let departure = bins
-        .iter()
-        .enumerate()
-        .map(|(i, &v)| (v - (i as f64 + 1.0 - cut).clamp(0.0, 1.0)).abs())
-        .fold(0.0, f64::max);
+    // The sharp interface binned as the solver lays it (small on top, at (1 − Φ) of the height).
+    let sharp = crate::theory::solve::layered(phi, bins.len());
+    let departure = bins.iter().zip(&sharp).map(|(v, s)| (v - s).abs()).fold(0.0, f64::max);
     let (layered, why) = match choice {
         InitialChoice::Layered => (true, "initial = layered".to_string()),
         InitialChoice::Measured => (false, "initial = measured".to_string()),
@@ -649,7 +645,7 @@ fn initial_condition(choice: InitialChoice, bins: &[f64], bottom: f64, dz: f64) 
     let record = InitialRecord {
         kind: if layered { "layered" } else { "measured" }.into(),
         phi,
-        interface: layered.then(|| bottom + cut * dz),
+        interface: layered.then_some(bottom + (1.0 - phi) * n * dz),
         departure,
         why,
     };
@@ -657,11 +653,10 @@ fn initial_condition(choice: InitialChoice, bins: &[f64], bottom: f64, dz: f64) 
     (initial, record)
 }
 
-/// The solver's start a profile fit of `table` under `s` solves from ([`InitialChoice`]), and its
-/// record: for drawing the fitted model beside the data.
-pub fn fit_start(table: &Profiles, s: &FitSettings) -> Result<(Initial, InitialRecord), FitError> {
-    let d = prepare(table, s)?;
-    Ok((d.initial, d.start))
+/// The solver's start a profile fit of `table` under `s` solves from ([`InitialChoice`]): for
+/// drawing the fitted model beside the data.
+pub fn fit_start(table: &Profiles, s: &FitSettings) -> Result<Initial, FitError> {
+    Ok(prepare(table, s)?.initial)
 }
 
 /// The initial profile in the wall layers takes the nearest bulk bin's value.

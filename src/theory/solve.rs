@@ -293,7 +293,9 @@ impl Solution {
 }
 
 /// Cell averages of the layered start: 0 below ẑ = Ĥ(1 − Φ), 1 above, in units of Ĥ = 1.
-fn layered(phi: f64, n: usize) -> Vec<f64> {
+/// The layered start's cell averages over `n` equal cells: large below, small on top, the
+/// interface at (1 − Φ) of the height, the cell it cuts holding its exact share.
+pub(crate) fn layered(phi: f64, n: usize) -> Vec<f64> {
     let zi = (1.0 - phi) * n as f64; // interface in cell units
     (0..n).map(|i| (i as f64 + 1.0 - zi).clamp(0.0, 1.0)).collect()
 }
