@@ -68,22 +68,24 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     let shape = stack_shape(&path, &read).unwrap();
     assert_eq!(shape.slices, 90);
     let hidden = ProgressBar::hidden();
-    // 4 parts of 23 slices (9.2 mm) and 9 of 10 (4 mm), each read with 40 slices (16 mm) more on
-    // both sides: the whole scan and the parts located with one held model.
-    // The 4 agree to the last digits; with 9 the cut faces lie nearer: their effect fades ~7× per
-    // 2 mm through the chains of touching neighbours, and a decision on a threshold (a χ² minimum at
-    // the cut-off, a neighbour's step at the wake limit) that rounding turns the other way ends a
-    // sphere elsewhere within the refinement's convergence tolerance (3·10⁻³ voxel).
+    // 4 parts of 23 slices (9.2 mm) and 9 of 10 (4 mm), each read with 50 slices (20 mm, the
+    // default of 5 large diameters) more on both sides: the whole scan and the parts located with
+    // one held model. What the cut faces do fades with the distance from them, ~7× per 2 mm,
+    // through the chains of touching neighbours whose coupled steps are solved jointly; at 4 large
+    // diameters a refinement decision taken on a threshold (a step at the convergence tolerance or
+    // the wake limit) now and then went the other way on that difference, ending a sphere elsewhere
+    // within the tolerance (up to 4.7·10⁻⁵ mm over seeds 4–7 of this scene; 5.4·10⁻⁴ mm with the
+    // stripes left in, seed 4), and at 5 the largest difference over those seeds, both splits,
+    // stripes in and out, was 9.4·10⁻⁷ mm (2026-12-25). (χ² maps on tiles fixed to the scan, the
+    // parts' maps then the whole scan's bit for bit, changed no difference by more than 1 %: the
+    // differences are the refinement's, not the maps'.)
     // Both splits measure the model on all 90 slices (a part with its overlaps spans them), so the
     // model and the whole scan located with it serve both.
     // The scene has stripes along the beam (2 % per line), divided out against the model
-    // (`locate::streaks`): a part's lines near its cut faces miss the spheres beyond them, and what
-    // that does fades over the overlap (4 parts: 6.3·10⁻⁶ mm at 4 large diameters, 2026-12-25; the
-    // 9 parts' tolerance holds it); without the stripes divided out the 4 parts agree to 1·10⁻⁶ mm.
+    // (`locate::streaks`) in the 9 parts and left in the 4: a part's lines near its cut faces miss
+    // the spheres beyond them, and that too fades over the overlap.
     let mut held = HashMap::new();
-    for (slices, parts, within, destreak) in
-        [(23, 4, 1e-6, Toggle::Off), (10, 9, 3e-3 * voxel.dx(), Toggle::Auto)]
-    {
+    for (slices, parts, destreak) in [(23, 4, Toggle::Off), (10, 9, Toggle::Auto)] {
         let settings = LocateSettings {
             diameters: [2.0, 4.0],
             part_slices: Some(slices),
@@ -112,7 +114,7 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
             split.len()
         );
         assert!(paired, "{} whole against {} in parts", one.particles.len(), split.len());
-        assert!(diff < within, "{parts} parts: largest difference {diff} mm");
+        assert!(diff < 1e-6, "{parts} parts: largest difference {diff} mm");
         // And both are right: every sphere found, none twice.
         let found = Positions::new(split);
         let s = score_detections(&truth, &found, None, Some(voxel)).unwrap();

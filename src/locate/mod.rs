@@ -150,7 +150,9 @@ pub struct LocateSettings {
     /// ends are fitted among their neighbours as in the whole scan. What a part's cut faces do to
     /// the spheres inside fades with the distance, through the chains of touching neighbours
     /// (tests/parts.rs, reference scan: largest change 4·10⁻⁴ mm at 2, 2·10⁻⁴ at 3, 1·10⁻⁵ at 3.5,
-    /// 9·10⁻⁷ at 4 large diameters).
+    /// 9·10⁻⁷ at 4 large diameters; over four scenes and both splits with and without the stripes
+    /// divided out, up to 4.7·10⁻⁵ mm at 4, where a refinement decision near its threshold went the
+    /// other way, and at most 9.4·10⁻⁷ mm at 5).
     pub part_overlap: f64,
     #[serde(skip)]
     pub preprocess: PreprocessSettings,
@@ -171,7 +173,7 @@ impl Default for LocateSettings {
             radius_prior: 0.05,
             residual_rounds: 1,
             part_slices: None,
-            part_overlap: 4.0,
+            part_overlap: 5.0,
             preprocess: PreprocessSettings::default(),
         }
     }
