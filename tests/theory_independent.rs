@@ -276,3 +276,132 @@ fn error_bars_cover_on_the_reference_solvers_data() {
         assert!(pct(chosen) >= 90.0, "{name}: the imposed model chosen in {:.0} %", pct(chosen));
     }
 }
+
+// ------------------------------------------------------------ segregation times
+
+/// The demo campaign's kinematics (pipelines/demo_campaign.toml): cubic κ = 0.6, S_r = 0.06,
+/// S_r/D_r = 276, θ_max = 30° (Ĥ = 1/tan 30°), at its five Φ; each time's 1σ the share of t_s the
+/// campaign's own errors were (first passage for the near-intruders, bootstrap for the mixtures).
+const TIMES_KAPPA: f64 = 0.6;
+const TIMES_SR: f64 = 0.06;
+const TIMES_RATIO: f64 = 276.0;
+const TIMES_PHI: [f64; 5] = [0.05, 0.25, 0.5, 0.75, 0.95];
+const TIMES_REL_SIGMA: [f64; 5] = [0.09, 0.007, 0.01, 0.018, 0.08];
+
+/// t_s (cycles) by the reference solver: the last time either species' centre of mass is farther
+/// than `tol` × its total travel from its final value, linearly interpolated between cycles.
+fn reference_time(phi: f64, tol: f64) -> f64 {
+    let height = 1.0 / 30f64.to_radians().tan();
+    let cells = 200;
+    let p = RefProblem {
+        flux: RefFlux::cubic(TIMES_KAPPA),
+        sr: TIMES_SR,
+        dr: TIMES_SR / TIMES_RATIO,
+        height,
+        cells,
+        start: refsolve::layered(cells, phi),
+    };
+    let snaps = p.solve(400);
+    let dz = height / cells as f64;
+    let com: Vec<(f64, f64)> = snaps
+        .iter()
+        .map(|s| {
+            let (mut ms, mut ml, mut zs, mut zl) = (0.0, 0.0, 0.0, 0.0);
+            for (i, &v) in s.iter().enumerate() {
+                let z = (i as f64 + 0.5) * dz;
+                (ms, ml, zs, zl) = (ms + v, ml + 1.0 - v, zs + z * v, zl + z * (1.0 - v));
+            }
+            (zs / ms, zl / ml)
+        })
+        .collect();
+    let last = snaps.len() - 1;
+    let change: f64 = snaps[last].iter().zip(&snaps[last - 1]).map(|(a, b)| (a - b).abs()).sum::<f64>() * dz;
+    assert!(change < 1e-7, "Φ = {phi}: not steady after 400 cycles ({change})");
+    let (end, start) = (com[last], com[0]);
+    let band = (tol * (start.0 - end.0).abs(), tol * (start.1 - end.1).abs());
+    let dist = |c: (f64, f64)| ((c.0 - end.0).abs() - band.0).max((c.1 - end.1).abs() - band.1);
+    let i = com.iter().rposition(|&c| dist(c) > 0.0).expect("starts outside its band");
+    // Each species crosses into its band between cycles i and i + 1: the later crossing.
+    let cross = |a: f64, b: f64, e: f64, w: f64| {
+        let (da, db) = ((a - e).abs() - w, (b - e).abs() - w);
+        if da > 0.0 && db <= 0.0 { da / (da - db) } else { 0.0 }
+    };
+    let (a, b) = (com[i], com[i + 1]);
+    i as f64 + cross(a.0, b.0, end.0, band.0).max(cross(a.1, b.1, end.1, band.1))
+}
+
+fn times_settings(kind: FluxKind) -> fit::TimesFitSettings {
+    let mut p = fit::TimesFitParams::new(kind, TIMES_RATIO, 1.0 / 30f64.to_radians().tan());
+    p.tol = 0.05;
+    p.validate().unwrap()
+}
+
+#[test]
+fn segregation_times_agree_with_the_reference_solver_and_carry_their_errors() {
+    let truth: Vec<f64> = TIMES_PHI.iter().map(|&p| reference_time(p, 0.05)).collect();
+    let flux = Flux::cubic(TIMES_KAPPA, Normalisation::Amplitude).unwrap();
+    let ours = fit::segregation_times(&TIMES_PHI, &flux, TIMES_SR, &times_settings(FluxKind::Cubic)).unwrap();
+    for ((p, a), b) in TIMES_PHI.iter().zip(&truth).zip(&ours) {
+        assert!((b / a - 1.0).abs() < 0.01, "Φ = {p}: rims {b:.3} against the reference's {a:.3} cycles");
+    }
+    // Fitted to the reference's times with the errors a campaign has: the imposed values back, and
+    // bars from those errors, not from the (here vanishing) scatter about the fit.
+    let data: Vec<(f64, f64)> = TIMES_PHI.iter().copied().zip(truth.iter().copied()).collect();
+    let sigma: Vec<f64> = truth.iter().zip(TIMES_REL_SIGMA).map(|(t, r)| t * r).collect();
+    let f = fit::fit_segregation_times(&data, Some(&sigma), &times_settings(FluxKind::Cubic), &ProgressBar::hidden())
+        .unwrap();
+    let k = f.kappa.unwrap();
+    eprintln!("noise-free: S_r {} ± {}, κ {} ± {}, χ² {:.2e}", f.sr.value, f.sr.sigma, k.value, k.sigma, f.rss);
+    assert_eq!(f.errors.covariance, fit::Covariance::GivenErrors);
+    assert!((f.sr.value / TIMES_SR - 1.0).abs() < 0.01 && (k.value - TIMES_KAPPA).abs() < 0.02, "{f:?}");
+    assert!(f.rss < 0.5, "{f:?}");
+    // The noise-free χ² would have shrunk σ̂²(JᵀJ)⁻¹ to nearly nothing.
+    assert!(k.sigma > 0.005 && f.sr.sigma > 1e-4 * TIMES_SR, "{f:?}");
+}
+
+#[test]
+#[ignore = "40 noisy fits, ~3 min: cargo test --release --test theory_independent time_fits_cover -- --ignored --nocapture"]
+fn segregation_time_fits_cover_the_imposed_kinematics() {
+    // Coverage of the times fit's 2σ intervals over seeds of Gaussian noise, each time's σ as in
+    // the demo campaign, on the reference solver's times. `REF_SEEDS` sets the number of seeds.
+    let seeds: u64 = std::env::var("REF_SEEDS").ok().and_then(|v| v.parse().ok()).unwrap_or(40);
+    let truth: Vec<f64> = TIMES_PHI.iter().map(|&p| reference_time(p, 0.05)).collect();
+    let sigma: Vec<f64> = truth.iter().zip(TIMES_REL_SIGMA).map(|(t, r)| t * r).collect();
+    let s = times_settings(FluxKind::Cubic);
+    let (mut cov_sr, mut cov_k, mut pulls_k, mut chi2) = (0, 0, vec![], vec![]);
+    // What σ̂²(JᵀJ)⁻¹ alone, the bars before 2026-12-25, would have covered with the same fits.
+    let (mut old_sr, mut old_k) = (0, 0);
+    for seed in 0..seeds {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7000 + seed);
+        let data: Vec<(f64, f64)> = TIMES_PHI
+            .iter()
+            .zip(truth.iter().zip(&sigma))
+            .map(|(&p, (&t, &e))| {
+                // Box–Muller: a standard normal from two uniforms.
+                let (u, v): (f64, f64) = (rng.random(), rng.random());
+                (p, t + e * (-2.0 * (1.0 - u).ln()).sqrt() * (std::f64::consts::TAU * v).cos())
+            })
+            .collect();
+        let f = fit::fit_segregation_times(&data, Some(&sigma), &s, &ProgressBar::hidden()).unwrap();
+        let k = f.kappa.unwrap();
+        cov_sr += ((f.sr.value - TIMES_SR).abs() <= 2.0 * f.sr.sigma) as usize;
+        cov_k += ((k.value - TIMES_KAPPA).abs() <= 2.0 * k.sigma) as usize;
+        pulls_k.push((k.value - TIMES_KAPPA) / k.sigma);
+        chi2.push(f.rss);
+        let shrink = ((f.rss / 3.0) / (f.rss / 3.0).max(1.0)).sqrt();
+        old_sr += ((f.sr.value - TIMES_SR).abs() <= 2.0 * shrink * f.sr.sigma) as usize;
+        old_k += ((k.value - TIMES_KAPPA).abs() <= 2.0 * shrink * k.sigma) as usize;
+    }
+    let pct = |c: usize| 100.0 * c as f64 / seeds as f64;
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    eprintln!(
+        "{seeds} seeds: 2σ coverage S_r {:.0} %, κ {:.0} % (with σ̂²(JᵀJ)⁻¹ alone {:.0} %, {:.0} %); RMS pull κ {:.2}; mean χ² {:.2} (3 dof)",
+        pct(cov_sr),
+        pct(cov_k),
+        pct(old_sr),
+        pct(old_k),
+        rms(&pulls_k),
+        chi2.iter().sum::<f64>() / seeds as f64
+    );
+    assert!(pct(cov_sr) >= 90.0 && pct(cov_k) >= 90.0);
+}

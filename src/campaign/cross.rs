@@ -532,7 +532,8 @@ pub fn velocity_rows(d: &ExperimentData, e: &Experiment) -> Vec<VelocityRow> {
 
 // ------------------------------------------------------------ fits across experiments
 
-/// t_s = a + b Φ, weighted by 1/σ².
+/// t_s = a + b Φ, weighted by 1/σ²; the σ of a and b from the times' errors, widened by
+/// √(χ²/dof) where the scatter about the line exceeds them (as the theory's fit to the times).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LinearFit {
     pub intercept: f64,
@@ -565,11 +566,12 @@ pub fn linear_fit(rows: &[TimeRow]) -> Option<LinearFit> {
     let (a, b) = ((sxx * sy - sx * sxy) / det, (s * sxy - sx * sy) / det);
     let chi2: f64 = pts.iter().map(|&(x, y, e)| ((y - a - b * x) / e).powi(2)).sum();
     let chi2_red = chi2 / (pts.len() - 2) as f64;
+    let widen = chi2_red.max(1.0);
     Some(LinearFit {
         intercept: a,
-        intercept_sigma: (sxx / det).sqrt(),
+        intercept_sigma: (widen * sxx / det).sqrt(),
         slope: b,
-        slope_sigma: (s / det).sqrt(),
+        slope_sigma: (widen * s / det).sqrt(),
         chi2_red,
         points: pts.len(),
     })
@@ -736,5 +738,14 @@ mod tests {
         // Slope error of an unweighted line: σ/√Σ(x − x̄)² = 1/√0.4.
         assert!((f.slope_sigma - 1.0 / 0.4f64.sqrt()).abs() < 1e-9, "{f:?}");
         assert!(linear_fit(&rows[..2]).is_none());
+        // Points scattered by ±3σ about the line: the errors are widened by √(χ²/dof).
+        let scattered: Vec<TimeRow> = [0.1, 0.3, 0.5, 0.7, 0.9]
+            .iter()
+            .zip([3.0, -3.0, 3.0, -3.0, 3.0])
+            .map(|(&p, e)| row(p, 20.0 + 30.0 * p + e, 1.0))
+            .collect();
+        let g = linear_fit(&scattered).unwrap();
+        assert!(g.chi2_red > 1.0, "{g:?}");
+        assert!((g.slope_sigma / f.slope_sigma - g.chi2_red.sqrt()).abs() < 1e-9, "{g:?}");
     }
 }

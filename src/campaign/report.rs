@@ -80,7 +80,7 @@ pub fn markdown(c: &Campaign, data: &[ExperimentData], r: &CrossReport) -> Strin
         Some(l) => {
             let _ = writeln!(
                 s,
-                "\nLinear fit (weighted, {} points): t_s = ({:.2} ± {:.2}) + ({:.2} ± {:.2}) Φ cycles, χ²/dof {:.2}.",
+                "\nLinear fit (weighted, {} points; σ widened by √(χ²/dof) where above 1): t_s = ({:.2} ± {:.2}) + ({:.2} ± {:.2}) Φ cycles, χ²/dof {:.2}.",
                 l.points, l.intercept, l.intercept_sigma, l.slope, l.slope_sigma, l.chi2_red
             );
         }

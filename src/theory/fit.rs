@@ -220,6 +220,7 @@ impl ErrorModel {
     /// One sentence for the CLI and the report.
     pub fn describe(&self) -> String {
         let noise = match self.noise {
+            _ if self.covariance == Covariance::GivenErrors => "least squares weighted by each point's own 1σ",
             NoiseModel::Counts => {
                 "weighted least squares, Var φ ∝ φ(1 − φ)/N from the sphere counts (RSS of the weighted residuals)"
             }
@@ -227,6 +228,9 @@ impl ErrorModel {
         };
         let cov = match self.covariance {
             Covariance::Independent => "σ for independent residuals",
+            Covariance::GivenErrors => {
+                "σ from the points' errors, widened by √(χ²/dof) where the scatter exceeds them"
+            }
             Covariance::Sandwich => {
                 "σ from a sandwich estimator allowing for residuals correlated along z and t"
             }
@@ -263,8 +267,13 @@ impl ErrorModel {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Covariance {
-    /// σ̂²(JᵀJ)⁻¹: independent residuals (segregation times; a singular sandwich).
+    /// σ̂²(JᵀJ)⁻¹: independent residuals (segregation times without errors; a singular sandwich).
     Independent,
+    /// (JᵀJ)⁻¹ of residuals weighted by each point's own 1σ (segregation times with errors), scaled
+    /// by χ²/dof only where that exceeds 1: the points' errors are taken as known, and a scatter
+    /// beyond them widens the bars. (σ̂² from a handful of points, five in a campaign, is itself
+    /// noisy: below 1 it shrank the bars with the luck of the draw, the demo campaign's κ by 0.45×.)
+    GivenErrors,
     /// Sandwich allowing for residuals correlated along z and t ([`correlated_cov`]).
     Sandwich,
     /// The larger of the sandwich's σ and a parametric bootstrap's ([`ErrorBars::Bootstrap`]).
@@ -1547,7 +1556,15 @@ pub fn fit_segregation_times(
         x0.push(0.5);
     }
     let bounds = [(-20.0, 3.0), (0.0, KAPPA_MAX)];
-    let lm = levenberg_marquardt(x0, &bounds[..k], p.max_iter, dt_of, resid, bar)?;
+    let mut lm = levenberg_marquardt(x0, &bounds[..k], p.max_iter, dt_of, resid, bar)?;
+    let covariance = match (errors, &lm.jtj_inv) {
+        (Some(_), Some(inv)) => {
+            let scale = (lm.rss / (lm.n - k) as f64).max(1.0);
+            lm.cov = inv.iter().map(|row| row.iter().map(|v| v * scale).collect()).collect();
+            Covariance::GivenErrors
+        }
+        _ => Covariance::Independent,
+    };
     let flux = flux_of(&lm.x);
     let sr = lm.x[0].exp();
     let (aic, bic) = criteria(lm.rss, lm.n, k);
@@ -1567,7 +1584,7 @@ pub fn fit_segregation_times(
         iterations: lm.iterations,
         errors: ErrorModel {
             noise: NoiseModel::Constant,
-            covariance: Covariance::Independent,
+            covariance,
             bootstrap: None,
             bootstrap_skipped: None,
         },
