@@ -52,7 +52,8 @@ fn rmsd_chart(data: &[ExperimentData]) -> Option<LineChart> {
     let mut c = LineChart::new("rms displacement σ(τ) by mixture", "lag τ (cycles)", "σ (mm)");
     c.log_x = true;
     c.log_y = true;
-    c.legend = LegendPosition::LowerRight;
+    // Upper left: σ grows with τ, so that corner is empty; the lower right holds the slopes' names.
+    c.legend = LegendPosition::UpperLeft;
     c.size = (960, 660);
     let mut anchor: Option<[f64; 2]> = None;
     for (i, d) in data.iter().enumerate() {
@@ -134,13 +135,19 @@ fn intruder_charts(d: &ExperimentData, species: Species) -> [LineChart; 2] {
         colour,
     });
     let mut xy = LineChart::new(&format!("{}: horizontal path", d.label), "x (mm)", "y (mm)");
-    xy.series.push(Series {
-        label: String::new(),
-        points: rows.iter().map(|p| [p.x, p.y]).collect(),
-        y_err: None,
-        mark: Mark::LinePoints,
-        colour,
-    });
+    let points: Vec<[f64; 2]> = rows.iter().map(|p| [p.x, p.y]).collect();
+    // One mm is as long along x as along y (the panel is near square), so the path keeps its shape.
+    let span = |c: usize| {
+        let (lo, hi) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p[c]), h.max(p[c])));
+        (0.5 * (lo + hi), hi - lo)
+    };
+    let ((cx, wx), (cy, wy)) = (span(0), span(1));
+    let half = 0.55 * wx.max(wy).max(0.1);
+    if cx.is_finite() && cy.is_finite() {
+        xy.x_range = Some((cx - half, cx + half));
+        xy.y_range = Some((cy - half, cy + half));
+    }
+    xy.series.push(Series { label: String::new(), points, y_err: None, mark: Mark::LinePoints, colour });
     [z, xy]
 }
 

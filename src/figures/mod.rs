@@ -698,12 +698,18 @@ where
             .map_err(&e)?;
     }
     let style = c.stroke_width(2);
+    // A thick polyline is joined with mitres, which at a sharp reversal (a random walk's path in
+    // the plane) spike far out of the plot, across the next panel: each segment is drawn on its
+    // own instead.
+    let segments = |pts: &[(f64, f64)]| {
+        pts.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], style)).collect::<Vec<_>>()
+    };
     let anno: &mut plotters::chart::SeriesAnno<'a, BitMapBackend<'b>> = match s.mark {
-        Mark::Line => chart.draw_series(LineSeries::new(pts.clone(), style)),
+        Mark::Line => chart.draw_series(segments(&pts)),
         Mark::Dashed => chart.draw_series(DashedLineSeries::new(pts.clone(), 10, 6, style)),
         Mark::Points => chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled()))),
         Mark::LinePoints => {
-            chart.draw_series(LineSeries::new(pts.clone(), style)).map_err(&e)?;
+            chart.draw_series(segments(&pts)).map_err(&e)?;
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
         }
     }
