@@ -79,6 +79,10 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     // stripes in and out, was 9.4·10⁻⁷ mm (2026-12-25). (χ² maps on tiles fixed to the scan, the
     // parts' maps then the whole scan's bit for bit, changed no difference by more than 1 %: the
     // differences are the refinement's, not the maps'.)
+    // The bound is ~10 % above the worst of those 16 cases: a flip stays possible on another
+    // machine whose FFT kernels round differently (rustfft picks them at run time), and would show
+    // here as ~10⁻⁵ mm. With 50 slices of overlap on 90, 2 of the 4 parts and 3 of the 9 read
+    // every slice, so fewer cut faces are tried than before.
     // Both splits measure the model on all 90 slices (a part with its overlaps spans them), so the
     // model and the whole scan located with it serve both.
     // The scene has stripes along the beam (2 % per line), divided out against the model

@@ -330,17 +330,22 @@ fn reference_time(phi: f64, tol: f64) -> f64 {
     i as f64 + cross(a.0, b.0, end.0, band.0).max(cross(a.1, b.1, end.1, band.1))
 }
 
-fn times_settings(kind: FluxKind) -> fit::TimesFitSettings {
+/// The times fit's settings; `cells` of the fit's solver (its default 100).
+fn times_settings(kind: FluxKind, cells: usize) -> fit::TimesFitSettings {
     let mut p = fit::TimesFitParams::new(kind, TIMES_RATIO, 1.0 / 30f64.to_radians().tan());
     p.tol = 0.05;
+    p.cells = cells;
     p.validate().unwrap()
 }
 
 #[test]
 fn segregation_times_agree_with_the_reference_solver_and_carry_their_errors() {
+    // Half the default cells keep the suite fast (two fits); the times still agree within 1 %.
+    const CELLS: usize = 50;
     let truth: Vec<f64> = TIMES_PHI.iter().map(|&p| reference_time(p, 0.05)).collect();
     let flux = Flux::cubic(TIMES_KAPPA, Normalisation::Amplitude).unwrap();
-    let ours = fit::segregation_times(&TIMES_PHI, &flux, TIMES_SR, &times_settings(FluxKind::Cubic)).unwrap();
+    let ours =
+        fit::segregation_times(&TIMES_PHI, &flux, TIMES_SR, &times_settings(FluxKind::Cubic, CELLS)).unwrap();
     for ((p, a), b) in TIMES_PHI.iter().zip(&truth).zip(&ours) {
         assert!((b / a - 1.0).abs() < 0.01, "Φ = {p}: rims {b:.3} against the reference's {a:.3} cycles");
     }
@@ -348,15 +353,35 @@ fn segregation_times_agree_with_the_reference_solver_and_carry_their_errors() {
     // bars from those errors, not from the (here vanishing) scatter about the fit.
     let data: Vec<(f64, f64)> = TIMES_PHI.iter().copied().zip(truth.iter().copied()).collect();
     let sigma: Vec<f64> = truth.iter().zip(TIMES_REL_SIGMA).map(|(t, r)| t * r).collect();
-    let f = fit::fit_segregation_times(&data, Some(&sigma), &times_settings(FluxKind::Cubic), &ProgressBar::hidden())
-        .unwrap();
+    let f = fit::fit_segregation_times(
+        &data,
+        Some(&sigma),
+        &times_settings(FluxKind::Cubic, CELLS),
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
     let k = f.kappa.unwrap();
-    eprintln!("noise-free: S_r {} ± {}, κ {} ± {}, χ² {:.2e}", f.sr.value, f.sr.sigma, k.value, k.sigma, f.rss);
+    eprintln!(
+        "noise-free: S_r {} ± {}, κ {} ± {}, χ² {:.2e}",
+        f.sr.value, f.sr.sigma, k.value, k.sigma, f.rss
+    );
     assert_eq!(f.errors.covariance, fit::Covariance::GivenErrors);
     assert!((f.sr.value / TIMES_SR - 1.0).abs() < 0.01 && (k.value - TIMES_KAPPA).abs() < 0.02, "{f:?}");
     assert!(f.rss < 0.5, "{f:?}");
-    // The noise-free χ² would have shrunk σ̂²(JᵀJ)⁻¹ to nearly nothing.
-    assert!(k.sigma > 0.005 && f.sr.sigma > 1e-4 * TIMES_SR, "{f:?}");
+    // The noise-free χ² would have shrunk σ̂²(JᵀJ)⁻¹ to nearly nothing; the bars are the errors'
+    // (over 40 noisy seeds κ scattered by 0.72 of this σ, `segregation_time_fits_cover_…`).
+    assert!((0.015..0.06).contains(&k.sigma) && f.sr.sigma > 1e-3 * TIMES_SR, "{f:?}");
+    // Errors twice as large: bars twice as wide (σ̂²(JᵀJ)⁻¹ does not move with the errors).
+    let wide: Vec<f64> = sigma.iter().map(|e| 2.0 * e).collect();
+    let g = fit::fit_segregation_times(
+        &data,
+        Some(&wide),
+        &times_settings(FluxKind::Cubic, CELLS),
+        &ProgressBar::hidden(),
+    )
+    .unwrap();
+    let gk = g.kappa.unwrap();
+    assert!((gk.sigma / k.sigma - 2.0).abs() < 0.05 && (g.sr.sigma / f.sr.sigma - 2.0).abs() < 0.05, "{g:?}");
 }
 
 #[test]
@@ -367,7 +392,7 @@ fn segregation_time_fits_cover_the_imposed_kinematics() {
     let seeds: u64 = std::env::var("REF_SEEDS").ok().and_then(|v| v.parse().ok()).unwrap_or(40);
     let truth: Vec<f64> = TIMES_PHI.iter().map(|&p| reference_time(p, 0.05)).collect();
     let sigma: Vec<f64> = truth.iter().zip(TIMES_REL_SIGMA).map(|(t, r)| t * r).collect();
-    let s = times_settings(FluxKind::Cubic);
+    let s = times_settings(FluxKind::Cubic, 100);
     let (mut cov_sr, mut cov_k, mut pulls_k, mut chi2) = (0, 0, vec![], vec![]);
     // What σ̂²(JᵀJ)⁻¹ alone, the bars before 2026-12-25, would have covered with the same fits.
     let (mut old_sr, mut old_k) = (0, 0);

@@ -106,7 +106,11 @@ pub fn markdown(c: &Campaign, data: &[ExperimentData], r: &CrossReport) -> Strin
                     tf.left_out
                 );
             }
-            let _ = writeln!(s, "Each time weighted by its error; χ² in units of those errors.\n");
+            let _ = writeln!(
+                s,
+                "Each time weighted by its error; χ² in units of those errors; σ from those errors, widened by \
+                 √(χ²/dof) where above 1.\n"
+            );
             let _ = writeln!(s, "| model | S_r (per cycle) | κ | χ² | BIC | chosen |");
             let _ = writeln!(s, "|---|---|---|---|---|---|");
             for (j, f) in tf.fits.iter().enumerate() {

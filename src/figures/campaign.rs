@@ -136,15 +136,17 @@ fn intruder_charts(d: &ExperimentData, species: Species) -> [LineChart; 2] {
     });
     let mut xy = LineChart::new(&format!("{}: horizontal path", d.label), "x (mm)", "y (mm)");
     let points: Vec<[f64; 2]> = rows.iter().map(|p| [p.x, p.y]).collect();
-    // One mm is as long along x as along y (the panel is near square), so the path keeps its shape.
+    // A mm about as long along x as along y, so the path keeps its shape: the plot area of a panel
+    // of the intruders' figure is ~1.2 times as wide as it is high.
     let span = |c: usize| {
-        let (lo, hi) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p[c]), h.max(p[c])));
+        let (lo, hi) =
+            points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p[c]), h.max(p[c])));
         (0.5 * (lo + hi), hi - lo)
     };
     let ((cx, wx), (cy, wy)) = (span(0), span(1));
     let half = 0.55 * wx.max(wy).max(0.1);
     if cx.is_finite() && cy.is_finite() {
-        xy.x_range = Some((cx - half, cx + half));
+        xy.x_range = Some((cx - 1.2 * half, cx + 1.2 * half));
         xy.y_range = Some((cy - half, cy + half));
     }
     xy.series.push(Series { label: String::new(), points, y_err: None, mark: Mark::LinePoints, colour });

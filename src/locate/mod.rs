@@ -151,8 +151,8 @@ pub struct LocateSettings {
     /// the spheres inside fades with the distance, through the chains of touching neighbours
     /// (tests/parts.rs, reference scan: largest change 4·10⁻⁴ mm at 2, 2·10⁻⁴ at 3, 1·10⁻⁵ at 3.5,
     /// 9·10⁻⁷ at 4 large diameters; over four scenes and both splits with and without the stripes
-    /// divided out, up to 4.7·10⁻⁵ mm at 4, where a refinement decision near its threshold went the
-    /// other way, and at most 9.4·10⁻⁷ mm at 5).
+    /// divided out, up to 4.7·10⁻⁵ mm at 4, and 5.4·10⁻⁴ once, where a refinement decision near its
+    /// threshold went the other way; at most 9.4·10⁻⁷ mm at 5).
     pub part_overlap: f64,
     #[serde(skip)]
     pub preprocess: PreprocessSettings,

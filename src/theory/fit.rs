@@ -220,7 +220,9 @@ impl ErrorModel {
     /// One sentence for the CLI and the report.
     pub fn describe(&self) -> String {
         let noise = match self.noise {
-            _ if self.covariance == Covariance::GivenErrors => "least squares weighted by each point's own 1σ",
+            _ if self.covariance == Covariance::GivenErrors => {
+                "least squares weighted by each point's own 1σ"
+            }
             NoiseModel::Counts => {
                 "weighted least squares, Var φ ∝ φ(1 − φ)/N from the sphere counts (RSS of the weighted residuals)"
             }
@@ -272,7 +274,8 @@ pub enum Covariance {
     /// (JᵀJ)⁻¹ of residuals weighted by each point's own 1σ (segregation times with errors), scaled
     /// by χ²/dof only where that exceeds 1: the points' errors are taken as known, and a scatter
     /// beyond them widens the bars. (σ̂² from a handful of points, five in a campaign, is itself
-    /// noisy: below 1 it shrank the bars with the luck of the draw, the demo campaign's κ by 0.45×.)
+    /// noisy: below 1 it shrank the bars with the luck of the draw, the demo campaign's κ by 0.44×.)
+    /// The record's `noise` then says nothing of the weights (its variants are the profile fit's).
     GivenErrors,
     /// Sandwich allowing for residuals correlated along z and t ([`correlated_cov`]).
     Sandwich,
@@ -1557,13 +1560,16 @@ pub fn fit_segregation_times(
     }
     let bounds = [(-20.0, 3.0), (0.0, KAPPA_MAX)];
     let mut lm = levenberg_marquardt(x0, &bounds[..k], p.max_iter, dt_of, resid, bar)?;
-    let covariance = match (errors, &lm.jtj_inv) {
-        (Some(_), Some(inv)) => {
-            let scale = (lm.rss / (lm.n - k) as f64).max(1.0);
-            lm.cov = inv.iter().map(|row| row.iter().map(|v| v * scale).collect()).collect();
+    let covariance = match errors {
+        Some(_) => {
+            // A singular JᵀJ keeps the optimiser's infinite covariance.
+            if let Some(inv) = &lm.jtj_inv {
+                let scale = (lm.rss / (lm.n - k) as f64).max(1.0);
+                lm.cov = inv.iter().map(|row| row.iter().map(|v| v * scale).collect()).collect();
+            }
             Covariance::GivenErrors
         }
-        _ => Covariance::Independent,
+        None => Covariance::Independent,
     };
     let flux = flux_of(&lm.x);
     let sr = lm.x[0].exp();
