@@ -368,6 +368,8 @@ fn segregation_times_agree_with_the_reference_solver_and_carry_their_errors() {
     assert_eq!(f.errors.covariance, fit::Covariance::GivenErrors);
     assert!((f.sr.value / TIMES_SR - 1.0).abs() < 0.01 && (k.value - TIMES_KAPPA).abs() < 0.02, "{f:?}");
     assert!(f.rss < 0.5, "{f:?}");
+    // Known errors: BIC = χ² + k ln n.
+    assert!((f.bic - (f.rss + 2.0 * 5f64.ln())).abs() < 1e-9, "{f:?}");
     // The noise-free χ² would have shrunk σ̂²(JᵀJ)⁻¹ to nearly nothing; the bars are the errors'
     // (over 40 noisy seeds κ scattered by 0.72 of this σ, `segregation_time_fits_cover_…`).
     assert!((0.015..0.06).contains(&k.sigma) && f.sr.sigma > 1e-3 * TIMES_SR, "{f:?}");

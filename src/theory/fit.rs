@@ -1573,7 +1573,11 @@ pub fn fit_segregation_times(
     };
     let flux = flux_of(&lm.x);
     let sr = lm.x[0].exp();
-    let (aic, bic) = criteria(lm.rss, lm.n, k);
+    // With the errors known, −2 ln L is χ² itself (up to a constant), not n ln(RSS/n).
+    let (aic, bic) = match errors {
+        Some(_) => (lm.rss + 2.0 * k as f64, lm.rss + k as f64 * (lm.n as f64).ln()),
+        None => criteria(lm.rss, lm.n, k),
+    };
     let dr = sr / p.ratio;
     let sig_sr = sr * sigma(&lm.cov, 0);
     Ok(ModelFit {
