@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 /// A scan long along y (the page order), with the sheet, light falloff and streaks.
-fn scene() -> RefScene {
+fn scene(seed: u64) -> RefScene {
     RefScene {
         box_mm: [16.0, 36.0, 16.0],
         voxel: [0.4, 0.4, 0.4],
@@ -26,13 +26,13 @@ fn scene() -> RefScene {
         streaks: 0.02,
         noise: 0.04,
         edge: EdgeFamily::PartialVolume { sub: 3 },
-        seed: 4,
+        seed,
         ..RefScene::small()
     }
 }
 
-fn write_scene(dir: &Path) -> (std::path::PathBuf, Positions, VoxelSize) {
-    let s = scene();
+fn write_scene(dir: &Path, seed: u64) -> (std::path::PathBuf, Positions, VoxelSize) {
+    let s = scene(seed);
     let (img, balls) = refrender::render(&s);
     let voxel = VoxelSize::new(s.voxel[0], s.voxel[1], s.voxel[2]).unwrap();
     let path = dir.join("scan.tif");
@@ -63,7 +63,7 @@ fn largest_difference(a: &[Particle], b: &[Particle]) -> (f64, bool) {
 fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     let dir = std::env::temp_dir().join(format!("rims-parts-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let (path, truth, voxel) = write_scene(&dir);
+    let (path, truth, voxel) = write_scene(&dir, 4);
     let read = ReadOptions::default();
     let shape = stack_shape(&path, &read).unwrap();
     assert_eq!(shape.slices, 90);
@@ -138,7 +138,7 @@ fn rims(args: &[&str]) -> (bool, String) {
 fn a_scan_over_the_memory_budget_is_located_in_parts() {
     let dir = std::env::temp_dir().join(format!("rims-parts-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let (path, truth, voxel) = write_scene(&dir);
+    let (path, truth, voxel) = write_scene(&dir, 4);
     let scan = path.to_str().unwrap();
     let whole = dir.join("whole.csv");
     let split = dir.join("split.csv");
@@ -202,4 +202,75 @@ fn slices_beyond_the_stack_are_an_error() {
     let e = read_stack_slices(&path, &read, 3..7).unwrap_err().to_string();
     assert!(e.contains("small.tif") && e.contains("slices 3 to 7") && e.contains("has 5"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+#[ignore = "the table of parts against the whole scan over seeds and overlaps, ~1 min: RIMS_PARTS_SEEDS=4,5,6,7 RIMS_PARTS_OVERLAPS=4,5 cargo test --release --test parts over_seeds -- --ignored --nocapture"]
+fn parts_against_the_whole_over_seeds_and_overlaps() {
+    // The largest difference (mm) between the scan located whole and in parts, both with one held
+    // model, for the two splits of the test above with the stripes left in and divided out.
+    let list = |name: &str, default: &str| -> Vec<f64> {
+        std::env::var(name)
+            .unwrap_or_else(|_| default.into())
+            .split(',')
+            .map(|v| v.trim().parse().unwrap_or_else(|_| panic!("{name}: {v} is not a number")))
+            .collect()
+    };
+    let (seeds, overlaps) = (list("RIMS_PARTS_SEEDS", "4,5,6,7"), list("RIMS_PARTS_OVERLAPS", "4,5"));
+    let hidden = ProgressBar::hidden();
+    let read = ReadOptions::default();
+    eprintln!(
+        "| seed | overlap | 4 parts, stripes in | 4 parts, divided out | 9 parts, in | 9 parts, divided out |"
+    );
+    eprintln!("|---|---|---|---|---|---|");
+    for &seed in &seeds {
+        let dir = std::env::temp_dir().join(format!("rims-parts-seeds-{}-{seed}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (path, _, voxel) = write_scene(&dir, seed as u64);
+        let shape = stack_shape(&path, &read).unwrap();
+        let whole = || Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
+        let mut held = HashMap::new();
+        for &overlap in &overlaps {
+            let mut cells = Vec::new();
+            for (slices, destreak) in
+                [(23, Toggle::Off), (23, Toggle::Auto), (10, Toggle::Off), (10, Toggle::Auto)]
+            {
+                let settings = LocateSettings {
+                    diameters: [2.0, 4.0],
+                    part_slices: Some(slices),
+                    part_overlap: overlap,
+                    preprocess: PreprocessSettings { destreak, ..Default::default() },
+                    ..LocateSettings::default()
+                };
+                let plan = parts::plan(&path, &shape, voxel, &settings, &read).unwrap().unwrap();
+                // Only where the model is measured on the whole scan is it the whole locate's.
+                if plan.measure_range() != (0..shape.slices) {
+                    cells.push("–".to_string());
+                    continue;
+                }
+                let (scan, one) = &*held.entry(destreak as u8).or_insert_with(|| {
+                    let loc = Locator::new(whole().grid(), settings).unwrap();
+                    let (_, scan) = loc.measure(whole(), &hidden).unwrap();
+                    let one = loc.locate_with(whole(), &scan, &hidden).unwrap();
+                    (scan, one)
+                });
+                let mut locators = HashMap::new();
+                let (split, _) = parts::locate_parts_with(
+                    &path,
+                    voxel,
+                    &plan,
+                    &settings,
+                    &read,
+                    scan,
+                    &mut locators,
+                    &hidden,
+                )
+                .unwrap();
+                let (diff, paired) = largest_difference(&one.particles, &split);
+                cells.push(if paired { format!("{diff:.1e}") } else { format!("unpaired ({diff:.1e})") });
+            }
+            eprintln!("| {seed} | {overlap} | {} |", cells.join(" | "));
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
