@@ -6,9 +6,9 @@ mod common;
 use common::refrender::{self, EdgeFamily, RefScene};
 use indicatif::ProgressBar;
 use rims::geometry::VoxelSize;
-use rims::io::stack::{BitDepth, ReadOptions, read_stack_slices, stack_shape, write_tiff};
+use rims::io::stack::{BitDepth, ReadOptions, StackShape, read_stack_slices, stack_shape, write_tiff};
 use rims::locate::parts::{self, Plan};
-use rims::locate::{LocateSettings, Locator};
+use rims::locate::{LocateResult, LocateSettings, Locator, ScanModel};
 use rims::preprocess::{PreprocessSettings, Toggle};
 use rims::score::detect::score_detections;
 use rims::table::{Particle, Positions, Species};
@@ -59,6 +59,47 @@ fn largest_difference(a: &[Particle], b: &[Particle]) -> (f64, bool) {
     (worst.max(back), a.len() == b.len() && worst.max(back) < 0.1 * 2.0)
 }
 
+/// Settings that split a scan of this scene into parts of `slices` slices, each read with
+/// `overlap` large diameters more on both sides.
+fn split_settings(slices: usize, overlap: f64, destreak: Toggle) -> LocateSettings {
+    LocateSettings {
+        diameters: [2.0, 4.0],
+        part_slices: Some(slices),
+        part_overlap: overlap,
+        preprocess: PreprocessSettings { destreak, ..Default::default() },
+        ..LocateSettings::default()
+    }
+}
+
+/// The imaging model measured on a whole scan and the scan located whole with it, per stripe
+/// setting (the split does not change either).
+type Held = HashMap<u8, (ScanModel, LocateResult)>;
+
+/// The scan at `path` located whole with the model measured on it (kept in `held`) and located in
+/// `plan`'s parts with that model held: (whole, parts).
+fn whole_and_parts(
+    path: &Path,
+    shape: &StackShape,
+    voxel: VoxelSize,
+    settings: &LocateSettings,
+    plan: &Plan,
+    held: &mut Held,
+) -> (Vec<Particle>, Vec<Particle>) {
+    let read = ReadOptions::default();
+    let hidden = ProgressBar::hidden();
+    let (scan, one) = &*held.entry(settings.preprocess.destreak as u8).or_insert_with(|| {
+        let whole = || Volume::new(read_stack_slices(path, &read, 0..shape.slices).unwrap().data, voxel);
+        let loc = Locator::new(whole().grid(), *settings).unwrap();
+        let (_, scan) = loc.measure(whole(), &hidden).unwrap();
+        let one = loc.locate_with(whole(), &scan, &hidden).unwrap();
+        (scan, one)
+    });
+    let mut locators = HashMap::new();
+    let (split, _) =
+        parts::locate_parts_with(path, voxel, plan, settings, &read, scan, &mut locators, &hidden).unwrap();
+    (one.particles.clone(), split)
+}
+
 #[test]
 fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     let dir = std::env::temp_dir().join(format!("rims-parts-{}", std::process::id()));
@@ -67,7 +108,6 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     let read = ReadOptions::default();
     let shape = stack_shape(&path, &read).unwrap();
     assert_eq!(shape.slices, 90);
-    let hidden = ProgressBar::hidden();
     // 4 parts of 23 slices (9.2 mm) and 9 of 10 (4 mm), each read with 50 slices (20 mm, the
     // default of 5 large diameters) more on both sides: the whole scan and the parts located with
     // one held model. What the cut faces do fades with the distance from them, ~7× per 2 mm,
@@ -88,36 +128,21 @@ fn a_scan_in_parts_equals_the_whole_scan_with_the_same_model() {
     // The scene has stripes along the beam (2 % per line), divided out against the model
     // (`locate::streaks`) in the 9 parts and left in the 4: a part's lines near its cut faces miss
     // the spheres beyond them, and that too fades over the overlap.
-    let mut held = HashMap::new();
+    let mut held = Held::new();
     for (slices, parts, destreak) in [(23, 4, Toggle::Off), (10, 9, Toggle::Auto)] {
-        let settings = LocateSettings {
-            diameters: [2.0, 4.0],
-            part_slices: Some(slices),
-            preprocess: PreprocessSettings { destreak, ..Default::default() },
-            ..LocateSettings::default()
-        };
+        let settings = split_settings(slices, LocateSettings::default().part_overlap, destreak);
         let plan: Plan =
             parts::plan(&path, &shape, voxel, &settings, &read).unwrap().expect("parts asked for");
         assert_eq!(plan.cores.len(), parts);
         assert_eq!(plan.measure_range(), 0..90);
-        let (scan, one) = &*held.entry(destreak as u8).or_insert_with(|| {
-            let whole = || Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
-            let loc = Locator::new(whole().grid(), settings).unwrap();
-            let (_, scan) = loc.measure(whole(), &hidden).unwrap();
-            let one = loc.locate_with(whole(), &scan, &hidden).unwrap();
-            (scan, one)
-        });
-        let mut locators = HashMap::new();
-        let (split, _) =
-            parts::locate_parts_with(&path, voxel, &plan, &settings, &read, scan, &mut locators, &hidden)
-                .unwrap();
-        let (diff, paired) = largest_difference(&one.particles, &split);
+        let (one, split) = whole_and_parts(&path, &shape, voxel, &settings, &plan, &mut held);
+        let (diff, paired) = largest_difference(&one, &split);
         eprintln!(
             "{parts} parts, destreak {destreak}: {} whole, {} in parts; largest difference {diff:.3e} mm",
-            one.particles.len(),
+            one.len(),
             split.len()
         );
-        assert!(paired, "{} whole against {} in parts", one.particles.len(), split.len());
+        assert!(paired, "{} whole against {} in parts", one.len(), split.len());
         assert!(diff < 1e-6, "{parts} parts: largest difference {diff} mm");
         // And both are right: every sphere found, none twice.
         let found = Positions::new(split);
@@ -217,7 +242,6 @@ fn parts_against_the_whole_over_seeds_and_overlaps() {
             .collect()
     };
     let (seeds, overlaps) = (list("RIMS_PARTS_SEEDS", "4,5,6,7"), list("RIMS_PARTS_OVERLAPS", "4,5"));
-    let hidden = ProgressBar::hidden();
     let read = ReadOptions::default();
     eprintln!(
         "| seed | overlap | 4 parts, stripes in | 4 parts, divided out | 9 parts, in | 9 parts, divided out |"
@@ -228,45 +252,21 @@ fn parts_against_the_whole_over_seeds_and_overlaps() {
         std::fs::create_dir_all(&dir).unwrap();
         let (path, _, voxel) = write_scene(&dir, seed as u64);
         let shape = stack_shape(&path, &read).unwrap();
-        let whole = || Volume::new(read_stack_slices(&path, &read, 0..shape.slices).unwrap().data, voxel);
-        let mut held = HashMap::new();
+        let mut held = Held::new();
         for &overlap in &overlaps {
             let mut cells = Vec::new();
             for (slices, destreak) in
                 [(23, Toggle::Off), (23, Toggle::Auto), (10, Toggle::Off), (10, Toggle::Auto)]
             {
-                let settings = LocateSettings {
-                    diameters: [2.0, 4.0],
-                    part_slices: Some(slices),
-                    part_overlap: overlap,
-                    preprocess: PreprocessSettings { destreak, ..Default::default() },
-                    ..LocateSettings::default()
-                };
+                let settings = split_settings(slices, overlap, destreak);
                 let plan = parts::plan(&path, &shape, voxel, &settings, &read).unwrap().unwrap();
                 // Only where the model is measured on the whole scan is it the whole locate's.
                 if plan.measure_range() != (0..shape.slices) {
                     cells.push("–".to_string());
                     continue;
                 }
-                let (scan, one) = &*held.entry(destreak as u8).or_insert_with(|| {
-                    let loc = Locator::new(whole().grid(), settings).unwrap();
-                    let (_, scan) = loc.measure(whole(), &hidden).unwrap();
-                    let one = loc.locate_with(whole(), &scan, &hidden).unwrap();
-                    (scan, one)
-                });
-                let mut locators = HashMap::new();
-                let (split, _) = parts::locate_parts_with(
-                    &path,
-                    voxel,
-                    &plan,
-                    &settings,
-                    &read,
-                    scan,
-                    &mut locators,
-                    &hidden,
-                )
-                .unwrap();
-                let (diff, paired) = largest_difference(&one.particles, &split);
+                let (one, split) = whole_and_parts(&path, &shape, voxel, &settings, &plan, &mut held);
+                let (diff, paired) = largest_difference(&one, &split);
                 cells.push(if paired { format!("{diff:.1e}") } else { format!("unpaired ({diff:.1e})") });
             }
             eprintln!("| {seed} | {overlap} | {} |", cells.join(" | "));

@@ -342,10 +342,10 @@ fn times_settings(kind: FluxKind, cells: usize) -> fit::TimesFitSettings {
 fn segregation_times_agree_with_the_reference_solver_and_carry_their_errors() {
     // Half the default cells keep the suite fast (two fits); the times still agree within 1 %.
     const CELLS: usize = 50;
+    let settings = times_settings(FluxKind::Cubic, CELLS);
     let truth: Vec<f64> = TIMES_PHI.iter().map(|&p| reference_time(p, 0.05)).collect();
     let flux = Flux::cubic(TIMES_KAPPA, Normalisation::Amplitude).unwrap();
-    let ours =
-        fit::segregation_times(&TIMES_PHI, &flux, TIMES_SR, &times_settings(FluxKind::Cubic, CELLS)).unwrap();
+    let ours = fit::segregation_times(&TIMES_PHI, &flux, TIMES_SR, &settings).unwrap();
     for ((p, a), b) in TIMES_PHI.iter().zip(&truth).zip(&ours) {
         assert!((b / a - 1.0).abs() < 0.01, "Φ = {p}: rims {b:.3} against the reference's {a:.3} cycles");
     }
@@ -353,13 +353,10 @@ fn segregation_times_agree_with_the_reference_solver_and_carry_their_errors() {
     // bars from those errors, not from the (here vanishing) scatter about the fit.
     let data: Vec<(f64, f64)> = TIMES_PHI.iter().copied().zip(truth.iter().copied()).collect();
     let sigma: Vec<f64> = truth.iter().zip(TIMES_REL_SIGMA).map(|(t, r)| t * r).collect();
-    let f = fit::fit_segregation_times(
-        &data,
-        Some(&sigma),
-        &times_settings(FluxKind::Cubic, CELLS),
-        &ProgressBar::hidden(),
-    )
-    .unwrap();
+    let fit_with = |errors: &[f64]| {
+        fit::fit_segregation_times(&data, Some(errors), &settings, &ProgressBar::hidden()).unwrap()
+    };
+    let f = fit_with(&sigma);
     let k = f.kappa.unwrap();
     eprintln!(
         "noise-free: S_r {} ± {}, κ {} ± {}, χ² {:.2e}",
@@ -374,14 +371,7 @@ fn segregation_times_agree_with_the_reference_solver_and_carry_their_errors() {
     // (over 40 noisy seeds κ scattered by 0.72 of this σ, `segregation_time_fits_cover_…`).
     assert!((0.015..0.06).contains(&k.sigma) && f.sr.sigma > 1e-3 * TIMES_SR, "{f:?}");
     // Errors twice as large: bars twice as wide (σ̂²(JᵀJ)⁻¹ does not move with the errors).
-    let wide: Vec<f64> = sigma.iter().map(|e| 2.0 * e).collect();
-    let g = fit::fit_segregation_times(
-        &data,
-        Some(&wide),
-        &times_settings(FluxKind::Cubic, CELLS),
-        &ProgressBar::hidden(),
-    )
-    .unwrap();
+    let g = fit_with(&sigma.iter().map(|e| 2.0 * e).collect::<Vec<f64>>());
     let gk = g.kappa.unwrap();
     assert!((gk.sigma / k.sigma - 2.0).abs() < 0.05 && (g.sr.sigma / f.sr.sigma - 2.0).abs() < 0.05, "{g:?}");
 }

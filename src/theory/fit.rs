@@ -1560,24 +1560,20 @@ pub fn fit_segregation_times(
     }
     let bounds = [(-20.0, 3.0), (0.0, KAPPA_MAX)];
     let mut lm = levenberg_marquardt(x0, &bounds[..k], p.max_iter, dt_of, resid, bar)?;
-    let covariance = match errors {
+    let (covariance, (aic, bic)) = match errors {
         Some(_) => {
             // A singular JᵀJ keeps the optimiser's infinite covariance.
             if let Some(inv) = &lm.jtj_inv {
                 let scale = (lm.rss / (lm.n - k) as f64).max(1.0);
                 lm.cov = inv.iter().map(|row| row.iter().map(|v| v * scale).collect()).collect();
             }
-            Covariance::GivenErrors
+            // With the errors known, −2 ln L is χ² itself (up to a constant), not n ln(RSS/n).
+            (Covariance::GivenErrors, (lm.rss + 2.0 * k as f64, lm.rss + k as f64 * (lm.n as f64).ln()))
         }
-        None => Covariance::Independent,
+        None => (Covariance::Independent, criteria(lm.rss, lm.n, k)),
     };
     let flux = flux_of(&lm.x);
     let sr = lm.x[0].exp();
-    // With the errors known, −2 ln L is χ² itself (up to a constant), not n ln(RSS/n).
-    let (aic, bic) = match errors {
-        Some(_) => (lm.rss + 2.0 * k as f64, lm.rss + k as f64 * (lm.n as f64).ln()),
-        None => criteria(lm.rss, lm.n, k),
-    };
     let dr = sr / p.ratio;
     let sig_sr = sr * sigma(&lm.cov, 0);
     Ok(ModelFit {
